@@ -1,0 +1,31 @@
+"""Errors raised where data enters the project: each names the file, line or value at fault."""
+
+from __future__ import annotations
+
+
+class DQIError(Exception):
+    """Base class of the errors `dqi` raises on bad input; the CLI prints them without a traceback."""
+
+
+class DataError(DQIError, ValueError):
+    """Malformed or missing input data.
+
+    Args:
+        message: what is wrong, in words a user can act on.
+        path: the file at fault, when there is one.
+        line: 1-based line number (text formats) or entry index (JSON lists), when known.
+    """
+
+    def __init__(self, message: str, path: str | None = None, line: int | None = None) -> None:
+        self.message = message
+        self.path = None if path is None else str(path)
+        self.line = line
+        where = ""
+        if self.path is not None:
+            where = self.path if line is None else f"{self.path}:{line}"
+            where += ": "
+        super().__init__(where + message)
+
+
+class ConfigError(DQIError, ValueError):
+    """A bad flag, spec string or configuration value."""
