@@ -1,0 +1,102 @@
+"""Regression metrics of a DQI predictor: R2, SRCC, PLCC, KRCC and RMSE (paper section "SPA-NET").
+
+`evaluate(pred, target)` is the one entry point. R2 is `1 - RSS/TSS` with TSS taken around the mean
+of the *targets*; the authors' released code called `r2_score(pred, target)`, which measures the
+targets against the predictions' spread instead, a different and wrong number.
+
+Degenerate inputs are defined rather than NaN, so a training log never breaks on them:
+- a constant prediction or a constant target has no rank or linear association that could be
+  shown: SRCC, PLCC and KRCC are 0.0 (scipy returns NaN with a warning);
+- constant targets (TSS = 0): R2 is 1.0 when the predictions equal them exactly, else 0.0
+  (the convention of scikit-learn's `r2_score`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats
+
+METRIC_NAMES: tuple[str, ...] = ("r2", "srcc", "plcc", "krcc", "rmse")
+
+
+def _as_vector(values, name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim == 2 and 1 in array.shape:
+        array = array.reshape(-1)
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be a vector of shape (N,), got shape {array.shape}")
+    bad = ~np.isfinite(array)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name} has {int(bad.sum())} non-finite values (NaN or inf), the first at index {first}: "
+                         f"{array[first]}")
+    return array
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    denominator = math.sqrt(float(np.dot(a, a)) * float(np.dot(b, b)))
+    if denominator == 0.0:
+        return 0.0
+    return float(np.clip(np.dot(a, b) / denominator, -1.0, 1.0))
+
+
+def _is_constant(values: np.ndarray) -> bool:
+    return bool(values.max() == values.min())
+
+
+def r2(pred: np.ndarray, target: np.ndarray) -> float:
+    """Coefficient of determination `1 - RSS/TSS`, TSS around the mean of `target`."""
+    rss = float(np.sum((target - pred) ** 2))
+    tss = float(np.sum((target - target.mean()) ** 2))
+    if tss == 0.0:
+        return 1.0 if rss == 0.0 else 0.0
+    return 1.0 - rss / tss
+
+
+def evaluate(pred, target) -> dict[str, float]:
+    """Score predictions against targets.
+
+    Args:
+        pred: (N,) predicted DQI, any real scale.
+        target: (N,) target DQI, the same scale; N >= 2.
+
+    Returns:
+        dict with keys `r2`, `srcc` (Spearman), `plcc` (Pearson), `krcc` (Kendall tau-b) and `rmse`
+        (in the units of the targets), each a Python float. See the module docstring for constant inputs.
+
+    Raises:
+        ValueError: non-finite values, lengths that differ, fewer than 2 values or a non-vector shape.
+    """
+    pred = _as_vector(pred, "pred")
+    target = _as_vector(target, "target")
+    if len(pred) != len(target):
+        raise ValueError(f"pred and target differ in length: {len(pred)} vs {len(target)}")
+    if len(pred) < 2:
+        raise ValueError(f"need at least 2 values to score, got {len(pred)}")
+    constant = _is_constant(pred) or _is_constant(target)
+    if constant:
+        srcc = plcc = krcc = 0.0
+    else:
+        plcc = _pearson(pred, target)
+        srcc = _pearson(stats.rankdata(pred), stats.rankdata(target))
+        krcc = float(stats.kendalltau(pred, target, variant="b").statistic)
+    return {
+        "r2": r2(pred, target),
+        "srcc": srcc,
+        "plcc": plcc,
+        "krcc": krcc,
+        "rmse": math.sqrt(float(np.mean((pred - target) ** 2))),
+    }
+
+
+def format_table(rows: dict[str, dict[str, float]], names: tuple[str, ...] = METRIC_NAMES) -> str:
+    """A markdown table: one row per entry of `rows` (name -> metrics), one column per metric."""
+    header = "| | " + " | ".join(name.upper() for name in names) + " |"
+    lines = [header, "|---" * (len(names) + 1) + "|"]
+    for label, metrics in rows.items():
+        lines.append(f"| {label} | " + " | ".join(f"{metrics[name]:.3f}" for name in names) + " |")
+    return "\n".join(lines)
