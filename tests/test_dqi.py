@@ -51,7 +51,8 @@ def plain_match(det_boxes, det_scores, det_labels, gt_boxes, gt_labels, gt_ignor
             taken[best_g] = True
             outcome[d] = "tp"
             continue
-        if any(gt_ignore[g] and plain_iou(det_boxes[d], gt_boxes[g]) >= thr for g in range(len(gt_boxes))):
+        if any(gt_ignore[g] and (agnostic or gt_labels[g] in (det_labels[d], "dontcare"))
+               and plain_iou(det_boxes[d], gt_boxes[g]) >= thr for g in range(len(gt_boxes))):
             outcome[d] = "ignored"
     return outcome
 
@@ -155,6 +156,8 @@ def test_compute_dqi_matches_plain_implementation(seed, mode):
     det_labels = det_labels + gt_labels[: len(copies)]
     scores = rng.uniform(0.05, 1.0, len(det_xyxy)).round(1).astype(np.float32)  # rounded: ties happen
     ignore = rng.uniform(size=len(gt_xyxy)) < 0.25
+    gt_labels = [("dontcare" if rng.uniform() < 0.5 else label) if flag else label
+                 for label, flag in zip(gt_labels, ignore)]
     detections = Boxes(det_xyxy, scores, tuple(det_labels))
     truth = GroundTruth(gt_xyxy, tuple(gt_labels), ignore=ignore)
 
@@ -270,6 +273,13 @@ def test_a_detection_on_both_a_ground_truth_and_an_ignore_region_is_a_true_posit
     assert outcomes(boxes([[0, 0, 10, 10]] * 2, [0.9, 0.8]), truth_overlap) == [TRUE_POSITIVE, IGNORED]
 
 
+def test_an_ignore_region_with_a_class_takes_that_class_only():
+    truth = gt([[0, 0, 10, 10]], labels=["pedestrian"], ignore=[True])  # a COCO crowd region
+    detections = boxes([[0, 0, 10, 10]] * 2, [0.9, 0.8], ["pedestrian", "car"])
+    assert outcomes(detections, truth) == [IGNORED, FALSE_POSITIVE]
+    assert outcomes(detections, truth, class_agnostic=True) == [IGNORED, IGNORED]
+
+
 def test_ignored_detections_are_not_counted_in_dqi():
     rng = np.random.default_rng(6)
     image = scene(rng, 20, 20)
@@ -299,6 +309,8 @@ def test_crowded_scene_matches_plain_greedy(seed, agnostic):
     det_labels = [gt_labels[p] if rng.uniform() < 0.8 else "car" for p in picks]
     scores = rng.integers(1, 6, 60).astype(np.float32) / 5  # many ties
     ignore = rng.uniform(size=40) < 0.2
+    gt_labels = [("dontcare" if k % 2 else label) if flag else label
+                 for k, (label, flag) in enumerate(zip(gt_labels, ignore))]
     detections = Boxes(det_xyxy, scores, tuple(det_labels))
     truth = GroundTruth(gt_xyxy, tuple(gt_labels), ignore=ignore)
     names = {TRUE_POSITIVE: "tp", FALSE_POSITIVE: "fp", IGNORED: "ignored"}

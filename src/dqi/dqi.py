@@ -7,10 +7,11 @@
 Counted detections (mode "tp", the paper's): detections in descending score order (stable for
 ties) each take, among the still-unmatched non-ignore ground-truth boxes of their class, the one
 with the highest IoU (ties: the lower index); IoU >= `iou` makes a true positive, which is counted.
-A detection that is not a true positive but has IoU >= `iou` with an ignore region (KITTI
-`DontCare`, COCO crowd; any class, and an ignore region may absorb any number of detections) is
-neither counted nor a false positive. Everything else is a false positive. Mode "all" counts every
-detection and needs no ground truth.
+A detection that is not a true positive but has IoU >= `iou` with an ignore region is neither
+counted nor a false positive. Class-less ignore regions (label `dqi.classmap.DONTCARE`, KITTI's
+`DontCare`) take detections of any class; ignore regions that keep a class (COCO crowd) take that
+class only (any class when class-agnostic); an ignore region may absorb any number of detections.
+Everything else is a false positive. Mode "all" counts every detection and needs no ground truth.
 
 Edge cases of the per-frame statistics (ignore regions excluded from n_gt; `n_det` is every
 detection given, so tp + fp <= n_det when some fall in ignore regions):
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dqi.classmap import DONTCARE
 from dqi.errors import ConfigError, DataError
 from dqi.saliency import fine_grained
 from dqi.types import Boxes, DetectionStats, DQIRecord, GroundTruth
@@ -129,6 +131,7 @@ def match_detections(detections: Boxes, ground_truth: GroundTruth, *, iou: float
         det_labels = np.array(detections.labels, dtype=object).reshape(-1, 1)
         gt_labels = np.array(ground_truth.labels, dtype=object).reshape(1, -1)
         same_class = det_labels == gt_labels
+    gt_is_dontcare = np.array([label == DONTCARE for label in ground_truth.labels], bool)
     taken = np.zeros(len(ground_truth), bool)
     for d in np.argsort(-detections.scores, kind="stable"):
         candidates = regular[same_class[d, regular] & ~taken[regular]]
@@ -138,8 +141,9 @@ def match_detections(detections: Boxes, ground_truth: GroundTruth, *, iou: float
                 taken[g] = True
                 outcome[d], gt_index[d], best_iou[d] = TRUE_POSITIVE, g, overlaps[d, g]
                 continue
-        if len(regions):
-            r = regions[np.argmax(overlaps[d, regions])]
+        near = regions[same_class[d, regions] | gt_is_dontcare[regions]]
+        if len(near):
+            r = near[np.argmax(overlaps[d, near])]
             if overlaps[d, r] >= iou:
                 outcome[d], best_iou[d] = IGNORED, overlaps[d, r]
     return Matching(outcome=outcome, gt_index=gt_index, iou=best_iou, n_gt=len(regular))
