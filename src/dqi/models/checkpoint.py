@@ -1,0 +1,88 @@
+"""Checkpoints that hold the model's config beside its weights, so a model rebuilds from the file alone.
+
+A checkpoint is a dict {"model_name", "config" (plain dict), "state_dict", **extra}; the training
+loop adds its own keys (optimizer state, epoch, ...) as `extra`. Files are read with
+`torch.load(weights_only=True)`: plain containers, numbers, strings and tensors only.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from dqi.errors import DataError, DQIError
+
+__all__ = ["save_checkpoint", "load_checkpoint", "load_model", "resolve_checkpoint"]
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, **extra) -> Path:
+    """Write `model` (its name, config and weights) and `extra` atomically (temp file + os.replace).
+
+    `extra` values must be what `torch.load(weights_only=True)` reads back: tensors, numbers,
+    strings, lists and dicts (an optimizer's `state_dict()` is fine).
+    """
+    path = Path(path)
+    reserved = {"model_name", "config", "state_dict"} & set(extra)
+    if reserved:
+        raise ValueError(f"extra keys {sorted(reserved)} are reserved")
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    payload = {"model_name": model.config.name, "config": model.config.to_dict(), "state_dict": state, **extra}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as file:
+            torch.save(payload, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def resolve_checkpoint(path_or_run_dir: str | Path) -> Path:
+    """A checkpoint file, or RUN/best.pt for a run directory; DataError when missing."""
+    path = Path(path_or_run_dir)
+    if path.is_dir():
+        path = path / "best.pt"
+    if not path.is_file():
+        raise DataError("checkpoint not found (a run directory must hold best.pt)", path)
+    return path
+
+
+def load_checkpoint(path_or_run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """The checkpoint dict, read with weights_only=True; DataError naming the file when it is not one."""
+    path = resolve_checkpoint(path_or_run_dir)
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # corrupt zip, pickle refused by weights_only, truncated file ...
+        raise DataError(f"not a readable checkpoint: {error}", path) from error
+    keys = checkpoint if isinstance(checkpoint, dict) else {}
+    missing = [k for k in ("model_name", "config", "state_dict") if k not in keys]
+    if missing:
+        raise DataError(f"not a dqi checkpoint: missing {', '.join(missing)}", path)
+    return checkpoint
+
+
+def load_model(path_or_run_dir: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
+    """Rebuild the model of a checkpoint (file or run dir -> RUN/best.pt), weights loaded, in eval mode.
+
+    Returns:
+        (model, checkpoint dict).
+    """
+    from dqi.models import build_model
+
+    path = resolve_checkpoint(path_or_run_dir)
+    checkpoint = load_checkpoint(path, map_location)
+    try:
+        model = build_model(checkpoint["model_name"], checkpoint["config"])
+        model.load_state_dict(checkpoint["state_dict"])
+    except (DQIError, RuntimeError, TypeError) as error:
+        raise DataError(f"checkpoint does not rebuild its model: {error}", path) from error
+    model.to(map_location).eval()
+    return model, checkpoint
