@@ -1,0 +1,49 @@
+"""Dataset readers: one per public format, all returning the same `Dataset` of `Frame`s.
+
+Spec strings (docs/datasets.md): `kitti:ROOT`, `bdd100k:LABELS.json@IMAGES` or `bdd100k:ROOT`,
+`nuscenes:image_annotations.json@DATAROOT` or `nuscenes:DATAROOT`, `nuimages:TABLES@DATAROOT` or
+`nuimages:DATAROOT`, `coco:ANNOTATIONS.json@IMAGES` or `coco:ROOT`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from pathlib import Path
+
+from dqi.classmap import ClassMap
+from dqi.datasets.base import Dataset
+from dqi.datasets.detections import read_detections, write_coco_results, write_kitti_results
+from dqi.datasets.split import split_frames
+from dqi.errors import ConfigError
+
+__all__ = ["FORMATS", "Dataset", "open_dataset", "read_detections", "split_frames", "write_coco_results",
+           "write_kitti_results"]
+
+# format -> (module, opener, spec syntax shown in errors)
+FORMATS: dict[str, tuple[str, str, str]] = {
+    "kitti": ("dqi.datasets.kitti", "open_kitti", "kitti:ROOT (ROOT/image_2/*.png, ROOT/label_2/*.txt)"),
+}
+
+
+def open_dataset(spec: str, *, class_map: ClassMap | None = None) -> Dataset:
+    """Open a dataset from a spec string `FORMAT:PATH` (see docs/datasets.md for each format's PATH).
+
+    Raises ConfigError for an unknown format or a path of the wrong layout, DataError for malformed files.
+    """
+    name, sep, rest = spec.partition(":")
+    name = name.strip().lower()
+    if not sep or not rest:
+        raise ConfigError(f"dataset spec {spec!r} must be FORMAT:PATH, one of: "
+                          + "; ".join(syntax for _, _, syntax in FORMATS.values()))
+    if name not in FORMATS:
+        close = difflib.get_close_matches(name, list(FORMATS), n=3)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise ConfigError(f"unknown dataset format {name!r} in {spec!r}{hint}; formats: {', '.join(FORMATS)}")
+    module_name, opener, syntax = FORMATS[name]
+    if not Path(rest).expanduser().exists():
+        for part in rest.rsplit("@", 1):
+            if not Path(part).expanduser().exists():
+                raise ConfigError(f"{spec}: {part} does not exist (expected {syntax})")
+    module = importlib.import_module(module_name)
+    return getattr(module, opener)(rest, class_map or ClassMap.default())

@@ -1,0 +1,160 @@
+"""The one `Dataset` every reader returns, and the checks shared by readers of labels and detections."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from dqi.errors import DataError
+from dqi.types import Boxes, Frame, GroundTruth
+
+
+class Dataset:
+    """Frames of one dataset and lazy access to their ground truth.
+
+    Attributes:
+        name: format name ('kitti', 'bdd100k', 'nuscenes', 'nuimages', 'coco').
+        root: image root; `Frame.relative_path` is relative to it.
+        frames: all frames, sorted by frame_id.
+        attribute_names: names of the attributes the frames carry (`Frame.attributes` keys).
+        categories: COCO datasets only: category id -> category name, as the annotation file gives them.
+    """
+
+    def __init__(self, name: str, root: Path, frames: Sequence[Frame],
+                 load_ground_truth: Callable[[Frame], GroundTruth], *,
+                 attribute_names: Sequence[str] = (), categories: Mapping[int, str] | None = None) -> None:
+        self.name = name
+        self.root = Path(root)
+        self.frames: tuple[Frame, ...] = tuple(sorted(frames, key=lambda frame: frame.frame_id))
+        self._by_id = {frame.frame_id: frame for frame in self.frames}
+        assert len(self._by_id) == len(self.frames), "readers give unique frame ids"
+        self._load_ground_truth = load_ground_truth
+        self.attribute_names: tuple[str, ...] = tuple(attribute_names)
+        self.categories = None if categories is None else MappingProxyType(dict(categories))
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter(self.frames)
+
+    def __repr__(self) -> str:
+        return f"Dataset({self.name!r}, root={str(self.root)!r}, frames={len(self.frames)})"
+
+    def frame(self, frame_id: str) -> Frame:
+        """The frame of that id; KeyError (naming the dataset) when there is none."""
+        try:
+            return self._by_id[frame_id]
+        except KeyError:
+            raise KeyError(f"{self.name} dataset at {self.root} has no frame {frame_id!r}") from None
+
+    def ground_truth(self, frame: Frame | str) -> GroundTruth:
+        """Annotated objects of a frame, parsed on each call; DataError names the file and line at fault."""
+        if isinstance(frame, str):
+            frame = self.frame(frame)
+        return self._load_ground_truth(frame)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the image file's header without decoding it; (0, 0) when unreadable.
+
+    An unreadable or missing image is reported when a command reads its pixels, frame by frame.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            return int(image.width), int(image.height)
+    except (OSError, UnidentifiedImageError, ValueError):
+        return 0, 0
+
+
+def number(text, path: Path | str, line: int | None, what: str, where: str = "") -> float:
+    """A finite float from a text or JSON field, else DataError."""
+    if isinstance(text, bool):
+        raise DataError(f"{where}{what} is not a number: {text!r}", path, line)
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}{what} is not a number: {text!r}", path, line) from None
+    if not math.isfinite(value):
+        raise DataError(f"{where}{what} is not finite: {text!r}", path, line)
+    return value
+
+
+def check_box(box: Sequence[float], width: int, height: int, path: Path | str, line: int | None,
+              where: str = "") -> tuple[float, float, float, float]:
+    """Validate an xyxy box and clip it to a width x height image (no clipping when the size is 0).
+
+    Raises DataError for x2 < x1, y2 < y1, or a box wholly outside the image. A box that only reaches
+    past the border is valid (detectors often return such boxes) and comes back clipped.
+    """
+    x1, y1, x2, y2 = box
+    if x2 < x1 or y2 < y1:
+        raise DataError(f"{where}box has x2 < x1 or y2 < y1: [{x1:g}, {y1:g}, {x2:g}, {y2:g}]", path, line)
+    if width > 0 and height > 0:
+        if x2 <= 0 or y2 <= 0 or x1 >= width or y1 >= height:
+            raise DataError(f"{where}box [{x1:g}, {y1:g}, {x2:g}, {y2:g}] lies wholly outside the "
+                            f"{width}x{height} image", path, line)
+        x1, x2 = min(max(x1, 0.0), width), min(max(x2, 0.0), width)
+        y1, y2 = min(max(y1, 0.0), height), min(max(y2, 0.0), height)
+    return x1, y1, x2, y2
+
+
+def make_boxes(rows: list[tuple[tuple[float, float, float, float], float, str]]) -> Boxes:
+    """Boxes from (xyxy, score, label) rows."""
+    if not rows:
+        return Boxes.empty()
+    return Boxes(np.array([row[0] for row in rows], np.float32), np.array([row[1] for row in rows], np.float32),
+                 tuple(row[2] for row in rows))
+
+
+def make_ground_truth(rows: list[tuple[tuple[float, float, float, float], str, bool, float, float]]) -> GroundTruth:
+    """GroundTruth from (xyxy, label, ignore, truncation, occlusion) rows."""
+    if not rows:
+        return GroundTruth.empty()
+    return GroundTruth(np.array([row[0] for row in rows], np.float32), tuple(row[1] for row in rows),
+                       ignore=np.array([row[2] for row in rows], bool),
+                       truncation=np.array([row[3] for row in rows], np.float32),
+                       occlusion=np.array([row[4] for row in rows], np.float32))
+
+
+def read_json(path: Path):
+    """Parse a JSON file; DataError names the file and the line of a syntax error."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            return json.load(handle)
+    except FileNotFoundError:
+        raise DataError("file not found", path) from None
+    except OSError as error:
+        raise DataError(f"cannot read: {error.strerror or error}", path) from None
+    except UnicodeDecodeError as error:
+        raise DataError(f"not UTF-8 text: {error}", path) from None
+    except json.JSONDecodeError as error:
+        raise DataError(f"not valid JSON: {error.msg} (column {error.colno})", path, error.lineno) from None
+
+
+def field(entry, key: str, path: Path, index: int, kinds: type | tuple[type, ...], what: str = "entry"):
+    """entry[key] checked to be of `kinds`, else DataError naming the entry index."""
+    if not isinstance(entry, dict):
+        raise DataError(f"{what} {index} is not a JSON object: {_short(entry)}", path)
+    if key not in entry:
+        raise DataError(f"{what} {index} has no {key!r}: {_short(entry)}", path)
+    value = entry[key]
+    if not isinstance(value, kinds) or isinstance(value, bool) and bool not in _as_tuple(kinds):
+        raise DataError(f"{what} {index}: {key!r} has the wrong type: {_short(value)}", path)
+    return value
+
+
+def _as_tuple(kinds) -> tuple:
+    return kinds if isinstance(kinds, tuple) else (kinds,)
+
+
+def _short(value, limit: int = 120) -> str:
+    text = json.dumps(value, default=str) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
