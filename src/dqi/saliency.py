@@ -25,7 +25,7 @@ from dqi._cv2 import require_contrib
 
 NEIGHBOURHOODS = (12, 24, 48, 28, 56, 112)
 _PAD = max(NEIGHBOURHOODS)  # edge padding of the integral image turns OpenCV's clipped corners into slices
-_BLOCK_PIXELS = 24_000  # rows per block: about 100 kB per float32 buffer, so a block's work stays in L2
+_BLOCK_PIXELS = 40_000  # rows per block: about 160 kB per float32 buffer, so a block's work stays in L2
 _MIN_PIXELS_PER_THREAD = 60_000
 
 _executor: ThreadPoolExecutor | None = None
@@ -80,7 +80,6 @@ def _scale_sums(padded: np.ndarray, gray: np.ndarray, scales: list[_Scale], sums
     g = gray[y0:y1].astype(np.float32)
     value = np.empty((rows, width), np.float32)
     den = np.empty((rows, width), np.float32)
-    trunc = np.empty((rows, width), np.int16)
     signed = np.zeros((rows, width), np.int16)
     absolute = np.zeros((rows, width), np.int16)
     for scale in scales:
@@ -97,7 +96,7 @@ def _scale_sums(padded: np.ndarray, gray: np.ndarray, scales: list[_Scale], sums
             np.subtract(den, 1, out=den)
             np.divide(value, den, out=value)
         np.subtract(g, value, out=value)
-        np.copyto(trunc, value, casting="unsafe")  # float to int truncates toward zero, like OpenCV's (uchar)
+        trunc = value.astype(np.int16)  # float to int truncates toward zero, like OpenCV's (uchar)
         np.add(signed, trunc, out=signed)
         np.abs(trunc, out=trunc)
         np.add(absolute, trunc, out=absolute)
