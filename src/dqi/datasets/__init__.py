@@ -23,6 +23,11 @@ __all__ = ["FORMATS", "Dataset", "open_dataset", "read_detections", "split_frame
 # format -> (module, opener, spec syntax shown in errors)
 FORMATS: dict[str, tuple[str, str, str]] = {
     "kitti": ("dqi.datasets.kitti", "open_kitti", "kitti:ROOT (ROOT/image_2/*.png, ROOT/label_2/*.txt)"),
+    "bdd100k": ("dqi.datasets.bdd100k", "open_bdd100k", "bdd100k:LABELS.json@IMAGE_DIR or bdd100k:ROOT"),
+    "nuscenes": ("dqi.datasets.nuscenes", "open_nuscenes",
+                 "nuscenes:image_annotations.json@DATAROOT or nuscenes:DATAROOT"),
+    "nuimages": ("dqi.datasets.nuscenes", "open_nuimages", "nuimages:TABLES_DIR@DATAROOT or nuimages:DATAROOT"),
+    "coco": ("dqi.datasets.coco", "open_coco", "coco:ANNOTATIONS.json@IMAGE_DIR or coco:ROOT"),
 }
 
 

@@ -158,3 +158,18 @@ def _as_tuple(kinds) -> tuple:
 def _short(value, limit: int = 120) -> str:
     text = json.dumps(value, default=str) if not isinstance(value, str) else repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def split_spec(spec: str | Path) -> tuple[Path, Path | None]:
+    """`ANNOTATIONS@IMAGES` -> (annotations, images); a path that exists as written -> (path, None)."""
+    text = str(spec)
+    if Path(text).expanduser().exists() or "@" not in text:
+        return Path(text).expanduser(), None
+    annotations, images = text.rsplit("@", 1)
+    return Path(annotations).expanduser(), Path(images).expanduser()
+
+
+def camera_of(filename: str) -> str:
+    """nuScenes/nuImages camera channel from a path like `samples/CAM_FRONT/x.jpg` ('' when absent)."""
+    parts = Path(filename).parts
+    return parts[1] if len(parts) >= 3 and parts[0] in ("samples", "sweeps") else ""

@@ -1,0 +1,165 @@
+"""nuScenes 2D boxes (the devkit's `export_2d_annotations_as_json.py`) and nuImages (its JSON tables).
+
+nuScenes: `image_annotations.json` is a list of projected boxes `{filename, bbox_corners [xmin, ymin,
+xmax, ymax], category_name, visibility_token, sample_data_token, ...}`; a camera image (frame) is one
+`sample_data_token`. Images without any box are absent from the export, so they are absent here too.
+Visibility (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) becomes occlusion = 4 - visibility,
+0 (visible) to 3 (mostly hidden), KITTI's direction.
+
+nuImages: `object_ann.json` `{sample_data_token, category_token, bbox [xmin, ymin, xmax, ymax]}` joined
+to `sample_data.json` (key frames: filename, width, height) and `category.json` (token -> name).
+Both carry the frame attribute `camera` (CAM_FRONT, ...), read from the image path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+
+from dqi.classmap import ClassMap
+from dqi.datasets.base import (
+    Dataset,
+    camera_of,
+    check_box,
+    field,
+    image_size,
+    make_ground_truth,
+    number,
+    read_json,
+    split_spec,
+)
+from dqi.errors import ConfigError, DataError
+from dqi.types import Frame, GroundTruth
+
+NUSCENES_SYNTAX = ("nuscenes:image_annotations.json@DATAROOT, nuscenes:DATAROOT/VERSION/image_annotations.json "
+                   "or nuscenes:DATAROOT (with DATAROOT/v1.0-*/image_annotations.json)")
+NUIMAGES_SYNTAX = "nuimages:TABLES_DIR@DATAROOT, nuimages:DATAROOT/VERSION or nuimages:DATAROOT (one v1.0-* folder)"
+NUIMAGES_TABLES = ("object_ann.json", "sample_data.json", "category.json")
+
+
+def _find_one(root: Path, pattern: str, spec: str, syntax: str) -> Path:
+    found = sorted(root.glob(pattern))
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise ConfigError(f"{spec}: no {pattern} under {root}; expected {syntax}")
+    raise ConfigError(f"{spec}: several {pattern} under {root} ({', '.join(str(p) for p in found)}); "
+                      f"name one: {syntax}")
+
+
+def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
+    """Open the nuScenes 2D export; DATAROOT is the folder the `filename`s are relative to."""
+    path, dataroot = split_spec(spec)
+    if dataroot is None:
+        if path.is_dir():
+            direct = path / "image_annotations.json"
+            path = direct if direct.is_file() else _find_one(path, "v1.0-*/image_annotations.json",
+                                                              f"nuscenes:{spec}", NUSCENES_SYNTAX)
+        # the export writes DATAROOT/VERSION/image_annotations.json
+        dataroot = path.parent.parent if path.parent.name.startswith("v1.0") else path.parent
+    data = read_json(path)
+    if not isinstance(data, list):
+        raise DataError("image_annotations.json is a JSON list of 2D boxes", path)
+    filenames: dict[str, str] = {}
+    boxes: dict[str, list] = defaultdict(list)
+    for index, entry in enumerate(data):
+        token = field(entry, "sample_data_token", path, index, str)
+        filename = field(entry, "filename", path, index, str)
+        if filenames.setdefault(token, filename) != filename:
+            raise DataError(f"entry {index}: sample_data_token {token} has two filenames: "
+                            f"{filenames[token]!r} and {filename!r}", path)
+        boxes[token].append((index, entry))
+    frames = []
+    for token, filename in filenames.items():
+        image_path = dataroot / filename
+        width, height = image_size(image_path)
+        frames.append(Frame(frame_id=token, image_path=str(image_path.resolve()), width=width, height=height,
+                            relative_path=filename, attributes={"camera": camera_of(filename)}))
+
+    def load(frame: Frame) -> GroundTruth:
+        rows = []
+        for index, entry in boxes[frame.frame_id]:
+            where = f"entry {index}: "
+            corners = field(entry, "bbox_corners", path, index, list)
+            if len(corners) != 4:
+                raise DataError(f"{where}bbox_corners must be [xmin, ymin, xmax, ymax], got {corners!r}", path)
+            box = check_box(tuple(number(v, path, None, "bbox_corners value", where) for v in corners),
+                            frame.width, frame.height, path, None, where)
+            label = class_map.map("nuscenes", field(entry, "category_name", path, index, str))
+            if label is not None:
+                rows.append((box, label, False, math.nan, _occlusion(entry.get("visibility_token"), path, where)))
+        return make_ground_truth(rows)
+
+    return Dataset("nuscenes", dataroot.resolve(), frames, load, attribute_names=("camera",))
+
+
+def _occlusion(token, path: Path, where: str) -> float:
+    if token in (None, ""):
+        return math.nan
+    if str(token) not in ("1", "2", "3", "4"):
+        raise DataError(f"{where}visibility_token must be 1-4, got {token!r}", path)
+    return 4.0 - float(token)
+
+
+def open_nuimages(spec: str, class_map: ClassMap) -> Dataset:
+    """Open nuImages key frames; DATAROOT is the folder the sample_data `filename`s are relative to."""
+    tables, dataroot = split_spec(spec)
+    if dataroot is None:
+        if not (tables / "object_ann.json").is_file():
+            tables = _find_one(tables, "v1.0-*/object_ann.json", f"nuimages:{spec}", NUIMAGES_SYNTAX).parent
+        dataroot = tables.parent
+    for name in NUIMAGES_TABLES:
+        if not (tables / name).is_file():
+            raise DataError(f"nuImages table {name} not found (a nuImages version folder holds "
+                            f"{', '.join(NUIMAGES_TABLES)})", tables / name)
+    objects_path, sample_data_path, category_path = (tables / name for name in NUIMAGES_TABLES)
+    categories = {}
+    for index, entry in enumerate(_list(read_json(category_path), category_path)):
+        categories[field(entry, "token", category_path, index, str)] = field(entry, "name", category_path, index,
+                                                                              str)
+    frames = []
+    for index, entry in enumerate(_list(read_json(sample_data_path), sample_data_path)):
+        if isinstance(entry, dict) and entry.get("is_key_frame", True) is not True:
+            continue  # sweeps: unannotated frames around each key frame
+        token = field(entry, "token", sample_data_path, index, str)
+        filename = field(entry, "filename", sample_data_path, index, str)
+        width = field(entry, "width", sample_data_path, index, int)
+        height = field(entry, "height", sample_data_path, index, int)
+        frames.append(Frame(frame_id=token, image_path=str((dataroot / filename).resolve()), width=width,
+                            height=height, relative_path=filename, attributes={"camera": camera_of(filename)}))
+    known = {frame.frame_id for frame in frames}
+    if len(known) != len(frames):
+        raise DataError("two sample_data records share a token", sample_data_path)
+    objects: dict[str, list] = defaultdict(list)
+    for index, entry in enumerate(_list(read_json(objects_path), objects_path)):
+        token = field(entry, "sample_data_token", objects_path, index, str)
+        if token not in known:
+            raise DataError(f"entry {index}: sample_data_token {token} is no key frame of sample_data.json "
+                            "(an annotation without its image)", objects_path)
+        category = field(entry, "category_token", objects_path, index, str)
+        if category not in categories:
+            raise DataError(f"entry {index}: category_token {category} is not in category.json", objects_path)
+        objects[token].append((index, entry))
+
+    def load(frame: Frame) -> GroundTruth:
+        rows = []
+        for index, entry in objects.get(frame.frame_id, []):
+            where = f"entry {index}: "
+            bbox = field(entry, "bbox", objects_path, index, list)
+            if len(bbox) != 4:
+                raise DataError(f"{where}bbox must be [xmin, ymin, xmax, ymax], got {bbox!r}", objects_path)
+            box = check_box(tuple(number(v, objects_path, None, "bbox value", where) for v in bbox),
+                            frame.width, frame.height, objects_path, None, where)
+            label = class_map.map("nuimages", categories[entry["category_token"]])
+            if label is not None:
+                rows.append((box, label, False, math.nan, math.nan))
+        return make_ground_truth(rows)
+
+    return Dataset("nuimages", dataroot.resolve(), frames, load, attribute_names=("camera",))
+
+
+def _list(data, path: Path) -> list:
+    if not isinstance(data, list):
+        raise DataError("a nuImages table is a JSON list of records", path)
+    return data
