@@ -1,0 +1,34 @@
+"""`dqi synth OUT --n N --seed S [--size WxH] [--workers N]`."""
+
+from __future__ import annotations
+
+import argparse
+
+from dqi.errors import ConfigError
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'1242x375' -> (1242, 375)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(part.strip().isdigit() for part in parts):
+        raise ConfigError(f"--size must look like WIDTHxHEIGHT, e.g. 1242x375, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out", help="output folder (KITTI layout: image_2/, label_2/, calib/, attributes.csv)")
+    parser.add_argument("--n", type=int, required=True, help="number of scenes")
+    parser.add_argument("--seed", type=int, default=0, help="world seed; frame i depends only on (seed, i)")
+    parser.add_argument("--size", default="1242x375", help="image size WIDTHxHEIGHT (default 1242x375, KITTI's)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (the output does not depend on it)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dqi.synth.writer import generate
+
+    size = parse_size(args.size)
+    rows = generate(args.out, args.n, args.seed, size=size, workers=args.workers, progress=not args.no_progress)
+    objects = sum(int(row["n_objects"]) for row in rows)
+    print(f"dqi synth: {len(rows)} scenes ({objects} labelled objects) in {args.out}")
+    return 0

@@ -1,0 +1,135 @@
+"""The shapes of the annotated classes, in object coordinates.
+
+Object coordinates: `x` along the length (front at +l/2), `h` the height above the road, `w`
+across (left to right when seen from behind). A shape is a list of parts drawn far to near:
+`Box` (an axis-aligned box, optionally with window panes on its vertical faces and a lamp flag),
+`Ball` (a head), `Rod` (a bike tube or a limb, as a thick line). `render` projects them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from dqi.synth.scene import SceneObject
+
+Colour = tuple[float, float, float]
+_TYRE = (28.0, 28.0, 30.0)
+_GLASS = (70.0, 55.0, 45.0)
+_TAIL = (30.0, 30.0, 190.0)
+_HEAD = (200.0, 225.0, 235.0)
+_BUMPER = (45.0, 45.0, 50.0)
+
+
+@dataclass(frozen=True)
+class Box:
+    x: tuple[float, float]
+    h: tuple[float, float]
+    w: tuple[float, float]
+    colour: Colour
+    glass: tuple[float, float] | None = None  # band of window panes, as fractions of the face height
+    panes: int = 1  # panes across a side face
+    lamp: str | None = None  # "head" or "tail": glows when the lights are on
+
+
+@dataclass(frozen=True)
+class Ball:
+    x: float
+    h: float
+    w: float
+    radius: float
+    colour: Colour
+
+
+@dataclass(frozen=True)
+class Rod:
+    start: tuple[float, float, float]  # (x, h, w)
+    end: tuple[float, float, float]
+    thickness: float  # metres
+    colour: Colour
+
+
+Part = Box | Ball | Rod
+
+
+def _wheels(length: float, width: float, radius: float, axles: tuple[float, ...]) -> list[Part]:
+    parts: list[Part] = []
+    for axle in axles:
+        x = axle * length / 2
+        for w0, w1 in ((-width / 2, -width / 2 + 0.25), (width / 2 - 0.25, width / 2)):
+            parts.append(Box((x - radius, x + radius), (0.0, 2 * radius), (w0, w1), _TYRE))
+    return parts
+
+
+def _lamps(length: float, width: float, h0: float, h1: float) -> list[Part]:
+    inner, outer = width / 2 - 0.38, width / 2 - 0.06
+    parts: list[Part] = []
+    for w0, w1 in ((-outer, -inner), (inner, outer)):
+        parts.append(Box((-length / 2 - 0.03, -length / 2), (h0, h1), (w0, w1), _TAIL, lamp="tail"))
+        parts.append(Box((length / 2, length / 2 + 0.03), (h0 - 0.05, h1 - 0.05), (w0, w1), _HEAD, lamp="head"))
+    return parts
+
+
+def shape(obj: SceneObject) -> list[Part]:
+    """The parts of one object (metres, object coordinates)."""
+    h, w, l = obj.dimensions  # noqa: E741 - KITTI's names
+    c1, c2 = obj.colour, obj.colour2
+    if obj.kind == "Car":
+        r = 0.2 * h
+        return [*_wheels(l, w, r, (-0.62, 0.64)),
+                Box((-l / 2, l / 2), (0.16 * h, 0.56 * h), (-w / 2, w / 2), c1),
+                Box((-l / 2 - 0.04, -l / 2), (0.18 * h, 0.3 * h), (-w / 2, w / 2), _BUMPER),
+                Box((-0.32 * l, 0.18 * l), (0.56 * h, h), (-0.44 * w, 0.44 * w), c1, glass=(0.1, 0.9), panes=2),
+                *_lamps(l, w, 0.42 * h, 0.52 * h)]
+    if obj.kind == "Van":
+        r = 0.15 * h
+        return [*_wheels(l, w, r, (-0.66, 0.62)),
+                Box((-l / 2, 0.3 * l), (0.13 * h, h), (-w / 2, w / 2), c1, glass=(0.62, 0.9), panes=3),
+                Box((0.3 * l, l / 2), (0.13 * h, 0.5 * h), (-w / 2, w / 2), c1),
+                Box((-l / 2 - 0.04, -l / 2), (0.14 * h, 0.24 * h), (-w / 2, w / 2), _BUMPER),
+                *_lamps(l, w, 0.3 * h, 0.4 * h)]
+    if obj.kind == "Truck":
+        r = 0.15 * h
+        return [*_wheels(l, w, r, (-0.8, -0.6, 0.7)),
+                Box((-l / 2, 0.3 * l), (0.17 * h, h), (-w / 2, w / 2), c2),
+                Box((0.31 * l, l / 2), (0.14 * h, 0.8 * h), (-w / 2, w / 2), c1, glass=(0.58, 0.92)),
+                *_lamps(l, w, 0.2 * h, 0.27 * h)]
+    if obj.kind == "Bus":
+        r = 0.16 * h
+        return [*_wheels(l, w, r, (-0.62, 0.72)),
+                Box((-l / 2, l / 2), (0.1 * h, h), (-w / 2, w / 2), c1, glass=(0.45, 0.85), panes=7),
+                Box((-l / 2 - 0.02, l / 2 + 0.02), (0.28 * h, 0.36 * h), (-w / 2 - 0.02, w / 2 + 0.02), c2),
+                *_lamps(l, w, 0.15 * h, 0.23 * h)]
+    if obj.kind == "Pedestrian":
+        swing = 0.22 * l * math.sin(2 * math.pi * obj.stride)
+        leg, hip, shoulder = 0.075 * w + 0.03, 0.47 * h, 0.8 * h
+        return [Box((swing - 0.07, swing + 0.07), (0.0, hip), (-0.15, -0.15 + 2 * leg), obj.colour2),
+                Box((-swing - 0.07, -swing + 0.07), (0.0, hip), (0.15 - 2 * leg, 0.15), obj.colour2),
+                Box((-0.12, 0.12), (hip - 0.03, shoulder), (-0.19, 0.19), c1),
+                Box((-swing - 0.05, -swing + 0.05), (0.52 * h, shoulder - 0.02), (-0.26, -0.19), c1),
+                Box((swing - 0.05, swing + 0.05), (0.52 * h, shoulder - 0.02), (0.19, 0.26), c1),
+                Ball(0.0, 0.9 * h, 0.0, 0.105, obj.skin)]
+    if obj.kind == "Cyclist":
+        wheel, base = 0.33, 0.52
+        crank = 2 * math.pi * obj.stride
+        seat, bar = (-0.18, 0.95, 0.0), (0.42, 1.02, 0.0)
+        rear, front, pedal = (-base, wheel, 0.0), (base, wheel, 0.0), (0.0, wheel, 0.0)
+        foot_a = (0.17 * math.cos(crank), wheel + 0.17 * math.sin(crank), -0.12)
+        foot_b = (-0.17 * math.cos(crank), wheel - 0.17 * math.sin(crank), 0.12)
+        shoulder = (0.12, 0.84 * h, 0.0)
+        parts: list[Part] = []
+        for centre in (rear, front):  # each wheel as a ring of short rods
+            for k in range(10):
+                a0, a1 = 2 * math.pi * k / 10, 2 * math.pi * (k + 1) / 10
+                parts.append(Rod((centre[0] + wheel * math.cos(a0), wheel + wheel * math.sin(a0), 0.0),
+                                 (centre[0] + wheel * math.cos(a1), wheel + wheel * math.sin(a1), 0.0), 0.05, _TYRE))
+        parts += [Rod(rear, seat, 0.04, obj.colour2), Rod(seat, bar, 0.04, obj.colour2),
+                  Rod(bar, front, 0.04, obj.colour2), Rod(rear, pedal, 0.04, obj.colour2),
+                  Rod(pedal, seat, 0.04, obj.colour2), Rod(pedal, bar, 0.04, obj.colour2),
+                  Rod((seat[0], seat[1], -0.08), foot_a, 0.12, _BUMPER),
+                  Rod((seat[0], seat[1], 0.08), foot_b, 0.12, _BUMPER),
+                  Rod(seat, shoulder, 0.34, c1),
+                  Rod(shoulder, bar, 0.08, c1),
+                  Ball(0.2, 0.92 * h, 0.0, 0.11, obj.skin)]
+        return parts
+    raise ValueError(f"unknown object kind {obj.kind!r}")

@@ -1,0 +1,314 @@
+"""Random scene parameters, drawn apart from rendering them.
+
+`sample_scene(rng, size)` makes every random choice of one frame and returns a plain `SceneParams`;
+`dqi.synth.render.render_scene(params)` is a pure function of it. A study can therefore record
+and replay exactly what was drawn.
+
+World and camera follow KITTI's conventions: camera coordinates with x right, y down, z forward,
+the camera 1.65 m above a flat road with no pitch, intrinsics those of KITTI's P2 scaled to the
+image size. An object's location is the bottom centre of its 3D box, its dimensions are
+(height, width, length) in metres and `rotation_y` turns its length axis about the camera's y axis
+(KITTI: -pi/2 drives away from the camera, +pi/2 comes towards it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+CAMERA_HEIGHT = 1.65  # metres above the road (KITTI's Velodyne rig)
+KITTI_SIZE = (1242, 375)
+KITTI_FOCAL = 721.5377
+KITTI_CENTRE = (609.5593, 172.854)
+
+TIMES_OF_DAY = ("day", "dusk", "night")
+WEATHERS = ("clear", "overcast", "rain")
+# KITTI's type names; "Bus" is a documented extension (KITTI has no bus class).
+CLASSES = ("Car", "Van", "Truck", "Bus", "Pedestrian", "Cyclist")
+
+# Mean (h, w, l) in metres and their spread; the KITTI means for Car/Van/Truck/Pedestrian/Cyclist.
+_DIMENSIONS = {
+    "Car": ((1.53, 1.63, 3.88), (0.12, 0.10, 0.40)),
+    "Van": ((2.21, 1.90, 5.08), (0.20, 0.10, 0.50)),
+    "Truck": ((3.25, 2.59, 10.1), (0.35, 0.12, 1.80)),
+    "Bus": ((3.10, 2.55, 11.5), (0.20, 0.05, 1.20)),
+    "Pedestrian": ((1.76, 0.66, 0.84), (0.11, 0.08, 0.15)),
+    "Cyclist": ((1.73, 0.60, 1.76), (0.09, 0.06, 0.12)),
+}
+# BGR: white, silver, grey, black, red, dark red, blue, navy, green, yellow, beige, orange
+_VEHICLE_COLOURS = np.array([
+    (235, 235, 235), (190, 192, 195), (120, 120, 125), (35, 35, 38), (40, 40, 200), (30, 30, 120),
+    (190, 110, 40), (90, 50, 25), (60, 120, 50), (40, 200, 230), (150, 180, 200), (30, 120, 230)], np.float64)
+_CLOTHES = np.array([
+    (40, 40, 40), (120, 70, 30), (60, 60, 160), (180, 180, 180), (30, 100, 40), (90, 40, 100),
+    (20, 60, 120), (150, 120, 60), (200, 200, 60), (70, 70, 70)], np.float64)
+_SKIN = np.array([(140, 170, 220), (110, 140, 190), (70, 95, 140), (50, 70, 100)], np.float64)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera: KITTI's P2 intrinsics scaled to the image size (pixels)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def for_size(cls, size: tuple[int, int]) -> Camera:
+        width, height = size
+        sx, sy = width / KITTI_SIZE[0], height / KITTI_SIZE[1]
+        return cls(width, height, KITTI_FOCAL * sx, KITTI_FOCAL * sy, KITTI_CENTRE[0] * sx, KITTI_CENTRE[1] * sy)
+
+    def projection_matrix(self) -> np.ndarray:
+        """(3, 4) P2 as KITTI's calib files write it."""
+        return np.array([[self.fx, 0, self.cx, 0], [0, self.fy, self.cy, 0], [0, 0, 1, 0]], np.float64)
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """One annotated object: KITTI 3D box (camera coordinates, metres) and its look."""
+
+    kind: str  # one of CLASSES
+    dimensions: tuple[float, float, float]  # h, w, l
+    location: tuple[float, float, float]  # x, y, z of the bottom centre
+    rotation_y: float
+    colour: tuple[float, float, float]  # main BGR colour (body, clothes)
+    colour2: tuple[float, float, float]  # second BGR colour (cargo, trousers, bike)
+    skin: tuple[float, float, float] = (140.0, 170.0, 220.0)
+    stride: float = 0.0  # walking / pedalling phase in [0, 1)
+
+
+@dataclass(frozen=True)
+class Building:
+    side: int  # -1 left of the road, +1 right
+    x: float  # facade plane, metres from the camera axis
+    z0: float
+    z1: float
+    height: float
+    colour: tuple[float, float, float]
+    window_colour: tuple[float, float, float]
+    floors: int
+    columns: int
+    lit: tuple[bool, ...]  # per window at night, row-major
+
+
+@dataclass(frozen=True)
+class Tree:
+    x: float
+    z: float
+    height: float
+    crown: float  # crown radius, metres
+    colour: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Pole:
+    x: float
+    z: float
+    height: float
+    lamp: bool  # a street light (lit at dusk and night)
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """Everything `render_scene` needs; a pure record of one frame's random draws."""
+
+    width: int
+    height: int
+    timeofday: str
+    weather: str
+    exposure: float  # stops, added to the frame's exposure
+    noise: float  # sensor noise standard deviation, [0, 255] scale
+    motion_blur: float  # blur length in pixels (0: none)
+    blur_angle: float  # degrees
+    lanes: int
+    ego_lane: int  # 0 = leftmost
+    lane_width: float
+    sidewalk: float  # width in metres
+    road_tint: float  # asphalt brightness factor
+    sun: float  # -1 light from the left, +1 from the right
+    objects: tuple[SceneObject, ...]
+    buildings: tuple[Building, ...]
+    trees: tuple[Tree, ...]
+    poles: tuple[Pole, ...]
+    texture_seed: int  # picks noise, rain streaks and texture offsets
+    skyline: tuple[float, ...] = field(default=())
+
+    @property
+    def camera(self) -> Camera:
+        return Camera.for_size((self.width, self.height))
+
+    def road_edges(self) -> tuple[float, float]:
+        """x of the road's left and right kerb, metres."""
+        left = -(self.ego_lane + 0.5) * self.lane_width
+        return left, left + self.lanes * self.lane_width
+
+    def attributes(self) -> dict[str, object]:
+        """The columns of `attributes.csv` that come from the parameters alone."""
+        counts = {f"n_{kind.lower()}": sum(o.kind == kind for o in self.objects) for kind in CLASSES}
+        return {"timeofday": self.timeofday, "weather": self.weather, "exposure": round(self.exposure, 4),
+                "noise": round(self.noise, 4), "motion_blur": round(self.motion_blur, 4), "lanes": self.lanes,
+                "street_lights": sum(p.lamp for p in self.poles), "n_placed": len(self.objects), **counts}
+
+
+def _dims(rng: np.random.Generator, kind: str) -> tuple[float, float, float]:
+    mean, spread = _DIMENSIONS[kind]
+    values = np.asarray(mean) + rng.normal(0, 1, 3).clip(-2, 2) * np.asarray(spread)
+    return tuple(round(float(v), 2) for v in values)
+
+
+def _colour(rng: np.random.Generator, palette: np.ndarray, jitter: float = 18) -> tuple[float, float, float]:
+    base = palette[rng.integers(len(palette))] + rng.normal(0, jitter, 3)
+    return tuple(float(v) for v in base.clip(0, 255))
+
+
+def _distance(rng: np.random.Generator, near: float, far: float) -> float:
+    # Denser near the camera in depth, which spreads object heights evenly over the log scale.
+    return float(near * (far / near) ** rng.random())
+
+
+def _place_traffic(rng, params_road, objects: list[SceneObject]) -> None:
+    lanes, ego_lane, lane_width, left, right = params_road
+    oncoming_lanes = int(rng.integers(0, lanes // 2 + 1)) if lanes > 1 else 0
+    for lane in range(lanes):
+        centre = left + (lane + 0.5) * lane_width
+        towards = lane < oncoming_lanes
+        count = int(rng.poisson(2.2))
+        occupied: list[tuple[float, float]] = []
+        for _ in range(count):
+            kind = str(rng.choice(["Car", "Van", "Truck", "Bus"], p=[0.64, 0.14, 0.12, 0.10]))
+            dims = _dims(rng, kind)
+            z = _distance(rng, 4.0 + dims[2] / 2, 110.0)
+            if lane == ego_lane and z < 6 + dims[2] / 2:
+                continue
+            if any(abs(z - oz) < (dims[2] + ol) / 2 + 1.5 for oz, ol in occupied):
+                continue
+            occupied.append((z, dims[2]))
+            x = centre + float(rng.normal(0, 0.25))
+            ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.04))
+            objects.append(_vehicle(rng, kind, dims, (x, z), ry))
+
+
+def _vehicle(rng, kind, dims, xz, ry) -> SceneObject:
+    colour = _colour(rng, _VEHICLE_COLOURS)
+    if kind == "Bus":
+        second = _colour(rng, _VEHICLE_COLOURS[[0, 4, 9, 6, 11]], 10)
+    elif kind == "Truck":
+        second = _colour(rng, _VEHICLE_COLOURS[[0, 1, 2, 10]], 12)
+    else:
+        second = colour
+    return SceneObject(kind, dims, (round(xz[0], 2), CAMERA_HEIGHT, round(xz[1], 2)), round(ry, 3), colour, second)
+
+
+def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -> SceneParams:
+    """Draw the parameters of one driving scene.
+
+    Args:
+        rng: the frame's generator (`generate` seeds it from (seed, frame index)).
+        size: image (width, height) in pixels.
+    """
+    width, height = int(size[0]), int(size[1])
+    timeofday = str(rng.choice(TIMES_OF_DAY, p=[0.55, 0.2, 0.25]))
+    weather = str(rng.choice(WEATHERS, p=[0.5, 0.3, 0.2]))
+    exposure = float(np.clip(rng.normal(0, 0.3), -0.8, 0.8))
+    noise = float(rng.uniform(0.5, 4.0) * (2.2 if timeofday == "night" else 1.0))
+    motion_blur = float(rng.uniform(3, 14) * width / KITTI_SIZE[0]) if rng.random() < 0.25 else 0.0
+    blur_angle = float(rng.normal(0, 8))
+    lanes = int(rng.choice([2, 3, 4], p=[0.4, 0.35, 0.25]))
+    ego_lane = int(rng.integers(lanes // 2, lanes))
+    lane_width = float(rng.uniform(3.2, 3.8))
+    sidewalk = float(rng.uniform(2.0, 4.5))
+    road_tint = float(rng.uniform(0.75, 1.25))
+    sun = float(rng.choice([-1.0, 1.0]))
+    left, right = -(ego_lane + 0.5) * lane_width, -(ego_lane + 0.5) * lane_width + lanes * lane_width
+
+    objects: list[SceneObject] = []
+    _place_traffic(rng, (lanes, ego_lane, lane_width, left, right), objects)
+    # Parked vehicles along both kerbs: the near ones are cut by the frame border.
+    for side, kerb in ((-1, left), (1, right)):
+        z = float(rng.uniform(3.0, 9.0))
+        while z < 70:
+            if rng.random() < 0.45:
+                kind = str(rng.choice(["Car", "Van", "Truck"], p=[0.78, 0.16, 0.06]))
+                dims = _dims(rng, kind)
+                zc = z + dims[2] / 2
+                x = kerb - side * (dims[1] / 2 + 0.3)
+                ry = float(rng.choice([-1.0, 1.0])) * math.pi / 2 + float(rng.normal(0, 0.05))
+                objects.append(_vehicle(rng, kind, dims, (x, zc), ry))
+                z = zc + dims[2] / 2 + float(rng.uniform(0.8, 4.0))
+            else:
+                z += float(rng.uniform(4, 14))
+    # Pedestrians on the sidewalks and crossing, cyclists by the kerb.
+    for _ in range(int(rng.poisson(3.0))):
+        side = float(rng.choice([-1.0, 1.0]))
+        kerb = right if side > 0 else left
+        crossing = rng.random() < 0.15
+        x = float(rng.uniform(left, right)) if crossing else kerb + side * float(rng.uniform(0.6, sidewalk - 0.3))
+        z = _distance(rng, 4.0, 70.0)
+        ry = float(rng.choice([-1.0, 1.0])) * (0.0 if crossing else math.pi / 2) + float(rng.normal(0, 0.3))
+        objects.append(SceneObject("Pedestrian", _dims(rng, "Pedestrian"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
+                                   round(math.remainder(ry, 2 * math.pi), 3), _colour(rng, _CLOTHES, 25),
+                                   _colour(rng, _CLOTHES, 25), _colour(rng, _SKIN, 8), float(rng.random())))
+    for _ in range(int(rng.poisson(1.0))):
+        towards = rng.random() < 0.3
+        kerb = left if towards else right
+        x = kerb - (-1 if towards else 1) * float(rng.uniform(0.6, 1.4))
+        z = _distance(rng, 5.0, 80.0)
+        ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.08))
+        objects.append(SceneObject("Cyclist", _dims(rng, "Cyclist"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
+                                   round(ry, 3), _colour(rng, _CLOTHES, 25), _colour(rng, _VEHICLE_COLOURS, 20),
+                                   _colour(rng, _SKIN, 8), float(rng.random())))
+
+    buildings: list[Building] = []
+    for side, kerb in ((-1, left), (1, right)):
+        if rng.random() < 0.12:
+            continue  # an open field on this side
+        x = kerb + side * (sidewalk + float(rng.uniform(0.5, 6.0)))
+        z = float(rng.uniform(-5.0, 5.0))
+        while z < 160:
+            length = float(rng.uniform(8, 35))
+            floors = int(rng.integers(1, 9))
+            storey = float(rng.uniform(2.8, 3.5))
+            columns = max(1, int(length / rng.uniform(2.5, 4.5)))
+            lit = tuple(bool(v) for v in rng.random(floors * columns) < rng.uniform(0.1, 0.6))
+            building = Building(side, round(x + side * float(rng.uniform(0, 3)), 2), round(z, 2), round(z + length, 2),
+                                round(floors * storey + float(rng.uniform(0.5, 2)), 2),
+                                _colour(rng, np.array([(150, 160, 170), (90, 110, 140), (200, 205, 210),
+                                                       (70, 80, 90), (110, 140, 170), (160, 150, 120)]), 20),
+                                _colour(rng, np.array([(90, 70, 50), (120, 110, 100), (60, 60, 60)]), 10),
+                                floors, columns, lit)
+            buildings.append(building)
+            z += length + float(rng.uniform(0, 6) if rng.random() < 0.5 else 0)
+    trees = []
+    for side, kerb in ((-1, left), (1, right)):
+        z = float(rng.uniform(4, 15))
+        while z < 100:
+            if rng.random() < 0.5:
+                tall = float(rng.uniform(3.5, 9))
+                trees.append(Tree(round(kerb + side * float(rng.uniform(0.8, sidewalk)), 2), round(z, 2),
+                                  round(tall, 2), round(float(rng.uniform(0.2, 0.33)) * tall, 2),
+                                  _colour(rng, np.array([(40, 110, 50), (30, 90, 60), (50, 130, 90), (30, 70, 40)]),
+                                          12)))
+            z += float(rng.uniform(6, 20))
+    poles = []
+    spacing = float(rng.uniform(18, 35))
+    lamp_side = float(rng.choice([-1.0, 1.0]))
+    z = float(rng.uniform(3, spacing))
+    while z < 140:
+        kerb = right if lamp_side > 0 else left
+        poles.append(Pole(round(kerb + lamp_side * 0.5, 2), round(z, 2), round(float(rng.uniform(6.5, 8.5)), 2), True))
+        z += spacing
+    for _ in range(int(rng.integers(0, 4))):  # sign posts and bollards
+        side = float(rng.choice([-1.0, 1.0]))
+        kerb = right if side > 0 else left
+        poles.append(Pole(round(kerb + side * 0.4, 2), round(float(rng.uniform(4, 60)), 2),
+                          round(float(rng.uniform(1.0, 3.0)), 2), False))
+    skyline = tuple(round(float(v), 3) for v in rng.uniform(0.0, 1.0, 24))
+    return SceneParams(width, height, timeofday, weather, exposure, noise, motion_blur, blur_angle, lanes, ego_lane,
+                       lane_width, sidewalk, road_tint, sun, tuple(objects), tuple(buildings), tuple(trees),
+                       tuple(poles), int(rng.integers(0, 2**31 - 1)), skyline)

@@ -1,0 +1,155 @@
+"""Write synthetic scenes as a KITTI-layout dataset, resumably and in parallel.
+
+Frame i is drawn from `np.random.default_rng([seed, i])` alone, so a larger `n`, a rerun after a
+kill and any number of workers all give the same bytes. Each file is written to a temporary name
+and moved into place; the image goes last, so a frame whose image exists is complete.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from dqi.errors import ConfigError, DataError
+from dqi.synth.render import ObjectLabel, render_scene
+from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
+
+GENERATOR_VERSION = "1"  # bump when the same (seed, index, size) would draw a different frame
+_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+
+
+def frame_id(index: int) -> str:
+    return f"{index:06d}"
+
+
+def synthesize(index: int, seed: int, size: tuple[int, int] = KITTI_SIZE
+               ) -> tuple[np.ndarray, list[ObjectLabel], SceneParams]:
+    """Frame `index` of the world `seed`: (H, W, 3) uint8 BGR image, its labels and parameters."""
+    params = sample_scene(np.random.default_rng([int(seed), int(index)]), size)
+    image, labels = render_scene(params)
+    return image, labels, params
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
+
+
+def calib_text(camera: Camera) -> str:
+    """A KITTI object calib file: P2 is the camera; rectification and the rig transforms are identity."""
+    p2 = " ".join(f"{v:.12e}" for v in camera.projection_matrix().ravel())
+    identity34 = " ".join(f"{v:.12e}" for v in np.eye(3, 4).ravel())
+    identity33 = " ".join(f"{v:.12e}" for v in np.eye(3).ravel())
+    return (f"P0: {p2}\nP1: {p2}\nP2: {p2}\nP3: {p2}\nR0_rect: {identity33}\n"
+            f"Tr_velo_to_cam: {identity34}\nTr_imu_to_velo: {identity34}\n")
+
+
+def _paths(out: Path, index: int) -> tuple[Path, Path, Path]:
+    name = frame_id(index)
+    return out / "image_2" / f"{name}.png", out / "label_2" / f"{name}.txt", out / "calib" / f"{name}.txt"
+
+
+def _attributes(out: Path, index: int, seed: int, size: tuple[int, int]) -> dict[str, object]:
+    params = sample_scene(np.random.default_rng([seed, index]), size)
+    label_path = _paths(out, index)[1]
+    kinds = [line.split(" ", 1)[0] for line in label_path.read_text().splitlines() if line.strip()]
+    return {"frame_id": frame_id(index), **params.attributes(),
+            "n_objects": sum(kind != "DontCare" for kind in kinds), "n_dontcare": kinds.count("DontCare")}
+
+
+def _make_frame(job: tuple[str, int, int, tuple[int, int]]) -> dict[str, object]:
+    out, index, seed, size = job
+    out = Path(out)
+    image_path, label_path, calib_path = _paths(out, index)
+    if not (image_path.exists() and label_path.exists() and calib_path.exists()):
+        image, labels, params = synthesize(index, seed, size)
+        ok, png = cv2.imencode(".png", image, _PNG)
+        assert ok, "PNG encoding of a uint8 image cannot fail"
+        _write_atomic(calib_path, calib_text(params.camera).encode())
+        _write_atomic(label_path, "".join(label.kitti_line() + "\n" for label in labels).encode())
+        _write_atomic(image_path, png.tobytes())
+    return _attributes(out, index, seed, size)
+
+
+def _init_worker() -> None:
+    cv2.setNumThreads(1)  # one process per core already
+
+
+def _check_manifest(out: Path, seed: int, size: tuple[int, int]) -> None:
+    manifest = out / "synth.json"
+    wanted = {"generator": "dqi.synth", "version": GENERATOR_VERSION, "seed": seed, "size": list(size)}
+    if manifest.exists():
+        try:
+            found = json.loads(manifest.read_text())
+        except (OSError, ValueError) as error:
+            raise DataError(f"unreadable manifest ({error}); delete it or the folder to start over",
+                            str(manifest)) from error
+        if found != wanted:
+            raise ConfigError(f"{out} holds scenes made with {found}, not {wanted}: "
+                              "choose another folder or the same seed and size")
+    else:
+        _write_atomic(manifest, (json.dumps(wanted) + "\n").encode())
+
+
+def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = KITTI_SIZE, workers: int = 1,
+             progress: bool = True) -> list[dict[str, object]]:
+    """Write `n` scenes to `out` in KITTI layout, skipping frames already complete.
+
+    Writes `image_2/NNNNNN.png`, `label_2/NNNNNN.txt` (15 KITTI fields), `calib/NNNNNN.txt`,
+    `attributes.csv` (one row per frame: `frame_id` and the scene parameters) and `synth.json`
+    (seed, size, generator version; a rerun with other values is refused).
+
+    Returns:
+        The attribute rows, in frame order.
+    """
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ConfigError(f"n must be a non-negative integer, got {n!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    width, height = (int(v) for v in size)
+    if width < 32 or height < 16:
+        raise ConfigError(f"size must be at least 32x16 pixels, got {width}x{height}")
+    if workers < 1:
+        raise ConfigError(f"workers must be at least 1, got {workers}")
+    out = Path(out)
+    for folder in ("image_2", "label_2", "calib"):
+        (out / folder).mkdir(parents=True, exist_ok=True)
+    _check_manifest(out, int(seed), (width, height))
+    jobs = [(str(out), index, int(seed), (width, height)) for index in range(n)]
+    bar = tqdm(total=n, desc="dqi synth", unit="scene", disable=not progress)
+    rows: Iterable[dict[str, object]]
+    if workers == 1 or n <= 1:
+        rows = []
+        for job in jobs:
+            rows.append(_make_frame(job))
+            bar.update()
+    else:
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+            rows = []
+            for row in pool.imap(_make_frame, jobs, chunksize=2):
+                rows.append(row)
+                bar.update()
+    bar.close()
+    _write_attributes(out / "attributes.csv", rows)
+    return list(rows)
+
+
+def _write_attributes(path: Path, rows: list[dict[str, object]]) -> None:
+    temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(temporary, "w", newline="") as handle:
+        if rows:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        else:
+            handle.write("frame_id\n")
+    os.replace(temporary, path)
