@@ -1,0 +1,88 @@
+"""`dqi show labels.parquet --out DIR`: frames with their saliency map, boxes and DQI (paper Fig. 9-11).
+
+Writes `highest.png`, `lowest.png` and `random.png` (n frames each, one row per frame: the image
+with its detections, and its fine-grained saliency map) and `selection.csv` naming the frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from dqi.errors import ConfigError, DataError
+from dqi.studies import read_labels, write_study_json
+
+
+def _caption(row) -> str:
+    parts = [f"{row['frame_id']}  DQI {row['dqi']:.2f}"]
+    if "saliency_term" in row and "object_term" in row:
+        parts.append(f"(S {row['saliency_term']:.2f} + O {row['object_term']:.2f})")
+    if "f1" in row and "n_gt" in row:
+        parts.append(f"F1 {row['f1']:.2f}, {int(row['n_gt'])} objects")
+    return "  ".join(parts)
+
+
+def panel(row, detections: dict | None = None) -> dict:
+    """The image, saliency map, boxes and caption of one label row, for `plots.image_grid`."""
+    import cv2
+
+    from dqi.saliency import fine_grained
+
+    image = cv2.imread(str(row["image_path"]), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataError(f"cannot read the image of frame {row['frame_id']!r}", row["image_path"])
+    boxes = detections.get(str(row["frame_id"])) if detections else None
+    return {"image": image[:, :, ::-1], "saliency": fine_grained(image), "caption": _caption(row),
+            "boxes": np.zeros((0, 4)) if boxes is None else boxes.xyxy,
+            "labels": () if boxes is None else [f"{label} {score:.2f}" for label, score in zip(boxes.labels,
+                                                                                              boxes.scores)]}
+
+
+def run_show(paths: list[str | Path], out: str | Path, *, n: int = 6, seed: int = 0,
+             detections: str | Path | None = None, dataset: str | None = None) -> Path:
+    """Draw the three grids into `out`; returns the path of `selection.csv`."""
+    import pandas as pd
+
+    from dqi import plots
+
+    if n < 1:
+        raise ConfigError(f"--n must be at least 1, got {n}")
+    out = Path(out)
+    labels = read_labels(paths, required=("frame_id", "dqi", "image_path")).reset_index(drop=True)
+    found = None
+    if detections is not None:
+        from dqi.datasets import open_dataset, read_detections
+
+        found = read_detections(detections, open_dataset(dataset) if dataset else None)
+    order = labels["dqi"].to_numpy(float).argsort(kind="stable")
+    chosen = {"highest": order[::-1][:n], "lowest": order[:n],
+              "random": np.sort(np.random.default_rng(seed).choice(len(labels), min(n, len(labels)), replace=False))}
+    rows = []
+    for name, indices in chosen.items():
+        panels = [panel(labels.iloc[i], found) for i in indices]
+        plots.image_grid(panels, out / f"{name}.png", title=f"{name} DQI")
+        rows.extend({"grid": name, "frame_id": labels.iloc[i]["frame_id"], "dqi": float(labels.iloc[i]["dqi"])}
+                    for i in indices)
+    pd.DataFrame(rows).to_csv(out / "selection.csv", index=False, float_format="%.6g")
+    write_study_json(out, "show", {"labels": [str(p) for p in paths], "n": n, "seed": seed,
+                                   "detections": None if detections is None else str(detections)},
+                     f"the {n} highest-, {n} lowest-DQI and {n} random frames of {len(labels)}")
+    return out / "selection.csv"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("labels", nargs="+", help="label files written by `dqi label` (Parquet)")
+    parser.add_argument("--out", required=True, help="folder for the grids")
+    parser.add_argument("--n", type=int, default=6, help="frames per grid (default 6)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random sample")
+    parser.add_argument("--detections", help="detections to draw (KITTI result folder, COCO or BDD100K JSON)")
+    parser.add_argument("--dataset", help="dataset spec the detections refer to (e.g. kitti:PATH), optional")
+
+
+def run(args: argparse.Namespace) -> int:
+    path = run_show(args.labels, args.out, n=args.n, seed=args.seed, detections=args.detections,
+                    dataset=args.dataset)
+    print(f"show: {path.parent}")
+    return 0

@@ -1,0 +1,117 @@
+"""`dqi stats labels.parquet [...] --out DIR`: DQI distribution per dataset and attribute (paper Fig. 12-14).
+
+Writes `summary.csv` (one row per group: n, mean, std, min, median, max of DQI and the mean of
+its two terms), `hist_datasets.png`, and per attribute column (`attr_timeofday`, `attr_weather`,
+...) `hist_<attr>.png` and `means_<attr>.png`. A numeric attribute with more than 12 distinct values
+is grouped into quintiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from dqi.errors import ConfigError
+from dqi.studies import read_labels, split_names, write_study_json
+
+_MAX_LEVELS = 12
+
+
+def _dataset_names(labels) -> list[str]:
+    if "dataset" not in labels.columns:
+        return list(labels["source"])
+    names = labels["dataset"].astype(str)
+    sources_per_name = labels.groupby(names)["source"].nunique()
+    clash = set(sources_per_name[sources_per_name > 1].index)
+    return [f"{n}/{s}" if n in clash else n for n, s in zip(names, labels["source"])]
+
+
+def attribute_groups(values):
+    """Group keys of an attribute column: its values, or quintile ranges of a many-valued number."""
+    import pandas as pd
+
+    numeric = pd.to_numeric(values, errors="coerce")
+    if numeric.notna().all() and numeric.nunique() > _MAX_LEVELS:
+        bins = pd.qcut(numeric, 5, duplicates="drop")
+        return bins.map(lambda interval: f"{interval.left:.3g}..{interval.right:.3g}").astype(str)
+    return values.astype(str)
+
+
+def summarise(labels, groups, grouping: str) -> list[dict]:
+    """One summary row per group value, in sorted order."""
+    rows = []
+    for name, table in labels.groupby(np.asarray(groups), sort=True):
+        dqi = table["dqi"].to_numpy(float)
+        row = {"grouping": grouping, "group": str(name), "n": int(dqi.size), "mean": float(dqi.mean()),
+               "std": float(dqi.std(ddof=1)) if dqi.size > 1 else 0.0, "min": float(dqi.min()),
+               "median": float(np.median(dqi)), "max": float(dqi.max())}
+        for term in ("saliency_term", "object_term"):
+            if term in table.columns:
+                row[f"mean_{term}"] = float(table[term].astype(float).mean())
+        rows.append(row)
+    return rows
+
+
+def run_stats(paths: list[str | Path], out: str | Path, *, by: list[str] | None = None, bins: int = 30) -> Path:
+    """Compute the study and write its files into `out`; returns the path of `summary.csv`."""
+    import pandas as pd
+
+    from dqi import plots
+
+    out = Path(out)
+    labels = read_labels(paths)
+    attributes = by if by else [c for c in labels.columns if c.startswith("attr_")]
+    for name in attributes:
+        if name not in labels.columns:
+            alternative = f"attr_{name}"
+            if alternative not in labels.columns:
+                raise ConfigError(f"--by {name}: no such column; attribute columns: "
+                                  f"{', '.join(c for c in labels.columns if c.startswith('attr_')) or 'none'}")
+    attributes = [a if a in labels.columns else f"attr_{a}" for a in attributes]
+    datasets = _dataset_names(labels)
+    rows = summarise(labels, datasets, "dataset")
+    groups = {name: labels["dqi"].to_numpy(float)[np.asarray(datasets) == name] for name in sorted(set(datasets))}
+    plots.histograms(groups, out / "hist_datasets.png", title="DQI distribution per dataset", bins=bins)
+    for attribute in attributes:
+        present = labels[labels[attribute].notna() & (labels[attribute].astype(str) != "")]
+        if present.empty:
+            continue
+        keys = attribute_groups(present[attribute])
+        attribute_rows = summarise(present, keys, attribute)
+        rows.extend(attribute_rows)
+        label = attribute.removeprefix("attr_")
+        plots.histograms({r["group"]: present["dqi"].to_numpy(float)[np.asarray(keys) == r["group"]]
+                          for r in attribute_rows}, out / f"hist_{label}.png", title=f"DQI by {label}", bins=bins)
+        plots.group_means([r["group"] for r in attribute_rows], [r["mean"] for r in attribute_rows],
+                          [r["std"] for r in attribute_rows], out / f"means_{label}.png", title=f"mean DQI by {label}")
+    summary = pd.DataFrame(rows)
+    summary.to_csv(out / "summary.csv", index=False, float_format="%.6g")
+    overall = labels["dqi"].to_numpy(float)
+    spread = overall.std(ddof=1) if overall.size > 1 else 0.0
+    write_study_json(out, "stats", {"labels": [str(p) for p in paths], "by": attributes, "bins": bins},
+                     f"{overall.size} frames: DQI mean {overall.mean():.2f}, std {spread:.2f}; "
+                     + "; ".join(f"{r['group']}: {r['mean']:.2f} +- {r['std']:.2f} (n={r['n']})"
+                                 for r in rows if r["grouping"] == "dataset"))
+    return out / "summary.csv"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("labels", nargs="+", help="label files written by `dqi label` (Parquet)")
+    parser.add_argument("--out", required=True, help="folder for summary.csv and the plots")
+    parser.add_argument("--by", default="", help="attribute columns to group by, comma separated "
+                                                 "(default: every attr_* column)")
+    parser.add_argument("--bins", type=int, default=30, help="histogram bins (default 30)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.bins < 1:
+        raise ConfigError(f"--bins must be at least 1, got {args.bins}")
+    path = run_stats(args.labels, args.out, by=split_names(args.by), bins=args.bins)
+    import pandas as pd
+
+    with pd.option_context("display.width", 160, "display.max_columns", 12):
+        print(pd.read_csv(path).to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(f"stats: {path.parent}")
+    return 0

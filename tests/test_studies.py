@@ -1,0 +1,156 @@
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as scipy_stats
+
+from dqi.cli import main
+from dqi.dqi import compute_dqi
+from dqi.errors import ConfigError, DataError
+from dqi.studies.show import run_show
+from dqi.studies.stats import run_stats
+from dqi.studies.validate import run_validate
+from dqi.types import Boxes, GroundTruth
+
+N_FRAMES = 16
+
+
+def frame_image(index: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A small BGR road-like image with 1-4 box 'vehicles'; returns the image and their boxes."""
+    height, width = 48, 128
+    level = 40 + 12 * index  # darker to brighter frames
+    image = np.full((height, width, 3), level, np.uint8)
+    image[height // 2:] = level // 2
+    boxes = []
+    for _ in range(1 + index % 4):
+        w, h = rng.integers(14, 30), rng.integers(10, 20)
+        x, y = rng.integers(0, width - w), rng.integers(height // 3, height - h)
+        cv2.rectangle(image, (int(x), int(y)), (int(x + w), int(y + h)), tuple(int(v) for v in rng.integers(0, 255, 3)),
+                      -1)
+        boxes.append([x, y, x + w, y + h])
+    image = np.clip(image + rng.normal(0, 4, image.shape), 0, 255).astype(np.uint8)
+    return image, np.asarray(boxes, np.float32)
+
+
+@pytest.fixture(scope="module")
+def label_file(tmp_path_factory):
+    """Label rows as `dqi label` writes them, from real images, detections and `compute_dqi`."""
+    root = tmp_path_factory.mktemp("labels")
+    (root / "image_2").mkdir()
+    (root / "dets").mkdir()
+    rng = np.random.default_rng(0)
+    rows = []
+    for index in range(N_FRAMES):
+        image, gt_boxes = frame_image(index, rng)
+        path = root / "image_2" / f"{index:06d}.png"
+        cv2.imwrite(str(path), image)
+        keep = rng.random(len(gt_boxes)) < 0.3 + 0.7 * index / N_FRAMES  # brighter frames: more found
+        det = gt_boxes[keep] + rng.normal(0, 1.0, (int(keep.sum()), 4)).astype(np.float32)
+        det = np.concatenate([det, [[0, 0, 10, 10]]]).astype(np.float32) if index % 3 == 0 else det
+        scores = rng.uniform(0.5, 1.0, len(det)).astype(np.float32)
+        detections = Boxes(det, scores, ("car",) * len(det))
+        ground_truth = GroundTruth(gt_boxes, ("car",) * len(gt_boxes))
+        with open(root / "dets" / f"{index:06d}.txt", "w") as handle:
+            for (x1, y1, x2, y2), score in zip(det, scores):
+                handle.write(f"Car 0 0 0 {x1:.2f} {y1:.2f} {x2:.2f} {y2:.2f} 0 0 0 0 0 0 0 {score:.4f}\n")
+        record = compute_dqi(image, detections, ground_truth)
+        s = record.stats
+        rows.append({"frame_id": f"{index:06d}", "image_path": str(path), "relative_path": path.name,
+                     "dataset": "kitti", "dqi": record.dqi, "saliency_term": record.saliency_term,
+                     "object_term": record.object_term, "n_counted": record.n_counted, "n_gt": s.n_gt,
+                     "n_det": s.n_det, "tp": s.tp, "fp": s.fp, "fn": s.fn, "precision": s.precision,
+                     "recall": s.recall, "f1": s.f1, "ap50": s.ap50,
+                     "attr_timeofday": "night" if index < 6 else "day", "attr_exposure": float(index) / 10,
+                     "settings_hash": "x", "dqi_version": "1"})
+    table = pd.DataFrame(rows)
+    table.to_parquet(root / "labels.parquet", index=False)
+    return root / "labels.parquet"
+
+
+def test_stats_match_pandas_reference(label_file, tmp_path):
+    summary = pd.read_csv(run_stats([label_file], tmp_path))
+    labels = pd.read_parquet(label_file)
+    dataset = summary[summary.grouping == "dataset"].iloc[0]
+    assert dataset.n == N_FRAMES
+    assert dataset["mean"] == pytest.approx(labels.dqi.mean(), rel=1e-5)
+    assert dataset["std"] == pytest.approx(labels.dqi.std(ddof=1), rel=1e-5)
+    by_time = summary[summary.grouping == "attr_timeofday"].set_index("group")
+    reference = labels.groupby("attr_timeofday").dqi.agg(["mean", "std", "count"])
+    for name in ("day", "night"):
+        assert by_time.loc[name, "mean"] == pytest.approx(reference.loc[name, "mean"], rel=1e-5)
+        assert by_time.loc[name, "std"] == pytest.approx(reference.loc[name, "std"], rel=1e-5)
+        assert by_time.loc[name, "n"] == reference.loc[name, "count"]
+    # 16 distinct exposures: grouped into quintiles that cover every frame.
+    exposure = summary[summary.grouping == "attr_exposure"]
+    assert len(exposure) == 5 and exposure.n.sum() == N_FRAMES
+    for name in ("hist_datasets", "hist_timeofday", "means_timeofday", "hist_exposure"):
+        image = cv2.imread(str(tmp_path / f"{name}.png"))
+        assert image is not None and image.std() > 5
+    study = json.loads((tmp_path / "study.json").read_text())
+    assert study["study"] == "stats" and "kitti" in study["summary"]
+
+
+def test_stats_bad_input(label_file, tmp_path):
+    with pytest.raises(ConfigError, match="weather"):
+        run_stats([label_file], tmp_path, by=["weather"])
+    bad = pd.read_parquet(label_file)
+    bad.loc[3, "dqi"] = np.nan
+    bad.to_parquet(tmp_path / "bad.parquet")
+    with pytest.raises(DataError, match=r"bad.parquet:4: dqi is not a finite number in row 3"):
+        run_stats([tmp_path / "bad.parquet"], tmp_path / "out")
+    (tmp_path / "corrupt.parquet").write_bytes(b"PAR1 not really")
+    with pytest.raises(DataError, match="corrupt.parquet: cannot read label file"):
+        run_stats([tmp_path / "corrupt.parquet"], tmp_path / "out")
+    assert main(["stats", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_validate_matches_scipy(label_file, tmp_path):
+    table = pd.read_csv(run_validate([label_file], tmp_path)).set_index(["score", "accuracy"])
+    labels = pd.read_parquet(label_file)
+    labels = labels[labels.n_gt >= 1]
+    for metric in ("f1", "recall", "precision", "ap50"):
+        row = table.loc[("dqi", metric)]
+        srcc, srcc_p = scipy_stats.spearmanr(labels.dqi, labels[metric])
+        plcc, plcc_p = scipy_stats.pearsonr(labels.dqi, labels[metric])
+        assert row.srcc == pytest.approx(srcc, abs=1e-6) and row.plcc == pytest.approx(plcc, abs=1e-6)
+        assert row.srcc_p == pytest.approx(srcc_p, rel=1e-4) and row.plcc_p == pytest.approx(plcc_p, rel=1e-4)
+        assert row.n == len(labels)
+        assert (tmp_path / f"scatter_{metric}.png").stat().st_size > 5_000
+    object_row = table.loc[("object_term", "recall")]
+    assert object_row.srcc == pytest.approx(scipy_stats.spearmanr(labels.object_term, labels.recall)[0], abs=1e-6)
+    binned = pd.read_csv(tmp_path / "binned.csv")
+    f1 = binned[binned.accuracy == "f1"]
+    assert f1.n.sum() == len(labels) and list(f1.dqi_quintile) == [1, 2, 3, 4, 5]
+    assert (f1.dqi_min.diff().dropna() > 0).all()
+    with pytest.raises(ConfigError, match="against"):
+        run_validate([label_file], tmp_path, against=["mAP"])
+
+
+def test_show_draws_highest_lowest_and_random(label_file, tmp_path):
+    selection = pd.read_csv(run_show([label_file], tmp_path, n=3, detections=label_file.parent / "dets"),
+                            dtype={"frame_id": str})
+    labels = pd.read_parquet(label_file)
+    top = labels.sort_values("dqi", ascending=False).frame_id.head(3).tolist()
+    bottom = labels.sort_values("dqi").frame_id.head(3).tolist()
+    assert selection[selection.grid == "highest"].frame_id.tolist() == top
+    assert selection[selection.grid == "lowest"].frame_id.tolist() == bottom
+    assert len(selection[selection.grid == "random"]) == 3
+    for name in ("highest", "lowest", "random"):
+        image = cv2.imread(str(tmp_path / f"{name}.png"))
+        assert image is not None and image.shape[0] > 200 and image.std() > 10
+        # Boxes are drawn in green (0, 255, 102).
+        green = (image[:, :, 1] > 200) & (image[:, :, 0] > 60) & (image[:, :, 0] < 150) & (image[:, :, 2] < 60)
+        assert green.sum() > 20
+
+
+def test_study_commands_run_from_the_cli(label_file, tmp_path, capsys):
+    assert main(["stats", str(label_file), "--out", str(tmp_path / "stats"), "--by", "timeofday"]) == 0
+    assert "night" in capsys.readouterr().out
+    assert main(["validate", str(label_file), "--out", str(tmp_path / "validate"), "--against", "f1"]) == 0
+    assert "srcc" in capsys.readouterr().out
+    assert main(["show", str(label_file), "--out", str(tmp_path / "show"), "--n", "2"]) == 0
+    assert (tmp_path / "show" / "random.png").is_file()
