@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
 
 import numpy as np
 
@@ -62,10 +63,10 @@ def _smoothed_gray(image: np.ndarray) -> np.ndarray:
 def _box_widths(length: int, n: int) -> np.ndarray:
     """Width of OpenCV's clipped box [i-n+1, i+n] along one axis of `length` pixels, as float32."""
     i = np.arange(length)
-    return (np.clip(i + n + 1, 0, length) - np.clip(i - n + 1, 0, length)).astype(np.float32)
+    return (np.minimum(i + n + 1, length) - np.maximum(i - n + 1, 0)).astype(np.float32)
 
 
-def _scale_sums(padded: np.ndarray, gray: np.ndarray, scales: list[_Scale], sums: np.ndarray,
+def _scale_sums(padded: np.ndarray, gray: np.ndarray, scales: tuple[_Scale, ...], sums: np.ndarray,
                 y0: int, y1: int) -> tuple[int, int]:
     """On and off sums over the six scales for rows [y0, y1), written to sums[y0:y1, :, 0] and [..., 1].
 
@@ -118,6 +119,14 @@ class _Scale:
         # Rows whose box is not clipped vertically all have height 2n: their divisor is one row, tiled.
         self.inner_rows = (n - 1, height - n)
         self.inner_den = np.tile(np.float32(2 * n) * self.box_w - np.float32(1), (block_rows, 1))
+        for array in (self.box_w, self.box_h, self.inner_den):
+            array.flags.writeable = False
+
+
+@lru_cache(maxsize=8)
+def _scales(height: int, width: int, block_rows: int) -> tuple[_Scale, ...]:
+    """The six scales' geometry, cached: frames of a dataset or a video mostly share one size."""
+    return tuple(_Scale(n, height, width, block_rows) for n in NEIGHBOURHOODS)
 
 
 def _normalising_table(maximum: int) -> np.ndarray:
@@ -171,7 +180,7 @@ def fine_grained(image: np.ndarray, *, exact: bool = True, threads: int | None =
     padded = cv2.copyMakeBorder(integral, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE)
     block_rows = max(1, _BLOCK_PIXELS // width)
     blocks = [(y, min(y + block_rows, height)) for y in range(0, height, block_rows)]
-    scales = [_Scale(n, height, width, block_rows) for n in NEIGHBOURHOODS]
+    scales = _scales(height, width, block_rows)
     sums = np.empty((height, width, 2), np.int16)  # on, off: also the (x, y) map that cv2.remap reads
 
     def work(block: tuple[int, int]) -> tuple[int, int]:
