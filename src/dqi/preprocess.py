@@ -101,15 +101,16 @@ def check_keys(cls, data: dict, what: str) -> None:
             raise ConfigError(f"unknown key {key!r} in {what}{hint}")
 
 
-def preprocess(image_rgb: np.ndarray, config: PreprocessConfig,
-               timings: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[str, float] | None = None, *,
+               bgr: bool = False) -> dict[str, np.ndarray]:
     """Model inputs of one image (see the module docstring for keys and shapes).
 
     Args:
-        image_rgb: uint8 (H, W, 3) RGB image.
+        image_rgb: uint8 (H, W, 3) RGB image (BGR, as cv2.imread gives, with `bgr=True`).
         config: the model's preprocessing settings.
         timings: when given, seconds spent per stage are added to its keys "resize",
             "superpixels" and "features".
+        bgr: the image is BGR; it is converted after resizing (cheaper than before).
 
     Returns:
         dict of numpy arrays without a batch axis.
@@ -121,6 +122,8 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig,
     size = config.image_size
     interpolation = cv2.INTER_AREA if image_rgb.shape[0] * image_rgb.shape[1] > size * size else cv2.INTER_LINEAR
     resized = cv2.resize(image_rgb, (size, size), interpolation=interpolation)
+    if bgr:
+        resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
     mean = np.asarray(config.mean, np.float32) * 255.0
     scale = 1.0 / (np.asarray(config.std, np.float32) * 255.0)
     pixels = ((resized.astype(np.float32) - mean) * scale).transpose(2, 0, 1)

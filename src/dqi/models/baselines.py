@@ -124,7 +124,8 @@ class HyperIQA(nn.Module):
     """ResNet-50 + hyper network: pixels (B, 3, S, S) -> (B,).
 
     Local distortion-aware (LDA) vectors from stages 1-4 make the target network's input (B, W0).
-    The hyper network turns the last stage into a (B, hyper, 7, 7) map, and from it each target
+    The hyper network turns the last stage into a (B, hyper, 7, 7) map (resampled to 7 x 7 when
+    the image is not 224 px), and from it each target
     layer's weight (a conv whose output is reshaped to (out, in)) and bias (pooled + linear).
     """
 
@@ -136,12 +137,12 @@ class HyperIQA(nn.Module):
         self.backbone = _resnet50_stages(backbone_weights)
         widths, hyper = config.target_widths, config.hyper_channels
         part = widths[0] // 4
-        self.lda = nn.ModuleList(
-            nn.Sequential(nn.Conv2d(channels, 16, 1), nn.ReLU(), nn.AdaptiveAvgPool2d(self.GRID),
-                          nn.Flatten(), nn.Linear(16 * self.GRID ** 2, part))
+        self.lda = nn.ModuleList(  # 1x1 conv, global average pooling, linear
+            nn.Sequential(nn.Conv2d(channels, 16 * channels // 256, 1), nn.ReLU(), nn.AdaptiveAvgPool2d(1),
+                          nn.Flatten(), nn.Linear(16 * channels // 256, part))
             for channels in (256, 512, 1024, 2048))
         self.hyper = nn.Sequential(nn.Conv2d(2048, 1024, 1), nn.ReLU(), nn.Conv2d(1024, 512, 1), nn.ReLU(),
-                                   nn.Conv2d(512, hyper, 1), nn.ReLU(), nn.AdaptiveAvgPool2d(self.GRID))
+                                   nn.Conv2d(512, hyper, 1), nn.ReLU())
         self.weight_makers = nn.ModuleList()
         self.bias_makers = nn.ModuleList()
         for n_in, n_out in zip(widths[:-1], widths[1:]):
@@ -155,7 +156,9 @@ class HyperIQA(nn.Module):
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         stages = _resnet_features(self.backbone, batch["pixels"])
         x = torch.cat([lda(stage) for lda, stage in zip(self.lda, stages)], dim=1)  # b w0
-        semantic = self.hyper(stages[-1])  # b hyper 7 7
+        semantic = self.hyper(stages[-1])  # b hyper h w (7 x 7 at 224 px)
+        if semantic.shape[-1] != self.GRID or semantic.shape[-2] != self.GRID:  # other sizes: resample to 7 x 7
+            semantic = F.interpolate(semantic, size=(self.GRID, self.GRID), mode="bilinear", align_corners=False)
         pooled = semantic.mean(dim=(2, 3))  # b hyper
         widths = self.config.target_widths
         for i, (n_in, n_out) in enumerate(zip(widths[:-1], widths[1:])):
@@ -225,7 +228,7 @@ class DBCNN(nn.Module):
 
 @dataclass(frozen=True)
 class TReSConfig(_ConfigMixin):
-    """TReS's options: transformer width, layers, heads over a grid x grid map of multi-scale features."""
+    """TReS's options: transformer width, layers, heads over the (S/32)^2 map of multi-scale features."""
 
     name: str = "tres"
     preset: str | None = None
@@ -233,7 +236,6 @@ class TReSConfig(_ConfigMixin):
     depth: int = 2
     heads: int = 8
     mlp_dim: int = 512
-    grid: int = 7
     dropout: float = 0.1
     preprocess: PreprocessConfig = field(default_factory=_baseline_preprocess)
 
@@ -241,12 +243,14 @@ class TReSConfig(_ConfigMixin):
         self._check_pixels_only()
         if self.dim % self.heads:
             raise ConfigError(f"dim {self.dim} is not a multiple of heads {self.heads}")
+        if self.preprocess.image_size % 32:
+            raise ConfigError(f"tres needs image_size a multiple of 32, got {self.preprocess.image_size}")
 
 
 class TReS(nn.Module):
     """ResNet-50 + transformer: pixels (B, 3, S, S) -> (B,).
 
-    The four stage maps, each L2-normalised over channels and pooled to grid x grid, are
+    The four stage maps, each average-pooled to the last stage's (S/32, S/32) and L2-normalised over channels, are
     concatenated (3840 channels), projected to `dim` tokens with a learned position embedding and
     encoded by a transformer; the mean token and the CNN's pooled last stage go to a linear head.
     """
@@ -255,9 +259,10 @@ class TReS(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = _resnet50_stages(backbone_weights)
-        self.pool = nn.AdaptiveAvgPool2d(config.grid)
+        grid = config.preprocess.image_size // 32
+        self.pool = nn.AdaptiveAvgPool2d(grid)  # exact: stage sides S/4 .. S/32 are multiples of S/32
         self.proj = nn.Conv2d(256 + 512 + 1024 + 2048, config.dim, 1)
-        self.pos = nn.Parameter(torch.randn(1, config.grid ** 2, config.dim) * 0.02)
+        self.pos = nn.Parameter(torch.randn(1, grid ** 2, config.dim) * 0.02)
         self.transformer = Transformer(config.dim, config.depth, config.heads, config.mlp_dim, config.dropout)
         self.cnn_proj = nn.Linear(2048, config.dim)
         self.head = nn.Sequential(nn.Linear(2 * config.dim, config.dim), nn.GELU(), nn.Dropout(config.dropout),
@@ -265,7 +270,7 @@ class TReS(nn.Module):
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         stages = _resnet_features(self.backbone, batch["pixels"])
-        multi = torch.cat([self.pool(F.normalize(stage, dim=1)) for stage in stages], dim=1)
+        multi = torch.cat([F.normalize(self.pool(stage), dim=1) for stage in stages], dim=1)
         tokens = rearrange(self.proj(multi), "b d h w -> b (h w) d") + self.pos
         encoded = self.transformer(tokens).mean(dim=1)  # b d
         cnn = self.cnn_proj(stages[-1].mean(dim=(2, 3)))

@@ -126,7 +126,7 @@ class Attention(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        q, k, v = rearrange(self.qkv(x), "b n (three h d) -> three b h n d", three=3, h=self.heads)
+        q, k, v = rearrange(self.qkv(x), "b n (three h d) -> three b h n d", three=3, h=self.heads).unbind(0)
         logits = torch.matmul(q, k.transpose(-1, -2)) * self.scale  # b h n n
         if key_mask is not None:
             logits = logits.masked_fill(~key_mask[:, None, None, :], torch.finfo(logits.dtype).min)
