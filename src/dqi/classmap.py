@@ -63,6 +63,7 @@ _DEFAULT: dict[str, dict[str, str | None]] = {
     "kitti": {
         "car": "car", "van": "van", "truck": "truck", "pedestrian": "pedestrian",
         "person_sitting": "pedestrian", "cyclist": "cyclist", "tram": "train", "misc": None,
+        "bus": "bus",  # not a KITTI class: `dqi synth` writes it
     },
     "bdd100k": {
         "car": "car", "truck": "truck", "bus": "bus", "train": "train", "pedestrian": "pedestrian",
