@@ -8,15 +8,21 @@ import pandas as pd
 import pytest
 from scipy import stats as scipy_stats
 
+from dqi import artifacts
 from dqi.cli import main
+from dqi.datasets import open_dataset
+from dqi.detectors import create_detector
 from dqi.dqi import compute_dqi
 from dqi.errors import ConfigError, DataError
+from dqi.studies.artifact_study import parse_levels, run_artifact_study
 from dqi.studies.show import run_show
 from dqi.studies.stats import run_stats
 from dqi.studies.validate import run_validate
+from dqi.synth import generate
 from dqi.types import Boxes, GroundTruth
 
 N_FRAMES = 16
+N_SCENES = 5
 
 
 def frame_image(index: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -154,3 +160,141 @@ def test_study_commands_run_from_the_cli(label_file, tmp_path, capsys):
     assert "srcc" in capsys.readouterr().out
     assert main(["show", str(label_file), "--out", str(tmp_path / "show"), "--n", "2"]) == 0
     assert (tmp_path / "show" / "random.png").is_file()
+
+
+# --- dqi artifacts -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A tiny synthetic KITTI dataset and a detections folder (ground truth jittered, some boxes missed)."""
+    root = tmp_path_factory.mktemp("world")
+    generate(root / "kitti", N_SCENES, seed=3, size=(192, 64), progress=False)
+    dataset = open_dataset(f"kitti:{root / 'kitti'}")
+    rng = np.random.default_rng(1)
+    (root / "dets").mkdir()
+    for frame in dataset.frames:
+        truth = dataset.ground_truth(frame)
+        lines = []
+        for box, label, ignore in zip(truth.xyxy, truth.labels, truth.ignore):
+            if ignore or rng.random() < 0.3:
+                continue
+            x1, y1, x2, y2 = box + rng.normal(0, 0.5, 4)
+            lines.append(f"{label.capitalize()} 0 0 0 {max(0, x1):.2f} {max(0, y1):.2f} {x2:.2f} {y2:.2f} "
+                         f"0 0 0 0 0 0 0 {rng.uniform(0.3, 1):.3f}")
+        lines.append(f"Car 0 0 0 1 1 20 15 0 0 0 0 0 0 0 {rng.uniform(0.3, 1):.3f}")  # a false positive
+        (root / "dets" / f"{frame.frame_id}.txt").write_text("\n".join(lines) + "\n")
+    return root, dataset
+
+
+def plain_map50(detections: dict, dataset, frames) -> float:
+    """mAP@0.5 over frames by a plain loop: greedy matching by score, 101-point interpolated AP per class."""
+    from dqi.dqi import IGNORED, match_detections
+
+    per_class: dict[str, list[tuple[float, bool]]] = {}
+    n_gt: dict[str, int] = {}
+    for frame in frames:
+        truth = dataset.ground_truth(frame)
+        for label, ignore in zip(truth.labels, truth.ignore):
+            if not ignore:
+                n_gt[label] = n_gt.get(label, 0) + 1
+        boxes = detections[frame.frame_id]
+        matching = match_detections(boxes, truth)
+        for i in range(len(boxes)):
+            if matching.outcome[i] != IGNORED:
+                per_class.setdefault(boxes.labels[i], []).append((float(boxes.scores[i]), bool(matching.tp[i])))
+    aps = []
+    for label, count in n_gt.items():
+        ranked = sorted(per_class.get(label, []), key=lambda item: -item[0])
+        tp = fp = 0
+        points = []
+        for _, hit in ranked:
+            tp, fp = tp + hit, fp + (not hit)
+            points.append((tp / count, tp / (tp + fp)))
+        samples = []
+        for r in np.linspace(0, 1, 101):
+            precisions = [p for rec, p in points if rec >= r]
+            samples.append(max(precisions) if precisions else 0.0)
+        aps.append(np.mean(samples))
+    return float(np.mean(aps))
+
+
+def test_parse_levels():
+    assert parse_levels("0:1:0.25") == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert len(parse_levels("0:1:0.1")) == 11 and parse_levels("0:1:0.1")[-1] == 1.0
+    assert parse_levels("1, 0.5,0") == [0.0, 0.5, 1.0]
+    for bad in ("0:2:0.5", "0:1:0", "a,b", "-0.1"):
+        with pytest.raises(ConfigError, match="--levels"):
+            parse_levels(bad)
+
+
+def test_study_tables_replay_and_resume(world, tmp_path):
+    root, dataset = world
+    detector = create_detector(f"file:{root / 'dets'}", dataset=dataset)
+    out = tmp_path / "study"
+    levels_path = run_artifact_study(dataset, detector, out, artifacts=["fog", "darken"], levels=[0, 0.5, 1],
+                                     limit=4, settings={"detector": "file"}, progress=False)
+    frames = pd.read_csv(out / "frames.csv", dtype={"frame_id": str})
+    assert len(frames) == 2 * 3 * 4
+    levels = pd.read_csv(levels_path)
+    reference = frames.groupby(["artifact", "level"]).dqi.agg(["mean", "std"]).reset_index()
+    merged = levels.merge(reference, on=["artifact", "level"])
+    assert np.allclose(merged.dqi_mean, merged["mean"], rtol=1e-5) and np.allclose(merged.dqi_std, merged["std"],
+                                                                                   rtol=1e-4)
+    # Level 0 is the identity: the same DQI for both artifacts, and the plain DQI of the untouched frame.
+    zero = frames[frames.level == 0].pivot(index="frame_id", columns="artifact", values="dqi")
+    assert np.allclose(zero.fog, zero.darken)
+    chosen = dataset.frames[:4]
+    for frame in chosen:
+        plain = compute_dqi(cv2.imread(frame.image_path), detector.detect([], [frame])[0], dataset.ground_truth(frame))
+        assert zero.loc[frame.frame_id, "fog"] == pytest.approx(plain.dqi, rel=1e-5)
+    # A fully dark frame has no saliency left: DQI 0; fog raises the lightness and changes DQI.
+    assert np.allclose(frames[(frames.artifact == "darken") & (frames.level == 1)].dqi, 0.0, atol=1e-6)
+    # The recorded parameters replay the altered frame and its DQI exactly.
+    records = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    foggy = next(r for r in records if r["artifact"] == "fog" and r["level"] == 1.0)
+    frame = dataset.frame(foggy["frame_id"])
+    bgr = cv2.imread(frame.image_path)
+    replayed = artifacts.apply("fog", bgr[:, :, ::-1].copy(), foggy["params"])[:, :, ::-1].copy()
+    again = compute_dqi(replayed, detector.detect([], [frame])[0], dataset.ground_truth(frame))
+    assert foggy["dqi"] == pytest.approx(again.dqi, rel=1e-9)
+    # mAP@0.5 of each level against a plain implementation (file detections do not change with the image).
+    expected_map = plain_map50(detector.detections, dataset, chosen)
+    assert np.allclose(levels.map50, expected_map, atol=1e-9)
+    summary = pd.read_csv(out / "summary.csv")
+    darken = summary.set_index("artifact").loc["darken"]
+    assert darken.measured == "falls" and darken.paper == "falls" and bool(darken.agrees)
+    assert (out / "artifact_trends.png").stat().st_size > 10_000
+    assert json.loads((out / "study.json").read_text())["study"] == "artifacts"
+
+    # Resume: a finished record is kept as it is (marked here), a line cut short by a kill is redone.
+    lines = (out / "frames.jsonl").read_text().splitlines()
+    marked = json.loads(lines[0])
+    marked["dqi"] = 999.0
+    lines[0] = json.dumps(marked)
+    (out / "frames.jsonl").write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])
+    run_artifact_study(dataset, detector, out, artifacts=["fog", "darken"], levels=[0, 0.5, 1], limit=4,
+                       settings={"detector": "file"}, progress=False)
+    resumed = pd.read_csv(out / "frames.csv", dtype={"frame_id": str})
+    assert len(resumed) == 24 and (resumed.dqi == 999.0).sum() == 1
+    last = json.loads(lines[-1])
+    redone = resumed[(resumed.artifact == last["artifact"]) & (resumed.level == last["level"])
+                     & (resumed.frame_id == last["frame_id"])]
+    assert redone.dqi.iloc[0] == pytest.approx(last["dqi"], rel=1e-9)
+    with pytest.raises(ConfigError, match="other settings"):
+        run_artifact_study(dataset, detector, out, artifacts=["fog"], levels=[0], settings={"detector": "other"},
+                           progress=False)
+
+
+def test_artifacts_command(world, tmp_path, capsys):
+    root, _ = world
+    out = tmp_path / "cli"
+    code = main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
+                 "--artifact", "brighten,speed", "--levels", "0,1", "--out", str(out), "--limit", "2"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "brighten" in text and "speed" in text
+    assert len(pd.read_csv(out / "frames.csv")) == 2 * 2 * 2
+    assert main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
+                 "--artifact", "fgo", "--out", str(tmp_path / "x")]) == 2
+    assert "did you mean fog" in capsys.readouterr().err

@@ -1,0 +1,366 @@
+"""`dqi artifacts`: the trend of DQI under synthetic artifacts (paper Fig. 15-17).
+
+For each artifact and level every frame is altered (`dqi.artifacts`, on RGB), the detector runs on
+the result, and the frame's DQI (and, with a model, the predicted DQI) is computed against the
+unchanged ground truth. The per-frame records go to a journal, `frames.jsonl` (one JSON line per
+frame, level and artifact, with the artifact's parameters so it can be replayed), so a killed run
+resumes where it stopped. At the end:
+
+- `frames.csv`: the journal as a table (no parameters);
+- `levels.csv`: per artifact and level, the mean and std of DQI and its terms, mean predicted DQI,
+  mean F1 and recall, and the detection mAP@0.5 of the level (AP per class over all frames, COCO's
+  101-point rule, averaged over the classes present);
+- `summary.csv`: per artifact the change of mean DQI from the lowest to the highest level, the
+  Spearman correlation of level and per-frame DQI, and what the paper found;
+- `artifact_trends.png` and `study.json`.
+
+Level 0 is the identity for every artifact, so it is computed once and shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dqi import artifacts as artifact_registry
+from dqi.errors import ConfigError, DataError
+from dqi.studies import split_names, write_study_json
+
+# What the paper reports (section "Synthetic Artifact Effects Evaluation").
+PAPER_TREND = {"darken": "falls", "fog": "falls", "speed": "falls slightly", "brighten": "rises"}
+_JOURNAL = "frames.jsonl"
+
+
+def parse_levels(text: str) -> list[float]:
+    """`"0:1:0.1"` (start:stop:step, stop included) or `"0,0.5,1"` -> sorted levels in [0, 1]."""
+    try:
+        if ":" in text:
+            start, stop, step = (float(v) for v in text.split(":"))
+            if not step > 0:
+                raise ConfigError(f"--levels {text!r}: the step must be positive")
+            count = int(math.floor((stop - start) / step + 1e-9)) + 1
+            levels = [start + i * step for i in range(max(0, count))]
+        else:
+            levels = [float(v) for v in split_names(text)]
+    except ValueError:
+        raise ConfigError(f"--levels {text!r}: write start:stop:step (e.g. 0:1:0.1) or a list (0,0.5,1)") from None
+    levels = sorted({round(v, 6) for v in levels})
+    if not levels or any(not 0.0 <= v <= 1.0 for v in levels):
+        raise ConfigError(f"--levels {text!r}: levels must lie in [0, 1], got {levels}")
+    return levels
+
+
+def frame_seed(seed: int, artifact: str, level: float, frame_id: str) -> int:
+    """The seed of one altered frame: independent of the order frames are processed in."""
+    digest = hashlib.sha256(f"{seed}:{artifact}:{level:.6f}:{frame_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def dataset_map50(records: Sequence[dict]) -> float:
+    """mAP@0.5 over frames: per class AP of the pooled ranked detections, averaged over classes with objects."""
+    from dqi.dqi import average_precision
+
+    scores: dict[str, list[float]] = {}
+    hits: dict[str, list[bool]] = {}
+    n_gt: dict[str, int] = {}
+    for record in records:
+        for label, count in record["gt_counts"].items():
+            n_gt[label] = n_gt.get(label, 0) + int(count)
+        for label, score, is_tp in record["matches"]:
+            scores.setdefault(label, []).append(float(score))
+            hits.setdefault(label, []).append(bool(is_tp))
+    aps = [average_precision(np.asarray(scores.get(c, [])), np.asarray(hits.get(c, []), bool), n)
+           for c, n in sorted(n_gt.items()) if n > 0]
+    return float(np.mean(aps)) if aps else float("nan")
+
+
+@dataclass
+class _Journal:
+    """`frames.jsonl`: finished records, keyed by (artifact, level, frame_id)."""
+
+    path: Path
+    records: dict[tuple[str, float, str], dict] = field(default_factory=dict)
+
+    def load(self) -> None:
+        if not self.path.is_file():
+            return
+        lines = self.path.read_text(encoding="utf-8").splitlines()
+        good = []
+        for number, line in enumerate(lines, start=1):
+            try:
+                record = json.loads(line)
+                key = (record["artifact"], round(float(record["level"]), 6), str(record["frame_id"]))
+            except (ValueError, KeyError, TypeError):
+                if number == len(lines):  # the line a kill cut short: drop it and go on
+                    break
+                raise DataError("malformed journal line; remove the file to start again", self.path, number) from None
+            self.records[key] = record
+            good.append(line)
+        if len(good) != len(lines):
+            self.path.write_text("".join(g + "\n" for g in good), encoding="utf-8")
+
+    def add(self, new: list[dict]) -> None:
+        with open(self.path, "a", encoding="utf-8") as handle:
+            for record in new:
+                handle.write(json.dumps(record) + "\n")
+                self.records[(record["artifact"], record["level"], record["frame_id"])] = record
+            handle.flush()
+
+
+def _check_settings(out: Path, settings: dict) -> None:
+    path = out / "settings.json"
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            raise DataError("malformed settings file", path) from None
+        changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        if changed:
+            raise ConfigError(f"{out} holds a study made with other settings ({', '.join(changed)}: "
+                              f"{[old.get(k) for k in changed]} vs {[settings.get(k) for k in changed]}); "
+                              f"choose another --out")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(settings, indent=2))
+
+
+def _frame_record(artifact, level, frame, seed, params, image, boxes, ground_truth, predicted) -> dict:
+    from dqi.dqi import IGNORED, compute_dqi, match_detections
+
+    record = compute_dqi(image, boxes, ground_truth)
+    matching = match_detections(boxes, ground_truth)
+    kept = matching.outcome != IGNORED
+    regular = ~ground_truth.ignore
+    gt_counts: dict[str, int] = {}
+    for label in np.asarray(ground_truth.labels, dtype=object)[regular]:
+        gt_counts[label] = gt_counts.get(label, 0) + 1
+    stats = record.stats
+    return {"artifact": artifact, "level": level, "frame_id": frame.frame_id, "seed": seed, "dqi": record.dqi,
+            "saliency_term": record.saliency_term, "object_term": record.object_term, "n_counted": record.n_counted,
+            "n_gt": stats.n_gt, "n_det": stats.n_det, "tp": stats.tp, "fp": stats.fp, "fn": stats.fn,
+            "precision": stats.precision, "recall": stats.recall, "f1": stats.f1, "ap50": stats.ap50,
+            "predicted_dqi": predicted,
+            "matches": [[boxes.labels[i], float(boxes.scores[i]), bool(matching.tp[i])] for i in np.flatnonzero(kept)],
+            "gt_counts": gt_counts, "params": params}
+
+
+def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequence[str], levels: Sequence[float],
+                       frame_ids: Sequence[str] | None = None, limit: int | None = None, predictor=None,
+                       seed: int = 0, batch_size: int = 8, settings: dict | None = None,
+                       progress: bool = True) -> Path:
+    """Run the study (resuming a journal in `out`) and write its tables and plot; returns `levels.csv`.
+
+    Args:
+        dataset: a `dqi.datasets.Dataset`.
+        detector: a `dqi.detectors.Detector`.
+        artifacts: names in `dqi.artifacts.ARTIFACTS`.
+        levels: coefficients in [0, 1].
+        frame_ids: the frames to use (default: all); `limit` keeps the first N of them.
+        predictor: optional object with `predict(list of BGR images) -> sequence of floats` (predicted DQI).
+        settings: what identifies the study (dataset, detector, model); a journal of other settings is refused.
+    """
+    import cv2
+    from tqdm import tqdm
+
+    from dqi.detectors.base import read_image
+
+    out = Path(out)
+    for name in artifacts:
+        artifact_registry.get_artifact(name)
+    levels = sorted({round(float(v), 6) for v in levels})
+    frames = list(dataset.frames)
+    if frame_ids is not None:
+        wanted = {str(f) for f in frame_ids}
+        missing = sorted(wanted - {f.frame_id for f in frames})
+        if missing:
+            raise DataError(f"{len(missing)} requested frames are not in the dataset, e.g. {missing[:3]}")
+        frames = [f for f in frames if f.frame_id in wanted]
+    frames = frames[:limit] if limit else frames
+    if not frames:
+        raise DataError(f"no frames to study in {dataset!r}")
+    _check_settings(out, {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
+                          "predicted": predictor is not None})
+    journal = _Journal(out / _JOURNAL)
+    journal.load()
+    todo = [(a, v, f) for a in artifacts for v in levels for f in frames if (a, v, f.frame_id) not in journal.records]
+    errors: list[tuple[str, str]] = []
+    bar = tqdm(total=len(artifacts) * len(levels) * len(frames), initial=len(artifacts) * len(levels) * len(frames)
+               - len(todo), desc="artifacts", unit="frame", disable=not progress)
+    identity = {f: r for (_, v, f), r in journal.records.items() if v == 0.0}
+    try:
+        for start in range(0, len(todo), batch_size):
+            batch = todo[start:start + batch_size]
+            shared, work = [], []
+            for artifact, level, frame in batch:
+                twin = identity.get(frame.frame_id) if level == 0.0 else None
+                if twin is not None:  # level 0 is the identity: the same record under another artifact's name
+                    shared.append({**twin, "artifact": artifact, "params": {"name": artifact, "c": 0.0}})
+                else:
+                    work.append((artifact, level, frame))
+            images, items = [], []
+            for artifact, level, frame in work:
+                try:
+                    bgr = read_image(frame.image_path)
+                    truth = dataset.ground_truth(frame)
+                except DataError as error:
+                    errors.append((frame.frame_id, str(error)))
+                    continue
+                frame_rng_seed = frame_seed(seed, artifact, level, frame.frame_id)
+                params = artifact_registry.sample_params(artifact, bgr.shape, level,
+                                                         np.random.default_rng(frame_rng_seed))
+                altered = cv2.cvtColor(artifact_registry.apply(artifact, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), params),
+                                       cv2.COLOR_RGB2BGR)
+                images.append(altered)
+                items.append((artifact, level, frame, frame_rng_seed, params, truth))
+            boxes = detector.detect(images, [item[2] for item in items]) if images else []
+            predicted = list(predictor.predict(images)) if predictor is not None and images else [None] * len(images)
+            new = [_frame_record(a, v, f, s, p, image, b, gt, None if y is None else float(y))
+                   for (a, v, f, s, p, gt), image, b, y in zip(items, images, boxes, predicted)]
+            journal.add(shared + new)
+            identity.update({r["frame_id"]: r for r in new if r["level"] == 0.0})
+            bar.update(len(batch))
+    finally:
+        bar.close()
+    if errors:
+        with open(out / "errors.csv", "w") as handle:
+            handle.write("frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in errors))
+    return write_tables(out, journal.records, artifacts, levels, {f.frame_id for f in frames})
+
+
+def _dqi_version() -> str:
+    from dqi import DQI_DEFINITION_VERSION
+
+    return DQI_DEFINITION_VERSION
+
+
+def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Sequence[float],
+                 frame_ids: set[str]) -> Path:
+    """frames.csv, levels.csv, summary.csv and the trend plot from the journal's records."""
+    import pandas as pd
+    from scipy import stats
+
+    from dqi import plots
+
+    chosen = [r for (a, v, f), r in records.items() if a in artifacts and v in levels and f in frame_ids]
+    flat = pd.DataFrame([{k: v for k, v in r.items() if k not in ("matches", "gt_counts", "params")} for r in chosen])
+    flat = flat.sort_values(["artifact", "level", "frame_id"], kind="stable")
+    flat.to_csv(out / "frames.csv", index=False, float_format="%.6g")
+    rows, trends, summary = [], {}, []
+    for artifact in artifacts:
+        for level in levels:
+            group = [r for r in chosen if r["artifact"] == artifact and r["level"] == level]
+            if not group:
+                continue
+            dqi = np.array([r["dqi"] for r in group])
+            predicted = [r["predicted_dqi"] for r in group if r["predicted_dqi"] is not None]
+            rows.append({"artifact": artifact, "level": level, "n": len(group), "dqi_mean": dqi.mean(),
+                         "dqi_std": dqi.std(ddof=1) if len(group) > 1 else 0.0,
+                         "saliency_term_mean": np.mean([r["saliency_term"] for r in group]),
+                         "object_term_mean": np.mean([r["object_term"] for r in group]),
+                         "pred_mean": np.mean(predicted) if predicted else float("nan"),
+                         "f1_mean": np.mean([r["f1"] for r in group]),
+                         "recall_mean": np.mean([r["recall"] for r in group]),
+                         "map50": dataset_map50(group)})
+        table = pd.DataFrame([r for r in rows if r["artifact"] == artifact])
+        if table.empty:
+            continue
+        trends[artifact] = {column: table[column].tolist() for column in table.columns if column != "artifact"}
+        per_frame = flat[flat.artifact == artifact]
+        rho = stats.spearmanr(per_frame.level, per_frame.dqi)[0] if per_frame.level.nunique() > 1 else float("nan")
+        first, last = table.dqi_mean.iloc[0], table.dqi_mean.iloc[-1]
+        change = 100.0 * (last - first) / first if first else float("nan")
+        expected = PAPER_TREND.get(artifact, "not studied")
+        measured = "rises" if change > 2 else ("falls" if change < -2 else "flat")
+        agrees = "" if artifact not in PAPER_TREND else str(expected.startswith(measured))
+        summary.append({"artifact": artifact, "level_from": table.level.iloc[0], "level_to": table.level.iloc[-1],
+                        "dqi_from": first, "dqi_to": last, "change_pct": change, "srcc_level_dqi": rho,
+                        "map50_from": table.map50.iloc[0], "map50_to": table.map50.iloc[-1],
+                        "measured": measured, "paper": expected, "agrees": agrees})
+    pd.DataFrame(rows).to_csv(out / "levels.csv", index=False, float_format="%.6g")
+    pd.DataFrame(summary).to_csv(out / "summary.csv", index=False, float_format="%.6g")
+    if trends:
+        plots.artifact_trends(trends, out / "artifact_trends.png", title=f"DQI under synthetic artifacts "
+                                                                         f"({len(frame_ids)} frames)")
+    settings = json.loads((out / "settings.json").read_text()) if (out / "settings.json").is_file() else {}
+    write_study_json(out, "artifacts", {**settings, "artifacts": list(artifacts), "levels": list(levels),
+                                        "frames": len(frame_ids)},
+                     "; ".join(f"{s['artifact']}: mean DQI {s['dqi_from']:.2f} -> {s['dqi_to']:.2f} "
+                               f"({s['change_pct']:+.1f}%, paper: {s['paper']})" for s in summary))
+    return out / "levels.csv"
+
+
+def read_frame_ids(path: str | Path, split: str | None = None) -> list[str]:
+    """Frame ids from a text file (one per line) or a CSV with a `frame_id` column (and `split`, filtered)."""
+    import pandas as pd
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("frames file not found", path)
+    if path.suffix == ".csv":
+        table = pd.read_csv(path, dtype=str)
+        if "frame_id" not in table.columns:
+            raise DataError(f"no frame_id column (has {', '.join(table.columns)})", path)
+        if split is not None:
+            if "split" not in table.columns:
+                raise DataError("--split given but the file has no split column", path)
+            table = table[table["split"] == split]
+        return table["frame_id"].tolist()
+    return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, help="dataset spec, e.g. kitti:PATH")
+    parser.add_argument("--detector", default="default", help="detector spec (default: default)")
+    parser.add_argument("--preset", help="detector thresholds preset (yolov4, dino)")
+    parser.add_argument("--artifact", default="fog,darken,brighten,speed",
+                        help=f"artifacts, comma separated, of: {', '.join(artifact_registry.ARTIFACTS)}")
+    parser.add_argument("--levels", default="0:1:0.1", help="start:stop:step or a list (default 0:1:0.1)")
+    parser.add_argument("--out", required=True, help="output folder (a run there is resumed)")
+    parser.add_argument("--model", help="a training run folder or exported ONNX file: adds the predicted DQI")
+    parser.add_argument("--frames", help="file of frame ids to use (text, or CSV with frame_id [and split])")
+    parser.add_argument("--split", help="with a CSV --frames: keep rows of this split (e.g. val)")
+    parser.add_argument("--limit", type=int, help="use only the first N frames")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the artifacts' random parameters")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dqi.datasets import open_dataset
+    from dqi.detectors import create_detector
+
+    if args.limit is not None and args.limit < 1:
+        raise ConfigError(f"--limit must be at least 1, got {args.limit}")
+    if args.batch_size < 1:
+        raise ConfigError(f"--batch-size must be at least 1, got {args.batch_size}")
+    names = split_names(args.artifact)
+    for name in names:
+        artifact_registry.get_artifact(name)
+    levels = parse_levels(args.levels)
+    dataset = open_dataset(args.dataset)
+    detector = create_detector(args.detector, device=args.device, preset=args.preset, dataset=dataset)
+    predictor = load_predictor(args.model) if args.model else None
+    frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
+    settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
+    path = run_artifact_study(dataset, detector, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
+                              limit=args.limit, predictor=predictor, seed=args.seed, batch_size=args.batch_size,
+                              settings=settings)
+    import pandas as pd
+
+    print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(f"artifacts: {path.parent}")
+    return 0
+
+
+def load_predictor(model: str | Path):
+    """A DQI predictor from a training run folder or an ONNX file (`dqi.runtime.Predictor`)."""
+    from dqi.runtime import Predictor
+
+    return Predictor(model)
