@@ -106,3 +106,12 @@ def test_malformed_files(tmp_path):
     (path.parent / "instances_train2017.json").write_text("{}")
     with pytest.raises(ConfigError, match="2 \\(instances_train2017.json, instances_val2017.json\\)"):
         open_dataset(f"coco:{tmp_path / 'coco'}")
+
+
+
+def test_coco_dataset_goes_to_a_worker_process(tmp_path):
+    from test_datasets_kitti import in_worker_process
+
+    dataset = open_dataset(f"coco:{make_coco(tmp_path / 'coco').parent.parent}")
+    labels, _, categories = in_worker_process(dataset, "139")
+    assert labels == ("car", "pedestrian") and categories == dict(dataset.categories)

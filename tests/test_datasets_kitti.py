@@ -136,3 +136,26 @@ def test_unreadable_image_gives_zero_size_and_no_clipping(tmp_path):
     frame = dataset.frame("000001")
     assert (frame.width, frame.height) == (0, 0)
     assert math.isclose(float(dataset.ground_truth(frame).xyxy[1, 0]), -5.5)
+
+
+
+def ground_truth_in_worker(dataset, frame_id):
+    """What a worker process sees of a dataset sent to it (datasets, frames and class maps cross processes)."""
+    frame = dataset.frame(frame_id)
+    return dataset.ground_truth(frame).labels, dict(frame.attributes), dict(dataset.categories or {})
+
+
+def in_worker_process(dataset, frame_id):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context(method)) as pool:
+        return pool.submit(ground_truth_in_worker, dataset, frame_id).result()
+
+
+def test_dataset_goes_to_a_worker_process(tmp_path):
+    root = make_kitti(tmp_path / "kitti", attributes="frame_id,fog\n000001,0.5\n")
+    dataset = open_dataset(f"kitti:{root}")
+    labels, attributes, _ = in_worker_process(dataset, "000001")
+    assert labels == dataset.ground_truth("000001").labels and attributes == {"fog": "0.5"}

@@ -103,6 +103,10 @@ class ClassMap:
         frozen = {source: MappingProxyType(dict(table)) for source, table in self.tables.items()}
         object.__setattr__(self, "tables", MappingProxyType(frozen))
 
+    def __reduce__(self):
+        # mappingproxies cannot be pickled; worker processes may need the map
+        return (ClassMap, ({source: dict(table) for source, table in self.tables.items()},))
+
     @classmethod
     def default(cls) -> ClassMap:
         """The project's map (docs/datasets.md lists it)."""

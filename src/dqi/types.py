@@ -47,6 +47,11 @@ class Frame:
     def __post_init__(self) -> None:
         object.__setattr__(self, "attributes", MappingProxyType(dict(self.attributes)))
 
+    def __reduce__(self):
+        # a mappingproxy cannot be pickled, and worker processes receive frames
+        return (Frame, (self.frame_id, self.image_path, self.width, self.height, self.relative_path,
+                        dict(self.attributes)))
+
 
 @dataclass(frozen=True)
 class Boxes:

@@ -35,7 +35,11 @@ class Dataset:
         assert len(self._by_id) == len(self.frames), "readers give unique frame ids"
         self._load_ground_truth = load_ground_truth
         self.attribute_names: tuple[str, ...] = tuple(attribute_names)
-        self.categories = None if categories is None else MappingProxyType(dict(categories))
+        self._categories = None if categories is None else dict(categories)
+
+    @property
+    def categories(self) -> Mapping[int, str] | None:
+        return None if self._categories is None else MappingProxyType(self._categories)
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -9,6 +9,7 @@ without `box2d` (lanes, drivable area) are skipped. Like BDD100K's own evaluatio
 from __future__ import annotations
 
 import math
+from functools import partial
 from pathlib import Path
 
 from dqi.classmap import DONTCARE, ClassMap
@@ -59,13 +60,13 @@ def open_bdd100k(spec: str, class_map: ClassMap) -> Dataset:
         width, height = image_size(image_path)
         frames.append(Frame(frame_id=frame_id, image_path=str(image_path.resolve()), width=width, height=height,
                             relative_path=name, attributes=values))
-
-    def load(frame: Frame) -> GroundTruth:
-        index, name, labels = raw_labels[frame.frame_id]
-        return _ground_truth(labels, frame, labels_path, f"frame {index} ({name})", class_map)
-
-    return Dataset("bdd100k", images.resolve(), frames, load,
+    return Dataset("bdd100k", images.resolve(), frames, partial(_load, raw_labels, labels_path, class_map),
                    attribute_names=tuple(key for key in FRAME_ATTRIBUTES if key in names_seen))
+
+
+def _load(raw_labels: dict, path: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
+    index, name, labels = raw_labels[frame.frame_id]
+    return _ground_truth(labels, frame, path, f"frame {index} ({name})", class_map)
 
 
 def _flag(value, path: Path, where: str) -> float:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from functools import partial
+from pathlib import Path
 
 from dqi.classmap import ClassMap
 from dqi.datasets.base import Dataset, check_box, field, make_ground_truth, number, read_json, split_spec
@@ -63,23 +65,25 @@ def open_coco(spec: str, class_map: ClassMap) -> Dataset:
             raise DataError(f"annotation {index}: category_id {category_id} is not in 'categories'", path)
         annotations[str(image_id)].append((index, entry))
 
-    def load(frame: Frame) -> GroundTruth:
-        rows = []
-        for index, entry in annotations.get(frame.frame_id, []):
-            where = f"annotation {index}: "
-            bbox = field(entry, "bbox", path, index, list, "annotation")
-            if len(bbox) != 4:
-                raise DataError(f"{where}bbox must be [x, y, w, h], got {bbox!r}", path)
-            x, y, w, h = (number(v, path, None, "bbox value", where) for v in bbox)
-            if w < 0 or h < 0:
-                raise DataError(f"{where}bbox [x, y, w, h] has a negative size: {bbox!r}", path)
-            box = check_box((x, y, x + w, y + h), frame.width, frame.height, path, None, where)
-            crowd = entry.get("iscrowd", 0)
-            if crowd not in (0, 1):
-                raise DataError(f"{where}iscrowd must be 0 or 1, got {crowd!r}", path)
-            label = class_map.map("coco", categories[entry["category_id"]])
-            if label is not None:
-                rows.append((box, label, bool(crowd), math.nan, math.nan))
-        return make_ground_truth(rows)
-
+    load = partial(_load, dict(annotations), path, categories, class_map)
     return Dataset("coco", images.resolve(), frames, load, categories=categories)
+
+
+def _load(annotations: dict, path: Path, categories: dict, class_map: ClassMap, frame: Frame) -> GroundTruth:
+    rows = []
+    for index, entry in annotations.get(frame.frame_id, []):
+        where = f"annotation {index}: "
+        bbox = field(entry, "bbox", path, index, list, "annotation")
+        if len(bbox) != 4:
+            raise DataError(f"{where}bbox must be [x, y, w, h], got {bbox!r}", path)
+        x, y, w, h = (number(v, path, None, "bbox value", where) for v in bbox)
+        if w < 0 or h < 0:
+            raise DataError(f"{where}bbox [x, y, w, h] has a negative size: {bbox!r}", path)
+        box = check_box((x, y, x + w, y + h), frame.width, frame.height, path, None, where)
+        crowd = entry.get("iscrowd", 0)
+        if crowd not in (0, 1):
+            raise DataError(f"{where}iscrowd must be 0 or 1, got {crowd!r}", path)
+        label = class_map.map("coco", categories[entry["category_id"]])
+        if label is not None:
+            rows.append((box, label, bool(crowd), math.nan, math.nan))
+    return make_ground_truth(rows)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from dqi.classmap import DONTCARE, ClassMap
@@ -80,12 +81,12 @@ def open_kitti(spec: str | Path, class_map: ClassMap) -> Dataset:
         frames.append(Frame(frame_id=stem, image_path=str(image_path.resolve()), width=width, height=height,
                             relative_path=str(image_path.relative_to(images)),
                             attributes=attributes.get(stem, {})))
-    labels = root / "label_2"
-
-    def load(frame: Frame) -> GroundTruth:
-        return read_label_file(labels / f"{frame.frame_id}.txt", frame, class_map)
-
+    load = partial(_load, root / "label_2", class_map)
     return Dataset("kitti", images.resolve(), frames, load, attribute_names=attribute_names)
+
+
+def _load(labels: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
+    return read_label_file(labels / f"{frame.frame_id}.txt", frame, class_map)
 
 
 def read_label_file(path: Path, frame: Frame, class_map: ClassMap) -> GroundTruth:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from functools import partial
 from pathlib import Path
 
 from dqi.classmap import ClassMap
@@ -77,21 +78,23 @@ def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
         frames.append(Frame(frame_id=token, image_path=str(image_path.resolve()), width=width, height=height,
                             relative_path=filename, attributes={"camera": camera_of(filename)}))
 
-    def load(frame: Frame) -> GroundTruth:
-        rows = []
-        for index, entry in boxes[frame.frame_id]:
-            where = f"entry {index}: "
-            corners = field(entry, "bbox_corners", path, index, list)
-            if len(corners) != 4:
-                raise DataError(f"{where}bbox_corners must be [xmin, ymin, xmax, ymax], got {corners!r}", path)
-            box = check_box(tuple(number(v, path, None, "bbox_corners value", where) for v in corners),
-                            frame.width, frame.height, path, None, where)
-            label = class_map.map("nuscenes", field(entry, "category_name", path, index, str))
-            if label is not None:
-                rows.append((box, label, False, math.nan, _occlusion(entry.get("visibility_token"), path, where)))
-        return make_ground_truth(rows)
+    return Dataset("nuscenes", dataroot.resolve(), frames, partial(_load_nuscenes, dict(boxes), path, class_map),
+                   attribute_names=("camera",))
 
-    return Dataset("nuscenes", dataroot.resolve(), frames, load, attribute_names=("camera",))
+
+def _load_nuscenes(boxes: dict, path: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
+    rows = []
+    for index, entry in boxes.get(frame.frame_id, []):
+        where = f"entry {index}: "
+        corners = field(entry, "bbox_corners", path, index, list)
+        if len(corners) != 4:
+            raise DataError(f"{where}bbox_corners must be [xmin, ymin, xmax, ymax], got {corners!r}", path)
+        box = check_box(tuple(number(v, path, None, "bbox_corners value", where) for v in corners),
+                        frame.width, frame.height, path, None, where)
+        label = class_map.map("nuscenes", field(entry, "category_name", path, index, str))
+        if label is not None:
+            rows.append((box, label, False, math.nan, _occlusion(entry.get("visibility_token"), path, where)))
+    return make_ground_truth(rows)
 
 
 def _occlusion(token, path: Path, where: str) -> float:
@@ -142,21 +145,24 @@ def open_nuimages(spec: str, class_map: ClassMap) -> Dataset:
             raise DataError(f"entry {index}: category_token {category} is not in category.json", objects_path)
         objects[token].append((index, entry))
 
-    def load(frame: Frame) -> GroundTruth:
-        rows = []
-        for index, entry in objects.get(frame.frame_id, []):
-            where = f"entry {index}: "
-            bbox = field(entry, "bbox", objects_path, index, list)
-            if len(bbox) != 4:
-                raise DataError(f"{where}bbox must be [xmin, ymin, xmax, ymax], got {bbox!r}", objects_path)
-            box = check_box(tuple(number(v, objects_path, None, "bbox value", where) for v in bbox),
-                            frame.width, frame.height, objects_path, None, where)
-            label = class_map.map("nuimages", categories[entry["category_token"]])
-            if label is not None:
-                rows.append((box, label, False, math.nan, math.nan))
-        return make_ground_truth(rows)
-
+    load = partial(_load_nuimages, dict(objects), objects_path, categories, class_map)
     return Dataset("nuimages", dataroot.resolve(), frames, load, attribute_names=("camera",))
+
+
+def _load_nuimages(objects: dict, objects_path: Path, categories: dict, class_map: ClassMap,
+                   frame: Frame) -> GroundTruth:
+    rows = []
+    for index, entry in objects.get(frame.frame_id, []):
+        where = f"entry {index}: "
+        bbox = field(entry, "bbox", objects_path, index, list)
+        if len(bbox) != 4:
+            raise DataError(f"{where}bbox must be [xmin, ymin, xmax, ymax], got {bbox!r}", objects_path)
+        box = check_box(tuple(number(v, objects_path, None, "bbox value", where) for v in bbox),
+                        frame.width, frame.height, objects_path, None, where)
+        label = class_map.map("nuimages", categories[entry["category_token"]])
+        if label is not None:
+            rows.append((box, label, False, math.nan, math.nan))
+    return make_ground_truth(rows)
 
 
 def _list(data, path: Path) -> list:
