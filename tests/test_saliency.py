@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import re
 
 import cv2
@@ -116,6 +117,31 @@ def test_enough_varied_cases():
 def test_threads_do_not_change_the_result():
     image = _road_scene(300, 700, seed=20)
     assert np.array_equal(fine_grained(image, threads=1), fine_grained(image, threads=2))
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, True])
+def test_bad_thread_counts_raise(threads):
+    with pytest.raises(ValueError, match="threads"):
+        fine_grained(np.zeros((8, 8), np.uint8), threads=threads)
+
+
+def _saliency_sum_in_child(image: np.ndarray, queue) -> None:
+    queue.put(float(fine_grained(image, threads=2).sum()))
+
+
+def test_a_forked_child_makes_its_own_thread_pool():
+    # The parent's pool threads do not survive fork(); a child reusing the pool would wait forever.
+    image = _road_scene(400, 700, seed=23)
+    expected = float(fine_grained(image, threads=2).sum())
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_saliency_sum_in_child, args=(image, queue))
+    child.start()
+    child.join(timeout=20)
+    if child.is_alive():
+        child.kill()
+        pytest.fail("fine_grained hung in a forked child")
+    assert queue.get(timeout=5) == expected
 
 
 def test_exact_mode_wraps_like_opencv_and_saturating_mode_clips():

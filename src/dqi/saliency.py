@@ -17,6 +17,7 @@ Algorithm (OpenCV contrib, `modules/saliency/src/staticSaliencyFineGrained.cpp`)
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
@@ -29,8 +30,8 @@ _PAD = max(NEIGHBOURHOODS)  # edge padding of the integral image turns OpenCV's 
 _BLOCK_PIXELS = 40_000  # rows per block: about 160 kB per float32 buffer, so a block's work stays in L2
 _MIN_PIXELS_PER_THREAD = 60_000
 
-_executor: ThreadPoolExecutor | None = None
-_executor_threads = 0
+_pool_lock = threading.Lock()
+_pool_owner: tuple[int, ThreadPoolExecutor] | None = None  # (pid, pool): a forked child makes its own
 
 
 def _as_gray_or_bgr(image: np.ndarray) -> np.ndarray:
@@ -142,13 +143,14 @@ def _to_float_table() -> np.ndarray:
     return np.arange(256, dtype=np.float32) * np.float32(1.0 / 255.0)
 
 
-def _pool(threads: int) -> ThreadPoolExecutor:
-    global _executor, _executor_threads
-    if _executor is None or _executor_threads != threads:
-        if _executor is not None:
-            _executor.shutdown(wait=False)
-        _executor, _executor_threads = ThreadPoolExecutor(threads, thread_name_prefix="dqi-saliency"), threads
-    return _executor
+def _pool() -> ThreadPoolExecutor:
+    """One pool per process, created on first use. A child forked by a process pool inherits the
+    parent's pool object but not its threads, so it would wait forever on it: it makes a new one."""
+    global _pool_owner
+    with _pool_lock:
+        if _pool_owner is None or _pool_owner[0] != os.getpid():
+            _pool_owner = (os.getpid(), ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="dqi-saliency"))
+        return _pool_owner[1]
 
 
 def fine_grained(image: np.ndarray, *, exact: bool = True, threads: int | None = None) -> np.ndarray:
@@ -160,15 +162,21 @@ def fine_grained(image: np.ndarray, *, exact: bool = True, threads: int | None =
         exact: True reproduces OpenCV, including its final 8-bit cast that does not saturate: where the
             normalised on and off maps add up past 255 the value wraps around (256 -> 0, 300 -> 44), so
             a few of the most salient pixels come out dark. False saturates them at 1.0 instead.
-        threads: worker threads (default: the CPU count). Pass 1 inside a process pool.
+        threads: threads to use, at least 1 (default: the CPU count; small images use fewer).
+            Pass 1 inside a process pool.
 
     Returns:
         float32 (H, W) in [0, 1]. Images whose smoothed gray is constant, and 1x1 ones, give zeros
         (OpenCV divides 0 by 0 there, or returns float32 rounding noise on large constant images).
 
     Raises:
-        ValueError: the dtype is not uint8, the channel count is not 1, 3 or 4, or the image is empty.
+        ValueError: the dtype is not uint8, the channel count is not 1, 3 or 4, the image is empty, or
+            threads is not a positive integer.
     """
+    if threads is None:
+        threads = os.cpu_count() or 1
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise ValueError(f"fine_grained needs threads >= 1, got {threads!r}")
     image = _as_gray_or_bgr(image)
     import cv2
 
@@ -183,13 +191,13 @@ def fine_grained(image: np.ndarray, *, exact: bool = True, threads: int | None =
     scales = _scales(height, width, block_rows)
     sums = np.empty((height, width, 2), np.int16)  # on, off: also the (x, y) map that cv2.remap reads
 
-    def work(block: tuple[int, int]) -> tuple[int, int]:
-        return _scale_sums(padded, gray, scales, sums, *block)
+    def work(group: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        return [_scale_sums(padded, gray, scales, sums, y0, y1) for y0, y1 in group]
 
-    if threads is None:
-        threads = os.cpu_count() or 1
-    threads = max(1, min(threads, height * width // _MIN_PIXELS_PER_THREAD, len(blocks)))
-    maxima = list(_pool(threads).map(work, blocks)) if threads > 1 else [work(b) for b in blocks]
+    threads = max(1, min(int(threads), height * width // _MIN_PIXELS_PER_THREAD, len(blocks)))
+    groups = [blocks[i::threads] for i in range(threads)]  # interleaved, so border and inner rows mix
+    others = [_pool().submit(work, group) for group in groups[1:]]
+    maxima = work(groups[0]) + [m for future in others for m in future.result()]
     on_table = _normalising_table(max(m[0] for m in maxima))
     off_table = _normalising_table(max(m[1] for m in maxima))
     # mixOnOff divides by max(on, off), which is 255 whenever either sum is nonzero: the identity on the
