@@ -68,7 +68,7 @@ def test_ground_truth_values(tmp_path):
 
 
 def test_training_folder_and_attributes(tmp_path):
-    make_kitti(tmp_path / "kitti" / "training", attributes="frame_id,weather,fog\n000001,rain,0.5\n")
+    make_kitti(tmp_path / "kitti" / "training", attributes="\ufeffframe_id,weather,fog\r\n000001,rain,0.5\r\n")
     dataset = open_dataset(f"kitti:{tmp_path / 'kitti'}")
     assert dataset.attribute_names == ("weather", "fog")
     assert dict(dataset.frame("000001").attributes) == {"weather": "rain", "fog": "0.5"}

@@ -103,6 +103,8 @@ GOOD = {"image_id": 1, "category_id": 3, "bbox": [1, 2, 3, 4], "score": 0.5}
     ({"score": 1.01}, "entry 1: score 1.01 is outside"),
     ({"score": "0.5"}, "entry 1: 'score' has the wrong type"),
     ({"image_id": 17}, "entry 1: image id 17 matches no frame"),
+    ({"image_id": "1.5"}, "entry 1: image id '1.5' matches no frame"),
+    ({"image_id": 1.0}, "entry 1: 'image_id' has the wrong type"),
     ({"bbox": [1, 2, -3, 4]}, "entry 1: bbox .* negative size"),
     ({"bbox": [1, 2, 3]}, "entry 1: bbox must be a list of 4"),
     ({"bbox": [1, "a", 3, 4]}, "entry 1: bbox value is not a number"),

@@ -58,7 +58,9 @@ class _Frames:
         text = str(key)
         if self.dataset is None:
             return text, 0, 0
-        frame = self.by_key.get(text) or self.by_key.get(Path(text).stem)
+        frame = self.by_key.get(text)
+        if frame is None and Path(text).suffix.lower() in (".jpg", ".jpeg", ".png"):
+            frame = self.by_key.get(Path(text).stem)
         if frame is None and _is_number(text):
             frame = self.by_key.get(str(int(text)))
         if frame is None:

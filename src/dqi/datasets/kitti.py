@@ -117,7 +117,7 @@ def _read_attributes(path: Path, frame_ids: set[str]) -> tuple[dict[str, dict[st
     if not path.exists():
         return {}, ()
     try:
-        with open(path, newline="", encoding="utf-8") as handle:
+        with open(path, newline="", encoding="utf-8-sig") as handle:
             reader = csv.reader(handle)
             header = next(reader, None)
             if header is None:
