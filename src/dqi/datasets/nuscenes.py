@@ -77,7 +77,6 @@ def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
         width, height = image_size(image_path)
         frames.append(Frame(frame_id=token, image_path=str(image_path.resolve()), width=width, height=height,
                             relative_path=filename, attributes={"camera": camera_of(filename)}))
-
     return Dataset("nuscenes", dataroot.resolve(), frames, partial(_load_nuscenes, dict(boxes), path, class_map),
                    attribute_names=("camera",))
 
@@ -144,7 +143,6 @@ def open_nuimages(spec: str, class_map: ClassMap) -> Dataset:
         if category not in categories:
             raise DataError(f"entry {index}: category_token {category} is not in category.json", objects_path)
         objects[token].append((index, entry))
-
     load = partial(_load_nuimages, dict(objects), objects_path, categories, class_map)
     return Dataset("nuimages", dataroot.resolve(), frames, load, attribute_names=("camera",))
 
