@@ -1,0 +1,74 @@
+"""Detector backends behind one interface: `create_detector(spec) -> Detector`, `Detector.detect(images)`.
+
+Specs:
+    default | default:<checkpoint.pt>         the project's detector trained on `dqi synth` scenes
+    torchvision:<arch>[:<weights.pt>]        Faster R-CNN, RetinaNet, FCOS, SSD, SSDlite (COCO classes)
+    ultralytics:<weights.pt|model.yaml>      YOLOv5u/8/11, RT-DETR (optional extra `dqi[yolo]`)
+    onnx:<model.onnx>                        YOLO-format ONNX exports through onnxruntime
+    file:<detections>                        precomputed results (needs `dataset=`)
+
+Example:
+    >>> from dqi.detectors import create_detector
+    >>> detector = create_detector("default", preset="yolov4")
+    >>> boxes = detector.detect([bgr_image])[0]  # Boxes: xyxy, scores, labels (vocabulary names)
+"""
+
+from __future__ import annotations
+
+import difflib
+
+from dqi.detectors.base import Detector
+from dqi.detectors.presets import PRESETS, get_preset, resolve_thresholds
+from dqi.errors import ConfigError
+
+BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "file")
+
+__all__ = ["BACKENDS", "PRESETS", "Detector", "create_detector", "get_preset"]
+
+
+def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
+                    score_threshold: float | None = None, nms_iou: float | None = None, dataset=None) -> Detector:
+    """Build the detector a spec string names.
+
+    Args:
+        spec: see the module docstring.
+        device: "cpu" or a torch device string ("cuda", "cuda:1").
+        preset: "yolov4" or "dino" (the paper's thresholds); explicit thresholds override it.
+        score_threshold, nms_iou: override the backend's defaults.
+        dataset: the `dqi.datasets.Dataset` a `file:` spec's frame ids refer to.
+    Raises:
+        ConfigError: unknown backend, architecture or preset. DataError: missing or mismatched weights.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"detector spec must be a non-empty string, got {spec!r}")
+    backend, _, rest = spec.strip().partition(":")
+    score_threshold, nms_iou = resolve_thresholds(preset, score_threshold, nms_iou)
+    thresholds = {"score_threshold": score_threshold, "nms_iou": nms_iou}
+    if backend == "default":
+        from dqi.detectors.torchvision_backend import DefaultDetector
+
+        return DefaultDetector(rest or None, device=device, **thresholds)
+    if backend not in BACKENDS:
+        close = difflib.get_close_matches(backend, BACKENDS, n=3, cutoff=0.5)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise ConfigError(f"unknown detector backend {backend!r} in {spec!r}{hint}; "
+                          f"specs: default, torchvision:<arch>[:<weights.pt>], ultralytics:<weights.pt|model.yaml>, "
+                          f"onnx:<model.onnx>, file:<detections>")
+    if not rest:
+        raise ConfigError(f"detector spec {spec!r} names no model: write {backend}:<...>")
+    if backend == "torchvision":
+        from dqi.detectors.torchvision_backend import TorchvisionDetector
+
+        arch, _, weights = rest.partition(":")
+        return TorchvisionDetector(arch, weights or None, device=device, **thresholds)
+    if backend == "ultralytics":
+        from dqi.detectors.ultralytics_backend import UltralyticsDetector
+
+        return UltralyticsDetector(rest, device=device, **thresholds)
+    if backend == "onnx":
+        from dqi.detectors.onnx_backend import OnnxYoloDetector
+
+        return OnnxYoloDetector(rest, device=device, **thresholds)
+    from dqi.detectors.file_backend import FileDetector
+
+    return FileDetector(rest, dataset, **thresholds)

@@ -1,0 +1,120 @@
+"""The one interface every detector backend implements, and the checks and box helpers they share."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dqi.errors import DataError
+from dqi.types import Boxes, Frame
+
+DEFAULT_SCORE_THRESHOLD = 0.25
+DEFAULT_NMS_IOU = 0.5
+
+
+class Detector(ABC):
+    """A detector: BGR uint8 images in, `Boxes` (labels in the project vocabulary) out.
+
+    Attributes:
+        name: short human-readable name, e.g. "torchvision:fcos_resnet50_fpn".
+        spec: the spec string it was created from.
+        needs_images: False for backends that look results up by frame id (`file:`), so callers can
+            skip decoding images.
+        score_threshold, nms_iou: what the detector applies (nms_iou None: no NMS by the project).
+    """
+
+    name: str
+    spec: str
+    needs_images: bool = True
+    score_threshold: float = DEFAULT_SCORE_THRESHOLD
+    nms_iou: float | None = DEFAULT_NMS_IOU
+
+    @abstractmethod
+    def detect(self, images: Sequence[np.ndarray], frames: Sequence[Frame] | None = None) -> list[Boxes]:
+        """Detect objects in each image.
+
+        Args:
+            images: BGR uint8 arrays (H, W, 3), as `cv2.imread` returns them.
+            frames: the frames the images belong to; only backends with `needs_images = False` use them.
+        Returns:
+            one `Boxes` per image, xyxy pixels of that image.
+        """
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.spec!r})"
+
+
+def check_images(images: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Validate a batch of BGR uint8 images; raises ValueError naming the index, shape and dtype."""
+    if isinstance(images, np.ndarray):
+        raise ValueError("detect() takes a list of images, got one array; wrap it in a list")
+    checked = []
+    for i, image in enumerate(images):
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3 \
+                or image.shape[0] == 0 or image.shape[1] == 0:
+            shape = getattr(image, "shape", None)
+            dtype = getattr(image, "dtype", type(image).__name__)
+            raise ValueError(f"image {i}: expected a BGR uint8 array (H, W, 3), got shape {shape} dtype {dtype}")
+        checked.append(image)
+    return checked
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Decode an image file to BGR uint8; raises DataError naming the file when it cannot."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("image file not found", path)
+    data = np.fromfile(str(path), np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
+        raise DataError("cannot decode image (corrupt or not an image)", path)
+    return image
+
+
+def nms(xyxy: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Greedy non-maximum suppression as torchvision.ops.nms: indices kept, by decreasing score.
+
+    A box is dropped when its IoU with a kept, higher-scoring box is greater than `iou`.
+    """
+    xyxy = np.asarray(xyxy, np.float32).reshape(-1, 4)
+    order = np.argsort(-np.asarray(scores, np.float32), kind="stable")
+    x1, y1, x2, y2 = xyxy.T
+    areas = (x2 - x1) * (y2 - y1)
+    keep = []
+    while order.size:
+        best = order[0]
+        keep.append(best)
+        rest = order[1:]
+        w = np.clip(np.minimum(x2[best], x2[rest]) - np.maximum(x1[best], x1[rest]), 0, None)
+        h = np.clip(np.minimum(y2[best], y2[rest]) - np.maximum(y1[best], y1[rest]), 0, None)
+        inter = w * h
+        overlap = inter / np.maximum(areas[best] + areas[rest] - inter, np.float32(1e-9))
+        order = rest[overlap <= iou]
+    return np.asarray(keep, np.int64)
+
+
+def batched_nms(xyxy: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou: float) -> np.ndarray:
+    """NMS within each class (boxes of different classes never suppress each other)."""
+    xyxy = np.asarray(xyxy, np.float32).reshape(-1, 4)
+    if len(xyxy) == 0:
+        return np.zeros(0, np.int64)
+    # Offsetting each class far apart is what torchvision and ultralytics do; same result, one pass.
+    offset = (np.asarray(classes, np.float32) * (float(xyxy.max()) + 1.0))[:, None]
+    return nms(xyxy + offset, scores, iou)
+
+
+def make_boxes(xyxy: np.ndarray, scores: np.ndarray, names: Sequence[str | None], *,
+               score_threshold: float, image_shape: tuple[int, ...] | None = None) -> Boxes:
+    """Boxes above the threshold whose class maps into the vocabulary (name not None), clipped to the image."""
+    xyxy = np.asarray(xyxy, np.float32).reshape(-1, 4)
+    scores = np.asarray(scores, np.float32).reshape(-1)
+    keep = np.array([name is not None for name in names], bool) & (scores >= score_threshold)
+    if image_shape is not None and len(xyxy):
+        height, width = image_shape[:2]
+        xyxy = np.clip(xyxy, 0, [width, height, width, height]).astype(np.float32)
+    return Boxes(xyxy[keep], scores[keep], tuple(name for name, k in zip(names, keep) if k))
