@@ -3,7 +3,8 @@
 Object coordinates: `x` along the length (front at +l/2), `h` the height above the road, `w`
 across (left to right when seen from behind). A shape is a list of parts drawn far to near:
 `Box` (an axis-aligned box, optionally with window panes on its vertical faces and a lamp flag),
-`Ball` (a head), `Rod` (a bike tube or a limb, as a thick line). `render` projects them.
+`Ball` (a head), `Rod` (a bike tube or a limb, as a thick line). `draw_object` projects them all
+at once and fills the faces that look towards the camera.
 """
 
 from __future__ import annotations
@@ -11,6 +12,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
+
+from dqi.synth.canvas import NEAR, SCALE, SHIFT, Canvas, bgr, fixed, project
 from dqi.synth.scene import SceneObject
 
 Colour = tuple[float, float, float]
@@ -133,3 +138,99 @@ def shape(obj: SceneObject) -> list[Part]:
                   Ball(0.2, 0.92 * h, 0.0, 0.11, obj.skin)]
         return parts
     raise ValueError(f"unknown object kind {obj.kind!r}")
+
+
+# A box's corners are indexed ix * 4 + ih * 2 + iw (0: low, 1: high end of each object axis).
+_BITS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], bool)
+# Faces but the bottom (never seen from 1.65 m): corner indices in order round the face.
+_FACES = np.array([[4, 6, 7, 5], [0, 2, 3, 1], [1, 3, 7, 5], [0, 2, 6, 4], [2, 3, 7, 6]])
+_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 0, 1], [0, 0, -1], [0, 1, 0]], float)
+_FACE_AXIS = (0, 0, 2, 2, 1)
+_FACE_SIDE = (1, 0, 1, 0, 1)
+
+
+def _axes(obj: SceneObject) -> np.ndarray:
+    """(3, 3) rows: the object's x (length), h (up) and w (across) axes in camera coordinates."""
+    c, s = math.cos(obj.rotation_y), math.sin(obj.rotation_y)
+    return np.array([[c, 0.0, -s], [0.0, -1.0, 0.0], [s, 0.0, c]])
+
+
+def draw_object(canvas: Canvas, obj: SceneObject, oid: int) -> None:
+    """Draw one object into the image and, as `oid`, into the id map; lamps add glow when lit."""
+    cam, params = canvas.camera, canvas.params
+    parts = shape(obj)
+    axes = _axes(obj)
+    origin = np.array(obj.location, float)
+    boxes = [part for part in parts if isinstance(part, Box)]
+    others = [part for part in parts if not isinstance(part, Box)]
+    lo = np.array([[b.x[0], b.h[0], b.w[0]] for b in boxes], float).reshape(-1, 3)
+    hi = np.array([[b.x[1], b.h[1], b.w[1]] for b in boxes], float).reshape(-1, 3)
+    corners = np.where(_BITS[None], hi[:, None], lo[:, None]) @ axes + origin  # (B, 8, 3)
+    uv = project(cam, corners.reshape(-1, 3)).reshape(-1, 8, 2)
+    points = fixed(uv)
+    centres = corners[:, _FACES].mean(2)  # (B, 5, 3)
+    normals = _NORMALS @ axes  # (5, 3)
+    visible = np.einsum("fk,bfk->bf", normals, -centres) > 0
+    light = np.array([0.9, 0.9, 0.8 + canvas.shade * params.sun * normals[2, 0],
+                      0.8 + canvas.shade * params.sun * normals[3, 0], 1.12])
+    depth = [(float(np.linalg.norm(corners[i].mean(0))), i) for i in range(len(boxes))]
+    ends = []
+    for part in others:
+        ends.append((part.start, part.end) if isinstance(part, Rod) else ((part.x, part.h, part.w),) * 2)
+    if others:
+        world = np.array(ends, float).reshape(-1, 3) @ axes + origin
+        world = world.reshape(-1, 2, 3)
+        depth += [(float(np.linalg.norm(world[j].mean(0))), len(boxes) + j) for j in range(len(others))]
+    for _, index in sorted(depth, reverse=True):
+        if index < len(boxes):
+            part = boxes[index]
+            for face in np.nonzero(visible[index])[0]:
+                pts = points[index, _FACES[face]]
+                colour = bgr(tuple(min(255.0, c * light[face]) for c in part.colour))
+                cv2.fillConvexPoly(canvas.image, pts, colour, cv2.LINE_8, SHIFT)
+                cv2.fillConvexPoly(canvas.ids, pts, oid, cv2.LINE_8, SHIFT)
+                axis, side = _FACE_AXIS[face], _FACE_SIDE[face]
+                if part.glass is not None and axis != 1:
+                    _panes(canvas, part, axis, side, axes, origin)
+                if part.lamp is not None and axis == 0 and side == (part.lamp == "head") and canvas.lights_on:
+                    u, v = uv[index, _FACES[face]].mean(0)
+                    z = max(float(centres[index, face, 2]), NEAR)
+                    radius = cam.fx * (0.3 if part.lamp == "head" else 0.18) / z
+                    glow = (230, 245, 255) if part.lamp == "head" else (40, 40, 255)
+                    canvas.glow.append((float(u), float(v), radius, glow, oid))
+                    canvas.lamp(uv[index, _FACES[face]][None], glow, oid)
+            continue
+        part = others[index - len(boxes)]
+        segment = world[index - len(boxes)]
+        z = max(float(segment[:, 2].mean()), NEAR)
+        if isinstance(part, Ball):
+            u, v = project(cam, segment[:1])[0]
+            centre = tuple(int(c) for c in fixed(np.array([u, v])))
+            radii = (int(round(cam.fx * part.radius / z * SCALE)), int(round(cam.fy * part.radius * 1.2 / z * SCALE)))
+            cv2.ellipse(canvas.image, centre, radii, 0, 0, 360, bgr(part.colour), -1, cv2.LINE_8, SHIFT)
+            cv2.ellipse(canvas.ids, centre, radii, 0, 0, 360, oid, -1, cv2.LINE_8, SHIFT)
+        else:
+            a, b = (tuple(int(v) for v in p) for p in fixed(project(cam, segment)))
+            thick = max(1, int(round(cam.fx * part.thickness / z)))
+            cv2.line(canvas.image, a, b, bgr(part.colour), thick, cv2.LINE_8, SHIFT)
+            cv2.line(canvas.ids, a, b, oid, thick, cv2.LINE_8, SHIFT)
+
+
+def _panes(canvas: Canvas, part: Box, axis: int, side: int, axes: np.ndarray, origin: np.ndarray) -> None:
+    """Window panes on a vertical face: a band of the face's height, split into panes on side faces."""
+    across = 2 if axis == 0 else 0  # the face's horizontal axis in object coordinates
+    bounds = (part.x, part.h, part.w)
+    lo, hi = bounds[across]
+    h0, h1 = part.h
+    g0, g1 = h0 + part.glass[0] * (h1 - h0), h0 + part.glass[1] * (h1 - h0)
+    panes = 1 if axis == 0 else part.panes
+    span = (hi - lo) / panes
+    start = lo + (np.arange(panes) + 0.08) * span
+    end = lo + (np.arange(panes) + 0.92) * span
+    quads = np.zeros((panes, 4, 3))
+    quads[:, :, axis] = bounds[axis][side] + (0.01 if side else -0.01)
+    quads[:, :, across] = np.stack([start, start, end, end], 1)
+    quads[:, :, 1] = [g0, g1, g1, g0]
+    uv = project(canvas.camera, (quads.reshape(-1, 3) @ axes + origin)).reshape(panes, 4, 2)
+    tone = _GLASS if canvas.params.timeofday == "day" else (40.0, 30.0, 25.0)
+    canvas.polys(uv, tone)

@@ -138,6 +138,7 @@ class SceneParams:
     poles: tuple[Pole, ...]
     texture_seed: int  # picks noise, rain streaks and texture offsets
     skyline: tuple[float, ...] = field(default=())
+    cross_street: float = 0.0  # z of a crossing street's centre line, metres (0: none)
 
     @property
     def camera(self) -> Camera:
@@ -153,7 +154,8 @@ class SceneParams:
         counts = {f"n_{kind.lower()}": sum(o.kind == kind for o in self.objects) for kind in CLASSES}
         return {"timeofday": self.timeofday, "weather": self.weather, "exposure": round(self.exposure, 4),
                 "noise": round(self.noise, 4), "motion_blur": round(self.motion_blur, 4), "lanes": self.lanes,
-                "street_lights": sum(p.lamp for p in self.poles), "n_placed": len(self.objects), **counts}
+                "street_lights": sum(p.lamp for p in self.poles), "junction": int(self.cross_street > 0),
+                "n_placed": len(self.objects), **counts}
 
 
 def _dims(rng: np.random.Generator, kind: str) -> tuple[float, float, float]:
@@ -170,6 +172,25 @@ def _colour(rng: np.random.Generator, palette: np.ndarray, jitter: float = 18) -
 def _distance(rng: np.random.Generator, near: float, far: float) -> float:
     # Denser near the camera in depth, which spreads object heights evenly over the log scale.
     return float(near * (far / near) ** rng.random())
+
+
+def _footprint(obj: SceneObject) -> tuple[float, float, float, float]:
+    """Axis-aligned ground extent (x0, x1, z0, z1) of an object, metres."""
+    _, w, length = obj.dimensions
+    c, s = abs(math.cos(obj.rotation_y)), abs(math.sin(obj.rotation_y))
+    half_x, half_z = (c * length + s * w) / 2, (s * length + c * w) / 2
+    x, _, z = obj.location
+    return x - half_x, x + half_x, z - half_z, z + half_z
+
+
+def _fits(obj: SceneObject, objects: list[SceneObject], margin: float = 0.4) -> bool:
+    """True when `obj` does not overlap any of `objects` on the ground (with a margin)."""
+    a = _footprint(obj)
+    for other in objects:
+        b = _footprint(other)
+        if a[0] < b[1] + margin and b[0] < a[1] + margin and a[2] < b[3] + margin and b[2] < a[3] + margin:
+            return False
+    return True
 
 
 def _place_traffic(rng, params_road, objects: list[SceneObject]) -> None:
@@ -227,6 +248,12 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
     sun = float(rng.choice([-1.0, 1.0]))
     left, right = -(ego_lane + 0.5) * lane_width, -(ego_lane + 0.5) * lane_width + lanes * lane_width
 
+    cross_street = float(rng.uniform(18.0, 60.0)) if rng.random() < 0.3 else 0.0
+    gap = (cross_street - 5.0, cross_street + 5.0) if cross_street else (-1.0, -1.0)
+
+    def in_gap(z0: float, z1: float) -> bool:
+        return z0 < gap[1] and gap[0] < z1
+
     objects: list[SceneObject] = []
     _place_traffic(rng, (lanes, ego_lane, lane_width, left, right), objects)
     # Parked vehicles along both kerbs: the near ones are cut by the frame border.
@@ -237,6 +264,9 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
                 kind = str(rng.choice(["Car", "Van", "Truck"], p=[0.78, 0.16, 0.06]))
                 dims = _dims(rng, kind)
                 zc = z + dims[2] / 2
+                if in_gap(z - 0.5, zc + dims[2] / 2 + 0.5):
+                    z = gap[1] + 0.5
+                    continue
                 x = kerb - side * (dims[1] / 2 + 0.3)
                 ry = float(rng.choice([-1.0, 1.0])) * math.pi / 2 + float(rng.normal(0, 0.05))
                 objects.append(_vehicle(rng, kind, dims, (x, zc), ry))
@@ -251,18 +281,33 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
         x = float(rng.uniform(left, right)) if crossing else kerb + side * float(rng.uniform(0.6, sidewalk - 0.3))
         z = _distance(rng, 4.0, 70.0)
         ry = float(rng.choice([-1.0, 1.0])) * (0.0 if crossing else math.pi / 2) + float(rng.normal(0, 0.3))
-        objects.append(SceneObject("Pedestrian", _dims(rng, "Pedestrian"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
-                                   round(math.remainder(ry, 2 * math.pi), 3), _colour(rng, _CLOTHES, 25),
-                                   _colour(rng, _CLOTHES, 25), _colour(rng, _SKIN, 8), float(rng.random())))
+        person = SceneObject("Pedestrian", _dims(rng, "Pedestrian"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
+                             round(math.remainder(ry, 2 * math.pi), 3), _colour(rng, _CLOTHES, 25),
+                             _colour(rng, _CLOTHES, 25), _colour(rng, _SKIN, 8), float(rng.random()))
+        if _fits(person, objects, 0.1):
+            objects.append(person)
     for _ in range(int(rng.poisson(1.0))):
         towards = rng.random() < 0.3
         kerb = left if towards else right
         x = kerb - (-1 if towards else 1) * float(rng.uniform(0.6, 1.4))
         z = _distance(rng, 5.0, 80.0)
         ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.08))
-        objects.append(SceneObject("Cyclist", _dims(rng, "Cyclist"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
-                                   round(ry, 3), _colour(rng, _CLOTHES, 25), _colour(rng, _VEHICLE_COLOURS, 20),
-                                   _colour(rng, _SKIN, 8), float(rng.random())))
+        rider = SceneObject("Cyclist", _dims(rng, "Cyclist"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
+                            round(ry, 3), _colour(rng, _CLOTHES, 25), _colour(rng, _VEHICLE_COLOURS, 20),
+                            _colour(rng, _SKIN, 8), float(rng.random()))
+        if _fits(rider, objects, 0.2):
+            objects.append(rider)
+    if cross_street:  # side views: traffic on the crossing street, both directions
+        for _ in range(int(rng.integers(1, 4))):
+            kind = str(rng.choice(["Car", "Van", "Truck", "Bus"], p=[0.7, 0.12, 0.1, 0.08]))
+            dims = _dims(rng, kind)
+            heading = float(rng.choice([0.0, math.pi]))
+            z = cross_street + (-1.8 if heading == 0.0 else 1.8)
+            vehicle = _vehicle(rng, kind, dims, (float(rng.uniform(-30, 30)), z),
+                               math.remainder(heading + float(rng.normal(0, 0.05)), 2 * math.pi))
+            if _fits(vehicle, objects):
+                objects.append(vehicle)
+
 
     buildings: list[Building] = []
     for side, kerb in ((-1, left), (1, right)):
@@ -272,6 +317,12 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
         z = float(rng.uniform(-5.0, 5.0))
         while z < 160:
             length = float(rng.uniform(8, 35))
+            if in_gap(z, z + length):
+                if z < gap[0] - 4:
+                    length = gap[0] - z
+                else:
+                    z = gap[1]
+                    continue
             floors = int(rng.integers(1, 9))
             storey = float(rng.uniform(2.8, 3.5))
             columns = max(1, int(length / rng.uniform(2.5, 4.5)))
@@ -288,7 +339,7 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
     for side, kerb in ((-1, left), (1, right)):
         z = float(rng.uniform(4, 15))
         while z < 100:
-            if rng.random() < 0.5:
+            if rng.random() < 0.5 and not in_gap(z - 2.5, z + 2.5):
                 tall = float(rng.uniform(3.5, 9))
                 trees.append(Tree(round(kerb + side * float(rng.uniform(0.8, sidewalk)), 2), round(z, 2),
                                   round(tall, 2), round(float(rng.uniform(0.2, 0.33)) * tall, 2),
@@ -301,14 +352,17 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
     z = float(rng.uniform(3, spacing))
     while z < 140:
         kerb = right if lamp_side > 0 else left
-        poles.append(Pole(round(kerb + lamp_side * 0.5, 2), round(z, 2), round(float(rng.uniform(6.5, 8.5)), 2), True))
+        if not in_gap(z - 1, z + 1):
+            poles.append(Pole(round(kerb + lamp_side * 0.5, 2), round(z, 2), round(float(rng.uniform(6.5, 8.5)), 2),
+                              True))
         z += spacing
     for _ in range(int(rng.integers(0, 4))):  # sign posts and bollards
         side = float(rng.choice([-1.0, 1.0]))
         kerb = right if side > 0 else left
-        poles.append(Pole(round(kerb + side * 0.4, 2), round(float(rng.uniform(4, 60)), 2),
-                          round(float(rng.uniform(1.0, 3.0)), 2), False))
+        z, tall = float(rng.uniform(4, 60)), float(rng.uniform(1.0, 3.0))
+        if not in_gap(z - 1, z + 1):
+            poles.append(Pole(round(kerb + side * 0.4, 2), round(z, 2), round(tall, 2), False))
     skyline = tuple(round(float(v), 3) for v in rng.uniform(0.0, 1.0, 24))
     return SceneParams(width, height, timeofday, weather, exposure, noise, motion_blur, blur_angle, lanes, ego_lane,
                        lane_width, sidewalk, road_tint, sun, tuple(objects), tuple(buildings), tuple(trees),
-                       tuple(poles), int(rng.integers(0, 2**31 - 1)), skyline)
+                       tuple(poles), int(rng.integers(0, 2**31 - 1)), skyline, round(cross_street, 2))

@@ -1,0 +1,94 @@
+"""Shared drawing state and pinhole geometry of the renderer.
+
+Polygons are filled with OpenCV at 1/16-pixel precision (`SHIFT` fractional bits). Every annotated
+object is drawn twice, into the image and, with its id, into `Canvas.ids`; occluders draw 0 there.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from dqi.synth.scene import CAMERA_HEIGHT, Camera, SceneObject, SceneParams
+
+SHIFT = 4  # cv2 fixed-point bits: polygon vertices at 1/16 pixel
+SCALE = 1 << SHIFT
+NEAR = 0.5  # metres: geometry closer than this is clamped
+OCCLUDER = 255  # id-map value of trees and poles (0: the static world behind everything, 1-254: objects)
+
+
+def project(camera: Camera, points: np.ndarray) -> np.ndarray:
+    """(N, 3) camera coordinates -> (N, 2) pixels."""
+    z = np.maximum(points[:, 2], NEAR)
+    return np.stack([camera.fx * points[:, 0] / z + camera.cx, camera.fy * points[:, 1] / z + camera.cy], 1)
+
+
+def fixed(uv: np.ndarray) -> np.ndarray:
+    """Image coordinates (pixel i spans [i, i + 1), as boxes count them) -> cv2 fixed-point vertices.
+
+    OpenCV centres pixel i on the coordinate i, hence the half-pixel shift.
+    """
+    return np.round((np.asarray(uv) - 0.5) * SCALE).astype(np.int32)
+
+
+def ground(x: np.ndarray, z: np.ndarray, height: np.ndarray | float = 0.0) -> np.ndarray:
+    x, z = np.broadcast_arrays(np.asarray(x, float), np.asarray(z, float))
+    return np.stack([x, CAMERA_HEIGHT - np.broadcast_to(height, x.shape), z], -1)
+
+
+def to_camera(obj: SceneObject, points: np.ndarray) -> np.ndarray:
+    """(N, 3) object coordinates (x length, h height, w across) -> camera coordinates."""
+    c, s = math.cos(obj.rotation_y), math.sin(obj.rotation_y)
+    x, h, w = points[:, 0], points[:, 1], points[:, 2]
+    lx, ly, lz = obj.location
+    return np.stack([lx + c * x + s * w, ly - h, lz - s * x + c * w], 1)
+
+
+def box_corners(obj: SceneObject) -> np.ndarray:
+    """(8, 3) corners of the object's KITTI 3D box, camera coordinates."""
+    height, width, length = obj.dimensions
+    xs, hs, ws = np.meshgrid([-length / 2, length / 2], [0, height], [-width / 2, width / 2], indexing="ij")
+    return to_camera(obj, np.stack([xs.ravel(), hs.ravel(), ws.ravel()], 1))
+
+
+class Canvas:
+    """The image, the id map and the light layers, drawn together."""
+
+    def __init__(self, params: SceneParams) -> None:
+        self.params = params
+        self.camera = params.camera
+        h, w = params.height, params.width
+        self.image = np.zeros((h, w, 3), np.uint8)
+        self.ids = np.zeros((h, w), np.uint8)
+        # Light sources, each with the id-map value of what it belongs to, so that a lamp hidden by a
+        # nearer thing does not shine through it: (u, v, radius, colour, owner) and (polygons, colour, owner).
+        self.glow: list[tuple[float, float, float, tuple[float, float, float], int]] = []
+        self.lamps: list[tuple[list[np.ndarray], tuple[int, int, int], int]] = []
+        self.pools: list[tuple[np.ndarray, float]] = []  # ground polygons lit at night, intensity
+        self.lights_on = params.timeofday != "day"
+        self.shade = 0.35 if params.weather == "clear" and params.timeofday == "day" else 0.15
+
+    def poly(self, uv: np.ndarray, colour, oid: int | None = None) -> None:
+        pts = fixed(uv)
+        cv2.fillConvexPoly(self.image, pts, bgr(colour), cv2.LINE_8, SHIFT)
+        if oid is not None:
+            cv2.fillConvexPoly(self.ids, pts, oid, cv2.LINE_8, SHIFT)
+
+    def lamp(self, uvs: np.ndarray, colour, owner: int) -> None:
+        """Polygons (N, K, 2) that emit light at dusk and night (not darkened), where `owner` stays visible."""
+        if len(uvs):
+            self.lamps.append((list(fixed(uvs)), bgr(colour), owner))
+
+    def polys(self, uvs: np.ndarray, colour, layer: np.ndarray | None = None) -> None:
+        if len(uvs):
+            cv2.fillPoly(self.image if layer is None else layer, list(fixed(uvs)), bgr(colour), cv2.LINE_8, SHIFT)
+
+
+def bgr(colour) -> tuple[int, int, int]:
+    return tuple(int(min(255, max(0, round(c)))) for c in colour)
+
+
+def scaled(colour, factor: float) -> tuple[float, float, float]:
+    return tuple(min(255.0, c * factor) for c in colour)
