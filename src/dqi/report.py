@@ -6,7 +6,7 @@ It walks the given folders and shows what it recognises:
 - ablation tables (CSV files whose name has `ablat` in it), like Tables 4-5;
 - studies (a folder with `study.json`, written by `dqi artifacts|stats|show|validate`): their
   settings, their summary tables and their plots;
-- every other PNG under the folders.
+- every other PNG under the folders (up to 40; dataset image folders such as `image_2/` are skipped).
 Images are embedded as base64 data, there are no external URLs, so the file opens offline.
 """
 
@@ -32,6 +32,9 @@ METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
 # Summary tables that studies write, in the order they are shown; other CSVs of a study are listed by name.
 STUDY_TABLES = ("levels.csv", "summary.csv", "correlations.csv", "groups.csv")
 _MAX_TABLE_ROWS = 60
+_MAX_OTHER_PLOTS = 40
+# Image folders of datasets (KITTI, BDD100K, nuScenes): their PNGs are data, not plots.
+_DATASET_FOLDERS = {"image_2", "image_3", "images", "samples", "sweeps"}
 
 _CSS = """
 body { font-family: -apple-system, 'Segoe UI', Helvetica, Arial, sans-serif; margin: 24px auto; max-width: 1200px;
@@ -264,10 +267,13 @@ def collect(folders: list[Path], workdir: Path) -> list[Section]:
     for folder in every:
         if (folder / "study.json").is_file():
             sections.append(_study_section(folder, shown))
-    others = sorted({p.resolve() for folder in folders for p in folder.rglob("*.png")} - shown)
+    others = sorted({p.resolve() for folder in folders for p in folder.rglob("*.png")
+                     if not _DATASET_FOLDERS & set(p.relative_to(folder).parts[:-1])} - shown)
     if others:
         section = Section("Other plots")
-        section.html.extend(image_html(p, str(p.name)) for p in others)
+        section.html.extend(image_html(p, str(p.name)) for p in others[:_MAX_OTHER_PLOTS])
+        if len(others) > _MAX_OTHER_PLOTS:
+            section.html.append(f"<p class='note'>{len(others) - _MAX_OTHER_PLOTS} more PNG files not shown</p>")
         sections.append(section)
     return sections
 
