@@ -138,8 +138,9 @@ def run_demo(config: DemoConfig) -> Path:
         steps.run(f"train {name}", train, lambda d=run_dir: (d / "summary.json").is_file())
         steps.run(f"eval {name}", ["eval", str(run_dir), "--labels", str(labels), "--workers", "0", "--device", "cpu"],
                   lambda d=run_dir: (d / "eval.json").is_file())
-    for study, extra in (("stats", ["--by", "timeofday,weather,exposure"]), ("validate", []), ("show", ["--n", "4", "--detections", str(detections),
-                                                                     "--dataset", dataset])):
+    label_studies = (("stats", ["--by", "timeofday,weather,exposure"]), ("validate", []),
+                     ("show", ["--n", "4", "--detections", str(detections), "--dataset", dataset]))
+    for study, extra in label_studies:
         folder = studies / study
         steps.run(study, [study, str(labels), "--out", str(folder), *extra],
                   lambda f=folder: (f / "study.json").is_file())
