@@ -183,8 +183,8 @@ def _sample_noise(shape, c, rng) -> dict:
 
 
 def _apply_noise(image: np.ndarray, params: dict) -> np.ndarray:
-    noise = np.random.default_rng(int(params["noise_seed"])).normal(0.0, float(params["sigma"]), image.shape)
-    return np.clip(np.rint(image + noise), 0, 255).astype(np.uint8)
+    noise = np.random.default_rng(int(params["noise_seed"])).standard_normal(image.shape, dtype=np.float32)
+    return np.clip(np.rint(image + noise * np.float32(params["sigma"])), 0, 255).astype(np.uint8)
 
 
 def _sample_jpeg(shape, c, rng) -> dict:
@@ -229,10 +229,11 @@ def _sample_low_light(shape, c, rng) -> dict:
 
 def _apply_low_light(image: np.ndarray, params: dict) -> np.ndarray:
     # Underexposure, then a sensor's noise: shot noise (variance gain * signal) plus read noise.
-    signal = image.astype(np.float64) * float(params["exposure"])
+    signal = image.astype(np.float32) * np.float32(params["exposure"])
     rng = np.random.default_rng(int(params["noise_seed"]))
-    sigma = np.sqrt(float(params["gain"]) * signal + float(params["read_sigma"]) ** 2)
-    return np.clip(np.rint(signal + rng.standard_normal(image.shape) * sigma), 0, 255).astype(np.uint8)
+    sigma = np.sqrt(np.float32(params["gain"]) * signal + np.float32(params["read_sigma"]) ** 2)
+    noise = rng.standard_normal(image.shape, dtype=np.float32)
+    return np.clip(np.rint(signal + noise * sigma), 0, 255).astype(np.uint8)
 
 
 # --- registry and public API ----------------------------------------------------------------------
