@@ -10,7 +10,7 @@ images the way the model was trained:
     dqi.model_config         the model config as JSON
     dqi.definition_version   dqi.DQI_DEFINITION_VERSION of the labels it learned
     dqi.version              dqi.__version__ that exported it
-    dqi.inputs               JSON list of the input names
+    dqi.inputs               JSON list of the graph's input names (inputs the network ignores are left out)
     dqi.quantized            "" or "int8-dynamic"
 """
 
@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,7 @@ METADATA_KEYS = ("dqi.preprocess", "dqi.model_name", "dqi.preset", "dqi.model_co
 
 
 def input_names(config: PreprocessConfig) -> list[str]:
-    """Names (= `preprocess` keys) of the network's inputs, in the ONNX graph's order."""
+    """Names (= `preprocess` keys) of the network's possible inputs, in the ONNX graph's order."""
     names = ["pixels"]
     if config.n_superpixels > 0:
         names += ["sp_features", "sp_size", "sp_pos", "sp_mask"]
@@ -95,7 +96,11 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent) as scratch:
         fp32 = Path(scratch) / "model.onnx"
-        with torch.no_grad():
+        # The TorchScript exporter (dynamo=False): the torch.export-based one needs onnxscript, which is
+        # not a dependency; it still works, but warns that it is deprecated and about traced shapes.
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
             torch.onnx.export(wrapper, tensors, str(fp32), input_names=names, output_names=["dqi"],
                               dynamic_axes={name: {0: "batch"} for name in [*names, "dqi"]},
                               opset_version=opset, dynamo=False)
@@ -106,6 +111,9 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             final = Path(scratch) / "model.int8.onnx"
             quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8)
         proto = onnx.load(str(final))
+        # The exporter drops inputs the network ignores (sp_size and sp_pos without position encoding).
+        initializers = {item.name for item in proto.graph.initializer}
+        graph_names = [item.name for item in proto.graph.input if item.name not in initializers]
         metadata = {
             "dqi.preprocess": json.dumps(config.preprocess.to_dict()),
             "dqi.model_name": config.name,
@@ -113,7 +121,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             "dqi.model_config": json.dumps(config.to_dict()),
             "dqi.definition_version": dqi.DQI_DEFINITION_VERSION,
             "dqi.version": dqi.__version__,
-            "dqi.inputs": json.dumps(names),
+            "dqi.inputs": json.dumps(graph_names),
             "dqi.quantized": "int8-dynamic" if quantize else "",
         }
         del proto.metadata_props[:]
@@ -129,11 +137,11 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
         import onnxruntime as ort
 
         session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        onnx_out = session.run(["dqi"], {name: sample[name] for name in names})[0]
+        onnx_out = session.run(["dqi"], {name: sample[name] for name in graph_names})[0]
         with torch.no_grad():
             torch_out = model({name: torch.from_numpy(sample[name]) for name in names}).numpy()
         diff = float(np.max(np.abs(onnx_out - torch_out)))
-    return {"path": str(path), "inputs": names, "max_abs_diff": diff, "quantized": quantize}
+    return {"path": str(path), "inputs": graph_names, "max_abs_diff": diff, "quantized": quantize}
 
 
 def add_arguments(parser) -> None:

@@ -96,10 +96,11 @@ class Predictor:
         if n > 0:
             expected.update(sp_features=[n, 6], sp_size=[n], sp_pos=[n, 2], sp_mask=[n])
         graph = {item.name: item.shape[1:] for item in self._session.get_inputs()}
-        if set(graph) != set(expected) or sorted(self._names) != sorted(expected):
+        # inputs the network ignores (positions without position encoding) are not in the graph
+        if "pixels" not in graph or not set(graph) <= set(expected) or set(self._names) != set(graph):
             raise DataError(f"ONNX inputs {sorted(graph)} do not match its dqi metadata (expects "
                             f"{sorted(expected)})", self.path)
-        for name, dims in expected.items():
+        for name, dims in ((name, expected[name]) for name in graph):
             if any(isinstance(d, int) and d != e for d, e in zip(graph[name], dims)) or len(graph[name]) != len(dims):
                 raise DataError(f"ONNX input {name} has shape {graph[name]}, its dqi metadata makes {dims}",
                                 self.path)

@@ -52,11 +52,13 @@ class _ConfigMixin:
             raise ConfigError(f"{self.name} takes pixels only: n_superpixels must be 0")
 
 
-def load_backbone_weights(module: nn.Module, path: str | Path, *, ignore_prefixes: tuple[str, ...] = ()) -> None:
+def load_backbone_weights(module: nn.Module, path: str | Path, *, prefix: str = "",
+                          ignore_prefixes: tuple[str, ...] = ()) -> None:
     """Load a local ImageNet state dict (torchvision's key names) into `module`, torch.load(weights_only=True).
 
-    Keys starting with one of `ignore_prefixes` (the classifier) are skipped; any other missing or
-    unexpected key raises ConfigError naming the file.
+    Only keys starting with `prefix` are used (the prefix stripped); keys starting with one of
+    `ignore_prefixes` (the classifier) are skipped; any other missing or unexpected key raises
+    ConfigError naming the file.
     """
     path = Path(path)
     if not path.is_file():
@@ -70,6 +72,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path, *, ignore_prefixe
             state = state[key]
     if not isinstance(state, dict):
         raise ConfigError(f"backbone weights {path} hold no state dict")
+    state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
     state = {k: v for k, v in state.items() if not k.startswith(ignore_prefixes)}
     own = {k for k in module.state_dict() if not k.startswith(ignore_prefixes)}
     missing, unexpected = sorted(own - set(state)), sorted(set(state) - own)
@@ -189,6 +192,25 @@ class DBCNNConfig(_ConfigMixin):
         return out
 
 
+def _vgg16_features() -> nn.Sequential:
+    """VGG-16's 13 conv layers up to the ReLU after conv5_3 (no last max-pool): (B, 3, S, S) -> (B, 512, S/16, S/16).
+
+    Layer indices match torchvision's `vgg16().features`, so its ImageNet weights load; built here to
+    skip the 120M-parameter classifier that torchvision would initialise and we would throw away.
+    """
+    layers, channels = [], 3
+    for width in (64, 64, "pool", 128, 128, "pool", 256, 256, 256, "pool", 512, 512, 512, "pool", 512, 512, 512):
+        if width == "pool":
+            layers.append(nn.MaxPool2d(2, 2))
+            continue
+        conv = nn.Conv2d(channels, width, 3, padding=1)
+        nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+        nn.init.zeros_(conv.bias)
+        layers += [conv, nn.ReLU(inplace=True)]
+        channels = width
+    return nn.Sequential(*layers)
+
+
 def _scnn(widths: tuple[int, ...]) -> nn.Sequential:
     """The S-CNN stream: 3x3 conv-BN-ReLU layers, every other one of stride 2 (overall stride 16 or 32)."""
     layers, channels = [], 3
@@ -206,10 +228,9 @@ class DBCNN(nn.Module):
     def __init__(self, config: DBCNNConfig, backbone_weights: str | Path | None = None) -> None:
         super().__init__()
         self.config = config
-        vgg = torchvision.models.vgg16(weights=None)
-        if backbone_weights is not None:
-            load_backbone_weights(vgg, backbone_weights, ignore_prefixes=("classifier.",))
-        self.vgg = vgg.features[:-1]  # up to the ReLU after conv5_3, without the last max-pool
+        self.vgg = _vgg16_features()
+        if backbone_weights is not None:  # torchvision's vgg16: "features.N.weight", ...
+            load_backbone_weights(self.vgg, backbone_weights, prefix="features.")
         self.scnn = _scnn(config.scnn_widths)
         self.fc = nn.Linear(512 * config.scnn_widths[-1], 1)
 
