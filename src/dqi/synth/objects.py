@@ -173,21 +173,22 @@ def draw_object(canvas: Canvas, obj: SceneObject, oid: int) -> None:
     visible = np.einsum("fk,bfk->bf", normals, -centres) > 0
     light = np.array([0.9, 0.9, 0.8 + canvas.shade * params.sun * normals[2, 0],
                       0.8 + canvas.shade * params.sun * normals[3, 0], 1.12])
-    depth = [(float(np.linalg.norm(corners[i].mean(0))), i) for i in range(len(boxes))]
+    base = np.array([b.colour for b in boxes], float).reshape(-1, 3)
+    colours = np.clip(np.round(base[:, None, :] * light[None, :, None]), 0, 255).astype(int).tolist()  # (B, 5, 3)
+    depth = list(zip(np.linalg.norm(corners.mean(1), axis=1).tolist(), range(len(boxes))))
     ends = []
     for part in others:
         ends.append((part.start, part.end) if isinstance(part, Rod) else ((part.x, part.h, part.w),) * 2)
     if others:
         world = np.array(ends, float).reshape(-1, 3) @ axes + origin
         world = world.reshape(-1, 2, 3)
-        depth += [(float(np.linalg.norm(world[j].mean(0))), len(boxes) + j) for j in range(len(others))]
+        depth += list(zip(np.linalg.norm(world.mean(1), axis=1).tolist(), range(len(boxes), len(parts))))
     for _, index in sorted(depth, reverse=True):
         if index < len(boxes):
             part = boxes[index]
-            for face in np.nonzero(visible[index])[0]:
+            for face in np.nonzero(visible[index])[0].tolist():
                 pts = points[index, _FACES[face]]
-                colour = bgr(tuple(min(255.0, c * light[face]) for c in part.colour))
-                cv2.fillConvexPoly(canvas.image, pts, colour, cv2.LINE_8, SHIFT)
+                cv2.fillConvexPoly(canvas.image, pts, colours[index][face], cv2.LINE_8, SHIFT)
                 cv2.fillConvexPoly(canvas.ids, pts, oid, cv2.LINE_8, SHIFT)
                 axis, side = _FACE_AXIS[face], _FACE_SIDE[face]
                 if part.glass is not None and axis != 1:
