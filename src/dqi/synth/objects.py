@@ -81,11 +81,13 @@ def shape(obj: SceneObject) -> list[Part]:
     c1, c2 = obj.colour, obj.colour2
     if obj.kind == "Car":
         r = 0.2 * h
+        style = obj.stride  # 0: saloon with a boot ... 1: hatchback / SUV with the cabin to the rear
+        rear, front, waist = -0.32 - 0.14 * style, 0.18 - 0.06 * style, 0.56 + 0.06 * style
         return [*_wheels(l, w, r, (-0.62, 0.64)),
-                Box((-l / 2, l / 2), (0.16 * h, 0.56 * h), (-w / 2, w / 2), c1),
+                Box((-l / 2, l / 2), (0.16 * h, waist * h), (-w / 2, w / 2), c1),
                 Box((-l / 2 - 0.04, -l / 2), (0.18 * h, 0.3 * h), (-w / 2, w / 2), _BUMPER),
-                Box((-0.32 * l, 0.18 * l), (0.56 * h, h), (-0.44 * w, 0.44 * w), c1, glass=(0.1, 0.9), panes=2),
-                *_lamps(l, w, 0.42 * h, 0.52 * h)]
+                Box((rear * l, front * l), (waist * h, h), (-0.44 * w, 0.44 * w), c1, glass=(0.1, 0.9), panes=2),
+                *_lamps(l, w, (waist - 0.14) * h, (waist - 0.04) * h)]
     if obj.kind == "Van":
         r = 0.15 * h
         return [*_wheels(l, w, r, (-0.66, 0.62)),
@@ -161,6 +163,7 @@ def draw_object(canvas: Canvas, obj: SceneObject, oid: int) -> None:
     parts = shape(obj)
     axes = _axes(obj)
     origin = np.array(obj.location, float)
+    _shadow(canvas, obj, axes, origin)
     boxes = [part for part in parts if isinstance(part, Box)]
     others = [part for part in parts if not isinstance(part, Box)]
     lo = np.array([[b.x[0], b.h[0], b.w[0]] for b in boxes], float).reshape(-1, 3)
@@ -215,6 +218,19 @@ def draw_object(canvas: Canvas, obj: SceneObject, oid: int) -> None:
             thick = max(1, int(round(cam.fx * part.thickness / z)))
             cv2.line(canvas.image, a, b, bgr(part.colour), thick, cv2.LINE_8, SHIFT)
             cv2.line(canvas.ids, a, b, oid, thick, cv2.LINE_8, SHIFT)
+
+
+def _shadow(canvas: Canvas, obj: SceneObject, axes: np.ndarray, origin: np.ndarray) -> None:
+    """A dark patch on the road under the object (not part of it: the id map is left alone)."""
+    _, w, length = obj.dimensions
+    grow = 0.15 if obj.kind in ("Pedestrian", "Cyclist") else 0.3
+    x, z = length / 2 + grow, w / 2 + grow
+    corners = np.array([[-x, 0.0, -z], [-x, 0.0, z], [x, 0.0, z], [x, 0.0, -z]]) @ axes + origin
+    if corners[:, 2].min() <= NEAR:
+        return
+    p = canvas.params
+    tone = 30.0 if p.timeofday == "night" else 38.0 if p.weather == "clear" else 52.0
+    canvas.poly(project(canvas.camera, corners), (tone, tone, tone + 2))
 
 
 def _panes(canvas: Canvas, part: Box, axis: int, side: int, axes: np.ndarray, origin: np.ndarray) -> None:

@@ -80,7 +80,7 @@ class SceneObject:
     colour: tuple[float, float, float]  # main BGR colour (body, clothes)
     colour2: tuple[float, float, float]  # second BGR colour (cargo, trousers, bike)
     skin: tuple[float, float, float] = (140.0, 170.0, 220.0)
-    stride: float = 0.0  # walking / pedalling phase in [0, 1)
+    stride: float = 0.0  # walking / pedalling phase in [0, 1); for vehicles, the body style
 
 
 @dataclass(frozen=True)
@@ -223,7 +223,8 @@ def _vehicle(rng, kind, dims, xz, ry) -> SceneObject:
         second = _colour(rng, _VEHICLE_COLOURS[[0, 1, 2, 10]], 12)
     else:
         second = colour
-    return SceneObject(kind, dims, (round(xz[0], 2), CAMERA_HEIGHT, round(xz[1], 2)), round(ry, 3), colour, second)
+    return SceneObject(kind, dims, (round(xz[0], 2), CAMERA_HEIGHT, round(xz[1], 2)), round(ry, 3), colour, second,
+                       stride=round(float(rng.random()), 3))
 
 
 def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -> SceneParams:
