@@ -1,0 +1,82 @@
+"""Training throughput of SPA-NET per preset on this machine: images per second.
+
+For each preset (small, paper, official) it times, on synthetic 320x96 frames:
+- preprocess: `dqi.preprocess.preprocess` per image (resize, SLIC, segment features), one process;
+  this is what each DataLoader worker does;
+- step: one optimizer step (forward, Huber loss, backward, gradient clipping, Adam) on a batch
+  already prepared;
+- sequential: both one after the other in one process (workers=0); with W workers the data side
+  runs in parallel and the rate approaches min(step, W x preprocess) when cores allow.
+Ratios are against `small`. A few steps per preset keep the script under ~2 minutes on 2 cores.
+
+    python benchmarks/bench_train.py [--batch 4] [--steps 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from dqi.export import sample_image
+from dqi.models import create_model
+from dqi.preprocess import preprocess, stack
+from dqi.superpixels import backend
+
+
+def bench(preset: str, batch: int, steps: int) -> dict:
+    torch.manual_seed(0)
+    model = create_model("spanet", preset=preset)
+    model.train()
+    config = model.config.preprocess
+    images = [sample_image(96, 320, seed=i) for i in range(batch)]
+    start = time.perf_counter()
+    samples = [preprocess(image, config) for image in images]
+    preprocess_rate = batch / (time.perf_counter() - start)
+    inputs = {key: torch.from_numpy(value) for key, value in stack(samples).items()}
+    target = torch.full((batch,), 60.0)
+    optimizer = torch.optim.Adam(model.parameters(), lr=2e-5)
+
+    def step() -> None:
+        loss = torch.nn.functional.huber_loss(model(inputs), target, delta=20.0)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+
+    step()  # warm-up: allocations, Adam state
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    seconds = (time.perf_counter() - start) / steps
+    step_rate = batch / seconds
+    return {"preset": preset, "params": sum(p.numel() for p in model.parameters()), "image": config.image_size,
+            "segments": config.n_superpixels, "step_s": seconds, "step": step_rate, "preprocess": preprocess_rate,
+            "sequential": 1.0 / (1.0 / step_rate + 1.0 / preprocess_rate)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=2)
+    args = parser.parse_args()
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__} "
+          f"({torch.get_num_threads()} threads), SLIC: {backend()}; batch {args.batch}, {args.steps} timed steps")
+    rows = [bench(preset, args.batch, args.steps) for preset in ("small", "paper", "official")]
+    base = rows[0]
+    print("| preset | params | input | segments | s/step | step img/s | preprocess img/s | sequential img/s "
+          "| step vs small |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        print(f"| {row['preset']} | {row['params'] / 1e6:.1f} M | {row['image']} | {row['segments']} "
+              f"| {row['step_s']:.2f} | {row['step']:.1f} | {row['preprocess']:.1f} | {row['sequential']:.1f} "
+              f"| {row['step'] / base['step']:.2f}x |")
+    assert np.isfinite([row["step"] for row in rows]).all()
+
+
+if __name__ == "__main__":
+    main()
