@@ -207,3 +207,15 @@ def test_cli_writes_the_dataset_and_rejects_bad_flags(tmp_path, capsys):
     assert "WIDTHxHEIGHT" in capsys.readouterr().err
     assert main(["synth", str(tmp_path / "neg"), "--n", "-1"]) == 2
     assert main(["synth", str(tmp_path / "tiny"), "--n", "1", "--size", "8x8"]) == 2
+
+
+def test_objects_never_overlap_on_the_ground():
+    for index in range(40):
+        params = sample_scene(np.random.default_rng([8, index]), SIZE)
+        extents = []
+        for obj in params.objects:  # the ground rectangle of each 3D box, from its corners
+            corners = _corners(obj.dimensions, obj.location, obj.rotation_y)
+            extents.append((corners[:, 0].min(), corners[:, 0].max(), corners[:, 2].min(), corners[:, 2].max()))
+        for i, a in enumerate(extents):
+            for b in extents[i + 1:]:
+                assert not (a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]), (index, a, b)

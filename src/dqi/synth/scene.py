@@ -200,19 +200,15 @@ def _place_traffic(rng, params_road, objects: list[SceneObject]) -> None:
         centre = left + (lane + 0.5) * lane_width
         towards = lane < oncoming_lanes
         count = int(rng.poisson(2.2))
-        occupied: list[tuple[float, float]] = []
         for _ in range(count):
             kind = str(rng.choice(["Car", "Van", "Truck", "Bus"], p=[0.64, 0.14, 0.12, 0.10]))
             dims = _dims(rng, kind)
             z = _distance(rng, 4.0 + dims[2] / 2, 110.0)
-            if lane == ego_lane and z < 6 + dims[2] / 2:
-                continue
-            if any(abs(z - oz) < (dims[2] + ol) / 2 + 1.5 for oz, ol in occupied):
-                continue
-            occupied.append((z, dims[2]))
             x = centre + float(rng.normal(0, 0.25))
             ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.04))
-            objects.append(_vehicle(rng, kind, dims, (x, z), ry))
+            vehicle = _vehicle(rng, kind, dims, (x, z), ry)
+            if (lane != ego_lane or z >= 6 + dims[2] / 2) and _fits(vehicle, objects, 1.0):
+                objects.append(vehicle)
 
 
 def _vehicle(rng, kind, dims, xz, ry) -> SceneObject:
@@ -270,7 +266,9 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
                     continue
                 x = kerb - side * (dims[1] / 2 + 0.3)
                 ry = float(rng.choice([-1.0, 1.0])) * math.pi / 2 + float(rng.normal(0, 0.05))
-                objects.append(_vehicle(rng, kind, dims, (x, zc), ry))
+                parked = _vehicle(rng, kind, dims, (x, zc), ry)
+                if _fits(parked, objects, 0.3):  # not on top of a car driving in the outer lane
+                    objects.append(parked)
                 z = zc + dims[2] / 2 + float(rng.uniform(0.8, 4.0))
             else:
                 z += float(rng.uniform(4, 14))
@@ -287,10 +285,10 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
                              _colour(rng, _CLOTHES, 25), _colour(rng, _SKIN, 8), float(rng.random()))
         if _fits(person, objects, 0.1):
             objects.append(person)
-    for _ in range(int(rng.poisson(1.0))):
+    for _ in range(int(rng.poisson(1.6))):
         towards = rng.random() < 0.3
         kerb = left if towards else right
-        x = kerb - (-1 if towards else 1) * float(rng.uniform(0.6, 1.4))
+        x = kerb - (-1 if towards else 1) * float(rng.uniform(0.6, 3.0))  # by the kerb or beside parked cars
         z = _distance(rng, 5.0, 80.0)
         ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.08))
         rider = SceneObject("Cyclist", _dims(rng, "Cyclist"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
