@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import os
@@ -514,9 +515,21 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
+        self._check_replicas()
         if self.dist.main and end_epoch == config.epochs:
             self._write_summary(time.perf_counter() - run_start)
         return self.out
+
+    def _check_replicas(self) -> None:
+        """Under DDP every rank must end with the same weights; a mismatch is a bug, never a result to keep."""
+        if not self.dist.enabled:
+            return
+        digest = hashlib.sha256()
+        for tensor in self.model.state_dict().values():
+            digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+        digests = self.dist.gather(digest.hexdigest())
+        if len(set(digests)) != 1:
+            raise RuntimeError(f"DDP ranks hold different weights after training: {digests}")
 
     def _write_summary(self, seconds: float) -> None:
         history = pd.DataFrame(self.history)
