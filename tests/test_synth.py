@@ -219,3 +219,25 @@ def test_objects_never_overlap_on_the_ground():
         for i, a in enumerate(extents):
             for b in extents[i + 1:]:
                 assert not (a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]), (index, a, b)
+
+
+def test_bad_arguments_raise_clear_errors(tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(ConfigError, match="not a folder"):
+        generate(tmp_path / "file", 1, seed=0, size=SIZE, progress=False)
+    for kwargs, message in (({"n": -1}, "n must"), ({"seed": -2}, "seed must"), ({"workers": 0}, "workers"),
+                            ({"size": (10, 10)}, "size must"), ({"size": (10000, 300)}, "size must")):
+        arguments = {"n": 1, "seed": 0, "size": SIZE, **kwargs}
+        with pytest.raises(ConfigError, match=message):
+            generate(tmp_path / "out", progress=False, **arguments)
+
+
+def test_a_killed_run_leaves_nothing_a_reader_sees_and_is_cleaned_up(tmp_path):
+    out = tmp_path / "killed"
+    generate(out, 1, seed=3, size=SIZE, progress=False)
+    stale = out / "image_2" / ".000001.png.tmp999"
+    stale.write_bytes(b"half a png")  # what a kill during the write of frame 1 leaves
+    datasets = pytest.importorskip("dqi.datasets")
+    assert [frame.frame_id for frame in datasets.open_dataset(f"kitti:{out}").frames] == ["000000"]
+    generate(out, 2, seed=3, size=SIZE, progress=False)
+    assert not stale.exists() and (out / "image_2" / "000001.png").exists()

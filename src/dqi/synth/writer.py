@@ -59,10 +59,7 @@ def _paths(out: Path, index: int) -> tuple[Path, Path, Path]:
     return out / "image_2" / f"{name}.png", out / "label_2" / f"{name}.txt", out / "calib" / f"{name}.txt"
 
 
-def _attributes(out: Path, index: int, seed: int, size: tuple[int, int]) -> dict[str, object]:
-    params = sample_scene(np.random.default_rng([seed, index]), size)
-    label_path = _paths(out, index)[1]
-    kinds = [line.split(" ", 1)[0] for line in label_path.read_text().splitlines() if line.strip()]
+def _row(index: int, params: SceneParams, kinds: list[str]) -> dict[str, object]:
     return {"frame_id": frame_id(index), **params.attributes(),
             "n_objects": sum(kind != "DontCare" for kind in kinds), "n_dontcare": kinds.count("DontCare")}
 
@@ -71,14 +68,20 @@ def _make_frame(job: tuple[str, int, int, tuple[int, int]]) -> dict[str, object]
     out, index, seed, size = job
     out = Path(out)
     image_path, label_path, calib_path = _paths(out, index)
-    if not (image_path.exists() and label_path.exists() and calib_path.exists()):
+    try:
+        if image_path.exists() and label_path.exists() and calib_path.exists():  # done by an earlier run
+            params = sample_scene(np.random.default_rng([seed, index]), size)
+            kinds = [line.split(" ", 1)[0] for line in label_path.read_text().splitlines() if line.strip()]
+            return _row(index, params, kinds)
         image, labels, params = synthesize(index, seed, size)
         ok, png = cv2.imencode(".png", image, _PNG)
         assert ok, "PNG encoding of a uint8 image cannot fail"
         _write_atomic(calib_path, calib_text(params.camera).encode())
         _write_atomic(label_path, "".join(label.kitti_line() + "\n" for label in labels).encode())
         _write_atomic(image_path, png.tobytes())
-    return _attributes(out, index, seed, size)
+    except OSError as error:
+        raise DataError(f"cannot write frame {frame_id(index)}: {error}", error.filename or str(out)) from None
+    return _row(index, params, [label.kind for label in labels])
 
 
 def _init_worker() -> None:
@@ -117,13 +120,20 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     width, height = (int(v) for v in size)
-    if width < 32 or height < 16:
-        raise ConfigError(f"size must be at least 32x16 pixels, got {width}x{height}")
-    if workers < 1:
-        raise ConfigError(f"workers must be at least 1, got {workers}")
+    if not (32 <= width <= 8192 and 16 <= height <= 8192):
+        raise ConfigError(f"size must be between 32x16 and 8192x8192 pixels, got {width}x{height}")
+    if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
+        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)
-    for folder in ("image_2", "label_2", "calib"):
-        (out / folder).mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out} exists and is not a folder")
+    try:
+        for folder in ("image_2", "label_2", "calib"):
+            (out / folder).mkdir(parents=True, exist_ok=True)
+            for stale in (out / folder).glob(".*.tmp*"):  # left by a run that was killed mid-write
+                stale.unlink()
+    except OSError as error:
+        raise DataError(f"cannot create the output folders: {error}", str(out)) from None
     _check_manifest(out, int(seed), (width, height))
     jobs = [(str(out), index, int(seed), (width, height)) for index in range(n)]
     bar = tqdm(total=n, desc="dqi synth", unit="scene", disable=not progress)
