@@ -21,6 +21,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from dqi._cv2 import require_contrib
@@ -45,8 +46,6 @@ def _as_gray_or_bgr(image: np.ndarray) -> np.ndarray:
     if image.size == 0:
         raise ValueError(f"fine_grained got an empty image of shape {image.shape} and dtype {image.dtype}")
     if image.ndim == 3 and image.shape[2] == 4:
-        import cv2
-
         image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGRA2BGR)
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
@@ -54,8 +53,6 @@ def _as_gray_or_bgr(image: np.ndarray) -> np.ndarray:
 
 
 def _smoothed_gray(image: np.ndarray) -> np.ndarray:
-    import cv2
-
     gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
     gray = cv2.GaussianBlur(gray, (3, 3), 0, 0)
     return cv2.GaussianBlur(gray, (3, 3), 0, 0)
@@ -178,8 +175,6 @@ def fine_grained(image: np.ndarray, *, exact: bool = True, threads: int | None =
     if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
         raise ValueError(f"fine_grained needs threads >= 1, got {threads!r}")
     image = _as_gray_or_bgr(image)
-    import cv2
-
     height, width = image.shape[:2]
     gray = _smoothed_gray(image)
     if height * width == 1 or gray.min() == gray.max():
