@@ -1,7 +1,7 @@
 """Render one `SceneParams` into a BGR image and its KITTI labels.
 
 Drawing is painter's order, far to near, with OpenCV polygon fills at 1/16-pixel precision. Each
-annotated object is also drawn, with its own id, into an id map (trees and poles draw 0 there), so
+annotated object is also drawn, with its own id, into an id map (trees and poles draw `OCCLUDER`), so
 the pixels an object keeps at the end are exactly the ones a nearer thing does not cover: the
 occlusion level and the visible 2D box come from that map, not from a guess.
 """
@@ -22,6 +22,7 @@ from dqi.synth.sensor import expose
 # Occlusion level from the fraction of the object's own pixels hidden by nearer things.
 OCCLUSION_LEVELS = (0.1, 0.4, 0.8)  # < 0.1: 0 (fully visible), < 0.4: 1, < 0.8: 2; more: DontCare
 MIN_HEIGHT = 10.0  # visible box height in pixels at 375 rows (scaled with the image height)
+
 
 @dataclass(frozen=True)
 class ObjectLabel:
@@ -52,6 +53,15 @@ def _alpha(obj: SceneObject) -> float:
     return math.remainder(obj.rotation_y - math.atan2(x, z), 2 * math.pi)
 
 
+def _crop(ids: np.ndarray, full: np.ndarray) -> tuple[tuple[int, int], np.ndarray]:
+    """The id map around an object's projected 3D box, padded for the few centimetres that lamps,
+    tyres and limbs reach past it."""
+    x1, y1, x2, y2 = full
+    pad = 2 + int(0.1 * max(x2 - x1, y2 - y1))
+    r0, c0 = max(0, int(y1) - pad), max(0, int(x1) - pad)
+    return (r0, c0), ids[r0:max(r0, int(math.ceil(y2)) + pad), c0:max(c0, int(math.ceil(x2)) + pad)]
+
+
 def _label(canvas: Canvas, obj: SceneObject, oid: int, own: int, full: np.ndarray) -> ObjectLabel | None:
     p = canvas.params
     x1, y1, x2, y2 = full
@@ -60,8 +70,8 @@ def _label(canvas: Canvas, obj: SceneObject, oid: int, own: int, full: np.ndarra
         return None
     area = (x2 - x1) * (y2 - y1)
     truncation = float(np.clip(1 - (cx2 - cx1) * (cy2 - cy1) / area, 0, 1))
-    r0, c0 = max(0, int(y1) - 2), max(0, int(x1) - 2)
-    mask = canvas.ids[r0:int(math.ceil(y2)) + 2, c0:int(math.ceil(x2)) + 2] == oid
+    (r0, c0), crop = _crop(canvas.ids, full)
+    mask = crop == oid
     visible = int(mask.sum())
     if visible == 0:
         return None
@@ -111,9 +121,7 @@ def render_scene(params: SceneParams) -> tuple[np.ndarray, list[ObjectLabel]]:
             oid = index + 1
             draw_object(canvas, item, oid)
             full_boxes[index] = full
-            r0, c0 = max(0, int(full[1]) - 2), max(0, int(full[0]) - 2)
-            own_pixels[index] = int((canvas.ids[r0:int(math.ceil(full[3])) + 2, c0:int(math.ceil(full[2])) + 2]
-                                     == oid).sum())
+            own_pixels[index] = int((_crop(canvas.ids, full)[1] == oid).sum())
     labels = []
     for index in sorted(full_boxes, key=lambda i: -params.objects[i].location[2]):
         label = _label(canvas, params.objects[index], index + 1, own_pixels[index], full_boxes[index])
