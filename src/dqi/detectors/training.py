@@ -1,0 +1,308 @@
+"""`dqi train-detector`: train the default detector (FCOS, ResNet-18 FPN) from scratch on `dqi synth` scenes.
+
+Reproducible: the scenes come from `--seed`, the batch order and augmentation of step k from
+(seed, k) alone, so a run resumed from `last.pt` takes the same steps as one never stopped. The
+number of steps is fixed once (by `--steps`, or from `--minutes` after timing the first steps) and
+stored in the checkpoint; the learning rate warms up linearly, then follows a cosine.
+
+Output folder: `scenes/` (the training set, KITTI layout), `last.pt` (weights, optimizer, step),
+`model.pt` (float16 weights + config, what `--detector default` loads when copied to
+`src/dqi/assets/default_detector.pt`), `metrics.csv`, and `eval.json` after the evaluation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from dqi.errors import ConfigError, DataError
+
+MIN_BOX_PX = 2.0  # boxes thinner than this carry no learnable signal at the model's strides
+
+
+@dataclass(frozen=True)
+class TrainDetectorConfig:
+    """One training run; stored in `last.pt` so a resume can check it continues the same run.
+
+    The schedule is one of: `steps` > 0 (step-based, exactly reproducible); `steps` = 0 with a time
+    budget of `minutes` (progress is elapsed / budget, so the run ends on time on a shared machine;
+    the learning rate of every step is recorded so `--replay` can repeat it exactly).
+    """
+
+    scenes: int = 800
+    width: int = 621
+    height: int = 188
+    seed: int = 0
+    batch: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: float = 0.05  # fraction of the run with a linear warm-up
+    steps: int = 0
+    minutes: float = 45.0
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size must look like 621x188, got {text!r}") from None
+    if width < 32 or height < 32:
+        raise ConfigError(f"--size must be at least 32x32, got {text!r}")
+    return width, height
+
+
+def generate_scenes(folder: Path, n: int, seed: int, size: tuple[int, int]) -> Path:
+    """Write `n` synthetic scenes with `dqi synth` (skipped when a finished set is already there)."""
+    marker = folder / ".dqi-complete.json"
+    wanted = {"n": n, "seed": seed, "size": list(size)}
+    if marker.is_file() and json.loads(marker.read_text()) == wanted:
+        return folder
+    from dqi.cli import main as cli_main
+
+    status = cli_main(["synth", str(folder), "--n", str(n), "--seed", str(seed), "--size", f"{size[0]}x{size[1]}"])
+    if status != 0:
+        raise DataError(f"dqi synth failed with status {status}", folder)
+    marker.write_text(json.dumps(wanted))
+    return folder
+
+
+def load_scenes(folder: Path) -> tuple[list[np.ndarray], list]:
+    """Images (BGR) and ground truth of a KITTI-layout folder, through the project's KITTI reader."""
+    import cv2
+
+    from dqi.datasets import open_dataset
+
+    dataset = open_dataset(f"kitti:{folder}")
+    images, truths = [], []
+    for frame in dataset.frames:
+        image = cv2.imread(frame.image_path, cv2.IMREAD_COLOR)
+        if image is None:
+            raise DataError("cannot decode image", frame.image_path)
+        images.append(image)
+        truths.append(dataset.ground_truth(frame))
+    return images, truths
+
+
+def _targets(truth, classes: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    index = {name: i + 1 for i, name in enumerate(classes)}
+    keep = [i for i, (label, ignore) in enumerate(zip(truth.labels, truth.ignore))
+            if not ignore and label in index]
+    boxes = truth.xyxy[keep].astype(np.float32).reshape(-1, 4)
+    labels = np.array([index[truth.labels[i]] for i in keep], np.int64)
+    size_ok = ((boxes[:, 2] - boxes[:, 0]) >= MIN_BOX_PX) & ((boxes[:, 3] - boxes[:, 1]) >= MIN_BOX_PX)
+    return boxes[size_ok], labels[size_ok]
+
+
+def augment(image: np.ndarray, boxes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal flip and photometric jitter (brightness, contrast, saturation, gamma, noise); BGR uint8."""
+    out = image.astype(np.float32)
+    if rng.random() < 0.5:
+        out = out[:, ::-1]
+        width = image.shape[1]
+        boxes = boxes.copy()
+        boxes[:, [0, 2]] = width - boxes[:, [2, 0]]
+    gray = out.mean(axis=2, keepdims=True)
+    out = gray + (out - gray) * rng.uniform(0.6, 1.4)  # saturation
+    out = (out - out.mean()) * rng.uniform(0.7, 1.3) + out.mean()  # contrast
+    out = out * rng.uniform(0.7, 1.3) + rng.uniform(-20, 20)  # brightness
+    out = 255.0 * (np.clip(out, 0, 255) / 255.0) ** rng.uniform(0.7, 1.4)  # gamma
+    if rng.random() < 0.3:
+        out = out + rng.normal(0.0, rng.uniform(2, 8), out.shape)
+    return np.clip(out, 0, 255).astype(np.uint8), boxes
+
+
+def learning_rate(progress: float, config: TrainDetectorConfig) -> float:
+    """Linear warm-up over the first `config.warmup` of the run, then a cosine down to 1% of the peak."""
+    progress = min(max(progress, 0.0), 1.0)
+    if progress < config.warmup:
+        return config.lr * max(progress / config.warmup, 0.01)
+    rest = (progress - config.warmup) / max(1.0 - config.warmup, 1e-9)
+    return config.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * rest)))
+
+
+def batch_indices(step: int, n: int, config: TrainDetectorConfig) -> np.ndarray:
+    """The images of step `step`: a fresh permutation per epoch, from (seed, epoch) alone."""
+    per_epoch = max(n // config.batch, 1)
+    epoch, position = divmod(step, per_epoch)
+    order = np.random.default_rng([config.seed, 7, epoch]).permutation(n)
+    return order[position * config.batch:(position + 1) * config.batch]
+
+
+def to_tensor(image_bgr: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(image_bgr[:, :, ::-1])).permute(2, 0, 1).float().div_(255.0)
+
+
+def _save_atomic(obj, path: Path) -> None:
+    import torch
+
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, str(tmp))
+    os.replace(tmp, path)
+
+
+def train(out: Path, config: TrainDetectorConfig, *, threads: int = 2, progress: bool = True,
+          replay: list[float] | None = None) -> Path:
+    """Train (or resume) the default detector in `out`; returns the path of `model.pt`.
+
+    Args:
+        replay: the per-step learning rates of an earlier run (its `lr_schedule`): repeats it step by step.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+
+    torch.set_num_threads(threads)
+    if replay is not None:
+        config = replace(config, steps=len(replay), minutes=0.0)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    state = torch.load(str(last), map_location="cpu", weights_only=True) if last.is_file() else None
+    if state is not None and state["train_config"] != asdict(config):
+        raise ConfigError(f"{last} belongs to another run ({state['train_config']}); use another --out")
+    scenes = generate_scenes(out / "scenes", config.scenes, config.seed, (config.width, config.height))
+    images, truths = load_scenes(scenes)
+    classes = tuple(sorted({label for t in truths for label, ig in zip(t.labels, t.ignore) if not ig}))
+    if not classes:
+        raise DataError("the training scenes hold no labelled objects", scenes)
+    targets = [_targets(t, classes) for t in truths]
+    model_config = DefaultDetectorConfig(classes=classes, width=config.width, height=config.height)
+
+    torch.manual_seed(config.seed)
+    model = build_model(model_config)
+    decay = [p for n, p in model.named_parameters() if p.ndim > 1]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
+    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
+                                   {"params": no_decay, "weight_decay": 0.0}], lr=config.lr)
+    step, elapsed, lrs = 0, 0.0, []
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step, elapsed, lrs = state["step"], state["elapsed"], list(state["lr_schedule"])
+        print(f"resuming at step {step}", file=sys.stderr)
+
+    metrics_path = out / "metrics.csv"
+    new_metrics = not metrics_path.is_file() or step == 0
+    metrics_file = metrics_path.open("w" if new_metrics else "a", newline="")
+    writer = csv.writer(metrics_file)
+    if new_metrics:
+        writer.writerow(["step", "lr", "loss", "classification", "bbox_regression", "bbox_ctrness", "seconds"])
+
+    def save(step_done: int) -> None:
+        _save_atomic({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step_done,
+                      "elapsed": elapsed, "lr_schedule": lrs, "train_config": asdict(config),
+                      "model_config": model_config.to_dict()}, last)
+
+    budget = config.minutes * 60.0
+    model.train()
+    bar = tqdm(total=config.steps or None, initial=step, desc="train-detector", unit="step", disable=not progress,
+               dynamic_ncols=True)
+    last_save = time.monotonic()
+    running = None
+    while (step < config.steps) if config.steps else (elapsed < budget):
+        started = time.monotonic()
+        rng = np.random.default_rng([config.seed, 11, step])
+        batch_images, batch_targets = [], []
+        for i in batch_indices(step, len(images), config):
+            image, boxes = augment(images[i], targets[i][0], rng)
+            batch_images.append(to_tensor(image))
+            batch_targets.append({"boxes": torch.from_numpy(boxes), "labels": torch.from_numpy(targets[i][1])})
+        if replay is not None:
+            lr = float(replay[step])
+        else:
+            lr = learning_rate(step / config.steps if config.steps else elapsed / budget, config)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        losses = model(batch_images, batch_targets)
+        loss = sum(losses.values())
+        if not torch.isfinite(loss):
+            raise DataError(f"training diverged at step {step} (loss {float(loss)})", last)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        optimizer.step()
+        step += 1
+        lrs.append(lr)
+        elapsed += time.monotonic() - started
+        value = float(loss.detach())
+        running = value if running is None else 0.98 * running + 0.02 * value
+        writer.writerow([step, f"{lr:.6g}", f"{value:.5f}",
+                         *(f"{float(losses[k].detach()):.5f}"
+                           for k in ("classification", "bbox_regression", "bbox_ctrness")), f"{elapsed:.1f}"])
+        bar.update(1)
+        bar.set_postfix(loss=f"{running:.3f}", lr=f"{lr:.2e}", minutes=f"{elapsed / 60:.1f}")
+        if (out / "STOP").exists():  # a safety valve on a shared machine: end early, keep what was learned
+            print(f"\n{out / 'STOP'} found: stopping at step {step}", file=sys.stderr)
+            break
+        if time.monotonic() - last_save > 120:
+            metrics_file.flush()
+            save(step)
+            last_save = time.monotonic()
+    bar.close()
+    metrics_file.close()
+    save(step)
+    model.eval()
+    final = out / "model.pt"
+    save_checkpoint(final, model, model_config,
+                    extra={"training": {**asdict(config), "steps_done": step, "train_seconds": round(elapsed, 1)},
+                           "lr_schedule": lrs})
+    return final
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, help="run folder (resumes when it holds last.pt)")
+    parser.add_argument("--scenes", type=int, default=800, help="number of training scenes (default 800)")
+    parser.add_argument("--size", default="621x188", help="scene and model input size WxH (default 621x188)")
+    parser.add_argument("--minutes", type=float, default=45.0,
+                        help="training time budget (the schedule follows elapsed time; default 45)")
+    parser.add_argument("--steps", type=int, default=0, help="a step-based schedule of this many steps instead")
+    parser.add_argument("--replay", type=Path, default=None,
+                        help="repeat the per-step learning rates stored in a model.pt (exact reproduction)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scenes, batch order and augmentation")
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument("--eval-scenes", type=int, default=200,
+                        help="held-out scenes to evaluate on at the end (0: skip)")
+    parser.add_argument("--eval-seed", type=int, default=1000, help="seed of the held-out scenes (not --seed)")
+
+
+def run(args: argparse.Namespace) -> int:
+    width, height = parse_size(args.size)
+    if args.scenes < 1 or args.batch < 1 or args.steps < 0 or args.minutes <= 0:
+        raise ConfigError("--scenes and --batch must be positive, --steps >= 0, --minutes > 0")
+    if args.eval_scenes and args.eval_seed == args.seed:
+        raise ConfigError("--eval-seed must differ from --seed: evaluation scenes must be unseen")
+    replay = None
+    if args.replay is not None:
+        import torch
+
+        try:
+            stored = torch.load(str(args.replay), map_location="cpu", weights_only=True)
+            replay = [float(x) for x in stored["lr_schedule"]]
+        except (OSError, KeyError, TypeError, RuntimeError) as error:
+            raise DataError(f"no per-step learning rates to replay ({error})", args.replay) from None
+    config = TrainDetectorConfig(scenes=args.scenes, width=width, height=height, seed=args.seed,
+                                 batch=args.batch, lr=args.lr, steps=args.steps,
+                                 minutes=0.0 if args.steps else args.minutes)
+    model_path = train(args.out, config, threads=args.threads, replay=replay)
+    print(f"weights: {model_path}")
+    if args.eval_scenes:
+        from dqi.detectors.evaluation import evaluate_conditions, format_table
+
+        results = evaluate_conditions(model_path, args.out / "eval_scenes", n=args.eval_scenes, seed=args.eval_seed,
+                                      size=(width, height), threads=args.threads)
+        (args.out / "eval.json").write_text(json.dumps(results, indent=2))
+        print(format_table(results))
+    return 0
