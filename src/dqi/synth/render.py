@@ -95,7 +95,7 @@ def render_scene(params: SceneParams) -> tuple[np.ndarray, list[ObjectLabel]]:
     """
     canvas = Canvas(params)
     rng = np.random.default_rng(params.texture_seed)
-    world.sky(canvas)
+    world.sky(canvas, rng)
     world.road(canvas, rng)
     world.buildings(canvas)
     assert len(params.objects) < OCCLUDER, "the id map is uint8"

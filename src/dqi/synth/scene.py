@@ -139,6 +139,7 @@ class SceneParams:
     texture_seed: int  # picks noise, rain streaks and texture offsets
     skyline: tuple[float, ...] = field(default=())
     cross_street: float = 0.0  # z of a crossing street's centre line, metres (0: none)
+    clouds: float = 0.0  # cloud cover of the sky, [0, 1]
 
     @property
     def camera(self) -> Camera:
@@ -154,7 +155,8 @@ class SceneParams:
         counts = {f"n_{kind.lower()}": sum(o.kind == kind for o in self.objects) for kind in CLASSES}
         return {"timeofday": self.timeofday, "weather": self.weather, "exposure": round(self.exposure, 4),
                 "noise": round(self.noise, 4), "motion_blur": round(self.motion_blur, 4), "lanes": self.lanes,
-                "street_lights": sum(p.lamp for p in self.poles), "junction": int(self.cross_street > 0),
+                "clouds": round(self.clouds, 3), "street_lights": sum(p.lamp for p in self.poles),
+                "junction": int(self.cross_street > 0),
                 "n_placed": len(self.objects), **counts}
 
 
@@ -362,6 +364,8 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
         if not in_gap(z - 1, z + 1):
             poles.append(Pole(round(kerb + side * 0.4, 2), round(z, 2), round(tall, 2), False))
     skyline = tuple(round(float(v), 3) for v in rng.uniform(0.0, 1.0, 24))
+    clouds = float(rng.uniform(*{"clear": (0.0, 0.45), "overcast": (0.6, 0.95), "rain": (0.75, 1.0)}[weather]))
     return SceneParams(width, height, timeofday, weather, exposure, noise, motion_blur, blur_angle, lanes, ego_lane,
                        lane_width, sidewalk, road_tint, sun, tuple(objects), tuple(buildings), tuple(trees),
-                       tuple(poles), int(rng.integers(0, 2**31 - 1)), skyline, round(cross_street, 2))
+                       tuple(poles), int(rng.integers(0, 2**31 - 1)), skyline, round(cross_street, 2),
+                       round(clouds, 3))

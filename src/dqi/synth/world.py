@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
@@ -16,14 +18,35 @@ _SKY = {  # (top, horizon) BGR per time of day and weather
 }
 
 
-def sky(canvas: Canvas) -> int:
+_CLOUD = {"day": (235, 235, 238), "dusk": (140, 165, 215), "night": (45, 42, 42)}
+
+
+@lru_cache(maxsize=4)
+def _cloud_field(rows: int, width: int) -> np.ndarray:
+    """(rows, 2 W) float32 in [0, 1]: a fixed field of soft blobs, wider than the frame."""
+    rng = np.random.default_rng(1234)
+    field = np.zeros((rows, 2 * width), np.float32)
+    for cells, weight in ((6, 1.0), (14, 0.5), (30, 0.25)):
+        coarse = rng.standard_normal((max(2, rows * cells // width + 2), 2 * cells + 2)).astype(np.float32)
+        field += weight * cv2.resize(coarse, (2 * width, rows), interpolation=cv2.INTER_CUBIC)
+    return (field - field.min()) / max(float(field.max() - field.min()), 1e-6)
+
+
+def sky(canvas: Canvas, rng: np.random.Generator) -> int:
     p, cam = canvas.params, canvas.camera
     horizon = int(round(cam.cy))
     top, bottom = (np.array(c, np.float32) for c in _SKY[(p.timeofday, p.weather)])
     rows = max(horizon + 1, 1)
     t = np.linspace(0, 1, rows, dtype=np.float32)[:, None] ** 0.7
-    column = (top * (1 - t) + bottom * t).astype(np.uint8)
-    canvas.image[:rows] = column[:, None, :]
+    column = top * (1 - t) + bottom * t
+    offset = int(rng.integers(0, p.width))
+    if p.clouds > 0:  # clouds: the part of the field above a threshold set by the cover
+        field = _cloud_field(rows, p.width)[:, offset:offset + p.width]
+        cover = np.clip((field - (1.0 - p.clouds)) * 4.0, 0.0, 0.85)[..., None]
+        cloud = np.array(_CLOUD[p.timeofday], np.float32) * (0.75 if p.weather == "rain" else 1.0)
+        canvas.image[:rows] = (column[:, None, :] * (1 - cover) + cloud * cover).astype(np.uint8)
+    else:
+        canvas.image[:rows] = column.astype(np.uint8)[:, None, :]
     # The skyline: distant blocks at the horizon, in a hazy tone between sky and grey.
     tone = 0.75 * bottom + 0.25 * np.array((90, 90, 95), np.float32) if p.timeofday == "day" else 0.8 * bottom
     n = len(p.skyline)

@@ -22,7 +22,7 @@ from dqi.errors import ConfigError, DataError
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
 
-GENERATOR_VERSION = "2"  # bump when the same (seed, index, size) would draw a different frame
+GENERATOR_VERSION = "3"  # bump when the same (seed, index, size) would draw a different frame
 # zlib level 1, Huffman coding only: noisy frames compress about as well as with LZ77, twice as fast
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
 
