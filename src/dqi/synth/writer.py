@@ -23,8 +23,10 @@ from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
 
 GENERATOR_VERSION = "3"  # bump when the same (seed, index, size) would draw a different frame
-# zlib level 1, Huffman coding only: noisy frames compress about as well as with LZ77, twice as fast
-_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+# zlib level 1, Huffman coding only, one row filter (Average) instead of trying all five per row:
+# noisy frames come out 3% larger than with the defaults at level 1, and encode 2.5x faster.
+_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+        cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_AVG]
 
 
 def frame_id(index: int) -> str:
