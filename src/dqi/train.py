@@ -398,17 +398,15 @@ class Trainer:
         _set_rng_state(checkpoint["rng"])
         self.start_epoch = int(checkpoint["epoch"])
         self.best_srcc = float(checkpoint["best_srcc"])
-        metrics = self.out / "metrics.csv"
-        if metrics.is_file():
-            rows = pd.read_csv(metrics).to_dict("records")
-            self.history = [row for row in rows if row["epoch"] <= self.start_epoch]
+        self.history = [dict(row) for row in checkpoint["history"]]
 
     def _save(self, name: str, epoch: int, val_metrics: dict) -> None:
         from dqi.models.checkpoint import save_checkpoint
 
         save_checkpoint(self.out / name, self.model, epoch=epoch, optimizer=self.optimizer.state_dict(),
                         scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(), rng=_rng_state(),
-                        train_config=self.config.to_dict(), best_srcc=self.best_srcc, val_metrics=val_metrics)
+                        train_config=self.config.to_dict(), best_srcc=self.best_srcc, val_metrics=val_metrics,
+                        history=self.history)
 
     # -- loops -------------------------------------------------------------------------------------
     def _to_device(self, batch: dict) -> dict:
@@ -505,10 +503,11 @@ class Trainer:
                     self.history.append({"epoch": epoch + 1, "lr": lr, "train_loss": train_loss,
                                          **{f"val_{name}": val[name] for name in METRIC_NAMES},
                                          "seconds": time.perf_counter() - start})
-                    self._save("last.pt", epoch + 1, val)
+                    # last.pt goes last: a kill before it re-runs this epoch, which gives the same files.
+                    pd.DataFrame(self.history).to_csv(self.out / "metrics.csv", index=False)
                     if best:
                         self._save("best.pt", epoch + 1, val)
-                    pd.DataFrame(self.history).to_csv(self.out / "metrics.csv", index=False)
+                    self._save("last.pt", epoch + 1, val)
                     bar.write(f"epoch {epoch + 1}/{config.epochs}: loss {train_loss:.4g}  val srcc {val['srcc']:.3f}"
                               f"  plcc {val['plcc']:.3f}  r2 {val['r2']:.3f}" + ("  (best)" if best else ""))
                 self.dist.barrier()
