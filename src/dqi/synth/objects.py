@@ -109,13 +109,13 @@ def shape(obj: SceneObject) -> list[Part]:
                 *_lamps(l, w, 0.15 * h, 0.23 * h)]
     if obj.kind == "Pedestrian":
         swing = 0.22 * l * math.sin(2 * math.pi * obj.stride)
-        leg, hip, shoulder = 0.075 * w + 0.03, 0.47 * h, 0.8 * h
-        return [Box((swing - 0.07, swing + 0.07), (0.0, hip), (-0.15, -0.15 + 2 * leg), obj.colour2),
-                Box((-swing - 0.07, -swing + 0.07), (0.0, hip), (0.15 - 2 * leg, 0.15), obj.colour2),
+        gap, hip, shoulder = 0.015 + 0.03 * w, 0.47 * h, 0.8 * h
+        return [Box((swing - 0.07, swing + 0.07), (0.0, hip), (-0.15, -gap), obj.colour2),
+                Box((-swing - 0.07, -swing + 0.07), (0.0, hip), (gap, 0.15), obj.colour2),
                 Box((-0.12, 0.12), (hip - 0.03, shoulder), (-0.19, 0.19), c1),
                 Box((-swing - 0.05, -swing + 0.05), (0.52 * h, shoulder - 0.02), (-0.26, -0.19), c1),
                 Box((swing - 0.05, swing + 0.05), (0.52 * h, shoulder - 0.02), (0.19, 0.26), c1),
-                Ball(0.0, 0.9 * h, 0.0, 0.105, obj.skin)]
+                Ball(0.0, 0.875 * h, 0.0, 0.105, obj.skin)]
     if obj.kind == "Cyclist":
         wheel, base = 0.33, 0.52
         crank = 2 * math.pi * obj.stride
@@ -221,16 +221,24 @@ def draw_object(canvas: Canvas, obj: SceneObject, oid: int) -> None:
 
 
 def _shadow(canvas: Canvas, obj: SceneObject, axes: np.ndarray, origin: np.ndarray) -> None:
-    """A dark patch on the road under the object (not part of it: the id map is left alone)."""
+    """Darken the road under the object (not part of it: the id map is left alone)."""
     _, w, length = obj.dimensions
-    grow = 0.15 if obj.kind in ("Pedestrian", "Cyclist") else 0.3
-    x, z = length / 2 + grow, w / 2 + grow
+    person = obj.kind in ("Pedestrian", "Cyclist")
+    x, z = length / 2 + (0.0 if person else 0.25), w / 2 + (-0.1 if person else 0.25)
     corners = np.array([[-x, 0.0, -z], [-x, 0.0, z], [x, 0.0, z], [x, 0.0, -z]]) @ axes + origin
     if corners[:, 2].min() <= NEAR:
         return
     p = canvas.params
-    tone = 30.0 if p.timeofday == "night" else 38.0 if p.weather == "clear" else 52.0
-    canvas.poly(project(canvas.camera, corners), (tone, tone, tone + 2))
+    uv = project(canvas.camera, corners)
+    c0, r0 = (max(0, int(v) - 1) for v in uv.min(0))
+    c1, r1 = min(p.width, int(uv[:, 0].max()) + 2), min(p.height, int(uv[:, 1].max()) + 2)
+    if c1 <= c0 or r1 <= r0:
+        return
+    mask = np.zeros((r1 - r0, c1 - c0), np.uint8)
+    cv2.fillConvexPoly(mask, fixed(uv - (c0, r0)), 1, cv2.LINE_8, SHIFT)
+    depth = 0.45 if p.weather == "clear" and p.timeofday == "day" else 0.3
+    crop = canvas.image[r0:r1, c0:c1]
+    crop[mask > 0] = (crop[mask > 0] * (1 - depth)).astype(np.uint8)
 
 
 def _panes(canvas: Canvas, part: Box, axis: int, side: int, axes: np.ndarray, origin: np.ndarray) -> None:

@@ -56,8 +56,8 @@ def _emissive(canvas: Canvas) -> np.ndarray:
     for polygons, colour, owner in canvas.lamps:
         cv2.fillPoly(layer, polygons, colour, cv2.LINE_8, SHIFT)
         cv2.fillPoly(owners, polygons, owner, cv2.LINE_8, SHIFT)
-    layer[owners != canvas.ids] = 0
-    return layer.astype(np.float32)
+    visible = cv2.compare(owners, canvas.ids, cv2.CMP_EQ)
+    return cv2.bitwise_and(layer, layer, mask=visible).astype(np.float32)
 
 
 def _glow(canvas: Canvas) -> np.ndarray:
@@ -96,7 +96,7 @@ def expose(canvas: Canvas, rng: np.random.Generator) -> np.ndarray:
     offset = np.zeros(3, np.float32)
     if p.weather != "clear":  # flat light: less contrast
         gain *= 0.75
-        offset += 0.25 * image.reshape(-1, 3).mean(0)
+        offset += 0.25 * np.array(cv2.mean(image)[:3], np.float32)
     if p.timeofday == "dusk":
         tint = np.array((0.85, 0.92, 1.08), np.float32)
     elif p.timeofday == "night":

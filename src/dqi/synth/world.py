@@ -41,10 +41,14 @@ def sky(canvas: Canvas, rng: np.random.Generator) -> int:
     column = top * (1 - t) + bottom * t
     offset = int(rng.integers(0, p.width))
     if p.clouds > 0:  # clouds: the part of the field above a threshold set by the cover
-        field = _cloud_field(rows, p.width)[:, offset:offset + p.width]
+        # blended at a quarter of the resolution (clouds are soft), then scaled up
+        small_rows, small_width = max(2, rows // 4), max(2, p.width // 4)
+        field = _cloud_field(small_rows, small_width)[:, offset // 4:offset // 4 + small_width]
         cover = np.clip((field - (1.0 - p.clouds)) * 4.0, 0.0, 0.85)[..., None]
         cloud = np.array(_CLOUD[p.timeofday], np.float32) * (0.75 if p.weather == "rain" else 1.0)
-        canvas.image[:rows] = (column[:, None, :] * (1 - cover) + cloud * cover).astype(np.uint8)
+        small = np.linspace(0, 1, small_rows, dtype=np.float32)[:, None] ** 0.7
+        blend = (top * (1 - small) + bottom * small)[:, None, :] * (1 - cover) + cloud * cover
+        canvas.image[:rows] = cv2.resize(blend, (p.width, rows), interpolation=cv2.INTER_LINEAR).astype(np.uint8)
     else:
         canvas.image[:rows] = column.astype(np.uint8)[:, None, :]
     # The skyline: distant blocks at the horizon, in a hazy tone between sky and grey.

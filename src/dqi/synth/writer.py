@@ -22,9 +22,9 @@ from dqi.errors import ConfigError, DataError
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
 
-GENERATOR_VERSION = "3"  # bump when the same (seed, index, size) would draw a different frame
+GENERATOR_VERSION = "4"  # bump when the same (seed, index, size) would draw a different frame
 # zlib level 1, Huffman coding only, one row filter (Average) instead of trying all five per row:
-# noisy frames come out 3% larger than with the defaults at level 1, and encode 2.5x faster.
+# noisy frames come out 3% larger than when all five are tried, and encode about 1.7x faster.
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
         cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_AVG]
 
