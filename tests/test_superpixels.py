@@ -120,12 +120,12 @@ def test_preprocess_keys_shapes_and_normalisation():
     assert out["pixels"].shape == (3, 32, 32) and out["pixels"].dtype == np.float32
     assert out["sp_features"].shape == (12, 6) and out["sp_size"].shape == (12,) and out["sp_pos"].shape == (12, 2)
     assert out["sp_mask"].dtype == bool and out["sp_mask"].any()
-    resized = cv2.resize(image, (32, 32), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
+    resized = cv2.resize(image, (32, 32), interpolation=cv2.INTER_LINEAR).astype(np.float64) / 255.0
     expected = (resized - np.array(config.mean)) / np.array(config.std)
     np.testing.assert_allclose(out["pixels"], expected.transpose(2, 0, 1), atol=1e-5)
     real = out["sp_mask"]
     # sizes are pixels / (S * S / N) of the segments SLIC makes on the resized image, largest N kept
-    counts = np.bincount(superpixels.slic(cv2.resize(image, (32, 32), interpolation=cv2.INTER_AREA), 12).ravel())
+    counts = np.bincount(superpixels.slic(cv2.resize(image, (32, 32), interpolation=cv2.INTER_LINEAR), 12).ravel())
     np.testing.assert_allclose(np.sort(out["sp_size"][real]), np.sort(counts)[::-1][:12][::-1] / (32 * 32 / 12))
     assert ((out["sp_pos"][real] > 0) & (out["sp_pos"][real] < 1)).all()
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import time
 from dataclasses import dataclass
 
@@ -101,6 +102,15 @@ def check_keys(cls, data: dict, what: str) -> None:
             raise ConfigError(f"unknown key {key!r} in {what}{hint}")
 
 
+@functools.lru_cache(maxsize=16)
+def _normalisation_table(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
+    values = np.arange(256, dtype=np.float32)[None, :]
+    scale = 1.0 / (np.asarray(std, np.float32)[:, None] * 255.0)
+    table = (values - np.asarray(mean, np.float32)[:, None] * 255.0) * scale
+    table.flags.writeable = False
+    return table
+
+
 def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[str, float] | None = None, *,
                bgr: bool = False) -> dict[str, np.ndarray]:
     """Model inputs of one image (see the module docstring for keys and shapes).
@@ -120,21 +130,20 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
     superpixels.check_rgb(image_rgb)
     start = time.perf_counter()
     size = config.image_size
-    interpolation = cv2.INTER_AREA if image_rgb.shape[0] * image_rgb.shape[1] > size * size else cv2.INTER_LINEAR
-    resized = cv2.resize(image_rgb, (size, size), interpolation=interpolation)
+    # Bilinear: OpenCV's INTER_AREA is 10-50x slower when both sides shrink by a non-integer factor.
+    resized = cv2.resize(image_rgb, (size, size), interpolation=cv2.INTER_LINEAR)
     if bgr:
         resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
-    mean = np.asarray(config.mean, np.float32) * 255.0
-    scale = 1.0 / (np.asarray(config.std, np.float32) * 255.0)
-    pixels = ((resized.astype(np.float32) - mean) * scale).transpose(2, 0, 1)
+    planes = np.ascontiguousarray(resized.transpose(2, 0, 1))  # 3 S S, uint8
+    table = _normalisation_table(config.mean, config.std)  # 3 x 256: (v / 255 - mean) / std
+    out = {"pixels": np.stack([np.take(table[c], planes[c]) for c in range(3)])}
     after_resize = time.perf_counter()
-    out = {"pixels": np.ascontiguousarray(pixels, np.float32)}
     after_slic = after_resize
     n = config.n_superpixels
     if n > 0:
         labels = superpixels.slic(resized, n, config.compactness)
         after_slic = time.perf_counter()
-        seg = superpixels.segment_features(resized, labels, n)
+        seg = superpixels.segment_features(resized, labels, n, with_mean_image=config.superpixel_image)
         out["sp_features"] = seg.features
         relative = seg.size / (size * size / n)
         if config.size_bins > 0:

@@ -52,6 +52,7 @@ def backend() -> str:
 
 
 def check_rgb(image_rgb: np.ndarray) -> None:
+    """Raise DataError unless `image_rgb` is a non-empty uint8 (H, W, 3) array."""
     if not isinstance(image_rgb, np.ndarray) or image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 \
             or image_rgb.shape[2] != 3 or image_rgb.shape[0] == 0 or image_rgb.shape[1] == 0:
         shape = getattr(image_rgb, "shape", None)
@@ -123,7 +124,7 @@ class SegmentFeatures:
         centroid: float32 (N, 2): centroid x / width and y / height, pixel centres, in (0, 1).
         mask: bool (N,): True for real segments, False for padding.
         mean_image: float32 (H, W, 3) in [0, 1]: each pixel replaced by its segment's mean colour
-            (all segments, also those dropped by truncation).
+            (all segments, also those dropped by truncation); None when not asked for.
         n_segments: number of segments in the labelling before padding/truncation.
     """
 
@@ -135,7 +136,20 @@ class SegmentFeatures:
     n_segments: int
 
 
-def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: int) -> SegmentFeatures:
+@functools.lru_cache(maxsize=8)
+def _pixel_coordinates(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Column and row index of every pixel in raster order, float64 (H*W,) each (cached per size)."""
+    cols = np.tile(np.arange(width, dtype=np.float64), height)
+    rows = np.repeat(np.arange(height, dtype=np.float64), width)
+    cols.flags.writeable = rows.flags.writeable = False
+    return cols, rows
+
+
+_SQUARES = np.arange(256, dtype=np.float64) ** 2
+
+
+def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: int, *,
+                     with_mean_image: bool = True) -> SegmentFeatures:
     """Mean/std colour, size and centroid of every segment, vectorised with np.bincount.
 
     Segments are kept in label order (SLIC numbers them in raster order of their seeds). When there
@@ -146,6 +160,7 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
         image_rgb: uint8 (H, W, 3) RGB image.
         labels: integer (H, W) labels with values 0..K-1 (as `slic` returns).
         max_segments: N, the number of rows of the result.
+        with_mean_image: also build the (H, W, 3) mean-colour image (else `mean_image` is None).
 
     Returns:
         SegmentFeatures with (N, ...) arrays and the (H, W, 3) mean-colour image.
@@ -161,18 +176,22 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
     count = np.bincount(flat)
     k = count.size
     safe = np.maximum(count, 1).astype(np.float64)
-    pixels = image_rgb.reshape(-1, 3).astype(np.float64) / 255.0
+    pixels = image_rgb.reshape(-1, 3)
     mean = np.empty((k, 3))
     std = np.empty((k, 3))
-    for channel in range(3):  # three channels, not a per-segment loop
+    for channel in range(3):  # three channels, not a per-segment loop; sums in [0, 255] units, exact
         values = pixels[:, channel]
         mean[:, channel] = np.bincount(flat, weights=values, minlength=k) / safe
-        square = np.bincount(flat, weights=values * values, minlength=k) / safe
+        square = np.bincount(flat, weights=np.take(_SQUARES, values), minlength=k) / safe
         std[:, channel] = np.sqrt(np.maximum(square - mean[:, channel] ** 2, 0.0))
-    rows, cols = np.divmod(np.arange(flat.size, dtype=np.float64), width)
+    mean /= 255.0
+    std /= 255.0
+    cols, rows = _pixel_coordinates(height, width)
     cx = (np.bincount(flat, weights=cols, minlength=k) / safe + 0.5) / width
     cy = (np.bincount(flat, weights=rows, minlength=k) / safe + 0.5) / height
-    mean_image = mean.astype(np.float32)[labels]
+    mean_image = None
+    if with_mean_image:
+        mean_image = np.take(mean.astype(np.float32), flat, axis=0).reshape(height, width, 3)
 
     keep = np.arange(k)
     if k > max_segments:  # drop the smallest, keep label order

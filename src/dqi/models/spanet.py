@@ -8,7 +8,7 @@ One configurable model, three presets (see `PRESETS` and docs/spanet.md):
 - `official`: the authors' released code: depth 6, a 6-channel pixel input (RGB plus the superpixel
   mean-colour image), learned lookup tables for size and x/y, head 1024 -> 512 -> 18 concatenated
   with an 18-d superpixel token -> 36 -> 1.
-- `small`: a CPU-sized variant (224 px, width 192, 150 segments).
+- `small`: a CPU-sized variant (192 px, 16-px patches, width 192, depth 3, 128 segments).
 `n_superpixels=0` drops the superpixel branch (the paper's ViT baseline, model name "vit").
 """
 
@@ -110,7 +110,7 @@ PRESETS: dict[str, SPANetConfig] = {
     "small": SPANetConfig(
         preset="small", patch_size=16, dim=192, depth=3, heads=3, mlp_dim=384,
         sp_dim=64, sp_depth=2, sp_heads=4, sp_mlp_dim=128,
-        preprocess=PreprocessConfig(image_size=224, n_superpixels=150)),
+        preprocess=PreprocessConfig(image_size=192, n_superpixels=128)),
 }
 
 
