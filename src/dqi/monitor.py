@@ -9,11 +9,16 @@ noisy, a trend over a fraction of a second is what a planner can act on.
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+from dqi.errors import DataError
+
+__all__ = ["AlarmEvent", "FrameRecord", "MonitorConfig", "Monitor", "LatencyStats", "replay"]
 
 
 @dataclass(frozen=True)
@@ -126,23 +131,44 @@ class Monitor:
         self._last_low: tuple[int, float] | None = None
         self._open: AlarmEvent | None = None
         self.events: list[AlarmEvent] = []
+        self.latency = LatencyStats()
+        self.last_stages: dict[str, float] = {}
 
     @property
     def alarm(self) -> bool:
         return self._open is not None
 
     def update(self, frame_bgr: np.ndarray, timestamp: float, frame_index: int | None = None) -> FrameRecord:
-        """Predict the DQI of one frame and update the state."""
+        """Predict the DQI of one BGR uint8 (H, W, 3) frame and update the state.
+
+        The seconds spent per stage (the predictor's `predict_timed` stages, else "network", and
+        "smoothing") are added to `self.latency` and kept in `self.last_stages`.
+        """
         if self.predictor is None:
             raise ValueError("this Monitor has no predictor; use push_score")
-        score = float(np.asarray(self.predictor.predict([frame_bgr])).reshape(-1)[0])
-        return self.push_score(score, timestamp, frame_index)
+        if hasattr(self.predictor, "predict_timed"):
+            scores, stages = self.predictor.predict_timed([frame_bgr])
+            stages = dict(stages)
+        else:
+            start = time.perf_counter()
+            scores = self.predictor.predict([frame_bgr])
+            stages = {"network": time.perf_counter() - start}
+        scores = np.asarray(scores)
+        if scores.shape != (1,):
+            raise DataError(f"the model returned an output of shape {scores.shape} for one frame; a DQI model "
+                            "returns shape (1,) (is it a dqi export?)")
+        start = time.perf_counter()
+        record = self.push_score(float(scores[0]), timestamp, frame_index)
+        stages["smoothing"] = time.perf_counter() - start
+        self.last_stages = stages
+        self.latency.add(stages)
+        return record
 
     def push_score(self, score: float, timestamp: float, frame_index: int | None = None) -> FrameRecord:
         """Update the state with an already-predicted DQI (frame_index defaults to the next one)."""
         score = float(score)
         if not math.isfinite(score):
-            raise ValueError(f"predicted DQI at t={timestamp} is {score}; the model produced a non-finite value")
+            raise DataError(f"predicted DQI at t={timestamp} is {score}; the model produced a non-finite value")
         self._frame = self._frame + 1 if frame_index is None else int(frame_index)
         self._window.append(score)
         a = self.config.ema
@@ -198,6 +224,39 @@ class Monitor:
         self.events.append(event)
         self._open = None
         return event
+
+
+class LatencyStats:
+    """Per-stage latency samples (seconds) of a stream, summarised at its end.
+
+    Example:
+        >>> stats = LatencyStats()
+        >>> for seconds in (0.010, 0.020, 0.030):
+        ...     stats.add({"network": seconds})
+        >>> round(stats.summary()["network"]["mean_ms"], 3)
+        20.0
+    """
+
+    def __init__(self) -> None:
+        self._samples: dict[str, list[float]] = {}
+
+    def add(self, stages: dict[str, float]) -> None:
+        for name, seconds in stages.items():
+            self._samples.setdefault(name, []).append(float(seconds))
+
+    @property
+    def stages(self) -> list[str]:
+        return list(self._samples)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Per stage: frames, total_s, mean_ms, p50_ms, p95_ms, max_ms."""
+        out = {}
+        for name, samples in self._samples.items():
+            values = np.asarray(samples, np.float64) * 1000.0
+            out[name] = {"frames": int(values.size), "total_s": float(values.sum() / 1000.0),
+                         "mean_ms": float(values.mean()), "p50_ms": float(np.percentile(values, 50)),
+                         "p95_ms": float(np.percentile(values, 95)), "max_ms": float(values.max())}
+        return out
 
 
 def replay(scores: Sequence[float], timestamps: Sequence[float] | None = None,
