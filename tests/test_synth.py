@@ -241,3 +241,25 @@ def test_a_killed_run_leaves_nothing_a_reader_sees_and_is_cleaned_up(tmp_path):
     assert [frame.frame_id for frame in datasets.open_dataset(f"kitti:{out}").frames] == ["000000"]
     generate(out, 2, seed=3, size=SIZE, progress=False)
     assert not stale.exists() and (out / "image_2" / "000001.png").exists()
+
+
+def test_every_label_agrees_with_its_object_drawn_alone():
+    """In full scenes: what a nearer thing hides only shrinks an object's box, and a fully visible
+    object has exactly the box it has when drawn alone."""
+    checked = 0
+    for index in range(4):
+        params = sample_scene(np.random.default_rng([11, index]), SIZE)
+        _, labels = render_scene(params)
+        by_location = {obj.location: obj for obj in params.objects}
+        for label in labels:
+            if label.kind == "DontCare":
+                continue
+            _, alone = render_scene(_bare(params, [by_location[label.location]]))
+            assert len(alone) == 1 and alone[0].kind == label.kind
+            box, whole = label.box, alone[0].box
+            assert whole[0] <= box[0] and whole[1] <= box[1] and box[2] <= whole[2] and box[3] <= whole[3]
+            assert label.truncation == alone[0].truncation and 0 < label.visible_fraction <= 1
+            if label.visible_fraction == 1:
+                assert box == whole and label.occlusion == 0
+            checked += 1
+    assert checked >= 10
