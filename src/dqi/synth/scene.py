@@ -225,6 +225,152 @@ def _vehicle(rng, kind, dims, xz, ry) -> SceneObject:
                        stride=round(float(rng.random()), 3))
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """Where things may stand: kerb lines, sidewalk width and the junction's gap in z (metres)."""
+
+    left: float
+    right: float
+    sidewalk: float
+    gap: tuple[float, float]  # (-1, -1) without a junction
+
+    def in_gap(self, z0: float, z1: float) -> bool:
+        return z0 < self.gap[1] and self.gap[0] < z1
+
+
+def _parked(rng, layout: _Layout, objects: list[SceneObject]) -> None:
+    """Parked vehicles along both kerbs: the near ones are cut by the frame border."""
+    for side, kerb in ((-1, layout.left), (1, layout.right)):
+        z = float(rng.uniform(3.0, 9.0))
+        while z < 70:
+            if rng.random() >= 0.45:
+                z += float(rng.uniform(4, 14))
+                continue
+            kind = str(rng.choice(["Car", "Van", "Truck"], p=[0.78, 0.16, 0.06]))
+            dims = _dims(rng, kind)
+            zc = z + dims[2] / 2
+            if layout.in_gap(z - 0.5, zc + dims[2] / 2 + 0.5):
+                z = layout.gap[1] + 0.5
+                continue
+            x = kerb - side * (dims[1] / 2 + 0.3)
+            ry = float(rng.choice([-1.0, 1.0])) * math.pi / 2 + float(rng.normal(0, 0.05))
+            parked = _vehicle(rng, kind, dims, (x, zc), ry)
+            if _fits(parked, objects, 0.3):  # not on top of a car driving in the outer lane
+                objects.append(parked)
+            z = zc + dims[2] / 2 + float(rng.uniform(0.8, 4.0))
+
+
+def _people(rng, layout: _Layout, objects: list[SceneObject]) -> None:
+    """Pedestrians on the sidewalks and crossing the road, cyclists by the kerb or beside parked cars."""
+    left, right = layout.left, layout.right
+    for _ in range(int(rng.poisson(3.0))):
+        side = float(rng.choice([-1.0, 1.0]))
+        kerb = right if side > 0 else left
+        crossing = rng.random() < 0.15
+        if crossing:
+            x = float(rng.uniform(left, right))
+        else:
+            x = kerb + side * float(rng.uniform(0.6, layout.sidewalk - 0.3))
+        z = _distance(rng, 4.0, 70.0)
+        ry = float(rng.choice([-1.0, 1.0])) * (0.0 if crossing else math.pi / 2) + float(rng.normal(0, 0.3))
+        person = SceneObject("Pedestrian", _dims(rng, "Pedestrian"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
+                             round(math.remainder(ry, 2 * math.pi), 3), _colour(rng, _CLOTHES, 25),
+                             _colour(rng, _CLOTHES, 25), _colour(rng, _SKIN, 8), float(rng.random()))
+        if _fits(person, objects, 0.1):
+            objects.append(person)
+    for _ in range(int(rng.poisson(1.6))):
+        towards = rng.random() < 0.3
+        kerb = left if towards else right
+        x = kerb - (-1 if towards else 1) * float(rng.uniform(0.6, 3.0))
+        z = _distance(rng, 5.0, 80.0)
+        ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.08))
+        rider = SceneObject("Cyclist", _dims(rng, "Cyclist"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
+                            round(ry, 3), _colour(rng, _CLOTHES, 25), _colour(rng, _VEHICLE_COLOURS, 20),
+                            _colour(rng, _SKIN, 8), float(rng.random()))
+        if _fits(rider, objects, 0.2):
+            objects.append(rider)
+
+
+def _crossing_traffic(rng, cross_street: float, objects: list[SceneObject]) -> None:
+    """Side views: traffic on the crossing street, both directions."""
+    for _ in range(int(rng.integers(1, 4))):
+        kind = str(rng.choice(["Car", "Van", "Truck", "Bus"], p=[0.7, 0.12, 0.1, 0.08]))
+        dims = _dims(rng, kind)
+        heading = float(rng.choice([0.0, math.pi]))
+        z = cross_street + (-1.8 if heading == 0.0 else 1.8)
+        vehicle = _vehicle(rng, kind, dims, (float(rng.uniform(-30, 30)), z),
+                           math.remainder(heading + float(rng.normal(0, 0.05)), 2 * math.pi))
+        if _fits(vehicle, objects):
+            objects.append(vehicle)
+
+
+_FACADES = np.array([(150, 160, 170), (90, 110, 140), (200, 205, 210), (70, 80, 90), (110, 140, 170), (160, 150, 120)])
+_WINDOWS = np.array([(90, 70, 50), (120, 110, 100), (60, 60, 60)])
+_LEAVES = np.array([(40, 110, 50), (30, 90, 60), (50, 130, 90), (30, 70, 40)])
+
+
+def _buildings(rng, layout: _Layout) -> list[Building]:
+    """Rows of buildings behind both sidewalks, with a gap at the junction; sometimes an open field."""
+    buildings: list[Building] = []
+    for side, kerb in ((-1, layout.left), (1, layout.right)):
+        if rng.random() < 0.12:
+            continue  # an open field on this side
+        x = kerb + side * (layout.sidewalk + float(rng.uniform(0.5, 6.0)))
+        z = float(rng.uniform(-5.0, 5.0))
+        while z < 160:
+            length = float(rng.uniform(8, 35))
+            if layout.in_gap(z, z + length):
+                if z < layout.gap[0] - 4:
+                    length = layout.gap[0] - z
+                else:
+                    z = layout.gap[1]
+                    continue
+            floors = int(rng.integers(1, 9))
+            storey = float(rng.uniform(2.8, 3.5))
+            columns = max(1, int(length / rng.uniform(2.5, 4.5)))
+            lit = tuple(bool(v) for v in rng.random(floors * columns) < rng.uniform(0.1, 0.6))
+            buildings.append(Building(side, round(x + side * float(rng.uniform(0, 3)), 2), round(z, 2),
+                                      round(z + length, 2), round(floors * storey + float(rng.uniform(0.5, 2)), 2),
+                                      _colour(rng, _FACADES, 20), _colour(rng, _WINDOWS, 10), floors, columns, lit))
+            z += length + float(rng.uniform(0, 6) if rng.random() < 0.5 else 0)
+    return buildings
+
+
+def _trees(rng, layout: _Layout) -> list[Tree]:
+    trees = []
+    for side, kerb in ((-1, layout.left), (1, layout.right)):
+        z = float(rng.uniform(4, 15))
+        while z < 100:
+            if rng.random() < 0.5 and not layout.in_gap(z - 2.5, z + 2.5):
+                tall = float(rng.uniform(3.5, 9))
+                trees.append(Tree(round(kerb + side * float(rng.uniform(0.8, layout.sidewalk)), 2), round(z, 2),
+                                  round(tall, 2), round(float(rng.uniform(0.2, 0.33)) * tall, 2),
+                                  _colour(rng, _LEAVES, 12)))
+            z += float(rng.uniform(6, 20))
+    return trees
+
+
+def _poles(rng, layout: _Layout) -> list[Pole]:
+    """Street lights along one side, and a few sign posts and bollards."""
+    poles = []
+    spacing = float(rng.uniform(18, 35))
+    lamp_side = float(rng.choice([-1.0, 1.0]))
+    z = float(rng.uniform(3, spacing))
+    while z < 140:
+        kerb = layout.right if lamp_side > 0 else layout.left
+        if not layout.in_gap(z - 1, z + 1):
+            poles.append(Pole(round(kerb + lamp_side * 0.5, 2), round(z, 2), round(float(rng.uniform(6.5, 8.5)), 2),
+                              True))
+        z += spacing
+    for _ in range(int(rng.integers(0, 4))):
+        side = float(rng.choice([-1.0, 1.0]))
+        kerb = layout.right if side > 0 else layout.left
+        z, tall = float(rng.uniform(4, 60)), float(rng.uniform(1.0, 3.0))
+        if not layout.in_gap(z - 1, z + 1):
+            poles.append(Pole(round(kerb + side * 0.4, 2), round(z, 2), round(tall, 2), False))
+    return poles
+
+
 def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -> SceneParams:
     """Draw the parameters of one driving scene.
 
@@ -245,124 +391,20 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
     sidewalk = float(rng.uniform(2.0, 4.5))
     road_tint = float(rng.uniform(0.75, 1.25))
     sun = float(rng.choice([-1.0, 1.0]))
-    left, right = -(ego_lane + 0.5) * lane_width, -(ego_lane + 0.5) * lane_width + lanes * lane_width
-
+    left = -(ego_lane + 0.5) * lane_width
+    right = left + lanes * lane_width
     cross_street = float(rng.uniform(18.0, 60.0)) if rng.random() < 0.3 else 0.0
-    gap = (cross_street - 5.0, cross_street + 5.0) if cross_street else (-1.0, -1.0)
-
-    def in_gap(z0: float, z1: float) -> bool:
-        return z0 < gap[1] and gap[0] < z1
+    layout = _Layout(left, right, sidewalk, (cross_street - 5.0, cross_street + 5.0) if cross_street else (-1.0, -1.0))
 
     objects: list[SceneObject] = []
     _place_traffic(rng, (lanes, ego_lane, lane_width, left, right), objects)
-    # Parked vehicles along both kerbs: the near ones are cut by the frame border.
-    for side, kerb in ((-1, left), (1, right)):
-        z = float(rng.uniform(3.0, 9.0))
-        while z < 70:
-            if rng.random() < 0.45:
-                kind = str(rng.choice(["Car", "Van", "Truck"], p=[0.78, 0.16, 0.06]))
-                dims = _dims(rng, kind)
-                zc = z + dims[2] / 2
-                if in_gap(z - 0.5, zc + dims[2] / 2 + 0.5):
-                    z = gap[1] + 0.5
-                    continue
-                x = kerb - side * (dims[1] / 2 + 0.3)
-                ry = float(rng.choice([-1.0, 1.0])) * math.pi / 2 + float(rng.normal(0, 0.05))
-                parked = _vehicle(rng, kind, dims, (x, zc), ry)
-                if _fits(parked, objects, 0.3):  # not on top of a car driving in the outer lane
-                    objects.append(parked)
-                z = zc + dims[2] / 2 + float(rng.uniform(0.8, 4.0))
-            else:
-                z += float(rng.uniform(4, 14))
-    # Pedestrians on the sidewalks and crossing, cyclists by the kerb.
-    for _ in range(int(rng.poisson(3.0))):
-        side = float(rng.choice([-1.0, 1.0]))
-        kerb = right if side > 0 else left
-        crossing = rng.random() < 0.15
-        x = float(rng.uniform(left, right)) if crossing else kerb + side * float(rng.uniform(0.6, sidewalk - 0.3))
-        z = _distance(rng, 4.0, 70.0)
-        ry = float(rng.choice([-1.0, 1.0])) * (0.0 if crossing else math.pi / 2) + float(rng.normal(0, 0.3))
-        person = SceneObject("Pedestrian", _dims(rng, "Pedestrian"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
-                             round(math.remainder(ry, 2 * math.pi), 3), _colour(rng, _CLOTHES, 25),
-                             _colour(rng, _CLOTHES, 25), _colour(rng, _SKIN, 8), float(rng.random()))
-        if _fits(person, objects, 0.1):
-            objects.append(person)
-    for _ in range(int(rng.poisson(1.6))):
-        towards = rng.random() < 0.3
-        kerb = left if towards else right
-        x = kerb - (-1 if towards else 1) * float(rng.uniform(0.6, 3.0))  # by the kerb or beside parked cars
-        z = _distance(rng, 5.0, 80.0)
-        ry = (math.pi / 2 if towards else -math.pi / 2) + float(rng.normal(0, 0.08))
-        rider = SceneObject("Cyclist", _dims(rng, "Cyclist"), (round(x, 2), CAMERA_HEIGHT, round(z, 2)),
-                            round(ry, 3), _colour(rng, _CLOTHES, 25), _colour(rng, _VEHICLE_COLOURS, 20),
-                            _colour(rng, _SKIN, 8), float(rng.random()))
-        if _fits(rider, objects, 0.2):
-            objects.append(rider)
-    if cross_street:  # side views: traffic on the crossing street, both directions
-        for _ in range(int(rng.integers(1, 4))):
-            kind = str(rng.choice(["Car", "Van", "Truck", "Bus"], p=[0.7, 0.12, 0.1, 0.08]))
-            dims = _dims(rng, kind)
-            heading = float(rng.choice([0.0, math.pi]))
-            z = cross_street + (-1.8 if heading == 0.0 else 1.8)
-            vehicle = _vehicle(rng, kind, dims, (float(rng.uniform(-30, 30)), z),
-                               math.remainder(heading + float(rng.normal(0, 0.05)), 2 * math.pi))
-            if _fits(vehicle, objects):
-                objects.append(vehicle)
-
-
-    buildings: list[Building] = []
-    for side, kerb in ((-1, left), (1, right)):
-        if rng.random() < 0.12:
-            continue  # an open field on this side
-        x = kerb + side * (sidewalk + float(rng.uniform(0.5, 6.0)))
-        z = float(rng.uniform(-5.0, 5.0))
-        while z < 160:
-            length = float(rng.uniform(8, 35))
-            if in_gap(z, z + length):
-                if z < gap[0] - 4:
-                    length = gap[0] - z
-                else:
-                    z = gap[1]
-                    continue
-            floors = int(rng.integers(1, 9))
-            storey = float(rng.uniform(2.8, 3.5))
-            columns = max(1, int(length / rng.uniform(2.5, 4.5)))
-            lit = tuple(bool(v) for v in rng.random(floors * columns) < rng.uniform(0.1, 0.6))
-            building = Building(side, round(x + side * float(rng.uniform(0, 3)), 2), round(z, 2), round(z + length, 2),
-                                round(floors * storey + float(rng.uniform(0.5, 2)), 2),
-                                _colour(rng, np.array([(150, 160, 170), (90, 110, 140), (200, 205, 210),
-                                                       (70, 80, 90), (110, 140, 170), (160, 150, 120)]), 20),
-                                _colour(rng, np.array([(90, 70, 50), (120, 110, 100), (60, 60, 60)]), 10),
-                                floors, columns, lit)
-            buildings.append(building)
-            z += length + float(rng.uniform(0, 6) if rng.random() < 0.5 else 0)
-    trees = []
-    for side, kerb in ((-1, left), (1, right)):
-        z = float(rng.uniform(4, 15))
-        while z < 100:
-            if rng.random() < 0.5 and not in_gap(z - 2.5, z + 2.5):
-                tall = float(rng.uniform(3.5, 9))
-                trees.append(Tree(round(kerb + side * float(rng.uniform(0.8, sidewalk)), 2), round(z, 2),
-                                  round(tall, 2), round(float(rng.uniform(0.2, 0.33)) * tall, 2),
-                                  _colour(rng, np.array([(40, 110, 50), (30, 90, 60), (50, 130, 90), (30, 70, 40)]),
-                                          12)))
-            z += float(rng.uniform(6, 20))
-    poles = []
-    spacing = float(rng.uniform(18, 35))
-    lamp_side = float(rng.choice([-1.0, 1.0]))
-    z = float(rng.uniform(3, spacing))
-    while z < 140:
-        kerb = right if lamp_side > 0 else left
-        if not in_gap(z - 1, z + 1):
-            poles.append(Pole(round(kerb + lamp_side * 0.5, 2), round(z, 2), round(float(rng.uniform(6.5, 8.5)), 2),
-                              True))
-        z += spacing
-    for _ in range(int(rng.integers(0, 4))):  # sign posts and bollards
-        side = float(rng.choice([-1.0, 1.0]))
-        kerb = right if side > 0 else left
-        z, tall = float(rng.uniform(4, 60)), float(rng.uniform(1.0, 3.0))
-        if not in_gap(z - 1, z + 1):
-            poles.append(Pole(round(kerb + side * 0.4, 2), round(z, 2), round(tall, 2), False))
+    _parked(rng, layout, objects)
+    _people(rng, layout, objects)
+    if cross_street:
+        _crossing_traffic(rng, cross_street, objects)
+    buildings = _buildings(rng, layout)
+    trees = _trees(rng, layout)
+    poles = _poles(rng, layout)
     skyline = tuple(round(float(v), 3) for v in rng.uniform(0.0, 1.0, 24))
     clouds = float(rng.uniform(*{"clear": (0.0, 0.45), "overcast": (0.6, 0.95), "rain": (0.75, 1.0)}[weather]))
     return SceneParams(width, height, timeofday, weather, exposure, noise, motion_blur, blur_angle, lanes, ego_lane,
