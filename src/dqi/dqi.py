@@ -243,7 +243,7 @@ def object_map(image: np.ndarray, detections: Boxes, counted: np.ndarray | None 
 
 
 def compute_dqi(image: np.ndarray, detections: Boxes, ground_truth: GroundTruth | None, *, mode: str = "tp",
-                iou: float = 0.5, class_agnostic: bool = False) -> DQIRecord:
+                iou: float = 0.5, class_agnostic: bool = False, threads: int | None = None) -> DQIRecord:
     """DQI of one frame (paper eq. 1) with both of its terms and the frame's detection statistics.
 
     Args:
@@ -253,6 +253,7 @@ def compute_dqi(image: np.ndarray, detections: Boxes, ground_truth: GroundTruth 
         mode: "tp" counts the true positives only (the paper's), "all" every detection.
         iou: IoU threshold of a true positive and of an ignore-region match.
         class_agnostic: match across classes.
+        threads: threads of the saliency map (`dqi.saliency.fine_grained`); pass 1 inside a process pool.
 
     Returns:
         DQIRecord on the [0, 255] saliency scale; `stats` is None in mode "all" without ground truth.
@@ -262,7 +263,7 @@ def compute_dqi(image: np.ndarray, detections: Boxes, ground_truth: GroundTruth 
     counted, matching = counted_detections(detections, ground_truth, mode=mode, iou=iou,
                                            class_agnostic=class_agnostic)
     height, width = image.shape[:2]
-    saliency_term = 255.0 * float(fine_grained(image).astype(np.float64).mean())
+    saliency_term = 255.0 * float(fine_grained(image, threads=threads).mean(dtype=np.float64))
     # mean(O) = sum_i c_i * 255 * sum(crop saliency_i) / (H W): the same as adding into O, without the map.
     object_sum = 0.0
     n_counted = 0
@@ -270,7 +271,8 @@ def compute_dqi(image: np.ndarray, detections: Boxes, ground_truth: GroundTruth 
         x1, y1, x2, y2 = integer_box(box, width, height)
         if x2 <= x1 or y2 <= y1:
             continue
-        object_sum += float(score) * 255.0 * float(fine_grained(image[y1:y2, x1:x2]).astype(np.float64).sum())
+        crop = fine_grained(image[y1:y2, x1:x2], threads=threads)
+        object_sum += float(score) * 255.0 * float(crop.sum(dtype=np.float64))
         n_counted += 1
     object_term = object_sum / (height * width)
     stats = None

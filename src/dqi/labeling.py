@@ -79,6 +79,7 @@ class _Job:
     dataset: str
     attribute_names: tuple[str, ...]
     settings_hash: str
+    threads: int | None  # saliency threads per worker: 1 when several workers share the cores
 
 
 def settings_hash(*, mode: str, iou: float, class_agnostic: bool, dataset_name: str, class_map: ClassMap,
@@ -121,7 +122,8 @@ def _label_block(job: _Job, block: list[tuple[Frame, GroundTruth, Boxes]]) -> li
                                       "unreadable image (missing, truncated or not an image)"))
             continue
         try:
-            record = compute_dqi(image, boxes, truth, mode=job.mode, iou=job.iou, class_agnostic=job.class_agnostic)
+            record = compute_dqi(image, boxes, truth, mode=job.mode, iou=job.iou, class_agnostic=job.class_agnostic,
+                                 threads=job.threads)
         except DataError as error:
             results.append(FrameError(frame.frame_id, frame.image_path, str(error)))
             continue
@@ -280,8 +282,10 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     attribute_names = tuple(dataset.attribute_names)
     digest = settings_hash(mode=mode, iou=iou, class_agnostic=class_agnostic, dataset_name=dataset.name,
                            class_map=class_map, detections=detections)
+    workers = workers or default_workers()
     job = _Job(mode=mode, iou=float(iou), class_agnostic=bool(class_agnostic), dataset=dataset.name,
-               attribute_names=attribute_names, settings_hash=digest)
+               attribute_names=attribute_names, settings_hash=digest,
+               threads=None if backend == "local" and workers == 1 else 1)
     errors_path = Path(errors_path) if errors_path is not None else out.with_name(out.stem + ".errors.csv")
 
     journal = Journal(out)
@@ -317,7 +321,6 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     n_computed = 0
     bar_label_errors = 0
     last_flush = time.monotonic()
-    workers = workers or default_workers()
     from tqdm import tqdm
 
     bar = tqdm(total=len(dataset.frames), initial=n_resumed, unit="frame", desc="dqi label", disable=not progress,
