@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -117,22 +120,33 @@ def test_eval_command_matches_best_epoch(trained_run, toy_labels, capsys):
     assert json.loads(out.read_text())["n"] == 40
 
 
-def test_resume_equals_uninterrupted(toy_labels, tmp_path):
+def test_killed_run_resumes_to_the_uninterrupted_result(toy_labels, tmp_path):
     straight = train(tiny_config(toy_labels, tmp_path / "straight", epochs=2))
-    config = tiny_config(toy_labels, tmp_path / "resumed", epochs=2)
-    Trainer(config).run(stop_after_epochs=1)
-    assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)["epoch"] == 1
+    # The same run as a `dqi train` process, killed (SIGKILL) as soon as its first epoch is saved.
+    config = tiny_config(toy_labels, tmp_path / "killed", epochs=2).to_dict()
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump({k: v for k, v in config.items() if k not in ("labels", "out")}))
+    process = subprocess.Popen([sys.executable, "-m", "dqi.cli", "train", "--labels", str(toy_labels), "--out",
+                                str(tmp_path / "killed"), "--config", str(tmp_path / "run.yaml")],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = tmp_path / "killed" / "last.pt"
+    deadline = time.monotonic() + 120
+    while not last.is_file() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    process.kill()
+    process.wait()
+    killed_at = torch.load(last, weights_only=True)["epoch"]
+    assert killed_at == 1
     # Resume with a DataLoader worker: superpixels then come from a worker process; same result.
-    Trainer(tiny_config(toy_labels, tmp_path / "resumed", epochs=2, resume=True, workers=1)).run()
+    train(tiny_config(toy_labels, tmp_path / "killed", epochs=2, resume=True, workers=1))
     a = torch.load(straight / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
+    b = torch.load(last, weights_only=True)
     assert a["state_dict"].keys() == b["state_dict"].keys()
     for key in a["state_dict"]:
         assert torch.equal(a["state_dict"][key], b["state_dict"][key]), key
     assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 12
     columns = ["epoch", "lr", "train_loss", "val_srcc", "val_rmse"]
     pd.testing.assert_frame_equal(pd.read_csv(straight / "metrics.csv")[columns],
-                                  pd.read_csv(tmp_path / "resumed" / "metrics.csv")[columns])
+                                  pd.read_csv(tmp_path / "killed" / "metrics.csv")[columns])
 
 
 def test_lr_schedule_start_and_end(toy_labels, tmp_path):
