@@ -106,7 +106,7 @@ def check_keys(cls, data: dict, what: str) -> None:
 def _normalisation_table(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
     values = np.arange(256, dtype=np.float32)[None, :]
     scale = 1.0 / (np.asarray(std, np.float32)[:, None] * 255.0)
-    table = (values - np.asarray(mean, np.float32)[:, None] * 255.0) * scale
+    table = np.ascontiguousarray((values - np.asarray(mean, np.float32)[:, None] * 255.0) * scale)
     table.flags.writeable = False
     return table
 
@@ -136,7 +136,10 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
         resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
     planes = np.ascontiguousarray(resized.transpose(2, 0, 1))  # 3 S S, uint8
     table = _normalisation_table(config.mean, config.std)  # 3 x 256: (v / 255 - mean) / std
-    out = {"pixels": np.stack([np.take(table[c], planes[c]) for c in range(3)])}
+    pixels = np.empty((3, size, size), np.float32)
+    for channel in range(3):  # a table look-up: 5-10x faster than float arithmetic or np.take
+        cv2.LUT(planes[channel], table[channel], dst=pixels[channel])
+    out = {"pixels": pixels}
     after_resize = time.perf_counter()
     after_slic = after_resize
     n = config.n_superpixels

@@ -145,7 +145,7 @@ def _pixel_coordinates(height: int, width: int) -> tuple[np.ndarray, np.ndarray]
     return cols, rows
 
 
-_SQUARES = np.arange(256, dtype=np.float64) ** 2
+_POWERS = np.stack([np.arange(256.0), np.arange(256.0) ** 2], axis=1)  # 256 x 2: v, v^2
 
 
 def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: int, *,
@@ -179,11 +179,14 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
     pixels = image_rgb.reshape(-1, 3)
     mean = np.empty((k, 3))
     std = np.empty((k, 3))
-    for channel in range(3):  # three channels, not a per-segment loop; sums in [0, 255] units, exact
-        values = pixels[:, channel]
-        mean[:, channel] = np.bincount(flat, weights=values, minlength=k) / safe
-        square = np.bincount(flat, weights=np.take(_SQUARES, values), minlength=k) / safe
-        std[:, channel] = np.sqrt(np.maximum(square - mean[:, channel] ** 2, 0.0))
+    base = flat.astype(np.int64) * 256
+    for channel in range(3):  # three channels, not a per-segment loop
+        # a (K, 256) histogram of each segment's values: sums of v and v^2 exactly, and an
+        # unweighted bincount is about twice as fast as two weighted ones
+        histogram = np.bincount(base + pixels[:, channel], minlength=k * 256).reshape(k, 256)
+        sums = histogram @ _POWERS  # K x 2: sum v, sum v^2 in [0, 255] units
+        mean[:, channel] = sums[:, 0] / safe
+        std[:, channel] = np.sqrt(np.maximum(sums[:, 1] / safe - mean[:, channel] ** 2, 0.0))
     mean /= 255.0
     std /= 255.0
     cols, rows = _pixel_coordinates(height, width)
