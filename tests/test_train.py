@@ -201,6 +201,9 @@ def test_cli_config_file_and_errors(toy_labels, tmp_path, capsys):
     assert main([*args, "--resume", "--lr", "5e-3"]) == 2  # a resume must not change the recipe
     assert "lr 0.002 -> 0.005" in capsys.readouterr().err
     assert main([*args, "--resume", "--lr", "2e-3", "--workers", "1"]) == 0  # finished: nothing to do
+    (out / "last.pt").write_bytes(b"truncated")
+    assert main([*args, "--resume", "--lr", "2e-3"]) == 2
+    assert "last.pt: not a readable checkpoint" in capsys.readouterr().err
     (tmp_path / "bad.yaml").write_text("epochs: 1\nlearning_rate: 0.1\n")
     assert main(["train", "--labels", str(toy_labels), "--out", str(tmp_path / "r2"),
                  "--config", str(tmp_path / "bad.yaml")]) == 2

@@ -383,7 +383,13 @@ class Trainer:
         (self.out / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
 
     def _load(self, path: Path) -> None:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        from dqi.models.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(path)  # weights_only=True; DataError naming the file when corrupt
+        missing = [key for key in ("train_config", "optimizer", "scheduler", "scaler", "rng", "epoch", "best_srcc",
+                                   "history") if key not in checkpoint]
+        if missing:
+            raise DataError(f"not a `dqi train` checkpoint, cannot resume: missing {', '.join(missing)}", path)
         saved = checkpoint["train_config"]
         changed = sorted(key for key, value in self.config.to_dict().items()
                          if key not in _RESUMABLE_CHANGES and saved.get(key) != value)
@@ -391,6 +397,9 @@ class Trainer:
             raise ConfigError(f"cannot resume {self.out}: settings differ from the run's: "
                               + ", ".join(f"{key} {saved.get(key)!r} -> {getattr(self.config, key)!r}"
                                           for key in changed))
+        if checkpoint["config"] != self.model.config.to_dict():
+            raise DataError("the model these settings build differs from the checkpoint's (was dqi.models changed?)",
+                            path)
         self.model.load_state_dict(checkpoint["state_dict"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
         self.scheduler.load_state_dict(checkpoint["scheduler"])
