@@ -19,9 +19,9 @@ function, or a `functools.partial` of one.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Callable, Iterable, Iterator
-from itertools import islice
 from typing import TypeVar
 
 from dqi.errors import ConfigError, DQIError
@@ -49,7 +49,7 @@ def blocks_of(items: Iterable[T], block_size: int) -> Iterator[list[T]]:
     if block_size < 1:
         raise ConfigError(f"block_size must be >= 1, got {block_size}")
     iterator = iter(items)
-    while block := list(islice(iterator, block_size)):
+    while block := list(itertools.islice(iterator, block_size)):
         yield block
 
 
@@ -169,14 +169,18 @@ def _map_ray(fn, blocks, *, workers, max_in_flight, ray_address, initializer, ma
         in_flight = max_in_flight or 2 * cpus
         task = ray.remote(_run_block).options(num_cpus=1, max_retries=max_retries, retry_exceptions=False)
         fn_ref = ray.put(fn)  # shipped once, not once per block
-        for block in blocks:
-            pending.append(task.remote(fn_ref, initializer, block))
-            if len(pending) >= in_flight:
+        crashed = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError)
+        for block in itertools.chain(blocks, [None]):
+            if block is not None:
+                pending.append(task.remote(fn_ref, initializer, block))
+            while pending and (block is None or len(pending) >= in_flight):
                 done, pending = ray.wait(pending, num_returns=1)
-                yield from ray.get(done)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield from ray.get(done)
+                try:
+                    result = ray.get(done[0])
+                except crashed as error:
+                    raise WorkerDied(f"a block failed {max_retries + 1} times because its Ray worker died "
+                                     f"({type(error).__name__}); finished work is kept, run again to resume") from error
+                yield result
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)
