@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev,yolo]'
+	$(BIN)/pip install -q -e '.[dev,yolo,ray]'
 	$(BIN)/pip install -q cython==3.3.2
 	-$(BIN)/pip install -q --no-build-isolation fast-slic==0.4.0
 	# Another OpenCV wheel removes cv2.saliency silently: end with contrib as the only OpenCV.
