@@ -75,7 +75,7 @@ def average_precision(detections: list[Boxes], truths: list[GroundTruth], *, iou
             if best >= 0 and candidates[best] >= iou:
                 taken[best] = True
                 records.append((float(det_scores[i]), True))
-            elif (covered.shape[1] and covered[i].max() >= 0.5) or det_heights[i] < min_height:
+            elif (covered.shape[1] and covered[i].max() >= 0.5) or (min_height > 0 and det_heights[i] < min_height):
                 continue
             else:
                 records.append((float(det_scores[i]), False))
