@@ -49,11 +49,11 @@ class DemoConfig:
     scenes: int = 320
     size: str = "621x188"
     seed: int = 0
-    epochs: int = 8
+    epochs: int = 6
     batch_size: int = 16
     lr: float = 5e-4
     lr_min: float = 1e-5
-    artifact_frames: int = 32
+    artifact_frames: int = 12
     artifacts: str = "fog,darken,brighten,speed"
     levels: str = "0:1:0.25"
     workers: int = 2

@@ -199,7 +199,8 @@ def _training_section(runs: list[Path], workdir: Path) -> Section | None:
                    and epochs and all(isinstance(r[i], (int, float)) for r in epochs)]
         if epochs and numeric:
             x = [r[header.index("epoch")] for r in epochs] if "epoch" in header else list(range(1, len(epochs) + 1))
-            series = {header[i]: [r[i] for r in epochs] for i in numeric if header[i].lower() not in ("lr", "time_s")}
+            series = {header[i]: [r[i] for r in epochs] for i in numeric
+                      if header[i].lower() != "lr" and not any(w in header[i].lower() for w in ("second", "time"))}
             png = plots.training_curves(x, series, workdir / f"curves_{len(details)}.png", title=run.name)
             details.append(image_html(png, f"training curves of {run}"))
         if config:

@@ -34,8 +34,9 @@ def attribute_groups(values):
 
     numeric = pd.to_numeric(values, errors="coerce")
     if numeric.notna().all() and numeric.nunique() > _MAX_LEVELS:
-        bins = pd.qcut(numeric, 5, duplicates="drop")
-        return bins.map(lambda interval: f"{interval.left:.3g}..{interval.right:.3g}").astype(str)
+        codes, edges = pd.qcut(numeric, 5, labels=False, retbins=True, duplicates="drop")
+        names = [f"q{i + 1}: {edges[i]:.3g}..{edges[i + 1]:.3g}" for i in range(len(edges) - 1)]
+        return codes.map(lambda code: names[int(code)]).astype(str)  # "q1: ..." sorts in value order
     return values.astype(str)
 
 

@@ -1,0 +1,63 @@
+from __future__ import annotations
+
+import json
+import re
+
+import pandas as pd
+import pytest
+
+from dqi.cli import main
+from dqi.detectors.default_model import DEFAULT_WEIGHTS
+
+TINY = ["--scenes", "12", "--size", "160x64", "--epochs", "1", "--batch-size", "4", "--image-size", "64",
+        "--artifact-frames", "2", "--artifacts", "fog,darken", "--levels", "0,1", "--workers", "1"]
+
+
+def test_demo_stops_at_once_when_the_detector_weights_are_missing(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--detector", f"default:{tmp_path / 'missing.pt'}", *TINY]) == 2
+    error = capsys.readouterr().err
+    assert "missing.pt" in error and "dqi train-detector" in error
+    assert not (out / "world").exists()  # it failed before doing any work
+
+
+@pytest.fixture
+def detector_spec(tmp_path) -> str:
+    """The trained default detector when the checkout has it, else the same FCOS model untrained
+    (written here), so the pipeline runs end to end either way."""
+    if DEFAULT_WEIGHTS.is_file():
+        return "default"
+    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+
+    config = DefaultDetectorConfig()
+    path = tmp_path / "untrained_detector.pt"
+    save_checkpoint(path, build_model(config), config)
+    return f"default:{path}"
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert f"report: {out / 'report.html'}" in printed and "spanet_small" in printed and "vit_small" in printed
+    for name in ("spanet_small", "vit_small"):
+        result = json.loads((out / "runs" / name / "eval.json").read_text())
+        assert set(result["metrics"]) >= {"r2", "srcc", "plcc"} and result["n"] >= 2
+    levels = pd.read_csv(out / "studies" / "artifacts" / "levels.csv")
+    assert set(levels.artifact) == {"fog", "darken"} and set(levels.level) == {0.0, 1.0}
+    assert levels.pred_mean.notna().all()  # SPA-NET's prediction under each artifact
+    # The artifact study used held-out frames only.
+    split = pd.read_csv(out / "runs" / "spanet_small" / "split.csv", dtype=str)
+    frames = pd.read_csv(out / "studies" / "artifacts" / "frames.csv", dtype={"frame_id": str})
+    assert set(frames.frame_id) <= set(split[split.split == "val"].frame_id)
+    page = (out / "report.html").read_text()
+    assert not re.search(r"(?:src|href)\s*=\s*['\"](?:https?:)?//", page)
+    for text in ("spanet_small", "vit_small", "artifacts study", "stats study", "validate study", "show study"):
+        assert text in page
+    commands = (out / "commands.txt").read_text().splitlines()
+    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", "train", "eval", "train", "eval",
+                                                "stats", "validate", "show", "artifacts", "report"]
+    # A second run finds every step done and only rewrites the report.
+    assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
+    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 11
