@@ -2,7 +2,8 @@
 
 Per preset: torch and onnxruntime (fp32 and dynamic int8), time per stage (resize + normalise,
 superpixels, segment features, network), frames/s against the targets of the SPA-NET issue
-(`paper` >= 15 frames/s with onnxruntime, `small` >= 50), parameter counts, the int8-vs-fp32 output
+(`paper` >= 15 frames/s with onnxruntime, `small` >= 50; `paper@256`: the paper preset with SLIC and
+the segment features on a 256 x 256 copy, `superpixel_size=256`), parameter counts, the int8-vs-fp32 output
 difference, and training images/s (forward + backward + Adam step, preprocessing excluded).
 Untrained weights: latency does not depend on them. "CPU ms" is this process's CPU time per frame:
 with one thread (the default here) it is about what a frame takes on an idle core, while the
@@ -100,7 +101,8 @@ def _train_images_per_second(model, batch_size: int, steps: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", default="small,paper,official")
+    parser.add_argument("--presets", default="small,paper,paper@256,official",
+                        help="comma-separated; PRESET@P runs SLIC and the segment features on a P x P image")
     parser.add_argument("--frames", type=int, default=20, help="timed frames per preset and backend")
     parser.add_argument("--train-steps", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1,
@@ -116,19 +118,20 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as scratch:
         for preset in args.presets.split(","):
             torch.manual_seed(0)
-            model = create_model("spanet", preset=preset).eval()
+            name, _, side = preset.partition("@")
+            model = create_model("spanet", preset=name, **({"superpixel_size": int(side)} if side else {})).eval()
             params = sum(p.numel() for p in model.parameters())
             fp32, int8 = Path(scratch) / f"{preset}.onnx", Path(scratch) / f"{preset}.int8.onnx"
             export_onnx(model, fp32, check=False)
             export_onnx(model, int8, quantize=True, check=False)
-            frames = args.frames if preset == "small" else max(5, args.frames // 4)
+            frames = args.frames if name == "small" else max(5, args.frames // 4)
             backends = {"torch": _torch_stages(model),
                         "onnxruntime": _onnx_stages(Predictor(fp32, threads=args.threads)),
                         "onnxruntime int8": _onnx_stages(Predictor(int8, threads=args.threads))}
             for backend, run_stages in backends.items():
                 seconds = _time_predictor(run_stages, frame, frames)
                 fps, cpu_fps = 1.0 / seconds["total"], 1.0 / seconds["cpu"]
-                target = TARGETS.get(preset)
+                target = TARGETS.get(name)
                 verdict = "-"
                 if target is not None and backend != "torch":
                     verdict = ("yes" if fps >= target else "no") + " / " + ("yes" if cpu_fps >= target else "no")
@@ -136,7 +139,7 @@ def main() -> int:
                              1000 * seconds["cpu"], cpu_fps, f">= {target:.0f}" if target else "-", verdict))
             test_frames = [np.ascontiguousarray(sample_image(375, 1242, seed=100 + i)[..., ::-1]) for i in range(8)]
             out32, out8 = Predictor(fp32).predict(test_frames), Predictor(int8).predict(test_frames)
-            train = _train_images_per_second(model, 4, args.train_steps if preset == "small" else 1)
+            train = _train_images_per_second(model, 4, args.train_steps if name == "small" else 1)
             extra.append((preset, params, fp32.stat().st_size / 2**20, int8.stat().st_size / 2**20,
                           float(np.abs(out8 - out32).max()), float(np.ptp(out32)), train))
             del model
@@ -153,8 +156,9 @@ def main() -> int:
         print(f"| {preset} | {params / 1e6:.2f} M | {mb32:.1f} | {mb8:.1f} | {diff:.2e} | {spread:.2e} | {train:.1f} |")
     wall = {(r[0], r[1]): r[7] for r in rows}
     cpu = {(r[0], r[1]): r[9] for r in rows}
-    for preset, target in TARGETS.items():
-        if (preset, "onnxruntime") not in wall:
+    for preset in dict.fromkeys(r[0] for r in rows):
+        target = TARGETS.get(preset.partition("@")[0])
+        if target is None:
             continue
         best = max(wall[(preset, b)] for b in ("onnxruntime", "onnxruntime int8"))
         best_cpu = max(cpu[(preset, b)] for b in ("onnxruntime", "onnxruntime int8"))

@@ -163,3 +163,21 @@ def test_preprocess_config_round_trip_and_unknown_keys():
         PreprocessConfig.from_dict({"n_superpixel": 3})
     with pytest.raises(ConfigError):
         PreprocessConfig(n_superpixels=0, superpixel_image=True)
+
+
+def test_superpixels_on_a_smaller_image():
+    import cv2
+
+    config = PreprocessConfig(image_size=32, n_superpixels=8, superpixel_size=16, superpixel_image=True)
+    image = _scene(seed=5)
+    out = preprocess(image, config)
+    small = cv2.resize(cv2.resize(image, (32, 32), interpolation=cv2.INTER_LINEAR), (16, 16),
+                       interpolation=cv2.INTER_AREA)
+    seg = superpixels.segment_features(small, superpixels.slic(small, 8), 8)
+    np.testing.assert_array_equal(out["sp_features"], seg.features)
+    np.testing.assert_allclose(out["sp_size"], seg.size / (16 * 16 / 8))
+    np.testing.assert_array_equal(out["sp_pos"], seg.centroid)
+    upsampled = (np.repeat(np.repeat(seg.mean_image, 2, axis=0), 2, axis=1) - config.mean) / config.std
+    np.testing.assert_allclose(out["pixels"][3:], upsampled.transpose(2, 0, 1), atol=1e-5)
+    with pytest.raises(ConfigError, match="superpixel_size"):
+        PreprocessConfig(image_size=32, superpixel_size=64)

@@ -109,7 +109,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             from onnxruntime.quantization import QuantType, quantize_dynamic
 
             final = Path(scratch) / "model.int8.onnx"
-            quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8)
+            quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8, per_channel=True)
         proto = onnx.load(str(final))
         # The exporter drops inputs the network ignores (sp_size and sp_pos without position encoding).
         initializers = {item.name for item in proto.graph.initializer}

@@ -7,7 +7,8 @@ Keys (N = config.n_superpixels, S = config.image_size, C = 6 when config.superpi
   channels 3-5 are the mean-colour image (each pixel its superpixel's mean), normalised the same way.
 - only when N > 0:
   - "sp_features": float32 (N, 6), per-segment RGB mean and std in [0, 1];
-  - "sp_size": float32 (N,) segment size relative to the mean segment size (pixels / (S*S/N)), or
+  - "sp_size": float32 (N,) segment size relative to the mean segment size (pixels / (P*P/N), P the
+    side SLIC runs on: `superpixel_size`, or S when it is 0), or
     int64 (N,) bin index in [0, size_bins) when `size_bins` > 0;
   - "sp_pos": float32 (N, 2) centroid x/W, y/H in (0, 1), or int64 (N, 2) bin indices in
     [0, position_bins) when `position_bins` > 0;
@@ -41,6 +42,9 @@ class PreprocessConfig:
     Attributes:
         image_size: S, side of the square the image is resized to (pixels).
         n_superpixels: N, SLIC segments and rows of the superpixel inputs; 0 = no superpixel branch.
+        superpixel_size: side of the square image SLIC and the segment features are computed on
+            (0 = image_size); smaller is faster (sizes and centroids are relative, so they keep
+            their meaning), the mean-colour image is then upsampled (nearest).
         superpixel_image: add the mean-colour image as 3 more pixel channels (the released code).
         compactness: SLIC compactness.
         size_bins: > 0: "sp_size" is a bin index for a learned lookup table; 0: a float.
@@ -50,6 +54,7 @@ class PreprocessConfig:
 
     image_size: int = 512
     n_superpixels: int = 500
+    superpixel_size: int = 0
     superpixel_image: bool = False
     compactness: float = 10.0
     size_bins: int = 0
@@ -64,6 +69,9 @@ class PreprocessConfig:
             raise ConfigError(f"image_size must be >= 8, got {self.image_size}")
         if self.n_superpixels < 0:
             raise ConfigError(f"n_superpixels must be >= 0, got {self.n_superpixels}")
+        if not 0 <= self.superpixel_size <= self.image_size:
+            raise ConfigError(f"superpixel_size must be in [0, image_size={self.image_size}], "
+                              f"got {self.superpixel_size}")
         if self.superpixel_image and self.n_superpixels == 0:
             raise ConfigError("superpixel_image needs n_superpixels > 0")
         if self.size_bins < 0 or self.position_bins < 0:
@@ -144,11 +152,13 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
     after_slic = after_resize
     n = config.n_superpixels
     if n > 0:
-        labels = superpixels.slic(resized, n, config.compactness)
+        side = config.superpixel_size or size
+        small = resized if side == size else cv2.resize(resized, (side, side), interpolation=cv2.INTER_AREA)
+        labels = superpixels.slic(small, n, config.compactness)
         after_slic = time.perf_counter()
-        seg = superpixels.segment_features(resized, labels, n, with_mean_image=config.superpixel_image)
+        seg = superpixels.segment_features(small, labels, n, with_mean_image=config.superpixel_image)
         out["sp_features"] = seg.features
-        relative = seg.size / (size * size / n)
+        relative = seg.size / (side * side / n)
         if config.size_bins > 0:
             bins = np.floor(relative * (config.size_bins / SIZE_RANGE))
             out["sp_size"] = np.clip(bins, 0, config.size_bins - 1).astype(np.int64)
@@ -161,7 +171,10 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
             out["sp_pos"] = seg.centroid
         out["sp_mask"] = seg.mask
         if config.superpixel_image:
-            extra = ((seg.mean_image - np.asarray(config.mean, np.float32)) /
+            mean_image = seg.mean_image
+            if side != size:  # the same as upsampling the labels (nearest)
+                mean_image = cv2.resize(mean_image, (size, size), interpolation=cv2.INTER_NEAREST)
+            extra = ((mean_image - np.asarray(config.mean, np.float32)) /
                      np.asarray(config.std, np.float32)).transpose(2, 0, 1)
             out["pixels"] = np.concatenate([out["pixels"], extra.astype(np.float32)], axis=0)
     if timings is not None:

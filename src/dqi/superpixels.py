@@ -175,6 +175,8 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
     flat = labels.ravel()
     count = np.bincount(flat)
     k = count.size
+    if k > 1 << 16:  # the (K, 256) histograms below would not fit comfortably in memory
+        raise DataError(f"labels go up to {k - 1}: at most 65536 segments are supported")
     safe = np.maximum(count, 1).astype(np.float64)
     pixels = image_rgb.reshape(-1, 3)
     mean = np.empty((k, 3))
