@@ -1,10 +1,11 @@
 """Throughput of `dqi label` on 1280x720 synthetic frames, detector time excluded (detections precomputed).
 
 Prints one table: frames/s with the local backend at 1 and 2 workers and, when Ray is installed,
-with Ray at 1 and 2 CPUs (Ray started before timing; its start-up is printed apart), plus the
-per-frame overhead Ray adds over the local backend at the same number of CPUs. Every run labels
-the same frames from scratch into a fresh output. The load average is printed: on a shared machine
-the numbers move with what else runs.
+with Ray at 1 and 2 CPUs (Ray started before timing; its start-up is printed apart), and the time
+each backend's dispatch alone costs per frame (the same items through `map_blocks` with no work),
+which is the per-frame overhead of Ray. Every run labels the same frames from scratch into a fresh
+output. The load average and the CPU time per frame are printed: on a shared machine the wall-clock
+numbers move with what else runs, CPU time much less.
 
     python benchmarks/bench_label.py [--frames 48] [--no-ray]
 """
@@ -24,6 +25,7 @@ import numpy as np
 from dqi.datasets import open_dataset, write_kitti_results
 from dqi.dqi import compute_dqi
 from dqi.labeling import label_dataset
+from dqi.parallel import map_blocks
 from dqi.saliency import fine_grained
 from dqi.synth import generate
 from dqi.types import Boxes
@@ -68,6 +70,19 @@ def time_stages(dataset, detections, n: int = 5) -> dict[str, float]:
     return {"imread (PNG decode)": read, "fine_grained, full frame": saliency, "compute_dqi (frame + crops)": dqi}
 
 
+def empty_rows(block: list) -> list[dict]:
+    """A block's worth of row-sized results without the work: what dispatch alone costs."""
+    return [{"frame_id": frame.frame_id, "dqi": 0.0, **{f"c{i}": i for i in range(20)}} for frame, _, _ in block]
+
+
+def dispatch_overhead(items: list, backend: str, workers: int, repeat: int = 10) -> float:
+    """Seconds per frame that map_blocks adds around the work (items shipped, rows shipped back)."""
+    start = time.perf_counter()
+    n = sum(len(rows) for rows in map_blocks(empty_rows, items * repeat, backend=backend, workers=workers,
+                                                block_size=8))
+    return (time.perf_counter() - start) / n
+
+
 def run(root: Path, results: Path, work: Path, name: str, **kwargs) -> float:
     out = work / f"{name}.parquet"
     start = time.perf_counter()
@@ -99,10 +114,18 @@ def main() -> None:
         for stage, seconds in time_stages(dataset, detections).items():
             print(f"  {stage:<30} {1000 * seconds:7.1f} ms")
 
-        rows = []
+        # warm-up, not timed: imports (pandas, pyarrow), saliency tables, the forkserver the local pool forks from
+        start = time.perf_counter()
         for workers in (1, 2):
-            rows.append((f"local, {workers} worker{'s' * (workers > 1)}", workers,
-                         run(root, results, work, f"local{workers}", workers=workers)))
+            label_dataset(f"kitti:{root}", results, work / f"warm{workers}.parquet", workers=workers, limit=4,
+                          progress=False)
+        warm_up = time.perf_counter() - start
+        cpu_start = time.process_time()
+        rows = [("local, 1 worker", 1, run(root, results, work, "local1", workers=1))]
+        cpu_per_frame = (time.process_time() - cpu_start) / args.frames  # all in this process
+        rows.append(("local, 2 workers", 2, run(root, results, work, "local2", workers=2)))
+        items = [(frame, dataset.ground_truth(frame), detections[frame.frame_id]) for frame in dataset.frames]
+        overhead = {name: dispatch_overhead(items, "local", cpus) for name, cpus, _ in rows}
         ray_start = None
         if not args.no_ray:
             try:
@@ -116,20 +139,24 @@ def main() -> None:
                     ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
                     ray_start = time.perf_counter() - start
                     try:
-                        rows.append((f"ray, {cpus} CPU{'s' * (cpus > 1)}", cpus,
-                                     run(root, results, work, f"ray{cpus}", workers=cpus, backend="ray")))
+                        name = f"ray, {cpus} CPU{'s' * (cpus > 1)}"
+                        rows.append((name, cpus, run(root, results, work, f"ray{cpus}", workers=cpus,
+                                                     backend="ray")))
+                        overhead[name] = dispatch_overhead(items, "ray", cpus)
                     finally:
                         ray.shutdown()
-        local = {cpus: seconds for name, cpus, seconds in rows if name.startswith("local")}
-        print(f"\n{'backend':<18} {'frames/s':>9} {'s total':>8} {'vs local 1':>11} {'Ray overhead/frame':>19}")
-        for name, cpus, seconds in rows:
-            overhead = ""
-            if name.startswith("ray"):
-                overhead = f"{1000 * (seconds - local[cpus]) / args.frames:+.1f} ms"
-            print(f"{name:<18} {args.frames / seconds:9.1f} {seconds:8.1f} {local[1] / seconds:10.2f}x {overhead:>19}")
+        print(f"\nlabelling (wall clock, from opening the dataset to the consolidated Parquet file; imports and the "
+              f"first pool's forkserver warmed up before, {warm_up:.1f} s, and ray.init, not included):")
+        print(f"{'backend':<18} {'frames/s':>9} {'s total':>8} {'vs local 1':>11} {'dispatch ms/frame':>18}")
+        for name, _, seconds in rows:
+            print(f"{name:<18} {args.frames / seconds:9.1f} {seconds:8.1f} {rows[0][2] / seconds:10.2f}x "
+                  f"{1000 * overhead[name]:18.2f}")
         if ray_start is not None:
-            print(f"(ray.init of a local Ray, not in the times above: {ray_start:.1f} s)")
-        print(f"load average after {os.getloadavg()[0]:.1f}; target: >= 15 frames/s at 2 workers")
+            print(f"ray.init of a local Ray: {ray_start:.1f} s, once per run (not in the times above)")
+            print(f"per-frame overhead of Ray over the local pool at 2 CPUs (dispatch only, no work): "
+                  f"{1000 * (overhead['ray, 2 CPUs'] - overhead['local, 2 workers']):+.2f} ms")
+        print(f"CPU time per frame with 1 worker: {1000 * cpu_per_frame:.1f} ms, i.e. {1 / cpu_per_frame:.1f} "
+              f"frames/s per idle core; load average after {os.getloadavg()[0]:.1f}; target >= 15 frames/s")
 
 
 if __name__ == "__main__":

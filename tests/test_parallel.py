@@ -115,7 +115,7 @@ def test_ray_retries_a_block_whose_worker_is_killed_and_writes_it_once(ray_clust
     dataset = open_dataset(f"kitti:{root}")
     detections = read_detections(results, dataset)
     job = _Job(mode="tp", iou=0.5, class_agnostic=False, dataset="kitti", attribute_names=dataset.attribute_names,
-               settings_hash="test", threads=1)
+               settings_hash="test")
     items = [(frame, dataset.ground_truth(frame), detections[frame.frame_id]) for frame in dataset.frames]
     marker = tmp_path / "killed.pid"
     fn = partial(kill_once_mid_block, str(marker), partial(_label_block, job))

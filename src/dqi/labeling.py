@@ -79,7 +79,6 @@ class _Job:
     dataset: str
     attribute_names: tuple[str, ...]
     settings_hash: str
-    threads: int | None  # saliency threads per worker: 1 when several workers share the cores
 
 
 def settings_hash(*, mode: str, iou: float, class_agnostic: bool, dataset_name: str, class_map: ClassMap,
@@ -104,7 +103,8 @@ def settings_hash(*, mode: str, iou: float, class_agnostic: bool, dataset_name: 
 
 
 def _limit_threads() -> None:
-    # one worker process per core: OpenCV's own threads would only contend with the other workers
+    # one worker process per core: OpenCV's own threads would only contend with the other workers (and on
+    # a loaded machine each frame would wait for its slowest thread)
     import cv2
 
     cv2.setNumThreads(1)
@@ -122,8 +122,9 @@ def _label_block(job: _Job, block: list[tuple[Frame, GroundTruth, Boxes]]) -> li
                                       "unreadable image (missing, truncated or not an image)"))
             continue
         try:
+            # one thread per frame: parallel over frames, never within one (no waiting on a straggler thread)
             record = compute_dqi(image, boxes, truth, mode=job.mode, iou=job.iou, class_agnostic=job.class_agnostic,
-                                 threads=job.threads)
+                                 threads=1)
         except DataError as error:
             results.append(FrameError(frame.frame_id, frame.image_path, str(error)))
             continue
@@ -284,8 +285,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
                            class_map=class_map, detections=detections)
     workers = workers or default_workers()
     job = _Job(mode=mode, iou=float(iou), class_agnostic=bool(class_agnostic), dataset=dataset.name,
-               attribute_names=attribute_names, settings_hash=digest,
-               threads=None if backend == "local" and workers == 1 else 1)
+               attribute_names=attribute_names, settings_hash=digest)
     errors_path = Path(errors_path) if errors_path is not None else out.with_name(out.stem + ".errors.csv")
 
     journal = Journal(out)
@@ -325,6 +325,12 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
 
     bar = tqdm(total=len(dataset.frames), initial=n_resumed, unit="frame", desc="dqi label", disable=not progress,
                file=sys.stderr)
+    in_process = backend == "local" and workers == 1
+    if in_process:  # the work runs here: one OpenCV thread, as in a worker, restored afterwards
+        import cv2
+
+        opencv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
     try:
         items = _pending_items(dataset, todo, detections, label_errors)
         fn = partial(_label_block, job)
@@ -345,6 +351,8 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     finally:
         journal.append(buffer, attribute_names)  # also when interrupted: what is done stays done
         bar.close()
+        if in_process:
+            cv2.setNumThreads(opencv_threads)
     n_computed += len(label_errors)  # frames whose label file failed were tried too, in this process
     errors = sorted([*errors, *label_errors], key=lambda error: error.frame_id)
     _write_errors(errors_path, errors)
