@@ -234,6 +234,13 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     return write_tables(out, journal.records, artifacts, levels, {f.frame_id for f in frames})
 
 
+def _direction(change_pct: float) -> str:
+    """Words for a change of mean DQI: within 1 % is flat, under 5 % slight."""
+    if not math.isfinite(change_pct) or abs(change_pct) <= 1.0:
+        return "flat"
+    return ("rises" if change_pct > 0 else "falls") + (" slightly" if abs(change_pct) < 5.0 else "")
+
+
 def _dqi_version() -> str:
     from dqi import DQI_DEFINITION_VERSION
 
@@ -277,8 +284,8 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
         first, last = table.dqi_mean.iloc[0], table.dqi_mean.iloc[-1]
         change = 100.0 * (last - first) / first if first else float("nan")
         expected = PAPER_TREND.get(artifact, "not studied")
-        measured = "rises" if change > 2 else ("falls" if change < -2 else "flat")
-        agrees = "" if artifact not in PAPER_TREND else str(expected.startswith(measured))
+        measured = _direction(change)
+        agrees = "" if artifact not in PAPER_TREND else str(measured.split()[0] == expected.split()[0])
         summary.append({"artifact": artifact, "level_from": table.level.iloc[0], "level_to": table.level.iloc[-1],
                         "dqi_from": first, "dqi_to": last, "change_pct": change, "srcc_level_dqi": rho,
                         "map50_from": table.map50.iloc[0], "map50_to": table.map50.iloc[-1],
