@@ -168,5 +168,7 @@ def test_bad_image_raises(bad):
 def test_unknown_artifact_names_close_matches():
     with pytest.raises(ConfigError, match="did you mean fog"):
         artifacts.get_artifact("fgo")
+    with pytest.raises(ConfigError, match="did you mean darken"):
+        artifacts.ARTIFACTS["darkne"]
     with pytest.raises(ConfigError, match="unknown artifact"):
         artifacts.sample_params("blur", (10, 10, 3), 0.5, np.random.default_rng(0))

@@ -337,11 +337,19 @@ def low_light(image: np.ndarray, c: float, seed: int | None = None) -> np.ndarra
     return apply_artifact("low_light", image, c, seed)
 
 
-#: Name -> artifact function `f(image_rgb, c, seed=None) -> image_rgb`.
-ARTIFACTS: dict[str, Callable[..., np.ndarray]] = {
+class _Registry(dict):
+    """A dict whose missing names raise ConfigError with the close matches."""
+
+    def __missing__(self, name):
+        _kind(name)
+        raise KeyError(name)  # a name of _KINDS is always present here
+
+
+#: Name -> artifact function `f(image_rgb, c, seed=None) -> image_rgb`; an unknown name raises ConfigError.
+ARTIFACTS: dict[str, Callable[..., np.ndarray]] = _Registry({
     "brighten": brighten, "darken": darken, "fog": fog, "speed": speed,
     "noise": noise, "jpeg": jpeg, "rain": rain, "low_light": low_light,
-}
+})
 
 
 def describe(name: str) -> str:
