@@ -100,6 +100,20 @@ def test_stats_match_pandas_reference(label_file, tmp_path):
     assert study["study"] == "stats" and "kitti" in study["summary"]
 
 
+def test_stats_of_several_label_files(label_file, tmp_path):
+    other = pd.read_parquet(label_file).head(10).assign(dataset="bdd100k", dqi=lambda t: t.dqi / 2)
+    other.to_parquet(tmp_path / "bdd.parquet")
+    same = pd.read_parquet(label_file).head(4)
+    same.to_parquet(tmp_path / "kitti_part.parquet")
+    summary = pd.read_csv(run_stats([label_file, tmp_path / "bdd.parquet", tmp_path / "kitti_part.parquet"],
+                                    tmp_path / "out", by=["timeofday"]))
+    datasets = summary[summary.grouping == "dataset"].set_index("group")
+    # Two files of the same dataset name are told apart by their file names.
+    assert set(datasets.index) == {"bdd100k", "kitti/labels", "kitti/kitti_part"}
+    assert datasets.loc["bdd100k", "mean"] == pytest.approx(other.dqi.mean(), rel=1e-5)
+    assert datasets.loc["kitti/kitti_part", "n"] == 4
+
+
 def test_stats_bad_input(label_file, tmp_path):
     with pytest.raises(ConfigError, match="weather"):
         run_stats([label_file], tmp_path, by=["weather"])
