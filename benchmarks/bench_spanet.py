@@ -124,7 +124,7 @@ def main() -> int:
             fp32, int8 = Path(scratch) / f"{preset}.onnx", Path(scratch) / f"{preset}.int8.onnx"
             export_onnx(model, fp32, check=False)
             export_onnx(model, int8, quantize=True, check=False)
-            frames = args.frames if name == "small" else max(5, args.frames // 4)
+            frames = args.frames if name == "small" else max(3, args.frames // 5)
             backends = {"torch": _torch_stages(model),
                         "onnxruntime": _onnx_stages(Predictor(fp32, threads=args.threads)),
                         "onnxruntime int8": _onnx_stages(Predictor(int8, threads=args.threads))}
