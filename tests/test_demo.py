@@ -53,7 +53,8 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert set(frames.frame_id) <= set(split[split.split == "val"].frame_id)
     page = (out / "report.html").read_text()
     assert not re.search(r"(?:src|href)\s*=\s*['\"](?:https?:)?//", page)
-    for text in ("spanet_small", "vit_small", "artifacts study", "stats study", "validate study", "show study"):
+    for text in ("spanet_small", "vit_small", "artifacts study", "stats study", "validate study", "show study",
+                 "Pipeline: demo", "dqi train --labels"):
         assert text in page
     commands = (out / "commands.txt").read_text().splitlines()
     assert [c.split()[1] for c in commands] == ["synth", "detect", "label", "train", "eval", "train", "eval",

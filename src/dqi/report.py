@@ -252,6 +252,14 @@ def collect(folders: list[Path], workdir: Path) -> list[Section]:
         if not folder.is_dir():
             raise DataError("not a folder", folder)
     sections: list[Section] = []
+    for folder in folders:  # a `dqi demo` folder: its steps, their times and the commands to rerun them
+        if (folder / "timings.csv").is_file():
+            header, rows = read_csv(folder / "timings.csv")
+            section = Section(f"Pipeline: {folder.name}")
+            section.html.append(table_html(header, rows))
+            if (folder / "commands.txt").is_file():
+                section.html.append(f"<pre>{_escape((folder / 'commands.txt').read_text())}</pre>")
+            sections.append(section)
     every = sorted({p.resolve() for folder in folders for p in [folder, *folder.rglob("*")] if p.is_dir()})
     runs = [d for d in every if (d / "metrics.csv").is_file() and (d / "config.yaml").is_file()]
     training = _training_section(runs, workdir)
