@@ -300,6 +300,22 @@ def test_study_tables_replay_and_resume(world, tmp_path):
                            progress=False)
 
 
+def test_unreadable_frames_are_reported(world, tmp_path):
+    root, _ = world
+    broken = tmp_path / "broken"
+    (broken / "image_2").mkdir(parents=True)
+    (broken / "label_2").mkdir()
+    for index in range(2):
+        (broken / "image_2" / f"{index:06d}.png").write_bytes(b"not a png")
+        (broken / "label_2" / f"{index:06d}.txt").write_text("Car 0 0 0 1 1 20 15 0 0 0 0 0 0 0\n")
+    dataset = open_dataset(f"kitti:{broken}")
+    detector = create_detector(f"file:{root / 'dets'}", dataset=open_dataset(f"kitti:{root / 'kitti'}"))
+    with pytest.raises(DataError, match="no frame could be studied"):
+        run_artifact_study(dataset, detector, tmp_path / "out", artifacts=["fog"], levels=[0, 1], progress=False)
+    errors = pd.read_csv(tmp_path / "out" / "errors.csv", dtype=str)
+    assert len(errors) == 4 and errors.error.str.contains("cannot decode image").all()
+
+
 def test_artifacts_command(world, tmp_path, capsys):
     root, _ = world
     out = tmp_path / "cli"

@@ -256,6 +256,8 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
     from dqi import plots
 
     chosen = [r for (a, v, f), r in records.items() if a in artifacts and v in levels and f in frame_ids]
+    if not chosen:
+        raise DataError(f"no frame could be studied; the reasons are in {out / 'errors.csv'}")
     flat = pd.DataFrame([{k: v for k, v in r.items() if k not in ("matches", "gt_counts", "params")} for r in chosen])
     flat = flat.sort_values(["artifact", "level", "frame_id"], kind="stable")
     flat.to_csv(out / "frames.csv", index=False, float_format="%.6g")
