@@ -225,6 +225,28 @@ def _read_existing_output(out: Path) -> list[dict]:
         raise DataError(f"cannot read the existing label file ({error}); use --overwrite to replace it", out) from None
 
 
+def _finished_rows(out: Path, journal: Journal, digest: str, overwrite: bool) -> dict[str, dict]:
+    """frame_id -> row of frames done before: the existing output, then the journal; refuses other settings."""
+    if overwrite:
+        journal.remove()
+        return {}
+    journal_hash = journal.settings_hash()
+    if journal_hash is not None and journal_hash != digest:
+        raise ConfigError(f"{journal.folder} holds rows of other settings (hash {journal_hash}, now {digest}); "
+                          "use --overwrite to discard them, or another --out")
+    done: dict[str, dict] = {}
+    if out.exists():
+        previous = _read_existing_output(out)
+        hashes = {str(row.get("settings_hash")) for row in previous} - {digest}
+        if hashes:
+            raise ConfigError(f"{out} was made with other settings (hash {', '.join(sorted(hashes))}, now {digest}); "
+                              "use --overwrite to replace it, or another --out")
+        done.update((row["frame_id"], row) for row in previous)
+    for row in journal.read():
+        done.setdefault(row["frame_id"], row)  # a row is kept once even if a crash left it twice
+    return done
+
+
 def _pending_items(dataset, frames, detections, errors: list[FrameError]) -> Iterator[tuple[Frame, GroundTruth, Boxes]]:
     """(frame, ground truth, detections) of frames still to do; a label file that fails is an error."""
     for frame in frames:
@@ -289,23 +311,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     errors_path = Path(errors_path) if errors_path is not None else out.with_name(out.stem + ".errors.csv")
 
     journal = Journal(out)
-    done: dict[str, dict] = {}
-    if overwrite:
-        journal.remove()
-    else:
-        journal_hash = journal.settings_hash()
-        if journal_hash is not None and journal_hash != digest:
-            raise ConfigError(f"{journal.folder} holds rows of other settings (hash {journal_hash}, now {digest}); "
-                              "use --overwrite to discard them, or another --out")
-        if out.exists():
-            previous = _read_existing_output(out)
-            hashes = {str(row.get("settings_hash")) for row in previous}
-            if hashes - {digest}:
-                raise ConfigError(f"{out} was made with other settings (hash {', '.join(sorted(hashes - {digest}))}, "
-                                  f"now {digest}); use --overwrite to replace it, or another --out")
-            done.update((row["frame_id"], row) for row in previous)
-        for row in journal.read():
-            done.setdefault(row["frame_id"], row)  # a row is kept once even if a crash left it twice
+    done = _finished_rows(out, journal, digest, overwrite)
     known = {frame.frame_id for frame in dataset.frames}
     done = {frame_id: row for frame_id, row in done.items() if frame_id in known}
     n_resumed = len(done)
@@ -348,6 +354,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
             if len(buffer) >= journal_every or time.monotonic() - last_flush > _FLUSH_SECONDS:
                 journal.append(buffer, attribute_names)
                 buffer, last_flush = [], time.monotonic()
+        bar.update(len(label_errors) - bar_label_errors)
     finally:
         journal.append(buffer, attribute_names)  # also when interrupted: what is done stays done
         bar.close()
