@@ -286,7 +286,7 @@ def test_readme_api_example_runs(world, tmp_path, monkeypatch):
     shutil.copy(world["video"], tmp_path / "drive.avi")
     monkeypatch.chdir(tmp_path)
     namespace: dict = {}
-    exec(compile(_readme_block("### Online monitor"), "README.md", "exec"), namespace)  # noqa: S102
+    exec(compile(_readme_block("### Online monitor (`dqi.monitor`"), "README.md", "exec"), namespace)  # noqa: S102
     monitor = namespace["monitor"]
     assert monitor.config.threshold is not None and len(monitor.events) >= 1
     assert monitor.latency.summary()["network"]["frames"] == 90

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -151,7 +152,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     stream.add_argument("--max-frames", type=int, default=None, help="stop after N source frames")
     stream.add_argument("--fps", type=float, default=None,
                         help="frame rate to assume (folders: default 10; files and cameras: what they report)")
-    stream.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    stream.add_argument("--threads", type=int, default=None,
+                        help="onnxruntime threads (default: all cores but one, which decodes the video)")
 
 
 def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:
@@ -177,7 +179,11 @@ def run(args: argparse.Namespace) -> int:
         if threshold is None:
             threshold = float(operating_point["threshold"])
     config = _config(args, threshold)
-    predictor = Predictor(args.model, threads=args.threads)
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
+    threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
+    predictor = Predictor(args.model, threads=threads)
     if operating_point is not None:
         _check_model_matches(predictor, operating_point, args.operating_point)
     monitor = Monitor(predictor, config)
