@@ -129,3 +129,16 @@ def test_ray_retries_a_block_whose_worker_is_killed_and_writes_it_once(ray_clust
     direct = pd.DataFrame(_label_block(job, items))
     pd.testing.assert_frame_equal(written.sort_values("frame_id").reset_index(drop=True), direct,
                                   check_dtype=False, check_exact=True)
+
+
+def assigned_resources(block: list[int]) -> list[dict]:
+    import ray
+
+    return [ray.get_runtime_context().get_assigned_resources() for _ in block]
+
+
+def test_ray_options_reserve_resources_per_task(ray_cluster):
+    default = list(map_blocks(assigned_resources, range(2), backend="ray", block_size=1))
+    assert default == [[{"CPU": 1.0}]] * 2
+    two = list(map_blocks(assigned_resources, range(2), backend="ray", block_size=1, ray_options={"num_cpus": 2}))
+    assert two == [[{"CPU": 2.0}]] * 2

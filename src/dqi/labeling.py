@@ -272,7 +272,8 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         out: the Parquet label file.
         mode, iou, class_agnostic: as in `dqi.compute_dqi`.
         class_map: maps dataset and detector class names to the vocabulary (default: the project's).
-        workers: processes (local) or CPUs (Ray); default: all cores.
+        workers: processes (local) or CPUs (Ray); default: all cores (Ray: of the cluster, or of this machine
+            for a Ray started here).
         backend: "local" or "ray" (`dqi.parallel`); ray_address: a running cluster, None starts one.
         block_size: frames per task.
         json_path: also write the paper authors' format [{"image_id": relative path, "perceptual_score": DQI}].
@@ -305,7 +306,8 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     attribute_names = tuple(dataset.attribute_names)
     digest = settings_hash(mode=mode, iou=iou, class_agnostic=class_agnostic, dataset_name=dataset.name,
                            class_map=class_map, detections=detections)
-    workers = workers or default_workers()
+    if backend == "local":
+        workers = workers or default_workers()  # Ray without --workers: all of the cluster's CPUs
     job = _Job(mode=mode, iou=float(iou), class_agnostic=bool(class_agnostic), dataset=dataset.name,
                attribute_names=attribute_names, settings_hash=digest)
     errors_path = Path(errors_path) if errors_path is not None else out.with_name(out.stem + ".errors.csv")

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import itertools
 import os
-from collections.abc import Callable, Iterable, Iterator
-from typing import TypeVar
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from typing import Any, TypeVar
 
 from dqi.errors import ConfigError, DQIError
 
@@ -56,7 +56,7 @@ def blocks_of(items: Iterable[T], block_size: int) -> Iterator[list[T]]:
 def map_blocks(fn: Callable[[list[T]], R], items: Iterable[T], *, backend: str = "local",
                workers: int | None = None, block_size: int = 8, max_in_flight: int | None = None,
                ray_address: str | None = None, initializer: Callable[[], None] | None = None,
-               max_retries: int = 3) -> Iterator[R]:
+               max_retries: int = 3, ray_options: Mapping[str, Any] | None = None) -> Iterator[R]:
     """Yield `fn(block)` for consecutive blocks of `items`, in completion order.
 
     Args:
@@ -71,6 +71,8 @@ def map_blocks(fn: Callable[[list[T]], R], items: Iterable[T], *, backend: str =
         initializer: run once in each worker process before its first block (local backend with
             workers > 1 and Ray), e.g. to limit the threads of OpenCV.
         max_retries: Ray only: how often a block whose worker died is run again.
+        ray_options: Ray only: task options over the default `num_cpus=1`, e.g. `{"num_gpus": 1}` for a
+            detector that needs a GPU, or `{"num_cpus": 4}` for a multi-threaded block function.
     """
     if backend not in BACKENDS:
         raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -78,8 +80,8 @@ def map_blocks(fn: Callable[[list[T]], R], items: Iterable[T], *, backend: str =
         raise ConfigError(f"workers must be >= 1, got {workers}")
     blocks = blocks_of(items, block_size)
     if backend == "ray":
-        yield from _map_ray(fn, blocks, workers=workers, max_in_flight=max_in_flight,
-                                  ray_address=ray_address, initializer=initializer, max_retries=max_retries)
+        yield from _map_ray(fn, blocks, workers=workers, max_in_flight=max_in_flight, ray_address=ray_address,
+                            initializer=initializer, max_retries=max_retries, options=dict(ray_options or {}))
         return
     workers = default_workers() if workers is None else workers
     if workers == 1:
@@ -154,7 +156,7 @@ def _run_block(fn, initializer, block):
     return fn(block)
 
 
-def _map_ray(fn, blocks, *, workers, max_in_flight, ray_address, initializer, max_retries):
+def _map_ray(fn, blocks, *, workers, max_in_flight, ray_address, initializer, max_retries, options):
     ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
@@ -167,7 +169,8 @@ def _map_ray(fn, blocks, *, workers, max_in_flight, ray_address, initializer, ma
     try:
         cpus = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         in_flight = max_in_flight or 2 * cpus
-        task = ray.remote(_run_block).options(num_cpus=1, max_retries=max_retries, retry_exceptions=False)
+        options = {"num_cpus": 1, **options, "max_retries": max_retries, "retry_exceptions": False}
+        task = ray.remote(_run_block).options(**options)
         fn_ref = ray.put(fn)  # shipped once, not once per block
         crashed = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError)
         for block in itertools.chain(blocks, [None]):
