@@ -143,7 +143,7 @@ def _records(path: Path) -> list[dict]:
 
 def test_the_threshold_separates_dark_from_clear_held_out_frames(world):
     point = json.loads(world["op"].read_text())
-    assert point["auroc"] > 0.9, point  # measured: 0.965 on 8 held-out scenes x 5 levels
+    assert point["auroc"] > 0.9, point  # measured: 0.943 on 8 held-out scenes x 5 levels
     assert point["n_bad"] == 16 and point["n_good"] == 24 and point["false_alarm_rate"] <= 0.05
 
 
