@@ -83,3 +83,30 @@ def test_bad_settings_raise(kwargs):
 def test_non_finite_score_raises_naming_it():
     with pytest.raises(ValueError, match="nan"):
         Monitor(None).push_score(float("nan"), 1.0)
+
+
+def test_latency_stats_match_numpy():
+    rng = np.random.default_rng(1)
+    samples = rng.uniform(0.001, 0.05, 50)
+    stats = dqi.monitor.LatencyStats()
+    for s in samples:
+        stats.add({"network": s, "smoothing": s / 10})
+    summary = stats.summary()
+    assert summary["network"]["frames"] == 50
+    assert math.isclose(summary["network"]["mean_ms"], samples.mean() * 1000, rel_tol=1e-12)
+    assert math.isclose(summary["network"]["p95_ms"], np.percentile(samples, 95) * 1000, rel_tol=1e-12)
+    assert math.isclose(summary["smoothing"]["max_ms"], samples.max() * 100, rel_tol=1e-12)
+
+
+def test_update_times_the_stages_and_checks_the_output_shape():
+    monitor = Monitor(_BrightnessPredictor(), ema=1.0)
+    monitor.update(np.zeros((4, 4, 3), np.uint8), 0.0)
+    assert set(monitor.last_stages) == {"network", "smoothing"}
+    assert monitor.latency.summary()["network"]["frames"] == 1
+
+    class _TwoOutputs:
+        def predict(self, images):
+            return np.zeros((len(images), 2))
+
+    with pytest.raises(ValueError, match=r"shape \(1, 2\)"):
+        Monitor(_TwoOutputs()).update(np.zeros((4, 4, 3), np.uint8), 0.0)

@@ -290,3 +290,56 @@ def test_readme_api_example_runs(world, tmp_path, monkeypatch):
     monitor = namespace["monitor"]
     assert monitor.config.threshold is not None and len(monitor.events) >= 1
     assert monitor.latency.summary()["network"]["frames"] == 90
+
+
+def test_folder_of_frames_with_its_own_frame_rate(world, tmp_path):
+    capture = cv2.VideoCapture(str(world["video"]))
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(12):
+        ok, image = capture.read()
+        assert ok
+        cv2.imwrite(str(folder / f"f{i}.png"), image)  # f2 before f10: natural order
+    out = tmp_path / "folder.jsonl"
+    assert main(["monitor", str(world["onnx"]), str(folder), "--fps", "5", "--out", str(out)]) == 0
+    frames = [r for r in _records(out) if r["type"] == "frame"]
+    np.testing.assert_allclose([r["timestamp"] for r in frames], np.arange(12) / 5.0)
+    from dqi.runtime import Predictor
+
+    expected = Predictor(world["onnx"]).predict([cv2.imread(str(folder / f"f{i}.png")) for i in range(12)])
+    np.testing.assert_allclose([r["raw"] for r in frames], expected, rtol=1e-5)
+
+
+def test_ctrl_c_keeps_the_records_and_a_summary(world, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "interrupted.jsonl"
+    code = "import sys\nfrom dqi.cli import main\nsys.exit(main(sys.argv[1:]))"
+    process = subprocess.Popen([sys.executable, "-c", code, "monitor", str(world["onnx"]), str(world["video"]),
+                                "--realtime", "--fps", "10", "--out", str(out)], stderr=subprocess.PIPE,
+                               env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    deadline = time.monotonic() + 30
+    while (not out.exists() or out.read_text().count("\n") < 5) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 130 and b"Traceback" not in stderr and b"interrupted" in stderr
+    records = _records(out)
+    assert records[-1]["type"] == "summary" and records[-1]["status"] == "interrupted"
+    assert 5 <= records[-1]["frames_processed"] < 90
+
+
+@pytest.mark.parametrize("content, message", [("{not json", "not a readable operating point JSON"),
+                                              ('{"threshold": null}', "operating point has no finite 'threshold'"),
+                                              ('{"threshold": "55"}', "operating point has no finite 'threshold'")])
+def test_bad_operating_point_file(world, tmp_path, capsys, content, message):
+    path = tmp_path / "op.json"
+    path.write_text(content)
+    assert main(["monitor", str(world["onnx"]), str(world["video"]), "--operating-point", str(path)]) == 2
+    assert f"{path}: {message}" in capsys.readouterr().err
+
+
+def test_bad_settings_are_one_line(world, capsys):
+    assert main(["monitor", str(world["onnx"]), str(world["video"]), "--ema", "1.5"]) == 2
+    assert "bad monitor setting: ema must be in (0, 1]" in capsys.readouterr().err
