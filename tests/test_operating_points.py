@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import doctest
 import json
 from pathlib import Path
 
@@ -12,9 +13,14 @@ import pandas as pd
 import pytest
 from sklearn.metrics import roc_auc_score, roc_curve
 
+import dqi.operating_points
 from dqi.cli import main
 from dqi.errors import ConfigError, DataError
 from dqi.operating_points import Condition, auroc, parse_condition, roc_table, suggest_threshold
+
+
+def test_docstring_examples_run():
+    assert doctest.testmod(dqi.operating_points).failed == 0
 
 
 @pytest.mark.parametrize("text, expected", [
