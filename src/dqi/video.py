@@ -24,12 +24,10 @@ import cv2
 import numpy as np
 
 from dqi.errors import DataError
+from dqi.predict import IMAGE_EXTENSIONS
 
 __all__ = ["SourceFrame", "FrameSource", "VideoSource", "FolderSource", "CameraSource", "open_source",
            "paced", "AnnotatedWriter", "IMAGE_EXTENSIONS"]
-
-IMAGE_EXTENSIONS = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"})
-
 
 @dataclass(frozen=True)
 class SourceFrame:
