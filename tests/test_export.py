@@ -66,6 +66,29 @@ def test_metadata_holds_what_the_runtime_needs(tmp_path):
     assert meta["dqi.definition_version"] == dqi.DQI_DEFINITION_VERSION and meta["dqi.version"] == dqi.__version__
     assert json.loads(meta["dqi.inputs"]) == ["pixels", "sp_features", "sp_size", "sp_pos", "sp_mask"]
     assert meta["dqi.quantized"] == ""
+    assert (float(meta["dqi.target_mean"]), float(meta["dqi.target_std"])) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("name, overrides", [("spanet", TINY), ("hyperiqa", dict(image_size=32))])
+def test_target_scale_is_in_the_graph_and_the_metadata(tmp_path, name, overrides):
+    torch.manual_seed(0)
+    model = create_model(name, preset="small" if name == "spanet" else None, target_mean=83.25, target_std=11.7,
+                         **overrides).eval()
+    path = tmp_path / "model.onnx"
+    summary = export_onnx(model, path)
+    assert summary["max_abs_diff"] < 1e-4 and _compare(model, path, n=2) < 1e-4  # in DQI units
+    meta = {entry.key: entry.value for entry in onnx.load(str(path)).metadata_props}
+    assert (float(meta["dqi.target_mean"]), float(meta["dqi.target_std"])) == (83.25, 11.7)
+    assert json.loads(meta["dqi.model_config"])["target_std"] == 11.7
+    # The graph de-standardises: the same weights with mean 0, std 1 give (out - 83.25) / 11.7.
+    plain = create_model(name, preset="small" if name == "spanet" else None, **overrides).eval()
+    plain.load_state_dict(model.state_dict())
+    batch = _fresh_batch(model.config.preprocess, 2)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    onnx_out = session.run(["dqi"], {item.name: batch[item.name] for item in session.get_inputs()})[0]
+    with torch.no_grad():
+        raw = plain({k: torch.from_numpy(v) for k, v in batch.items()}).numpy()
+    np.testing.assert_allclose(onnx_out, raw * 11.7 + 83.25, atol=1e-4, rtol=0)
 
 
 def test_quantised_export_is_smaller_and_close(tmp_path):

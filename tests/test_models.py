@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from einops import rearrange
 
 from dqi.errors import ConfigError, DataError
 from dqi.export import sample_image
@@ -200,3 +201,79 @@ def test_superpixel_count_override_reaches_the_model():
     assert batch["sp_features"].shape == (1, 7, 6)
     assert dataclasses.replace(model.config).preprocess.n_superpixels == 7
     assert np.isfinite(model(batch).detach().numpy()).all()
+
+
+def _pixel_features(model, images) -> torch.Tensor:
+    pixels = torch.from_numpy(stack([preprocess(image, model.config.preprocess) for image in images])["pixels"])
+    with torch.no_grad():
+        return model.pixel(pixels)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pixel_branch_sees_brightness_and_contrast(seed):
+    # The paper's ViT embeds raw patches linearly; a LayerNorm over each raw patch ("layernorm", the old
+    # embedding) removes its mean and spread, so brightness and contrast never reach the network.
+    image = sample_image(60, 100, seed=seed).astype(np.float64)
+    brighter = np.clip(image + 60, 0, 255).astype(np.uint8)
+    darker = (image * 0.4).astype(np.uint8)  # darker and less contrast
+    other = sample_image(60, 100, seed=seed + 10)
+    image = image.astype(np.uint8)
+    cosines = {}
+    for embedding in ("linear", "layernorm"):
+        torch.manual_seed(seed)
+        model = create_model("vit", preset="small", patch_embedding=embedding, image_size=64, patch_size=16, dim=32,
+                             heads=2, depth=1, mlp_dim=64).eval()
+        features = _pixel_features(model, [image, brighter, darker, other])
+        cosines[embedding] = torch.nn.functional.cosine_similarity(features[:1], features[1:]).numpy()
+        # Token level, exactly: a gain and offset of the normalised pixels (within the uint8 range, no clipping)
+        # leaves the old embedding's tokens unchanged and moves the linear one's by a large fraction.
+        pixels = torch.from_numpy(preprocess(image, model.config.preprocess)["pixels"])[None]
+        patches = rearrange(pixels, "b c (h p1) (w p2) -> b (h w) (p1 p2 c)", p1=16, p2=16)
+        with torch.no_grad():
+            base, moved = model.pixel.embed(patches), model.pixel.embed(0.5 * patches + 0.7)
+        change = float((moved - base).norm() / base.norm())
+        if embedding == "layernorm":
+            assert change < 2e-3, change
+        else:
+            assert change > 0.3, change
+    old, new = cosines["layernorm"], cosines["linear"]
+    # measured (seeds 0, 1, 2): old 0.95, 0.996, 1.000; new 0.64, 0.66, 0.62 (+60); darker: old 0.84-0.98, new 0.40-0.78
+    assert old[0] > 0.94  # the defect: +60 brightness leaves the old features almost where they were
+    assert new[0] < 0.75 and new[0] < old[0] - 0.2, (new, old)
+    assert new[1] < 0.8 and new[1] < old[1], (new, old)  # darkening moves the new features more
+
+
+def test_target_scale_gives_dqi_units_and_old_configs_load(tmp_path):
+    torch.manual_seed(0)
+    plain = create_model("spanet", preset="small", **TINY).eval()
+    scaled = create_model("spanet", preset="small", target_mean=80.0, target_std=12.5, **TINY).eval()
+    scaled.load_state_dict(plain.state_dict())
+    batch = _batch(plain)
+    with torch.no_grad():
+        torch.testing.assert_close(scaled(batch), plain(batch) * 12.5 + 80.0)
+    for name in ("hyperiqa", "dbcnn", "tres"):
+        torch.manual_seed(0)
+        base = create_model(name, image_size=32).eval()
+        shifted = create_model(name, image_size=32, target_mean=-3.0, target_std=2.0).eval()
+        shifted.load_state_dict(base.state_dict())
+        small = _batch(base)
+        with torch.no_grad():
+            torch.testing.assert_close(shifted(small), base(small) * 2.0 - 3.0)
+    with pytest.raises(ConfigError, match="target_std"):
+        create_model("vit", target_std=0.0)
+    with pytest.raises(ConfigError, match="target_mean"):
+        create_model("tres", target_mean=float("nan"))
+    # A checkpoint written before these fields (and patch_embedding) existed: mean 0, std 1, the old
+    # per-patch LayerNorm embedding whose weights it holds.
+    torch.manual_seed(0)
+    legacy = create_model("spanet", preset="small", patch_embedding="layernorm", **TINY).eval()
+    save_checkpoint(tmp_path / "old.pt", legacy)
+    checkpoint = torch.load(tmp_path / "old.pt", weights_only=True)
+    for key in ("target_mean", "target_std", "patch_embedding"):
+        del checkpoint["config"][key]
+    torch.save(checkpoint, tmp_path / "old.pt")
+    loaded, _ = load_model(tmp_path / "old.pt")
+    assert (loaded.config.target_mean, loaded.config.target_std, loaded.config.patch_embedding) == (
+        0.0, 1.0, "layernorm")
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(batch), legacy(batch), rtol=0, atol=0)

@@ -227,3 +227,30 @@ def test_bad_labels_are_reported(tmp_path, toy_labels):
     table.to_parquet(tmp_path / "broken.parquet")
     with pytest.raises(DataError, match="broken.png: image not a readable image"):
         train(tiny_config(tmp_path / "broken.parquet", tmp_path / "c", epochs=1))
+
+
+def test_standardised_target_learns_the_spread_and_predicts_dqi_units(toy_labels, tmp_path, trained_run):
+    from dqi.models.checkpoint import load_model
+
+    labels = pd.read_parquet(toy_labels).set_index("frame_id")
+    split = pd.read_csv(trained_run / "split.csv", dtype=str)
+    train_dqi = labels.loc[split.loc[split["split"] == "train", "frame_id"], "dqi"].to_numpy()
+    model, _ = load_model(trained_run)  # the scale is in the checkpoint, so it reaches export and predict
+    assert model.config.target_mean == pytest.approx(train_dqi.mean(), rel=1e-12)
+    assert model.config.target_std == pytest.approx(train_dqi.std(), rel=1e-12)
+    # The loss on standardised values, delta = huber_delta / std, is the DQI-unit Huber over std ** 2.
+    trainer = Trainer(tiny_config(toy_labels, tmp_path / "loss", epochs=1, lr=2e-5, lr_min=1e-6))
+    pred, target = torch.tensor([50.0, 60.0, 80.0]), torch.tensor([52.0, 50.0, 61.0])
+    std = trainer.target_std
+    expected = torch.nn.functional.huber_loss(pred, target, delta=5.0, reduction="none") / std ** 2
+    torch.testing.assert_close(trainer._loss(pred, target), expected)
+    # At the paper's rate of 2e-5 the raw-DQI network barely leaves its constant start in 6 steps; the
+    # standardised one spreads its predictions several times as fast (measured: 0.46 vs 0.075 DQI std).
+    trainer.run()
+    spread = trainer.predict(trainer.val_loader)[0].std()
+    raw = Trainer(tiny_config(toy_labels, tmp_path / "raw", epochs=1, lr=2e-5, lr_min=1e-6, standardize_target=False))
+    assert (raw.model.config.target_mean, raw.model.config.target_std) == (0.0, 1.0)
+    raw.run()
+    raw_pred, val_target = raw.predict(raw.val_loader)
+    assert spread > 4 * raw_pred.std(), (spread, raw_pred.std())
+    assert abs(trainer.predict(trainer.val_loader)[0].mean() - val_target.mean()) < val_target.std()  # DQI units

@@ -12,6 +12,8 @@ images the way the model was trained:
     dqi.version              dqi.__version__ that exported it
     dqi.inputs               JSON list of the graph's input names (inputs the network ignores are left out)
     dqi.quantized            "" or "int8-dynamic"
+    dqi.target_mean          the training targets' mean and standard deviation (also in dqi.model_config);
+    dqi.target_std           the graph already applies them: its output "dqi" is in DQI units
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from dqi.preprocess import PreprocessConfig, preprocess, stack
 __all__ = ["export_onnx", "input_names", "sample_image", "add_arguments", "run", "METADATA_KEYS"]
 
 METADATA_KEYS = ("dqi.preprocess", "dqi.model_name", "dqi.preset", "dqi.model_config", "dqi.definition_version",
-                 "dqi.version", "dqi.inputs", "dqi.quantized")
+                 "dqi.version", "dqi.inputs", "dqi.quantized", "dqi.target_mean", "dqi.target_std")
 
 
 def input_names(config: PreprocessConfig) -> list[str]:
@@ -123,6 +125,9 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             "dqi.version": dqi.__version__,
             "dqi.inputs": json.dumps(graph_names),
             "dqi.quantized": "int8-dynamic" if quantize else "",
+            # repr: the shortest string that reads back as the same float
+            "dqi.target_mean": repr(float(getattr(config, "target_mean", 0.0))),
+            "dqi.target_std": repr(float(getattr(config, "target_std", 1.0))),
         }
         del proto.metadata_props[:]
         for key, value in metadata.items():

@@ -40,7 +40,7 @@ from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES, evaluate
 from dqi.preprocess import check_keys
 
-__all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "add_arguments", "run"]
+__all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "target_scale", "add_arguments", "run"]
 
 # Keys of a train config that may change between a run and its resume without changing its result.
 _RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
@@ -69,6 +69,10 @@ class TrainConfig:
         n_superpixels, position_encoding, image_size: common model overrides (None = the preset's).
         overrides: any other model config fields, e.g. {"dim": 64, "depth": 1}.
         init_output_bias: start the output layer's bias at the mean training DQI.
+        standardize_target: store the mean and standard deviation of the training targets in the model
+            config (`target_mean`, `target_std`: the network's output is de-standardised with them, so
+            predictions are DQI units) and compute the loss on standardised values, the Huber delta
+            becoming `huber_delta / target_std`. Off: mean 0, std 1, the loss in DQI units.
     """
 
     labels: str = ""
@@ -98,6 +102,7 @@ class TrainConfig:
     image_size: int | None = None
     overrides: dict = field(default_factory=dict)
     init_output_bias: bool = True
+    standardize_target: bool = True
 
     def __post_init__(self) -> None:
         if self.loss not in ("huber", "mse"):
@@ -241,6 +246,13 @@ class _Distributed:
         return gathered
 
 
+def target_scale(targets: np.ndarray) -> dict[str, float]:
+    """{"target_mean", "target_std"} of training targets (population std; 1 when they are all equal)."""
+    targets = np.asarray(targets, np.float64)
+    std = float(targets.std()) if len(targets) > 1 else 0.0
+    return {"target_mean": float(targets.mean()), "target_std": std if std > 1e-6 else 1.0}
+
+
 def _output_layer(model: nn.Module) -> nn.Linear | None:
     """The last registered `nn.Linear` with one output: the regression output of every model here."""
     found = None
@@ -297,12 +309,17 @@ class Trainer:
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
         random.seed(config.seed)
-        self.model = create_model(config.model, preset=config.preset, **config.model_overrides())
         train_targets = self.labels.set_index("frame_id").loc[self.split["train"], "dqi"].to_numpy(np.float64)
+        overrides = config.model_overrides()
+        if config.standardize_target:
+            overrides = {**target_scale(train_targets), **overrides}  # explicit overrides win
+        self.model = create_model(config.model, preset=config.preset, **overrides)
+        self.target_mean = float(self.model.config.target_mean)
+        self.target_std = float(self.model.config.target_std)
         output = _output_layer(self.model)
-        if config.init_output_bias and output is not None:
+        if config.init_output_bias and output is not None:  # the output layer works in standardised units
             with torch.no_grad():
-                output.bias.fill_(float(train_targets.mean()))
+                output.bias.fill_((float(train_targets.mean()) - self.target_mean) / self.target_std)
         self.model.to(self.device)
         self.network = self.model
         if self.dist.enabled:
@@ -422,8 +439,15 @@ class Trainer:
         return {key: value.to(self.device, non_blocking=True) for key, value in batch.items()}
 
     def _loss(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Per-sample loss on standardised values; Huber's delta (DQI units) is standardised with them.
+
+        Equal to the loss in DQI units divided by target_std ** 2 (`_train_epoch` reports it times that).
+        """
+        pred = (pred - self.target_mean) / self.target_std
+        target = (target - self.target_mean) / self.target_std
         if self.config.loss == "huber":
-            return nn.functional.huber_loss(pred, target, delta=self.config.huber_delta, reduction="none")
+            return nn.functional.huber_loss(pred, target, delta=self.config.huber_delta / self.target_std,
+                                            reduction="none")
         return nn.functional.mse_loss(pred, target, reduction="none")
 
     def _train_epoch(self, epoch: int, bar) -> float:
@@ -452,11 +476,12 @@ class Trainer:
             loss_sum += float(loss.detach()) * len(pred)
             count += len(pred)
             if bar is not None:
-                bar.set_postfix(epoch=f"{epoch + 1}/{self.config.epochs}", loss=f"{loss.item():.3g}",
+                bar.set_postfix(epoch=f"{epoch + 1}/{self.config.epochs}",
+                                loss=f"{loss.item() * self.target_std ** 2:.3g}",
                                 lr=f"{self.optimizer.param_groups[0]['lr']:.2e}")
                 bar.update(1)
         loss_sum, count = self.dist.sum(loss_sum, count)
-        return loss_sum / max(count, 1.0)
+        return loss_sum / max(count, 1.0) * self.target_std ** 2  # in DQI units, as without standardisation
 
     @torch.no_grad()
     def predict(self, loader) -> tuple[np.ndarray, np.ndarray]:
@@ -592,6 +617,8 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
         add("--no-position-encoding", dest="position_encoding", action="store_false",
             help="turn off the superpixel size/position encoding")
     add("--image-size", type=int, metavar="S", help="side of the resized square input")
+    add("--no-standardize-target", dest="standardize_target", action="store_false",
+        help="train on raw DQI values (target mean 0, std 1 in the model config) instead of standardised ones")
 
 
 def config_from_args(args: argparse.Namespace, **fixed) -> TrainConfig:

@@ -29,7 +29,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from dqi.errors import ConfigError
-from dqi.models.spanet import Transformer, config_from_dict, config_to_dict
+from dqi.models.spanet import Transformer, check_target_scale, config_from_dict, config_to_dict, to_dqi
 from dqi.preprocess import PreprocessConfig
 
 __all__ = ["HyperIQAConfig", "HyperIQA", "DBCNNConfig", "DBCNN", "TReSConfig", "TReS", "load_backbone_weights"]
@@ -48,6 +48,7 @@ class _ConfigMixin:
         return config_from_dict(cls, data)
 
     def _check_pixels_only(self) -> None:
+        check_target_scale(self)
         if self.preprocess.n_superpixels != 0 or self.preprocess.superpixel_image:
             raise ConfigError(f"{self.name} takes pixels only: n_superpixels must be 0")
 
@@ -109,6 +110,8 @@ class HyperIQAConfig(_ConfigMixin):
     preset: str | None = None
     target_widths: tuple[int, ...] = (224, 112, 56, 28, 14)
     hyper_channels: int = 112
+    target_mean: float = 0.0
+    target_std: float = 1.0
     preprocess: PreprocessConfig = field(default_factory=_baseline_preprocess)
 
     def __post_init__(self) -> None:
@@ -168,7 +171,7 @@ class HyperIQA(nn.Module):
             weight = rearrange(self.weight_makers[i](semantic), "b c h w -> b (c h w)")[:, : n_in * n_out]
             weight = rearrange(weight, "b (o i) -> b o i", o=n_out)
             x = torch.sigmoid(torch.einsum("boi,bi->bo", weight, x) + self.bias_makers[i](pooled))
-        return (self.last_weight(pooled) * x).sum(dim=1) + self.last_bias(pooled).squeeze(1)
+        return to_dqi((self.last_weight(pooled) * x).sum(dim=1) + self.last_bias(pooled).squeeze(1), self.config)
 
 
 # -- DBCNN -------------------------------------------------------------------------------------
@@ -180,6 +183,8 @@ class DBCNNConfig(_ConfigMixin):
     name: str = "dbcnn"
     preset: str | None = None
     scnn_widths: tuple[int, ...] = (48, 48, 64, 64, 64, 64, 128, 128, 128)
+    target_mean: float = 0.0
+    target_std: float = 1.0
     preprocess: PreprocessConfig = field(default_factory=_baseline_preprocess)
 
     def __post_init__(self) -> None:
@@ -242,7 +247,7 @@ class DBCNN(nn.Module):
         a, b = rearrange(a, "b c h w -> b c (h w)"), rearrange(b, "b c h w -> b c (h w)")
         bilinear = rearrange(torch.bmm(a, b.transpose(1, 2)) / a.shape[-1], "b c d -> b (c d)")
         bilinear = torch.sign(bilinear) * torch.sqrt(bilinear.abs() + 1e-8)
-        return self.fc(F.normalize(bilinear, dim=1)).squeeze(1)
+        return to_dqi(self.fc(F.normalize(bilinear, dim=1)).squeeze(1), self.config)
 
 
 # -- TReS --------------------------------------------------------------------------------------
@@ -258,6 +263,8 @@ class TReSConfig(_ConfigMixin):
     heads: int = 8
     mlp_dim: int = 512
     dropout: float = 0.1
+    target_mean: float = 0.0
+    target_std: float = 1.0
     preprocess: PreprocessConfig = field(default_factory=_baseline_preprocess)
 
     def __post_init__(self) -> None:
@@ -295,4 +302,4 @@ class TReS(nn.Module):
         tokens = rearrange(self.proj(multi), "b d h w -> b (h w) d") + self.pos
         encoded = self.transformer(tokens).mean(dim=1)  # b d
         cnn = self.cnn_proj(stages[-1].mean(dim=(2, 3)))
-        return self.head(torch.cat([encoded, cnn], dim=1)).squeeze(1)
+        return to_dqi(self.head(torch.cat([encoded, cnn], dim=1)).squeeze(1), self.config)

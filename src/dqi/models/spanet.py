@@ -10,12 +10,17 @@ One configurable model, three presets (see `PRESETS` and docs/spanet.md):
   with an 18-d superpixel token -> 36 -> 1.
 - `small`: a CPU-sized variant (192 px, 16-px patches, width 192, depth 3, 128 segments).
 `n_superpixels=0` drops the superpixel branch (the paper's ViT baseline, model name "vit").
+
+Every model of `dqi.models` returns DQI units: its last layer's output is de-standardised with the
+config's `target_mean` and `target_std` (`dqi train` sets them to the mean and standard deviation of
+its training targets; 0 and 1, the identity, for configs that lack them).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -25,7 +30,10 @@ from torch import Tensor, nn
 from dqi.errors import ConfigError
 from dqi.preprocess import PreprocessConfig, check_keys
 
-__all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict"]
+__all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict",
+           "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS"]
+
+PATCH_EMBEDDINGS = ("linear", "layernorm")
 
 
 def config_to_dict(config) -> dict:
@@ -48,6 +56,22 @@ def config_from_dict(cls, data: dict):
     return cls(**data)
 
 
+def check_target_scale(config) -> None:
+    """`target_mean` finite and `target_std` finite and > 0 (stored as floats); ConfigError otherwise."""
+    for key in ("target_mean", "target_std"):
+        value = getattr(config, key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{config.name}: {key} must be a finite number, got {value!r}")
+        object.__setattr__(config, key, float(value))
+    if config.target_std <= 0:
+        raise ConfigError(f"{config.name}: target_std must be > 0, got {config.target_std}")
+
+
+def to_dqi(raw: Tensor, config) -> Tensor:
+    """A network's standardised output in DQI units: raw * target_std + target_mean."""
+    return raw * config.target_std + config.target_mean
+
+
 @dataclass(frozen=True)
 class SPANetConfig:
     """SPA-NET's options; the preprocessing (image size, superpixels, encodings) lives in `preprocess`.
@@ -62,6 +86,10 @@ class SPANetConfig:
         head: "paper" (concat -> hidden -> 1) or "official" (pixel 512 -> 18, superpixel 18, 36 -> 1).
         head_hidden: hidden size of the regression head (18 in the paper).
         dropout: dropout in attention, MLPs and the head.
+        patch_embedding: "linear" (the paper's ViT, Dosovitskiy et al.: a linear projection of the raw
+            patch) or "layernorm" (LayerNorm, Linear, LayerNorm: what checkpoints made before this
+            field existed use; it removes each patch's brightness and contrast).
+        target_mean, target_std: the output is `network * target_std + target_mean` (DQI units).
         preprocess: the input settings.
     """
 
@@ -80,9 +108,16 @@ class SPANetConfig:
     head: str = "paper"
     head_hidden: int = 18
     dropout: float = 0.0
+    patch_embedding: str = "linear"
+    target_mean: float = 0.0
+    target_std: float = 1.0
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
 
     def __post_init__(self) -> None:
+        check_target_scale(self)
+        if self.patch_embedding not in PATCH_EMBEDDINGS:
+            raise ConfigError(f"patch_embedding must be one of {', '.join(PATCH_EMBEDDINGS)}, "
+                              f"got {self.patch_embedding!r}")
         if self.preprocess.image_size % self.patch_size:
             raise ConfigError(f"image_size {self.preprocess.image_size} is not a multiple of patch_size "
                               f"{self.patch_size}")
@@ -99,6 +134,8 @@ class SPANetConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> SPANetConfig:
+        if isinstance(data, Mapping) and "patch_embedding" not in data:
+            data = {**data, "patch_embedding": "layernorm"}  # saved before the field existed: the old embedding
         return config_from_dict(cls, data)
 
 
@@ -172,8 +209,11 @@ class PixelViT(nn.Module):
         p, channels = config.patch_size, config.preprocess.channels
         n_patches = (config.preprocess.image_size // p) ** 2
         self.patch_size = p
-        self.embed = nn.Sequential(nn.LayerNorm(p * p * channels), nn.Linear(p * p * channels, config.dim),
-                                   nn.LayerNorm(config.dim))
+        if config.patch_embedding == "linear":  # brightness and contrast of a patch reach the tokens
+            self.embed = nn.Linear(p * p * channels, config.dim)
+        else:  # legacy: per-patch normalisation before and after the projection
+            self.embed = nn.Sequential(nn.LayerNorm(p * p * channels), nn.Linear(p * p * channels, config.dim),
+                                       nn.LayerNorm(config.dim))
         self.cls = nn.Parameter(torch.zeros(1, 1, config.dim))
         self.pos = nn.Parameter(torch.randn(1, n_patches + 1, config.dim) * 0.02)
         self.transformer = Transformer(config.dim, config.depth, config.heads, config.mlp_dim, config.dropout)
@@ -263,7 +303,7 @@ class SPANet(nn.Module):
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """batch: "pixels" (B, C, S, S) and, with superpixels, "sp_features" (B, N, 6), "sp_size" (B, N),
-        "sp_pos" (B, N, 2), "sp_mask" (B, N) bool. Returns the predicted DQI, (B,)."""
+        "sp_pos" (B, N, 2), "sp_mask" (B, N) bool. Returns the predicted DQI, (B,), in DQI units."""
         features = [self.pixel(batch["pixels"])]  # each branch ends with a LayerNorm: "normalised"
         if self.superpixel is not None:
             features.append(self.superpixel(batch["sp_features"], batch["sp_size"], batch["sp_pos"],
@@ -272,4 +312,4 @@ class SPANet(nn.Module):
             features[0] = self.pixel_head(features[0])
             if self.superpixel is not None:
                 features[1] = self.sp_head(features[1])
-        return self.head(torch.cat(features, dim=-1)).squeeze(-1)
+        return to_dqi(self.head(torch.cat(features, dim=-1)).squeeze(-1), self.config)
