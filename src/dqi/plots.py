@@ -147,7 +147,7 @@ def image_grid(panels: Sequence[Mapping], path: str | Path, *, title: str = "") 
             from matplotlib.patches import Rectangle
 
             left.add_patch(Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, edgecolor="#00ff66", linewidth=1))
-            if label:
+            if label and len(boxes) <= 15:  # more labels than that only hide the image
                 left.text(x1, y1, str(label), color="#00ff66", fontsize=5, va="bottom")
         left.set_title(panel.get("caption", ""), fontsize=8)
         right.imshow(np.asarray(panel["saliency"], float), cmap="gray", vmin=0, vmax=1)
