@@ -116,6 +116,7 @@ def run_demo(config: DemoConfig) -> Path:
     if config.scenes < 10:
         raise ConfigError(f"--scenes must be at least 10 for a train/val split, got {config.scenes}")
     check_detector(config.detector)
+    _check_manifest(out, config)
     steps = _Steps(out)
     started = time.perf_counter()
     steps.run("synth", ["synth", str(world), "--n", str(config.scenes), "--seed", str(config.seed), "--size",
@@ -157,6 +158,27 @@ def run_demo(config: DemoConfig) -> Path:
               report.is_file, always=True)
     print(summary_table(out, steps.timings, time.perf_counter() - started))
     return report
+
+
+def _check_manifest(out: Path, config: DemoConfig) -> None:
+    """Refuse to mix two demos in one folder: steps are skipped by their outputs, which would be stale."""
+    import dataclasses
+
+    wanted = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "workers")}
+    path = out / "demo.json"
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            raise ConfigError(f"{path} is not valid JSON; delete it or choose another --out") from None
+        changed = sorted(k for k in wanted if old.get(k) != wanted[k])
+        if changed:
+            raise ConfigError(f"{out} holds a demo made with other settings ("
+                              + ", ".join(f"{k}: {old.get(k)!r} -> {wanted[k]!r}" for k in changed)
+                              + "); choose another --out or delete the folder")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(wanted, indent=2))
 
 
 def _synth_done(world: Path, scenes: int) -> bool:
