@@ -245,10 +245,19 @@ def test_ultralytics_backend_matches_onnx_on_square_images(yolo_files):
         assert [a.labels[i] for i in np.flatnonzero(close)] == [b.labels[j] for j in nearest[close]]
 
 
-def test_ultralytics_missing_weights_never_download(tmp_path):
+def test_ultralytics_missing_weights_never_download_and_imports_patch_nothing(tmp_path):
     pytest.importorskip("ultralytics")
     with pytest.raises(DataError, match="nothing is downloaded"):
         create_detector(f"ultralytics:{tmp_path / 'yolov8n.pt'}")
+    import PIL.Image
+    import torch
+
+    # ultralytics replaces these at import; the adapter puts the originals back.
+    assert PIL.Image.open.__module__ == "PIL.Image" and torch.save.__module__ == "torch.serialization"
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"not a png")
+    with pytest.raises(PIL.UnidentifiedImageError):
+        PIL.Image.open(corrupt)
 
 
 def test_corrupt_onnx_is_one_clear_error(tmp_path):

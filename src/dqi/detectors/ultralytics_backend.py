@@ -30,15 +30,29 @@ def import_ultralytics():
       hub calls all stay off. So it must be set before the first import.
     - YOLO_AUTOINSTALL=0: `check_requirements` would otherwise `pip install` missing packages.
     - settings sync=False: the telemetry switch itself, in case ONLINE is ever forced on.
+    - Global patches: see below.
     - Fonts: `check_font` downloads Arial.ttf when plotting (`requests.head` even offline), so this adapter
       never plots or saves annotated images (predict(save=False)).
     """
     os.environ.setdefault("YOLO_OFFLINE", "1")
     os.environ.setdefault("YOLO_AUTOINSTALL", "0")
+    import PIL.Image
+    import torch
+
     try:
         import ultralytics
+        from ultralytics import RTDETR, YOLO  # noqa: F401  (imports the engine, which imports the patches)
+        from ultralytics.utils import patches
     except ImportError as error:
         raise ImportError(INSTALL_HINT) from error
+    # ultralytics monkey-patches PIL.Image.open (to pip-install pi-heif on an unidentified image, which
+    # then raises ModuleNotFoundError for any corrupt file in the whole process) and torch.save when
+    # `ultralytics.utils.patches` is first imported. Put back the originals it keeps, so that importing
+    # it, here or anywhere else, changes nothing outside this adapter.
+    if PIL.Image.open is getattr(patches, "image_open", None):
+        PIL.Image.open = patches._image_open
+    if torch.save is getattr(patches, "torch_save", None):
+        torch.save = patches._torch_save
     from ultralytics.utils import SETTINGS
 
     if SETTINGS.get("sync", False):
