@@ -81,15 +81,21 @@ def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
                    attribute_names=("camera",))
 
 
+def _corner_box(entry: dict, key: str, path: Path, index: int, frame: Frame):
+    """The [xmin, ymin, xmax, ymax] box under `key` of a JSON entry, checked against the frame."""
+    where = f"entry {index}: "
+    corners = field(entry, key, path, index, list)
+    if len(corners) != 4:
+        raise DataError(f"{where}{key} must be [xmin, ymin, xmax, ymax], got {corners!r}", path)
+    return check_box(tuple(number(v, path, None, f"{key} value", where) for v in corners),
+                     frame.width, frame.height, path, None, where)
+
+
 def _load_nuscenes(boxes: dict, path: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
     rows = []
     for index, entry in boxes.get(frame.frame_id, []):
         where = f"entry {index}: "
-        corners = field(entry, "bbox_corners", path, index, list)
-        if len(corners) != 4:
-            raise DataError(f"{where}bbox_corners must be [xmin, ymin, xmax, ymax], got {corners!r}", path)
-        box = check_box(tuple(number(v, path, None, "bbox_corners value", where) for v in corners),
-                        frame.width, frame.height, path, None, where)
+        box = _corner_box(entry, "bbox_corners", path, index, frame)
         label = class_map.map("nuscenes", field(entry, "category_name", path, index, str))
         if label is not None:
             rows.append((box, label, False, math.nan, _occlusion(entry.get("visibility_token"), path, where)))
@@ -151,12 +157,7 @@ def _load_nuimages(objects: dict, objects_path: Path, categories: dict, class_ma
                    frame: Frame) -> GroundTruth:
     rows = []
     for index, entry in objects.get(frame.frame_id, []):
-        where = f"entry {index}: "
-        bbox = field(entry, "bbox", objects_path, index, list)
-        if len(bbox) != 4:
-            raise DataError(f"{where}bbox must be [xmin, ymin, xmax, ymax], got {bbox!r}", objects_path)
-        box = check_box(tuple(number(v, objects_path, None, "bbox value", where) for v in bbox),
-                        frame.width, frame.height, objects_path, None, where)
+        box = _corner_box(entry, "bbox", objects_path, index, frame)
         label = class_map.map("nuimages", categories[entry["category_token"]])
         if label is not None:
             rows.append((box, label, False, math.nan, math.nan))
