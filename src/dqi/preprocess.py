@@ -94,14 +94,14 @@ class PreprocessConfig:
     @classmethod
     def from_dict(cls, data: dict) -> PreprocessConfig:
         """Inverse of `to_dict`; unknown keys raise ConfigError naming the close matches."""
-        if not isinstance(data, dict):
-            raise ConfigError(f"preprocess config must be a mapping, got {type(data).__name__}")
         check_keys(cls, data, "preprocess config")
         return cls(**data)
 
 
 def check_keys(cls, data: dict, what: str) -> None:
-    """Raise ConfigError for keys of `data` that are not fields of dataclass `cls`."""
+    """Raise ConfigError unless `data` is a dict whose keys are all fields of dataclass `cls`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what} must be a mapping, got {type(data).__name__}")
     names = [field.name for field in dataclasses.fields(cls)]
     for key in data:
         if key not in names:

@@ -129,8 +129,6 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> TrainConfig:
-        if not isinstance(values, dict):
-            raise ConfigError(f"train config must be a mapping, got {type(values).__name__}")
         check_keys(cls, values, "train config")
         return cls(**values)
 

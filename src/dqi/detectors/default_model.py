@@ -8,10 +8,11 @@ backbone here is built with `BackboneWithFPN` directly: trainable `BatchNorm2d`,
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from dqi.errors import ConfigError, DataError
+from dqi.errors import DataError
+from dqi.preprocess import check_keys
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "default_detector.pt"
 
@@ -41,10 +42,7 @@ class DefaultDetectorConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> DefaultDetectorConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ConfigError(f"unknown default-detector config keys: {', '.join(unknown)}")
+        check_keys(cls, values, "default-detector config")
         values = dict(values)
         for key in ("classes", "anchor_sizes"):
             if key in values:

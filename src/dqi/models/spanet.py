@@ -47,9 +47,7 @@ def config_to_dict(config) -> dict:
 
 def config_from_dict(cls, data: dict):
     """Rebuild a model config dataclass from `config_to_dict` output; unknown keys raise ConfigError."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"model config must be a mapping, got {type(data).__name__}")
-    check_keys(cls, data, f"{cls.__name__}")
+    check_keys(cls, data, cls.__name__)
     data = dict(data)
     if "preprocess" in data:
         data["preprocess"] = PreprocessConfig.from_dict(data["preprocess"])
