@@ -30,7 +30,14 @@ from dqi import DQI_DEFINITION_VERSION
 from dqi.classmap import ClassMap
 from dqi.dqi import MODES, compute_dqi
 from dqi.errors import ConfigError, DataError, DQIError
-from dqi.parallel import BACKENDS, default_workers, map_blocks
+from dqi.parallel import (
+    BACKENDS,
+    add_backend_arguments,
+    check_backend_arguments,
+    default_workers,
+    limit_threads,
+    map_blocks,
+)
 from dqi.types import Boxes, Frame, GroundTruth
 
 STAT_COLUMNS = ("n_gt", "n_det", "tp", "fp", "fn", "precision", "recall", "f1", "ap50")
@@ -100,14 +107,6 @@ def settings_hash(*, mode: str, iou: float, class_agnostic: bool, dataset_name: 
             digest.update(frame_id.encode() + b"\0" + boxes.xyxy.tobytes() + boxes.scores.tobytes()
                           + "\0".join(boxes.labels).encode() + b"\1")
     return digest.hexdigest()[:16]
-
-
-def _limit_threads() -> None:
-    # one worker process per core: OpenCV's own threads would only contend with the other workers (and on
-    # a loaded machine each frame would wait for its slowest thread)
-    import cv2
-
-    cv2.setNumThreads(1)
 
 
 def _label_block(job: _Job, block: list[tuple[Frame, GroundTruth, Boxes]]) -> list[dict | FrameError]:
@@ -343,7 +342,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         items = _pending_items(dataset, todo, detections, label_errors)
         fn = partial(_label_block, job)
         for results in map_blocks(fn, items, backend=backend, workers=workers, block_size=block_size,
-                                  ray_address=ray_address, initializer=_limit_threads):
+                                  ray_address=ray_address, initializer=limit_threads):
             for result in results:
                 if isinstance(result, FrameError):
                     errors.append(result)
@@ -401,10 +400,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iou", type=float, default=0.5, help="IoU of a true positive (default 0.5)")
     parser.add_argument("--class-agnostic", action="store_true", help="match detections across classes")
     parser.add_argument("--class-map", help="YAML class map laid over the default (docs/datasets.md)")
-    parser.add_argument("--workers", type=int, default=None, help="processes (Ray: CPUs); default all cores")
-    parser.add_argument("--backend", choices=BACKENDS, default="local", help="local processes or Ray")
-    parser.add_argument("--ray-address", default=None, help="running Ray cluster; default: start a local Ray")
-    parser.add_argument("--block-size", type=int, default=8, help="frames per task (default 8)")
+    add_backend_arguments(parser, workers_help="processes (Ray: CPUs); default all cores")
     parser.add_argument("--json", dest="json_path", help="also write the paper authors' JSON label format")
     parser.add_argument("--errors", dest="errors_path", help="CSV of failed frames (default <out stem>.errors.csv)")
     parser.add_argument("--overwrite", action="store_true",
@@ -417,8 +413,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    check_backend_arguments(args)
     class_map = ClassMap.from_yaml(args.class_map) if args.class_map else None
     try:
         result = label_dataset(args.dataset, args.detections, args.out, mode=args.mode, iou=args.iou,

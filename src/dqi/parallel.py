@@ -14,13 +14,16 @@ Backends:
     ray                Ray tasks, one per block, retried by Ray when their worker dies.
 
 `fn` and the items must be picklable for every backend but local with one worker: a module-level
-function, or a `functools.partial` of one.
+function, or a `functools.partial` of one. A model the blocks need (a detector, a DQI predictor) is
+not shipped with them: `fn` carries a small hashable recipe and calls `per_process(recipe)`, which
+builds the model once in each worker and reuses it for every later block there.
 """
 
 from __future__ import annotations
 
 import itertools
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any, TypeVar
 
@@ -42,6 +45,69 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # macOS, Windows
         return max(1, os.cpu_count() or 1)
+
+
+_BUILT: dict[Any, Any] = {}
+
+
+def per_process(recipe: Callable[[], R]) -> R:
+    """`recipe()`, built the first time this process asks for it and reused afterwards.
+
+    `recipe` must be hashable and compare by value (a frozen dataclass with a `__call__` that loads the
+    model), so that the copy a worker unpickles for each block finds the model built for the first one.
+    """
+    try:
+        return _BUILT[recipe]
+    except KeyError:
+        built = _BUILT[recipe] = recipe()
+        return built
+
+
+def limit_threads() -> None:
+    """One thread per worker for OpenCV and torch: the workers, not the libraries, use the cores.
+
+    The initializer of the worker processes; torch is limited through OMP_NUM_THREADS when a worker has
+    not imported it yet (importing it here would cost every worker a second it may never need).
+    """
+    import cv2
+
+    cv2.setNumThreads(1)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    else:
+        os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def add_backend_arguments(parser, *, workers_help: str) -> None:
+    """`--backend`, `--ray-address`, `--workers` and `--block-size`, the same for every command that has them."""
+    parser.add_argument("--backend", choices=BACKENDS, default="local",
+                        help="local processes or a Ray cluster (pip install 'dqi[ray]'); default local")
+    parser.add_argument("--ray-address", default=None,
+                        help="with --backend ray: a running cluster (auto, HOST:6379, ray://HOST:10001); "
+                             "default: start a local Ray")
+    parser.add_argument("--workers", type=int, default=None, help=workers_help)
+    parser.add_argument("--block-size", type=int, default=8, help="items per task (default 8)")
+
+
+def ray_device_options(device: str) -> tuple[str, dict[str, Any]]:
+    """(device inside a Ray task, task options) for a model on `device`: a CUDA model asks Ray for one GPU.
+
+    Ray gives each such task its own GPU through CUDA_VISIBLE_DEVICES, where it is always `cuda:0`, so a
+    `cuda:N` asked for on the command line names a GPU of this machine, not of the task's.
+    """
+    if device.startswith("cuda"):
+        return "cuda", {"num_gpus": 1}
+    return device, {}
+
+
+def check_backend_arguments(args) -> None:
+    """ConfigError for a wrong `--workers`/`--block-size`/`--ray-address` combination."""
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    if args.block_size < 1:
+        raise ConfigError(f"--block-size must be at least 1, got {args.block_size}")
+    if args.ray_address is not None and args.backend != "ray":
+        raise ConfigError("--ray-address needs --backend ray")
 
 
 def blocks_of(items: Iterable[T], block_size: int) -> Iterator[list[T]]:
