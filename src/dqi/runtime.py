@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +22,24 @@ import dqi
 from dqi.errors import DataError
 from dqi.preprocess import PreprocessConfig, preprocess, stack
 
-__all__ = ["Predictor", "STAGES"]
+__all__ = ["Predictor", "PredictorRecipe", "STAGES"]
 
 # Keys of `predict_timed`'s seconds: preprocessing stages (see dqi.preprocess) and the network.
 STAGES = ("resize", "superpixels", "features", "network")
 
 _REQUIRED = ("dqi.preprocess", "dqi.model_name", "dqi.definition_version", "dqi.inputs")
+
+
+@dataclass(frozen=True)
+class PredictorRecipe:
+    """How to open a `Predictor`, hashable and cheap to ship: `dqi.parallel.per_process(recipe)` opens
+    the model once per worker process instead of shipping it with every block."""
+
+    path: str
+    threads: int | None = None
+
+    def __call__(self) -> Predictor:
+        return Predictor(self.path, threads=self.threads)
 
 
 class Predictor:

@@ -16,6 +16,7 @@ Example:
 from __future__ import annotations
 
 import difflib
+from dataclasses import dataclass
 
 from dqi.detectors.base import Detector
 from dqi.detectors.presets import PRESETS, get_preset, resolve_thresholds
@@ -23,7 +24,7 @@ from dqi.errors import ConfigError
 
 BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "file")
 
-__all__ = ["BACKENDS", "PRESETS", "Detector", "create_detector", "get_preset"]
+__all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "get_preset"]
 
 
 def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
@@ -72,3 +73,28 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
     from dqi.detectors.file_backend import FileDetector
 
     return FileDetector(rest, dataset, **thresholds)
+
+
+@dataclass(frozen=True)
+class DetectorRecipe:
+    """The arguments of `create_detector`, hashable and cheap to ship to a worker process or Ray task.
+
+    Calling it builds the detector; `dqi.parallel.per_process(recipe)` builds it once per worker. A
+    `file:` spec needs its dataset: `dataset` is then the dataset's spec string, opened in the worker.
+    """
+
+    spec: str
+    device: str = "cpu"
+    preset: str | None = None
+    score_threshold: float | None = None
+    nms_iou: float | None = None
+    dataset: str | None = None
+
+    def __call__(self) -> Detector:
+        dataset = None
+        if self.dataset is not None and self.spec.strip().startswith("file:"):
+            from dqi.datasets import open_dataset
+
+            dataset = open_dataset(self.dataset)
+        return create_detector(self.spec, device=self.device, preset=self.preset,
+                               score_threshold=self.score_threshold, nms_iou=self.nms_iou, dataset=dataset)
