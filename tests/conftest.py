@@ -16,3 +16,18 @@ def real_drive_frames() -> list[Path]:
     if not frames:
         pytest.skip("../shared/data/real-drive is absent (it is not part of a user's clone)")
     return frames
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(request):
+    """A local Ray of 2 CPUs for one test module (no dashboard, no usage reporting); skips without Ray."""
+    import os
+    import sys
+
+    ray = pytest.importorskip("ray")
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    # the test module's own functions travel by value: Ray's workers cannot import the tests folder
+    ray.cloudpickle.register_pickle_by_value(sys.modules[request.module.__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()

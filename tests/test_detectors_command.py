@@ -92,6 +92,80 @@ def test_detect_skips_and_reports_a_corrupt_image(tiny, tmp_path):
     assert all(len(p.read_text().splitlines()) > 0 for p in out.iterdir())
 
 
+def test_detect_workers_and_ray_write_what_one_process_writes(tiny, tmp_path, ray_cluster):
+    """2 local processes, and Ray finishing a journal the local backend began, give the same output file."""
+    root, weights = tiny
+    args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}", "--batch", "2",
+            "--score-threshold", "0"]
+    one = tmp_path / "one.json"
+    assert main([*args, "--out", str(one)]) == 0
+    two = tmp_path / "two.json"
+    assert main([*args, "--out", str(two), "--workers", "2"]) == 0
+    assert two.read_bytes() == one.read_bytes()
+
+    ray_out = tmp_path / "ray.json"
+    lines = journal_path(one).read_text().splitlines(keepends=True)
+    journal_path(ray_out).write_text("".join(lines[:3]))  # the header and two frames, as if killed there
+    assert main([*args, "--out", str(ray_out), "--backend", "ray", "--workers", "2"]) == 0
+    assert ray_out.read_bytes() == one.read_bytes()
+    after = journal_path(ray_out).read_text().splitlines()
+    assert len(after) == 6 and sorted(json.loads(line)["frame_id"] for line in after[1:]) == \
+        [f"{i:06d}" for i in range(5)], "each frame once: the two done were not run again"
+
+
+def test_detect_block_retried_after_its_ray_worker_is_killed(tiny, tmp_path, ray_cluster):
+    from functools import partial
+
+    from dqi.datasets import open_dataset
+    from dqi.detectors import DetectorRecipe
+    from dqi.detectors.command import detect_block
+    from dqi.parallel import map_blocks
+
+    root, weights = tiny
+    dataset = open_dataset(f"kitti:{root / 'kitti'}")
+    recipe = DetectorRecipe(f"default:{weights}", score_threshold=0.0)
+    marker = tmp_path / "killed.pid"
+    written = []
+    for records in map_blocks(partial(kill_once_mid_block, str(marker), partial(detect_block, recipe)),
+                              dataset.frames, backend="ray", block_size=4):
+        written.extend(records)  # as `dqi detect` does: one writer, in this process
+    assert marker.exists(), "a worker was killed in the middle of a block"
+    assert sorted(r["frame_id"] for r in written) == [f.frame_id for f in dataset.frames]  # none lost, none twice
+    # the kill split a block into smaller detector batches: the same boxes, to float rounding
+    direct = sorted(detect_block(recipe, dataset.frames), key=lambda r: r["frame_id"])
+    for got, want in zip(sorted(written, key=lambda r: r["frame_id"]), direct):
+        assert got["labels"] == want["labels"]
+        np.testing.assert_allclose(got["xyxy"], want["xyxy"], atol=1e-3)
+        np.testing.assert_allclose(got["scores"], want["scores"], atol=1e-5)
+
+
+def kill_once_mid_block(marker: str, fn, block):
+    """fn on the first half of the block; the first time, SIGKILL this worker process before the rest."""
+    import os
+    import signal
+    from pathlib import Path
+
+    half = len(block) // 2
+    first = fn(block[:half])
+    if not Path(marker).exists() and half:
+        Path(marker).write_text(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
+    return first + fn(block[half:])
+
+
+def test_detect_backend_flags_are_checked(tiny, tmp_path):
+    root, weights = tiny
+    args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}",
+            "--out", str(tmp_path / "d.json")]
+    with pytest.raises(ConfigError, match="--workers must be at least 1"):
+        from dqi.detectors.command import add_arguments, run
+
+        parser = __import__("argparse").ArgumentParser()
+        add_arguments(parser)
+        run(parser.parse_args([*args[1:], "--workers", "0"]))
+    assert main([*args, "--ray-address", "auto"]) == 2  # --ray-address without --backend ray
+
+
 def _canonical(boxes):
     """An order that does not depend on ties: by rounded score, then rounded coordinates."""
     keys = np.round(np.column_stack([-boxes.scores, boxes.xyxy]).astype(np.float64), 2)

@@ -83,17 +83,7 @@ def test_ray_backend_without_ray_says_how_to_install(tmp_path):
 
 
 # ---------------------------------------------------------------- Ray (skipped where it is not installed)
-
-@pytest.fixture(scope="module")
-def ray_cluster():
-    ray = pytest.importorskip("ray")
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    # this module's functions travel by value: Ray's workers cannot import the tests folder
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
+# `ray_cluster` (tests/conftest.py): a local Ray of 2 CPUs
 
 def test_ray_gives_the_same_rows_as_local_and_resumes_the_same_journal(ray_cluster, tmp_path):
     root, results, _ = write_dataset(tmp_path / "kitti", n=8)
@@ -142,3 +132,9 @@ def test_ray_options_reserve_resources_per_task(ray_cluster):
     assert default == [[{"CPU": 1.0}]] * 2
     two = list(map_blocks(assigned_resources, range(2), backend="ray", block_size=1, ray_options={"num_cpus": 2}))
     assert two == [[{"CPU": 2.0}]] * 2
+
+
+def test_a_task_asking_for_more_than_the_cluster_has_fails_at_once(ray_cluster):
+    # the local Ray has no GPU: a CUDA detector's tasks would otherwise wait forever
+    with pytest.raises(ConfigError, match="num_gpus=1 but the cluster has 0 GPU"):
+        list(map_blocks(square_block, range(2), backend="ray", ray_options={"num_gpus": 1}))

@@ -104,7 +104,7 @@ def check_backend_arguments(args) -> None:
     """ConfigError for a wrong `--workers`/`--block-size`/`--ray-address` combination."""
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
-    if args.block_size < 1:
+    if getattr(args, "block_size", 1) < 1:
         raise ConfigError(f"--block-size must be at least 1, got {args.block_size}")
     if args.ray_address is not None and args.backend != "ray":
         raise ConfigError("--ray-address needs --backend ray")
@@ -233,7 +233,13 @@ def _map_ray(fn, blocks, *, workers, max_in_flight, ray_address, initializer, ma
             ray.init(address=ray_address, log_to_driver=False)
     pending: list = []
     try:
-        cpus = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        resources = ray.cluster_resources()
+        cpus = workers or max(1, int(resources.get("CPU", 1)))
+        for name, key in (("num_gpus", "GPU"), ("num_cpus", "CPU")):
+            # a task asking for more than the cluster has would wait forever ("infeasible" in Ray's log)
+            if options.get(name, 0) > resources.get(key, 0):
+                raise ConfigError(f"each task asks Ray for {name}={options[name]} but the cluster has "
+                                  f"{resources.get(key, 0):g} {key}; use a cluster with them or another --device")
         in_flight = max_in_flight or 2 * cpus
         options = {"num_cpus": 1, **options, "max_retries": max_retries, "retry_exceptions": False}
         task = ray.remote(_run_block).options(**options)

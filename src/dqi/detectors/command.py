@@ -4,12 +4,18 @@ Resumable: every finished batch is appended to a journal (`<out>.journal.jsonl`,
 frame, flushed to disk) whose first line records the settings; a rerun with the same settings skips
 the frames already there. Images that cannot be read are listed in `<out>.errors.csv`, skipped, and
 make the exit status 1 (as `dqi label` does); they are tried again on the next run.
+
+`--workers N` runs N detector processes here, `--backend ray` runs blocks of `--batch` frames as Ray
+tasks (`dqi.parallel`); each worker builds the detector once. Either way this process alone writes
+the journal and the output, which are the same as with one process.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import functools
 import json
 import os
 import sys
@@ -18,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from dqi.errors import ConfigError, DataError
-from dqi.types import Boxes
+from dqi.parallel import BACKENDS
+from dqi.types import Boxes, Frame
 
 JOURNAL_VERSION = 1
 
@@ -31,12 +38,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output: a COCO results JSON file, or a folder with --format kitti")
     parser.add_argument("--format", choices=("coco", "kitti"), default="coco", help="output format (default coco)")
-    parser.add_argument("--batch", type=int, default=4, help="images per detector call (default 4)")
+    parser.add_argument("--batch", type=int, default=4,
+                        help="images per detector call, and per task of a worker (default 4)")
     parser.add_argument("--preset", default=None, help="thresholds of the paper: yolov4 or dino")
     parser.add_argument("--score-threshold", type=float, default=None, help="override the score threshold")
     parser.add_argument("--nms-iou", type=float, default=None, help="override the NMS IoU threshold")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     parser.add_argument("--restart", action="store_true", help="ignore the journal of an earlier run and start over")
+    parser.add_argument("--backend", choices=BACKENDS, default="local",
+                        help="local (this process, or --workers processes) or ray (pip install 'dqi[ray]'); "
+                             "with ray and a cuda --device each task asks Ray for one GPU")
+    parser.add_argument("--ray-address", default=None,
+                        help="with --backend ray: a running cluster (auto, HOST:6379, ray://HOST:10001); "
+                             "default: start a local Ray")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="local: detector processes (default 1, this process); ray: CPUs (default all)")
 
 
 def journal_path(out: Path) -> Path:
@@ -51,6 +67,11 @@ def _boxes_record(frame_id: str, boxes: Boxes) -> dict:
     # float32 -> float64 -> JSON repr is exact, so a resumed run writes the same output as an unbroken one.
     return {"frame_id": frame_id, "xyxy": boxes.xyxy.astype(np.float64).tolist(),
             "scores": boxes.scores.astype(np.float64).tolist(), "labels": list(boxes.labels)}
+
+
+def _boxes_from_record(record: dict) -> Boxes:
+    return Boxes(np.array(record["xyxy"], np.float32).reshape(-1, 4), np.array(record["scores"], np.float32),
+                 tuple(record["labels"]))
 
 
 def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, str]]:
@@ -81,8 +102,7 @@ def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, 
                 failed[frame_id] = record["error"]
                 done.pop(frame_id, None)
             else:
-                done[frame_id] = Boxes(np.array(record["xyxy"], np.float32).reshape(-1, 4),
-                                       np.array(record["scores"], np.float32), tuple(record["labels"]))
+                done[frame_id] = _boxes_from_record(record)
                 failed.pop(frame_id, None)
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
             raise DataError(f"malformed journal line ({error}); delete the journal or pass --restart",
@@ -96,18 +116,56 @@ def _append(handle, records: list[dict]) -> None:
     os.fsync(handle.fileno())
 
 
+def detect_block(recipe, frames: list[Frame]) -> list[dict]:
+    """Journal records of a block of frames: detections, or the error of an unreadable image; runs in a worker."""
+    from dqi.detectors.base import read_image
+    from dqi.parallel import per_process
+
+    detector = per_process(recipe)
+    records, good, images = [], [], []
+    for frame in frames:
+        if not detector.needs_images:
+            good.append(frame)
+            continue
+        try:
+            images.append(read_image(frame.image_path))
+            good.append(frame)
+        except DataError as error:
+            records.append({"frame_id": frame.frame_id, "error": str(error)})
+    for frame, boxes in zip(good, detector.detect(images, frames=good) if good else []):
+        records.append(_boxes_record(frame.frame_id, boxes))
+    return records
+
+
+def _parallel_options(args: argparse.Namespace, recipe) -> tuple[object, dict]:
+    """(recipe the workers build, map_blocks options) for --backend/--workers/--device."""
+    from dqi.parallel import limit_threads, ray_device_options
+
+    if args.backend == "ray":
+        device, ray_options = ray_device_options(args.device)
+        return dataclasses.replace(recipe, device=device), {"ray_options": ray_options, "initializer": limit_threads}
+    if (args.workers or 1) > 1:
+        return recipe, {"initializer": limit_threads}
+    return recipe, {}
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from dqi.datasets import open_dataset, write_coco_results, write_kitti_results
-    from dqi.detectors import create_detector
-    from dqi.detectors.base import read_image
+    from dqi.detectors import DetectorRecipe
+    from dqi.parallel import check_backend_arguments, map_blocks, per_process
 
     if args.batch < 1:
         raise ConfigError(f"--batch must be at least 1, got {args.batch}")
+    check_backend_arguments(args)
     dataset = open_dataset(args.dataset)
-    detector = create_detector(args.detector, device=args.device, preset=args.preset,
-                               score_threshold=args.score_threshold, nms_iou=args.nms_iou, dataset=dataset)
+    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset,
+                            score_threshold=args.score_threshold, nms_iou=args.nms_iou, dataset=args.dataset)
+    remote = args.backend == "ray" or (args.workers or 1) > 1
+    # Built here too, to fail early on a wrong spec or missing weights and to name the settings; the
+    # workers of Ray may have GPUs this machine lacks, so here it loads on the CPU.
+    detector = per_process(dataclasses.replace(recipe, device="cpu") if remote else recipe)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     journal = journal_path(out)
@@ -120,28 +178,25 @@ def run(args: argparse.Namespace) -> int:
         print(f"dqi detect: resuming, {len(done)} of {len(dataset.frames)} frames already done", file=sys.stderr)
     pending = [frame for frame in dataset.frames if frame.frame_id not in done]
     new_journal = not journal.exists() or journal.stat().st_size == 0
-    with journal.open("a", encoding="utf-8") as handle:
+    worker_recipe, options = _parallel_options(args, recipe)
+    with journal.open("a", encoding="utf-8") as handle, \
+            tqdm(total=len(pending), desc=f"detect ({detector.name})", unit="frame", disable=not pending) as bar:
         if new_journal:
             _append(handle, [header])
-        for start in tqdm(range(0, len(pending), args.batch), desc=f"detect ({detector.name})", unit="batch",
-                          disable=not pending):
-            batch = pending[start:start + args.batch]
-            records, good, images = [], [], []
-            for frame in batch:
-                if not detector.needs_images:
-                    good.append(frame)
-                    continue
-                try:
-                    images.append(read_image(frame.image_path))
-                    good.append(frame)
-                except DataError as error:
-                    failed[frame.frame_id] = str(error)
-                    records.append({"frame_id": frame.frame_id, "error": str(error)})
-            for frame, boxes in zip(good, detector.detect(images, frames=good) if good else []):
-                done[frame.frame_id] = boxes
-                failed.pop(frame.frame_id, None)
-                records.append(_boxes_record(frame.frame_id, boxes))
+        # the driver is the only writer of the journal: blocks come back in completion order and each is
+        # appended once, so a block Ray retried after its worker died is not written twice
+        for records in map_blocks(functools.partial(detect_block, worker_recipe), pending, backend=args.backend,
+                                  workers=args.workers or (None if args.backend == "ray" else 1),
+                                  block_size=args.batch, ray_address=args.ray_address, **options):
+            for record in records:
+                if "error" in record:
+                    failed[record["frame_id"]] = record["error"]
+                    done.pop(record["frame_id"], None)
+                else:
+                    done[record["frame_id"]] = _boxes_from_record(record)
+                    failed.pop(record["frame_id"], None)
             _append(handle, records)
+            bar.update(len(records))
 
     results = {frame.frame_id: done[frame.frame_id] for frame in dataset.frames if frame.frame_id in done}
     if args.format == "coco":
