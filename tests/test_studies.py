@@ -313,7 +313,7 @@ def test_unreadable_frames_are_reported(world, tmp_path):
     with pytest.raises(DataError, match="no frame could be studied"):
         run_artifact_study(dataset, detector, tmp_path / "out", artifacts=["fog"], levels=[0, 1], progress=False)
     errors = pd.read_csv(tmp_path / "out" / "errors.csv", dtype=str)
-    assert len(errors) == 4 and errors.error.str.contains("cannot decode image").all()
+    assert sorted(errors.frame_id) == ["000000", "000001"] and errors.error.str.contains("cannot decode image").all()
 
 
 def test_artifacts_command(world, tmp_path, capsys):
@@ -328,3 +328,28 @@ def test_artifacts_command(world, tmp_path, capsys):
     assert main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
                  "--artifact", "fgo", "--out", str(tmp_path / "x")]) == 2
     assert "did you mean fog" in capsys.readouterr().err
+
+
+def test_artifacts_with_workers_and_ray_write_the_same_tables(world, tmp_path, ray_cluster):
+    """2 local processes, and Ray resuming a journal the local backend began, give byte-identical tables."""
+    root, _ = world
+    args = ["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
+            "--artifact", "fog,darken", "--levels", "0,0.5,1", "--limit", "3", "--batch-size", "2"]
+    tables = ("frames.csv", "levels.csv", "summary.csv")
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    want = {name: (tmp_path / "one" / name).read_bytes() for name in tables}
+    assert main([*args, "--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    assert {name: (tmp_path / "two" / name).read_bytes() for name in tables} == want
+
+    ray_out = tmp_path / "ray"
+    ray_out.mkdir()
+    for name in ("settings.json", "frames.jsonl"):
+        (ray_out / name).write_bytes((tmp_path / "one" / name).read_bytes())
+    journal = (ray_out / "frames.jsonl").read_text().splitlines(keepends=True)
+    assert len(journal) == 2 * 3 * 3
+    (ray_out / "frames.jsonl").write_text("".join(journal[:5]) + journal[5][:30])  # killed mid-line
+    assert main([*args, "--out", str(ray_out), "--backend", "ray", "--workers", "2"]) == 0
+    assert {name: (ray_out / name).read_bytes() for name in tables} == want
+    keys = [tuple(json.loads(line)[k] for k in ("artifact", "level", "frame_id"))
+            for line in (ray_out / "frames.jsonl").read_text().splitlines()]
+    assert len(keys) == len(set(keys)) == 2 * 3 * 3, "every record once: none lost, none written twice"

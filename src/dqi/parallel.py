@@ -78,15 +78,19 @@ def limit_threads() -> None:
         os.environ["OMP_NUM_THREADS"] = "1"
 
 
-def add_backend_arguments(parser, *, workers_help: str) -> None:
-    """`--backend`, `--ray-address`, `--workers` and `--block-size`, the same for every command that has them."""
+def add_backend_arguments(parser, *, workers_help: str, block_size: bool = True) -> None:
+    """`--backend`, `--ray-address`, `--workers` (and `--block-size`), the same for every command that has them.
+
+    A command whose batch already sets how many items a task gets passes `block_size=False`.
+    """
     parser.add_argument("--backend", choices=BACKENDS, default="local",
                         help="local processes or a Ray cluster (pip install 'dqi[ray]'); default local")
     parser.add_argument("--ray-address", default=None,
                         help="with --backend ray: a running cluster (auto, HOST:6379, ray://HOST:10001); "
                              "default: start a local Ray")
     parser.add_argument("--workers", type=int, default=None, help=workers_help)
-    parser.add_argument("--block-size", type=int, default=8, help="items per task (default 8)")
+    if block_size:
+        parser.add_argument("--block-size", type=int, default=8, help="items per task (default 8)")
 
 
 def ray_device_options(device: str) -> tuple[str, dict[str, Any]]:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi.errors import ConfigError, DataError
-from dqi.parallel import BACKENDS
+from dqi.parallel import add_backend_arguments
 from dqi.types import Boxes, Frame
 
 JOURNAL_VERSION = 1
@@ -45,14 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nms-iou", type=float, default=None, help="override the NMS IoU threshold")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     parser.add_argument("--restart", action="store_true", help="ignore the journal of an earlier run and start over")
-    parser.add_argument("--backend", choices=BACKENDS, default="local",
-                        help="local (this process, or --workers processes) or ray (pip install 'dqi[ray]'); "
-                             "with ray and a cuda --device each task asks Ray for one GPU")
-    parser.add_argument("--ray-address", default=None,
-                        help="with --backend ray: a running cluster (auto, HOST:6379, ray://HOST:10001); "
-                             "default: start a local Ray")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="local: detector processes (default 1, this process); ray: CPUs (default all)")
+    add_backend_arguments(parser, block_size=False,
+                          workers_help="local: detector processes (default 1, this process); ray: CPUs (default "
+                                       "all); with ray and a cuda --device each task asks Ray for one GPU")
 
 
 def journal_path(out: Path) -> Path:

@@ -20,6 +20,8 @@ Level 0 is the identity for every artifact, so it is computed once and shared.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -31,6 +33,7 @@ import numpy as np
 
 from dqi import artifacts as artifact_registry
 from dqi.errors import ConfigError, DataError
+from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
 from dqi.studies import split_names, write_study_json
 
 # What the paper reports (section "Synthetic Artifact Effects Evaluation").
@@ -151,25 +154,77 @@ def _frame_record(artifact, level, frame, seed, params, image, boxes, ground_tru
             "gt_counts": gt_counts, "params": params}
 
 
+@dataclass(frozen=True)
+class StudyJob:
+    """What a worker needs to study a block of (artifact, level, frame, ground truth) items.
+
+    `detector` and `predictor` are either the models themselves (this process only) or recipes
+    (`dqi.detectors.DetectorRecipe`, `dqi.runtime.PredictorRecipe`) each worker builds once.
+    """
+
+    detector: object
+    predictor: object | None
+    seed: int
+
+
+def _model(thing):
+    return thing if hasattr(thing, "detect") or hasattr(thing, "predict") else per_process(thing)
+
+
+def study_block(job: StudyJob, items: list) -> list[dict]:
+    """Journal records of a block: alter each frame, detect, predict and compute its DQI; runs in a worker.
+
+    An image that cannot be read gives `{"frame_id", "error"}` instead of a record.
+    """
+    import cv2
+
+    from dqi.detectors.base import read_image
+
+    results, images, kept = [], [], []
+    for artifact, level, frame, truth in items:
+        try:
+            bgr = read_image(frame.image_path)
+        except DataError as error:
+            results.append({"frame_id": frame.frame_id, "error": str(error)})
+            continue
+        frame_rng_seed = frame_seed(job.seed, artifact, level, frame.frame_id)
+        params = artifact_registry.sample_params(artifact, bgr.shape, level, np.random.default_rng(frame_rng_seed))
+        rgb = artifact_registry.apply(artifact, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), params)
+        images.append(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        kept.append((artifact, level, frame, frame_rng_seed, params, truth))
+    if not images:
+        return results
+    boxes = _model(job.detector).detect(images, [item[2] for item in kept])
+    predicted = [None] * len(images) if job.predictor is None else list(_model(job.predictor).predict(images))
+    return results + [_frame_record(a, v, f, s, p, image, b, gt, None if y is None else float(y))
+                      for (a, v, f, s, p, gt), image, b, y in zip(kept, images, boxes, predicted)]
+
+
+def _shared_identity(twin: dict, artifact: str) -> dict:
+    # level 0 is the identity: the same record under another artifact's name
+    return {**twin, "artifact": artifact, "params": {"name": artifact, "c": 0.0}}
+
+
 def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequence[str], levels: Sequence[float],
                        frame_ids: Sequence[str] | None = None, limit: int | None = None, predictor=None,
                        seed: int = 0, batch_size: int = 8, settings: dict | None = None,
-                       progress: bool = True) -> Path:
+                       progress: bool = True, backend: str = "local", workers: int | None = None,
+                       ray_address: str | None = None, ray_options: dict | None = None) -> Path:
     """Run the study (resuming a journal in `out`) and write its tables and plot; returns `levels.csv`.
 
     Args:
         dataset: a `dqi.datasets.Dataset`.
-        detector: a `dqi.detectors.Detector`.
+        detector: a `dqi.detectors.Detector`, or a `DetectorRecipe` (needed for workers other than this process).
         artifacts: names in `dqi.artifacts.ARTIFACTS`.
         levels: coefficients in [0, 1].
         frame_ids: the frames to use (default: all); `limit` keeps the first N of them.
-        predictor: optional object with `predict(list of BGR images) -> sequence of floats` (predicted DQI).
+        predictor: optional object with `predict(list of BGR images) -> sequence of floats` (predicted DQI),
+            or a `dqi.runtime.PredictorRecipe`.
+        batch_size: frames per detector call, and per task of a worker.
         settings: what identifies the study (dataset, detector, model); a journal of other settings is refused.
+        backend, workers, ray_address, ray_options: as in `dqi.parallel.map_blocks` (default: this process).
     """
-    import cv2
     from tqdm import tqdm
-
-    from dqi.detectors.base import read_image
 
     out = Path(out)
     for name in artifacts:
@@ -185,52 +240,73 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     frames = frames[:limit] if limit else frames
     if not frames:
         raise DataError(f"no frames to study in {dataset!r}")
+    in_process = backend == "local" and (workers or 1) == 1
+    if not in_process and any(hasattr(m, "detect") or hasattr(m, "predict") for m in (detector, predictor)):
+        raise ConfigError("workers build their own models: pass a DetectorRecipe / PredictorRecipe, not a model")
     _check_settings(out, {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
                           "predicted": predictor is not None})
     journal = _Journal(out / _JOURNAL)
     journal.load()
-    todo = [(a, v, f) for a in artifacts for v in levels for f in frames if (a, v, f.frame_id) not in journal.records]
-    errors: list[tuple[str, str]] = []
-    bar = tqdm(total=len(artifacts) * len(levels) * len(frames), initial=len(artifacts) * len(levels) * len(frames)
-               - len(todo), desc="artifacts", unit="frame", disable=not progress)
     identity = {f: r for (_, v, f), r in journal.records.items() if v == 0.0}
-    try:
-        for start in range(0, len(todo), batch_size):
-            batch = todo[start:start + batch_size]
-            shared, work = [], []
-            for artifact, level, frame in batch:
-                twin = identity.get(frame.frame_id) if level == 0.0 else None
-                if twin is not None:  # level 0 is the identity: the same record under another artifact's name
-                    shared.append({**twin, "artifact": artifact, "params": {"name": artifact, "c": 0.0}})
-                else:
-                    work.append((artifact, level, frame))
-            images, items = [], []
-            for artifact, level, frame in work:
-                try:
-                    bgr = read_image(frame.image_path)
-                    truth = dataset.ground_truth(frame)
-                except DataError as error:
-                    errors.append((frame.frame_id, str(error)))
+    # Level 0 of a frame is computed once, under the first artifact that needs it; the others wait for it.
+    todo, shared, waiting = [], [], {}
+    for artifact in artifacts:
+        for level in levels:
+            for frame in frames:
+                if (artifact, level, frame.frame_id) in journal.records:
                     continue
-                frame_rng_seed = frame_seed(seed, artifact, level, frame.frame_id)
-                params = artifact_registry.sample_params(artifact, bgr.shape, level,
-                                                         np.random.default_rng(frame_rng_seed))
-                altered = cv2.cvtColor(artifact_registry.apply(artifact, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), params),
-                                       cv2.COLOR_RGB2BGR)
-                images.append(altered)
-                items.append((artifact, level, frame, frame_rng_seed, params, truth))
-            boxes = detector.detect(images, [item[2] for item in items]) if images else []
-            predicted = list(predictor.predict(images)) if predictor is not None and images else [None] * len(images)
-            new = [_frame_record(a, v, f, s, p, image, b, gt, None if y is None else float(y))
-                   for (a, v, f, s, p, gt), image, b, y in zip(items, images, boxes, predicted)]
-            journal.add(shared + new)
-            identity.update({r["frame_id"]: r for r in new if r["level"] == 0.0})
-            bar.update(len(batch))
+                if level == 0.0 and frame.frame_id in identity:
+                    shared.append(_shared_identity(identity[frame.frame_id], artifact))
+                elif level == 0.0 and frame.frame_id in waiting:
+                    waiting[frame.frame_id].append(artifact)
+                else:
+                    if level == 0.0:
+                        waiting[frame.frame_id] = []
+                    todo.append((artifact, level, frame))
+    journal.add(shared)
+    errors: list[tuple[str, str]] = []
+    total = len(artifacts) * len(levels) * len(frames)
+    bar = tqdm(total=total, initial=total - len(todo) - sum(map(len, waiting.values())), desc="artifacts",
+               unit="frame", disable=not progress)
+    truths: dict[str, object] = {}
+
+    def items():
+        for artifact, level, frame in todo:
+            if frame.frame_id not in truths:
+                try:
+                    truths[frame.frame_id] = dataset.ground_truth(frame)
+                except DataError as error:
+                    truths[frame.frame_id] = error
+            truth = truths[frame.frame_id]
+            if isinstance(truth, DataError):
+                errors.append((frame.frame_id, str(truth)))
+                bar.update(1 + (len(waiting.get(frame.frame_id, ())) if level == 0.0 else 0))
+                continue
+            yield artifact, level, frame, truth
+
+    job = StudyJob(detector, predictor, seed)
+    try:
+        for results in map_blocks(functools.partial(study_block, job), items(), backend=backend,
+                                  workers=workers if workers or backend == "ray" else 1, block_size=batch_size,
+                                  ray_address=ray_address, ray_options=ray_options,
+                                  initializer=None if in_process else limit_threads):
+            new, copies = [], 0
+            for result in results:
+                if "error" in result:
+                    errors.append((result["frame_id"], result["error"]))
+                    continue
+                new.append(result)
+                if result["level"] == 0.0:
+                    others = waiting.pop(result["frame_id"], [])
+                    new.extend(_shared_identity(result, artifact) for artifact in others)
+                    copies += len(others)
+            journal.add(new)  # this process is the only writer: a block Ray retried is written once
+            bar.update(len(results) + copies)
     finally:
         bar.close()
     if errors:
         with open(out / "errors.csv", "w") as handle:
-            handle.write("frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in errors))
+            handle.write("frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in sorted(set(errors))))
     return write_tables(out, journal.records, artifacts, levels, {f.frame_id for f in frames})
 
 
@@ -255,7 +331,9 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
 
     from dqi import plots
 
-    chosen = [r for (a, v, f), r in records.items() if a in artifacts and v in levels and f in frame_ids]
+    # sorted, so the tables do not depend on the order workers finished in (AP ties, float sums)
+    chosen = sorted((r for (a, v, f), r in records.items() if a in artifacts and v in levels and f in frame_ids),
+                    key=lambda r: (r["artifact"], r["level"], r["frame_id"]))
     if not chosen:
         raise DataError(f"no frame could be studied; the reasons are in {out / 'errors.csv'}")
     flat = pd.DataFrame([{k: v for k, v in r.items() if k not in ("matches", "gt_counts", "params")} for r in chosen])
@@ -337,13 +415,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", help="with a CSV --frames: keep rows of this split (e.g. val)")
     parser.add_argument("--limit", type=int, help="use only the first N frames")
     parser.add_argument("--seed", type=int, default=0, help="seed of the artifacts' random parameters")
-    parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch-size", type=int, default=8, help="frames per detector call and per task (default 8)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (with Ray: each task asks for one GPU)")
+    add_backend_arguments(parser, block_size=False,
+                          workers_help="local: processes (default 1, this process); ray: CPUs (default all)")
 
 
 def run(args: argparse.Namespace) -> int:
     from dqi.datasets import open_dataset
-    from dqi.detectors import create_detector
+    from dqi.detectors import DetectorRecipe
+    from dqi.parallel import ray_device_options
+    from dqi.runtime import PredictorRecipe
 
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit must be at least 1, got {args.limit}")
@@ -352,24 +434,28 @@ def run(args: argparse.Namespace) -> int:
     names = split_names(args.artifact)
     for name in names:
         artifact_registry.get_artifact(name)
+    check_backend_arguments(args)
     levels = parse_levels(args.levels)
     dataset = open_dataset(args.dataset)
-    detector = create_detector(args.detector, device=args.device, preset=args.preset, dataset=dataset)
-    predictor = load_predictor(args.model) if args.model else None
+    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset)
+    predictor = PredictorRecipe(str(args.model)) if args.model else None
+    parallel: dict = {"backend": args.backend, "workers": args.workers, "ray_address": args.ray_address}
+    if args.backend == "ray":
+        device, parallel["ray_options"] = ray_device_options(args.device)
+        recipe = dataclasses.replace(recipe, device=device)
+        predictor = predictor and dataclasses.replace(predictor, threads=1)  # a task has one CPU
+    # a wrong spec, missing weights or a bad model file fail here, before any work is given out
+    per_process(dataclasses.replace(recipe, device="cpu") if args.backend == "ray" else recipe)
+    if predictor is not None:
+        per_process(predictor)
     frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
     settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
-    path = run_artifact_study(dataset, detector, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
+    path = run_artifact_study(dataset, recipe, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
                               limit=args.limit, predictor=predictor, seed=args.seed, batch_size=args.batch_size,
-                              settings=settings)
+                              settings=settings, **parallel)
     import pandas as pd
 
     print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print(f"artifacts: {path.parent}")
     return 0
 
-
-def load_predictor(model: str | Path):
-    """A DQI predictor from a training run folder or an ONNX file (`dqi.runtime.Predictor`)."""
-    from dqi.runtime import Predictor
-
-    return Predictor(model)
