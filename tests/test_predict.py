@@ -1,7 +1,11 @@
-"""dqi predict end to end: an image, a folder, a glob and a video, against the model run by hand."""
+"""dqi predict end to end: an image, a folder, a glob and a video, against the model run by hand; workers,
+Ray and resume give the same CSV byte for byte."""
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import subprocess
 import sys
 
@@ -13,6 +17,7 @@ import torch
 
 from dqi.cli import main
 from dqi.models.checkpoint import load_model
+from dqi.predict import journal_path, predict_to_csv
 from dqi.preprocess import preprocess, stack
 from dqi.train import train
 from test_train import tiny_config, write_toy_labels
@@ -124,3 +129,155 @@ def test_missing_input_and_model(setup, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["predict", str(run), str(tmp_path / "*.nomatch"), "--out", str(tmp_path / "x.csv")]) == 2
     assert "matches no image" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- backends and resume (dqi.parallel)
+
+@pytest.fixture(scope="module")
+def onnx_model(setup):
+    """The tiny run exported to ONNX: workers build it in milliseconds, where a checkpoint imports torch."""
+    root, run = setup
+    from dqi.export import export_onnx
+
+    model, _ = load_model(run)
+    export_onnx(model, root / "tiny.onnx", check=False)
+    return root / "tiny.onnx"
+
+
+def write_frames(setup, folder, n=7, corrupt="03b.png"):
+    """n of the toy images as 00.png, 01.png ... and one corrupt PNG among them."""
+    root, _ = setup
+    folder.mkdir()
+    for i in range(n):
+        cv2.imwrite(str(folder / f"{i:02d}.png"), cv2.imread(str(root / "images" / f"frame_{i:03d}.png")))
+    if corrupt:
+        (folder / corrupt).write_bytes(b"\x89PNG truncated")
+    return folder
+
+
+def write_video(setup, path, n=6):
+    root, _ = setup
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for i in range(n):
+        writer.write(cv2.imread(str(root / "images" / f"frame_{i:03d}.png")))
+    writer.release()
+    return path
+
+
+def journal_lines(out):
+    return journal_path(out).read_text().splitlines()
+
+
+def test_workers_give_the_same_bytes_and_report_unreadable_images(setup, onnx_model, tmp_path, capsys):
+    run = onnx_model
+    folder = write_frames(setup, tmp_path / "frames")
+    one = tmp_path / "one.csv"
+    assert main(["predict", str(run), str(folder), "--out", str(one), "--batch", "3"]) == 1
+    assert "03b.png frame 0: not a readable image" in capsys.readouterr().err
+    two = tmp_path / "two.csv"
+    written, failed = predict_to_csv(run, str(folder), two, batch=3, workers=2, block_size=2, progress=False)
+    assert written == 7 and [(item.source, item.error) for item in failed] == [
+        (str(folder / "03b.png"), "not a readable image")]
+    assert two.read_bytes() == one.read_bytes()
+    table = pd.read_csv(one)
+    assert table["source"].tolist() == [str(folder / f"{i:02d}.png") for i in range(7)]
+    images = [cv2.imread(str(folder / f"{i:02d}.png")) for i in range(7)]
+    np.testing.assert_allclose(table["dqi"], reference(setup[1], images), atol=1e-3)
+    records = [json.loads(line) for line in journal_lines(two)[1:]]
+    assert sorted((r["source"], "error" in r) for r in records) == sorted(
+        [(str(folder / f"{i:02d}.png"), False) for i in range(7)] + [(str(folder / "03b.png"), True)])
+
+
+def test_interrupted_run_resumes_only_the_missing_frames(setup, tmp_path):
+    _, run = setup
+    folder = write_frames(setup, tmp_path / "frames", corrupt=None)
+    want = tmp_path / "want.csv"
+    assert main(["predict", str(run), str(folder), "--out", str(want), "--batch", "2"]) == 0
+    out = tmp_path / "out.csv"
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2", "--block-size", "4"]) == 0
+    assert out.read_bytes() == want.read_bytes()
+    lines = journal_lines(out)
+    assert len(lines) == 1 + 7
+    # killed while writing: 5 frames kept (the batch of frames 4-5 half done), one of them tampered
+    kept = [json.loads(line) for line in lines[1:6]]
+    kept[1]["dqi"] = 123.456789
+    tampered = (kept[1]["source"], kept[1]["frame"])
+    journal_path(out).write_text("\n".join([lines[0], *map(json.dumps, kept), lines[6][:20]]))
+    out.unlink()
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2", "--workers", "2"]) == 0
+    after = journal_lines(out)
+    assert after[:6] == [lines[0], *map(json.dumps, kept)] and len(after) == 6 + 2, "only frames 5 and 6 again"
+    got, expected = pd.read_csv(out), pd.read_csv(want)
+    is_tampered = (got["source"] == tampered[0]).to_numpy()
+    assert got["dqi"][is_tampered].tolist() == [123.456789]  # the journal's score was reused
+    pd.testing.assert_frame_equal(got[~is_tampered], expected[~is_tampered], check_exact=True)
+
+
+def test_changed_settings_are_refused_until_restart(setup, tmp_path, capsys):
+    _, run = setup
+    folder = write_frames(setup, tmp_path / "frames", n=3, corrupt=None)
+    out = tmp_path / "out.csv"
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2"]) == 0
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "3"]) == 2
+    err = capsys.readouterr().err
+    assert f"{journal_path(out)} was written with other settings (batch: [2] now [3])" in err and "--restart" in err
+    assert main(["predict", str(run / "last.pt"), str(folder), "--out", str(out), "--batch", "2"]) == 2
+    assert "other settings (model" in capsys.readouterr().err
+    assert out.read_bytes() == before  # a refused run leaves the CSV alone
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "3", "--restart"]) == 0
+    header = json.loads(journal_lines(out)[0])
+    assert header["batch"] == 3 and len(journal_lines(out)) == 1 + 3
+    assert header["model_file"]["sha256"] == hashlib.sha256((run / "best.pt").read_bytes()).hexdigest()
+
+
+def test_malformed_journal_line_names_the_line(setup, tmp_path, capsys):
+    _, run = setup
+    folder = write_frames(setup, tmp_path / "frames", n=3, corrupt=None)
+    out = tmp_path / "out.csv"
+    assert main(["predict", str(run), str(folder), "--out", str(out)]) == 0
+    lines = journal_lines(out)
+    journal_path(out).write_text("\n".join([lines[0], lines[1], '{"source": 3}', lines[2]]) + "\n")
+    capsys.readouterr()
+    assert main(["predict", str(run), str(folder), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{journal_path(out)}:3: malformed journal line" in err and "--restart" in err
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--ray-address", "auto"]) == 2
+    assert "--ray-address needs --backend ray" in capsys.readouterr().err
+    assert main(["predict", str(run), str(folder), "--out", str(out), "--block-size", "0"]) == 2
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    ray = pytest.importorskip("ray")
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_gives_the_same_bytes_for_images_and_a_resumed_video(setup, onnx_model, ray_cluster, tmp_path):
+    run = onnx_model
+    folder = write_frames(setup, tmp_path / "frames")
+    local, remote = tmp_path / "local.csv", tmp_path / "ray.csv"
+    assert main(["predict", str(run), str(folder), "--out", str(local), "--batch", "3"]) == 1
+    assert main(["predict", str(run), str(folder), "--out", str(remote), "--batch", "3",
+                 "--backend", "ray", "--workers", "2", "--block-size", "1"]) == 1
+    assert remote.read_bytes() == local.read_bytes()
+
+    video = write_video(setup, tmp_path / "drive.avi", n=6)
+    local, remote = tmp_path / "video_local.csv", tmp_path / "video_ray.csv"
+    assert main(["predict", str(run), str(video), "--out", str(local), "--batch", "2"]) == 0
+    assert main(["predict", str(run), str(video), "--out", str(remote), "--batch", "2", "--backend", "ray"]) == 0
+    assert remote.read_bytes() == local.read_bytes()
+    lines = journal_lines(remote)
+    journal_path(remote).write_text("\n".join(lines[:4]) + "\n")  # frames 0-2 kept: 3-5 to do
+    remote.unlink()
+    assert main(["predict", str(run), str(video), "--out", str(remote), "--batch", "2", "--backend", "ray",
+                 "--block-size", "2"]) == 0
+    assert remote.read_bytes() == local.read_bytes()
+    # only the missing frames were scored; Ray's blocks finish in any order
+    assert sorted(json.loads(line)["frame"] for line in journal_lines(remote)[4:]) == [3, 4, 5]
+    table = pd.read_csv(local)
+    np.testing.assert_allclose(table["timestamp"], np.arange(6) / 10.0, atol=1e-6)

@@ -8,6 +8,14 @@ stderr and left out; the others go on, and the exit status is 1 when any was lef
 
 RUN_OR_MODEL is a run folder or checkpoint (`best.pt`; predicted with torch on the CPU) or an `.onnx`
 export (predicted with onnxruntime, without importing torch); both through `dqi.runtime.Predictor`.
+
+Scale-out and resume: the frames go through `dqi.parallel.map_blocks` (in this process by default,
+`--workers N` local processes, or `--backend ray`). Every finished block is appended to a journal,
+`<out>.journal.jsonl` (first line: the settings; then one JSON line per frame or failure, flushed to
+disk), so a rerun with the same settings scores only the frames not in it. The CSV is written at the
+end, in input order, and is the same byte for byte whatever the backend, workers, block size or
+interruptions: frames go to the network in fixed batches of `--batch` consecutive frames of the
+input (a frame's score depends, in the last float digits, on the batch it was computed in).
 """
 
 from __future__ import annotations
@@ -15,19 +23,26 @@ from __future__ import annotations
 import argparse
 import csv
 import glob
+import hashlib
+import json
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from dqi.errors import DataError
+from dqi.errors import ConfigError, DataError
+from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "open_predictor",
-           "iter_frames", "predict_to_csv", "add_arguments", "run"]
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe", "open_predictor",
+           "iter_frames", "journal_path", "read_journal", "predict_to_csv", "add_arguments", "run"]
+
+JOURNAL_VERSION = 1
 
 IMAGE_EXTENSIONS = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"})
 VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
@@ -129,51 +144,280 @@ def _count_frames(sources: list[tuple[str, str]]) -> int | None:
     return total
 
 
+# ------------------------------------------------------------------ the work of a block (runs in a worker)
+
+@dataclass(frozen=True)
+class PredictorRecipe:
+    """What a worker needs to build the `Predictor` itself: the model file and its threads (hashable).
+
+    Only this travels with the blocks; `dqi.parallel.per_process` builds the model once per worker.
+    The Predictor is CPU only (torch on the CPU or onnxruntime's CPU provider), so there are no GPU
+    options to ask Ray for: a task takes one CPU.
+    """
+
+    path: str
+    threads: int | None = 1
+
+    def __call__(self):
+        from dqi.runtime import Predictor
+
+        return Predictor(self.path, threads=self.threads)
+
+
+@dataclass(frozen=True)
+class _Task:
+    """One frame to score: an image read by the worker from `path`, or a video frame decoded by the driver."""
+
+    source: str
+    frame: int
+    timestamp: float  # seconds; NaN for images
+    path: str  # absolute, so a worker with another working directory finds it
+    image: np.ndarray | None = None
+
+
+def _score_block(model, block: list[list[_Task]]) -> list[dict]:
+    """Journal records of a block: each inner list is one network batch (its unreadable images left out)."""
+    import cv2
+
+    predictor = per_process(model) if isinstance(model, PredictorRecipe) else model
+    records: list[dict] = []
+    for batch in block:
+        good, images = [], []
+        for task in batch:
+            image = task.image if task.image is not None else cv2.imread(task.path, cv2.IMREAD_COLOR)
+            if image is None:
+                records.append({"source": task.source, "frame": task.frame, "error": "not a readable image"})
+            else:
+                good.append(task)
+                images.append(image)
+        if good:
+            scores = np.asarray(predictor.predict(images), np.float64).reshape(-1)
+            records.extend({"source": task.source, "frame": task.frame,
+                            "timestamp": None if math.isnan(task.timestamp) else task.timestamp,
+                            "dqi": float(score)} for task, score in zip(good, scores, strict=True))
+    return records
+
+
+# ------------------------------------------------------------------ the journal (driver only)
+
+def journal_path(out: str | os.PathLike) -> Path:
+    out = Path(out)
+    return out.parent / (out.name + ".journal.jsonl")
+
+
+def _model_file(path: Path) -> Path:
+    # the file Predictor reads: RUN/best.pt for a run folder (as dqi.models.checkpoint, without importing torch)
+    return path / "best.pt" if path.is_dir() else path
+
+
+def _fingerprint(path: Path) -> dict:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return {"size": path.stat().st_size, "sha256": digest.hexdigest()}
+
+
+def read_journal(path: Path, header: dict) -> tuple[dict[tuple[str, int], dict], int]:
+    """Scored frames recorded so far, by (source, frame), and the number of complete lines.
+
+    The last record of a frame wins (a failure removes an earlier score). A truncated last line (a run
+    killed mid-write) is dropped; any other malformed line is a DataError naming the journal and line;
+    a header of other settings is a ConfigError naming the changed keys.
+    """
+    done: dict[tuple[str, int], dict] = {}
+    lines = path.read_text(encoding="utf-8").split("\n")
+    complete = lines[:-1]  # everything before the last newline; the remainder is a partial line or ""
+    if not complete:
+        return done, 0
+    try:
+        found = json.loads(complete[0])
+    except json.JSONDecodeError:
+        raise DataError("journal header is not JSON; delete the journal or pass --restart", path, 1) from None
+    if not isinstance(found, dict) or "dqi_predict_journal" not in found:
+        raise DataError("not a dqi predict journal; delete it or pass --restart", path, 1)
+    if found != header:
+        changed = sorted(k for k in set(found) | set(header) if found.get(k) != header.get(k))
+        raise ConfigError(f"{path} was written with other settings ({', '.join(changed)}: "
+                          f"{[found.get(k) for k in changed]} now {[header.get(k) for k in changed]}); "
+                          "delete it or pass --restart")
+    for number, line in enumerate(complete[1:], start=2):
+        try:
+            record = json.loads(line)
+            key = (record["source"], record["frame"])
+            if not isinstance(key[0], str) or type(key[1]) is not int:
+                raise TypeError("source must be a string and frame an integer")
+            if "error" in record:
+                done.pop(key, None)
+                continue
+            timestamp, score = record["timestamp"], record["dqi"]
+            if not (timestamp is None or isinstance(timestamp, float | int)) or not isinstance(score, float | int):
+                raise TypeError("timestamp must be a number or null and dqi a number")
+            done[key] = record
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+            raise DataError(f"malformed journal line ({error}); delete the journal or pass --restart",
+                            path, number) from None
+    return done, len(complete)
+
+
+def _append(handle, records: list[dict]) -> None:
+    if records:
+        handle.write("".join(json.dumps(record) + "\n" for record in records))
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+# ------------------------------------------------------------------ the driver
+
+def _batches(sources: list[tuple[str, str]], batch: int, done, failures: list[FrameItem],
+             on_skip) -> Iterator[list[_Task]]:
+    """Consecutive network batches of `batch` frames of the input; those fully in `done` are skipped.
+
+    The batches are cut by frame position in the input, not by what is left to do, so a frame is scored
+    with the same neighbours in every run. A batch that is only partly done is scored whole (only its
+    missing frames are written). Videos are decoded here; their decoding failures go to `failures`.
+    """
+    def tasks() -> Iterator[_Task]:
+        for kind, path in sources:
+            if kind == "image":
+                yield _Task(path, 0, math.nan, os.path.abspath(path))
+                continue
+            for item in _video_frames(path):
+                if item.error is not None:
+                    failures.append(item)
+                else:
+                    yield _Task(item.source, item.frame, item.timestamp, "", item.image)
+
+    group: list[_Task] = []
+    for task in tasks():
+        group.append(task)
+        if len(group) == batch:
+            if all((t.source, t.frame) in done for t in group):
+                on_skip(len(group))
+            else:
+                yield group
+            group = []
+    if group and not all((t.source, t.frame) in done for t in group):
+        yield group
+    elif group:
+        on_skip(len(group))
+
+
+def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, int], dict]) -> int:
+    """The CSV of the scored frames in input order (source order, then frame), atomically; rows written."""
+    frames: dict[str, list[int]] = {}
+    for source, frame in done:
+        frames.setdefault(source, []).append(frame)
+    handle = tempfile.NamedTemporaryFile("w", dir=out.parent, prefix=f".{out.name}.", suffix=".tmp",
+                                         newline="", encoding="utf-8", delete=False)
+    rows = 0
+    try:
+        with handle:
+            writer = csv.writer(handle)
+            writer.writerow(["source", "frame", "timestamp", "dqi"])
+            for _, source in sources:
+                for frame in sorted(frames.get(source, ())):
+                    record = done[(source, frame)]
+                    timestamp = "" if record["timestamp"] is None else f"{record['timestamp']:.6f}"
+                    writer.writerow([source, frame, timestamp, f"{record['dqi']:.6f}"])
+                    rows += 1
+        os.replace(handle.name, out)
+    except BaseException:
+        Path(handle.name).unlink(missing_ok=True)
+        raise
+    return rows
+
+
 def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
-                   progress: bool = True) -> tuple[int, list[FrameItem]]:
-    """Score every frame of `input_spec` with `predictor` (`predict(list[bgr]) -> (B,)`) into the CSV `out`.
+                   progress: bool = True, backend: str = "local", workers: int | None = None,
+                   block_size: int = 8, ray_address: str | None = None,
+                   restart: bool = False) -> tuple[int, list[FrameItem]]:
+    """Score every frame of `input_spec` into the CSV `out`, resuming from `<out>.journal.jsonl`.
+
+    Args:
+        predictor: a `dqi.runtime.Predictor` (or an object with `predict(list[bgr]) -> (B,)` and, for
+            workers or Ray, a `path` to its model file), or the model path itself.
+        batch: frames per network call; batches are fixed runs of consecutive input frames.
+        backend, workers, block_size, ray_address: as `dqi.parallel.map_blocks`; local with one worker
+            (the default) scores in this process. A block holds `block_size` frames rounded up to whole
+            batches.
+        restart: delete the journal of an earlier run first.
 
     Returns:
-        (frames written, the unreadable FrameItems).
+        (rows in the CSV, the frames this run could not read).
     """
     from tqdm import tqdm
 
     if batch < 1:
-        raise DataError(f"batch must be >= 1, got {batch}")
+        raise ConfigError(f"batch must be >= 1, got {batch}")
+    if block_size < 1:
+        raise ConfigError(f"block_size must be >= 1, got {block_size}")
+    if isinstance(predictor, str | os.PathLike):
+        predictor = open_predictor(predictor)
     sources = _expand(input_spec)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    workers = 1 if backend == "local" and workers is None else workers  # Ray without workers: the cluster's CPUs
+    in_process = backend == "local" and workers == 1
+    model_path = getattr(predictor, "path", None)
+    if model_path is None and not in_process:
+        raise ConfigError("workers and Ray build the predictor from its model file: pass a Predictor or a path")
+    if in_process:
+        model = predictor
+    else:
+        model = PredictorRecipe(str(Path(model_path).resolve()))
+    if model_path is not None:
+        model_file = _model_file(Path(model_path))
+        header = {"dqi_predict_journal": JOURNAL_VERSION, "model": str(model_file.resolve()),
+                  "model_file": _fingerprint(model_file), "input": str(input_spec), "batch": batch}
+    else:  # an in-process predictor without a file: named by its type, resumed on trust
+        header = {"dqi_predict_journal": JOURNAL_VERSION, "model": f"{type(predictor).__module__}."
+                  f"{type(predictor).__qualname__}", "model_file": None, "input": str(input_spec), "batch": batch}
+
+    journal = journal_path(out)
+    if restart:
+        journal.unlink(missing_ok=True)
+    done, n_lines = read_journal(journal, header) if journal.exists() else ({}, 0)
+    if done:
+        print(f"dqi predict: resuming, {len(done)} frames already in {journal}", file=sys.stderr)
     failed: list[FrameItem] = []
-    written = 0
-    with open(out, "w", newline="", encoding="utf-8") as file, \
+    video_failures: list[FrameItem] = []
+
+    def report(records: list[dict], item: FrameItem) -> None:
+        failed.append(item)
+        records.append({"source": item.source, "frame": item.frame, "error": item.error})
+        bar.write(f"dqi predict: skipped {item.source} frame {item.frame}: {item.error}", file=sys.stderr)
+
+    if n_lines:  # cut the partial last line of a killed run, then append after the complete ones
+        with open(journal, "r+b") as raw:
+            raw.truncate(raw.read().rfind(b"\n") + 1)
+    with open(journal, "a" if n_lines else "w", encoding="utf-8") as handle, \
             tqdm(total=_count_frames(sources), unit="frame", desc="predict", disable=not progress,
                  dynamic_ncols=True) as bar:
-        writer = csv.writer(file)
-        writer.writerow(["source", "frame", "timestamp", "dqi"])
-        pending: list[FrameItem] = []
-
-        def flush() -> None:
-            nonlocal written
-            if not pending:
-                return
-            scores = np.asarray(predictor.predict([item.image for item in pending]), np.float64).reshape(-1)
-            for item, score in zip(pending, scores, strict=True):
-                timestamp = "" if math.isnan(item.timestamp) else f"{item.timestamp:.6f}"
-                writer.writerow([item.source, item.frame, timestamp, f"{score:.6f}"])
-            file.flush()
-            written += len(pending)
-            bar.update(len(pending))
-            pending.clear()
-
-        for item in iter_frames(sources):
-            if item.error is not None:
-                failed.append(item)
-                bar.write(f"dqi predict: skipped {item.source} frame {item.frame}: {item.error}", file=sys.stderr)
-                continue
-            pending.append(item)
-            if len(pending) >= batch:
-                flush()
-        flush()
+        if not n_lines:
+            _append(handle, [header])
+        groups = _batches(sources, batch, done, video_failures, bar.update)
+        fn = partial(_score_block, model)
+        for results in map_blocks(fn, groups, backend=backend, workers=workers, block_size=-(-block_size // batch),
+                                  ray_address=ray_address, initializer=limit_threads):
+            records: list[dict] = []
+            for record in results:
+                key = (record["source"], record["frame"])
+                if "error" in record:
+                    done.pop(key, None)
+                    report(records, FrameItem(*key, math.nan, None, record["error"]))
+                elif key not in done:  # a partly done batch: the journal's scores stay
+                    done[key] = record
+                    records.append(record)
+            while video_failures:
+                report(records, video_failures.pop(0))
+            _append(handle, records)
+            bar.update(len(results))
+        records = []
+        while video_failures:
+            report(records, video_failures.pop(0))
+        _append(handle, records)
+    written = _write_csv(out, sources, done)
     return written, failed
 
 
@@ -181,12 +425,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="RUN_OR_MODEL", help="run folder, .pt checkpoint or .onnx export")
     parser.add_argument("input", metavar="INPUT", help="image, folder, glob pattern (quote it) or video file")
     parser.add_argument("--out", required=True, help="CSV output: source, frame, timestamp, dqi")
-    parser.add_argument("--batch", type=int, default=16, help="frames per network call (default 16)")
+    parser.add_argument("--batch", type=int, default=16,
+                        help="frames per network call (default 16); a block holds whole batches")
+    add_backend_arguments(parser, workers_help="local processes (default 1: in this process); Ray: CPUs "
+                                               "(default the cluster's)")
+    parser.add_argument("--restart", action="store_true", help="ignore the journal of an earlier run and start over")
 
 
 def run(args: argparse.Namespace) -> int:
-    predictor = open_predictor(args.model)
-    written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch)
+    check_backend_arguments(args)
+    if args.batch < 1:
+        raise ConfigError(f"--batch must be at least 1, got {args.batch}")
+    predictor = open_predictor(args.model)  # here too for workers and Ray: a bad model fails before any work
+    written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch, backend=args.backend,
+                                     workers=args.workers, block_size=args.block_size,
+                                     ray_address=args.ray_address, restart=args.restart)
     if written == 0:
         raise DataError(f"no frame of {args.input} could be read ({len(failed)} tried)")
     print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped" if failed else ""))
