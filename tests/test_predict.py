@@ -19,6 +19,7 @@ from dqi.cli import main
 from dqi.models.checkpoint import load_model
 from dqi.predict import journal_path, predict_to_csv
 from dqi.preprocess import preprocess, stack
+from dqi.runtime import Predictor
 from dqi.train import train
 from test_train import tiny_config, write_toy_labels
 
@@ -211,6 +212,31 @@ def test_interrupted_run_resumes_only_the_missing_frames(setup, tmp_path):
     is_tampered = (got["source"] == tampered[0]).to_numpy()
     assert got["dqi"][is_tampered].tolist() == [123.456789]  # the journal's score was reused
     pd.testing.assert_frame_equal(got[~is_tampered], expected[~is_tampered], check_exact=True)
+
+
+class RecordingPredictor(Predictor):
+    """The real Predictor, noting the size of every network batch."""
+
+    def __init__(self, path):
+        super().__init__(path)
+        self.batches: list[int] = []
+
+    def predict(self, images_bgr):
+        self.batches.append(len(images_bgr))
+        return super().predict(images_bgr)
+
+
+def test_network_batches_do_not_depend_on_block_size_or_resume(setup, onnx_model, tmp_path):
+    folder = write_frames(setup, tmp_path / "frames", corrupt=None)
+    predictor, out = RecordingPredictor(onnx_model), tmp_path / "out.csv"
+    predict_to_csv(predictor, str(folder), out, batch=3, block_size=1, progress=False)
+    assert predictor.batches == [3, 3, 1]  # frames 0-2, 3-5, 6
+    lines = journal_lines(out)
+    journal_path(out).write_text("\n".join(lines[:1 + 4]) + "\n")  # frames 0-3 kept
+    predictor.batches.clear()
+    predict_to_csv(predictor, str(folder), out, batch=3, block_size=8, progress=False)
+    assert predictor.batches == [3, 1]  # the half-done batch 3-5 is scored whole, then 6
+    assert len(journal_lines(out)) == 1 + 7  # but only frames 4-6 were written
 
 
 def test_changed_settings_are_refused_until_restart(setup, tmp_path, capsys):

@@ -184,7 +184,12 @@ def _score_block(model, block: list[list[_Task]]) -> list[dict]:
     for batch in block:
         good, images = [], []
         for task in batch:
-            image = task.image if task.image is not None else cv2.imread(task.path, cv2.IMREAD_COLOR)
+            image = task.image
+            if image is None:
+                try:
+                    image = cv2.imread(task.path, cv2.IMREAD_COLOR)
+                except cv2.error:  # some decoders raise on a corrupt file where most return None
+                    image = None
             if image is None:
                 records.append({"source": task.source, "frame": task.frame, "error": "not a readable image"})
             else:
