@@ -38,6 +38,7 @@ import numpy as np
 
 from dqi.errors import ConfigError, DataError
 from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
+from dqi.runtime import PredictorRecipe
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe", "open_predictor",
            "iter_frames", "journal_path", "read_journal", "predict_to_csv", "add_arguments", "run"]
@@ -145,24 +146,6 @@ def _count_frames(sources: list[tuple[str, str]]) -> int | None:
 
 
 # ------------------------------------------------------------------ the work of a block (runs in a worker)
-
-@dataclass(frozen=True)
-class PredictorRecipe:
-    """What a worker needs to build the `Predictor` itself: the model file and its threads (hashable).
-
-    Only this travels with the blocks; `dqi.parallel.per_process` builds the model once per worker.
-    The Predictor is CPU only (torch on the CPU or onnxruntime's CPU provider), so there are no GPU
-    options to ask Ray for: a task takes one CPU.
-    """
-
-    path: str
-    threads: int | None = 1
-
-    def __call__(self):
-        from dqi.runtime import Predictor
-
-        return Predictor(self.path, threads=self.threads)
-
 
 @dataclass(frozen=True)
 class _Task:
@@ -370,7 +353,9 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
     if in_process:
         model = predictor
     else:
-        model = PredictorRecipe(str(Path(model_path).resolve()))
+        # one thread per worker; the Predictor is CPU only (torch on the CPU or onnxruntime's CPU
+        # provider), so a Ray task asks for one CPU and no GPU
+        model = PredictorRecipe(str(Path(model_path).resolve()), threads=1)
     if model_path is not None:
         model_file = _model_file(Path(model_path))
         header = {"dqi_predict_journal": JOURNAL_VERSION, "model": str(model_file.resolve()),
