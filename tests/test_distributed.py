@@ -4,6 +4,10 @@ One torchrun launch runs three trainings (the process group is kept between them
 then the same run stopped after epoch 1 and resumed. Each rank saves its final weights, so the test
 can check that the ranks agree with each other, that resume gives the uninterrupted result, and
 that the 2-rank run equals a single-process run up to float summation order (tolerance 1e-4).
+
+A second launch trains a tiny DBCNN, whose S-CNN stream has BatchNorm: on gloo each rank keeps its
+own BatchNorm and the trainer averages the running statistics over the ranks after every epoch
+(`dqi.distributed`). The CUDA path (SyncBatchNorm under NCCL) needs GPUs and is not tested here.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import pandas as pd
 import pytest
 import torch
 
-from dqi.train import train
+from dqi.train import TrainConfig, Trainer, train
 from test_train import tiny_config, write_toy_labels
 
 SCRIPT = """
@@ -47,28 +51,80 @@ dist.destroy_process_group()
 """
 
 
+# A DBCNN small enough for a unit test: VGG-16 at 32 px and a 2-layer S-CNN (conv-BN-ReLU, 8 channels).
+# A global batch of 10 is all 10 training frames: one step per epoch, 5 frames on each rank.
+def bn_config(labels: Path, out: Path, **changes) -> TrainConfig:
+    values = {"labels": str(labels), "out": str(out), "model": "dbcnn", "epochs": 3, "batch_size": 10, "lr": 1e-3,
+              "lr_min": 1e-5, "workers": 0, "image_size": 32, "overrides": {"scnn_widths": [8, 8]}}
+    return TrainConfig(**{**values, **changes})
+
+
+# Epoch 1, then a resume to epoch 3; each rank saves its model after both.
+BN_SCRIPT = """
+import sys
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+sys.path.insert(0, {tests!r})
+from test_distributed import bn_config
+from dqi.train import Trainer
+
+labels, out = Path({labels!r}), Path({out!r})
+first = Trainer(bn_config(labels, out / "bn"))
+first.run(stop_after_epochs=1)
+torch.save(first.model.state_dict(), out / f"bn_epoch1_rank{{dist.get_rank()}}.pt")
+resumed = Trainer(bn_config(labels, out / "bn", resume=True))
+resumed.run()
+torch.save(resumed.model.state_dict(), out / f"bn_rank{{dist.get_rank()}}.pt")
+print(f"rank {{dist.get_rank()}} of {{dist.get_world_size()}} done")
+dist.destroy_process_group()
+"""
+
+
 def _free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def distributed_runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ddp")
-    labels = write_toy_labels(root / "images", n=16, seed=2)  # 10 train frames: batches of 4, 4, 2
+def _torchrun(script: str, root: Path, labels: Path) -> tuple[Path, str]:
+    """Run `script` (a SCRIPT template) on 2 gloo ranks; returns the folder it writes to and its stdout."""
     out = root / "out"
     out.mkdir()
-    script = root / "ddp_script.py"
-    script.write_text(SCRIPT.format(tests=str(Path(__file__).parent), labels=str(labels), out=str(out)))
+    path = root / "ddp_script.py"
+    path.write_text(script.format(tests=str(Path(__file__).parent), labels=str(labels), out=str(out)))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
     command = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
-               "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), str(script)]
+               "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), str(path)]
     result = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert "rank 0 of 2 per-rank batch 2 done" in result.stdout
-    single = train(tiny_config(labels, root / "single"))
+    return out, result.stdout
+
+
+@pytest.fixture(scope="module")
+def ddp_labels(tmp_path_factory) -> Path:
+    return write_toy_labels(tmp_path_factory.mktemp("images"), n=16, seed=2)  # 10 train frames: batches of 4, 4, 2
+
+
+@pytest.fixture(scope="module")
+def distributed_runs(tmp_path_factory, ddp_labels):
+    root = tmp_path_factory.mktemp("ddp")
+    out, stdout = _torchrun(SCRIPT, root, ddp_labels)
+    assert "rank 0 of 2 per-rank batch 2 done" in stdout
+    single = train(tiny_config(ddp_labels, root / "single"))
     return out, single
+
+
+@pytest.fixture(scope="module")
+def batchnorm_runs(tmp_path_factory, ddp_labels):
+    root = tmp_path_factory.mktemp("ddp_bn")
+    out, stdout = _torchrun(BN_SCRIPT, root, ddp_labels)
+    assert "rank 1 of 2 done" in stdout
+    single = Trainer(bn_config(ddp_labels, root / "single"))
+    single.run(stop_after_epochs=1)
+    return out, single.model.state_dict()
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
@@ -112,3 +168,39 @@ def test_two_ranks_match_one_process_with_the_same_global_batch(distributed_runs
     # Validation predictions gathered from both ranks (padding dropped) give the single-process metrics.
     for column in ("train_loss", "val_srcc", "val_plcc", "val_rmse"):
         pd.testing.assert_series_equal(ddp_metrics[column], one_metrics[column], atol=1e-4, rtol=1e-4)
+
+
+def _batchnorm_stats(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {key: value for key, value in state.items()
+            if key.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+
+
+def test_batchnorm_running_stats_identical_across_ranks(batchnorm_runs):
+    out, _ = batchnorm_runs
+    for name, steps in (("bn_epoch1", 1), ("bn", 3)):
+        rank0, rank1 = _weights(out / f"{name}_rank0.pt"), _weights(out / f"{name}_rank1.pt")
+        stats = _batchnorm_stats(rank0)
+        assert len(stats) == 6  # scnn.1 and scnn.4: running mean, variance, batch count
+        for key, value in stats.items():
+            assert torch.equal(value, rank1[key]), (name, key)
+        for layer in ("scnn.1", "scnn.4"):  # they moved from their start (mean 0, variance 1)
+            assert stats[f"{layer}.num_batches_tracked"] == steps
+            assert float(stats[f"{layer}.running_mean"].abs().max()) > 1e-3
+            assert float((stats[f"{layer}.running_var"] - 1).abs().max()) > 1e-3
+        for key in rank0:  # the weights agree too, as for SPA-NET
+            assert torch.equal(rank0[key], rank1[key]), (name, key)
+    checkpoint = _weights(out / "bn" / "last.pt")  # what rank 0 wrote is what both ranks hold
+    assert checkpoint["epoch"] == 3
+    for key, value in _batchnorm_stats(_weights(out / "bn_rank0.pt")).items():
+        assert torch.equal(checkpoint["state_dict"][key], value), key
+
+
+def test_batchnorm_running_mean_is_the_global_batch_mean(batchnorm_runs):
+    # After the first step both ranks' first BatchNorm layer saw the input of one process with the same
+    # global batch (same weights, half the frames each): the average of the two running means is that
+    # process's running mean, which neither rank's own would be. Later layers differ: each rank normalised
+    # with its own half's statistics.
+    out, single = batchnorm_runs
+    ddp = _weights(out / "bn_epoch1_rank0.pt")
+    torch.testing.assert_close(ddp["scnn.1.running_mean"], single["scnn.1.running_mean"], rtol=1e-5, atol=1e-6)
+    assert float(single["scnn.1.running_mean"].abs().max()) > 1e-3

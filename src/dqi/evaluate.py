@@ -48,8 +48,8 @@ def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split
         dict with "run", "checkpoint", "epoch", "model", "preset", "parameters", "split", "n", "labels"
         and "metrics" (the keys of `dqi.metrics.evaluate`).
     """
+    from dqi.distributed import resolve_device
     from dqi.models.checkpoint import load_model
-    from dqi.train import resolve_device
 
     run_dir = Path(run_dir)
     if split not in ("val", "all"):
