@@ -6,14 +6,24 @@ xmax, ymax], category_name, visibility_token, sample_data_token, ...}`; a camera
 Visibility (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) becomes occlusion = 4 - visibility,
 0 (visible) to 3 (mostly hidden), KITTI's direction.
 
+Conditions: when the nuScenes tables sit beside `image_annotations.json` (where the devkit writes it) or
+in the one `DATAROOT/v1.0-*` folder, each frame also gets `timeofday` and `weather` in BDD100K's vocabulary,
+from its scene's `description` (sample_data.sample_token -> sample.scene_token -> scene.description), the
+way nuScenes is usually split: "night" -> timeofday "night", else "daytime"; "rain" (as a word, not "after
+rain" or "no rain") -> weather "rainy", else "undefined" (a description silent on rain does not say the sky
+was clear). docs/datasets.md argues these choices.
+
 nuImages: `object_ann.json` `{sample_data_token, category_token, bbox [xmin, ymin, xmax, ymax]}` joined
 to `sample_data.json` (key frames: filename, width, height) and `category.json` (token -> name).
-Both carry the frame attribute `camera` (CAM_FRONT, ...), read from the image path.
+nuImages has no scene descriptions (its sample -> log carries vehicle, date and location only), so its
+frames get no conditions. Both carry the frame attribute `camera` (CAM_FRONT, ...), read from the image path.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import re
 from collections import defaultdict
 from functools import partial
 from pathlib import Path
@@ -37,6 +47,13 @@ NUSCENES_SYNTAX = ("nuscenes:image_annotations.json@DATAROOT, nuscenes:DATAROOT/
                    "or nuscenes:DATAROOT (with DATAROOT/v1.0-*/image_annotations.json)")
 NUIMAGES_SYNTAX = "nuimages:TABLES_DIR@DATAROOT, nuimages:DATAROOT/VERSION or nuimages:DATAROOT (one v1.0-* folder)"
 NUIMAGES_TABLES = ("object_ann.json", "sample_data.json", "category.json")
+CONDITION_TABLES = ("scene.json", "sample.json", "sample_data.json")
+
+# word starts, so "train", "drain" and "terrain" are no rain; "after rain" and "no rain" say it is not raining
+_NIGHT = re.compile(r"\bnight", re.IGNORECASE)
+_RAIN = re.compile(r"\brain", re.IGNORECASE)
+_NOT_RAINING = re.compile(r"\b(?:after|no)\s+rain\w*", re.IGNORECASE)
+_SPACE = re.compile(r"[ \t\n\r]*")
 
 
 def _find_one(root: Path, pattern: str, spec: str, syntax: str) -> Path:
@@ -49,8 +66,23 @@ def _find_one(root: Path, pattern: str, spec: str, syntax: str) -> Path:
                       f"name one: {syntax}")
 
 
+def scene_conditions(description: str) -> dict[str, str]:
+    """`timeofday` ("night" or "daytime") and `weather` ("rainy" or "undefined") of a nuScenes scene description.
+
+    The values are BDD100K's, so studies can pool the two datasets. nuScenes tags no dusk or dawn (such
+    drives count as "daytime") and no snow or fog; a description without "rain" leaves the weather unknown.
+    """
+    timeofday = "night" if _NIGHT.search(description) else "daytime"
+    weather = "rainy" if _RAIN.search(_NOT_RAINING.sub(" ", description)) else "undefined"
+    return {"timeofday": timeofday, "weather": weather}
+
+
 def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
-    """Open the nuScenes 2D export; DATAROOT is the folder the `filename`s are relative to."""
+    """Open the nuScenes 2D export; DATAROOT is the folder the `filename`s are relative to.
+
+    Frames get `timeofday` and `weather` from their scene when the export's tables are found (see the
+    module docstring); without a `scene.json` they carry `camera` only.
+    """
     path, dataroot = split_spec(spec)
     if dataroot is None:
         if path.is_dir():
@@ -71,14 +103,75 @@ def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
             raise DataError(f"entry {index}: sample_data_token {token} has two filenames: "
                             f"{filenames[token]!r} and {filename!r}", path)
         boxes[token].append((index, entry))
+    tables = _condition_tables(path, dataroot, f"nuscenes:{spec}")
+    conditions = {} if tables is None else _frame_conditions(tables, path, set(filenames))
     frames = []
     for token, filename in filenames.items():
         image_path = dataroot / filename
         width, height = image_size(image_path)
         frames.append(Frame(frame_id=token, image_path=str(image_path.resolve()), width=width, height=height,
-                            relative_path=filename, attributes={"camera": camera_of(filename)}))
+                            relative_path=filename,
+                            attributes={"camera": camera_of(filename), **conditions.get(token, {})}))
+    names = ("camera",) if tables is None else ("camera", "timeofday", "weather")
     return Dataset("nuscenes", dataroot.resolve(), frames, partial(_load_nuscenes, dict(boxes), path, class_map),
-                   attribute_names=("camera",))
+                   attribute_names=names)
+
+
+def _condition_tables(annotations: Path, dataroot: Path, spec: str) -> Path | None:
+    """The folder of the nuScenes tables the export was made from, or None when there is none."""
+    if (annotations.parent / "scene.json").is_file():
+        return annotations.parent
+    found = sorted(p.parent for p in dataroot.glob("v1.0-*/scene.json"))
+    if len(found) > 1:
+        raise ConfigError(f"{spec}: {annotations} is not beside a scene.json and {dataroot} holds several "
+                          f"versions ({', '.join(str(p) for p in found)}); put image_annotations.json in the "
+                          "version folder it was exported from")
+    return found[0] if found else None
+
+
+def _frame_conditions(tables: Path, annotations: Path, tokens: set[str]) -> dict[str, dict[str, str]]:
+    """sample_data token -> scene conditions, through sample_data.sample_token -> sample.scene_token -> scene."""
+    for name in CONDITION_TABLES:
+        if not (tables / name).is_file():
+            raise DataError(f"nuScenes table {name} not found (with scene.json, the frames' time of day and "
+                            f"weather need {', '.join(CONDITION_TABLES)})", tables / name)
+    scene_path, sample_path, sample_data_path = (tables / name for name in CONDITION_TABLES)
+    scenes = {}
+    for index, entry in _json_records(scene_path):
+        token = field(entry, "token", scene_path, index, str)
+        if token in scenes:
+            raise DataError(f"entry {index}: two scene records share the token {token}", scene_path)
+        scenes[token] = scene_conditions(field(entry, "description", scene_path, index, str))
+    scene_of = {}
+    for index, entry in _json_records(sample_path):
+        token = field(entry, "token", sample_path, index, str)
+        if token in scene_of:
+            raise DataError(f"entry {index}: two sample records share the token {token}", sample_path)
+        scene_of[token] = (index, field(entry, "scene_token", sample_path, index, str))
+    sample_of = {}
+    for index, entry in _json_records(sample_data_path):
+        token = entry.get("token") if isinstance(entry, dict) else None
+        if not isinstance(token, str):  # (2.6 M records in v1.0-trainval: `field` only to raise)
+            field(entry, "token", sample_data_path, index, str)
+        if token in tokens:  # sample_data.json holds every sweep too: check only the exported images
+            if token in sample_of:
+                raise DataError(f"entry {index}: two sample_data records share the token {token}", sample_data_path)
+            sample_of[token] = (index, field(entry, "sample_token", sample_data_path, index, str))
+    conditions = {}
+    for token in sorted(tokens):
+        if token not in sample_of:
+            raise DataError(f"sample_data_token {token} of {annotations} is not in sample_data.json",
+                            sample_data_path)
+        index, sample = sample_of[token]
+        if sample not in scene_of:
+            raise DataError(f"sample_token {sample} (sample_data.json entry {index}, token {token}) is not in "
+                            "sample.json", sample_path)
+        index, scene = scene_of[sample]
+        if scene not in scenes:
+            raise DataError(f"scene_token {scene} (sample.json entry {index}, token {sample}) is not in "
+                            "scene.json", scene_path)
+        conditions[token] = scenes[scene]
+    return conditions
 
 
 def _corner_box(entry: dict, key: str, path: Path, index: int, frame: Frame):
@@ -89,6 +182,91 @@ def _corner_box(entry: dict, key: str, path: Path, index: int, frame: Frame):
         raise DataError(f"{where}{key} must be [xmin, ymin, xmax, ymax], got {corners!r}", path)
     return check_box(tuple(number(v, path, None, f"{key} value", where) for v in corners),
                      frame.width, frame.height, path, None, where)
+
+
+def _json_records(path: Path, chunk: int = 1 << 22):
+    """(index, record) of a file holding one JSON list, read `chunk` characters at a time.
+
+    Like `read_json` (the same DataError for invalid JSON, at the same line and column) in flat memory:
+    parsed as one list, v1.0-trainval's sample_data.json (2.6 M records, 0.9 GB) takes 3.3 GB.
+    """
+    decoder = json.JSONDecoder()
+    text, pos, eof, dropped, failed_cut = "", 0, False, 0, -1
+    index, state = 0, "start"  # start: before "["; value: before a record (or "]"); comma: after a record
+
+    def fail(message: str, at: int) -> DataError:
+        line, column = _line_and_column(path, dropped + at)
+        return DataError(f"not valid JSON: {message} (column {column})", path, line)
+
+    try:
+        with open(path, encoding="utf-8") as handle:
+
+            def read_more() -> None:  # drop what is parsed, append the next chunk
+                nonlocal text, pos, eof, dropped, failed_cut
+                more = handle.read(chunk)
+                eof, dropped, failed_cut = not more, dropped + pos, failed_cut - pos if failed_cut >= pos else -1
+                text, pos = text[pos:] + more, 0
+
+            while True:
+                pos = _SPACE.match(text, pos).end()
+                if pos == len(text) and not eof:
+                    read_more()
+                    continue
+                char = text[pos:pos + 1]  # "" at the end of the file
+                if state == "start":
+                    if char != "[":
+                        raise fail("Expecting value", pos) if not char else DataError(
+                            "a nuScenes table is a JSON list of records", path)
+                    pos, state = pos + 1, "value"
+                elif char == "]" and (state == "comma" or index == 0):
+                    pos = _SPACE.match(text, pos + 1).end()
+                    while pos == len(text) and not eof:
+                        read_more()
+                        pos = _SPACE.match(text, pos).end()
+                    if pos < len(text):
+                        raise fail("Extra data", pos)
+                    return
+                elif state == "comma":
+                    if char != ",":
+                        raise fail("Expecting ',' delimiter", pos)
+                    pos, state = pos + 1, "value"
+                else:
+                    # many records in one call, up to the buffer's last "},": when that text parses as a list,
+                    # the cut lies between records (inside a string or a nested value it would not parse)
+                    cut = text.rfind("},", pos)
+                    if cut > pos and cut != failed_cut:
+                        try:
+                            batch = json.loads("[" + text[pos:cut + 1] + "]")
+                        except json.JSONDecodeError:
+                            failed_cut = cut
+                        else:
+                            for record in batch:
+                                yield index, record
+                                index += 1
+                            pos, state = cut + 1, "comma"
+                            continue
+                    try:
+                        record, end = decoder.raw_decode(text, pos)
+                    except json.JSONDecodeError as error:
+                        if eof:
+                            raise fail(error.msg, error.pos) from None
+                        end = len(text)
+                    if end == len(text) and not eof:  # the record may go on past the buffer: decode it again
+                        read_more()
+                        continue
+                    yield index, record
+                    pos, index, state = end, index + 1, "comma"
+    except OSError as error:
+        raise DataError(f"cannot read: {error.strerror or error}", path) from None
+    except UnicodeDecodeError as error:
+        raise DataError(f"not UTF-8 text: {error}", path) from None
+
+
+def _line_and_column(path: Path, offset: int) -> tuple[int, int]:
+    """1-based line and column of the character at `offset` of a text file (read again: errors are rare)."""
+    with open(path, encoding="utf-8", errors="replace") as handle:
+        head = handle.read(offset)
+    return head.count("\n") + 1, offset - head.rfind("\n")
 
 
 def _load_nuscenes(boxes: dict, path: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
@@ -166,5 +344,5 @@ def _load_nuimages(objects: dict, objects_path: Path, categories: dict, class_ma
 
 def _list(data, path: Path) -> list:
     if not isinstance(data, list):
-        raise DataError("a nuImages table is a JSON list of records", path)
+        raise DataError("a nuScenes or nuImages table is a JSON list of records", path)
     return data
