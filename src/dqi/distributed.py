@@ -18,9 +18,9 @@ LayerNorm only) needs care under DDP, which all-reduces gradients but not the ru
   training; instead `average_batchnorm_stats` sets every rank's running mean and variance to their
   mean over the ranks at the end of each epoch, before validation and the checkpoint. Running
   statistics never feed back into a training forward and their update is linear, so this equals
-  averaging after every step: the running mean is that of the global-batch means (exactly when the
-  ranks hold equal shares of each step), the running variance that of the ranks' own variances,
-  which leaves out the spread between the ranks' means.
+  averaging after every step: the running mean is that of the global-batch means (the sampler's
+  padding repeats count twice), the running variance that of the ranks' own variances, which
+  leaves out the spread between the ranks' means.
 """
 
 from __future__ import annotations
