@@ -271,25 +271,23 @@ def _random_records(rng, n):
     return records
 
 
-@pytest.mark.parametrize("chunk", [1, 7, 64, 1 << 22])
 @pytest.mark.parametrize("indent", [None, 0, 2])
-def test_json_records_equal_json_load(tmp_path, chunk, indent):
+def test_json_records_equal_json_load(tmp_path, indent):
     from dqi.datasets.base import read_json
     from dqi.datasets.nuscenes import _json_records
 
-    rng = np.random.default_rng(chunk * 10 + (indent or 0))
+    rng = np.random.default_rng(indent or 0)
     for n in (0, 1, 40):
         path = tmp_path / f"table{n}.json"
         path.write_text("  \n" + json.dumps(_random_records(rng, n), indent=indent, ensure_ascii=False) + "\n ",
                         encoding="utf-8")
-        records = list(_json_records(path, chunk))
+        records = list(_json_records(path))
         assert [index for index, _ in records] == list(range(n))
         assert [record for _, record in records] == read_json(path)
 
 
-@pytest.mark.parametrize("chunk", [5, 1 << 22])
-def test_json_records_errors_match_read_json(tmp_path, chunk):
-    """Invalid JSON is reported at the line and column `read_json` (Python's json) reports."""
+def test_json_records_errors_name_the_file(tmp_path):
+    """Whatever Python's json rejects, the stream rejects too, at the line `read_json` names."""
     from dqi.datasets.base import read_json
     from dqi.datasets.nuscenes import _json_records
 
@@ -307,21 +305,19 @@ def test_json_records_errors_match_read_json(tmp_path, chunk):
         except DataError as error:
             expected, n_invalid = error, n_invalid + 1
         else:  # a '#' or a replacement that fell inside a string
-            assert [record for _, record in _json_records(path, chunk)] == valid
+            assert [record for _, record in _json_records(path)] == valid
             continue
         with pytest.raises(DataError) as got:
-            list(_json_records(path, chunk))
-        assert got.value.path == str(path)
-        assert got.value.line == expected.line, text
-        assert got.value.message.rsplit("(", 1)[1] == expected.message.rsplit("(", 1)[1], text
+            list(_json_records(path))
+        assert (got.value.path, got.value.line, got.value.message) == (str(path), expected.line, expected.message)
     assert n_invalid >= 12
     path = tmp_path / "object.json"
     path.write_text('{"token": "s1"}')
     with pytest.raises(DataError, match="is a JSON list of records"):
-        list(_json_records(path, chunk))
+        list(_json_records(path))
     path.write_bytes(b'[{"token": "\xff"}]')
     with pytest.raises(DataError, match="not UTF-8 text"):
-        list(_json_records(path, chunk))
+        list(_json_records(path))
 
 
 def test_nuimages_has_no_conditions(tmp_path):

@@ -21,7 +21,6 @@ frames get no conditions. Both carry the frame attribute `camera` (CAM_FRONT, ..
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections import defaultdict
@@ -53,7 +52,6 @@ CONDITION_TABLES = ("scene.json", "sample.json", "sample_data.json")
 _NIGHT = re.compile(r"\bnight", re.IGNORECASE)
 _RAIN = re.compile(r"\brain", re.IGNORECASE)
 _NOT_RAINING = re.compile(r"\b(?:after|no)\s+rain\w*", re.IGNORECASE)
-_SPACE = re.compile(r"[ \t\n\r]*")
 
 
 def _find_one(root: Path, pattern: str, spec: str, syntax: str) -> Path:
@@ -184,89 +182,29 @@ def _corner_box(entry: dict, key: str, path: Path, index: int, frame: Frame):
                      frame.width, frame.height, path, None, where)
 
 
-def _json_records(path: Path, chunk: int = 1 << 22):
-    """(index, record) of a file holding one JSON list, read `chunk` characters at a time.
+def _json_records(path: Path):
+    """(index, record) of a file holding one JSON list, streamed with ijson (yajl2's C parser).
 
-    Like `read_json` (the same DataError for invalid JSON, at the same line and column) in flat memory:
-    parsed as one list, v1.0-trainval's sample_data.json (2.6 M records, 0.9 GB) takes 3.3 GB.
+    Flat memory: parsed whole, v1.0-trainval's sample_data.json (2.6 M records, 0.9 GB) takes 3.3 GB.
+    Invalid JSON or text that is not UTF-8 raises `read_json`'s DataError (file, line and column).
     """
-    decoder = json.JSONDecoder()
-    text, pos, eof, dropped, failed_cut = "", 0, False, 0, -1
-    index, state = 0, "start"  # start: before "["; value: before a record (or "]"); comma: after a record
-
-    def fail(message: str, at: int) -> DataError:
-        line, column = _line_and_column(path, dropped + at)
-        return DataError(f"not valid JSON: {message} (column {column})", path, line)
+    import ijson
 
     try:
-        with open(path, encoding="utf-8") as handle:
-
-            def read_more() -> None:  # drop what is parsed, append the next chunk
-                nonlocal text, pos, eof, dropped, failed_cut
-                more = handle.read(chunk)
-                eof, dropped, failed_cut = not more, dropped + pos, failed_cut - pos if failed_cut >= pos else -1
-                text, pos = text[pos:] + more, 0
-
-            while True:
-                pos = _SPACE.match(text, pos).end()
-                if pos == len(text) and not eof:
-                    read_more()
-                    continue
-                char = text[pos:pos + 1]  # "" at the end of the file
-                if state == "start":
-                    if char != "[":
-                        raise fail("Expecting value", pos) if not char else DataError(
-                            "a nuScenes table is a JSON list of records", path)
-                    pos, state = pos + 1, "value"
-                elif char == "]" and (state == "comma" or index == 0):
-                    pos = _SPACE.match(text, pos + 1).end()
-                    while pos == len(text) and not eof:
-                        read_more()
-                        pos = _SPACE.match(text, pos).end()
-                    if pos < len(text):
-                        raise fail("Extra data", pos)
-                    return
-                elif state == "comma":
-                    if char != ",":
-                        raise fail("Expecting ',' delimiter", pos)
-                    pos, state = pos + 1, "value"
-                else:
-                    # many records in one call, up to the buffer's last "},": when that text parses as a list,
-                    # the cut lies between records (inside a string or a nested value it would not parse)
-                    cut = text.rfind("},", pos)
-                    if cut > pos and cut != failed_cut:
-                        try:
-                            batch = json.loads("[" + text[pos:cut + 1] + "]")
-                        except json.JSONDecodeError:
-                            failed_cut = cut
-                        else:
-                            for record in batch:
-                                yield index, record
-                                index += 1
-                            pos, state = cut + 1, "comma"
-                            continue
-                    try:
-                        record, end = decoder.raw_decode(text, pos)
-                    except json.JSONDecodeError as error:
-                        if eof:
-                            raise fail(error.msg, error.pos) from None
-                        end = len(text)
-                    if end == len(text) and not eof:  # the record may go on past the buffer: decode it again
-                        read_more()
-                        continue
-                    yield index, record
-                    pos, index, state = end, index + 1, "comma"
+        with open(path, "rb") as handle:
+            events = ijson.parse(handle, use_float=True)
+            first = next(events, None)
+            if first is None or first[1] != "start_array":
+                raise DataError("a nuScenes table is a JSON list of records", path)
+            yield from enumerate(ijson.items(events, "item"))
+    except ijson.JSONError as error:
+        # yajl gives no line: Python's parser, run again on the broken file (only then), names it
+        read_json(path)
+        reason = error.args[0] if error.args else error
+        reason = (reason.decode("utf-8", "replace") if isinstance(reason, bytes) else str(reason)).splitlines()[0]
+        raise DataError(f"not valid JSON: {reason}", path) from None
     except OSError as error:
         raise DataError(f"cannot read: {error.strerror or error}", path) from None
-    except UnicodeDecodeError as error:
-        raise DataError(f"not UTF-8 text: {error}", path) from None
-
-
-def _line_and_column(path: Path, offset: int) -> tuple[int, int]:
-    """1-based line and column of the character at `offset` of a text file (read again: errors are rare)."""
-    with open(path, encoding="utf-8", errors="replace") as handle:
-        head = handle.read(offset)
-    return head.count("\n") + 1, offset - head.rfind("\n")
 
 
 def _load_nuscenes(boxes: dict, path: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
