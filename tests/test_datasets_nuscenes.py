@@ -258,7 +258,7 @@ def test_nuscenes_scene_table_not_json(tmp_path):
 
 
 def _random_records(rng, n):
-    """Records shaped to trip a chunked parser: '},' inside strings, nested values, long numbers, unicode."""
+    """Records shaped to trip a streaming parser: '},' inside strings, nested values, long numbers, unicode."""
     texts = ["plain", "a},{b", "}, ", "quote \\\" }, [", "Night, rain\n", "ünïcødé ✓", ""]
     records = []
     for index in range(n):
