@@ -129,11 +129,12 @@ def test_killed_run_resumes_to_the_uninterrupted_result(toy_labels, tmp_path):
                                 str(tmp_path / "killed"), "--config", str(tmp_path / "run.yaml")],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = tmp_path / "killed" / "last.pt"
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300  # generous: a loaded machine starts torch slowly
     while not last.is_file() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
     process.kill()
     process.wait()
+    assert last.is_file(), "the training process ended or timed out before its first checkpoint"
     killed_at = torch.load(last, weights_only=True)["epoch"]
     assert killed_at == 1
     # Resume with a DataLoader worker: superpixels then come from a worker process; same result.
