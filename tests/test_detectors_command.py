@@ -56,6 +56,8 @@ def test_detect_writes_coco_and_resumes(tiny, tmp_path):
     resumed = _coco(out)
     assert len(resumed) == len(first)
     assert len(journal.read_text().splitlines()) == 3 + 3, "only the three unfinished frames were run again"
+    assert main(args) == 0, "the journal a resumed run appended to reads back (the cut line is gone)"
+    assert len(journal.read_text().splitlines()) == 6
     tampered = [e for e in resumed if e["image_id"] == int(kept["frame_id"])]
     assert max(e["score"] for e in tampered) == 0.999
     untouched = [e for e in resumed if e["image_id"] != int(kept["frame_id"])]

@@ -24,7 +24,6 @@ import argparse
 import csv
 import glob
 import hashlib
-import json
 import math
 import os
 import sys
@@ -36,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi import journal
 from dqi.errors import ConfigError, DataError
 from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
 from dqi.runtime import PredictorRecipe
@@ -206,32 +206,15 @@ def _fingerprint(path: Path) -> dict:
     return {"size": path.stat().st_size, "sha256": digest.hexdigest()}
 
 
-def read_journal(path: Path, header: dict) -> tuple[dict[tuple[str, int], dict], int]:
-    """Scored frames recorded so far, by (source, frame), and the number of complete lines.
+def read_journal(path: Path, header: dict) -> dict[tuple[str, int], dict]:
+    """Scored frames recorded so far, by (source, frame) (`dqi.journal.read`).
 
-    The last record of a frame wins (a failure removes an earlier score). A truncated last line (a run
-    killed mid-write) is dropped; any other malformed line is a DataError naming the journal and line;
-    a header of other settings is a ConfigError naming the changed keys.
+    The last record of a frame wins (a failure removes an earlier score); a record without a string
+    source, an integer frame, a number or null timestamp and a number dqi is a DataError naming the line.
     """
     done: dict[tuple[str, int], dict] = {}
-    lines = path.read_text(encoding="utf-8").split("\n")
-    complete = lines[:-1]  # everything before the last newline; the remainder is a partial line or ""
-    if not complete:
-        return done, 0
-    try:
-        found = json.loads(complete[0])
-    except json.JSONDecodeError:
-        raise DataError("journal header is not JSON; delete the journal or pass --restart", path, 1) from None
-    if not isinstance(found, dict) or "dqi_predict_journal" not in found:
-        raise DataError("not a dqi predict journal; delete it or pass --restart", path, 1)
-    if found != header:
-        changed = sorted(k for k in set(found) | set(header) if found.get(k) != header.get(k))
-        raise ConfigError(f"{path} was written with other settings ({', '.join(changed)}: "
-                          f"{[found.get(k) for k in changed]} now {[header.get(k) for k in changed]}); "
-                          "delete it or pass --restart")
-    for number, line in enumerate(complete[1:], start=2):
+    for number, record in journal.read(path, header, "dqi_predict_journal"):
         try:
-            record = json.loads(line)
             key = (record["source"], record["frame"])
             if not isinstance(key[0], str) or type(key[1]) is not int:
                 raise TypeError("source must be a string and frame an integer")
@@ -242,17 +225,9 @@ def read_journal(path: Path, header: dict) -> tuple[dict[tuple[str, int], dict],
             if not (timestamp is None or isinstance(timestamp, float | int)) or not isinstance(score, float | int):
                 raise TypeError("timestamp must be a number or null and dqi a number")
             done[key] = record
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-            raise DataError(f"malformed journal line ({error}); delete the journal or pass --restart",
-                            path, number) from None
-    return done, len(complete)
-
-
-def _append(handle, records: list[dict]) -> None:
-    if records:
-        handle.write("".join(json.dumps(record) + "\n" for record in records))
-        handle.flush()
-        os.fsync(handle.fileno())
+        except (KeyError, TypeError, ValueError) as error:
+            raise DataError(f"malformed journal line ({error}); {journal.FIX}", path, number) from None
+    return done
 
 
 # ------------------------------------------------------------------ the driver
@@ -364,12 +339,12 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         header = {"dqi_predict_journal": JOURNAL_VERSION, "model": f"{type(predictor).__module__}."
                   f"{type(predictor).__qualname__}", "model_file": None, "input": str(input_spec), "batch": batch}
 
-    journal = journal_path(out)
+    journal_file = journal_path(out)
     if restart:
-        journal.unlink(missing_ok=True)
-    done, n_lines = read_journal(journal, header) if journal.exists() else ({}, 0)
+        journal_file.unlink(missing_ok=True)
+    done = read_journal(journal_file, header) if journal_file.exists() else {}
     if done:
-        print(f"dqi predict: resuming, {len(done)} frames already in {journal}", file=sys.stderr)
+        print(f"dqi predict: resuming, {len(done)} frames already in {journal_file}", file=sys.stderr)
     failed: list[FrameItem] = []
     video_failures: list[FrameItem] = []
 
@@ -378,14 +353,9 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         records.append({"source": item.source, "frame": item.frame, "error": item.error})
         bar.write(f"dqi predict: skipped {item.source} frame {item.frame}: {item.error}", file=sys.stderr)
 
-    if n_lines:  # cut the partial last line of a killed run, then append after the complete ones
-        with open(journal, "r+b") as raw:
-            raw.truncate(raw.read().rfind(b"\n") + 1)
-    with open(journal, "a" if n_lines else "w", encoding="utf-8") as handle, \
+    with journal.open_append(journal_file, header) as handle, \
             tqdm(total=_count_frames(sources), unit="frame", desc="predict", disable=not progress,
                  dynamic_ncols=True) as bar:
-        if not n_lines:
-            _append(handle, [header])
         groups = _batches(sources, batch, done, video_failures, bar.update)
         fn = partial(_score_block, model)
         for results in map_blocks(fn, groups, backend=backend, workers=workers, block_size=-(-block_size // batch),
@@ -401,12 +371,12 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
                     records.append(record)
             while video_failures:
                 report(records, video_failures.pop(0))
-            _append(handle, records)
+            journal.append(handle, records)
             bar.update(len(results))
         records = []
         while video_failures:
             report(records, video_failures.pop(0))
-        _append(handle, records)
+        journal.append(handle, records)
     written = _write_csv(out, sources, done)
     return written, failed
 

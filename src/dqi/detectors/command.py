@@ -16,13 +16,12 @@ import argparse
 import csv
 import dataclasses
 import functools
-import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from dqi import journal
 from dqi.errors import ConfigError, DataError
 from dqi.parallel import add_backend_arguments
 from dqi.types import Boxes, Frame
@@ -70,28 +69,11 @@ def _boxes_from_record(record: dict) -> Boxes:
 
 
 def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, str]]:
-    """Detections and errors recorded so far; the last record of a frame wins.
-
-    A truncated last line (a run killed mid-write) is dropped; any other malformed line is an error.
-    """
+    """Detections and errors recorded so far; the last record of a frame wins (`dqi.journal.read`)."""
     done: dict[str, Boxes] = {}
     failed: dict[str, str] = {}
-    lines = path.read_text(encoding="utf-8").split("\n")
-    complete = lines[:-1]  # everything before the last newline; the remainder is a partial line or ""
-    if not complete:
-        return done, failed
-    try:
-        found = json.loads(complete[0])
-    except json.JSONDecodeError:
-        raise DataError("journal header is not JSON; delete the journal or pass --restart", path, 1) from None
-    if found != header:
-        changed = sorted(k for k in set(found) | set(header) if found.get(k) != header.get(k))
-        raise ConfigError(f"{path} was written with other settings ({', '.join(changed)}: "
-                          f"{[found.get(k) for k in changed]} now {[header.get(k) for k in changed]}); "
-                          "delete it or pass --restart")
-    for number, line in enumerate(complete[1:], start=2):
+    for number, record in journal.read(path, header, "dqi_detect_journal"):
         try:
-            record = json.loads(line)
             frame_id = record["frame_id"]
             if "error" in record:
                 failed[frame_id] = record["error"]
@@ -99,16 +81,9 @@ def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, 
             else:
                 done[frame_id] = _boxes_from_record(record)
                 failed.pop(frame_id, None)
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-            raise DataError(f"malformed journal line ({error}); delete the journal or pass --restart",
-                            path, number) from None
+        except (KeyError, TypeError, ValueError) as error:
+            raise DataError(f"malformed journal line ({error}); {journal.FIX}", path, number) from None
     return done, failed
-
-
-def _append(handle, records: list[dict]) -> None:
-    handle.write("".join(json.dumps(record) + "\n" for record in records))
-    handle.flush()
-    os.fsync(handle.fileno())
 
 
 def detect_block(recipe, frames: list[Frame]) -> list[dict]:
@@ -163,21 +138,18 @@ def run(args: argparse.Namespace) -> int:
     detector = per_process(dataclasses.replace(recipe, device="cpu") if remote else recipe)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    journal = journal_path(out)
+    journal_file = journal_path(out)
     header = {"dqi_detect_journal": JOURNAL_VERSION, "dataset": args.dataset, "detector": detector.spec,
               "score_threshold": detector.score_threshold, "nms_iou": detector.nms_iou}
-    if args.restart and journal.exists():
-        journal.unlink()
-    done, failed = read_journal(journal, header) if journal.exists() else ({}, {})
+    if args.restart:
+        journal_file.unlink(missing_ok=True)
+    done, failed = read_journal(journal_file, header) if journal_file.exists() else ({}, {})
     if done:
         print(f"dqi detect: resuming, {len(done)} of {len(dataset.frames)} frames already done", file=sys.stderr)
     pending = [frame for frame in dataset.frames if frame.frame_id not in done]
-    new_journal = not journal.exists() or journal.stat().st_size == 0
     worker_recipe, options = _parallel_options(args, recipe)
-    with journal.open("a", encoding="utf-8") as handle, \
+    with journal.open_append(journal_file, header) as handle, \
             tqdm(total=len(pending), desc=f"detect ({detector.name})", unit="frame", disable=not pending) as bar:
-        if new_journal:
-            _append(handle, [header])
         # the driver is the only writer of the journal: blocks come back in completion order and each is
         # appended once, so a block Ray retried after its worker died is not written twice
         for records in map_blocks(functools.partial(detect_block, worker_recipe), pending, backend=args.backend,
@@ -190,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
                 else:
                     done[record["frame_id"]] = _boxes_from_record(record)
                     failed.pop(record["frame_id"], None)
-            _append(handle, records)
+            journal.append(handle, records)
             bar.update(len(records))
 
     results = {frame.frame_id: done[frame.frame_id] for frame in dataset.frames if frame.frame_id in done}

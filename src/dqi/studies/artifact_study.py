@@ -33,6 +33,7 @@ import numpy as np
 
 from dqi import artifacts as artifact_registry
 from dqi.errors import ConfigError, DataError
+from dqi.journal import check_settings
 from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
 from dqi.studies import split_names, write_study_json
 
@@ -124,11 +125,7 @@ def _check_settings(out: Path, settings: dict) -> None:
             old = json.loads(path.read_text())
         except ValueError:
             raise DataError("malformed settings file", path) from None
-        changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
-        if changed:
-            raise ConfigError(f"{out} holds a study made with other settings ({', '.join(changed)}: "
-                              f"{[old.get(k) for k in changed]} vs {[settings.get(k) for k in changed]}); "
-                              f"choose another --out")
+        check_settings(out, old, settings, fix="choose another --out")
     else:
         out.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(settings, indent=2))
