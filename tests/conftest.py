@@ -26,8 +26,11 @@ def ray_cluster(request):
 
     ray = pytest.importorskip("ray")
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    # the test module's own functions travel by value: Ray's workers cannot import the tests folder
-    ray.cloudpickle.register_pickle_by_value(sys.modules[request.module.__name__])
+    # the tests' own functions travel by value: Ray's workers cannot import the tests folder
+    import worker_faults
+
+    for module in (sys.modules[request.module.__name__], worker_faults):
+        ray.cloudpickle.register_pickle_by_value(module)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()

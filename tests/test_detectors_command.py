@@ -129,6 +129,7 @@ def test_detect_block_retried_after_its_ray_worker_is_killed(tiny, tmp_path, ray
     from dqi.detectors import DetectorRecipe
     from dqi.detectors.command import detect_block
     from dqi.parallel import map_blocks
+    from worker_faults import kill_once_mid_block
 
     root, weights = tiny
     dataset = open_dataset(f"kitti:{root / 'kitti'}")
@@ -146,20 +147,6 @@ def test_detect_block_retried_after_its_ray_worker_is_killed(tiny, tmp_path, ray
         assert got["labels"] == want["labels"]
         np.testing.assert_allclose(got["xyxy"], want["xyxy"], atol=1e-3)
         np.testing.assert_allclose(got["scores"], want["scores"], atol=1e-5)
-
-
-def kill_once_mid_block(marker: str, fn, block):
-    """fn on the first half of the block; the first time, SIGKILL this worker process before the rest."""
-    import os
-    import signal
-    from pathlib import Path
-
-    half = len(block) // 2
-    first = fn(block[:half])
-    if not Path(marker).exists() and half:
-        Path(marker).write_text(str(os.getpid()))
-        os.kill(os.getpid(), signal.SIGKILL)
-    return first + fn(block[half:])
 
 
 def test_detect_backend_flags_are_checked(tiny, tmp_path):

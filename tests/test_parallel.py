@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 from functools import partial
@@ -20,6 +19,7 @@ from dqi.parallel import WorkerDied, blocks_of, map_blocks
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_labeling import write_dataset  # noqa: E402  (the same generated KITTI dataset)
+from worker_faults import kill_once_mid_block  # noqa: E402
 
 
 def square_block(block: list[int]) -> list[tuple[int, int, int]]:
@@ -30,16 +30,6 @@ def die_on(bad: int, block: list[int]) -> list[int]:
     if bad in block:
         os._exit(3)  # the worker process vanishes, as when the OOM killer takes it
     return block
-
-
-def kill_once_mid_block(marker: str, fn, block):
-    """Run fn on the first half of the block; the first time, then SIGKILL this worker process."""
-    half = len(block) // 2
-    first = fn(block[:half])
-    if not Path(marker).exists() and half:
-        Path(marker).write_text(str(os.getpid()))
-        os.kill(os.getpid(), signal.SIGKILL)
-    return first + fn(block[half:])
 
 
 def test_blocks_and_argument_checks():
