@@ -127,13 +127,19 @@ def _condition_tables(annotations: Path, dataroot: Path, spec: str) -> Path | No
     return found[0] if found else None
 
 
+def _tables(folder: Path, names: tuple[str, ...], message: str) -> list[Path]:
+    """The paths of `names` in `folder`; the first missing one is a DataError (`message` with {name}, {names})."""
+    for name in names:
+        if not (folder / name).is_file():
+            raise DataError(message.format(name=name, names=", ".join(names)), folder / name)
+    return [folder / name for name in names]
+
+
 def _frame_conditions(tables: Path, annotations: Path, tokens: set[str]) -> dict[str, dict[str, str]]:
     """sample_data token -> scene conditions, through sample_data.sample_token -> sample.scene_token -> scene."""
-    for name in CONDITION_TABLES:
-        if not (tables / name).is_file():
-            raise DataError(f"nuScenes table {name} not found (with scene.json, the frames' time of day and "
-                            f"weather need {', '.join(CONDITION_TABLES)})", tables / name)
-    scene_path, sample_path, sample_data_path = (tables / name for name in CONDITION_TABLES)
+    scene_path, sample_path, sample_data_path = _tables(
+        tables, CONDITION_TABLES, "nuScenes table {name} not found (with scene.json, the frames' time of day and "
+                                  "weather need {names})")
     scenes = {}
     for index, entry in _json_records(scene_path):
         token = field(entry, "token", scene_path, index, str)
@@ -233,11 +239,8 @@ def open_nuimages(spec: str, class_map: ClassMap) -> Dataset:
         if not (tables / "object_ann.json").is_file():
             tables = _find_one(tables, "v1.0-*/object_ann.json", f"nuimages:{spec}", NUIMAGES_SYNTAX).parent
         dataroot = tables.parent
-    for name in NUIMAGES_TABLES:
-        if not (tables / name).is_file():
-            raise DataError(f"nuImages table {name} not found (a nuImages version folder holds "
-                            f"{', '.join(NUIMAGES_TABLES)})", tables / name)
-    objects_path, sample_data_path, category_path = (tables / name for name in NUIMAGES_TABLES)
+    objects_path, sample_data_path, category_path = _tables(
+        tables, NUIMAGES_TABLES, "nuImages table {name} not found (a nuImages version folder holds {names})")
     categories = {}
     for index, entry in enumerate(_list(read_json(category_path), category_path)):
         categories[field(entry, "token", category_path, index, str)] = field(entry, "name", category_path, index,
