@@ -99,15 +99,11 @@ def test_detect_workers_and_ray_write_what_one_process_writes(tiny, tmp_path, ra
     root, weights = tiny
     args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}", "--batch", "2",
             "--score-threshold", "0"]
-    import torch
+    from dqi.parallel import torch_threads
 
     one = tmp_path / "one.json"
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as in each worker: other thread counts change convolutions' float rounding
-    try:
+    with torch_threads(1):  # as in each worker: other thread counts change convolutions' float rounding
         assert main([*args, "--out", str(one)]) == 0
-    finally:
-        torch.set_num_threads(threads)
     two = tmp_path / "two.json"
     assert main([*args, "--out", str(two), "--workers", "2"]) == 0
     assert two.read_bytes() == one.read_bytes()

@@ -97,7 +97,6 @@ def write_drive(path: Path, seed: int = 99, fps: float = 10.0) -> tuple[Path, np
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """Train, export, predict held-out frames, choose the threshold; the files of each step."""
-    import torch
 
     from dqi.export import export_onnx
     from dqi.models.checkpoint import load_model
@@ -106,15 +105,13 @@ def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("stream")
     train_labels = write_labels(root / "train", seed=1, n_scenes=12)
     held_out = write_labels(root / "held_out", seed=2, n_scenes=8)
+    from dqi.parallel import torch_threads
+
     # One torch thread: on two shared cores, two threads per op are several times slower.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         run = train(TrainConfig(labels=str(train_labels), out=str(root / "run"), preset="small", epochs=16,
                                 batch_size=8, lr=1e-2, lr_min=1e-4, huber_delta=30.0, workers=0, image_size=32,
                                 n_superpixels=8, overrides=dict(TINY), val_fraction=0.2, seed=0))
-    finally:
-        torch.set_num_threads(threads)
     model, _ = load_model(run)
     onnx_path = export_onnx(model.eval(), root / "model.onnx")["path"]
     predictions = root / "held_out_preds.csv"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -125,9 +126,11 @@ def test_killed_run_resumes_to_the_uninterrupted_result(toy_labels, tmp_path):
     # The same run as a `dqi train` process, killed (SIGKILL) as soon as its first epoch is saved.
     config = tiny_config(toy_labels, tmp_path / "killed", epochs=2).to_dict()
     (tmp_path / "run.yaml").write_text(yaml.safe_dump({k: v for k, v in config.items() if k not in ("labels", "out")}))
+    # torch's threads as here: another count rounds differently, and the weights would not be bit-identical
+    threads = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
     process = subprocess.Popen([sys.executable, "-m", "dqi.cli", "train", "--labels", str(toy_labels), "--out",
                                 str(tmp_path / "killed"), "--config", str(tmp_path / "run.yaml")],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=threads)
     last = tmp_path / "killed" / "last.pt"
     deadline = time.monotonic() + 300  # generous: a loaded machine starts torch slowly
     while not last.is_file() and process.poll() is None and time.monotonic() < deadline:

@@ -21,6 +21,7 @@ builds the model once in each worker and reuses it for every later block there.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import sys
@@ -76,6 +77,23 @@ def limit_threads() -> None:
         sys.modules["torch"].set_num_threads(1)
     else:
         os.environ["OMP_NUM_THREADS"] = "1"
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """torch's intra-op threads set to `threads` inside the block and restored after it.
+
+    A library call must not leave the process's thread count changed: later work in the process (a
+    test, a training run that must match a subprocess bit for bit) would round differently.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def add_backend_arguments(parser, *, workers_help: str, block_size: bool = True) -> None:

@@ -157,15 +157,23 @@ def conditions() -> tuple[list[tuple[str, float, object]], str]:
 
 def evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[int, int],
                         threads: int = 2, batch: int = 4) -> dict:
-    """mAP@0.5 of a default-detector checkpoint on `n` fresh scenes of `seed`, clean and degraded."""
+    """mAP@0.5 of a default-detector checkpoint on `n` fresh scenes of `seed`, clean and degraded.
+
+    `threads`: torch's threads while evaluating (restored afterwards).
+    """
+    from dqi.parallel import torch_threads
+
+    with torch_threads(threads):
+        return _evaluate_conditions(model_path, folder, n=n, seed=seed, size=size, batch=batch)
+
+
+def _evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[int, int], batch: int) -> dict:
     import cv2
-    import torch
     from tqdm import tqdm
 
     from dqi.detectors.torchvision_backend import DefaultDetector
     from dqi.detectors.training import generate_scenes, load_scenes
 
-    torch.set_num_threads(threads)
     images, truths = load_scenes(generate_scenes(folder, n, seed, size))
     detector = DefaultDetector(model_path, score_threshold=0.05)
     table, source = conditions()

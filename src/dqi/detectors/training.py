@@ -156,14 +156,21 @@ def train(out: Path, config: TrainDetectorConfig, *, threads: int = 2, progress:
     """Train (or resume) the default detector in `out`; returns the path of `model.pt`.
 
     Args:
+        threads: torch's threads while training (restored afterwards).
         replay: the per-step learning rates of an earlier run (its `lr_schedule`): repeats it step by step.
     """
+    from dqi.parallel import torch_threads
+
+    with torch_threads(threads):
+        return _train(out, config, progress=progress, replay=replay)
+
+
+def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: list[float] | None) -> Path:
     import torch
     from tqdm import tqdm
 
     from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
 
-    torch.set_num_threads(threads)
     if replay is not None:
         config = replace(config, steps=len(replay), minutes=0.0)
     out.mkdir(parents=True, exist_ok=True)
