@@ -14,10 +14,8 @@ import argparse
 import csv
 import hashlib
 import json
-import os
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -30,6 +28,7 @@ from dqi import DQI_DEFINITION_VERSION
 from dqi.classmap import ClassMap
 from dqi.dqi import MODES, compute_dqi
 from dqi.errors import ConfigError, DataError, DQIError
+from dqi.files import atomic_path, write_atomic
 from dqi.parallel import (
     BACKENDS,
     add_backend_arguments,
@@ -154,19 +153,6 @@ def _table(rows: list[dict], attribute_names: tuple[str, ...]):
     return frame
 
 
-def _atomic(path: Path, write) -> None:
-    """Call write(temp_path) and rename the temporary file onto `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    try:
-        write(Path(temp))
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
-
-
 class Journal:
     """Finished rows of an unfinished run: `<out>.partial/settings.json` + `rows-<n>.parquet` chunks."""
 
@@ -189,7 +175,7 @@ class Journal:
     def start(self, settings: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
         text = json.dumps(settings, indent=2, sort_keys=True) + "\n"
-        _atomic(self.folder / "settings.json", lambda temp: temp.write_text(text, encoding="utf-8"))
+        write_atomic(self.folder / "settings.json", text)
 
     def read(self) -> list[dict]:
         import pandas as pd
@@ -209,7 +195,8 @@ class Journal:
         numbers = [int(path.stem.split("-")[1]) for path in self.chunks()]
         path = self.folder / f"rows-{max(numbers, default=0) + 1:06d}.parquet"
         table = _table(rows, attribute_names)
-        _atomic(path, lambda temp: table.to_parquet(temp, index=False))
+        with atomic_path(path) as temp:
+            table.to_parquet(temp, index=False)
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -371,23 +358,21 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         return result
     rows = [done[frame.frame_id] for frame in dataset.frames if frame.frame_id in done]
     table = _table(rows, attribute_names)
-    _atomic(out, lambda temp: table.to_parquet(temp, index=False))
+    with atomic_path(out) as temp:
+        table.to_parquet(temp, index=False)
     if json_path is not None:
         entries = [{"image_id": row["relative_path"], "perceptual_score": float(row["dqi"])} for row in rows]
         text = json.dumps(entries, indent=1) + "\n"
-        _atomic(Path(json_path), lambda temp: temp.write_text(text, encoding="utf-8"))
+        write_atomic(json_path, text)
     journal.remove()
     return result
 
 
 def _write_errors(path: Path, errors: list[FrameError]) -> None:
-    def write(temp: Path) -> None:
-        with open(temp, "w", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["frame_id", "file", "reason"])
-            writer.writerows([error.frame_id, error.file, error.reason] for error in errors)
-
-    _atomic(path, write)
+    with atomic_path(path) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["frame_id", "file", "reason"])
+        writer.writerows([error.frame_id, error.file, error.reason] for error in errors)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

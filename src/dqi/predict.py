@@ -27,7 +27,6 @@ import hashlib
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import partial
@@ -37,6 +36,7 @@ import numpy as np
 
 from dqi import journal
 from dqi.errors import ConfigError, DataError
+from dqi.files import atomic_path
 from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
 from dqi.runtime import PredictorRecipe
 
@@ -271,23 +271,16 @@ def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, 
     frames: dict[str, list[int]] = {}
     for source, frame in done:
         frames.setdefault(source, []).append(frame)
-    handle = tempfile.NamedTemporaryFile("w", dir=out.parent, prefix=f".{out.name}.", suffix=".tmp",
-                                         newline="", encoding="utf-8", delete=False)
     rows = 0
-    try:
-        with handle:
-            writer = csv.writer(handle)
-            writer.writerow(["source", "frame", "timestamp", "dqi"])
-            for _, source in sources:
-                for frame in sorted(frames.get(source, ())):
-                    record = done[(source, frame)]
-                    timestamp = "" if record["timestamp"] is None else f"{record['timestamp']:.6f}"
-                    writer.writerow([source, frame, timestamp, f"{record['dqi']:.6f}"])
-                    rows += 1
-        os.replace(handle.name, out)
-    except BaseException:
-        Path(handle.name).unlink(missing_ok=True)
-        raise
+    with atomic_path(out) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["source", "frame", "timestamp", "dqi"])
+        for _, source in sources:
+            for frame in sorted(frames.get(source, ())):
+                record = done[(source, frame)]
+                timestamp = "" if record["timestamp"] is None else f"{record['timestamp']:.6f}"
+                writer.writerow([source, frame, timestamp, f"{record['dqi']:.6f}"])
+                rows += 1
     return rows
 
 

@@ -8,8 +8,6 @@ frame size, and every frame gets an entry (`Boxes.empty()` when it has no detect
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -17,6 +15,7 @@ from dqi.classmap import COCO_CATEGORIES, ClassMap, vocabulary_name
 from dqi.datasets.base import Dataset, check_box, field, make_boxes, number, read_json
 from dqi.datasets.kitti import parse_line
 from dqi.errors import DataError
+from dqi.files import write_atomic
 from dqi.types import Boxes, Frame
 
 # vocabulary name -> the COCO category id a COCO detector gives it; 0 where COCO has none
@@ -234,18 +233,6 @@ def _read_bdd_flat(data: list, path: Path, frames: _Frames, class_map: ClassMap)
     return rows
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            out.write(text)
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
-
-
 def _is_number(text: str) -> bool:
     return text.isascii() and text.isdigit()
 
@@ -283,7 +270,7 @@ def write_coco_results(path: str | Path, detections: Mapping[str, Boxes], datase
                             "category_name": label,
                             "bbox": [round(x1, 3), round(y1, 3), round(x2 - x1, 3), round(y2 - y1, 3)],
                             "score": round(score, 6)})
-    _atomic_write(Path(path), json.dumps(entries) + "\n")
+    write_atomic(Path(path), json.dumps(entries) + "\n")
 
 
 def write_kitti_results(folder: str | Path, detections: Mapping[str, Boxes]) -> None:
@@ -303,4 +290,4 @@ def write_kitti_results(folder: str | Path, detections: Mapping[str, Boxes]) -> 
             kitti_type = KITTI_TYPE_OF.get(label) or (vocabulary_name(label) or label).replace(" ", "_")
             lines.append(f"{kitti_type} -1 -1 -10 {x1:.2f} {y1:.2f} {x2:.2f} {y2:.2f} "
                          f"-1 -1 -1 -1000 -1000 -1000 -10 {score:.6f}\n")
-        _atomic_write(folder / f"{frame_id}.txt", "".join(lines))
+        write_atomic(folder / f"{frame_id}.txt", "".join(lines))

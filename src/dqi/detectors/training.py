@@ -16,7 +16,6 @@ import argparse
 import csv
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -146,9 +145,10 @@ def to_tensor(image_bgr: np.ndarray):
 def _save_atomic(obj, path: Path) -> None:
     import torch
 
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, str(tmp))
-    os.replace(tmp, path)
+    from dqi.files import atomic_path
+
+    with atomic_path(path, durable=True) as temp:
+        torch.save(obj, str(temp))
 
 
 def train(out: Path, config: TrainDetectorConfig, *, threads: int = 2, progress: bool = True,

@@ -7,14 +7,13 @@ loop adds its own keys (optimizer state, epoch, ...) as `extra`. Files are read 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from dqi.errors import DataError, DQIError
+from dqi.files import atomic_path
 
 __all__ = ["save_checkpoint", "load_checkpoint", "load_model", "resolve_checkpoint"]
 
@@ -31,17 +30,8 @@ def save_checkpoint(path: str | Path, model: nn.Module, **extra) -> Path:
         raise ValueError(f"extra keys {sorted(reserved)} are reserved")
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     payload = {"model_name": model.config.name, "config": model.config.to_dict(), "state_dict": state, **extra}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as file:
-            torch.save(payload, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, durable=True) as temp:
+        torch.save(payload, temp)
     return path
 
 

@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dqi.errors import ConfigError, DataError
+from dqi.files import atomic_path, write_atomic
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
 
@@ -39,12 +40,6 @@ def synthesize(index: int, seed: int, size: tuple[int, int] = KITTI_SIZE
     params = sample_scene(np.random.default_rng([int(seed), int(index)]), size)
     image, labels = render_scene(params)
     return image, labels, params
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
 
 
 def calib_text(camera: Camera) -> str:
@@ -78,9 +73,9 @@ def _make_frame(job: tuple[str, int, int, tuple[int, int]]) -> dict[str, object]
         image, labels, params = synthesize(index, seed, size)
         ok, png = cv2.imencode(".png", image, _PNG)
         assert ok, "PNG encoding of a uint8 image cannot fail"
-        _write_atomic(calib_path, calib_text(params.camera).encode())
-        _write_atomic(label_path, "".join(label.kitti_line() + "\n" for label in labels).encode())
-        _write_atomic(image_path, png.tobytes())
+        write_atomic(calib_path, calib_text(params.camera).encode())
+        write_atomic(label_path, "".join(label.kitti_line() + "\n" for label in labels).encode())
+        write_atomic(image_path, png.tobytes())
     except OSError as error:
         raise DataError(f"cannot write frame {frame_id(index)}: {error}", error.filename or str(out)) from None
     return _row(index, params, [label.kind for label in labels])
@@ -103,7 +98,7 @@ def _check_manifest(out: Path, seed: int, size: tuple[int, int]) -> None:
             raise ConfigError(f"{out} holds scenes made with {found}, not {wanted}: "
                               "choose another folder or the same seed and size")
     else:
-        _write_atomic(manifest, (json.dumps(wanted) + "\n").encode())
+        write_atomic(manifest, (json.dumps(wanted) + "\n").encode())
 
 
 def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = KITTI_SIZE, workers: int = 1,
@@ -157,12 +152,10 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
 
 
 def _write_attributes(path: Path, rows: list[dict[str, object]]) -> None:
-    temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(temporary, "w", newline="") as handle:
+    with atomic_path(path) as temp, open(temp, "w", newline="") as handle:
         if rows:
             writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
         else:
             handle.write("frame_id\n")
-    os.replace(temporary, path)

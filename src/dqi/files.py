@@ -1,0 +1,48 @@
+"""Files written so that a kill never leaves one half written: a temporary file beside it, then `os.replace`.
+
+    with atomic_path(out) as temp:      # temp: a fresh path in out's folder
+        table.to_parquet(temp)          # out appears whole when the block ends, and not at all on an error
+    write_atomic(out, text)             # the same for str or bytes
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
+
+__all__ = ["atomic_path", "write_atomic"]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[Path]:
+    """A temporary path beside `path` to write to; moved onto `path` when the block ends without error.
+
+    On an error (or KeyboardInterrupt) the temporary file is removed and `path` is left as it was.
+    `durable`: fsync the file before the rename (checkpoints), so a power cut cannot leave it empty.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # a name no other process or thread picks; not created here (mkstemp would make it 0600), so the
+    # writer creates it with the umask's permissions, as a plain open() of `path` would
+    temp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        yield temp
+        if durable:
+            with open(temp, "rb") as written:
+                os.fsync(written.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
+    """Write text (UTF-8) or bytes to `path` through `atomic_path`."""
+    with atomic_path(path) as temp:
+        if isinstance(data, bytes):
+            temp.write_bytes(data)
+        else:
+            temp.write_text(data, encoding="utf-8")
