@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 
@@ -274,14 +273,7 @@ def test_malformed_journal_line_names_the_line(setup, tmp_path, capsys):
     assert main(["predict", str(run), str(folder), "--out", str(out), "--block-size", "0"]) == 2
 
 
-@pytest.fixture(scope="module")
-def ray_cluster():
-    ray = pytest.importorskip("ray")
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
+# `ray_cluster` (tests/conftest.py): a local Ray of 2 CPUs, skipped where Ray is absent
 
 def test_ray_gives_the_same_bytes_for_images_and_a_resumed_video(setup, onnx_model, ray_cluster, tmp_path):
     run = onnx_model
@@ -307,3 +299,25 @@ def test_ray_gives_the_same_bytes_for_images_and_a_resumed_video(setup, onnx_mod
     assert sorted(json.loads(line)["frame"] for line in journal_lines(remote)[4:]) == [3, 4, 5]
     table = pd.read_csv(local)
     np.testing.assert_allclose(table["timestamp"], np.arange(6) / 10.0, atol=1e-6)
+
+
+def test_predict_block_retried_after_its_ray_worker_is_killed(setup, onnx_model, ray_cluster, tmp_path):
+    from functools import partial
+
+    from dqi.parallel import map_blocks
+    from dqi.predict import _score_block, _Task
+    from dqi.runtime import PredictorRecipe
+    from worker_faults import kill_once_mid_block
+
+    root, _ = setup
+    paths = sorted(str(p) for p in (root / "images").glob("frame_*.png"))[:8]
+    batches = [[_Task(path, 0, float("nan"), path) for path in paths[i:i + 2]] for i in range(0, 8, 2)]
+    recipe = PredictorRecipe(str(onnx_model), threads=1)
+    marker = tmp_path / "killed.pid"
+    written = []
+    for records in map_blocks(partial(kill_once_mid_block, str(marker), partial(_score_block, recipe)), batches,
+                              backend="ray", block_size=4):
+        written.extend(records)  # as predict_to_csv does: one writer, in this process
+    assert marker.exists(), "a worker was killed in the middle of a block"
+    assert sorted(r["source"] for r in written) == paths  # none lost, none twice
+    assert sorted(written, key=lambda r: r["source"]) == _score_block(recipe, batches)  # batches kept whole
