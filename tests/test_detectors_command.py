@@ -124,18 +124,12 @@ def test_detect_block_retried_after_its_ray_worker_is_killed(tiny, tmp_path, ray
     from dqi.datasets import open_dataset
     from dqi.detectors import DetectorRecipe
     from dqi.detectors.command import detect_block
-    from dqi.parallel import map_blocks
-    from worker_faults import kill_once_mid_block
+    from worker_faults import records_despite_a_kill
 
     root, weights = tiny
     dataset = open_dataset(f"kitti:{root / 'kitti'}")
     recipe = DetectorRecipe(f"default:{weights}", score_threshold=0.0)
-    marker = tmp_path / "killed.pid"
-    written = []
-    for records in map_blocks(partial(kill_once_mid_block, str(marker), partial(detect_block, recipe)),
-                              dataset.frames, backend="ray", block_size=4):
-        written.extend(records)  # as `dqi detect` does: one writer, in this process
-    assert marker.exists(), "a worker was killed in the middle of a block"
+    written = records_despite_a_kill(partial(detect_block, recipe), dataset.frames, tmp_path / "killed", block_size=4)
     assert sorted(r["frame_id"] for r in written) == [f.frame_id for f in dataset.frames]  # none lost, none twice
     # the kill split a block into smaller detector batches: the same boxes, to float rounding
     direct = sorted(detect_block(recipe, dataset.frames), key=lambda r: r["frame_id"])

@@ -304,20 +304,14 @@ def test_ray_gives_the_same_bytes_for_images_and_a_resumed_video(setup, onnx_mod
 def test_predict_block_retried_after_its_ray_worker_is_killed(setup, onnx_model, ray_cluster, tmp_path):
     from functools import partial
 
-    from dqi.parallel import map_blocks
     from dqi.predict import _score_block, _Task
     from dqi.runtime import PredictorRecipe
-    from worker_faults import kill_once_mid_block
+    from worker_faults import records_despite_a_kill
 
     root, _ = setup
     paths = sorted(str(p) for p in (root / "images").glob("frame_*.png"))[:8]
     batches = [[_Task(path, 0, float("nan"), path) for path in paths[i:i + 2]] for i in range(0, 8, 2)]
     recipe = PredictorRecipe(str(onnx_model), threads=1)
-    marker = tmp_path / "killed.pid"
-    written = []
-    for records in map_blocks(partial(kill_once_mid_block, str(marker), partial(_score_block, recipe)), batches,
-                              backend="ray", block_size=4):
-        written.extend(records)  # as predict_to_csv does: one writer, in this process
-    assert marker.exists(), "a worker was killed in the middle of a block"
+    written = records_despite_a_kill(partial(_score_block, recipe), batches, tmp_path / "killed", block_size=4)
     assert sorted(r["source"] for r in written) == paths  # none lost, none twice
     assert sorted(written, key=lambda r: r["source"]) == _score_block(recipe, batches)  # batches kept whole

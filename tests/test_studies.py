@@ -360,20 +360,14 @@ def test_study_block_retried_after_its_ray_worker_is_killed(world, tmp_path, ray
     from operator import itemgetter
 
     from dqi.detectors import DetectorRecipe
-    from dqi.parallel import map_blocks
     from dqi.studies.artifact_study import StudyJob, study_block
-    from worker_faults import kill_once_mid_block
+    from worker_faults import records_despite_a_kill
 
     root, dataset = world
     job = StudyJob(DetectorRecipe(f"file:{root / 'dets'}", dataset=f"kitti:{root / 'kitti'}"), None, seed=0)
     items = [(artifact, level, frame, dataset.ground_truth(frame))
              for artifact in ("fog", "speed") for level in (0.5, 1.0) for frame in dataset.frames[:3]]
-    marker = tmp_path / "killed.pid"
-    written = []
-    for records in map_blocks(partial(kill_once_mid_block, str(marker), partial(study_block, job)), items,
-                              backend="ray", block_size=4):
-        written.extend(records)  # as run_artifact_study does: one writer, in this process
-    assert marker.exists(), "a worker was killed in the middle of a block"
+    written = records_despite_a_kill(partial(study_block, job), items, tmp_path / "killed", block_size=4)
     key = itemgetter("artifact", "level", "frame_id")
     assert sorted(map(key, written)) == sorted((a, v, f.frame_id) for a, v, f, _ in items)  # none lost or twice
     assert sorted(written, key=key) == sorted(study_block(job, items), key=key)

@@ -15,3 +15,20 @@ def kill_once_mid_block(marker: str, fn, block):
         Path(marker).write_text(str(os.getpid()))
         os.kill(os.getpid(), signal.SIGKILL)  # as the OOM killer would
     return first + fn(block[half:])
+
+
+def records_despite_a_kill(fn, items, marker: Path, *, block_size: int) -> list:
+    """Every record `fn` returns over `items` on Ray while one worker is killed mid-block.
+
+    Collected here as the commands do it (one writer, in this process); asserts that a kill happened.
+    """
+    from functools import partial
+
+    from dqi.parallel import map_blocks
+
+    written = []
+    for records in map_blocks(partial(kill_once_mid_block, str(marker), fn), items, backend="ray",
+                              block_size=block_size):
+        written.extend(records)
+    assert marker.exists(), "a worker was killed in the middle of a block"
+    return written
