@@ -163,7 +163,9 @@ def test_attributes_one_row_per_frame(world):
         rows = list(csv.DictReader(handle))
     assert [row["frame_id"] for row in rows] == [p.stem for p in sorted((world / "image_2").glob("*.png"))]
     for row in rows:
-        assert row["timeofday"] in ("day", "dusk", "night") and row["weather"] in ("clear", "overcast", "rain")
+        # BDD100K's words, so synthetic and real frames pool by condition
+        assert row["timeofday"] in ("daytime", "dawn/dusk", "night")
+        assert row["weather"] in ("clear", "overcast", "rainy")
         labels = _labels(world / "label_2" / f"{row['frame_id']}.txt")
         assert int(row["n_objects"]) == sum(fields[0] != "DontCare" for fields in labels)
         assert float(row["noise"]) >= 0 and float(row["motion_blur"]) >= 0
@@ -188,7 +190,8 @@ def test_the_kitti_reader_reads_the_output_unchanged(world):
     assert [frame.frame_id for frame in dataset.frames] == [f"{i:06d}" for i in range(6)]
     seen = set()
     for frame in dataset.frames:
-        assert (frame.width, frame.height) == SIZE and frame.attributes["timeofday"] in ("day", "dusk", "night")
+        assert (frame.width, frame.height) == SIZE
+        assert frame.attributes["timeofday"] in ("daytime", "dawn/dusk", "night")
         truth = dataset.ground_truth(frame)
         lines = _labels(world / "label_2" / f"{frame.frame_id}.txt")
         assert len(truth) == len(lines)  # every type maps to the vocabulary, Bus included

@@ -25,6 +25,9 @@ KITTI_CENTRE = (609.5593, 172.854)
 
 TIMES_OF_DAY = ("day", "dusk", "night")
 WEATHERS = ("clear", "overcast", "rain")
+# their names in attributes.csv: BDD100K's `timeofday` and `weather` values
+BDD100K_TIMEOFDAY = {"day": "daytime", "dusk": "dawn/dusk", "night": "night"}
+BDD100K_WEATHER = {"clear": "clear", "overcast": "overcast", "rain": "rainy"}
 # KITTI's type names; "Bus" is a documented extension (KITTI has no bus class).
 CLASSES = ("Car", "Van", "Truck", "Bus", "Pedestrian", "Cyclist")
 
@@ -151,9 +154,14 @@ class SceneParams:
         return left, left + self.lanes * self.lane_width
 
     def attributes(self) -> dict[str, object]:
-        """The columns of `attributes.csv` that come from the parameters alone."""
+        """The columns of `attributes.csv` that come from the parameters alone.
+
+        Time of day and weather are written in BDD100K's words (as the nuScenes reader gives them), so
+        `dqi stats` pools synthetic and real frames by condition.
+        """
         counts = {f"n_{kind.lower()}": sum(o.kind == kind for o in self.objects) for kind in CLASSES}
-        return {"timeofday": self.timeofday, "weather": self.weather, "exposure": round(self.exposure, 4),
+        return {"timeofday": BDD100K_TIMEOFDAY[self.timeofday], "weather": BDD100K_WEATHER[self.weather],
+                "exposure": round(self.exposure, 4),
                 "noise": round(self.noise, 4), "motion_blur": round(self.motion_blur, 4), "lanes": self.lanes,
                 "clouds": round(self.clouds, 3), "street_lights": sum(p.lamp for p in self.poles),
                 "junction": int(self.cross_street > 0),
