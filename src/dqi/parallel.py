@@ -111,6 +111,17 @@ def add_backend_arguments(parser, *, workers_help: str, block_size: bool = True)
         parser.add_argument("--block-size", type=int, default=8, help="items per task (default 8)")
 
 
+def model_workers(backend: str, workers: int | None) -> int | None:
+    """`workers` for `map_blocks` in a command that runs a model: locally 1 unless asked (this process,
+    whose libraries already use every core), with Ray None unless asked (every CPU of the cluster)."""
+    return workers if workers is not None or backend == "ray" else 1
+
+
+def runs_elsewhere(backend: str, workers: int | None) -> bool:
+    """Whether `map_blocks` runs the blocks in other processes than this one."""
+    return backend == "ray" or (workers or 1) > 1
+
+
 def ray_device_options(device: str) -> tuple[str, dict[str, Any]]:
     """(device inside a Ray task, task options) for a model on `device`: a CUDA model asks Ray for one GPU.
 

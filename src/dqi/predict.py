@@ -37,7 +37,15 @@ import numpy as np
 from dqi import journal
 from dqi.errors import ConfigError, DataError
 from dqi.files import atomic_path
-from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
+from dqi.parallel import (
+    add_backend_arguments,
+    check_backend_arguments,
+    limit_threads,
+    map_blocks,
+    model_workers,
+    per_process,
+    runs_elsewhere,
+)
 from dqi.runtime import PredictorRecipe
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe", "open_predictor",
@@ -313,8 +321,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
     sources = _expand(input_spec)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    workers = 1 if backend == "local" and workers is None else workers  # Ray without workers: the cluster's CPUs
-    in_process = backend == "local" and workers == 1
+    workers = model_workers(backend, workers)
+    in_process = not runs_elsewhere(backend, workers)
     model_path = getattr(predictor, "path", None)
     if model_path is None and not in_process:
         raise ConfigError("workers and Ray build the predictor from its model file: pass a Predictor or a path")

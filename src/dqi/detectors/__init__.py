@@ -16,7 +16,7 @@ Example:
 from __future__ import annotations
 
 import difflib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from dqi.detectors.base import Detector
 from dqi.detectors.presets import PRESETS, get_preset, resolve_thresholds
@@ -24,7 +24,7 @@ from dqi.errors import ConfigError
 
 BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "file")
 
-__all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "get_preset"]
+__all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "for_workers", "get_preset"]
 
 
 def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
@@ -98,3 +98,19 @@ class DetectorRecipe:
             dataset = open_dataset(self.dataset)
         return create_detector(self.spec, device=self.device, preset=self.preset,
                                score_threshold=self.score_threshold, nms_iou=self.nms_iou, dataset=dataset)
+
+
+def for_workers(recipe: DetectorRecipe, backend: str, workers: int | None) -> tuple[Detector, DetectorRecipe, dict]:
+    """(the detector built here, the recipe the workers build, Ray task options) of a command's backend.
+
+    The detector is built here too, to fail early on a wrong spec or missing weights and to name the
+    settings; when the work runs elsewhere it loads on the CPU (Ray's workers may have GPUs this machine
+    lacks). With Ray, a CUDA detector's tasks ask for one GPU each and use the one Ray gives them.
+    """
+    from dqi.parallel import per_process, ray_device_options, runs_elsewhere
+
+    here = per_process(replace(recipe, device="cpu") if runs_elsewhere(backend, workers) else recipe)
+    if backend != "ray":
+        return here, recipe, {}
+    device, options = ray_device_options(recipe.device)
+    return here, replace(recipe, device=device), options

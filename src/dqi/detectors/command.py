@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import functools
 import sys
 from pathlib import Path
@@ -107,24 +106,12 @@ def detect_block(recipe, frames: list[Frame]) -> list[dict]:
     return records
 
 
-def _parallel_options(args: argparse.Namespace, recipe) -> tuple[object, dict]:
-    """(recipe the workers build, map_blocks options) for --backend/--workers/--device."""
-    from dqi.parallel import limit_threads, ray_device_options
-
-    if args.backend == "ray":
-        device, ray_options = ray_device_options(args.device)
-        return dataclasses.replace(recipe, device=device), {"ray_options": ray_options, "initializer": limit_threads}
-    if (args.workers or 1) > 1:
-        return recipe, {"initializer": limit_threads}
-    return recipe, {}
-
-
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from dqi.datasets import open_dataset, write_coco_results, write_kitti_results
-    from dqi.detectors import DetectorRecipe
-    from dqi.parallel import check_backend_arguments, map_blocks, per_process
+    from dqi.detectors import DetectorRecipe, for_workers
+    from dqi.parallel import check_backend_arguments, limit_threads, map_blocks, model_workers
 
     if args.batch < 1:
         raise ConfigError(f"--batch must be at least 1, got {args.batch}")
@@ -132,10 +119,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = open_dataset(args.dataset)
     recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset,
                             score_threshold=args.score_threshold, nms_iou=args.nms_iou, dataset=args.dataset)
-    remote = args.backend == "ray" or (args.workers or 1) > 1
-    # Built here too, to fail early on a wrong spec or missing weights and to name the settings; the
-    # workers of Ray may have GPUs this machine lacks, so here it loads on the CPU.
-    detector = per_process(dataclasses.replace(recipe, device="cpu") if remote else recipe)
+    detector, worker_recipe, ray_options = for_workers(recipe, args.backend, args.workers)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     journal_file = journal_path(out)
@@ -147,14 +131,14 @@ def run(args: argparse.Namespace) -> int:
     if done:
         print(f"dqi detect: resuming, {len(done)} of {len(dataset.frames)} frames already done", file=sys.stderr)
     pending = [frame for frame in dataset.frames if frame.frame_id not in done]
-    worker_recipe, options = _parallel_options(args, recipe)
     with journal.open_append(journal_file, header) as handle, \
             tqdm(total=len(pending), desc=f"detect ({detector.name})", unit="frame", disable=not pending) as bar:
         # the driver is the only writer of the journal: blocks come back in completion order and each is
         # appended once, so a block Ray retried after its worker died is not written twice
         for records in map_blocks(functools.partial(detect_block, worker_recipe), pending, backend=args.backend,
-                                  workers=args.workers or (None if args.backend == "ray" else 1),
-                                  block_size=args.batch, ray_address=args.ray_address, **options):
+                                  workers=model_workers(args.backend, args.workers), block_size=args.batch,
+                                  ray_address=args.ray_address, ray_options=ray_options,
+                                  initializer=limit_threads):
             for record in records:
                 if "error" in record:
                     failed[record["frame_id"]] = record["error"]

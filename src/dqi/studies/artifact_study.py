@@ -20,7 +20,6 @@ Level 0 is the identity for every artifact, so it is computed once and shared.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import hashlib
 import json
@@ -34,7 +33,15 @@ import numpy as np
 from dqi import artifacts as artifact_registry
 from dqi.errors import ConfigError, DataError
 from dqi.journal import check_settings
-from dqi.parallel import add_backend_arguments, check_backend_arguments, limit_threads, map_blocks, per_process
+from dqi.parallel import (
+    add_backend_arguments,
+    check_backend_arguments,
+    limit_threads,
+    map_blocks,
+    model_workers,
+    per_process,
+    runs_elsewhere,
+)
 from dqi.studies import split_names, write_study_json
 
 # What the paper reports (section "Synthetic Artifact Effects Evaluation").
@@ -164,8 +171,13 @@ class StudyJob:
     seed: int
 
 
+def _is_model(thing) -> bool:
+    """A detector or predictor itself, rather than a recipe of one."""
+    return hasattr(thing, "detect") or hasattr(thing, "predict")
+
+
 def _model(thing):
-    return thing if hasattr(thing, "detect") or hasattr(thing, "predict") else per_process(thing)
+    return thing if _is_model(thing) else per_process(thing)
 
 
 def study_block(job: StudyJob, items: list) -> list[dict]:
@@ -237,8 +249,7 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     frames = frames[:limit] if limit else frames
     if not frames:
         raise DataError(f"no frames to study in {dataset!r}")
-    in_process = backend == "local" and (workers or 1) == 1
-    if not in_process and any(hasattr(m, "detect") or hasattr(m, "predict") for m in (detector, predictor)):
+    if runs_elsewhere(backend, workers) and any(map(_is_model, (detector, predictor))):
         raise ConfigError("workers build their own models: pass a DetectorRecipe / PredictorRecipe, not a model")
     _check_settings(out, {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
                           "predicted": predictor is not None})
@@ -284,9 +295,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     job = StudyJob(detector, predictor, seed)
     try:
         for results in map_blocks(functools.partial(study_block, job), items(), backend=backend,
-                                  workers=workers if workers or backend == "ray" else 1, block_size=batch_size,
-                                  ray_address=ray_address, ray_options=ray_options,
-                                  initializer=None if in_process else limit_threads):
+                                  workers=model_workers(backend, workers), block_size=batch_size,
+                                  ray_address=ray_address, ray_options=ray_options, initializer=limit_threads):
             new, copies = [], 0
             for result in results:
                 if "error" in result:
@@ -420,8 +430,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dqi.datasets import open_dataset
-    from dqi.detectors import DetectorRecipe
-    from dqi.parallel import ray_device_options
+    from dqi.detectors import DetectorRecipe, for_workers
     from dqi.runtime import PredictorRecipe
 
     if args.limit is not None and args.limit < 1:
@@ -435,16 +444,14 @@ def run(args: argparse.Namespace) -> int:
     levels = parse_levels(args.levels)
     dataset = open_dataset(args.dataset)
     recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset)
-    predictor = PredictorRecipe(str(args.model)) if args.model else None
-    parallel: dict = {"backend": args.backend, "workers": args.workers, "ray_address": args.ray_address}
-    if args.backend == "ray":
-        device, parallel["ray_options"] = ray_device_options(args.device)
-        recipe = dataclasses.replace(recipe, device=device)
-        predictor = predictor and dataclasses.replace(predictor, threads=1)  # a task has one CPU
-    # a wrong spec, missing weights or a bad model file fail here, before any work is given out
-    per_process(dataclasses.replace(recipe, device="cpu") if args.backend == "ray" else recipe)
+    _, recipe, ray_options = for_workers(recipe, args.backend, args.workers)
+    # one thread per worker (as dqi predict): the workers, not onnxruntime, share out the cores
+    threads = 1 if runs_elsewhere(args.backend, args.workers) else None
+    predictor = PredictorRecipe(str(args.model), threads=threads) if args.model else None
     if predictor is not None:
-        per_process(predictor)
+        per_process(predictor)  # a bad model file fails here, before any work is given out
+    parallel = {"backend": args.backend, "workers": args.workers, "ray_address": args.ray_address,
+                "ray_options": ray_options}
     frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
     settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
     path = run_artifact_study(dataset, recipe, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
