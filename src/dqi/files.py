@@ -13,7 +13,9 @@ import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "write_atomic"]
+from dqi.errors import DataError
+
+__all__ = ["atomic_path", "resolve_checkpoint", "write_atomic"]
 
 
 @contextlib.contextmanager
@@ -46,3 +48,14 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
             temp.write_bytes(data)
         else:
             temp.write_text(data, encoding="utf-8")
+
+
+def resolve_checkpoint(path_or_run_dir: str | os.PathLike) -> Path:
+    """A checkpoint file, or RUN/best.pt for a run directory; DataError when missing. (Here, not in
+    `dqi.models.checkpoint`, so the torch-free paths can resolve a run folder too.)"""
+    path = Path(path_or_run_dir)
+    if path.is_dir():
+        path = path / "best.pt"
+    if not path.is_file():
+        raise DataError("checkpoint not found (a run directory must hold best.pt)", path)
+    return path

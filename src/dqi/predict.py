@@ -36,7 +36,7 @@ import numpy as np
 
 from dqi import journal
 from dqi.errors import ConfigError, DataError
-from dqi.files import atomic_path
+from dqi.files import atomic_path, resolve_checkpoint
 from dqi.parallel import (
     add_backend_arguments,
     check_backend_arguments,
@@ -201,11 +201,6 @@ def journal_path(out: str | os.PathLike) -> Path:
     return out.parent / (out.name + ".journal.jsonl")
 
 
-def _model_file(path: Path) -> Path:
-    # the file Predictor reads: RUN/best.pt for a run folder (as dqi.models.checkpoint, without importing torch)
-    return path / "best.pt" if path.is_dir() else path
-
-
 def _fingerprint(path: Path) -> dict:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
@@ -333,7 +328,7 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         # provider), so a Ray task asks for one CPU and no GPU
         model = PredictorRecipe(str(Path(model_path).resolve()), threads=1)
     if model_path is not None:
-        model_file = _model_file(Path(model_path))
+        model_file = resolve_checkpoint(model_path)  # RUN/best.pt for a run folder; an .onnx file as it is
         header = {"dqi_predict_journal": JOURNAL_VERSION, "model": str(model_file.resolve()),
                   "model_file": _fingerprint(model_file), "input": str(input_spec), "batch": batch}
     else:  # an in-process predictor without a file: named by its type, resumed on trust

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from dqi.errors import DataError, DQIError
-from dqi.files import atomic_path
+from dqi.files import atomic_path, resolve_checkpoint
 
 __all__ = ["save_checkpoint", "load_checkpoint", "load_model", "resolve_checkpoint"]
 
@@ -32,16 +32,6 @@ def save_checkpoint(path: str | Path, model: nn.Module, **extra) -> Path:
     payload = {"model_name": model.config.name, "config": model.config.to_dict(), "state_dict": state, **extra}
     with atomic_path(path, durable=True) as temp:
         torch.save(payload, temp)
-    return path
-
-
-def resolve_checkpoint(path_or_run_dir: str | Path) -> Path:
-    """A checkpoint file, or RUN/best.pt for a run directory; DataError when missing."""
-    path = Path(path_or_run_dir)
-    if path.is_dir():
-        path = path / "best.pt"
-    if not path.is_file():
-        raise DataError("checkpoint not found (a run directory must hold best.pt)", path)
     return path
 
 
