@@ -22,11 +22,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dqi._util.parallel import map_blocks
 from dqi.datasets import open_dataset, write_kitti_results
-from dqi.dqi import compute_dqi
-from dqi.labeling import label_dataset
-from dqi.parallel import map_blocks
-from dqi.saliency import fine_grained
+from dqi.quality.index import compute_dqi
+from dqi.quality.labeling import label_dataset
+from dqi.quality.saliency import fine_grained
 from dqi.synth import generate
 from dqi.types import Boxes
 

@@ -45,8 +45,8 @@ def make_video(path: Path, frames: int) -> Path:
 def export(preset: str, folder: Path) -> Path:
     import torch
 
-    from dqi.export import export_onnx
     from dqi.models import create_model
+    from dqi.models.export import export_onnx
 
     torch.manual_seed(0)
     path = folder / f"{preset}.onnx"
@@ -93,7 +93,7 @@ def main() -> int:
         video = make_video(folder / "drive.mp4", args.frames)
         for preset in args.presets.split(","):
             model = export(preset, folder)
-            from dqi.runtime import Predictor
+            from dqi.inference.runtime import Predictor
 
             config = Predictor(model).preprocess_config
             monitor(model, video, folder / "warm.jsonl", "--max-frames", "3")  # onnxruntime warm-up

@@ -1,4 +1,4 @@
-"""Fine-grained saliency: dqi.saliency.fine_grained against OpenCV's own, side by side in one run.
+"""Fine-grained saliency: dqi.quality.saliency.fine_grained against OpenCV's own, side by side in one run.
 
 Prints size, OpenCV ms, ours ms (default threads, and one thread), speed-up and whether the maps are
 equal bit for bit. Times are the best of a few interleaved repeats on a generated road scene.
@@ -15,7 +15,7 @@ import time
 import cv2
 import numpy as np
 
-from dqi.saliency import fine_grained, reference
+from dqi.quality.saliency import fine_grained, reference
 
 SIZES = ((1242, 375), (1280, 720), (1600, 900))  # width x height: KITTI, 720p, 900p (nuScenes)
 

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dqi import superpixels
-from dqi.export import export_onnx, sample_image
+from dqi.inference import superpixels
+from dqi.inference.preprocess import preprocess, stack
+from dqi.inference.runtime import STAGES, Predictor
 from dqi.models import create_model
-from dqi.preprocess import preprocess, stack
-from dqi.runtime import STAGES, Predictor
+from dqi.models.export import export_onnx, sample_image
 
 TARGETS = {"paper": 15.0, "small": 50.0}  # frames/s, onnxruntime, this 2-core machine
 

@@ -1,7 +1,7 @@
 """Training throughput of SPA-NET per preset on this machine: images per second.
 
 For each preset (small, paper, official) it times, on synthetic 320x96 frames:
-- preprocess: `dqi.preprocess.preprocess` per image (resize, SLIC, segment features), one process;
+- preprocess: `dqi.inference.preprocess.preprocess` per image (resize, SLIC, segment features), one process;
   this is what each DataLoader worker does;
 - step: one optimizer step (forward, Huber loss, backward, gradient clipping, Adam) on a batch
   already prepared;
@@ -22,10 +22,10 @@ import time
 import numpy as np
 import torch
 
-from dqi.export import sample_image
+from dqi.inference.preprocess import preprocess, stack
+from dqi.inference.superpixels import backend
 from dqi.models import create_model
-from dqi.preprocess import preprocess, stack
-from dqi.superpixels import backend
+from dqi.models.export import sample_image
 
 
 def bench(preset: str, batch: int, steps: int) -> dict:

@@ -27,7 +27,7 @@ def ray_cluster(request):
     ray = pytest.importorskip("ray")
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     # the tests' own functions travel by value: Ray's workers cannot import the tests folder
-    import worker_faults
+    from tests import worker_faults
 
     for module in (sys.modules[request.module.__name__], worker_faults):
         ray.cloudpickle.register_pickle_by_value(module)

@@ -24,7 +24,7 @@ def records_despite_a_kill(fn, items, marker: Path, *, block_size: int) -> list:
     """
     from functools import partial
 
-    from dqi.parallel import map_blocks
+    from dqi._util.parallel import map_blocks
 
     written = []
     for records in map_blocks(partial(kill_once_mid_block, str(marker), fn), items, backend="ray",

@@ -14,7 +14,7 @@ __all__ = ["compute_dqi", "__version__", "DQI_DEFINITION_VERSION"]
 def __getattr__(name: str):
     # Lazy so that `import dqi` stays light (no torch, no OpenCV) until something is used.
     if name == "compute_dqi":
-        from dqi.dqi import compute_dqi
+        from dqi.quality.index import compute_dqi
 
         return compute_dqi
     raise AttributeError(f"module 'dqi' has no attribute {name!r}")

@@ -15,23 +15,23 @@ from dqi.errors import DQIError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "label": ("dqi.labeling", "compute per-frame DQI labels from a dataset and detections"),
+    "label": ("dqi.quality.labeling", "compute per-frame DQI labels from a dataset and detections"),
     "detect": ("dqi.detectors.command", "run a detector over a dataset and write its detections"),
     "synth": ("dqi.synth.command", "generate a synthetic KITTI-layout driving dataset"),
     "train-detector": ("dqi.detectors.training", "train the default detector on synthetic scenes"),
-    "train": ("dqi.train", "train SPA-NET or an IQA baseline on DQI labels"),
-    "eval": ("dqi.evaluate", "evaluate a trained run on DQI labels"),
-    "ablate": ("dqi.ablate", "run the paper's ablations (superpixels, position encoding)"),
-    "predict": ("dqi.predict", "predict DQI for images, folders, globs or videos"),
-    "export": ("dqi.export", "export a trained run to ONNX"),
+    "train": ("dqi.training.train", "train SPA-NET or an IQA baseline on DQI labels"),
+    "eval": ("dqi.training.evaluate", "evaluate a trained run on DQI labels"),
+    "ablate": ("dqi.training.ablate", "run the paper's ablations (superpixels, position encoding)"),
+    "predict": ("dqi.inference.predict", "predict DQI for images, folders, globs or videos"),
+    "export": ("dqi.models.export", "export a trained run to ONNX"),
     "artifacts": ("dqi.studies.artifact_study", "DQI trend under synthetic artifacts (paper Fig. 15-17)"),
     "stats": ("dqi.studies.stats", "DQI distribution per dataset and attribute (paper Fig. 12-14)"),
     "show": ("dqi.studies.show", "image grids with saliency, boxes and DQI (paper Fig. 9-11)"),
     "validate": ("dqi.studies.validate", "how well DQI tracks per-frame detection accuracy"),
-    "report": ("dqi.report", "write a self-contained HTML report of runs and studies"),
+    "report": ("dqi.report.html", "write a self-contained HTML report of runs and studies"),
     "demo": ("dqi.demo", "run the whole pipeline on the built-in synthetic world"),
-    "monitor": ("dqi.monitor_cli", "score a live video stream and raise alarms"),
-    "operating-points": ("dqi.operating_points", "ROC and thresholds for a DQI monitor"),
+    "monitor": ("dqi.monitor.command", "score a live video stream and raise alarms"),
+    "operating-points": ("dqi.monitor.operating_points", "ROC and thresholds for a DQI monitor"),
 }
 
 

@@ -60,7 +60,7 @@ class Boxes:
     Attributes:
         xyxy: (N, 4) float32 boxes, pixels, x1 y1 x2 y2.
         scores: (N,) float32 confidences in [0, 1] (ground truth: ones).
-        labels: (N,) class names in the project vocabulary (see `dqi.classmap`).
+        labels: (N,) class names in the project vocabulary (see `dqi.datasets.classmap`).
     """
 
     xyxy: np.ndarray

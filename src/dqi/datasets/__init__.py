@@ -11,8 +11,8 @@ import difflib
 import importlib
 from pathlib import Path
 
-from dqi.classmap import ClassMap
 from dqi.datasets.base import Dataset
+from dqi.datasets.classmap import ClassMap
 from dqi.datasets.detections import read_detections, write_coco_results, write_kitti_results
 from dqi.datasets.split import split_frames
 from dqi.errors import ConfigError

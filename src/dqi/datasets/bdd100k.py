@@ -12,8 +12,8 @@ import math
 from functools import partial
 from pathlib import Path
 
-from dqi.classmap import DONTCARE, ClassMap
 from dqi.datasets.base import Dataset, check_box, field, image_size, make_ground_truth, number, read_json, split_spec
+from dqi.datasets.classmap import DONTCARE, ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
 

@@ -12,8 +12,8 @@ from collections import defaultdict
 from functools import partial
 from pathlib import Path
 
-from dqi.classmap import ClassMap
 from dqi.datasets.base import Dataset, check_box, field, make_ground_truth, number, read_json, split_spec
+from dqi.datasets.classmap import ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
 

@@ -11,11 +11,11 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-from dqi.classmap import COCO_CATEGORIES, ClassMap, vocabulary_name
+from dqi._util.files import write_atomic
 from dqi.datasets.base import Dataset, check_box, field, make_boxes, number, read_json
+from dqi.datasets.classmap import COCO_CATEGORIES, ClassMap, vocabulary_name
 from dqi.datasets.kitti import parse_line
 from dqi.errors import DataError
-from dqi.files import write_atomic
 from dqi.types import Boxes, Frame
 
 # vocabulary name -> the COCO category id a COCO detector gives it; 0 where COCO has none

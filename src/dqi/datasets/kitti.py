@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from dqi.classmap import DONTCARE, ClassMap
 from dqi.datasets.base import Dataset, check_box, image_size, make_ground_truth, number
+from dqi.datasets.classmap import DONTCARE, ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
 

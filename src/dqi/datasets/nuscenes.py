@@ -27,7 +27,6 @@ from collections import defaultdict
 from functools import partial
 from pathlib import Path
 
-from dqi.classmap import ClassMap
 from dqi.datasets.base import (
     Dataset,
     camera_of,
@@ -39,6 +38,7 @@ from dqi.datasets.base import (
     read_json,
     split_spec,
 )
+from dqi.datasets.classmap import ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
 

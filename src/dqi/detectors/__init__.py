@@ -79,7 +79,7 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
 class DetectorRecipe:
     """The arguments of `create_detector`, hashable and cheap to ship to a worker process or Ray task.
 
-    Calling it builds the detector; `dqi.parallel.per_process(recipe)` builds it once per worker. A
+    Calling it builds the detector; `dqi._util.parallel.per_process(recipe)` builds it once per worker. A
     `file:` spec needs its dataset: `dataset` is then the dataset's spec string, opened in the worker.
     """
 
@@ -107,7 +107,7 @@ def for_workers(recipe: DetectorRecipe, backend: str, workers: int | None) -> tu
     settings; when the work runs elsewhere it loads on the CPU (Ray's workers may have GPUs this machine
     lacks). With Ray, a CUDA detector's tasks ask for one GPU each and use the one Ray gives them.
     """
-    from dqi.parallel import per_process, ray_device_options, runs_elsewhere
+    from dqi._util.parallel import per_process, ray_device_options, runs_elsewhere
 
     here = per_process(replace(recipe, device="cpu") if runs_elsewhere(backend, workers) else recipe)
     if backend != "ray":

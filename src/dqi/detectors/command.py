@@ -6,7 +6,7 @@ the frames already there. Images that cannot be read are listed in `<out>.errors
 make the exit status 1 (as `dqi label` does); they are tried again on the next run.
 
 `--workers N` runs N detector processes here, `--backend ray` runs blocks of `--batch` frames as Ray
-tasks (`dqi.parallel`); each worker builds the detector once. Either way this process alone writes
+tasks (`dqi._util.parallel`); each worker builds the detector once. Either way this process alone writes
 the journal and the output, which are the same as with one process.
 """
 
@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi import journal
+from dqi._util import journal
+from dqi._util.parallel import add_backend_arguments
 from dqi.errors import ConfigError, DataError
-from dqi.parallel import add_backend_arguments
 from dqi.types import Boxes, Frame
 
 JOURNAL_VERSION = 1
@@ -68,7 +68,7 @@ def _boxes_from_record(record: dict) -> Boxes:
 
 
 def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, str]]:
-    """Detections and errors recorded so far; the last record of a frame wins (`dqi.journal.read`)."""
+    """Detections and errors recorded so far; the last record of a frame wins (`dqi._util.journal.read`)."""
     done: dict[str, Boxes] = {}
     failed: dict[str, str] = {}
     for number, record in journal.read(path, header, "dqi_detect_journal"):
@@ -87,8 +87,8 @@ def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, 
 
 def detect_block(recipe, frames: list[Frame]) -> list[dict]:
     """Journal records of a block of frames: detections, or the error of an unreadable image; runs in a worker."""
+    from dqi._util.parallel import per_process
     from dqi.detectors.base import read_image
-    from dqi.parallel import per_process
 
     detector = per_process(recipe)
     records, good, images = [], [], []
@@ -109,9 +109,9 @@ def detect_block(recipe, frames: list[Frame]) -> list[dict]:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from dqi._util.parallel import check_backend_arguments, limit_threads, map_blocks, model_workers
     from dqi.datasets import open_dataset, write_coco_results, write_kitti_results
     from dqi.detectors import DetectorRecipe, for_workers
-    from dqi.parallel import check_backend_arguments, limit_threads, map_blocks, model_workers
 
     if args.batch < 1:
         raise ConfigError(f"--batch must be at least 1, got {args.batch}")

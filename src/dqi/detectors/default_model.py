@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from dqi.errors import DataError
-from dqi.preprocess import check_keys
+from dqi.inference.preprocess import check_keys
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "default_detector.pt"
 

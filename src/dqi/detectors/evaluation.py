@@ -1,6 +1,6 @@
 """Dataset-level average precision at one IoU (Pascal VOC all-point), for judging a detector.
 
-Per-frame statistics live in `dqi.dqi`; this is the whole-dataset number the default detector is
+Per-frame statistics live in `dqi.quality.index`; this is the whole-dataset number the default detector is
 reported with. Ignore regions (KITTI DontCare) neither count as misses nor turn detections on them
 into false positives.
 """
@@ -138,14 +138,14 @@ def _gaussian_blur(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> n
 def conditions() -> tuple[list[tuple[str, float, object]], str]:
     """(name, level, function(rgb, level, rng) -> rgb) of every evaluated condition, and their source."""
     try:
-        from dqi import artifacts
+        from dqi.studies import artifacts
     except ImportError:
         artifacts = None
     if artifacts is not None and all(hasattr(artifacts, n) for n in ("fog", "darken", "speed")):
         fog = lambda rgb, c, rng: artifacts.fog(rgb, c, seed=int(rng.integers(2**31)))  # noqa: E731
         dark = lambda rgb, c, rng: artifacts.darken(rgb, c, seed=int(rng.integers(2**31)))  # noqa: E731
         speed = lambda rgb, c, rng: artifacts.speed(rgb, c, seed=int(rng.integers(2**31)))  # noqa: E731
-        source = "dqi.artifacts"
+        source = "dqi.studies.artifacts"
     else:
         fog, dark, speed, source = _local_fog, _local_darken, None, "local"
     table = [("clean", 0.0, None), ("fog", 0.3, fog), ("fog", 0.6, fog), ("dark", 0.5, dark), ("dark", 0.8, dark),
@@ -161,7 +161,7 @@ def evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[in
 
     `threads`: torch's threads while evaluating (restored afterwards).
     """
-    from dqi.parallel import torch_threads
+    from dqi._util.parallel import torch_threads
 
     with torch_threads(threads):
         return _evaluate_conditions(model_path, folder, n=n, seed=seed, size=size, batch=batch)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi.classmap import ClassMap
+from dqi.datasets.classmap import ClassMap
 from dqi.detectors.base import DEFAULT_NMS_IOU, DEFAULT_SCORE_THRESHOLD, Detector, batched_nms, check_images, make_boxes
 from dqi.errors import DataError
 from dqi.types import Boxes, Frame

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi.classmap import ClassMap
+from dqi.datasets.classmap import ClassMap
 from dqi.detectors.base import DEFAULT_NMS_IOU, DEFAULT_SCORE_THRESHOLD, Detector, check_images, make_boxes
 from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame

@@ -145,7 +145,7 @@ def to_tensor(image_bgr: np.ndarray):
 def _save_atomic(obj, path: Path) -> None:
     import torch
 
-    from dqi.files import atomic_path
+    from dqi._util.files import atomic_path
 
     with atomic_path(path, durable=True) as temp:
         torch.save(obj, str(temp))
@@ -159,7 +159,7 @@ def train(out: Path, config: TrainDetectorConfig, *, threads: int = 2, progress:
         threads: torch's threads while training (restored afterwards).
         replay: the per-step learning rates of an earlier run (its `lr_schedule`): repeats it step by step.
     """
-    from dqi.parallel import torch_threads
+    from dqi._util.parallel import torch_threads
 
     with torch_threads(threads):
         return _train(out, config, progress=progress, replay=replay)

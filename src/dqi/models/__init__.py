@@ -6,7 +6,7 @@
     model = create_model("hyperiqa", backbone_weights="resnet50-imagenet.pth")
 
 Every model has `.config` (a frozen dataclass with `to_dict`/`from_dict` and a `.preprocess`
-PreprocessConfig) and `forward(batch) -> (B,)` on the arrays of `dqi.preprocess` as tensors.
+PreprocessConfig) and `forward(batch) -> (B,)` on the arrays of `dqi.inference.preprocess` as tensors.
 Overrides name a field of the model's config or of its PreprocessConfig (`image_size`,
 `n_superpixels`, ...). `build_model(name, config_dict)` rebuilds a model from a checkpoint's config.
 """
@@ -20,9 +20,9 @@ from pathlib import Path
 from torch import nn
 
 from dqi.errors import ConfigError
+from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.baselines import DBCNN, DBCNNConfig, HyperIQA, HyperIQAConfig, TReS, TReSConfig
 from dqi.models.spanet import PRESETS, SPANet, SPANetConfig
-from dqi.preprocess import PreprocessConfig
 
 __all__ = ["create_model", "build_model", "MODEL_NAMES", "PRESETS", "SPANet", "SPANetConfig"]
 

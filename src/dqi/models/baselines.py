@@ -29,8 +29,8 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from dqi.errors import ConfigError
+from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.spanet import Transformer, check_target_scale, config_from_dict, config_to_dict, to_dqi
-from dqi.preprocess import PreprocessConfig
 
 __all__ = ["HyperIQAConfig", "HyperIQA", "DBCNNConfig", "DBCNN", "TReSConfig", "TReS", "load_backbone_weights"]
 

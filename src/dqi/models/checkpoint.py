@@ -12,8 +12,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from dqi._util.files import atomic_path, resolve_checkpoint
 from dqi.errors import DataError, DQIError
-from dqi.files import atomic_path, resolve_checkpoint
 
 __all__ = ["save_checkpoint", "load_checkpoint", "load_model", "resolve_checkpoint"]
 

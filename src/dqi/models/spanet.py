@@ -28,7 +28,7 @@ from einops import rearrange, repeat
 from torch import Tensor, nn
 
 from dqi.errors import ConfigError
-from dqi.preprocess import PreprocessConfig, check_keys
+from dqi.inference.preprocess import PreprocessConfig, check_keys
 
 __all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict",
            "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS"]
@@ -280,7 +280,7 @@ class SuperpixelTransformer(nn.Module):
 
 
 class SPANet(nn.Module):
-    """SPA-NET; `forward(batch)` takes the arrays of `dqi.preprocess` as tensors and returns (B,)."""
+    """SPA-NET; `forward(batch)` takes the arrays of `dqi.inference.preprocess` as tensors and returns (B,)."""
 
     def __init__(self, config: SPANetConfig) -> None:
         super().__init__()

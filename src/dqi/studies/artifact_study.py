@@ -1,6 +1,6 @@
 """`dqi artifacts`: the trend of DQI under synthetic artifacts (paper Fig. 15-17).
 
-For each artifact and level every frame is altered (`dqi.artifacts`, on RGB), the detector runs on
+For each artifact and level every frame is altered (`dqi.studies.artifacts`, on RGB), the detector runs on
 the result, and the frame's DQI (and, with a model, the predicted DQI) is computed against the
 unchanged ground truth. The per-frame records go to a journal, `frames.jsonl` (one JSON line per
 frame, level and artifact, with the artifact's parameters so it can be replayed), so a killed run
@@ -30,10 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi import artifacts as artifact_registry
-from dqi.errors import ConfigError, DataError
-from dqi.journal import check_settings
-from dqi.parallel import (
+from dqi._util.journal import check_settings
+from dqi._util.parallel import (
     add_backend_arguments,
     check_backend_arguments,
     limit_threads,
@@ -42,6 +40,8 @@ from dqi.parallel import (
     per_process,
     runs_elsewhere,
 )
+from dqi.errors import ConfigError, DataError
+from dqi.studies import artifacts as artifact_registry
 from dqi.studies import split_names, write_study_json
 
 # What the paper reports (section "Synthetic Artifact Effects Evaluation").
@@ -76,7 +76,7 @@ def frame_seed(seed: int, artifact: str, level: float, frame_id: str) -> int:
 
 def dataset_map50(records: Sequence[dict]) -> float:
     """mAP@0.5 over frames: per class AP of the pooled ranked detections, averaged over classes with objects."""
-    from dqi.dqi import average_precision
+    from dqi.quality.index import average_precision
 
     scores: dict[str, list[float]] = {}
     hits: dict[str, list[bool]] = {}
@@ -139,7 +139,7 @@ def _check_settings(out: Path, settings: dict) -> None:
 
 
 def _frame_record(artifact, level, frame, seed, params, image, boxes, ground_truth, predicted) -> dict:
-    from dqi.dqi import IGNORED, compute_dqi, match_detections
+    from dqi.quality.index import IGNORED, compute_dqi, match_detections
 
     record = compute_dqi(image, boxes, ground_truth)
     matching = match_detections(boxes, ground_truth)
@@ -163,7 +163,7 @@ class StudyJob:
     """What a worker needs to study a block of (artifact, level, frame, ground truth) items.
 
     `detector` and `predictor` are either the models themselves (this process only) or recipes
-    (`dqi.detectors.DetectorRecipe`, `dqi.runtime.PredictorRecipe`) each worker builds once.
+    (`dqi.detectors.DetectorRecipe`, `dqi.inference.runtime.PredictorRecipe`) each worker builds once.
     """
 
     detector: object
@@ -224,14 +224,14 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     Args:
         dataset: a `dqi.datasets.Dataset`.
         detector: a `dqi.detectors.Detector`, or a `DetectorRecipe` (needed for workers other than this process).
-        artifacts: names in `dqi.artifacts.ARTIFACTS`.
+        artifacts: names in `dqi.studies.artifacts.ARTIFACTS`.
         levels: coefficients in [0, 1].
         frame_ids: the frames to use (default: all); `limit` keeps the first N of them.
         predictor: optional object with `predict(list of BGR images) -> sequence of floats` (predicted DQI),
-            or a `dqi.runtime.PredictorRecipe`.
+            or a `dqi.inference.runtime.PredictorRecipe`.
         batch_size: frames per detector call, and per task of a worker.
         settings: what identifies the study (dataset, detector, model); a journal of other settings is refused.
-        backend, workers, ray_address, ray_options: as in `dqi.parallel.map_blocks` (default: this process).
+        backend, workers, ray_address, ray_options: as in `dqi._util.parallel.map_blocks` (default: this process).
     """
     from tqdm import tqdm
 
@@ -336,8 +336,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
     import pandas as pd
     from scipy import stats
 
-    from dqi import plots
-
+    from dqi.report import plots
     # sorted, so the tables do not depend on the order workers finished in (AP ties, float sums)
     chosen = sorted((r for (a, v, f), r in records.items() if a in artifacts and v in levels and f in frame_ids),
                     key=lambda r: (r["artifact"], r["level"], r["frame_id"]))
@@ -431,7 +430,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dqi.datasets import open_dataset
     from dqi.detectors import DetectorRecipe, for_workers
-    from dqi.runtime import PredictorRecipe
+    from dqi.inference.runtime import PredictorRecipe
 
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit must be at least 1, got {args.limit}")

@@ -28,7 +28,7 @@ def panel(row, detections: dict | None = None) -> dict:
     """The image, saliency map, boxes and caption of one label row, for `plots.image_grid`."""
     import cv2
 
-    from dqi.saliency import fine_grained
+    from dqi.quality.saliency import fine_grained
 
     image = cv2.imread(str(row["image_path"]), cv2.IMREAD_COLOR)
     if image is None:
@@ -45,8 +45,7 @@ def run_show(paths: list[str | Path], out: str | Path, *, n: int = 6, seed: int 
     """Draw the three grids into `out`; returns the path of `selection.csv`."""
     import pandas as pd
 
-    from dqi import plots
-
+    from dqi.report import plots
     if n < 1:
         raise ConfigError(f"--n must be at least 1, got {n}")
     out = Path(out)

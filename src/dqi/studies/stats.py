@@ -59,8 +59,7 @@ def run_stats(paths: list[str | Path], out: str | Path, *, by: list[str] | None 
     """Compute the study and write its files into `out`; returns the path of `summary.csv`."""
     import pandas as pd
 
-    from dqi import plots
-
+    from dqi.report import plots
     out = Path(out)
     labels = read_labels(paths)
     attributes = by if by else [c for c in labels.columns if c.startswith("attr_")]

@@ -39,8 +39,7 @@ def run_validate(paths: list[str | Path], out: str | Path, *, against: list[str]
     """Compute the study and write its files into `out`; returns the path of `correlations.csv`."""
     import pandas as pd
 
-    from dqi import plots
-
+    from dqi.report import plots
     out = Path(out)
     against = against or list(ACCURACY)
     unknown = [a for a in against if a not in ACCURACY]

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dqi._util.files import atomic_path, write_atomic
 from dqi.errors import ConfigError, DataError
-from dqi.files import atomic_path, write_atomic
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
 

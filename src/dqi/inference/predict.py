@@ -1,0 +1,402 @@
+"""`dqi predict RUN_OR_MODEL INPUT --out preds.csv`: predicted DQI per frame of images or videos.
+
+INPUT is an image, a folder of images (sorted by name), a glob pattern (its matches sorted, images
+or videos) or a video file read with `cv2.VideoCapture`. The CSV has one row per frame:
+`source, frame, timestamp, dqi` (frame: 0-based index within its source; timestamp: seconds from
+the start of a video, `frame / fps`, empty for images). A frame that cannot be read is reported on
+stderr and left out; the others go on, and the exit status is 1 when any was left out.
+
+RUN_OR_MODEL is a run folder or checkpoint (`best.pt`; predicted with torch on the CPU) or an `.onnx`
+export (predicted with onnxruntime, without importing torch); both through `dqi.inference.runtime.Predictor`.
+
+Scale-out and resume: the frames go through `dqi._util.parallel.map_blocks` (in this process by default,
+`--workers N` local processes, or `--backend ray`). Every finished block is appended to a journal,
+`<out>.journal.jsonl` (first line: the settings; then one JSON line per frame or failure, flushed to
+disk), so a rerun with the same settings scores only the frames not in it. The CSV is written at the
+end, in input order, and is the same byte for byte whatever the backend, workers, block size or
+interruptions: frames go to the network in fixed batches of `--batch` consecutive frames of the
+input (a frame's score depends, in the last float digits, on the batch it was computed in).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import hashlib
+import math
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from dqi._util import journal
+from dqi._util.files import atomic_path, resolve_checkpoint
+from dqi._util.parallel import (
+    add_backend_arguments,
+    check_backend_arguments,
+    limit_threads,
+    map_blocks,
+    model_workers,
+    per_process,
+    runs_elsewhere,
+)
+from dqi.errors import ConfigError, DataError
+from dqi.inference.runtime import PredictorRecipe
+
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe", "open_predictor",
+           "iter_frames", "journal_path", "read_journal", "predict_to_csv", "add_arguments", "run"]
+
+JOURNAL_VERSION = 1
+
+IMAGE_EXTENSIONS = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"})
+VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
+
+
+@dataclass(frozen=True)
+class FrameItem:
+    """One frame to score: its source file, index, timestamp (s, NaN for images) and BGR image or error."""
+
+    source: str
+    frame: int
+    timestamp: float
+    image: np.ndarray | None
+    error: str | None = None
+
+
+def open_predictor(path: str | os.PathLike):
+    """`dqi.inference.runtime.Predictor` of a run folder, checkpoint (torch) or .onnx export (onnxruntime, no torch)."""
+    from dqi.inference.runtime import Predictor
+
+    path = Path(path)
+    if not path.exists():
+        raise DataError("model not found (expected a run folder, a .pt checkpoint or an .onnx file)", path)
+    return Predictor(path)
+
+
+def _expand(input_spec: str) -> list[tuple[str, str]]:
+    """(kind, path) of every source in INPUT; kind is "image" or "video"."""
+    path = Path(input_spec)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not files:
+            raise DataError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder", path)
+        return [("image", str(p)) for p in files]
+    if path.is_file():
+        return [("video" if path.suffix.lower() in VIDEO_EXTENSIONS else "image", str(path))]
+    if glob.has_magic(input_spec):
+        matches = sorted(p for p in glob.glob(input_spec, recursive=True) if os.path.isfile(p))
+        sources = [("video" if Path(p).suffix.lower() in VIDEO_EXTENSIONS else "image", p) for p in matches
+                   if Path(p).suffix.lower() in IMAGE_EXTENSIONS | VIDEO_EXTENSIONS]
+        if not sources:
+            raise DataError(f"the pattern matches no image or video files: {input_spec}")
+        return sources
+    raise DataError("input not found (an image, a folder, a glob pattern or a video)", input_spec)
+
+
+def _video_frames(path: str) -> Iterator[FrameItem]:
+    import cv2
+
+    capture = cv2.VideoCapture(path)
+    if not capture.isOpened():
+        yield FrameItem(path, 0, math.nan, None, "cannot open video")
+        return
+    fps = capture.get(cv2.CAP_PROP_FPS) or 0.0
+    expected = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    index = 0
+    try:
+        while True:
+            ok, image = capture.read()
+            if not ok:
+                break
+            timestamp = index / fps if fps > 0 else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            yield FrameItem(path, index, timestamp, image)
+            index += 1
+    finally:
+        capture.release()
+    if index == 0:
+        yield FrameItem(path, 0, math.nan, None, "no frame could be decoded")
+    elif expected > index + 1:  # containers often over-count by one; more is a truncated or corrupt file
+        yield FrameItem(path, index, math.nan, None, f"decoding stopped after {index} of {expected} frames")
+
+
+def iter_frames(sources: list[tuple[str, str]]) -> Iterator[FrameItem]:
+    """The frames of every source in order; unreadable ones carry `error` instead of an image."""
+    import cv2
+
+    for kind, path in sources:
+        if kind == "video":
+            yield from _video_frames(path)
+            continue
+        image = cv2.imread(path, cv2.IMREAD_COLOR)
+        yield FrameItem(path, 0, math.nan, image, None if image is not None else "not a readable image")
+
+
+def _count_frames(sources: list[tuple[str, str]]) -> int | None:
+    import cv2
+
+    total = 0
+    for kind, path in sources:
+        if kind == "video":
+            capture = cv2.VideoCapture(path)
+            count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+            capture.release()
+            if count <= 0:
+                return None
+            total += count
+        else:
+            total += 1
+    return total
+
+
+# ------------------------------------------------------------------ the work of a block (runs in a worker)
+
+@dataclass(frozen=True)
+class _Task:
+    """One frame to score: an image read by the worker from `path`, or a video frame decoded by the driver."""
+
+    source: str
+    frame: int
+    timestamp: float  # seconds; NaN for images
+    path: str  # absolute, so a worker with another working directory finds it
+    image: np.ndarray | None = None
+
+
+def _score_block(model, block: list[list[_Task]]) -> list[dict]:
+    """Journal records of a block: each inner list is one network batch (its unreadable images left out)."""
+    import cv2
+
+    predictor = per_process(model) if isinstance(model, PredictorRecipe) else model
+    records: list[dict] = []
+    for batch in block:
+        good, images = [], []
+        for task in batch:
+            image = task.image
+            if image is None:
+                try:
+                    image = cv2.imread(task.path, cv2.IMREAD_COLOR)
+                except cv2.error:  # some decoders raise on a corrupt file where most return None
+                    image = None
+            if image is None:
+                records.append({"source": task.source, "frame": task.frame, "error": "not a readable image"})
+            else:
+                good.append(task)
+                images.append(image)
+        if good:
+            scores = np.asarray(predictor.predict(images), np.float64).reshape(-1)
+            records.extend({"source": task.source, "frame": task.frame,
+                            "timestamp": None if math.isnan(task.timestamp) else task.timestamp,
+                            "dqi": float(score)} for task, score in zip(good, scores, strict=True))
+    return records
+
+
+# ------------------------------------------------------------------ the journal (driver only)
+
+def journal_path(out: str | os.PathLike) -> Path:
+    out = Path(out)
+    return out.parent / (out.name + ".journal.jsonl")
+
+
+def _fingerprint(path: Path) -> dict:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return {"size": path.stat().st_size, "sha256": digest.hexdigest()}
+
+
+def read_journal(path: Path, header: dict) -> dict[tuple[str, int], dict]:
+    """Scored frames recorded so far, by (source, frame) (`dqi._util.journal.read`).
+
+    The last record of a frame wins (a failure removes an earlier score); a record without a string
+    source, an integer frame, a number or null timestamp and a number dqi is a DataError naming the line.
+    """
+    done: dict[tuple[str, int], dict] = {}
+    for number, record in journal.read(path, header, "dqi_predict_journal"):
+        try:
+            key = (record["source"], record["frame"])
+            if not isinstance(key[0], str) or type(key[1]) is not int:
+                raise TypeError("source must be a string and frame an integer")
+            if "error" in record:
+                done.pop(key, None)
+                continue
+            timestamp, score = record["timestamp"], record["dqi"]
+            if not (timestamp is None or isinstance(timestamp, float | int)) or not isinstance(score, float | int):
+                raise TypeError("timestamp must be a number or null and dqi a number")
+            done[key] = record
+        except (KeyError, TypeError, ValueError) as error:
+            raise DataError(f"malformed journal line ({error}); {journal.FIX}", path, number) from None
+    return done
+
+
+# ------------------------------------------------------------------ the driver
+
+def _batches(sources: list[tuple[str, str]], batch: int, done, failures: list[FrameItem],
+             on_skip) -> Iterator[list[_Task]]:
+    """Consecutive network batches of `batch` frames of the input; those fully in `done` are skipped.
+
+    The batches are cut by frame position in the input, not by what is left to do, so a frame is scored
+    with the same neighbours in every run. A batch that is only partly done is scored whole (only its
+    missing frames are written). Videos are decoded here; their decoding failures go to `failures`.
+    """
+    def tasks() -> Iterator[_Task]:
+        for kind, path in sources:
+            if kind == "image":
+                yield _Task(path, 0, math.nan, os.path.abspath(path))
+                continue
+            for item in _video_frames(path):
+                if item.error is not None:
+                    failures.append(item)
+                else:
+                    yield _Task(item.source, item.frame, item.timestamp, "", item.image)
+
+    group: list[_Task] = []
+    for task in tasks():
+        group.append(task)
+        if len(group) == batch:
+            if all((t.source, t.frame) in done for t in group):
+                on_skip(len(group))
+            else:
+                yield group
+            group = []
+    if group and not all((t.source, t.frame) in done for t in group):
+        yield group
+    elif group:
+        on_skip(len(group))
+
+
+def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, int], dict]) -> int:
+    """The CSV of the scored frames in input order (source order, then frame), atomically; rows written."""
+    frames: dict[str, list[int]] = {}
+    for source, frame in done:
+        frames.setdefault(source, []).append(frame)
+    rows = 0
+    with atomic_path(out) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["source", "frame", "timestamp", "dqi"])
+        for _, source in sources:
+            for frame in sorted(frames.get(source, ())):
+                record = done[(source, frame)]
+                timestamp = "" if record["timestamp"] is None else f"{record['timestamp']:.6f}"
+                writer.writerow([source, frame, timestamp, f"{record['dqi']:.6f}"])
+                rows += 1
+    return rows
+
+
+def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
+                   progress: bool = True, backend: str = "local", workers: int | None = None,
+                   block_size: int = 8, ray_address: str | None = None,
+                   restart: bool = False) -> tuple[int, list[FrameItem]]:
+    """Score every frame of `input_spec` into the CSV `out`, resuming from `<out>.journal.jsonl`.
+
+    Args:
+        predictor: a `dqi.inference.runtime.Predictor` (or an object with `predict(list[bgr]) -> (B,)` and, for
+            workers or Ray, a `path` to its model file), or the model path itself.
+        batch: frames per network call; batches are fixed runs of consecutive input frames.
+        backend, workers, block_size, ray_address: as `dqi._util.parallel.map_blocks`; local with one worker
+            (the default) scores in this process. A block holds `block_size` frames rounded up to whole
+            batches.
+        restart: delete the journal of an earlier run first.
+
+    Returns:
+        (rows in the CSV, the frames this run could not read).
+    """
+    from tqdm import tqdm
+
+    if batch < 1:
+        raise ConfigError(f"batch must be >= 1, got {batch}")
+    if block_size < 1:
+        raise ConfigError(f"block_size must be >= 1, got {block_size}")
+    if isinstance(predictor, str | os.PathLike):
+        predictor = open_predictor(predictor)
+    sources = _expand(input_spec)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    workers = model_workers(backend, workers)
+    in_process = not runs_elsewhere(backend, workers)
+    model_path = getattr(predictor, "path", None)
+    if model_path is None and not in_process:
+        raise ConfigError("workers and Ray build the predictor from its model file: pass a Predictor or a path")
+    if in_process:
+        model = predictor
+    else:
+        # one thread per worker; the Predictor is CPU only (torch on the CPU or onnxruntime's CPU
+        # provider), so a Ray task asks for one CPU and no GPU
+        model = PredictorRecipe(str(Path(model_path).resolve()), threads=1)
+    if model_path is not None:
+        model_file = resolve_checkpoint(model_path)  # RUN/best.pt for a run folder; an .onnx file as it is
+        header = {"dqi_predict_journal": JOURNAL_VERSION, "model": str(model_file.resolve()),
+                  "model_file": _fingerprint(model_file), "input": str(input_spec), "batch": batch}
+    else:  # an in-process predictor without a file: named by its type, resumed on trust
+        header = {"dqi_predict_journal": JOURNAL_VERSION, "model": f"{type(predictor).__module__}."
+                  f"{type(predictor).__qualname__}", "model_file": None, "input": str(input_spec), "batch": batch}
+
+    journal_file = journal_path(out)
+    if restart:
+        journal_file.unlink(missing_ok=True)
+    done = read_journal(journal_file, header) if journal_file.exists() else {}
+    if done:
+        print(f"dqi predict: resuming, {len(done)} frames already in {journal_file}", file=sys.stderr)
+    failed: list[FrameItem] = []
+    video_failures: list[FrameItem] = []
+
+    def report(records: list[dict], item: FrameItem) -> None:
+        failed.append(item)
+        records.append({"source": item.source, "frame": item.frame, "error": item.error})
+        bar.write(f"dqi predict: skipped {item.source} frame {item.frame}: {item.error}", file=sys.stderr)
+
+    with journal.open_append(journal_file, header) as handle, \
+            tqdm(total=_count_frames(sources), unit="frame", desc="predict", disable=not progress,
+                 dynamic_ncols=True) as bar:
+        groups = _batches(sources, batch, done, video_failures, bar.update)
+        fn = partial(_score_block, model)
+        for results in map_blocks(fn, groups, backend=backend, workers=workers, block_size=-(-block_size // batch),
+                                  ray_address=ray_address, initializer=limit_threads):
+            records: list[dict] = []
+            for record in results:
+                key = (record["source"], record["frame"])
+                if "error" in record:
+                    done.pop(key, None)
+                    report(records, FrameItem(*key, math.nan, None, record["error"]))
+                elif key not in done:  # a partly done batch: the journal's scores stay
+                    done[key] = record
+                    records.append(record)
+            while video_failures:
+                report(records, video_failures.pop(0))
+            journal.append(handle, records)
+            bar.update(len(results))
+        records = []
+        while video_failures:
+            report(records, video_failures.pop(0))
+        journal.append(handle, records)
+    written = _write_csv(out, sources, done)
+    return written, failed
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", metavar="RUN_OR_MODEL", help="run folder, .pt checkpoint or .onnx export")
+    parser.add_argument("input", metavar="INPUT", help="image, folder, glob pattern (quote it) or video file")
+    parser.add_argument("--out", required=True, help="CSV output: source, frame, timestamp, dqi")
+    parser.add_argument("--batch", type=int, default=16,
+                        help="frames per network call (default 16); a block holds whole batches")
+    add_backend_arguments(parser, workers_help="local processes (default 1: in this process); Ray: CPUs "
+                                               "(default the cluster's)")
+    parser.add_argument("--restart", action="store_true", help="ignore the journal of an earlier run and start over")
+
+
+def run(args: argparse.Namespace) -> int:
+    check_backend_arguments(args)
+    if args.batch < 1:
+        raise ConfigError(f"--batch must be at least 1, got {args.batch}")
+    predictor = open_predictor(args.model)  # here too for workers and Ray: a bad model fails before any work
+    written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch, backend=args.backend,
+                                     workers=args.workers, block_size=args.block_size,
+                                     ray_address=args.ray_address, restart=args.restart)
+    if written == 0:
+        raise DataError(f"no frame of {args.input} could be read ({len(failed)} tried)")
+    print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped" if failed else ""))
+    return 1 if failed else 0

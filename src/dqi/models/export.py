@@ -1,0 +1,171 @@
+"""`dqi export RUN --out model.onnx [--quantize]`: a trained network as ONNX, run later without torch.
+
+The ONNX graph takes the arrays of `dqi.inference.preprocess` (inputs named by their keys, batch axis dynamic)
+and returns "dqi" (B,). Its metadata_props hold what `dqi.inference.runtime.Predictor` needs to prepare
+images the way the model was trained:
+
+    dqi.preprocess           PreprocessConfig as JSON
+    dqi.model_name           e.g. "spanet"
+    dqi.preset               e.g. "small" ("" for baselines)
+    dqi.model_config         the model config as JSON
+    dqi.definition_version   dqi.DQI_DEFINITION_VERSION of the labels it learned
+    dqi.version              dqi.__version__ that exported it
+    dqi.inputs               JSON list of the graph's input names (inputs the network ignores are left out)
+    dqi.quantized            "" or "int8-dynamic"
+    dqi.target_mean          the training targets' mean and standard deviation (also in dqi.model_config);
+    dqi.target_std           the graph already applies them: its output "dqi" is in DQI units
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import dqi
+from dqi.errors import ConfigError, DataError
+from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
+
+__all__ = ["export_onnx", "input_names", "sample_image", "add_arguments", "run", "METADATA_KEYS"]
+
+METADATA_KEYS = ("dqi.preprocess", "dqi.model_name", "dqi.preset", "dqi.model_config", "dqi.definition_version",
+                 "dqi.version", "dqi.inputs", "dqi.quantized", "dqi.target_mean", "dqi.target_std")
+
+
+def input_names(config: PreprocessConfig) -> list[str]:
+    """Names (= `preprocess` keys) of the network's possible inputs, in the ONNX graph's order."""
+    names = ["pixels"]
+    if config.n_superpixels > 0:
+        names += ["sp_features", "sp_size", "sp_pos", "sp_mask"]
+    return names
+
+
+def sample_image(height: int = 375, width: int = 1242, seed: int = 0) -> np.ndarray:
+    """A deterministic uint8 (H, W, 3) RGB test picture: smooth colour blobs, edges and mild noise."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 256, (max(2, height // 40), max(2, width // 40), 3), dtype=np.uint8)
+    image = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC).astype(np.int16)
+    image[height // 2:, :, :] //= 2  # a horizon-like edge
+    image += rng.integers(-8, 9, image.shape, dtype=np.int16)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def sample_batch(config: PreprocessConfig, batch: int = 2) -> dict[str, np.ndarray]:
+    """Inputs of `batch` different sample images, through the real preprocessing."""
+    return stack([preprocess(sample_image(seed=i), config) for i in range(batch)])
+
+
+def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int = 17,
+                check: bool = True) -> dict:
+    """Write `model` (a dqi model in eval mode) as ONNX with its metadata; returns a summary.
+
+    Args:
+        model: a model of `dqi.models` (has `.config`).
+        path: output .onnx file (written atomically).
+        quantize: dynamic int8 quantisation of the weights (onnxruntime.quantization).
+        opset: ONNX opset.
+        check: run onnxruntime and torch on two sample images and report the largest difference.
+
+    Returns:
+        {"path", "inputs", "max_abs_diff" (None without check), "quantized"}.
+    """
+    import onnx
+    import torch
+
+    path = Path(path)
+    config = model.config
+    names = input_names(config.preprocess)
+    sample = sample_batch(config.preprocess)
+    tensors = tuple(torch.from_numpy(sample[name]) for name in names)
+
+    class _Positional(torch.nn.Module):  # ONNX wants positional inputs; the models take a dict
+        def __init__(self, inner) -> None:
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, *args):
+            return self.inner(dict(zip(names, args)))
+
+    # eval() on the wrapper too: the exporter restores the wrapper's mode afterwards, recursively.
+    model = model.eval()
+    wrapper = _Positional(model).eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent) as scratch:
+        fp32 = Path(scratch) / "model.onnx"
+        # The TorchScript exporter (dynamo=False): the torch.export-based one needs onnxscript, which is
+        # not a dependency; it still works, but warns that it is deprecated and about traced shapes.
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            torch.onnx.export(wrapper, tensors, str(fp32), input_names=names, output_names=["dqi"],
+                              dynamic_axes={name: {0: "batch"} for name in [*names, "dqi"]},
+                              opset_version=opset, dynamo=False)
+        final = fp32
+        if quantize:
+            from onnxruntime.quantization import QuantType, quantize_dynamic
+
+            final = Path(scratch) / "model.int8.onnx"
+            quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8, per_channel=True)
+        proto = onnx.load(str(final))
+        # The exporter drops inputs the network ignores (sp_size and sp_pos without position encoding).
+        initializers = {item.name for item in proto.graph.initializer}
+        graph_names = [item.name for item in proto.graph.input if item.name not in initializers]
+        metadata = {
+            "dqi.preprocess": json.dumps(config.preprocess.to_dict()),
+            "dqi.model_name": config.name,
+            "dqi.preset": config.preset or "",
+            "dqi.model_config": json.dumps(config.to_dict()),
+            "dqi.definition_version": dqi.DQI_DEFINITION_VERSION,
+            "dqi.version": dqi.__version__,
+            "dqi.inputs": json.dumps(graph_names),
+            "dqi.quantized": "int8-dynamic" if quantize else "",
+            # repr: the shortest string that reads back as the same float
+            "dqi.target_mean": repr(float(getattr(config, "target_mean", 0.0))),
+            "dqi.target_std": repr(float(getattr(config, "target_std", 1.0))),
+        }
+        del proto.metadata_props[:]
+        for key, value in metadata.items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
+        onnx.checker.check_model(proto)
+        temp = Path(scratch) / "final.onnx"
+        onnx.save(proto, str(temp))
+        os.replace(temp, path)
+    diff = None
+    if check:
+        import onnxruntime as ort
+
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        onnx_out = session.run(["dqi"], {name: sample[name] for name in graph_names})[0]
+        with torch.no_grad():
+            torch_out = model({name: torch.from_numpy(sample[name]) for name in names}).numpy()
+        diff = float(np.max(np.abs(onnx_out - torch_out)))
+    return {"path": str(path), "inputs": graph_names, "max_abs_diff": diff, "quantized": quantize}
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("run", help="run directory (uses RUN/best.pt) or checkpoint file")
+    parser.add_argument("--out", required=True, help="output .onnx file")
+    parser.add_argument("--quantize", action="store_true", help="dynamic int8 quantisation (smaller, faster on CPU)")
+    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+
+
+def run(args) -> int:
+    from dqi.models.checkpoint import load_model
+
+    if not str(args.out).endswith(".onnx"):
+        raise ConfigError(f"--out must name a .onnx file, got {args.out}")
+    model, checkpoint = load_model(args.run)
+    if not hasattr(model, "config"):
+        raise DataError("checkpoint model has no config", args.run)
+    summary = export_onnx(model, args.out, quantize=args.quantize, opset=args.opset)
+    print(f"wrote {summary['path']} (model {model.config.name}, preset {model.config.preset}, "
+          f"inputs {', '.join(summary['inputs'])}{', int8' if args.quantize else ''}); "
+          f"onnxruntime vs torch max |diff| on two sample images: {summary['max_abs_diff']:.2e}")
+    return 0

@@ -1,0 +1,265 @@
+"""`dqi monitor MODEL SOURCE`: score a video stream frame by frame, smooth it and raise alarms.
+
+MODEL is an `.onnx` export (onnxruntime; torch is never imported) or a run folder / checkpoint
+(torch). SOURCE is a video file, a folder of frames in time order or a camera index. Output is
+JSON Lines, flushed line by line, on stdout or `--out`:
+
+    {"type": "frame", "frame": 12, "timestamp": 0.4, "raw": 51.2, "ema": 52.0, "window_mean": 51.8, "alarm": false}
+    {"type": "alarm", "start_frame": 40, "start_time": 1.33, "end_frame": 71, "end_time": 2.37, "min_score": 31.5}
+    {"type": "summary", "status": "ok", "frames_processed": 300, "frames_dropped": 0, "fps": 41.3, "latency_ms": ...}
+
+An alarm record is written when its event ends (or at the end of the stream); frame records carry
+`alarm: true` from the frame that raised it. Whatever stops the stream (its end, a broken source,
+Ctrl-C) the summary record is written last and the records before it stay intact; a broken source
+or model exits with status 2 and a one-line message, Ctrl-C with 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+from dqi.errors import ConfigError, DataError
+from dqi.monitor.core import Monitor, MonitorConfig
+
+__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table"]
+
+# Rows of the latency table, in the order a frame goes through them.
+_STAGE_ORDER = ("decode", "resize", "superpixels", "features", "network", "smoothing", "annotate", "frame_total")
+
+
+class _Sink:
+    """JSON Lines to a file or stdout, flushed per line so a reader (or a crash) sees whole records."""
+
+    def __init__(self, path: str | None) -> None:
+        self.path = path
+        if path is None:
+            self._file = sys.stdout
+        else:
+            target = Path(path)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self._file = open(target, "w", encoding="utf-8")
+            except OSError as error:
+                raise DataError(f"cannot write records: {error.strerror}", target) from error
+        self.lines = 0
+
+    def write(self, record: dict) -> None:
+        self._file.write(json.dumps(record, allow_nan=False) + "\n")
+        self._file.flush()
+        self.lines += 1
+
+    def close(self) -> None:
+        if self._file is not sys.stdout:
+            self._file.close()
+
+
+class _StatusLine:
+    """A one-line live view on stderr, redrawn at most `rate` times a second."""
+
+    def __init__(self, enabled: bool, rate: float = 10.0) -> None:
+        self.enabled = enabled
+        self._period = 1.0 / rate
+        self._last = -math.inf
+        self._width = 0
+
+    def show(self, text: str, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < self._period:
+            return
+        self._last = now
+        sys.stderr.write("\r" + text.ljust(self._width))
+        sys.stderr.flush()
+        self._width = len(text)
+
+    def end(self) -> None:
+        if self.enabled and self._width:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def load_operating_point(path: str | Path) -> dict:
+    """The JSON that `dqi operating-points` writes (`operating_point.json`); needs a finite "threshold"."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as error:
+        raise DataError("operating point file not found", path) from error
+    except (OSError, ValueError) as error:
+        raise DataError(f"not a readable operating point JSON: {error}", path) from error
+    threshold = data.get("threshold") if isinstance(data, dict) else None
+    if not isinstance(threshold, (int, float)) or isinstance(threshold, bool) or not math.isfinite(threshold):
+        raise DataError(f"operating point has no finite 'threshold' (got {threshold!r})", path)
+    return data
+
+
+def _check_model_matches(predictor, operating_point: dict, op_path: str) -> None:
+    """The model must predict the DQI definition the operating point was chosen on."""
+    import dqi
+
+    wanted = operating_point.get("dqi_definition_version")
+    have = predictor.metadata.get("dqi.definition_version", dqi.DQI_DEFINITION_VERSION)
+    if wanted not in (None, "") and str(wanted) != str(have):
+        raise DataError(f"the model predicts DQI definition version {have}, but the operating point {op_path} was "
+                        f"chosen on labels of version {wanted}: choose the threshold again on matching labels",
+                        predictor.path)
+
+
+def format_latency_table(latency: dict[str, dict[str, float]]) -> str:
+    """The per-stage latency summary as an aligned text table (milliseconds)."""
+    rows = [("stage", "frames", "mean ms", "p50 ms", "p95 ms", "max ms", "total s")]
+    names = [n for n in _STAGE_ORDER if n in latency] + [n for n in latency if n not in _STAGE_ORDER]
+    for name in names:
+        s = latency[name]
+        rows.append((name, str(s["frames"]), f"{s['mean_ms']:.2f}", f"{s['p50_ms']:.2f}", f"{s['p95_ms']:.2f}",
+                     f"{s['max_ms']:.2f}", f"{s['total_s']:.3f}"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in
+                               enumerate(zip(row, widths))) for row in rows)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", metavar="MODEL", help=".onnx export (no torch needed) or run folder / checkpoint")
+    parser.add_argument("source", metavar="SOURCE", help="video file, folder of frames in time order, or camera index")
+    smoothing = parser.add_argument_group("smoothing and alarm")
+    smoothing.add_argument("--ema", type=float, default=0.2, help="weight of the newest frame in the EMA (default 0.2)")
+    smoothing.add_argument("--window", type=int, default=15, help="sliding-window length, frames (default 15)")
+    smoothing.add_argument("--smoothing", choices=("ema", "window"), default="ema",
+                           help="which smoothed DQI drives the alarm (default ema)")
+    smoothing.add_argument("--threshold", type=float, default=None,
+                           help="alarm when the smoothed DQI stays under this (default: no alarms)")
+    smoothing.add_argument("--operating-point", default=None, metavar="JSON",
+                           help="take the threshold from `dqi operating-points` (its operating_point.json)")
+    smoothing.add_argument("--k", type=int, default=10, help="consecutive low frames that raise an alarm (default 10)")
+    smoothing.add_argument("--release-k", type=int, default=10,
+                           help="consecutive frames at or above threshold + margin that release it (default 10)")
+    smoothing.add_argument("--margin", type=float, default=0.0, help="hysteresis band above the threshold, DQI units")
+    output = parser.add_argument_group("output")
+    output.add_argument("--out", default=None, help="JSON Lines file (default: stdout)")
+    output.add_argument("--video-out", default=None, help="annotated video (.mp4 or .avi) with the DQI curve and alarm")
+    output.add_argument("--live", action="store_true", help="a live status line on stderr")
+    stream = parser.add_argument_group("stream")
+    stream.add_argument("--realtime", action="store_true",
+                        help="keep up with the source's frame rate, dropping (and counting) frames it cannot process")
+    stream.add_argument("--lag", type=int, default=2, help="frames that may wait in --realtime before one is dropped")
+    stream.add_argument("--max-frames", type=int, default=None, help="stop after N source frames")
+    stream.add_argument("--fps", type=float, default=None,
+                        help="frame rate to assume (folders: default 10; files and cameras: what they report)")
+    stream.add_argument("--threads", type=int, default=None,
+                        help="onnxruntime threads (default: all cores but one, which decodes the video)")
+
+
+def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:
+    try:
+        return MonitorConfig(ema=args.ema, window=args.window, threshold=threshold, k=args.k,
+                             release_k=args.release_k, margin=args.margin, smoothing=args.smoothing)
+    except ValueError as error:
+        raise ConfigError(f"bad monitor setting: {error}") from error
+
+
+def run(args: argparse.Namespace) -> int:
+    from dqi.inference.runtime import Predictor
+    from dqi.monitor.video import AnnotatedWriter, open_source, paced
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ConfigError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.lag < 1:
+        raise ConfigError(f"--lag must be >= 1, got {args.lag}")
+    threshold = args.threshold
+    operating_point = None
+    if args.operating_point is not None:
+        operating_point = load_operating_point(args.operating_point)
+        if threshold is None:
+            threshold = float(operating_point["threshold"])
+    config = _config(args, threshold)
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
+    threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
+    predictor = Predictor(args.model, threads=threads)
+    if operating_point is not None:
+        _check_model_matches(predictor, operating_point, args.operating_point)
+    monitor = Monitor(predictor, config)
+    source = open_source(args.source, fps=args.fps)
+    sink = _Sink(args.out)
+    writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold) if args.video_out else None
+    status = _StatusLine(args.live)
+    dropped: list[int] = []
+    processed = 0
+    failure: BaseException | None = None
+    state = "ok"
+    start = time.perf_counter()
+    try:
+        for frame in paced(source, realtime=args.realtime, lag=args.lag, max_frames=args.max_frames,
+                           dropped=dropped):
+            began = time.perf_counter()
+            record = monitor.update(frame.image, frame.timestamp, frame.index)
+            stages = {"decode": frame.decode_seconds}
+            sink.write(record.to_dict())
+            if record.ended is not None:
+                sink.write(record.ended.to_dict())
+            if writer is not None:
+                annotate = time.perf_counter()
+                writer.write(frame.image, record.raw, record.ema, record.alarm)
+                stages["annotate"] = time.perf_counter() - annotate
+            stages["frame_total"] = time.perf_counter() - began
+            monitor.latency.add(stages)
+            processed += 1
+            elapsed = time.perf_counter() - start
+            status.show(f"frame {record.frame}  t={record.timestamp:.2f}s  DQI {record.raw:6.2f}  ema {record.ema:6.2f}"
+                        f"  window {record.window_mean:6.2f}  {'ALARM' if record.alarm else 'ok   '}"
+                        f"  {processed / max(elapsed, 1e-9):5.1f} frames/s  dropped {len(dropped)}")
+    except DataError as error:
+        state, failure = "error", error
+    except KeyboardInterrupt as error:
+        state, failure = "interrupted", error
+    except BrokenPipeError as error:  # the reader of stdout went away (e.g. `| head`)
+        state, failure = "closed", error
+    finally:
+        wall = time.perf_counter() - start
+        status.end()
+        summary = _finish(monitor, source, sink, writer, args, state, failure, processed, dropped, wall)
+    if state == "closed":
+        return 0
+    if isinstance(failure, KeyboardInterrupt):
+        print("dqi monitor: interrupted; the records so far are kept", file=sys.stderr)
+        return 130
+    print(format_latency_table(summary["latency_ms"]), file=sys.stderr)
+    print(f"{processed} frames processed, {len(dropped)} dropped, {summary['fps']:.1f} frames/s, "
+          f"{summary['alarm_events']} alarm events", file=sys.stderr)
+    if failure is not None:
+        raise failure
+    return 0
+
+
+def _finish(monitor, source, sink, writer, args, state, failure, processed, dropped, wall) -> dict:
+    """Close the open alarm, write the summary record and release the source and outputs."""
+    summary = {}
+    try:
+        event = monitor.close()
+        summary = {"type": "summary", "status": state, "error": None if failure is None or state != "error"
+                   else str(failure), "source": source.name, "model": str(args.model),
+                   "realtime": bool(args.realtime), "source_fps": source.fps,
+                   "frames_read": processed + len(dropped), "frames_processed": processed,
+                   "frames_dropped": len(dropped), "wall_s": wall, "fps": processed / wall if wall > 0 else 0.0,
+                   "alarm_events": len(monitor.events), "threshold": monitor.config.threshold,
+                   "latency_ms": monitor.latency.summary()}
+        if state != "closed":
+            if event is not None:
+                sink.write(event.to_dict())
+            sink.write(summary)
+    except BrokenPipeError:
+        pass
+    finally:
+        source.close()
+        if writer is not None:
+            writer.close()
+        sink.close()
+    return summary

@@ -1,0 +1,279 @@
+"""`dqi operating-points labels.parquet --pred preds.csv --bad "f1<0.5" --out DIR`: thresholds for a DQI monitor.
+
+Frames whose real detection quality is bad (the `--bad` condition on a per-frame column of the label
+file) are the positives; a predicted DQI under the threshold t is an alarm. For every threshold
+between the distinct predicted values:
+
+    false_alarm_rate  = good frames with an alarm / good frames      (the ROC's x)
+    detection_rate    = bad frames with an alarm / bad frames        (the ROC's y)
+    missed_frame_rate = 1 - detection_rate
+
+AUROC is the area under (false_alarm_rate, detection_rate), ties counted half, as
+`sklearn.metrics.roc_auc_score(bad, -dqi)`. The suggested threshold is the largest one whose false
+alarm rate is at most `--target-far`: the most bad frames caught within that budget. These are
+per-frame rates of the raw prediction; the monitor's smoothing delays alarms and removes blips.
+
+DIR gets `operating_points.csv` (one row per threshold), `roc.png` and `operating_point.json`
+(which `dqi monitor --operating-point` reads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import math
+import operator
+import os
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dqi.errors import ConfigError, DataError
+
+__all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
+           "plot_operating_points", "add_arguments", "run"]
+
+_OPERATORS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq, "!=": operator.ne,
+              "<": operator.lt, ">": operator.gt}
+_CONDITION = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=|==|!=|<|>)\s*"
+                        r"([-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?)\s*$")
+
+
+@dataclass(frozen=True)
+class Condition:
+    """`<column> <op> <number>`, e.g. f1 < 0.5: which frames count as bad."""
+
+    column: str
+    op: str
+    value: float
+
+    def __str__(self) -> str:
+        return f"{self.column}{self.op}{self.value:g}"
+
+    def apply(self, values: np.ndarray) -> np.ndarray:
+        """Bool mask of `values` (float array) meeting the condition; NaN never does."""
+        return _OPERATORS[self.op](np.asarray(values, np.float64), self.value)
+
+
+def parse_condition(text: str) -> Condition:
+    """Parse `<column><op><number>` (ops <, <=, >, >=, ==, !=); no expression is ever evaluated.
+
+    Example:
+        >>> parse_condition("f1 < 0.5")
+        Condition(column='f1', op='<', value=0.5)
+    """
+    match = _CONDITION.match(str(text))
+    if match is None:
+        raise ConfigError(f"--bad must look like <column><op><number>, e.g. \"f1<0.5\" (ops: "
+                          f"{', '.join(_OPERATORS)}); got {text!r}")
+    value = float(match.group(3))
+    if not math.isfinite(value):
+        raise ConfigError(f"--bad needs a finite number, got {text!r}")
+    return Condition(match.group(1), match.group(2), value)
+
+
+def _normal_path(path: str) -> str:
+    return os.path.normcase(os.path.normpath(os.path.abspath(path)))
+
+
+def join_predictions(labels: pd.DataFrame, preds: pd.DataFrame, *, pred_path: str = "preds.csv"
+                     ) -> tuple[pd.DataFrame, str]:
+    """Predicted DQI beside the label rows.
+
+    The join key is `frame_id` when the predictions have that column; otherwise the image path
+    (`dqi predict`'s `source` against the labels' `image_path`, both made absolute), and when no path
+    matches, the file name stem of `source` against `frame_id` (a dataset that moved).
+
+    Returns:
+        (label rows that have a prediction, with the prediction in column `pred_dqi`; the key used).
+    """
+    if "dqi" not in preds.columns:
+        raise DataError(f"predictions lack a 'dqi' column (columns: {', '.join(map(str, preds.columns))})", pred_path)
+    values = pd.to_numeric(preds["dqi"], errors="coerce").to_numpy(np.float64)
+    bad = np.flatnonzero(~np.isfinite(values))
+    if len(bad):
+        raise DataError(f"predicted dqi is not a finite number: {preds['dqi'].iloc[bad[0]]!r}", pred_path,
+                        int(bad[0]) + 2)  # +1 header, +1 one-based
+    if "frame_id" in preds.columns:
+        keys = preds["frame_id"].astype(str)
+        label_keys = labels["frame_id"].astype(str)
+        how = "frame_id"
+    else:
+        if "source" not in preds.columns:
+            raise DataError("predictions need a 'frame_id' or a 'source' column (`dqi predict` writes source)",
+                            pred_path)
+        keys = preds["source"].astype(str).map(_normal_path)
+        label_keys = labels["image_path"].astype(str).map(_normal_path)
+        how = "image_path"
+        if not keys.isin(set(label_keys)).any():
+            keys = preds["source"].astype(str).map(lambda p: Path(p).stem)
+            label_keys = labels["frame_id"].astype(str)
+            how = "file name stem = frame_id"
+    duplicated = keys[keys.duplicated()]
+    if len(duplicated):
+        raise DataError(f"several predictions for one frame ({how} {duplicated.iloc[0]!r}); a label frame is one "
+                        "image (predictions of videos cannot be joined to labels)", pred_path)
+    table = pd.DataFrame({"key": keys.to_numpy(), "pred_dqi": values})
+    joined = labels.assign(key=label_keys.to_numpy()).merge(table, on="key", how="inner").drop(columns="key")
+    if joined.empty:
+        raise DataError(f"no prediction matches a label frame by {how} (e.g. prediction {keys.iloc[0]!r}, "
+                        f"label {label_keys.iloc[0]!r})", pred_path)
+    return joined, how
+
+
+def roc_table(pred_dqi: np.ndarray, bad: np.ndarray) -> pd.DataFrame:
+    """The operating point of every distinct threshold (alarm when pred_dqi < threshold), ascending.
+
+    Args:
+        pred_dqi: (N,) predicted DQI.
+        bad: (N,) bool, True for frames of bad detection quality; both classes must occur.
+
+    Returns:
+        columns threshold, alarms, tp, fp, fn, tn, false_alarm_rate, detection_rate, missed_frame_rate.
+    """
+    pred = np.asarray(pred_dqi, np.float64)
+    bad = np.asarray(bad, bool)
+    n_bad, n_good = int(bad.sum()), int((~bad).sum())
+    if n_bad == 0 or n_good == 0:
+        raise DataError(f"ROC needs bad and good frames; got {n_bad} bad and {n_good} good")
+    values = np.unique(pred)  # sorted
+    spread = float(values[-1] - values[0])
+    # Below every value (no alarm), between neighbours, above every value (all alarmed).
+    thresholds = np.concatenate([values[:1], (values[:-1] + values[1:]) / 2,
+                                 values[-1:] + max(1e-6, 1e-3 * spread)])
+    order = np.argsort(pred, kind="stable")
+    sorted_pred, sorted_bad = pred[order], bad[order]
+    alarms = np.searchsorted(sorted_pred, thresholds, side="left")  # frames with pred < t
+    tp = np.concatenate([[0], np.cumsum(sorted_bad)])[alarms]
+    fp = alarms - tp
+    return pd.DataFrame({"threshold": thresholds, "alarms": alarms, "tp": tp, "fp": fp, "fn": n_bad - tp,
+                         "tn": n_good - fp, "false_alarm_rate": fp / n_good, "detection_rate": tp / n_bad,
+                         "missed_frame_rate": 1.0 - tp / n_bad})
+
+
+def auroc(table: pd.DataFrame) -> float:
+    """Area under the ROC of `roc_table` (trapezoids: ties between a bad and a good frame count half)."""
+    x = table["false_alarm_rate"].to_numpy(np.float64)
+    y = table["detection_rate"].to_numpy(np.float64)
+    return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2))
+
+
+def suggest_threshold(table: pd.DataFrame, target_far: float) -> pd.Series:
+    """The row of the largest threshold whose false alarm rate is at most `target_far`."""
+    if not 0.0 <= target_far <= 1.0:
+        raise ConfigError(f"--target-far must be in [0, 1], got {target_far}")
+    allowed = table[table["false_alarm_rate"] <= target_far + 1e-12]
+    return allowed.iloc[-1]  # the first row (no alarm) always qualifies
+
+
+def plot_operating_points(table: pd.DataFrame, suggested: pd.Series, path: str | Path, *, area: float,
+                          title: str) -> Path:
+    """ROC (left) and the false-alarm and missed-frame rates against the threshold (right), as a PNG."""
+    from dqi.report.plots import _figure, _save  # the project's Figure/Agg helpers, no pyplot
+
+    figure = _figure(8.0, 3.4)
+    roc, rates = figure.subplots(1, 2)
+    roc.plot(table["false_alarm_rate"], table["detection_rate"], "-", color="#4a78a8", label=f"AUROC {area:.3f}")
+    roc.plot([0, 1], [0, 1], ":", color="#999999", linewidth=1)
+    roc.plot([suggested["false_alarm_rate"]], [suggested["detection_rate"]], "o", color="#c0392b",
+             label=f"t = {suggested['threshold']:.2f}")
+    roc.set_xlabel("false alarm rate (good frames alarmed)")
+    roc.set_ylabel("detection rate (bad frames alarmed)")
+    roc.set_xlim(0, 1)
+    roc.set_ylim(0, 1.02)
+    roc.legend(fontsize=8, loc="lower right")
+    roc.grid(alpha=0.3)
+    inner = table.iloc[1:-1] if len(table) > 2 else table
+    rates.plot(inner["threshold"], inner["false_alarm_rate"], "-", color="#e6a100", label="false alarm rate")
+    rates.plot(inner["threshold"], inner["missed_frame_rate"], "-", color="#3b3b98", label="missed frame rate")
+    rates.axvline(float(suggested["threshold"]), color="#c0392b", linestyle="--", linewidth=1)
+    rates.set_xlabel("threshold (alarm when predicted DQI < t)")
+    rates.set_ylabel("rate")
+    rates.set_ylim(0, 1.02)
+    rates.legend(fontsize=8)
+    rates.grid(alpha=0.3)
+    figure.suptitle(title)
+    return _save(figure, path)
+
+
+def _read_labels(path: Path, condition: Condition) -> pd.DataFrame:
+    if not path.is_file():
+        raise DataError("label file not found", path)
+    try:
+        labels = pd.read_parquet(path)
+    except Exception as error:  # pyarrow raises several types for a file that is not Parquet
+        raise DataError(f"not a readable Parquet label file: {error}", path) from error
+    for column in ("frame_id", "image_path"):
+        if column not in labels.columns:
+            raise DataError(f"label file lacks the column {column!r} (is it `dqi label` output?)", path)
+    if condition.column not in labels.columns:
+        numeric = [c for c in labels.columns if pd.api.types.is_numeric_dtype(labels[c])]
+        close = difflib.get_close_matches(condition.column, numeric, n=3)
+        hint = f"did you mean {', '.join(close)}?" if close else f"numeric columns: {', '.join(numeric)}"
+        raise ConfigError(f"--bad names column {condition.column!r}, which {path} lacks ({hint})")
+    if not pd.api.types.is_numeric_dtype(labels[condition.column]):
+        raise ConfigError(f"--bad column {condition.column!r} of {path} is not numeric")
+    return labels
+
+
+def _read_predictions(path: Path) -> pd.DataFrame:
+    if not path.is_file():
+        raise DataError("predictions file not found", path)
+    try:
+        return pd.read_csv(path, dtype={"frame_id": str})
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
+        raise DataError(f"not a readable predictions CSV: {error}", path) from error
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("labels", help="label Parquet file (`dqi label`)")
+    parser.add_argument("--pred", required=True, help="predictions CSV (`dqi predict`: source, frame, timestamp, dqi)")
+    parser.add_argument("--bad", required=True, help='bad frames, <column><op><number> on the labels, e.g. "f1<0.5"')
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--target-far", type=float, default=0.05,
+                        help="false alarm rate the suggested threshold may reach (default 0.05)")
+
+
+def run(args: argparse.Namespace) -> int:
+    condition = parse_condition(args.bad)
+    if not 0.0 <= args.target_far <= 1.0:
+        raise ConfigError(f"--target-far must be in [0, 1], got {args.target_far}")
+    labels = _read_labels(Path(args.labels), condition)
+    joined, how = join_predictions(labels, _read_predictions(Path(args.pred)), pred_path=args.pred)
+    known = joined[condition.column].notna().to_numpy()
+    if not known.all():
+        print(f"dqi operating-points: {int((~known).sum())} frames have no {condition.column}; left out",
+              file=sys.stderr)
+    joined = joined[known]
+    bad = condition.apply(joined[condition.column].to_numpy(np.float64))
+    if bad.all() or not bad.any():
+        raise DataError(f"{'every' if bad.all() else 'no'} frame of {len(bad)} is bad under {condition}: the ROC "
+                        "needs both bad and good frames; choose another condition", args.labels)
+    table = roc_table(joined["pred_dqi"].to_numpy(), bad)
+    area = auroc(table)
+    suggested = suggest_threshold(table, args.target_far)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "operating_points.csv", index=False, float_format="%.6g")
+    plot_operating_points(table, suggested, out / "roc.png", area=area,
+                          title=f"bad: {condition}  ({int(bad.sum())} bad / {len(bad)} frames)")
+    versions = sorted(set(joined["dqi_version"].astype(str))) if "dqi_version" in joined.columns else []
+    summary = {"threshold": float(suggested["threshold"]), "target_far": args.target_far,
+               "false_alarm_rate": float(suggested["false_alarm_rate"]),
+               "detection_rate": float(suggested["detection_rate"]),
+               "missed_frame_rate": float(suggested["missed_frame_rate"]), "auroc": area, "bad": str(condition),
+               "n_bad": int(bad.sum()), "n_good": int((~bad).sum()), "n_labels": len(labels),
+               "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": str(args.pred),
+               "dqi_definition_version": versions[0] if len(versions) == 1 else None}
+    (out / "operating_point.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    print(f"AUROC {area:.3f} ({summary['n_bad']} bad, {summary['n_good']} good frames; joined on {how}, "
+          f"{len(labels) - len(joined)} label frames without a prediction)")
+    print(f"suggested threshold {summary['threshold']:.3f}: false alarm rate {summary['false_alarm_rate']:.3f} "
+          f"(target {args.target_far}), missed frame rate {summary['missed_frame_rate']:.3f}")
+    print(f"wrote {out / 'operating_points.csv'}, {out / 'roc.png'}, {out / 'operating_point.json'}")
+    return 0

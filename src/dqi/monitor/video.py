@@ -1,0 +1,389 @@
+"""Frame sources for `dqi monitor` (video file, folder of frames, camera) and the annotated video writer.
+
+`open_source(spec)` gives a `FrameSource`: iterating `source.frames()` yields `SourceFrame`s in time
+order. A source that fails part way raises `DataError` naming it (a truncated video, a camera that
+stops delivering frames) after the frames it did deliver, so a consumer keeps what it already has.
+
+`--realtime` pacing lives in `paced(source, ...)`: a reader thread plays the source at its frame rate
+(a camera paces itself) into a buffer of `lag` frames; when the consumer falls behind, the oldest
+waiting frame is dropped and counted, as a camera driver would overwrite it.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dqi.errors import DataError
+from dqi.inference.predict import IMAGE_EXTENSIONS
+
+__all__ = ["SourceFrame", "FrameSource", "VideoSource", "FolderSource", "CameraSource", "open_source",
+           "paced", "AnnotatedWriter", "IMAGE_EXTENSIONS"]
+
+@dataclass(frozen=True)
+class SourceFrame:
+    """One decoded frame.
+
+    Attributes:
+        index: 0-based position in the source, counting frames dropped later.
+        timestamp: seconds since the start of the stream (file: index / fps; camera: wall clock).
+        image: BGR uint8 (H, W, 3).
+        decode_seconds: time spent reading and decoding it.
+    """
+
+    index: int
+    timestamp: float
+    image: np.ndarray
+    decode_seconds: float
+
+
+class FrameSource:
+    """Base of the sources. Attributes: `name` (for messages), `fps` (frames/s), `live` (a camera:
+    it paces itself), `frame_count` (None when unknown)."""
+
+    name: str = ""
+    fps: float = 0.0
+    live: bool = False
+    frame_count: int | None = None
+
+    next_index: int = 0
+
+    def read(self) -> SourceFrame | None:
+        """The next frame; None at the end of a complete source. Raises DataError for a broken one."""
+        raise NotImplementedError
+
+    def skip(self) -> bool:
+        """Advance past one frame without converting it; False at the end. Used to drop frames."""
+        raise NotImplementedError
+
+    def frames(self) -> Iterator[SourceFrame]:
+        """Every remaining frame in order."""
+        while (frame := self.read()) is not None:
+            yield frame
+
+    def close(self) -> None:
+        """Release the device or file."""
+
+
+class _CaptureSource(FrameSource):
+    """A `cv2.VideoCapture` opened on a file or a device."""
+
+    def __init__(self, capture: cv2.VideoCapture, name: str, *, live: bool, fps: float | None) -> None:
+        self._capture = capture
+        self.name = name
+        self.live = live
+        reported = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+        self.fps = float(fps) if fps else (reported if reported > 0 and math.isfinite(reported) else 30.0)
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self.frame_count = None if live or count <= 0 else count
+        self.next_index = 0
+        self._start: float | None = None
+
+    def _stamp(self) -> float:
+        if self.live:
+            now = time.monotonic()
+            if self._start is None:
+                self._start = now
+            return now - self._start
+        return self.next_index / self.fps
+
+    def read(self) -> SourceFrame | None:
+        start = time.perf_counter()
+        ok, image = self._capture.read()
+        seconds = time.perf_counter() - start
+        if not ok or image is None:
+            self._finish()
+            return None
+        if image.ndim == 2:
+            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        frame = SourceFrame(self.next_index, self._stamp(), image, seconds)
+        self.next_index += 1
+        return frame
+
+    def skip(self) -> bool:
+        if not self._capture.grab():
+            self._finish()
+            return False
+        self.next_index += 1
+        return True
+
+    def _finish(self) -> None:
+        """End of the frames: fine for a complete file, an error for a camera or a truncated file."""
+        if self.live:
+            raise DataError(f"camera stopped delivering frames after {self.next_index} frames (disconnected?)",
+                            self.name)
+        if self.next_index == 0:
+            raise DataError("no frame could be decoded (empty or corrupt video)", self.name)
+        # Containers often over-count by one frame; more missing frames is a truncated or corrupt file.
+        if self.frame_count is not None and self.frame_count > self.next_index + 1:
+            raise DataError(f"video truncated or corrupt: decoding stopped after {self.next_index} of "
+                            f"{self.frame_count} frames", self.name)
+
+    def close(self) -> None:
+        self._capture.release()
+
+
+class VideoSource(_CaptureSource):
+    """A video file read with OpenCV's FFmpeg backend; timestamps are index / fps."""
+
+    def __init__(self, path: str | Path, *, fps: float | None = None) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise DataError("video file not found", path)
+        capture = cv2.VideoCapture(str(path))
+        if not capture.isOpened():
+            raise DataError("cannot open video (unsupported, truncated or corrupt file)", path)
+        super().__init__(capture, str(path), live=False, fps=fps)
+
+
+class CameraSource(_CaptureSource):
+    """Camera `index` (`cv2.VideoCapture(index)`); timestamps are wall-clock seconds since the first frame."""
+
+    def __init__(self, index: int, *, fps: float | None = None) -> None:
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # each backend tried would warn
+        try:
+            capture = cv2.VideoCapture(int(index))
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        if not capture.isOpened():
+            raise DataError(f"cannot open camera {index} (no such device, or it is busy)", f"camera:{index}")
+        super().__init__(capture, f"camera:{index}", live=True, fps=fps)
+
+
+def _natural_key(path: Path) -> list:
+    # frame_2.png before frame_10.png: numbers compare as numbers
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
+
+
+class FolderSource(FrameSource):
+    """Images of a folder in time order (natural sort of the file names), played at `fps`."""
+
+    def __init__(self, path: str | Path, *, fps: float | None = None) -> None:
+        path = Path(path)
+        self.name = str(path)
+        self.fps = float(fps) if fps else 10.0
+        self._files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
+                             key=_natural_key)
+        if not self._files:
+            raise DataError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder", path)
+        self.frame_count = len(self._files)
+        self.next_index = 0
+
+    def read(self) -> SourceFrame | None:
+        if self.next_index >= len(self._files):
+            return None
+        path = self._files[self.next_index]
+        start = time.perf_counter()
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        seconds = time.perf_counter() - start
+        if image is None:
+            raise DataError(f"frame {self.next_index} is not a readable image", path)
+        frame = SourceFrame(self.next_index, self.next_index / self.fps, image, seconds)
+        self.next_index += 1
+        return frame
+
+    def skip(self) -> bool:
+        if self.next_index >= len(self._files):
+            return False
+        self.next_index += 1
+        return True
+
+
+def open_source(spec: str, *, fps: float | None = None) -> FrameSource:
+    """The source named by `spec`: a camera index ("0"), a folder of frames or a video file.
+
+    Args:
+        spec: what the user typed as SOURCE.
+        fps: frame rate to assume (folders: default 10; files and cameras: default what they report).
+
+    Raises:
+        DataError naming the source when it does not exist or cannot be opened.
+    """
+    if fps is not None and not (fps > 0 and math.isfinite(fps)):
+        raise DataError(f"fps must be a positive number, got {fps}")
+    if spec.strip().isdigit():
+        return CameraSource(int(spec), fps=fps)
+    path = Path(spec)
+    if path.is_dir():
+        return FolderSource(path, fps=fps)
+    if path.is_file():
+        return VideoSource(path, fps=fps)
+    raise DataError("source not found (expected a video file, a folder of frames or a camera index)", spec)
+
+
+_END = object()
+
+
+def paced(source: FrameSource, *, realtime: bool, lag: int = 2, max_frames: int | None = None,
+          dropped: list[int] | None = None) -> Iterator[SourceFrame]:
+    """The frames of `source`, read ahead in a thread so decoding overlaps the consumer's work.
+
+    Args:
+        source: an opened `FrameSource`.
+        realtime: play a file at its frame rate (a camera paces itself) and drop the oldest waiting
+            frame when `lag` frames wait; False: every frame, the reader waiting for the consumer.
+        lag: frames that may wait for the consumer in realtime mode.
+        max_frames: stop after this many source frames (dropped ones included).
+        dropped: when given, the index of every dropped frame is appended to it.
+
+    An error of the source (a `DataError`) is raised here after the frames before it.
+    """
+    if lag < 1:
+        raise ValueError(f"lag must be >= 1, got {lag}")
+    dropped = [] if dropped is None else dropped
+    stop = threading.Event()
+    condition = threading.Condition()
+    waiting: deque = deque()
+    errors: list[BaseException] = []
+
+    def put(item) -> None:
+        with condition:
+            if realtime and item is not _END:
+                while len(waiting) >= lag:  # the consumer is behind: forget the oldest frame
+                    dropped.append(waiting.popleft().index)
+            else:
+                while len(waiting) >= lag and not stop.is_set():
+                    condition.wait(0.1)
+            waiting.append(item)
+            condition.notify_all()
+
+    def reader() -> None:
+        start = time.monotonic()
+        clocked = realtime and not source.live  # a file played at its frame rate
+        try:
+            while not stop.is_set() and (max_frames is None or source.next_index < max_frames):
+                if clocked:  # frames whose time has passed before they were decoded are dropped too
+                    due = int((time.monotonic() - start) * source.fps)
+                    while source.next_index < due and (max_frames is None or source.next_index < max_frames):
+                        index = source.next_index
+                        if not source.skip():
+                            return
+                        dropped.append(index)
+                    if max_frames is not None and source.next_index >= max_frames:
+                        return
+                frame = source.read()
+                if frame is None:
+                    return
+                if clocked:
+                    delay = start + frame.index / source.fps - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                put(frame)
+        except BaseException as error:  # handed to the consumer, which raises it in its own thread
+            errors.append(error)
+        finally:
+            put(_END)
+
+    thread = threading.Thread(target=reader, name=f"dqi-reader-{source.name}", daemon=True)
+    thread.start()
+    try:
+        while True:
+            with condition:
+                while not waiting:
+                    condition.wait()
+                item = waiting.popleft()
+                condition.notify_all()
+            if item is _END:
+                break
+            yield item
+        if errors:
+            raise errors[0]
+    finally:
+        stop.set()
+        with condition:
+            condition.notify_all()
+        thread.join(timeout=5.0)
+
+
+class AnnotatedWriter:
+    """Writes frames with the DQI curve and the alarm state drawn over them (cv2.VideoWriter, mp4v/MJPG).
+
+    Args:
+        path: output video (.mp4 -> mp4v, .avi -> MJPG).
+        fps: frame rate of the output.
+        threshold: alarm threshold drawn as a line (None: none).
+        history: frames of the curve drawn in the panel.
+        scale: (low, high) DQI range of the panel's y axis; None: the range of the drawn curve.
+    """
+
+    def __init__(self, path: str | Path, fps: float, *, threshold: float | None = None, history: int = 150,
+                 scale: tuple[float, float] | None = None) -> None:
+        self.path = Path(path)
+        self.fps = float(fps)
+        self.threshold = threshold
+        self._raw: deque[float] = deque(maxlen=history)
+        self._ema: deque[float] = deque(maxlen=history)
+        self._history = history
+        self._scale = scale
+        self._low, self._high = scale if scale is not None else (0.0, 1.0)
+        self._writer: cv2.VideoWriter | None = None
+        self._size: tuple[int, int] | None = None
+        self.frames_written = 0
+
+    def _open(self, width: int, height: int) -> None:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise DataError(f"cannot create the folder of the annotated video: {error.strerror}", self.path) from error
+        fourcc = cv2.VideoWriter_fourcc(*("MJPG" if self.path.suffix.lower() == ".avi" else "mp4v"))
+        writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
+        if not writer.isOpened():
+            raise DataError("cannot write the annotated video (use .mp4 or .avi)", self.path)
+        self._writer, self._size = writer, (width, height)
+
+    def write(self, image_bgr: np.ndarray, raw: float, ema: float, alarm: bool, label: str = "") -> None:
+        """Draw the panel over a copy of the frame and append it (frames are resized to the first's size)."""
+        if self._writer is None:
+            self._open(image_bgr.shape[1], image_bgr.shape[0])
+        width, height = self._size
+        canvas = image_bgr if image_bgr.shape[:2] == (height, width) else cv2.resize(image_bgr, (width, height))
+        canvas = canvas.copy()
+        self._raw.append(raw)
+        self._ema.append(ema)
+        self._draw(canvas, alarm, label)
+        self._writer.write(canvas)
+        self.frames_written += 1
+
+    def _y(self, value: float, top: int, bottom: int) -> int:
+        share = (value - self._low) / max(1e-9, self._high - self._low)
+        return int(round(bottom - min(1.0, max(0.0, share)) * (bottom - top)))
+
+    def _draw(self, canvas: np.ndarray, alarm: bool, label: str) -> None:
+        height, width = canvas.shape[:2]
+        if self._scale is None:
+            values = [*self._raw, *self._ema] + ([self.threshold] if self.threshold is not None else [])
+            self._low, self._high = min(values) - 2.0, max(values) + 2.0
+        panel_h = max(24, height // 4)
+        top, bottom = height - panel_h, height - 1
+        region = canvas[top:bottom + 1]
+        region[:] = (region.astype(np.uint16) * 2 // 5).astype(np.uint8)  # darken behind the curve
+        step = width / max(1, self._history - 1)
+        if self.threshold is not None:
+            y = self._y(self.threshold, top, bottom)
+            cv2.line(canvas, (0, y), (width - 1, y), (0, 200, 255), 1, cv2.LINE_AA)
+        for values, colour, thickness in ((self._raw, (160, 160, 160), 1), (self._ema, (80, 255, 80), 2)):
+            points = np.array([(int(i * step), self._y(v, top, bottom)) for i, v in enumerate(values)], np.int32)
+            if len(points) > 1:
+                cv2.polylines(canvas, [points.reshape(-1, 1, 2)], False, colour, thickness, cv2.LINE_AA)
+        scale = max(0.35, min(1.0, height / 600))
+        text = f"DQI {self._raw[-1]:.1f}  ema {self._ema[-1]:.1f}" + (f"  {label}" if label else "")
+        cv2.putText(canvas, text, (6, top - 6), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        if alarm:
+            cv2.rectangle(canvas, (0, 0), (width - 1, height - 1), (0, 0, 255), max(2, height // 80))
+            cv2.putText(canvas, "ALARM: low DQI", (6, int(24 * scale) + 6), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                        (0, 0, 255), 2, cv2.LINE_AA)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None

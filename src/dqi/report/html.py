@@ -1,0 +1,328 @@
+"""`dqi report RUN_DIR... --out report.html`: one self-contained HTML page of runs and studies.
+
+It walks the given folders and shows what it recognises:
+- training runs (a folder with `config.yaml` and `metrics.csv`): a metrics table like the paper's
+  Tables 2-3 (from `eval.json`, else the best epoch of `metrics.csv`) and the training curves;
+- ablation tables (CSV files whose name has `ablat` in it), like Tables 4-5;
+- studies (a folder with `study.json`, written by `dqi artifacts|stats|show|validate`): their
+  settings, their summary tables and their plots;
+- every other PNG under the folders (up to 40; dataset image folders such as `image_2/` are skipped).
+Images are embedded as base64 data, there are no external URLs, so the file opens offline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import csv
+import datetime
+import html
+import json
+import math
+import platform
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+from dqi.errors import DataError
+
+METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
+# Summary tables that studies write, in the order they are shown; other CSVs of a study are listed by name.
+STUDY_TABLES = ("levels.csv", "summary.csv", "correlations.csv", "groups.csv")
+_MAX_TABLE_ROWS = 60
+_MAX_OTHER_PLOTS = 40
+# Image folders of datasets (KITTI, BDD100K, nuScenes): their PNGs are data, not plots.
+_DATASET_FOLDERS = {"image_2", "image_3", "images", "samples", "sweeps"}
+
+_CSS = """
+body { font-family: -apple-system, 'Segoe UI', Helvetica, Arial, sans-serif; margin: 24px auto; max-width: 1200px;
+       color: #222; line-height: 1.4; padding: 0 16px; }
+h1 { border-bottom: 3px solid #4a78a8; padding-bottom: 6px; }
+h2 { margin-top: 36px; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; margin: 10px 0 18px; font-size: 13px; }
+th, td { border: 1px solid #ccc; padding: 4px 9px; text-align: right; }
+th { background: #e8eef5; } td.text, th.text { text-align: left; }
+tr:nth-child(even) td { background: #f6f8fa; }
+img { max-width: 100%; border: 1px solid #ddd; margin: 6px 0; }
+figure { margin: 12px 0; } figcaption { font-size: 12px; color: #555; }
+pre { background: #f4f4f4; padding: 8px; font-size: 12px; overflow-x: auto; }
+.note { color: #555; font-size: 13px; }
+"""
+
+
+@dataclass
+class Section:
+    title: str
+    html: list[str] = field(default_factory=list)
+
+
+def _escape(value) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _format(value) -> str:
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "NaN"
+        return f"{value:.4g}" if abs(value) >= 1e-3 or value == 0 else f"{value:.2e}"
+    return str(value)
+
+
+def _as_number(text: str):
+    try:
+        number = float(text)
+    except (TypeError, ValueError):
+        return text
+    return int(number) if number.is_integer() and "." not in str(text) and "e" not in str(text).lower() else number
+
+
+def table_html(header: list[str], rows: Iterable[list]) -> str:
+    """An HTML table; numbers right-aligned and rounded to 4 significant digits."""
+    rows = list(rows)
+    cells = ["<table><thead><tr>"]
+    cells += [f"<th class='text'>{_escape(h)}</th>" if i == 0 else f"<th>{_escape(h)}</th>"
+              for i, h in enumerate(header)]
+    cells.append("</tr></thead><tbody>")
+    for row in rows[:_MAX_TABLE_ROWS]:
+        cells.append("<tr>")
+        for value in row:
+            numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+            cells.append(f"<td>{_escape(_format(value))}</td>" if numeric
+                         else f"<td class='text'>{_escape(value)}</td>")
+        cells.append("</tr>")
+    cells.append("</tbody></table>")
+    if len(rows) > _MAX_TABLE_ROWS:
+        cells.append(f"<p class='note'>first {_MAX_TABLE_ROWS} of {len(rows)} rows</p>")
+    return "".join(cells)
+
+
+def read_csv(path: Path) -> tuple[list[str], list[list]]:
+    """Header and rows of a CSV file, numbers parsed; a malformed file raises DataError naming it."""
+    try:
+        with open(path, newline="") as handle:
+            reader = csv.reader(handle)
+            header = next(reader, None)
+            if header is None:
+                return [], []
+            rows = []
+            for number, row in enumerate(reader, start=2):
+                if len(row) != len(header):
+                    raise DataError(f"row has {len(row)} fields, the header {len(header)}", path, number)
+                rows.append([_as_number(v) for v in row])
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise DataError(f"cannot read CSV: {error}", path) from None
+    return header, rows
+
+
+def image_html(path: Path, caption: str = "") -> str:
+    """A PNG embedded as base64 data, with a caption."""
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    alt = _escape(caption or path.name)
+    text = f"<figcaption>{_escape(caption)}</figcaption>" if caption else ""
+    return f"<figure><img alt='{alt}' src='data:image/png;base64,{data}'>{text}</figure>"
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise DataError(f"cannot read JSON: {error}", path) from None
+    if not isinstance(data, dict):
+        raise DataError("expected a JSON object", path)
+    return data
+
+
+def _read_yaml(path: Path) -> dict:
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as error:
+        raise DataError(f"cannot read YAML: {error}", path) from None
+    return data if isinstance(data, dict) else {}
+
+
+def _flat_metrics(data: dict) -> dict[str, float]:
+    """The metric numbers of an eval.json, whether at the top level or under `metrics`."""
+    found = {}
+    for source in (data, data.get("metrics") if isinstance(data.get("metrics"), dict) else {}):
+        for key, value in source.items():
+            if key.lower() in METRIC_COLUMNS and isinstance(value, (int, float)):
+                found[key.lower()] = float(value)
+    return found
+
+
+def _run_name(run: Path, config: dict) -> str:
+    model = config.get("model")
+    name = model.get("name") if isinstance(model, dict) else model
+    preset = config.get("preset") or (model.get("preset") if isinstance(model, dict) else None)
+    parts = [str(p) for p in (name, preset) if p]
+    return f"{run.name} ({' '.join(parts)})" if parts else run.name
+
+
+def _best_epoch_metrics(header: list[str], rows: list[list]) -> dict[str, float]:
+    """Metrics of the epoch with the highest validation SRCC in metrics.csv."""
+    columns = {h.lower(): i for i, h in enumerate(header)}
+    srcc = next((columns[c] for c in ("val_srcc", "srcc") if c in columns), None)
+    if srcc is None or not rows:
+        return {}
+    best = max(rows, key=lambda r: r[srcc] if isinstance(r[srcc], (int, float)) else -math.inf)
+    metrics = {}
+    for name in METRIC_COLUMNS:
+        for key in (f"val_{name}", name):
+            if key in columns and isinstance(best[columns[key]], (int, float)):
+                metrics[name] = float(best[columns[key]])
+                break
+    return metrics
+
+
+def _training_section(runs: list[Path], workdir: Path) -> Section | None:
+    if not runs:
+        return None
+    from dqi.report import plots
+    section = Section("Models (paper Tables 2-3)")
+    rows = []
+    details = []
+    for run in runs:
+        config = _read_yaml(run / "config.yaml") if (run / "config.yaml").is_file() else {}
+        header, epochs = read_csv(run / "metrics.csv")
+        source = "eval.json"
+        metrics = _flat_metrics(_read_json(run / "eval.json")) if (run / "eval.json").is_file() else {}
+        if not metrics:
+            metrics, source = _best_epoch_metrics(header, epochs), "best epoch (validation)"
+        rows.append([_run_name(run, config), *[metrics.get(m, float("nan")) for m in METRIC_COLUMNS], len(epochs),
+                     source])
+        numeric = [i for i, h in enumerate(header) if h.lower() != "epoch"
+                   and epochs and all(isinstance(r[i], (int, float)) for r in epochs)]
+        if epochs and numeric:
+            x = [r[header.index("epoch")] for r in epochs] if "epoch" in header else list(range(1, len(epochs) + 1))
+            series = {header[i]: [r[i] for r in epochs] for i in numeric
+                      if header[i].lower() != "lr" and not any(w in header[i].lower() for w in ("second", "time"))}
+            png = plots.training_curves(x, series, workdir / f"curves_{len(details)}.png", title=run.name)
+            details.append(image_html(png, f"training curves of {run}"))
+        if config:
+            import yaml
+
+            details.append(f"<details><summary>config of {_escape(run)}</summary><pre>"
+                           f"{_escape(yaml.safe_dump(config, sort_keys=False))}</pre></details>")
+    section.html.append(table_html(["run", "R2", "SRCC", "PLCC", "KRCC", "RMSE", "epochs", "from"], rows))
+    section.html.extend(details)
+    return section
+
+
+def _study_section(folder: Path, shown: set[Path]) -> Section:
+    settings = _read_json(folder / "study.json")
+    kind = settings.get("study", "study")
+    section = Section(f"{kind} study: {folder.name}")
+    if settings.get("summary"):
+        section.html.append(f"<p>{_escape(settings['summary'])}</p>")
+    for name in STUDY_TABLES:
+        if (folder / name).is_file():
+            header, rows = read_csv(folder / name)
+            section.html.append(f"<h3>{_escape(name)}</h3>" + table_html(header, rows))
+    for png in sorted(folder.glob("*.png")):
+        section.html.append(image_html(png, png.name))
+        shown.add(png.resolve())
+    section.html.append(f"<details><summary>settings</summary><pre>{_escape(json.dumps(settings, indent=2))}"
+                        f"</pre></details>")
+    return section
+
+
+def versions() -> dict[str, str]:
+    """Versions of Python, the main libraries and the DQI definition (no heavy import needed)."""
+    import dqi
+
+    found = {"python": sys.version.split()[0], "platform": platform.platform(), "dqi": dqi.__version__,
+             "DQI definition": dqi.DQI_DEFINITION_VERSION}
+    for package in ("numpy", "torch", "torchvision", "opencv-contrib-python-headless", "onnxruntime", "scipy",
+                    "pandas", "matplotlib"):
+        try:
+            found[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            found[package] = "not installed"
+    return found
+
+
+def collect(folders: list[Path], workdir: Path) -> list[Section]:
+    """The report's sections for the given run and study folders (plots it draws go to `workdir`)."""
+    for folder in folders:
+        if not folder.is_dir():
+            raise DataError("not a folder", folder)
+    sections: list[Section] = []
+    for folder in folders:  # a `dqi demo` folder: its steps, their times and the commands to rerun them
+        if (folder / "timings.csv").is_file():
+            header, rows = read_csv(folder / "timings.csv")
+            section = Section(f"Pipeline: {folder.name}")
+            section.html.append(table_html(header, rows))
+            if (folder / "commands.txt").is_file():
+                section.html.append(f"<pre>{_escape((folder / 'commands.txt').read_text())}</pre>")
+            sections.append(section)
+    every = sorted({p.resolve() for folder in folders for p in [folder, *folder.rglob("*")] if p.is_dir()})
+    runs = [d for d in every if (d / "metrics.csv").is_file() and (d / "config.yaml").is_file()]
+    training = _training_section(runs, workdir)
+    if training:
+        sections.append(training)
+    ablations = sorted({p.resolve() for folder in folders for p in folder.rglob("*.csv") if "ablat" in p.name.lower()})
+    if ablations:
+        section = Section("Ablations (paper Tables 4-5)")
+        for path in ablations:
+            header, rows = read_csv(path)
+            section.html.append(f"<h3>{_escape(path.parent.name)}/{_escape(path.name)}</h3>" + table_html(header, rows))
+        sections.append(section)
+    shown: set[Path] = set()
+    for folder in every:
+        if (folder / "study.json").is_file():
+            sections.append(_study_section(folder, shown))
+    others = sorted({p.resolve() for folder in folders for p in folder.rglob("*.png")
+                     if not _DATASET_FOLDERS & set(p.relative_to(folder).parts[:-1])} - shown)
+    if others:
+        section = Section("Other plots")
+        section.html.extend(image_html(p, str(p.name)) for p in others[:_MAX_OTHER_PLOTS])
+        if len(others) > _MAX_OTHER_PLOTS:
+            section.html.append(f"<p class='note'>{len(others) - _MAX_OTHER_PLOTS} more PNG files not shown</p>")
+        sections.append(section)
+    return sections
+
+
+def render(sections: list[Section], *, title: str, folders: list[Path]) -> str:
+    """The whole HTML page."""
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    body = [f"<h1>{_escape(title)}</h1>",
+            f"<p class='note'>written {now} from {', '.join(_escape(f) for f in folders)}</p>"]
+    if not sections:
+        body.append("<p>No training runs, studies or plots were found in these folders.</p>")
+    for section in sections:
+        body.append(f"<h2>{_escape(section.title)}</h2>")
+        body.extend(section.html)
+    body.append("<h2>Versions</h2>" + table_html(["component", "version"], [[k, v] for k, v in versions().items()]))
+    return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+            f"<title>{_escape(title)}</title><style>{_CSS}</style></head><body>{''.join(body)}</body></html>")
+
+
+def write_report(folders: list[str | Path], out: str | Path, *, title: str = "dqi report") -> Path:
+    """Write the report of `folders` to the HTML file `out` and return its path."""
+    import tempfile
+
+    folders = [Path(f) for f in folders]
+    out = Path(out)
+    with tempfile.TemporaryDirectory() as workdir:
+        page = render(collect(folders, Path(workdir)), title=title, folders=folders)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(out.name + ".partial")
+    partial.write_text(page, encoding="utf-8")
+    partial.replace(out)
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("folders", nargs="+", metavar="RUN_DIR", help="training runs and study output folders")
+    parser.add_argument("--out", default="report.html", help="HTML file to write (default: report.html)")
+    parser.add_argument("--title", default="dqi report", help="title of the page")
+
+
+def run(args: argparse.Namespace) -> int:
+    path = write_report(args.folders, args.out, title=args.title)
+    print(f"report: {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    return 0

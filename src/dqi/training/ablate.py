@@ -1,0 +1,125 @@
+"""`dqi ablate`: the paper's two SPA-NET ablations, each row one `dqi train` run under DIR.
+
+- Table 4, superpixel size: SPA-NET with 0, 100, ..., 500 SLIC segments (0 = no superpixel branch).
+- Table 5, position encoding: the superpixel size and centroid encoding on and off, at the number
+  of segments of `--n-superpixels` (default: the preset's; the paper's 500). The "on" row is the
+  same run as Table 4's row of that size, so it is trained once.
+
+Each row reports the validation metrics of its best epoch (highest SRCC), as `dqi train` picks it.
+Runs are resumable: a finished run is skipped, a killed one continues from its last checkpoint.
+Outputs: DIR/ablation_superpixels.{md,csv} and DIR/ablation_position_encoding.{md,csv}, in the
+paper's layout ("Superpixel Size | R2 | PLCC | SRCC").
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import pandas as pd
+
+from dqi.errors import ConfigError
+from dqi.training.train import TrainConfig, add_training_arguments, config_from_args, train
+
+__all__ = ["ablate", "add_arguments", "run"]
+
+_COLUMNS = ("R2", "PLCC", "SRCC")
+
+
+def _parse_list(text: str, what: str, parse) -> list:
+    try:
+        values = [parse(part.strip()) for part in text.split(",") if part.strip()]
+    except ValueError as error:
+        raise ConfigError(f"--{what}: {error}") from error
+    if not values:
+        raise ConfigError(f"--{what} is empty")
+    return values
+
+
+def _on_off(text: str) -> bool:
+    if text.lower() not in ("on", "off"):
+        raise ValueError(f"expected on or off, got {text!r}")
+    return text.lower() == "on"
+
+
+def _run_name(n_superpixels: int, position_encoding: bool) -> str:
+    return f"sp{n_superpixels}_pos{'on' if position_encoding else 'off'}"
+
+
+def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encoding: bool) -> dict:
+    run_dir = out / _run_name(n_superpixels, position_encoding)
+    summary_path = run_dir / "summary.json"
+    if summary_path.is_file():
+        print(f"{run_dir}: finished, skipped")
+    else:
+        # n_superpixels = 0 has no superpixel branch, so no encoding to switch off.
+        config = dataclasses.replace(base, out=str(run_dir), resume=True, n_superpixels=n_superpixels,
+                                     position_encoding=position_encoding if n_superpixels else None)
+        train(config)
+    summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    best = summary["best_val"]
+    return {"R2": best["r2"], "PLCC": best["plcc"], "SRCC": best["srcc"], "run": run_dir.name,
+            "best_epoch": summary["best_epoch"]}
+
+
+def _write_table(rows: list[dict], first: str, path_stem: Path) -> None:
+    table = pd.DataFrame(rows)
+    table.to_csv(path_stem.with_suffix(".csv"), index=False)
+    lines = [f"| {first} | " + " | ".join(_COLUMNS) + " |", "|---" * (len(_COLUMNS) + 1) + "|"]
+    lines += [f"| {row[first]} | " + " | ".join(f"{row[c]:.3f}" for c in _COLUMNS) + " |" for row in rows]
+    path_stem.with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+
+
+def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (0, 100, 200, 300, 400, 500),
+           position_encoding: list[bool] | None = (True, False)) -> dict[str, Path]:
+    """Run both ablations with the training settings of `base` (its `out` is ignored).
+
+    Args:
+        superpixels: Table 4's segment counts; None or empty skips the table.
+        position_encoding: Table 5's settings; None or empty skips it. Its segment count is
+            `base.n_superpixels`, else the model preset's.
+
+    Returns:
+        {"superpixels": csv path, "position_encoding": csv path} of the tables written.
+    """
+    from dqi.models import create_model
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = {}
+    if superpixels:
+        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True)} for k in superpixels]
+        _write_table(rows, "Superpixel Size", out / "ablation_superpixels")
+        written["superpixels"] = out / "ablation_superpixels.csv"
+    if position_encoding:
+        k = base.n_superpixels
+        if k is None:
+            k = create_model(base.model, preset=base.preset, **base.model_overrides()).config.preprocess.n_superpixels
+        if k == 0:
+            raise ConfigError("the position-encoding ablation needs superpixels; pass --n-superpixels K > 0")
+        rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding", **_train_row(base, out, k, on)}
+                for on in sorted(position_encoding)]  # off first, as in the paper
+        _write_table(rows, "Position Encoding", out / "ablation_position_encoding")
+        written["position_encoding"] = out / "ablation_position_encoding.csv"
+    return written
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_training_arguments(parser, position_encoding_flag=False)
+    parser.add_argument("--out", required=True, help="folder of the sub-runs and the tables")
+    parser.add_argument("--superpixels", default="0,100,200,300,400,500",
+                        help="Table 4 segment counts, comma-separated; empty skips it")
+    parser.add_argument("--position-encoding", dest="encodings", default="on,off",
+                        help="Table 5 settings, comma-separated on/off; empty skips it")
+
+
+def run(args: argparse.Namespace) -> int:
+    superpixels = _parse_list(args.superpixels, "superpixels", int) if args.superpixels.strip() else []
+    if any(k < 0 for k in superpixels):
+        raise ConfigError(f"--superpixels must be >= 0, got {superpixels}")
+    encodings = _parse_list(args.encodings, "position-encoding", _on_off) if args.encodings.strip() else []
+    ablate(config_from_args(args), args.out, superpixels, encodings)
+    return 0

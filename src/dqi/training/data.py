@@ -1,0 +1,130 @@
+"""The one torch Dataset of the project: frames of a DQI label file, as model inputs and targets.
+
+Every dataset format (KITTI, BDD100K, nuScenes, the built-in world) ends as the same label Parquet
+file (`dqi label`, columns in docs/design.md), so one Dataset serves them all. Each item is read
+with OpenCV, converted to RGB and passed through `dqi.inference.preprocess.preprocess`; run inside DataLoader
+workers, the superpixels are computed there, in parallel with the training step.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from dqi.errors import DataError
+from dqi.inference.preprocess import PreprocessConfig, preprocess
+
+__all__ = ["REQUIRED_COLUMNS", "read_labels", "read_image_rgb", "DQIDataset", "read_split", "write_split"]
+
+REQUIRED_COLUMNS = ("frame_id", "image_path", "dqi")
+
+
+def read_labels(path: str | os.PathLike) -> pd.DataFrame:
+    """Read a label Parquet file and check what training needs of it.
+
+    Returns:
+        the table with `frame_id` as str, `dqi` as float64, in file order.
+
+    Raises:
+        DataError: missing file, unreadable Parquet, missing columns, duplicate frame ids, non-finite DQI.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("label file not found", path)
+    try:
+        table = pd.read_parquet(path)
+    except Exception as error:  # pyarrow raises several unrelated types for a corrupt file
+        raise DataError(f"cannot read Parquet: {error}", path) from error
+    missing = [column for column in REQUIRED_COLUMNS if column not in table.columns]
+    if missing:
+        raise DataError(f"missing column(s) {', '.join(missing)}; a label file from `dqi label` has them", path)
+    if table.empty:
+        raise DataError("label file has no rows", path)
+    table = table.reset_index(drop=True)
+    table["frame_id"] = table["frame_id"].astype(str)
+    duplicated = table["frame_id"].duplicated()
+    if duplicated.any():
+        first = int(np.flatnonzero(duplicated.to_numpy())[0])
+        raise DataError(f"frame_id {table['frame_id'][first]!r} appears more than once", path, first + 1)
+    dqi = pd.to_numeric(table["dqi"], errors="coerce").to_numpy(np.float64)
+    bad = ~np.isfinite(dqi)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{int(bad.sum())} rows have a missing or non-finite dqi, the first frame "
+                        f"{table['frame_id'][first]!r}: {table['dqi'][first]!r}", path, first + 1)
+    table["dqi"] = dqi
+    return table
+
+
+def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
+    """uint8 (H, W, 3) RGB image; DataError naming the file when it is missing or not an image."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        reason = "not found" if not os.path.exists(path) else "not a readable image"
+        raise DataError(f"image {reason}", path)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+class DQIDataset(torch.utils.data.Dataset):
+    """Frames of a label table as model inputs.
+
+    Args:
+        labels: table with at least `frame_id`, `image_path`, `dqi` (see `read_labels`).
+        config: the model's preprocessing settings.
+        frame_ids: the frames to serve, in this order (a split); all frames when None.
+
+    Items are dicts of tensors: the keys of `preprocess` ("pixels" (C, S, S), "sp_*"), plus
+    "target" (float32 scalar DQI) and "index" (int64 position in this dataset).
+    """
+
+    def __init__(self, labels: pd.DataFrame, config: PreprocessConfig, frame_ids=None) -> None:
+        if frame_ids is not None:
+            by_id = labels.set_index("frame_id", drop=False)
+            frame_ids = [str(frame_id) for frame_id in frame_ids]
+            unknown = [frame_id for frame_id in frame_ids if frame_id not in by_id.index]
+            if unknown:
+                raise DataError(f"{len(unknown)} frame ids of the split are not in the label file, e.g. "
+                                f"{unknown[0]!r}")
+            labels = by_id.loc[frame_ids].reset_index(drop=True)
+        self.frame_ids: list[str] = labels["frame_id"].astype(str).tolist()
+        self.image_paths: list[str] = labels["image_path"].astype(str).tolist()
+        self.targets = labels["dqi"].to_numpy(np.float32)
+        self.config = config
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        inputs = preprocess(read_image_rgb(self.image_paths[index]), self.config)
+        item = {key: torch.from_numpy(value) for key, value in inputs.items()}
+        item["target"] = torch.tensor(self.targets[index])
+        item["index"] = torch.tensor(index, dtype=torch.int64)
+        return item
+
+
+def write_split(path: str | os.PathLike, train_ids, val_ids) -> None:
+    """RUN/split.csv: columns `frame_id`, `split` ("train" or "val")."""
+    table = pd.DataFrame({"frame_id": [*map(str, train_ids), *map(str, val_ids)],
+                          "split": ["train"] * len(train_ids) + ["val"] * len(val_ids)})
+    table.to_csv(path, index=False)
+
+
+def read_split(path: str | os.PathLike) -> dict[str, list[str]]:
+    """Inverse of `write_split`: {"train": [...], "val": [...]} in file order."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("split file not found", path)
+    table = pd.read_csv(path, dtype={"frame_id": str, "split": str}, keep_default_na=False)
+    if list(table.columns) != ["frame_id", "split"]:
+        raise DataError(f"expected columns frame_id,split, got {','.join(map(str, table.columns))}", path)
+    bad = ~table["split"].isin(["train", "val"])
+    if bad.any():
+        first = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DataError(f"split must be train or val, got {table['split'][first]!r}", path, first + 2)
+    return {name: table.loc[table["split"] == name, "frame_id"].tolist() for name in ("train", "val")}

@@ -1,0 +1,96 @@
+"""`dqi eval RUN --labels FILE`: score a trained run on DQI labels (R2, SRCC, PLCC, KRCC, RMSE).
+
+By default the run's best checkpoint is scored on the validation frames of its own split
+(RUN/split.csv), which is how the paper's Tables 2-5 report; `--split all` scores every frame of
+the label file (another dataset, say). The result goes to RUN/eval.json (or `--out`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from dqi.errors import DataError
+from dqi.metrics import METRIC_NAMES, evaluate, format_table
+from dqi.training import data as dqi_data
+
+__all__ = ["predict_dataset", "evaluate_run", "add_arguments", "run"]
+
+
+@torch.no_grad()
+def predict_dataset(model: torch.nn.Module, dataset: dqi_data.DQIDataset, *, batch_size: int = 16, workers: int = 0,
+                    device: str | torch.device = "cpu", progress: bool = True) -> np.ndarray:
+    """Predicted DQI of every item of `dataset`, in its order: float64 (N,)."""
+    from tqdm import tqdm
+
+    device = torch.device(device)
+    model.to(device).eval()
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=workers, shuffle=False)
+    preds = []
+    for batch in tqdm(loader, desc="predict", unit="batch", disable=not progress, dynamic_ncols=True):
+        batch = {key: value.to(device) for key, value in batch.items()}
+        preds.append(model(batch).float().cpu())
+    return torch.cat(preds).numpy().astype(np.float64)
+
+
+def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split: str = "val",
+                 checkpoint: str = "best", batch_size: int = 16, workers: int = 0, device: str = "auto",
+                 predictions: str | os.PathLike | None = None) -> dict:
+    """Score the `checkpoint` ("best" or "last") of a run on the `split` ("val" or "all") frames of `labels`.
+
+    Returns:
+        dict with "run", "checkpoint", "epoch", "model", "preset", "parameters", "split", "n", "labels"
+        and "metrics" (the keys of `dqi.metrics.evaluate`).
+    """
+    from dqi.models.checkpoint import load_model
+    from dqi.training.distributed import resolve_device
+
+    run_dir = Path(run_dir)
+    if split not in ("val", "all"):
+        raise DataError(f"split must be 'val' or 'all', got {split!r}")
+    if checkpoint not in ("best", "last"):
+        raise DataError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
+    model, ckpt = load_model(run_dir / f"{checkpoint}.pt")
+    table = dqi_data.read_labels(labels)
+    frame_ids = dqi_data.read_split(run_dir / "split.csv")["val"] if split == "val" else None
+    dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids)
+    pred = predict_dataset(model, dataset, batch_size=batch_size, workers=workers, device=resolve_device(device))
+    if predictions is not None:
+        pd.DataFrame({"frame_id": dataset.frame_ids, "dqi": dataset.targets, "pred": pred}).to_csv(
+            predictions, index=False)
+    return {"run": str(run_dir), "checkpoint": checkpoint, "epoch": int(ckpt.get("epoch", 0)),
+            "model": ckpt["model_name"], "preset": getattr(model.config, "preset", None),
+            "parameters": sum(p.numel() for p in model.parameters()), "split": split, "n": len(dataset),
+            "labels": str(labels), "metrics": evaluate(pred, dataset.targets)}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="run folder of `dqi train`")
+    parser.add_argument("--labels", required=True, help="label Parquet file")
+    parser.add_argument("--split", choices=["val", "all"], default="val",
+                        help="the run's validation frames (default) or every frame of the labels")
+    parser.add_argument("--checkpoint", choices=["best", "last"], default="best")
+    parser.add_argument("--out", help="JSON output (default RUN/eval.json)")
+    parser.add_argument("--predictions", metavar="FILE.csv", help="also write per-frame predictions")
+    parser.add_argument("--batch", type=int, default=16, help="batch size")
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers")
+    parser.add_argument("--device", default="auto")
+
+
+def run(args: argparse.Namespace) -> int:
+    result = evaluate_run(args.run, args.labels, split=args.split, checkpoint=args.checkpoint, batch_size=args.batch,
+                          workers=args.workers, device=args.device, predictions=args.predictions)
+    label = result["model"] + (f" ({result['preset']})" if result["preset"] else "")
+    print(f"{result['run']}: {result['checkpoint']} checkpoint (epoch {result['epoch']}), "
+          f"{result['n']} {result['split']} frames")
+    print(format_table({label: result["metrics"]}, METRIC_NAMES))
+    out = Path(args.out) if args.out else Path(args.run) / "eval.json"
+    out.write_text(json.dumps(result, indent=2), encoding="utf-8")
+    print(f"wrote {out}")
+    return 0

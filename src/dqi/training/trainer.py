@@ -1,0 +1,378 @@
+"""The training loop of `dqi train`: `Trainer` and the recipe's pieces (learning rate, LDS weights, target scale).
+
+`dqi.training.train` holds the config and the command line and re-exports everything here; the torchrun/DDP
+plumbing is `dqi.training.distributed`. What a run folder holds and why a resumed run ends with the weights
+of an uninterrupted one: see `dqi.training.train` and docs/training.md.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import random
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+import torch
+import yaml
+from torch import nn
+
+from dqi.errors import ConfigError, DataError
+from dqi.metrics import METRIC_NAMES, evaluate
+from dqi.training import data as dqi_data
+from dqi.training.distributed import Distributed, resolve_device
+
+if TYPE_CHECKING:
+    from dqi.training.train import TrainConfig
+
+__all__ = ["Trainer", "cosine_lr", "lds_weights", "target_scale"]
+
+# Keys of a train config that may change between a run and its resume without changing its result.
+_RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
+
+
+def cosine_lr(step: int, total_steps: int, lr: float, lr_min: float) -> float:
+    """Learning rate of optimizer step `step` (0-based) of `total_steps`: `lr` at the first, `lr_min` at the last."""
+    progress = step / max(1, total_steps - 1)
+    return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _lr_factor(step: int, total_steps: int, lr: float, lr_min: float) -> float:
+    return cosine_lr(step, total_steps, lr, lr_min) / lr
+
+
+def lds_weights(targets: np.ndarray, kernel_size: int = 5, sigma: float = 2.0, bin_width: float = 1.0) -> np.ndarray:
+    """Label-distribution smoothing weights (Yang et al., "Delving into Deep Imbalanced Regression", 2021).
+
+    The targets are binned (`bin_width` DQI units), the square root of the bin counts is smoothed
+    with a Gaussian window (`kernel_size` bins, `sigma`; peak 1), and each sample weighs the inverse
+    of its bin's smoothed value, scaled so the weights average 1. These are the settings of the DIR
+    code's "sqrt_inv + LDS gaussian 5/2" option that the authors' BDD100K config switches on.
+
+    Returns:
+        float32 (N,) weights, mean 1.
+    """
+    targets = np.asarray(targets, np.float64)
+    bins = np.floor((targets - targets.min()) / bin_width).astype(np.int64)
+    counts = np.bincount(bins).astype(np.float64)
+    half = kernel_size // 2
+    offsets = np.arange(-half, half + 1, dtype=np.float64)
+    window = np.exp(-offsets ** 2 / (2.0 * sigma ** 2))
+    smoothed = np.convolve(np.sqrt(counts), window / window.max(), mode="same")
+    weights = 1.0 / smoothed[bins]
+    return (weights * (len(weights) / weights.sum())).astype(np.float32)
+
+
+def target_scale(targets: np.ndarray) -> dict[str, float]:
+    """{"target_mean", "target_std"} of training targets (population std; 1 when they are all equal)."""
+    targets = np.asarray(targets, np.float64)
+    std = float(targets.std()) if len(targets) > 1 else 0.0
+    return {"target_mean": float(targets.mean()), "target_std": std if std > 1e-6 else 1.0}
+
+
+def _output_layer(model: nn.Module) -> nn.Linear | None:
+    """The last registered `nn.Linear` with one output: the regression output of every model here."""
+    found = None
+    for module in model.modules():
+        if isinstance(module, nn.Linear) and module.out_features == 1 and module.bias is not None:
+            found = module
+    return found
+
+
+def _rng_state() -> dict:
+    keys, pos, has_gauss, gauss = np.random.get_state()[1:]
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                       "has_gauss": int(has_gauss), "gauss": float(gauss)},
+             "python": [list(item) if isinstance(item, tuple) else item for item in random.getstate()]}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    numpy = state["numpy"]
+    np.random.set_state(("MT19937", numpy["keys"].numpy().astype(np.uint32), numpy["pos"], numpy["has_gauss"],
+                         numpy["gauss"]))
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class Trainer:
+    """One training run; `run()` trains to the last epoch and returns the run folder.
+
+    Build it, then `run()`. `model` is the bare network (its BatchNorm layers SyncBatchNorm under NCCL),
+    `network` what is trained (DistributedDataParallel around `model` under torchrun), `config` the TrainConfig.
+    """
+
+    def __init__(self, config: TrainConfig) -> None:
+        from dqi.models import create_model
+
+        if not config.labels or not config.out:
+            raise ConfigError("labels and out are required")
+        self.config = config
+        self.dist = Distributed.from_environment()
+        self.out = Path(config.out)
+        self.device = resolve_device(config.device, self.dist.local_rank)
+        if config.amp and self.device.type != "cuda":
+            raise ConfigError("--amp needs a CUDA device")
+        if config.batch_size % self.dist.world_size:
+            raise ConfigError(f"batch_size {config.batch_size} is not a multiple of the {self.dist.world_size} ranks")
+        self.dist.init_process_group(self.device)
+        self.labels = dqi_data.read_labels(config.labels)
+        self.split = self._split()
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        random.seed(config.seed)
+        train_targets = self.labels.set_index("frame_id").loc[self.split["train"], "dqi"].to_numpy(np.float64)
+        overrides = config.model_overrides()
+        if config.standardize_target:
+            overrides = {**target_scale(train_targets), **overrides}  # explicit overrides win
+        self.model = create_model(config.model, preset=config.preset, **overrides)
+        self.target_mean = float(self.model.config.target_mean)
+        self.target_std = float(self.model.config.target_std)
+        output = _output_layer(self.model)
+        if config.init_output_bias and output is not None:  # the output layer works in standardised units
+            with torch.no_grad():
+                output.bias.fill_((float(train_targets.mean()) - self.target_mean) / self.target_std)
+        # Under DDP: BatchNorm becomes SyncBatchNorm on NCCL, stays per rank on gloo (see dqi.training.distributed).
+        self.model, self.network = self.dist.wrap(self.model.to(self.device), self.device)
+        prep = self.model.config.preprocess
+        self.train_set = dqi_data.DQIDataset(self.labels, prep, self.split["train"])
+        self.val_set = dqi_data.DQIDataset(self.labels, prep, self.split["val"])
+        self.weights = torch.from_numpy(lds_weights(self.train_set.targets, config.lds_kernel_size, config.lds_sigma)
+                                        if config.lds else np.ones(len(self.train_set), np.float32))
+        self.batch_per_rank = config.batch_size // self.dist.world_size
+        self.train_sampler = torch.utils.data.DistributedSampler(
+            self.train_set, num_replicas=self.dist.world_size, rank=self.dist.rank, shuffle=True, seed=config.seed)
+        self.train_loader = self._loader(self.train_set, self.train_sampler)
+        self.val_loader = self._loader(self.val_set, torch.utils.data.DistributedSampler(
+            self.val_set, num_replicas=self.dist.world_size, rank=self.dist.rank, shuffle=False))
+        self.steps_per_epoch = len(self.train_loader)
+        self.total_steps = self.steps_per_epoch * config.epochs
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, functools.partial(
+            _lr_factor, total_steps=self.total_steps, lr=config.lr, lr_min=config.lr_min))
+        self.amp_dtype = None
+        if config.amp:
+            self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.start_epoch = 0
+        self.best_srcc = -math.inf
+        self.history: list[dict] = []
+
+    # -- setup -----------------------------------------------------------------------------------
+    def _split(self) -> dict[str, list[str]]:
+        from dqi.datasets import split_frames
+
+        path = self.out / "split.csv"
+        if self.config.resume and path.is_file():
+            return dqi_data.read_split(path)
+        train_ids, val_ids = split_frames(self.labels["frame_id"].tolist(),
+                                          train_fraction=1.0 - self.config.val_fraction, seed=self.config.split_seed)
+        split = {"train": list(map(str, train_ids)), "val": list(map(str, val_ids))}
+        if len(split["train"]) < 1 or len(split["val"]) < 2:
+            raise DataError(f"split of {len(self.labels)} frames gives {len(split['train'])} train and "
+                            f"{len(split['val'])} validation frames; need >= 1 and >= 2", self.config.labels)
+        return split
+
+    def _loader(self, dataset, sampler) -> torch.utils.data.DataLoader:
+        workers = self.config.workers
+        return torch.utils.data.DataLoader(
+            dataset, batch_size=self.batch_per_rank, sampler=sampler, num_workers=workers,
+            pin_memory=self.device.type == "cuda", persistent_workers=workers > 0,
+            # An explicit generator keeps the loaders from drawing on the global RNG (dropout's),
+            # which would make a resumed run differ from an uninterrupted one.
+            generator=torch.Generator().manual_seed(self.config.seed))
+
+    # -- run folder --------------------------------------------------------------------------------
+    def _prepare_folder(self) -> None:
+        last = self.out / "last.pt"
+        if last.is_file() and not self.config.resume:
+            raise ConfigError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
+        if self.config.resume and last.is_file():
+            self._load(last)
+        if not self.dist.main:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        dqi_data.write_split(self.out / "split.csv", self.split["train"], self.split["val"])
+        config = {"model_name": self.config.model, "model": self.model.config.to_dict(), "train": self.config.to_dict()}
+        (self.out / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
+
+    def _load(self, path: Path) -> None:
+        from dqi.models.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(path)  # weights_only=True; DataError naming the file when corrupt
+        missing = [key for key in ("train_config", "optimizer", "scheduler", "scaler", "rng", "epoch", "best_srcc",
+                                   "history") if key not in checkpoint]
+        if missing:
+            raise DataError(f"not a `dqi train` checkpoint, cannot resume: missing {', '.join(missing)}", path)
+        saved = checkpoint["train_config"]
+        changed = sorted(key for key, value in self.config.to_dict().items()
+                         if key not in _RESUMABLE_CHANGES and saved.get(key) != value)
+        if changed:
+            raise ConfigError(f"cannot resume {self.out}: settings differ from the run's: "
+                              + ", ".join(f"{key} {saved.get(key)!r} -> {getattr(self.config, key)!r}"
+                                          for key in changed))
+        if checkpoint["config"] != self.model.config.to_dict():
+            raise DataError("the model these settings build differs from the checkpoint's (was dqi.models changed?)",
+                            path)
+        self.model.load_state_dict(checkpoint["state_dict"])
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+        self.scheduler.load_state_dict(checkpoint["scheduler"])
+        self.scaler.load_state_dict(checkpoint["scaler"])
+        _set_rng_state(checkpoint["rng"])
+        self.start_epoch = int(checkpoint["epoch"])
+        self.best_srcc = float(checkpoint["best_srcc"])
+        self.history = [dict(row) for row in checkpoint["history"]]
+
+    def _save(self, name: str, epoch: int, val_metrics: dict) -> None:
+        from dqi.models.checkpoint import save_checkpoint
+
+        save_checkpoint(self.out / name, self.model, epoch=epoch, optimizer=self.optimizer.state_dict(),
+                        scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(), rng=_rng_state(),
+                        train_config=self.config.to_dict(), best_srcc=self.best_srcc, val_metrics=val_metrics,
+                        history=self.history)
+
+    # -- loops -------------------------------------------------------------------------------------
+    def _to_device(self, batch: dict) -> dict:
+        return {key: value.to(self.device, non_blocking=True) for key, value in batch.items()}
+
+    def _loss(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Per-sample loss on standardised values; Huber's delta (DQI units) is standardised with them.
+
+        Equal to the loss in DQI units divided by target_std ** 2 (`_train_epoch` reports it times that).
+        """
+        pred = (pred - self.target_mean) / self.target_std
+        target = (target - self.target_mean) / self.target_std
+        if self.config.loss == "huber":
+            return nn.functional.huber_loss(pred, target, delta=self.config.huber_delta / self.target_std,
+                                            reduction="none")
+        return nn.functional.mse_loss(pred, target, reduction="none")
+
+    def _train_epoch(self, epoch: int, bar) -> float:
+        self.network.train()
+        self.train_sampler.set_epoch(epoch)
+        loss_sum = count = 0.0
+        for batch in self.train_loader:
+            batch = self._to_device(batch)
+            weights = self.weights[batch["index"].cpu()].to(self.device)
+            with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                                enabled=self.amp_dtype is not None):
+                pred = self.network(batch).float()
+            per_sample = self._loss(pred, batch["target"])
+            loss = (per_sample * weights).mean()
+            if not torch.isfinite(loss):
+                raise DataError(f"loss became {loss.item()} at epoch {epoch + 1}; lower --lr or check the labels",
+                                self.config.labels)
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(loss).backward()
+            if self.config.grad_clip > 0:
+                self.scaler.unscale_(self.optimizer)
+                nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.scheduler.step()
+            loss_sum += float(loss.detach()) * len(pred)
+            count += len(pred)
+            if bar is not None:
+                bar.set_postfix(epoch=f"{epoch + 1}/{self.config.epochs}",
+                                loss=f"{loss.item() * self.target_std ** 2:.3g}",
+                                lr=f"{self.optimizer.param_groups[0]['lr']:.2e}")
+                bar.update(1)
+        loss_sum, count = self.dist.sum(loss_sum, count)
+        # Per-rank BatchNorm (gloo) ends the epoch with each rank's own running statistics: average
+        # them before validation and the checkpoint, so every rank (and last.pt) holds the same ones.
+        self.dist.average_batchnorm_stats(self.model)
+        return loss_sum / max(count, 1.0) * self.target_std ** 2  # in DQI units, as without standardisation
+
+    @torch.no_grad()
+    def predict(self, loader) -> tuple[np.ndarray, np.ndarray]:
+        """Predictions of every item of `loader`'s dataset, gathered over the ranks: (pred, target), (N,) each."""
+        self.model.eval()
+        indices, preds = [], []
+        for batch in loader:
+            batch = self._to_device(batch)
+            with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                                enabled=self.amp_dtype is not None):
+                preds.append(self.model(batch).float().cpu())
+            indices.append(batch["index"].cpu())
+        local = (torch.cat(indices).numpy(), torch.cat(preds).numpy())
+        merged = np.full(len(loader.dataset), np.nan)
+        # The distributed sampler pads the last shard with repeats; writing by index drops them.
+        for index, pred in self.dist.gather(local):
+            merged[index] = pred
+        return merged, loader.dataset.targets.astype(np.float64)
+
+    def run(self, stop_after_epochs: int | None = None) -> Path:
+        """Train from the first unfinished epoch to the last; returns the run folder.
+
+        Args:
+            stop_after_epochs: return after this many epochs of this session (a job under a time
+                limit, or a test of `resume`); `resume` continues where it stopped.
+        """
+        from tqdm import tqdm
+
+        self._prepare_folder()
+        self.dist.barrier()
+        config = self.config
+        if self.start_epoch >= config.epochs:
+            if self.dist.main:
+                print(f"{self.out}: all {config.epochs} epochs done already")
+            return self.out
+        bar = None
+        if self.dist.main:
+            bar = tqdm(total=self.total_steps, initial=self.start_epoch * self.steps_per_epoch, unit="step",
+                       desc=f"train {config.model}", dynamic_ncols=True)
+        run_start = time.perf_counter()
+        try:
+            end_epoch = config.epochs if stop_after_epochs is None else min(config.epochs,
+                                                                             self.start_epoch + stop_after_epochs)
+            for epoch in range(self.start_epoch, end_epoch):
+                start = time.perf_counter()
+                lr = self.optimizer.param_groups[0]["lr"]
+                train_loss = self._train_epoch(epoch, bar)
+                pred, target = self.predict(self.val_loader)
+                if self.dist.main:
+                    val = evaluate(pred, target)
+                    best = val["srcc"] > self.best_srcc
+                    self.best_srcc = max(self.best_srcc, val["srcc"])
+                    self.history.append({"epoch": epoch + 1, "lr": lr, "train_loss": train_loss,
+                                         **{f"val_{name}": val[name] for name in METRIC_NAMES},
+                                         "seconds": time.perf_counter() - start})
+                    # last.pt goes last: a kill before it re-runs this epoch, which gives the same files.
+                    pd.DataFrame(self.history).to_csv(self.out / "metrics.csv", index=False)
+                    if best:
+                        self._save("best.pt", epoch + 1, val)
+                    self._save("last.pt", epoch + 1, val)
+                    bar.write(f"epoch {epoch + 1}/{config.epochs}: loss {train_loss:.4g}  val srcc {val['srcc']:.3f}"
+                              f"  plcc {val['plcc']:.3f}  r2 {val['r2']:.3f}" + ("  (best)" if best else ""))
+                self.dist.barrier()
+        finally:
+            if bar is not None:
+                bar.close()
+        self.dist.check_replicas(self.model)
+        if self.dist.main and end_epoch == config.epochs:
+            self._write_summary(time.perf_counter() - run_start)
+        return self.out
+
+    def _write_summary(self, seconds: float) -> None:
+        history = pd.DataFrame(self.history)
+        best = history.loc[history["val_srcc"].idxmax()]
+        summary = {"model": self.config.model, "preset": getattr(self.model.config, "preset", None),
+                   "parameters": sum(p.numel() for p in self.model.parameters()),
+                   "epochs": self.config.epochs, "best_epoch": int(best["epoch"]),
+                   "best_val": {name: float(best[f"val_{name}"]) for name in METRIC_NAMES},
+                   "n_train": len(self.train_set), "n_val": len(self.val_set), "labels": str(self.config.labels),
+                   "device": str(self.device), "world_size": self.dist.world_size, "seconds_this_session": seconds}
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        print(f"best epoch {summary['best_epoch']}: " + "  ".join(
+            f"{name} {value:.3f}" for name, value in summary["best_val"].items()) + f"\nrun folder: {self.out}")
+

@@ -1,0 +1,167 @@
+"""dqi operating-points: the condition parser, ROC against sklearn, the suggested threshold, the CLI."""
+
+from __future__ import annotations
+
+import csv
+import doctest
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from sklearn.metrics import roc_auc_score, roc_curve
+
+import dqi.monitor.operating_points
+from dqi.cli import main
+from dqi.errors import ConfigError, DataError
+from dqi.monitor.operating_points import Condition, auroc, parse_condition, roc_table, suggest_threshold
+
+
+def test_docstring_examples_run():
+    assert doctest.testmod(dqi.monitor.operating_points).failed == 0
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("f1<0.5", Condition("f1", "<", 0.5)),
+    (" recall <= 1e-1 ", Condition("recall", "<=", 0.1)),
+    ("attr_fog>=.5", Condition("attr_fog", ">=", 0.5)),
+    ("n_gt==0", Condition("n_gt", "==", 0.0)),
+    ("ap50!=-2", Condition("ap50", "!=", -2.0)),
+])
+def test_parse_condition(text, expected):
+    assert parse_condition(text) == expected
+
+
+@pytest.mark.parametrize("text", ["f1", "f1 < ", "<0.5", "f1 < 0.5 or 1", "__import__('os').system('x')<1",
+                                  "f1 <> 0.5", "f1 < nan", "f1 < inf", "1f < 0.5", "f1 =< 0.5"])
+def test_parse_condition_rejects_everything_else(text):
+    with pytest.raises(ConfigError, match="column"):
+        parse_condition(text)
+
+
+def _scores(seed: int, n: int = 300, ties: bool = False):
+    rng = np.random.default_rng(seed)
+    bad = rng.random(n) < 0.3
+    pred = rng.normal(50, 10, n) - 8 * bad  # bad frames score lower, with overlap
+    return (np.round(pred / 5) * 5 if ties else pred), bad
+
+
+@pytest.mark.parametrize("ties", [False, True])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_roc_and_auroc_match_sklearn(seed, ties):
+    pred, bad = _scores(seed, ties=ties)
+    table = roc_table(pred, bad)
+    assert auroc(table) == pytest.approx(roc_auc_score(bad, -pred), abs=1e-12)
+    fpr, tpr, _ = roc_curve(bad, -pred, drop_intermediate=False)
+    ours = set(zip(np.round(table["false_alarm_rate"], 12), np.round(table["detection_rate"], 12)))
+    assert ours == set(zip(np.round(fpr, 12), np.round(tpr, 12)))
+    # Each row's counts, recomputed by a plain loop over the frames.
+    for row in table.itertuples():
+        alarm = pred < row.threshold
+        assert (row.tp, row.fp) == (int((alarm & bad).sum()), int((alarm & ~bad).sum()))
+        assert row.missed_frame_rate == pytest.approx(1 - row.tp / bad.sum())
+
+
+@pytest.mark.parametrize("target", [0.0, 0.05, 0.2, 1.0])
+def test_suggested_threshold_is_the_most_sensitive_within_the_budget(target):
+    pred, bad = _scores(3)
+    row = suggest_threshold(roc_table(pred, bad), target)
+    far = lambda t: float(((pred < t) & ~bad).sum() / (~bad).sum())  # noqa: E731
+    assert far(row["threshold"]) <= target
+    # No threshold between it and the next distinct prediction above gives more alarms within the budget.
+    above = np.sort(np.unique(pred[pred >= row["threshold"]]))
+    if len(above):
+        assert far(above[0] + 1e-9) > target
+
+
+def test_roc_needs_both_classes():
+    with pytest.raises(DataError, match="bad and good"):
+        roc_table(np.arange(5.0), np.zeros(5, bool))
+
+
+def _write_inputs(root: Path, n: int = 60, seed: int = 0) -> tuple[Path, Path, np.ndarray, np.ndarray]:
+    """A label file in `dqi label`'s columns and predictions in `dqi predict`'s format, images on disk."""
+    rng = np.random.default_rng(seed)
+    images = root / "image_2"
+    images.mkdir(parents=True)
+    f1 = rng.uniform(0, 1, n)
+    pred = 40 + 30 * f1 + rng.normal(0, 6, n)
+    rows = []
+    for i in range(n):
+        path = images / f"{i:06d}.png"
+        cv2.imwrite(str(path), np.zeros((4, 4, 3), np.uint8))
+        rows.append({"frame_id": f"{i:06d}", "image_path": str(path), "relative_path": path.name, "dqi": pred[i] + 1,
+                     "f1": f1[i], "recall": f1[i], "dqi_version": "1"})
+    labels = root / "labels.parquet"
+    pd.DataFrame(rows).to_parquet(labels)
+    preds = root / "preds.csv"
+    order = rng.permutation(n)  # the join must not rely on row order
+    with open(preds, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["source", "frame", "timestamp", "dqi"])
+        for i in order:
+            writer.writerow([rows[i]["image_path"], 0, "", f"{pred[i]:.6f}"])
+    return labels, preds, f1, np.round(pred, 6)
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    labels, preds, f1, pred = _write_inputs(tmp_path)
+    out = tmp_path / "op"
+    assert main(["operating-points", str(labels), "--pred", str(preds), "--bad", "f1<0.4", "--out", str(out),
+                 "--target-far", "0.1"]) == 0
+    summary = json.loads((out / "operating_point.json").read_text())
+    bad = f1 < 0.4
+    assert summary["auroc"] == pytest.approx(roc_auc_score(bad, -pred), abs=1e-9)
+    assert (summary["n_bad"], summary["n_good"], summary["join"]) == (int(bad.sum()), int((~bad).sum()), "image_path")
+    threshold = summary["threshold"]
+    assert ((pred < threshold) & ~bad).sum() / (~bad).sum() == pytest.approx(summary["false_alarm_rate"])
+    assert summary["false_alarm_rate"] <= 0.1 and summary["dqi_definition_version"] == "1"
+    table = pd.read_csv(out / "operating_points.csv")
+    assert list(table.columns) == ["threshold", "alarms", "tp", "fp", "fn", "tn", "false_alarm_rate",
+                                   "detection_rate", "missed_frame_rate"]
+    assert len(table) == len(np.unique(pred)) + 1
+    image = cv2.imread(str(out / "roc.png"))
+    assert image is not None and image.shape[0] > 200 and image.std() > 10
+    assert "AUROC" in capsys.readouterr().out
+
+
+def test_cli_joins_by_stem_when_the_dataset_moved_and_by_frame_id(tmp_path):
+    labels, preds, f1, pred = _write_inputs(tmp_path)
+    moved = pd.read_csv(preds)
+    moved["source"] = moved["source"].str.replace(str(tmp_path), "/elsewhere", regex=False)
+    moved.to_csv(tmp_path / "moved.csv", index=False)
+    assert main(["operating-points", str(labels), "--pred", str(tmp_path / "moved.csv"), "--bad", "f1<0.4",
+                 "--out", str(tmp_path / "a")]) == 0
+    a = json.loads((tmp_path / "a" / "operating_point.json").read_text())
+    assert a["join"] == "file name stem = frame_id" and a["n_joined"] == 60
+    by_id = moved.assign(frame_id=moved["source"].map(lambda p: Path(p).stem)).drop(columns="source")
+    by_id.to_csv(tmp_path / "ids.csv", index=False)
+    assert main(["operating-points", str(labels), "--pred", str(tmp_path / "ids.csv"), "--bad", "f1<0.4",
+                 "--out", str(tmp_path / "b")]) == 0
+    b = json.loads((tmp_path / "b" / "operating_point.json").read_text())
+    assert b["join"] == "frame_id" and b["auroc"] == pytest.approx(a["auroc"])
+
+
+def test_cli_bad_input_is_one_clear_message(tmp_path, capsys):
+    labels, preds, _, _ = _write_inputs(tmp_path)
+    out = str(tmp_path / "op")
+    cases = [
+        (["--bad", "f2<0.5"], "f2"),  # unknown column, with a suggestion
+        (["--bad", "f1<0.5; import os"], "<column><op><number>"),
+        (["--bad", "f1<-1"], "no frame of 60 is bad"),
+        (["--bad", "f1<0.5", "--target-far", "2"], "target-far"),
+    ]
+    for extra, message in cases:
+        assert main(["operating-points", str(labels), "--pred", str(preds), "--out", out, *extra]) == 2
+        assert message in capsys.readouterr().err
+    lines = preds.read_text().splitlines()
+    lines[3] = lines[3].rsplit(",", 1)[0] + ",nan"
+    broken = tmp_path / "broken.csv"
+    broken.write_text("\n".join(lines) + "\n")
+    assert main(["operating-points", str(labels), "--pred", str(broken), "--bad", "f1<0.5", "--out", out]) == 2
+    assert f"{broken}:4" in capsys.readouterr().err
+    assert main(["operating-points", str(tmp_path / "none.parquet"), "--pred", str(preds), "--bad", "f1<0.5",
+                 "--out", out]) == 2
+    assert "label file not found" in capsys.readouterr().err

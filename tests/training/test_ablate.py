@@ -1,0 +1,64 @@
+"""dqi ablate: Tables 4 and 5 of the paper from real (tiny) training runs, resumable."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+import torch
+
+from dqi.cli import main
+from tests.helpers import TINY_SPANET as TINY
+from tests.helpers import write_toy_labels
+
+
+def test_ablation_tables_and_resume(tmp_path, capsys):
+    labels = write_toy_labels(tmp_path / "images", n=20, seed=1)
+    out = tmp_path / "ablation"
+    overrides = tmp_path / "tiny.yaml"
+    overrides.write_text("overrides: " + json.dumps(TINY) + "\n")
+    argv = ["ablate", "--labels", str(labels), "--out", str(out), "--preset", "small", "--config", str(overrides),
+            "--epochs", "1", "--batch-size", "4", "--lr", "3e-3", "--workers", "0", "--image-size", "32",
+            "--superpixels", "0,6", "--position-encoding", "on,off", "--n-superpixels", "6"]
+    assert main(argv) == 0
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["sp0_poson", "sp6_posoff", "sp6_poson"]
+
+    def best(run: str) -> dict:
+        return json.loads((out / run / "summary.json").read_text())["best_val"]
+
+    table4 = pd.read_csv(out / "ablation_superpixels.csv")
+    assert list(table4.columns[:4]) == ["Superpixel Size", "R2", "PLCC", "SRCC"]
+    assert table4["Superpixel Size"].tolist() == [0, 6]
+    for row, run in zip(table4.itertuples(), ["sp0_poson", "sp6_poson"]):
+        assert (row.R2, row.PLCC, row.SRCC) == pytest.approx((best(run)["r2"], best(run)["plcc"], best(run)["srcc"]))
+    markdown = (out / "ablation_superpixels.md").read_text().splitlines()
+    assert markdown[0] == "| Superpixel Size | R2 | PLCC | SRCC |"
+    assert markdown[3] == f"| 6 | {best('sp6_poson')['r2']:.3f} | {best('sp6_poson')['plcc']:.3f} | " \
+                          f"{best('sp6_poson')['srcc']:.3f} |"
+
+    table5 = pd.read_csv(out / "ablation_position_encoding.csv")
+    assert table5["Position Encoding"].tolist() == ["No Pos-Encoding", "With Pos-Encoding"]
+    assert table5["run"].tolist() == ["sp6_posoff", "sp6_poson"]  # the "on" row is Table 4's run
+    assert table5["SRCC"][1] == table4["SRCC"][1]
+
+    configs = {run: torch.load(out / run / "best.pt", weights_only=True)["config"]
+               for run in ("sp0_poson", "sp6_poson", "sp6_posoff")}
+    assert configs["sp0_poson"]["preprocess"]["n_superpixels"] == 0
+    assert configs["sp6_poson"]["preprocess"]["n_superpixels"] == 6 and configs["sp6_poson"]["position_encoding"]
+    assert not configs["sp6_posoff"]["position_encoding"]
+
+    # A second call trains nothing: every run is finished.
+    stamps = {run: (out / run / "last.pt").stat().st_mtime_ns for run in configs}
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert capsys.readouterr().out.count("finished, skipped") == 4  # Table 5's "on" row is looked up again
+    assert stamps == {run: (out / run / "last.pt").stat().st_mtime_ns for run in configs}
+
+
+def test_bad_lists_are_rejected(tmp_path, capsys):
+    argv = ["ablate", "--labels", str(tmp_path / "x.parquet"), "--out", str(tmp_path / "o")]
+    assert main([*argv, "--superpixels", "0,a"]) == 2
+    assert "--superpixels" in capsys.readouterr().err
+    assert main([*argv, "--position-encoding", "on,maybe"]) == 2
+    assert "expected on or off, got 'maybe'" in capsys.readouterr().err
