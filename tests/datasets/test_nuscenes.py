@@ -155,11 +155,11 @@ BDD100K_VALUES = {"timeofday": {"daytime", "night", "dawn/dusk", "undefined"},
 def test_nuscenes_conditions_pool_with_bdd100k(tmp_path):
     """Attribute names and values are BDD100K's: `dqi label` writes them as attr_ columns, `dqi stats` pools them."""
     import pandas as pd
-    from tests.datasets.test_bdd100k import make_bdd
 
     from dqi.quality.labeling import label_dataset
     from dqi.studies.stats import run_stats
     from dqi.types import Boxes
+    from tests.datasets.test_bdd100k import make_bdd
 
     nuscenes = open_dataset(f"nuscenes:{make_nuscenes(tmp_path / 'nus')}")
     bdd = open_dataset(f"bdd100k:{make_bdd(tmp_path / 'bdd')}")
