@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ablate": ("dqi.training.ablate", "run the paper's ablations (superpixels, position encoding)"),
     "predict": ("dqi.inference.predict", "predict DQI for images, folders, globs or videos"),
     "export": ("dqi.models.export", "export a trained run to ONNX"),
+    "augment": ("dqi.studies.augment", "write a copy of a dataset with a fraction of frames degraded by artifacts"),
     "artifacts": ("dqi.studies.artifact_study", "DQI trend under synthetic artifacts (paper Fig. 15-17)"),
     "stats": ("dqi.studies.stats", "DQI distribution per dataset and attribute (paper Fig. 12-14)"),
     "show": ("dqi.studies.show", "image grids with saliency, boxes and DQI (paper Fig. 9-11)"),
