@@ -21,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="world seed; frame i depends only on (seed, i)")
     parser.add_argument("--size", default="1242x375", help="image size WIDTHxHEIGHT (default 1242x375, KITTI's)")
     parser.add_argument("--workers", type=int, default=1, help="processes (the output does not depend on it)")
+    parser.add_argument("--weather", metavar="NAMES",
+                        help="draw each scene's weather from these comma-separated names instead of the world's own "
+                             "(clear, overcast, rain, foggy: fog rendered by depth); the scenes are otherwise the same")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -28,7 +31,12 @@ def run(args: argparse.Namespace) -> int:
     from dqi.synth.writer import generate
 
     size = parse_size(args.size)
-    rows = generate(args.out, args.n, args.seed, size=size, workers=args.workers, progress=not args.no_progress)
+    weathers = None
+    if args.weather:
+        aliases = {"rainy": "rain"}  # BDD100K's word, as attributes.csv writes it
+        weathers = tuple(aliases.get(name.strip(), name.strip()) for name in args.weather.split(",") if name.strip())
+    rows = generate(args.out, args.n, args.seed, size=size, workers=args.workers, progress=not args.no_progress,
+                    weathers=weathers)
     objects = sum(int(row["n_objects"]) for row in rows)
     print(f"dqi synth: {len(rows)} scenes ({objects} labelled objects) in {args.out}")
     return 0

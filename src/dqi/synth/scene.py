@@ -27,7 +27,12 @@ TIMES_OF_DAY = ("day", "dusk", "night")
 WEATHERS = ("clear", "overcast", "rain")
 # their names in attributes.csv: BDD100K's `timeofday` and `weather` values
 BDD100K_TIMEOFDAY = {"day": "daytime", "dusk": "dawn/dusk", "night": "night"}
-BDD100K_WEATHER = {"clear": "clear", "overcast": "overcast", "rain": "rainy"}
+BDD100K_WEATHER = {"clear": "clear", "overcast": "overcast", "rain": "rainy", "foggy": "foggy"}
+# Weathers a caller may ask for (`dqi synth --weather`); "foggy" is drawn as overcast light seen through
+# fog of a meteorological visibility in FOG_VISIBILITY (metres), rendered by depth (`dqi.synth.sensor`).
+REQUESTABLE_WEATHERS = ("clear", "overcast", "rain", "foggy")
+FOG_VISIBILITY = (30.0, 250.0)
+_CLOUDS = {"clear": (0.0, 0.45), "overcast": (0.6, 0.95), "rain": (0.75, 1.0)}
 # KITTI's type names; "Bus" is a documented extension (KITTI has no bus class).
 CLASSES = ("Car", "Van", "Truck", "Bus", "Pedestrian", "Cyclist")
 
@@ -143,6 +148,7 @@ class SceneParams:
     skyline: tuple[float, ...] = field(default=())
     cross_street: float = 0.0  # z of a crossing street's centre line, metres (0: none)
     clouds: float = 0.0  # cloud cover of the sky, [0, 1]
+    fog_visibility: float = 0.0  # metres at which fog leaves 2 % contrast (0: no fog)
 
     @property
     def camera(self) -> Camera:
@@ -160,7 +166,8 @@ class SceneParams:
         `dqi stats` pools synthetic and real frames by condition.
         """
         counts = {f"n_{kind.lower()}": sum(o.kind == kind for o in self.objects) for kind in CLASSES}
-        return {"timeofday": BDD100K_TIMEOFDAY[self.timeofday], "weather": BDD100K_WEATHER[self.weather],
+        weather = "foggy" if self.fog_visibility > 0 else self.weather
+        return {"timeofday": BDD100K_TIMEOFDAY[self.timeofday], "weather": BDD100K_WEATHER[weather],
                 "exposure": round(self.exposure, 4),
                 "noise": round(self.noise, 4), "motion_blur": round(self.motion_blur, 4), "lanes": self.lanes,
                 "clouds": round(self.clouds, 3), "street_lights": sum(p.lamp for p in self.poles),
@@ -379,12 +386,16 @@ def _poles(rng, layout: _Layout) -> list[Pole]:
     return poles
 
 
-def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -> SceneParams:
+def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE,
+                 weathers: tuple[str, ...] | None = None) -> SceneParams:
     """Draw the parameters of one driving scene.
 
     Args:
         rng: the frame's generator (`generate` seeds it from (seed, frame index)).
         size: image (width, height) in pixels.
+        weathers: None for the world's own weather (clear, overcast, rain); else the scene's weather is
+            drawn uniformly from these names (`REQUESTABLE_WEATHERS`). Every other draw of the scene is
+            the same whatever `weathers`, so a scene can be seen in clear air and in fog.
     """
     width, height = int(size[0]), int(size[1])
     timeofday = str(rng.choice(TIMES_OF_DAY, p=[0.55, 0.2, 0.25]))
@@ -414,8 +425,17 @@ def sample_scene(rng: np.random.Generator, size: tuple[int, int] = KITTI_SIZE) -
     trees = _trees(rng, layout)
     poles = _poles(rng, layout)
     skyline = tuple(round(float(v), 3) for v in rng.uniform(0.0, 1.0, 24))
-    clouds = float(rng.uniform(*{"clear": (0.0, 0.45), "overcast": (0.6, 0.95), "rain": (0.75, 1.0)}[weather]))
+    clouds = float(rng.uniform(*_CLOUDS[weather]))
+    texture_seed = int(rng.integers(0, 2**31 - 1))
+    fog_visibility = 0.0
+    if weathers is not None:
+        # a stream of its own, so the world's draws above stay those of the default
+        own = np.random.default_rng([texture_seed, 0xF06])
+        weather = str(weathers[int(own.integers(len(weathers)))])
+        if weather == "foggy":
+            weather, fog_visibility = "overcast", round(float(own.uniform(*FOG_VISIBILITY)), 2)
+        clouds = float(own.uniform(*_CLOUDS[weather]))
     return SceneParams(width, height, timeofday, weather, exposure, noise, motion_blur, blur_angle, lanes, ego_lane,
                        lane_width, sidewalk, road_tint, sun, tuple(objects), tuple(buildings), tuple(trees),
-                       tuple(poles), int(rng.integers(0, 2**31 - 1)), skyline, round(cross_street, 2),
-                       round(clouds, 3))
+                       tuple(poles), texture_seed, skyline, round(cross_street, 2), round(clouds, 3),
+                       fog_visibility)

@@ -1,5 +1,5 @@
 """From the drawn scene to the camera's image: grain, weather, light at dusk and night, exposure,
-rain, motion blur and sensor noise, in that order (noise comes after the blur, as in a camera)."""
+fog, rain, motion blur and sensor noise, in that order (noise comes after the blur, as in a camera)."""
 
 from __future__ import annotations
 
@@ -85,6 +85,25 @@ def _motion_kernel(length: float, angle_degrees: float) -> np.ndarray:
     return kernel / kernel.sum()
 
 
+# Airlight (BGR, before exposure) of fog by time of day: what an infinitely deep fog looks like.
+_AIRLIGHT = {"day": (200.0, 200.0, 196.0), "dusk": (120.0, 118.0, 122.0), "night": (26.0, 28.0, 32.0)}
+# Koschmieder: the contrast of a black object at the meteorological visibility V is 2 %: exp(-beta V) = 0.02.
+_KOSCHMIEDER = -math.log(0.02)
+
+
+def fog(canvas: Canvas, image: np.ndarray, exposure: float) -> np.ndarray:
+    """Attenuate (H, W, 3) float32 `image` by the fog between the camera and each pixel's surface.
+
+    I = J t + A (1 - t) with transmission t = exp(-beta d), d the distance along the ray
+    (`Canvas.depth`) and beta = 3.912 / visibility (Koschmieder's law).
+    """
+    p = canvas.params
+    beta = _KOSCHMIEDER / p.fog_visibility
+    transmission = np.exp(-beta * canvas.depth()).astype(np.float32)[..., None]
+    airlight = np.array(_AIRLIGHT[p.timeofday], np.float32) * np.float32(exposure)
+    return image * transmission + airlight * (1.0 - transmission)
+
+
 def expose(canvas: Canvas, rng: np.random.Generator) -> np.ndarray:
     """The final (H, W, 3) uint8 BGR image of a drawn canvas."""
     p = canvas.params
@@ -112,6 +131,8 @@ def expose(canvas: Canvas, rng: np.random.Generator) -> np.ndarray:
             image = cv2.max(image, _emissive(canvas) * exposure)
         if canvas.glow:
             cv2.scaleAdd(_glow(canvas), float(exposure), image, dst=image)
+    if p.fog_visibility > 0:
+        image = fog(canvas, image, float(exposure))
     if p.weather == "rain":
         streaks = np.zeros((h, w), np.uint8)
         n = int(0.0012 * w * h)

@@ -83,6 +83,8 @@ def road(canvas: Canvas, rng: np.random.Generator) -> None:
     verge = (60, 100, 95) if rng.random() < 0.5 else (70, 120, 80)
     horizon = int(round(cam.cy))
     canvas.image[horizon:] = bgr(verge)
+    canvas.on("ground")
+    canvas.mark(lambda buffer, code: buffer.__setitem__(slice(max(0, horizon), None), code))
     asphalt = scaled((95, 92, 90), p.road_tint * (0.8 if p.weather == "rain" else 1.0))
     pavement, kerb, white = (150, 150, 148), (185, 185, 185), (225, 228, 230)
     gap = None if p.cross_street <= 0 else (p.cross_street - 5.0, p.cross_street + 5.0)
@@ -132,7 +134,9 @@ def buildings(canvas: Canvas) -> None:
             depth = b.x + b.side * 12.0
             end = project(cam, ground(np.array([b.x, b.x, depth, depth]), np.array([b.z0] * 4),
                                         np.array([0, b.height, b.height, 0])))
+            canvas.on("z", b.z0)
             canvas.poly(end, scaled(b.colour, 0.75))
+        canvas.on("x", b.x)
         canvas.poly(facade, scaled(b.colour, 1.0 + 0.15 * b.side * p.sun))
         storey = b.height / (b.floors + 0.3)
         bay = (b.z1 - b.z0) / b.columns
@@ -160,6 +164,7 @@ def tree(canvas: Canvas, tree, rng: np.random.Generator) -> None:
     trunk_top = tree.height - 1.2 * tree.crown
     trunk = project(cam, ground(np.array([tree.x - 0.15, tree.x - 0.15, tree.x + 0.15, tree.x + 0.15]),
                                   np.full(4, tree.z), np.array([0, trunk_top, trunk_top, 0])))
+    canvas.on("z", tree.z)
     canvas.poly(trunk, (40, 60, 80), OCCLUDER)
     centre = tree.height - tree.crown
     for k in range(5):
@@ -172,6 +177,7 @@ def tree(canvas: Canvas, tree, rng: np.random.Generator) -> None:
         rr = int(round(r * SCALE))
         cv2.circle(canvas.image, c, rr, bgr(colour), -1, cv2.LINE_8, SHIFT)
         cv2.circle(canvas.ids, c, rr, OCCLUDER, -1, cv2.LINE_8, SHIFT)
+        canvas.mark(lambda buffer, code, c=c, rr=rr: cv2.circle(buffer, c, rr, code, -1, cv2.LINE_8, SHIFT))
 
 
 def pole(canvas: Canvas, pole) -> None:
@@ -180,6 +186,7 @@ def pole(canvas: Canvas, pole) -> None:
     uv = project(cam, ground(np.array([pole.x - r, pole.x - r, pole.x + r, pole.x + r]), np.full(4, pole.z),
                                np.array([0, pole.height, pole.height, 0])))
     colour = (110, 110, 115) if pole.lamp else (60, 60, 200) if pole.x > 0 else (160, 160, 160)
+    canvas.on("z", pole.z)
     canvas.poly(uv, colour, OCCLUDER)
     if not pole.lamp:
         return

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from dqi._util.files import atomic_path, write_atomic
 from dqi.errors import ConfigError, DataError
 from dqi.synth.render import ObjectLabel, render_scene
-from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
+from dqi.synth.scene import KITTI_SIZE, REQUESTABLE_WEATHERS, Camera, SceneParams, sample_scene
 
 GENERATOR_VERSION = "4"  # bump when the same (seed, index, size) would draw a different frame
 # zlib level 1, Huffman coding only, one row filter (Average) instead of trying all five per row:
@@ -34,10 +34,13 @@ def frame_id(index: int) -> str:
     return f"{index:06d}"
 
 
-def synthesize(index: int, seed: int, size: tuple[int, int] = KITTI_SIZE
+def synthesize(index: int, seed: int, size: tuple[int, int] = KITTI_SIZE, weathers: tuple[str, ...] | None = None
                ) -> tuple[np.ndarray, list[ObjectLabel], SceneParams]:
-    """Frame `index` of the world `seed`: (H, W, 3) uint8 BGR image, its labels and parameters."""
-    params = sample_scene(np.random.default_rng([int(seed), int(index)]), size)
+    """Frame `index` of the world `seed`: (H, W, 3) uint8 BGR image, its labels and parameters.
+
+    `weathers`: None for the world's own weather, else the names to draw it from (`sample_scene`).
+    """
+    params = sample_scene(np.random.default_rng([int(seed), int(index)]), size, weathers)
     image, labels = render_scene(params)
     return image, labels, params
 
@@ -56,21 +59,22 @@ def _paths(out: Path, index: int) -> tuple[Path, Path, Path]:
     return out / "image_2" / f"{name}.png", out / "label_2" / f"{name}.txt", out / "calib" / f"{name}.txt"
 
 
-def _row(index: int, params: SceneParams, kinds: list[str]) -> dict[str, object]:
-    return {"frame_id": frame_id(index), **params.attributes(),
+def _row(index: int, params: SceneParams, kinds: list[str], weathers) -> dict[str, object]:
+    fog = {} if weathers is None or "foggy" not in weathers else {"fog_visibility": params.fog_visibility}
+    return {"frame_id": frame_id(index), **params.attributes(), **fog,
             "n_objects": sum(kind != "DontCare" for kind in kinds), "n_dontcare": kinds.count("DontCare")}
 
 
-def _make_frame(job: tuple[str, int, int, tuple[int, int]]) -> dict[str, object]:
-    out, index, seed, size = job
+def _make_frame(job: tuple[str, int, int, tuple[int, int], tuple[str, ...] | None]) -> dict[str, object]:
+    out, index, seed, size, weathers = job
     out = Path(out)
     image_path, label_path, calib_path = _paths(out, index)
     try:
         if image_path.exists() and label_path.exists() and calib_path.exists():  # done by an earlier run
-            params = sample_scene(np.random.default_rng([seed, index]), size)
+            params = sample_scene(np.random.default_rng([seed, index]), size, weathers)
             kinds = [line.split(" ", 1)[0] for line in label_path.read_text().splitlines() if line.strip()]
-            return _row(index, params, kinds)
-        image, labels, params = synthesize(index, seed, size)
+            return _row(index, params, kinds, weathers)
+        image, labels, params = synthesize(index, seed, size, weathers)
         ok, png = cv2.imencode(".png", image, _PNG)
         assert ok, "PNG encoding of a uint8 image cannot fail"
         write_atomic(calib_path, calib_text(params.camera).encode())
@@ -78,16 +82,18 @@ def _make_frame(job: tuple[str, int, int, tuple[int, int]]) -> dict[str, object]
         write_atomic(image_path, png.tobytes())
     except OSError as error:
         raise DataError(f"cannot write frame {frame_id(index)}: {error}", error.filename or str(out)) from None
-    return _row(index, params, [label.kind for label in labels])
+    return _row(index, params, [label.kind for label in labels], weathers)
 
 
 def _init_worker() -> None:
     cv2.setNumThreads(1)  # one process per core already
 
 
-def _check_manifest(out: Path, seed: int, size: tuple[int, int]) -> None:
+def _check_manifest(out: Path, seed: int, size: tuple[int, int], weathers: tuple[str, ...] | None) -> None:
     manifest = out / "synth.json"
     wanted = {"generator": "dqi.synth", "version": GENERATOR_VERSION, "seed": seed, "size": list(size)}
+    if weathers is not None:
+        wanted["weather"] = list(weathers)
     if manifest.exists():
         try:
             found = json.loads(manifest.read_text())
@@ -102,12 +108,14 @@ def _check_manifest(out: Path, seed: int, size: tuple[int, int]) -> None:
 
 
 def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = KITTI_SIZE, workers: int = 1,
-             progress: bool = True) -> list[dict[str, object]]:
+             progress: bool = True, weathers: tuple[str, ...] | None = None) -> list[dict[str, object]]:
     """Write `n` scenes to `out` in KITTI layout, skipping frames already complete.
 
     Writes `image_2/NNNNNN.png`, `label_2/NNNNNN.txt` (15 KITTI fields), `calib/NNNNNN.txt`,
     `attributes.csv` (one row per frame: `frame_id` and the scene parameters) and `synth.json`
-    (seed, size, generator version; a rerun with other values is refused).
+    (seed, size, generator version; a rerun with other values is refused). `weathers`: None for the
+    world's own weather, else names of `REQUESTABLE_WEATHERS` ("foggy": fog rendered by depth) to draw
+    each scene's weather from; everything else about the scene is the same as without it.
 
     Returns:
         The attribute rows, in frame order.
@@ -121,6 +129,11 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
         raise ConfigError(f"size must be between 32x16 and 8192x8192 pixels, got {width}x{height}")
     if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
         raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    if weathers is not None:
+        weathers = tuple(weathers)
+        unknown = [name for name in weathers if name not in REQUESTABLE_WEATHERS]
+        if unknown or not weathers:
+            raise ConfigError(f"weather must be names of {', '.join(REQUESTABLE_WEATHERS)}, got {list(weathers)}")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out} exists and is not a folder")
@@ -131,8 +144,8 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
                 stale.unlink()
     except OSError as error:
         raise DataError(f"cannot create the output folders: {error}", str(out)) from None
-    _check_manifest(out, int(seed), (width, height))
-    jobs = [(str(out), index, int(seed), (width, height)) for index in range(n)]
+    _check_manifest(out, int(seed), (width, height), weathers)
+    jobs = [(str(out), index, int(seed), (width, height), weathers) for index in range(n)]
     bar = tqdm(total=n, desc="dqi synth", unit="scene", disable=not progress)
     rows: Iterable[dict[str, object]]
     if workers == 1 or n <= 1:
