@@ -7,6 +7,11 @@
 The ONNX file's metadata (written by `dqi export`) gives the preprocessing settings, so images are
 prepared exactly as in training. A run directory or .pt checkpoint is accepted too; then (and only
 then) torch is imported.
+
+Closed-form models (`dqi.inference.linear`: `saliency`, `online-dqi`, `confidence`) name the online
+features they are a function of (metadata `dqi.features`, or `linear.json` in their run folder); the
+predictor computes those itself (`dqi.inference.features`), from the frames and, where a feature needs
+it, the detector's boxes: `predictor.predict(frames, detections=[boxes, ...])`.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ __all__ = ["Predictor", "PredictorRecipe", "STAGES"]
 STAGES = ("resize", "superpixels", "features", "network")
 
 _REQUIRED = ("dqi.preprocess", "dqi.model_name", "dqi.definition_version", "dqi.inputs")
+_REQUIRED_LINEAR = ("dqi.features", "dqi.model_name", "dqi.definition_version")
 
 
 @dataclass(frozen=True)
@@ -65,11 +71,33 @@ class Predictor:
             raise DataError("model file not found", self.path)
         self._torch_model = None
         self._session = None
+        self._linear = None
         self.metadata: dict[str, str] = {}
-        if self.path.is_dir() or self.path.suffix in (".pt", ".pth"):
+        self.features: tuple[str, ...] | None = None  # closed-form models: the online features they need
+        self.target = "dqi"
+        self._threads = threads
+        from dqi.inference.linear import LINEAR_FILE
+
+        if self.path.is_dir() and (self.path / LINEAR_FILE).is_file() or self.path.name == LINEAR_FILE:
+            self._open_linear()
+        elif self.path.is_dir() or self.path.suffix in (".pt", ".pth"):
             self._open_checkpoint()
         else:
             self._open_onnx(threads)
+
+    @property
+    def needs_detections(self) -> bool:
+        """Whether `predict` needs the detector's boxes of each frame."""
+        from dqi.inference.features import needs_detections
+
+        return self.features is not None and needs_detections(self.features)
+
+    def _open_linear(self) -> None:
+        from dqi.inference.linear import load_linear
+
+        self._linear = load_linear(self.path)
+        self.features, self.target = self._linear.features, self._linear.target
+        self.model_name, self.preset, self.preprocess_config = self._linear.name, "", None
 
     def _open_onnx(self, threads: int | None) -> None:
         import onnxruntime as ort
@@ -82,14 +110,13 @@ class Predictor:
         except Exception as error:  # onnxruntime raises its own exception types for bad files
             raise DataError(f"not a readable ONNX model: {error}", self.path) from error
         meta = dict(self._session.get_modelmeta().custom_metadata_map)
+        if "dqi.features" in meta:
+            return self._open_linear_onnx(meta)
         missing = [key for key in _REQUIRED if key not in meta]
         if missing:
             raise DataError(f"ONNX model lacks dqi metadata {', '.join(missing)}: export it with `dqi export`",
                             self.path)
-        if meta["dqi.definition_version"] != dqi.DQI_DEFINITION_VERSION:
-            raise DataError(f"model learned DQI definition version {meta['dqi.definition_version']}, this dqi "
-                            f"computes version {dqi.DQI_DEFINITION_VERSION}: re-train or use a matching dqi",
-                            self.path)
+        self._check_version(meta)
         try:
             self.preprocess_config = PreprocessConfig.from_dict(json.loads(meta["dqi.preprocess"]))
             names = json.loads(meta["dqi.inputs"])
@@ -98,8 +125,35 @@ class Predictor:
         self.metadata = meta
         self.model_name = meta["dqi.model_name"]
         self.preset = meta.get("dqi.preset", "")
+        self.target = meta.get("dqi.target", "dqi")
         self._names = names
         self._check_graph()
+
+    def _check_version(self, meta: dict[str, str]) -> None:
+        if meta["dqi.definition_version"] != dqi.DQI_DEFINITION_VERSION:
+            raise DataError(f"model learned DQI definition version {meta['dqi.definition_version']}, this dqi "
+                            f"computes version {dqi.DQI_DEFINITION_VERSION}: re-train or use a matching dqi",
+                            self.path)
+
+    def _open_linear_onnx(self, meta: dict[str, str]) -> None:
+        from dqi.inference.features import check_names
+
+        missing = [key for key in _REQUIRED_LINEAR if key not in meta]
+        if missing:
+            raise DataError(f"ONNX model lacks dqi metadata {', '.join(missing)}: export it with `dqi export`",
+                            self.path)
+        self._check_version(meta)
+        try:
+            self.features = check_names(json.loads(meta["dqi.features"]))
+        except (ValueError, TypeError) as error:
+            raise DataError(f"bad dqi metadata dqi.features: {error}", self.path) from error
+        graph = {item.name: item.shape[1:] for item in self._session.get_inputs()}
+        if set(graph) != {"features"} or graph["features"] != [len(self.features)]:
+            raise DataError(f"ONNX inputs {graph} do not match its {len(self.features)} dqi.features", self.path)
+        self.metadata = meta
+        self.model_name, self.preset, self.preprocess_config = meta["dqi.model_name"], "", None
+        self.target = meta.get("dqi.target", "dqi")
+        self._names = ["features"]
 
     def _check_graph(self) -> None:
         """The graph's inputs must be what the metadata's preprocessing makes."""
@@ -130,10 +184,16 @@ class Predictor:
         self.model_name = config.name
         self.preset = config.preset or ""
 
-    def prepare(self, images_bgr: list[np.ndarray], timings: dict[str, float] | None = None) -> dict[str, np.ndarray]:
-        """The batched network inputs of BGR uint8 (H, W, 3) frames (see dqi.inference.preprocess)."""
+    def prepare(self, images_bgr: list[np.ndarray], timings: dict[str, float] | None = None,
+                detections: list | None = None) -> dict[str, np.ndarray]:
+        """The batched network inputs of BGR uint8 (H, W, 3) frames (see dqi.inference.preprocess).
+
+        `detections`: one `Boxes` per frame, for closed-form models whose features need them.
+        """
         if len(images_bgr) == 0:
             raise DataError("no images to predict")
+        if self.features is not None:
+            return self._prepare_features(images_bgr, timings, detections)
         samples = []
         for index, image in enumerate(images_bgr):
             if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
@@ -142,8 +202,23 @@ class Predictor:
             samples.append(preprocess(image, self.preprocess_config, timings, bgr=True))
         return stack(samples)
 
+    def _prepare_features(self, images_bgr, timings, detections) -> dict[str, np.ndarray]:
+        from dqi.inference.features import compute_features
+
+        if self.needs_detections and (detections is None or len(detections) != len(images_bgr)):
+            raise DataError(f"{self.model_name} needs the detector's boxes of every frame (features "
+                            f"{', '.join(self.features)}): pass --detections FILE or --detector SPEC")
+        start = time.perf_counter()
+        rows = [compute_features(self.features, image, None if detections is None else detections[index],
+                                 threads=self._threads) for index, image in enumerate(images_bgr)]
+        if timings is not None:
+            timings["features"] = timings.get("features", 0.0) + time.perf_counter() - start
+        return {"features": np.stack(rows).astype(np.float32)}
+
     def run_network(self, batch: dict[str, np.ndarray]) -> np.ndarray:
         """The network on prepared inputs: dict of (B, ...) arrays -> (B,) float32."""
+        if self._linear is not None:
+            return self._linear.predict(batch["features"].astype(np.float64)).astype(np.float32)
         if self._session is not None:
             return self._session.run(["dqi"], {name: batch[name] for name in self._names})[0].astype(np.float32)
         torch = self._torch
@@ -151,14 +226,15 @@ class Predictor:
             tensors = {key: torch.from_numpy(value) for key, value in batch.items()}
             return self._torch_model(tensors).float().numpy()
 
-    def predict(self, images_bgr: list[np.ndarray]) -> np.ndarray:
-        """Predicted DQI of each BGR uint8 (H, W, 3) frame, (B,) float32."""
-        return self.run_network(self.prepare(images_bgr))
+    def predict(self, images_bgr: list[np.ndarray], detections: list | None = None) -> np.ndarray:
+        """Predicted target (DQI by default) of each BGR uint8 (H, W, 3) frame, (B,) float32."""
+        return self.run_network(self.prepare(images_bgr, detections=detections))
 
-    def predict_timed(self, images_bgr: list[np.ndarray]) -> tuple[np.ndarray, dict[str, float]]:
+    def predict_timed(self, images_bgr: list[np.ndarray], detections: list | None = None
+                      ) -> tuple[np.ndarray, dict[str, float]]:
         """Like `predict`, plus the seconds spent in each of `STAGES` for the whole batch."""
         timings = dict.fromkeys(STAGES, 0.0)
-        batch = self.prepare(images_bgr, timings)
+        batch = self.prepare(images_bgr, timings, detections)
         start = time.perf_counter()
         out = self.run_network(batch)
         timings["network"] = time.perf_counter() - start
