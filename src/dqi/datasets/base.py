@@ -78,6 +78,27 @@ def image_size(path: Path) -> tuple[int, int]:
         return 0, 0
 
 
+def image_inside(root: Path, name: str, path: Path | str, where: str) -> Path:
+    """`root / name`, resolved; DataError (naming the annotation file and the entry) when it leaves `root`.
+
+    Annotation files are untrusted: a `file_name` of "../../secret.png" or an absolute path must not make
+    a command read, store or draw a file outside the dataset's image folder.
+    """
+    base = Path(root).resolve()
+    target = (base / name).resolve()
+    if not target.is_relative_to(base):
+        raise DataError(f"{where}: image {name!r} lies outside the image folder {base}", path)
+    return target
+
+
+def image_dimension(entry, key: str, path: Path, index: int, what: str = "entry") -> int:
+    """A positive `width`/`height` of an annotation file's image entry (0 would turn off box checks)."""
+    value = field(entry, key, path, index, int, what)
+    if value < 1:
+        raise DataError(f"{what} {index} has {key} {value}; an image is at least 1 pixel", path)
+    return value
+
+
 def number(text, path: Path | str, line: int | None, what: str, where: str = "") -> float:
     """A finite float from a text or JSON field, else DataError."""
     if isinstance(text, bool):

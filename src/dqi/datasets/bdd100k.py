@@ -12,7 +12,17 @@ import math
 from functools import partial
 from pathlib import Path
 
-from dqi.datasets.base import Dataset, check_box, field, image_size, make_ground_truth, number, read_json, split_spec
+from dqi.datasets.base import (
+    Dataset,
+    check_box,
+    field,
+    image_inside,
+    image_size,
+    make_ground_truth,
+    number,
+    read_json,
+    split_spec,
+)
 from dqi.datasets.classmap import DONTCARE, ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
@@ -56,9 +66,9 @@ def open_bdd100k(spec: str, class_map: ClassMap) -> Dataset:
         if not isinstance(labels, list):
             raise DataError(f"frame {index} ({name}): labels is not a list", labels_path)
         raw_labels[frame_id] = (index, name, labels)
-        image_path = images / name
+        image_path = image_inside(images, name, labels_path, f"frame {index}")
         width, height = image_size(image_path)
-        frames.append(Frame(frame_id=frame_id, image_path=str(image_path.resolve()), width=width, height=height,
+        frames.append(Frame(frame_id=frame_id, image_path=str(image_path), width=width, height=height,
                             relative_path=name, attributes=values))
     return Dataset("bdd100k", images.resolve(), frames, partial(_load, raw_labels, labels_path, class_map),
                    attribute_names=tuple(key for key in FRAME_ATTRIBUTES if key in names_seen))

@@ -12,7 +12,17 @@ from collections import defaultdict
 from functools import partial
 from pathlib import Path
 
-from dqi.datasets.base import Dataset, check_box, field, make_ground_truth, number, read_json, split_spec
+from dqi.datasets.base import (
+    Dataset,
+    check_box,
+    field,
+    image_dimension,
+    image_inside,
+    make_ground_truth,
+    number,
+    read_json,
+    split_spec,
+)
 from dqi.datasets.classmap import ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
@@ -48,9 +58,10 @@ def open_coco(spec: str, class_map: ClassMap) -> Dataset:
     for index, entry in enumerate(data["images"]):
         image_id = field(entry, "id", path, index, int, "image")
         file_name = field(entry, "file_name", path, index, str, "image")
-        width = field(entry, "width", path, index, int, "image")
-        height = field(entry, "height", path, index, int, "image")
-        frames.append(Frame(frame_id=str(image_id), image_path=str((images / file_name).resolve()), width=width,
+        width = image_dimension(entry, "width", path, index, "image")
+        height = image_dimension(entry, "height", path, index, "image")
+        image_path = image_inside(images, file_name, path, f"image {index}")
+        frames.append(Frame(frame_id=str(image_id), image_path=str(image_path), width=width,
                             height=height, relative_path=file_name))
     known = {frame.frame_id for frame in frames}
     if len(known) != len(frames):

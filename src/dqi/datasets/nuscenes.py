@@ -32,6 +32,8 @@ from dqi.datasets.base import (
     camera_of,
     check_box,
     field,
+    image_dimension,
+    image_inside,
     image_size,
     make_ground_truth,
     number,
@@ -105,9 +107,9 @@ def open_nuscenes(spec: str, class_map: ClassMap) -> Dataset:
     conditions = {} if tables is None else _frame_conditions(tables, path, set(filenames))
     frames = []
     for token, filename in filenames.items():
-        image_path = dataroot / filename
+        image_path = image_inside(dataroot, filename, path, f"sample_data {token}")
         width, height = image_size(image_path)
-        frames.append(Frame(frame_id=token, image_path=str(image_path.resolve()), width=width, height=height,
+        frames.append(Frame(frame_id=token, image_path=str(image_path), width=width, height=height,
                             relative_path=filename,
                             attributes={"camera": camera_of(filename), **conditions.get(token, {})}))
     names = ("camera",) if tables is None else ("camera", "timeofday", "weather")
@@ -251,9 +253,10 @@ def open_nuimages(spec: str, class_map: ClassMap) -> Dataset:
             continue  # sweeps: unannotated frames around each key frame
         token = field(entry, "token", sample_data_path, index, str)
         filename = field(entry, "filename", sample_data_path, index, str)
-        width = field(entry, "width", sample_data_path, index, int)
-        height = field(entry, "height", sample_data_path, index, int)
-        frames.append(Frame(frame_id=token, image_path=str((dataroot / filename).resolve()), width=width,
+        width = image_dimension(entry, "width", sample_data_path, index)
+        height = image_dimension(entry, "height", sample_data_path, index)
+        image_path = image_inside(dataroot, filename, sample_data_path, f"entry {index}")
+        frames.append(Frame(frame_id=token, image_path=str(image_path), width=width,
                             height=height, relative_path=filename, attributes={"camera": camera_of(filename)}))
     known = {frame.frame_id for frame in frames}
     if len(known) != len(frames):
