@@ -1,0 +1,86 @@
+"""How well a per-frame score flags the frames where the detector fails: torch-free.
+
+A predictor of detection quality raises an alarm when its score is LOW. With `failing` the frames
+whose real accuracy is bad (e.g. per-frame F1 < 0.5), `flag_metrics(score, failing)` gives
+
+- `auroc`: area under the ROC of (false-alarm rate, detection rate), ties counted half
+  (= `sklearn.metrics.roc_auc_score(failing, -score)`);
+- `auprc`: average precision of the alarms, sum over thresholds of (R_n - R_n-1) P_n
+  (= `sklearn.metrics.average_precision_score(failing, -score)`);
+- `fpr_at_95tpr`: the false-alarm rate of the highest threshold that catches >= 95 % of failing frames;
+- `threshold_at_5fpr`, `tpr_at_5fpr`: the operating point of at most 5 % false alarms (the largest
+  threshold within that budget) and the share of failing frames it catches.
+
+`bootstrap(score, failing, ...)` gives percentile intervals of each by resampling frames (seeded).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dqi.errors import DataError
+from dqi.monitor.operating_points import auroc as _roc_area
+from dqi.monitor.operating_points import roc_table
+
+__all__ = ["FLAG_METRICS", "flag_metrics", "bootstrap"]
+
+FLAG_METRICS = ("auroc", "auprc", "fpr_at_95tpr", "threshold_at_5fpr", "tpr_at_5fpr")
+
+
+def _checked(score, failing) -> tuple[np.ndarray, np.ndarray]:
+    score = np.asarray(score, np.float64)
+    failing = np.asarray(failing, bool)
+    if score.ndim != 1 or score.shape != failing.shape:
+        raise DataError(f"score {score.shape} and failing {failing.shape} must be vectors of one length")
+    if not np.isfinite(score).all():
+        raise DataError("scores must be finite")
+    return score, failing
+
+
+def average_precision(score: np.ndarray, failing: np.ndarray) -> float:
+    """Average precision of alarms raised below a threshold (higher score = better frame)."""
+    order = np.argsort(score, kind="stable")  # most alarming first
+    sorted_score, hits = score[order], failing[order]
+    # one operating point per distinct score: the last index of each run of ties
+    last = np.r_[np.flatnonzero(np.diff(sorted_score) != 0), len(score) - 1]
+    tp = np.cumsum(hits)[last]
+    alarms = last + 1
+    recall = tp / max(1, int(failing.sum()))
+    precision = tp / alarms
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+def flag_metrics(score, failing, *, target_tpr: float = 0.95, target_fpr: float = 0.05) -> dict[str, float]:
+    """The `FLAG_METRICS` of a score (N,) against failing frames (N,) bool; both classes must occur."""
+    score, failing = _checked(score, failing)
+    table = roc_table(score, failing)
+    fpr = table["false_alarm_rate"].to_numpy()
+    tpr = table["detection_rate"].to_numpy()
+    caught = np.flatnonzero(tpr >= target_tpr - 1e-12)
+    within = np.flatnonzero(fpr <= target_fpr + 1e-12)[-1]  # the first row (no alarm) always qualifies
+    return {"auroc": _roc_area(table), "auprc": average_precision(score, failing),
+            "fpr_at_95tpr": float(fpr[caught[0]]), "threshold_at_5fpr": float(table["threshold"].iloc[within]),
+            "tpr_at_5fpr": float(tpr[within])}
+
+
+def bootstrap(score, failing, *, resamples: int = 1000, seed: int = 0, level: float = 0.95,
+              names: tuple[str, ...] = ("auroc", "auprc", "fpr_at_95tpr")) -> dict[str, tuple[float, float]]:
+    """Percentile intervals of `names` over `resamples` resamplings of the frames with replacement.
+
+    Resamples that happen to hold only one class are drawn again (they have no ROC).
+    """
+    score, failing = _checked(score, failing)
+    if failing.all() or not failing.any():
+        raise DataError("bootstrap needs failing and passing frames")
+    rng = np.random.default_rng(seed)
+    values: dict[str, list[float]] = {name: [] for name in names}
+    n = len(score)
+    while len(values[names[0]]) < resamples:
+        pick = rng.integers(0, n, n)
+        if failing[pick].all() or not failing[pick].any():
+            continue
+        metrics = flag_metrics(score[pick], failing[pick])
+        for name in names:
+            values[name].append(metrics[name])
+    tail = 100 * (1 - level) / 2
+    return {name: (float(np.percentile(v, tail)), float(np.percentile(v, 100 - tail))) for name, v in values.items()}
