@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import json
 from pathlib import Path
 
@@ -18,6 +19,20 @@ LINES_000001 = [
     "Misc 0.00 1 1.00 10.00 20.00 30.00 40.00 1.0 1.0 1.0 1.0 1.0 10.0 0.0",
     "Person_sitting 0.00 1 1.00 100.00 150.00 120.00 170.00 1.0 1.0 1.0 1.0 1.0 10.0 0.0",
 ]
+
+
+def cut_writes_short(monkeypatch, name: str) -> None:
+    """Every later `Path.write_text` of a file whose name contains `name` (its temporary twin included)
+    writes half its text, then fails as a full disk does: what a kill in the middle of the write leaves."""
+    real = Path.write_text
+
+    def half_then_fail(self, data, *args, **kwargs):
+        if name not in self.name:
+            return real(self, data, *args, **kwargs)
+        real(self, data[: len(data) // 2], *args, **kwargs)
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_text", half_then_fail)
 
 
 def write_image(path, width, height):

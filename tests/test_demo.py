@@ -64,4 +64,4 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 11
     # Other settings in the same folder would mix stale steps with new ones: refused.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY, "--epochs", "2"]) == 2
-    assert "epochs: 1 -> 2" in capsys.readouterr().err
+    assert "demo.json was written with other settings (epochs: [1] now [2])" in capsys.readouterr().err

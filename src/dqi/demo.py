@@ -27,6 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from dqi._util.files import write_atomic
+from dqi._util.journal import check_manifest
 from dqi.errors import ConfigError, DQIError
 
 
@@ -83,8 +85,8 @@ class _Steps:
             print(f"[demo] {name}: done before, skipped", flush=True)
             return
         print(f"[demo] {name}: {line}", flush=True)
-        with open(self.log, "a") as handle:
-            handle.write(line + "\n")
+        before = self.log.read_text(encoding="utf-8") if self.log.is_file() else ""
+        write_atomic(self.log, before + line + "\n")  # rewritten whole: a kill never leaves half a line
         start = time.perf_counter()
         code = main(argv)
         seconds = time.perf_counter() - start
@@ -165,20 +167,7 @@ def _check_manifest(out: Path, config: DemoConfig) -> None:
     import dataclasses
 
     wanted = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "workers")}
-    path = out / "demo.json"
-    if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except ValueError:
-            raise ConfigError(f"{path} is not valid JSON; delete it or choose another --out") from None
-        changed = sorted(k for k in wanted if old.get(k) != wanted[k])
-        if changed:
-            raise ConfigError(f"{out} holds a demo made with other settings ("
-                              + ", ".join(f"{k}: {old.get(k)!r} -> {wanted[k]!r}" for k in changed)
-                              + "); choose another --out or delete the folder")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(wanted, indent=2))
+    check_manifest(out / "demo.json", wanted, "choose another --out or delete the folder")
 
 
 def _synth_done(world: Path, scenes: int) -> bool:
@@ -188,7 +177,7 @@ def _synth_done(world: Path, scenes: int) -> bool:
 def _write_timings(out: Path, timings: list[tuple[str, float, str]], total: float) -> None:
     lines = ["step,seconds,status", *(f"{name},{seconds:.1f},{status}" for name, seconds, status in timings),
              f"total,{total:.1f},"]
-    (out / "timings.csv").write_text("\n".join(lines) + "\n")
+    write_atomic(out / "timings.csv", "\n".join(lines) + "\n")
 
 
 def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float) -> str:

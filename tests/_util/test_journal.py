@@ -1,4 +1,4 @@
-"""dqi.journal: the JSON Lines journal of `dqi detect` and `dqi predict` survives a kill mid-line."""
+"""dqi._util.journal: the journals of the resumable commands survive a kill mid-write; other settings are refused."""
 
 from __future__ import annotations
 
@@ -54,3 +54,59 @@ def test_bad_journals_are_refused_with_the_line(tmp_path):
     with pytest.raises(DataError, match="malformed journal line") as error:
         journal.read(path, HEADER, "dqi_test_journal")
     assert error.value.line == 2
+
+
+def test_a_journal_without_a_header_line(tmp_path):
+    """`dqi artifacts`' flavour: records only, the settings in a manifest beside them."""
+    path = tmp_path / "frames.jsonl"
+    assert journal.read_records(path) == []
+    with journal.open_append(path, None) as handle:
+        journal.append(handle, [{"frame": 0}])
+    path.write_text(path.read_text() + '{"frame": 1, "dq')  # killed in the middle of a line
+    with journal.open_append(path, None) as handle:
+        journal.append(handle, [{"frame": 1}])
+    assert path.read_text() == '{"frame": 0}\n{"frame": 1}\n'
+    assert journal.read_records(path) == [(1, {"frame": 0}), (2, {"frame": 1})]
+    path.write_text('{"frame": 0}\n"text"\n')
+    with pytest.raises(DataError, match=r"not a JSON object\); start over") as error:
+        journal.read_records(path, fix="start over")
+    assert error.value.line == 2
+
+
+def test_manifests_are_written_once_and_refuse_other_settings(tmp_path):
+    path = tmp_path / "run" / "settings.json"
+    journal.check_manifest(path, {"seed": 1, "size": (4, 2)}, "choose another --out", write=False)
+    assert not path.exists()  # only checked
+    journal.check_manifest(path, {"seed": 1, "size": (4, 2)}, "choose another --out")
+    assert journal.read_manifest(path) == {"seed": 1, "size": [4, 2]}
+    journal.check_manifest(path, {"seed": 1, "size": [4, 2]})  # the same settings, as JSON reads them back
+    with pytest.raises(ConfigError, match=r"settings.json was written with other settings \(seed, size: "
+                                          r"\[1, \[4, 2\]\] now \[2, \[4, 2, 1\]\]\); choose another --out"):
+        journal.check_manifest(path, {"seed": 2, "size": [4, 2, 1]}, "choose another --out")
+    path.write_text("{not json")
+    with pytest.raises(DataError, match="unreadable settings file") as error:
+        journal.check_manifest(path, {"seed": 1})
+    assert error.value.path == str(path)
+
+
+def test_chunk_journal_keeps_whole_chunks_in_order(tmp_path):
+    pd = pytest.importorskip("pandas")
+    chunks = journal.ChunkJournal(tmp_path / "labels.parquet.partial", fix="use --overwrite")
+    chunks.check({"settings_hash": "a"})  # nothing there yet: nothing to refuse, nothing written
+    assert not chunks.folder.exists() and chunks.read() == []
+    chunks.start({"settings_hash": "a"})
+    chunks.append(pd.DataFrame({"frame_id": ["0", "1"], "dqi": [1.5, 2.5]}))
+    chunks.append(pd.DataFrame({"frame_id": [], "dqi": []}))  # nothing to write
+    chunks.append(pd.DataFrame({"frame_id": ["2"], "dqi": [3.5]}))
+    (chunks.folder / ".rows-000003.parquet.99.ab.tmp").write_bytes(b"half a chunk")  # a kill mid-write
+    assert [p.name for p in chunks.chunks()] == ["rows-000001.parquet", "rows-000002.parquet"]
+    assert chunks.read() == [{"frame_id": "0", "dqi": 1.5}, {"frame_id": "1", "dqi": 2.5},
+                             {"frame_id": "2", "dqi": 3.5}]
+    with pytest.raises(ConfigError, match=r"other settings \(settings_hash: \['a'\] now \['b'\]\); use --overwrite"):
+        chunks.check({"settings_hash": "b"})
+    (chunks.folder / "rows-000002.parquet").write_bytes(b"not parquet")
+    with pytest.raises(DataError, match="unreadable journal chunk") as error:
+        chunks.read()
+    assert error.value.path.endswith("rows-000002.parquet")
+    chunks.remove()
+    assert not chunks.folder.exists()

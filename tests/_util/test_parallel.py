@@ -14,7 +14,7 @@ from dqi._util.parallel import WorkerDied, blocks_of, map_blocks
 from dqi.cli import main
 from dqi.datasets import open_dataset, read_detections
 from dqi.errors import ConfigError
-from dqi.quality.labeling import Journal, _Job, _label_block, label_dataset
+from dqi.quality.labeling import _Job, _journal, _label_block, _table, label_dataset
 from tests.helpers import write_dataset
 from tests.worker_faults import kill_once_mid_block
 
@@ -96,10 +96,10 @@ def test_ray_retries_a_block_whose_worker_is_killed_and_writes_it_once(ray_clust
     items = [(frame, dataset.ground_truth(frame), detections[frame.frame_id]) for frame in dataset.frames]
     marker = tmp_path / "killed.pid"
     fn = partial(kill_once_mid_block, str(marker), partial(_label_block, job))
-    journal = Journal(tmp_path / "labels.parquet")
+    journal = _journal(tmp_path / "labels.parquet")
     journal.start({"settings_hash": "test"})
     for rows in map_blocks(fn, items, backend="ray", workers=2, block_size=4):
-        journal.append(rows, dataset.attribute_names)  # as label_dataset does: one writer, in the driver
+        journal.append(_table(rows, dataset.attribute_names))  # as label_dataset does: one writer, in the driver
     assert marker.exists()  # a worker was killed in the middle of a block
     written = pd.DataFrame(journal.read())
     assert sorted(written["frame_id"]) == [frame.frame_id for frame in dataset.frames]  # none lost, none twice

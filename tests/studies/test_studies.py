@@ -100,6 +100,22 @@ def test_stats_match_pandas_reference(label_file, tmp_path):
     assert study["study"] == "stats" and "kitti" in study["summary"]
 
 
+def test_a_study_cut_short_while_writing_leaves_no_done_marker(label_file, tmp_path, monkeypatch):
+    """`dqi demo` skips a study whose study.json exists: a write of it that fails half-way leaves none."""
+    from tests.helpers import cut_writes_short
+
+    out = tmp_path / "stats"
+    cut_writes_short(monkeypatch, "study.json")
+    with pytest.raises(OSError, match="No space left"):
+        main(["stats", str(label_file), "--out", str(out)])
+    assert not (out / "study.json").exists()
+    assert (out / "summary.csv").is_file()  # the tables before it are whole
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [], "no temporary file left behind"
+    monkeypatch.undo()
+    assert main(["stats", str(label_file), "--out", str(out)]) == 0
+    assert json.loads((out / "study.json").read_text())["study"] == "stats"
+
+
 def test_stats_of_several_label_files(label_file, tmp_path):
     other = pd.read_parquet(label_file).head(10).assign(dataset="bdd100k", dqi=lambda t: t.dqi / 2)
     other.to_parquet(tmp_path / "bdd.parquet")

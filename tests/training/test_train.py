@@ -126,6 +126,23 @@ def test_killed_run_resumes_to_the_uninterrupted_result(toy_labels, tmp_path):
                                   pd.read_csv(tmp_path / "killed" / "metrics.csv")[columns])
 
 
+def test_a_run_cut_short_while_writing_its_summary_does_not_look_finished(toy_labels, tmp_path, monkeypatch):
+    """`dqi ablate` takes a run with summary.json for finished: a write of it that fails half-way leaves
+    none, and the resumed run, whose epochs are all done, writes it."""
+    from tests.helpers import cut_writes_short
+
+    out = tmp_path / "run"
+    cut_writes_short(monkeypatch, "summary.json")
+    with pytest.raises(OSError, match="No space left"):
+        train(tiny_config(toy_labels, out, epochs=1))
+    assert (out / "last.pt").is_file() and not (out / "summary.json").exists()
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [], "no temporary file left behind"
+    monkeypatch.undo()
+    train(tiny_config(toy_labels, out, epochs=1, resume=True))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["best_epoch"] == 1 and summary["epochs"] == 1
+
+
 def test_lr_schedule_start_and_end(toy_labels, tmp_path):
     assert cosine_lr(0, 11, 2e-5, 1e-6) == pytest.approx(2e-5)
     assert cosine_lr(5, 11, 2e-5, 1e-6) == pytest.approx((2e-5 + 1e-6) / 2)

@@ -2,14 +2,15 @@
 
 `map_blocks(fn, items, ...)` splits `items` into blocks of `block_size`, calls `fn(block)` for each
 block somewhere, and yields `fn`'s results in completion order (not submission order), so the
-caller (the only writer: `dqi.quality.labeling` appends them to its journal) saves work as soon as it is
-done. At most `max_in_flight` blocks are submitted at a time, so a 100,000-frame dataset never sits
-in memory as pending tasks.
+caller (the only writer: `dqi label`, `detect`, `predict` and `artifacts` append them to their
+journal) saves work as soon as it is done. At most `max_in_flight` blocks are submitted at a time,
+so a 100,000-frame dataset never sits in memory as pending tasks. Every local process pool of the
+project is `process_pool` (`dqi synth` too, through `map_blocks`).
 
 Backends:
     local, workers=1   in this process (no pickling; the simplest to debug).
-    local, workers>1   a `ProcessPoolExecutor` (forkserver, else spawn); a worker that dies (killed,
-                       out of memory) breaks the pool, which raises `WorkerDied`: finished results
+    local, workers>1   `process_pool` (forkserver, else spawn); a worker that dies (killed, out of
+                       memory) breaks the pool, which raises `WorkerDied`: finished results
                        were already yielded. Scripts that call it need `if __name__ == "__main__":`.
     ray                Ray tasks, one per block, retried by Ray when their worker dies.
 
@@ -191,22 +192,33 @@ def map_blocks(fn: Callable[[list[T]], R], items: Iterable[T], *, backend: str =
                                initializer=initializer)
 
 
-def _map_local_pool(fn, blocks, *, workers, max_in_flight, initializer):
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
+def process_pool(workers: int, *, initializer: Callable[[], None] | None = None,
+                 preload: Iterable[Callable] = ()):
+    """The one way this project starts local worker processes: a `ProcessPoolExecutor` of `workers`.
 
-    # Not fork: a child forked after OpenCV's thread pool ran in the parent deadlocks in its first
-    # parallel OpenCV call. forkserver (Linux) forks workers from a clean server process, spawn elsewhere;
-    # both need fn and the items to be importable/picklable by reference.
+    Not fork: a child forked after OpenCV's thread pool ran in the parent deadlocks in its first
+    parallel OpenCV call. forkserver (Linux) forks workers from a clean server process, spawn elsewhere;
+    both need the functions and items to be importable/picklable by reference. With forkserver the
+    server (started once per process, then reused by later pools) imports the modules of `preload`
+    (the block function, the initializer), so each worker forks with them loaded instead of importing
+    them again.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     context = multiprocessing.get_context(method)
     if method == "forkserver":
-        # the server (started once per process, then reused by later pools) imports fn's module, so each
-        # worker forks with it loaded instead of importing it again
-        modules = {getattr(getattr(f, "func", f), "__module__", None) for f in (fn, initializer)}
+        modules = {getattr(getattr(f, "func", f), "__module__", None) for f in (*preload, initializer)}
         context.set_forkserver_preload(sorted(m for m in modules if m and m != "__main__"))
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer)
+
+
+def _map_local_pool(fn, blocks, *, workers, max_in_flight, initializer):
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    pool = process_pool(workers, initializer=initializer, preload=[fn])
     pending = set()
     try:
         for block in blocks:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi._util import journal
+from dqi._util.files import atomic_path
 from dqi._util.parallel import add_backend_arguments
 from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame
@@ -156,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         write_kitti_results(out, results)
     report = errors_path(out)
     if failed:
-        with report.open("w", newline="", encoding="utf-8") as handle:
+        with atomic_path(report) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow(["frame_id", "image_path", "error"])
             for frame in dataset.frames:

@@ -83,13 +83,17 @@ def build_model(config: DefaultDetectorConfig):
 
 def save_checkpoint(path: str | Path, model, config: DefaultDetectorConfig, *, half: bool = True,
                     extra: dict | None = None) -> None:
-    """Write weights (float16 when `half`) and the config that rebuilds them, loadable with weights_only."""
+    """Write weights (float16 when `half`) and the config that rebuilds them, loadable with weights_only;
+    atomically and fsynced (`dqi._util.files.atomic_path`)."""
     import torch
+
+    from dqi._util.files import atomic_path
 
     state = {key: (value.half() if half and value.is_floating_point() else value).clone()
              for key, value in model.state_dict().items()}
-    torch.save({"format": "dqi-default-detector", "config": config.to_dict(), "state_dict": state,
-                **(extra or {})}, str(path))
+    with atomic_path(path, durable=True) as temp:
+        torch.save({"format": "dqi-default-detector", "config": config.to_dict(), "state_dict": state,
+                    **(extra or {})}, str(temp))
 
 
 def load_checkpoint(path: str | Path):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import sys
@@ -23,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.files import write_atomic
+from dqi._util.journal import check_settings
 from dqi.errors import ConfigError, DataError
 
 MIN_BOX_PX = 2.0  # boxes thinner than this carry no learnable signal at the model's strides
@@ -70,7 +73,7 @@ def generate_scenes(folder: Path, n: int, seed: int, size: tuple[int, int]) -> P
     status = cli_main(["synth", str(folder), "--n", str(n), "--seed", str(seed), "--size", f"{size[0]}x{size[1]}"])
     if status != 0:
         raise DataError(f"dqi synth failed with status {status}", folder)
-    marker.write_text(json.dumps(wanted))
+    write_atomic(marker, json.dumps(wanted))  # the "done" marker of the scenes: after the last of them
     return folder
 
 
@@ -142,6 +145,23 @@ def to_tensor(image_bgr: np.ndarray):
     return torch.from_numpy(np.ascontiguousarray(image_bgr[:, :, ::-1])).permute(2, 0, 1).float().div_(255.0)
 
 
+_METRICS = ["step", "lr", "loss", "classification", "bbox_regression", "bbox_ctrness", "seconds"]
+
+
+def _metrics_rows(path: Path, step: int) -> list[list[str]]:
+    """The rows of `metrics.csv` up to `step` (a resumed run's checkpoint; later rows are redone)."""
+    if step == 0 or not path.is_file():
+        return []
+    with open(path, newline="", encoding="utf-8") as handle:
+        return [row for row in list(csv.reader(handle))[1:] if row and row[0].isdigit() and int(row[0]) <= step]
+
+
+def _write_metrics(path: Path, rows: list[list[str]]) -> None:
+    text = io.StringIO()
+    csv.writer(text).writerows([_METRICS, *rows])
+    write_atomic(path, text.getvalue())
+
+
 def _save_atomic(obj, path: Path) -> None:
     import torch
 
@@ -176,8 +196,8 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
     state = torch.load(str(last), map_location="cpu", weights_only=True) if last.is_file() else None
-    if state is not None and state["train_config"] != asdict(config):
-        raise ConfigError(f"{last} belongs to another run ({state['train_config']}); use another --out")
+    if state is not None:
+        check_settings(last, state["train_config"], asdict(config), fix="it belongs to another run; use another --out")
     scenes = generate_scenes(out / "scenes", config.scenes, config.seed, (config.width, config.height))
     images, truths = load_scenes(scenes)
     classes = tuple(sorted({label for t in truths for label, ig in zip(t.labels, t.ignore) if not ig}))
@@ -200,13 +220,10 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
         print(f"resuming at step {step}", file=sys.stderr)
 
     metrics_path = out / "metrics.csv"
-    new_metrics = not metrics_path.is_file() or step == 0
-    metrics_file = metrics_path.open("w" if new_metrics else "a", newline="")
-    writer = csv.writer(metrics_file)
-    if new_metrics:
-        writer.writerow(["step", "lr", "loss", "classification", "bbox_regression", "bbox_ctrness", "seconds"])
+    metrics = _metrics_rows(metrics_path, step)
 
     def save(step_done: int) -> None:
+        _write_metrics(metrics_path, metrics)  # rows past last.pt's step, should a kill come between, are redone
         _save_atomic({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step_done,
                       "elapsed": elapsed, "lr_schedule": lrs, "train_config": asdict(config),
                       "model_config": model_config.to_dict()}, last)
@@ -244,20 +261,18 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
         elapsed += time.monotonic() - started
         value = float(loss.detach())
         running = value if running is None else 0.98 * running + 0.02 * value
-        writer.writerow([step, f"{lr:.6g}", f"{value:.5f}",
-                         *(f"{float(losses[k].detach()):.5f}"
-                           for k in ("classification", "bbox_regression", "bbox_ctrness")), f"{elapsed:.1f}"])
+        metrics.append([str(step), f"{lr:.6g}", f"{value:.5f}",
+                        *(f"{float(losses[k].detach()):.5f}"
+                          for k in ("classification", "bbox_regression", "bbox_ctrness")), f"{elapsed:.1f}"])
         bar.update(1)
         bar.set_postfix(loss=f"{running:.3f}", lr=f"{lr:.2e}", minutes=f"{elapsed / 60:.1f}")
         if (out / "STOP").exists():  # a safety valve on a shared machine: end early, keep what was learned
             print(f"\n{out / 'STOP'} found: stopping at step {step}", file=sys.stderr)
             break
         if time.monotonic() - last_save > 120:
-            metrics_file.flush()
             save(step)
             last_save = time.monotonic()
     bar.close()
-    metrics_file.close()
     save(step)
     model.eval()
     final = out / "model.pt"
@@ -310,6 +325,6 @@ def run(args: argparse.Namespace) -> int:
 
         results = evaluate_conditions(model_path, args.out / "eval_scenes", n=args.eval_scenes, seed=args.eval_seed,
                                       size=(width, height), threads=args.threads)
-        (args.out / "eval.json").write_text(json.dumps(results, indent=2))
+        write_atomic(args.out / "eval.json", json.dumps(results, indent=2))
         print(format_table(results))
     return 0

@@ -19,7 +19,6 @@ images the way the model was trained:
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import warnings
 from pathlib import Path
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import dqi
+from dqi._util.files import atomic_path
 from dqi.errors import ConfigError, DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 
@@ -134,9 +134,8 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             entry = proto.metadata_props.add()
             entry.key, entry.value = key, value
         onnx.checker.check_model(proto)
-        temp = Path(scratch) / "final.onnx"
-        onnx.save(proto, str(temp))
-        os.replace(temp, path)
+        with atomic_path(path) as temp:
+            onnx.save(proto, str(temp))
     diff = None
     if check:
         import onnxruntime as ort

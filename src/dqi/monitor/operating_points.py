@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
@@ -258,8 +259,7 @@ def run(args: argparse.Namespace) -> int:
     area = auroc(table)
     suggested = suggest_threshold(table, args.target_far)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    table.to_csv(out / "operating_points.csv", index=False, float_format="%.6g")
+    write_csv(out / "operating_points.csv", table, float_format="%.6g")
     plot_operating_points(table, suggested, out / "roc.png", area=area,
                           title=f"bad: {condition}  ({int(bad.sum())} bad / {len(bad)} frames)")
     versions = sorted(set(joined["dqi_version"].astype(str))) if "dqi_version" in joined.columns else []
@@ -270,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
                "n_bad": int(bad.sum()), "n_good": int((~bad).sum()), "n_labels": len(labels),
                "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": str(args.pred),
                "dqi_definition_version": versions[0] if len(versions) == 1 else None}
-    (out / "operating_point.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    write_atomic(out / "operating_point.json", json.dumps(summary, indent=2) + "\n")  # last: the run is done
     print(f"AUROC {area:.3f} ({summary['n_bad']} bad, {summary['n_good']} good frames; joined on {how}, "
           f"{len(labels) - len(joined)} label frames without a prediction)")
     print(f"suggested threshold {summary['threshold']:.3f}: false alarm rate {summary['false_alarm_rate']:.3f} "

@@ -11,6 +11,7 @@ waiting frame is dropped and counted, as a camera driver would overwrite it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import threading
@@ -23,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dqi._util.files import atomic_path
 from dqi.errors import DataError
 from dqi.inference.predict import IMAGE_EXTENSIONS
 
@@ -308,6 +310,9 @@ def paced(source: FrameSource, *, realtime: bool, lag: int = 2, max_frames: int 
 class AnnotatedWriter:
     """Writes frames with the DQI curve and the alarm state drawn over them (cv2.VideoWriter, mp4v/MJPG).
 
+    The video is written under a temporary name and appears under `path` at `close()`, once its
+    container is complete: a killed monitor leaves no unplayable file there.
+
     Args:
         path: output video (.mp4 -> mp4v, .avi -> MJPG).
         fps: frame rate of the output.
@@ -327,18 +332,22 @@ class AnnotatedWriter:
         self._scale = scale
         self._low, self._high = scale if scale is not None else (0.0, 1.0)
         self._writer: cv2.VideoWriter | None = None
+        self._file = contextlib.ExitStack()
         self._size: tuple[int, int] | None = None
         self.frames_written = 0
 
     def _open(self, width: int, height: int) -> None:
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # the temporary name keeps the suffix: OpenCV picks the container by it
+            temp = self._file.enter_context(atomic_path(self.path, suffix=self.path.suffix))
         except OSError as error:
             raise DataError(f"cannot create the folder of the annotated video: {error.strerror}", self.path) from error
         fourcc = cv2.VideoWriter_fourcc(*("MJPG" if self.path.suffix.lower() == ".avi" else "mp4v"))
-        writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
+        writer = cv2.VideoWriter(str(temp), fourcc, self.fps, (width, height))
         if not writer.isOpened():
-            raise DataError("cannot write the annotated video (use .mp4 or .avi)", self.path)
+            error = DataError("cannot write the annotated video (use .mp4 or .avi)", self.path)
+            self._file.__exit__(DataError, error, None)  # removes the temporary file, if OpenCV made one
+            raise error
         self._writer, self._size = writer, (width, height)
 
     def write(self, image_bgr: np.ndarray, raw: float, ema: float, alarm: bool, label: str = "") -> None:
@@ -384,6 +393,8 @@ class AnnotatedWriter:
                         (0, 0, 255), 2, cv2.LINE_AA)
 
     def close(self) -> None:
+        """Finish the video and move it onto `path` (also after an error or Ctrl-C: the frames so far)."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
+            self._file.close()

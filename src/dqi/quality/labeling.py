@@ -1,10 +1,11 @@
 """`dqi label`: per-frame DQI labels of a dataset and a detector's output, as one Parquet row per frame.
 
-The run is resumable: finished rows go to a journal, `<out>.partial/` (one Parquet chunk per flush,
-each written to a temporary name and renamed), and frames found there or in an existing output of
-the same settings are not computed again. When every frame is done the journal is consolidated into
-`out` (temporary file + `os.replace`, so `out` is never half written) and removed. A frame that fails
-(unreadable image, malformed label file) goes to the errors file and is tried again by the next run.
+The run is resumable: finished rows go to a journal, `<out>.partial/` (`dqi._util.journal.ChunkJournal`:
+one Parquet chunk per flush, each written to a temporary name, fsynced and renamed), and frames found
+there or in an existing output of the same settings are not computed again. When every frame is done
+the journal is consolidated into `out` (temporary file + `os.replace`, so `out` is never half written)
+and removed. A frame that fails (unreadable image, malformed label file) goes to the errors file and
+is tried again by the next run.
 Columns: docs/design.md and docs/labels.md.
 """
 
@@ -14,7 +15,6 @@ import argparse
 import csv
 import hashlib
 import json
-import shutil
 import sys
 import time
 from collections.abc import Iterator, Mapping
@@ -26,6 +26,7 @@ import numpy as np
 
 from dqi import DQI_DEFINITION_VERSION
 from dqi._util.files import atomic_path, write_atomic
+from dqi._util.journal import ChunkJournal, check_settings
 from dqi._util.parallel import (
     BACKENDS,
     add_backend_arguments,
@@ -153,55 +154,6 @@ def _table(rows: list[dict], attribute_names: tuple[str, ...]):
     return frame
 
 
-class Journal:
-    """Finished rows of an unfinished run: `<out>.partial/settings.json` + `rows-<n>.parquet` chunks."""
-
-    def __init__(self, out: Path) -> None:
-        self.folder = out.with_name(out.name + ".partial")
-
-    def chunks(self) -> list[Path]:
-        return sorted(self.folder.glob("rows-*.parquet")) if self.folder.is_dir() else []
-
-    def settings_hash(self) -> str | None:
-        path = self.folder / "settings.json"
-        if not path.exists():
-            return None
-        try:
-            return str(json.loads(path.read_text(encoding="utf-8"))["settings_hash"])
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            raise DataError(f"unreadable journal settings ({error}); remove {self.folder} or use --overwrite",
-                            path) from None
-
-    def start(self, settings: dict) -> None:
-        self.folder.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(settings, indent=2, sort_keys=True) + "\n"
-        write_atomic(self.folder / "settings.json", text)
-
-    def read(self) -> list[dict]:
-        import pandas as pd
-
-        rows: list[dict] = []
-        for chunk in self.chunks():
-            try:
-                rows.extend(pd.read_parquet(chunk).to_dict("records"))
-            except (OSError, ValueError) as error:
-                raise DataError(f"unreadable journal chunk ({error}); remove it to recompute its frames",
-                                chunk) from None
-        return rows
-
-    def append(self, rows: list[dict], attribute_names: tuple[str, ...]) -> None:
-        if not rows:
-            return
-        numbers = [int(path.stem.split("-")[1]) for path in self.chunks()]
-        path = self.folder / f"rows-{max(numbers, default=0) + 1:06d}.parquet"
-        table = _table(rows, attribute_names)
-        with atomic_path(path) as temp:
-            table.to_parquet(temp, index=False)
-
-    def remove(self) -> None:
-        shutil.rmtree(self.folder, ignore_errors=True)
-
-
 def _read_existing_output(out: Path) -> list[dict]:
     import pandas as pd
 
@@ -211,22 +163,25 @@ def _read_existing_output(out: Path) -> list[dict]:
         raise DataError(f"cannot read the existing label file ({error}); use --overwrite to replace it", out) from None
 
 
-def _finished_rows(out: Path, journal: Journal, digest: str, overwrite: bool) -> dict[str, dict]:
+def _journal(out: Path) -> ChunkJournal:
+    """The journal of an unfinished run of `out`: `<out>.partial/` (settings.json + Parquet chunks)."""
+    return ChunkJournal(out.with_name(out.name + ".partial"), fix="use --overwrite to discard it, or another --out")
+
+
+def _finished_rows(out: Path, journal: ChunkJournal, settings: dict, overwrite: bool) -> dict[str, dict]:
     """frame_id -> row of frames done before: the existing output, then the journal; refuses other settings."""
     if overwrite:
         journal.remove()
         return {}
-    journal_hash = journal.settings_hash()
-    if journal_hash is not None and journal_hash != digest:
-        raise ConfigError(f"{journal.folder} holds rows of other settings (hash {journal_hash}, now {digest}); "
-                          "use --overwrite to discard them, or another --out")
+    journal.check(settings)
     done: dict[str, dict] = {}
     if out.exists():
         previous = _read_existing_output(out)
-        hashes = {str(row.get("settings_hash")) for row in previous} - {digest}
+        hashes = {str(row.get("settings_hash")) for row in previous} - {settings["settings_hash"]}
         if hashes:
-            raise ConfigError(f"{out} was made with other settings (hash {', '.join(sorted(hashes))}, now {digest}); "
-                              "use --overwrite to replace it, or another --out")
+            check_settings(out, {"settings_hash": ", ".join(sorted(hashes))},
+                           {"settings_hash": settings["settings_hash"]},
+                           fix="use --overwrite to replace it, or another --out")
         done.update((row["frame_id"], row) for row in previous)
     for row in journal.read():
         done.setdefault(row["frame_id"], row)  # a row is kept once even if a crash left it twice
@@ -298,16 +253,17 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
                attribute_names=attribute_names, settings_hash=digest)
     errors_path = Path(errors_path) if errors_path is not None else out.with_name(out.stem + ".errors.csv")
 
-    journal = Journal(out)
-    done = _finished_rows(out, journal, digest, overwrite)
+    settings = {"settings_hash": digest, "mode": mode, "iou": float(iou), "class_agnostic": bool(class_agnostic),
+                "dataset": dataset.name, "dqi_version": DQI_DEFINITION_VERSION}
+    journal = _journal(out)
+    done = _finished_rows(out, journal, settings, overwrite)
     known = {frame.frame_id for frame in dataset.frames}
     done = {frame_id: row for frame_id, row in done.items() if frame_id in known}
     n_resumed = len(done)
     todo = [frame for frame in dataset.frames if frame.frame_id not in done]
     stopped_early = limit is not None and len(todo) > limit
     todo = todo[:limit] if limit is not None else todo
-    journal.start({"settings_hash": digest, "mode": mode, "iou": float(iou), "class_agnostic": bool(class_agnostic),
-                   "dataset": dataset.name, "dqi_version": DQI_DEFINITION_VERSION})
+    journal.start(settings)
 
     errors: list[FrameError] = []
     label_errors: list[FrameError] = []
@@ -340,11 +296,11 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
             bar.update(len(results) + len(label_errors) - bar_label_errors)
             bar_label_errors = len(label_errors)
             if len(buffer) >= journal_every or time.monotonic() - last_flush > _FLUSH_SECONDS:
-                journal.append(buffer, attribute_names)
+                journal.append(_table(buffer, attribute_names))
                 buffer, last_flush = [], time.monotonic()
         bar.update(len(label_errors) - bar_label_errors)
     finally:
-        journal.append(buffer, attribute_names)  # also when interrupted: what is done stays done
+        journal.append(_table(buffer, attribute_names))  # also when interrupted: what is done stays done
         bar.close()
         if in_process:
             cv2.setNumThreads(opencv_threads)

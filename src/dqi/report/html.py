@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
+from dqi._util.files import write_atomic
 from dqi.errors import DataError
 
 METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
@@ -309,10 +310,7 @@ def write_report(folders: list[str | Path], out: str | Path, *, title: str = "dq
     out = Path(out)
     with tempfile.TemporaryDirectory() as workdir:
         page = render(collect(folders, Path(workdir)), title=title, folders=folders)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(out.name + ".partial")
-    partial.write_text(page, encoding="utf-8")
-    partial.replace(out)
+    write_atomic(out, page)
     return out
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.files import atomic_path
+
 # Colours of the paper's four artifacts, then matplotlib's cycle for the rest.
 _COLOURS = {"brighten": "#e6a100", "darken": "#3b3b98", "fog": "#7f8c8d", "speed": "#c0392b",
             "noise": "#16a085", "jpeg": "#8e44ad", "rain": "#2980b9", "low_light": "#2c3e50"}
@@ -26,8 +28,8 @@ def _figure(width: float, height: float):
 
 def _save(figure, path: str | Path) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, format="png")
+    with atomic_path(path) as temp:
+        figure.savefig(temp, format="png")
     return path
 
 

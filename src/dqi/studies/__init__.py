@@ -11,6 +11,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+from dqi._util.files import write_atomic
 from dqi.errors import ConfigError, DataError
 
 __all__ = ["read_labels", "write_study_json", "split_names"]
@@ -57,12 +58,14 @@ def read_labels(paths: Sequence[str | Path], required: Sequence[str] = ("frame_i
 
 
 def write_study_json(out: Path, study: str, settings: dict, summary: str = "") -> Path:
-    """Write `out/study.json`: what `dqi report` shows as the study's settings and summary."""
+    """Write `out/study.json`: what `dqi report` shows as the study's settings and summary.
+
+    A study's "done" marker (`dqi demo` skips a study that has it): written last, and whole.
+    """
     import dqi
 
-    out.mkdir(parents=True, exist_ok=True)
     data = {"study": study, "summary": summary, "dqi": dqi.__version__,
             "dqi_definition": dqi.DQI_DEFINITION_VERSION, "settings": settings}
     path = out / "study.json"
-    path.write_text(json.dumps(data, indent=2, default=str))
+    write_atomic(path, json.dumps(data, indent=2, default=str))
     return path

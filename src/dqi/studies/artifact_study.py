@@ -3,8 +3,8 @@
 For each artifact and level every frame is altered (`dqi.studies.artifacts`, on RGB), the detector runs on
 the result, and the frame's DQI (and, with a model, the predicted DQI) is computed against the
 unchanged ground truth. The per-frame records go to a journal, `frames.jsonl` (one JSON line per
-frame, level and artifact, with the artifact's parameters so it can be replayed), so a killed run
-resumes where it stopped. At the end:
+frame, level and artifact, with the artifact's parameters so it can be replayed; `dqi._util.journal`,
+its settings in `settings.json`), so a killed run resumes where it stopped. At the end:
 
 - `frames.csv`: the journal as a table (no parameters);
 - `levels.csv`: per artifact and level, the mean and std of DQI and its terms, mean predicted DQI,
@@ -25,12 +25,13 @@ import hashlib
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dqi._util.journal import check_settings
+from dqi._util import journal
+from dqi._util.files import write_atomic, write_csv
 from dqi._util.parallel import (
     add_backend_arguments,
     check_backend_arguments,
@@ -47,6 +48,7 @@ from dqi.studies import split_names, write_study_json
 # What the paper reports (section "Synthetic Artifact Effects Evaluation").
 PAPER_TREND = {"darken": "falls", "fog": "falls", "speed": "falls slightly", "brighten": "rises"}
 _JOURNAL = "frames.jsonl"
+_FIX = "choose another --out, or delete the folder to start over"
 
 
 def parse_levels(text: str) -> list[float]:
@@ -92,50 +94,21 @@ def dataset_map50(records: Sequence[dict]) -> float:
     return float(np.mean(aps)) if aps else float("nan")
 
 
-@dataclass
-class _Journal:
-    """`frames.jsonl`: finished records, keyed by (artifact, level, frame_id)."""
-
-    path: Path
-    records: dict[tuple[str, float, str], dict] = field(default_factory=dict)
-
-    def load(self) -> None:
-        if not self.path.is_file():
-            return
-        lines = self.path.read_text(encoding="utf-8").splitlines()
-        good = []
-        for number, line in enumerate(lines, start=1):
-            try:
-                record = json.loads(line)
-                key = (record["artifact"], round(float(record["level"]), 6), str(record["frame_id"]))
-            except (ValueError, KeyError, TypeError):
-                if number == len(lines):  # the line a kill cut short: drop it and go on
-                    break
-                raise DataError("malformed journal line; remove the file to start again", self.path, number) from None
-            self.records[key] = record
-            good.append(line)
-        if len(good) != len(lines):
-            self.path.write_text("".join(g + "\n" for g in good), encoding="utf-8")
-
-    def add(self, new: list[dict]) -> None:
-        with open(self.path, "a", encoding="utf-8") as handle:
-            for record in new:
-                handle.write(json.dumps(record) + "\n")
-                self.records[(record["artifact"], record["level"], record["frame_id"])] = record
-            handle.flush()
+def _journal_key(record: dict) -> tuple[str, float, str]:
+    return record["artifact"], round(float(record["level"]), 6), str(record["frame_id"])
 
 
-def _check_settings(out: Path, settings: dict) -> None:
-    path = out / "settings.json"
-    if path.is_file():
+def _read_journal(path: Path) -> dict[tuple[str, float, str], dict]:
+    """(artifact, level, frame_id) -> record of `frames.jsonl`, a headerless `dqi._util.journal` (the
+    settings are in `settings.json`); a line a kill cut short is dropped."""
+    records = {}
+    for number, record in journal.read_records(path, fix=_FIX):
         try:
-            old = json.loads(path.read_text())
-        except ValueError:
-            raise DataError("malformed settings file", path) from None
-        check_settings(out, old, settings, fix="choose another --out")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(settings, indent=2))
+            records[_journal_key(record)] = record
+        except (KeyError, TypeError, ValueError) as error:
+            raise DataError(f"malformed journal line (a missing or bad artifact, level or frame_id: {error!r}); "
+                            f"{_FIX}", path, number) from None
+    return records
 
 
 def _frame_record(artifact, level, frame, seed, params, image, boxes, ground_truth, predicted) -> dict:
@@ -251,17 +224,16 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         raise DataError(f"no frames to study in {dataset!r}")
     if runs_elsewhere(backend, workers) and any(map(_is_model, (detector, predictor))):
         raise ConfigError("workers build their own models: pass a DetectorRecipe / PredictorRecipe, not a model")
-    _check_settings(out, {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
-                          "predicted": predictor is not None})
-    journal = _Journal(out / _JOURNAL)
-    journal.load()
-    identity = {f: r for (_, v, f), r in journal.records.items() if v == 0.0}
+    journal.check_manifest(out / "settings.json", {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
+                                                   "predicted": predictor is not None}, _FIX)
+    records = _read_journal(out / _JOURNAL)
+    identity = {f: r for (_, v, f), r in records.items() if v == 0.0}
     # Level 0 of a frame is computed once, under the first artifact that needs it; the others wait for it.
     todo, shared, waiting = [], [], {}
     for artifact in artifacts:
         for level in levels:
             for frame in frames:
-                if (artifact, level, frame.frame_id) in journal.records:
+                if (artifact, level, frame.frame_id) in records:
                     continue
                 if level == 0.0 and frame.frame_id in identity:
                     shared.append(_shared_identity(identity[frame.frame_id], artifact))
@@ -271,7 +243,6 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
                     if level == 0.0:
                         waiting[frame.frame_id] = []
                     todo.append((artifact, level, frame))
-    journal.add(shared)
     errors: list[tuple[str, str]] = []
     total = len(artifacts) * len(levels) * len(frames)
     bar = tqdm(total=total, initial=total - len(todo) - sum(map(len, waiting.values())), desc="artifacts",
@@ -293,28 +264,35 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
             yield artifact, level, frame, truth
 
     job = StudyJob(detector, predictor, seed)
-    try:
-        for results in map_blocks(functools.partial(study_block, job), items(), backend=backend,
-                                  workers=model_workers(backend, workers), block_size=batch_size,
-                                  ray_address=ray_address, ray_options=ray_options, initializer=limit_threads):
-            new, copies = [], 0
-            for result in results:
-                if "error" in result:
-                    errors.append((result["frame_id"], result["error"]))
-                    continue
-                new.append(result)
-                if result["level"] == 0.0:
-                    others = waiting.pop(result["frame_id"], [])
-                    new.extend(_shared_identity(result, artifact) for artifact in others)
-                    copies += len(others)
-            journal.add(new)  # this process is the only writer: a block Ray retried is written once
-            bar.update(len(results) + copies)
-    finally:
-        bar.close()
+    # this process is the only writer of the journal: a block Ray retried is written once
+    with journal.open_append(out / _JOURNAL, None) as handle:
+        def add(new: list[dict]) -> None:
+            journal.append(handle, new)
+            records.update((_journal_key(record), record) for record in new)
+
+        add(shared)
+        try:
+            for results in map_blocks(functools.partial(study_block, job), items(), backend=backend,
+                                      workers=model_workers(backend, workers), block_size=batch_size,
+                                      ray_address=ray_address, ray_options=ray_options, initializer=limit_threads):
+                new, copies = [], 0
+                for result in results:
+                    if "error" in result:
+                        errors.append((result["frame_id"], result["error"]))
+                        continue
+                    new.append(result)
+                    if result["level"] == 0.0:
+                        others = waiting.pop(result["frame_id"], [])
+                        new.extend(_shared_identity(result, artifact) for artifact in others)
+                        copies += len(others)
+                add(new)
+                bar.update(len(results) + copies)
+        finally:
+            bar.close()
     if errors:
-        with open(out / "errors.csv", "w") as handle:
-            handle.write("frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in sorted(set(errors))))
-    return write_tables(out, journal.records, artifacts, levels, {f.frame_id for f in frames})
+        write_atomic(out / "errors.csv",
+                     "frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in sorted(set(errors))))
+    return write_tables(out, records, artifacts, levels, {f.frame_id for f in frames})
 
 
 def _direction(change_pct: float) -> str:
@@ -344,7 +322,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
         raise DataError(f"no frame could be studied; the reasons are in {out / 'errors.csv'}")
     flat = pd.DataFrame([{k: v for k, v in r.items() if k not in ("matches", "gt_counts", "params")} for r in chosen])
     flat = flat.sort_values(["artifact", "level", "frame_id"], kind="stable")
-    flat.to_csv(out / "frames.csv", index=False, float_format="%.6g")
+    write_csv(out / "frames.csv", flat, float_format="%.6g")
     rows, trends, summary = [], {}, []
     for artifact in artifacts:
         for level in levels:
@@ -376,12 +354,12 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
                         "dqi_from": first, "dqi_to": last, "change_pct": change, "srcc_level_dqi": rho,
                         "map50_from": table.map50.iloc[0], "map50_to": table.map50.iloc[-1],
                         "measured": measured, "paper": expected, "agrees": agrees})
-    pd.DataFrame(rows).to_csv(out / "levels.csv", index=False, float_format="%.6g")
-    pd.DataFrame(summary).to_csv(out / "summary.csv", index=False, float_format="%.6g")
+    write_csv(out / "levels.csv", pd.DataFrame(rows), float_format="%.6g")
+    write_csv(out / "summary.csv", pd.DataFrame(summary), float_format="%.6g")
     if trends:
         plots.artifact_trends(trends, out / "artifact_trends.png", title=f"DQI under synthetic artifacts "
                                                                          f"({len(frame_ids)} frames)")
-    settings = json.loads((out / "settings.json").read_text()) if (out / "settings.json").is_file() else {}
+    settings = journal.read_manifest(out / "settings.json", _FIX) or {}
     write_study_json(out, "artifacts", {**settings, "artifacts": list(artifacts), "levels": list(levels),
                                         "frames": len(frame_ids)},
                      "; ".join(f"{s['artifact']}: mean DQI {s['dqi_from']:.2f} -> {s['dqi_to']:.2f} "

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.files import write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.studies import read_labels, write_study_json
 
@@ -64,7 +65,7 @@ def run_show(paths: list[str | Path], out: str | Path, *, n: int = 6, seed: int 
         plots.image_grid(panels, out / f"{name}.png", title=f"{name} DQI")
         rows.extend({"grid": name, "frame_id": labels.iloc[i]["frame_id"], "dqi": float(labels.iloc[i]["dqi"])}
                     for i in indices)
-    pd.DataFrame(rows).to_csv(out / "selection.csv", index=False, float_format="%.6g")
+    write_csv(out / "selection.csv", pd.DataFrame(rows), float_format="%.6g")
     write_study_json(out, "show", {"labels": [str(p) for p in paths], "n": n, "seed": seed,
                                    "detections": None if detections is None else str(detections)},
                      f"the {n} highest-, {n} lowest-DQI and {n} random frames of {len(labels)}")

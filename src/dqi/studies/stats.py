@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.files import write_csv
 from dqi.errors import ConfigError
 from dqi.studies import read_labels, split_names, write_study_json
 
@@ -87,7 +88,7 @@ def run_stats(paths: list[str | Path], out: str | Path, *, by: list[str] | None 
         plots.group_means([r["group"] for r in attribute_rows], [r["mean"] for r in attribute_rows],
                           [r["std"] for r in attribute_rows], out / f"means_{label}.png", title=f"mean DQI by {label}")
     summary = pd.DataFrame(rows)
-    summary.to_csv(out / "summary.csv", index=False, float_format="%.6g")
+    write_csv(out / "summary.csv", summary, float_format="%.6g")
     overall = labels["dqi"].to_numpy(float)
     spread = overall.std(ddof=1) if overall.size > 1 else 0.0
     write_study_json(out, "stats", {"labels": [str(p) for p in paths], "by": attributes, "bins": bins},

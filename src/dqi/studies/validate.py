@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.files import write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.studies import read_labels, split_names, write_study_json
 
@@ -70,8 +71,8 @@ def run_validate(paths: list[str | Path], out: str | Path, *, against: list[str]
             binned.append({"accuracy": metric, "dqi_quintile": int(q) + 1, "dqi_min": float(table["dqi"].min()),
                            "dqi_max": float(table["dqi"].max()), "n": len(table),
                            "mean_accuracy": float(table[metric].astype(float).mean())})
-    pd.DataFrame(rows).to_csv(out / "correlations.csv", index=False, float_format="%.6g")
-    pd.DataFrame(binned).to_csv(out / "binned.csv", index=False, float_format="%.6g")
+    write_csv(out / "correlations.csv", pd.DataFrame(rows), float_format="%.6g")
+    write_csv(out / "binned.csv", pd.DataFrame(binned), float_format="%.6g")
     main = [r for r in rows if r["score"] == "dqi"]
     write_study_json(out, "validate", {"labels": [str(p) for p in paths], "against": against, "min_gt": min_gt},
                      f"DQI vs per-frame accuracy over {len(labels)} frames with ground truth: "

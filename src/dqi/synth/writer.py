@@ -8,10 +8,7 @@ and moved into place; the image goes last, so a frame whose image exists is comp
 from __future__ import annotations
 
 import csv
-import json
-import multiprocessing
 import os
-from collections.abc import Iterable
 from pathlib import Path
 
 import cv2
@@ -19,6 +16,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dqi._util.files import atomic_path, write_atomic
+from dqi._util.journal import check_manifest
+from dqi._util.parallel import limit_threads, map_blocks
 from dqi.errors import ConfigError, DataError
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
@@ -81,24 +80,9 @@ def _make_frame(job: tuple[str, int, int, tuple[int, int]]) -> dict[str, object]
     return _row(index, params, [label.kind for label in labels])
 
 
-def _init_worker() -> None:
-    cv2.setNumThreads(1)  # one process per core already
-
-
-def _check_manifest(out: Path, seed: int, size: tuple[int, int]) -> None:
-    manifest = out / "synth.json"
-    wanted = {"generator": "dqi.synth", "version": GENERATOR_VERSION, "seed": seed, "size": list(size)}
-    if manifest.exists():
-        try:
-            found = json.loads(manifest.read_text())
-        except (OSError, ValueError) as error:
-            raise DataError(f"unreadable manifest ({error}); delete it or the folder to start over",
-                            str(manifest)) from error
-        if found != wanted:
-            raise ConfigError(f"{out} holds scenes made with {found}, not {wanted}: "
-                              "choose another folder or the same seed and size")
-    else:
-        write_atomic(manifest, (json.dumps(wanted) + "\n").encode())
+def _make_frames(block: list[tuple[str, int, int, tuple[int, int]]]) -> list[tuple[int, dict[str, object]]]:
+    """(index, attribute row) of each frame of a block of jobs; runs in a worker."""
+    return [(job[1], _make_frame(job)) for job in block]
 
 
 def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = KITTI_SIZE, workers: int = 1,
@@ -131,24 +115,19 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
                 stale.unlink()
     except OSError as error:
         raise DataError(f"cannot create the output folders: {error}", str(out)) from None
-    _check_manifest(out, int(seed), (width, height))
+    check_manifest(out / "synth.json", {"generator": "dqi.synth", "version": GENERATOR_VERSION, "seed": int(seed),
+                                        "size": [width, height]}, "choose another folder or the same seed and size")
     jobs = [(str(out), index, int(seed), (width, height)) for index in range(n)]
-    bar = tqdm(total=n, desc="dqi synth", unit="scene", disable=not progress)
-    rows: Iterable[dict[str, object]]
-    if workers == 1 or n <= 1:
-        rows = []
-        for job in jobs:
-            rows.append(_make_frame(job))
-            bar.update()
-    else:
-        with multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
-            rows = []
-            for row in pool.imap(_make_frame, jobs, chunksize=2):
-                rows.append(row)
-                bar.update()
-    bar.close()
+    rows: list[dict[str, object]] = [{}] * n
+    # frames come back in completion order; each is put in its place, so the output does not depend on workers
+    with tqdm(total=n, desc="dqi synth", unit="scene", disable=not progress) as bar:
+        for done in map_blocks(_make_frames, jobs, workers=1 if n <= 1 else workers, block_size=2,
+                               initializer=limit_threads):
+            for index, row in done:
+                rows[index] = row
+            bar.update(len(done))
     _write_attributes(out / "attributes.csv", rows)
-    return list(rows)
+    return rows
 
 
 def _write_attributes(path: Path, rows: list[dict[str, object]]) -> None:

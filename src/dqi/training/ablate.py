@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError
 from dqi.training.train import TrainConfig, add_training_arguments, config_from_args, train
 
@@ -66,10 +67,10 @@ def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encodi
 
 def _write_table(rows: list[dict], first: str, path_stem: Path) -> None:
     table = pd.DataFrame(rows)
-    table.to_csv(path_stem.with_suffix(".csv"), index=False)
+    write_csv(path_stem.with_suffix(".csv"), table)
     lines = [f"| {first} | " + " | ".join(_COLUMNS) + " |", "|---" * (len(_COLUMNS) + 1) + "|"]
     lines += [f"| {row[first]} | " + " | ".join(f"{row[c]:.3f}" for c in _COLUMNS) + " |" for row in rows]
-    path_stem.with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_atomic(path_stem.with_suffix(".md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from dqi._util.files import write_csv
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess
 
@@ -112,7 +113,7 @@ def write_split(path: str | os.PathLike, train_ids, val_ids) -> None:
     """RUN/split.csv: columns `frame_id`, `split` ("train" or "val")."""
     table = pd.DataFrame({"frame_id": [*map(str, train_ids), *map(str, val_ids)],
                           "split": ["train"] * len(train_ids) + ["val"] * len(val_ids)})
-    table.to_csv(path, index=False)
+    write_csv(path, table)
 
 
 def read_split(path: str | os.PathLike) -> dict[str, list[str]]:

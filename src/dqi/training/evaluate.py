@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from dqi._util.files import write_atomic, write_csv
 from dqi.errors import DataError
 from dqi.metrics import METRIC_NAMES, evaluate, format_table
 from dqi.training import data as dqi_data
@@ -62,8 +63,7 @@ def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split
     dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids)
     pred = predict_dataset(model, dataset, batch_size=batch_size, workers=workers, device=resolve_device(device))
     if predictions is not None:
-        pd.DataFrame({"frame_id": dataset.frame_ids, "dqi": dataset.targets, "pred": pred}).to_csv(
-            predictions, index=False)
+        write_csv(predictions, pd.DataFrame({"frame_id": dataset.frame_ids, "dqi": dataset.targets, "pred": pred}))
     return {"run": str(run_dir), "checkpoint": checkpoint, "epoch": int(ckpt.get("epoch", 0)),
             "model": ckpt["model_name"], "preset": getattr(model.config, "preset", None),
             "parameters": sum(p.numel() for p in model.parameters()), "split": split, "n": len(dataset),
@@ -91,6 +91,6 @@ def run(args: argparse.Namespace) -> int:
           f"{result['n']} {result['split']} frames")
     print(format_table({label: result["metrics"]}, METRIC_NAMES))
     out = Path(args.out) if args.out else Path(args.run) / "eval.json"
-    out.write_text(json.dumps(result, indent=2), encoding="utf-8")
+    write_atomic(out, json.dumps(result, indent=2))  # `dqi demo` takes eval.json for "done": last, whole
     print(f"wrote {out}")
     return 0

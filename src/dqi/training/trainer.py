@@ -21,6 +21,7 @@ import torch
 import yaml
 from torch import nn
 
+from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES, evaluate
 from dqi.training import data as dqi_data
@@ -204,7 +205,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         dqi_data.write_split(self.out / "split.csv", self.split["train"], self.split["val"])
         config = {"model_name": self.config.model, "model": self.model.config.to_dict(), "train": self.config.to_dict()}
-        (self.out / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
+        write_atomic(self.out / "config.yaml", yaml.safe_dump(config, sort_keys=False))
 
     def _load(self, path: Path) -> None:
         from dqi.models.checkpoint import load_checkpoint
@@ -325,6 +326,8 @@ class Trainer:
         config = self.config
         if self.start_epoch >= config.epochs:
             if self.dist.main:
+                if not (self.out / "summary.json").is_file():  # the run was killed after last.pt, before it
+                    self._write_summary(0.0)
                 print(f"{self.out}: all {config.epochs} epochs done already")
             return self.out
         bar = None
@@ -348,7 +351,7 @@ class Trainer:
                                          **{f"val_{name}": val[name] for name in METRIC_NAMES},
                                          "seconds": time.perf_counter() - start})
                     # last.pt goes last: a kill before it re-runs this epoch, which gives the same files.
-                    pd.DataFrame(self.history).to_csv(self.out / "metrics.csv", index=False)
+                    write_csv(self.out / "metrics.csv", pd.DataFrame(self.history))
                     if best:
                         self._save("best.pt", epoch + 1, val)
                     self._save("last.pt", epoch + 1, val)
@@ -372,7 +375,7 @@ class Trainer:
                    "best_val": {name: float(best[f"val_{name}"]) for name in METRIC_NAMES},
                    "n_train": len(self.train_set), "n_val": len(self.val_set), "labels": str(self.config.labels),
                    "device": str(self.device), "world_size": self.dist.world_size, "seconds_this_session": seconds}
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        write_atomic(self.out / "summary.json", json.dumps(summary, indent=2))  # the "done" marker: last, whole
         print(f"best epoch {summary['best_epoch']}: " + "  ".join(
             f"{name} {value:.3f}" for name, value in summary["best_val"].items()) + f"\nrun folder: {self.out}")
 
