@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
+import signal
 import sys
 
 from dqi.errors import DQIError
@@ -59,6 +60,14 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, so it stops as after Ctrl-C: finished work kept, resumable."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and not argv[0].startswith("-") else None
@@ -67,11 +76,16 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 0 if command is None else 2
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # not when embedded in a program that set its own
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args._run(args) or 0)
     except DQIError as error:
         print(f"dqi {command}: error: {error}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"dqi {command}: terminated (SIGTERM); finished work is kept, run again to resume", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"dqi {command}: interrupted; finished work is kept, run again to resume", file=sys.stderr)
         return 130

@@ -23,9 +23,11 @@ builds the model once in each worker and reuses it for every later block there.
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import os
 import sys
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any, TypeVar
 
@@ -192,6 +194,49 @@ def map_blocks(fn: Callable[[list[T]], R], items: Iterable[T], *, backend: str =
                                initializer=initializer)
 
 
+def _exit_with(parent: int) -> None:
+    """Make this worker process exit when process `parent` (the command) does, however it dies.
+
+    A worker's parent is the forkserver, not the command, so PR_SET_PDEATHSIG cannot see a SIGKILLed
+    command: a daemon thread waits on a pidfd of the command instead (readable once it has exited) and
+    ends the worker, which lets the forkserver and the resource tracker end too.
+    """
+    import os
+    import threading
+
+    def die() -> None:
+        os._exit(1)  # no cleanup: the command that would use the result is gone
+
+    try:
+        descriptor = os.pidfd_open(parent)
+    except ProcessLookupError:
+        die()
+    except (AttributeError, OSError):  # no pidfd (not Linux, or an old kernel): poll instead
+        def poll() -> None:
+            while True:
+                time.sleep(0.5)
+                try:
+                    os.kill(parent, 0)
+                except ProcessLookupError:
+                    die()
+        threading.Thread(target=poll, name="dqi-parent-watch", daemon=True).start()
+        return
+
+    def wait() -> None:
+        import select
+
+        select.select([descriptor], [], [])
+        die()
+
+    threading.Thread(target=wait, name="dqi-parent-watch", daemon=True).start()
+
+
+def _worker_start(parent: int, initializer: Callable[[], None] | None) -> None:
+    _exit_with(parent)
+    if initializer is not None:
+        initializer()
+
+
 def process_pool(workers: int, *, initializer: Callable[[], None] | None = None,
                  preload: Iterable[Callable] = ()):
     """The one way this project starts local worker processes: a `ProcessPoolExecutor` of `workers`.
@@ -201,7 +246,7 @@ def process_pool(workers: int, *, initializer: Callable[[], None] | None = None,
     both need the functions and items to be importable/picklable by reference. With forkserver the
     server (started once per process, then reused by later pools) imports the modules of `preload`
     (the block function, the initializer), so each worker forks with them loaded instead of importing
-    them again.
+    them again. Every worker exits when this process does, also when it is killed (`_exit_with`).
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -211,7 +256,8 @@ def process_pool(workers: int, *, initializer: Callable[[], None] | None = None,
     if method == "forkserver":
         modules = {getattr(getattr(f, "func", f), "__module__", None) for f in (*preload, initializer)}
         context.set_forkserver_preload(sorted(m for m in modules if m and m != "__main__"))
-    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                               initializer=functools.partial(_worker_start, os.getpid(), initializer))
 
 
 def _map_local_pool(fn, blocks, *, workers, max_in_flight, initializer):
