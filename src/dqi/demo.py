@@ -27,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from dqi._util.images import parse_size
 from dqi.errors import ConfigError, DQIError
 
 
@@ -115,6 +116,7 @@ def run_demo(config: DemoConfig) -> Path:
     runs, studies = out / "runs", out / "studies"
     if config.scenes < 10:
         raise ConfigError(f"--scenes must be at least 10 for a train/val split, got {config.scenes}")
+    parse_size(config.size)  # a bad size is refused before any step runs
     check_detector(config.detector)
     _check_manifest(out, config)
     steps = _Steps(out)

@@ -143,7 +143,7 @@ def test_detect_rejects_bad_images():
     from dqi.detectors.torchvision_backend import _run_torch_model
 
     model = ssdlite320_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=2).eval()
-    with pytest.raises(ValueError, match=r"image 1: expected a BGR uint8 array \(H, W, 3\), got shape \(8, 8\)"):
+    with pytest.raises(DataError, match=r"image 1: expected a uint8 \(H, W, 3\) BGR array, got shape \(8, 8\)"):
         from dqi.detectors.base import check_images
 
         _run_torch_model(model, torch.device("cpu"), check_images([_scene(0), np.zeros((8, 8), np.uint8)]),
@@ -214,8 +214,11 @@ def test_onnx_backend_matches_ultralytics_on_the_same_export(yolo_files):
     total = 0
     for image, boxes in zip(images, results):
         ref = reference_model.predict(image, imgsz=640, conf=0.25, iou=0.5, verbose=False, save=False)[0].boxes
-        ref_xyxy, ref_scores = ref.xyxy.numpy(), ref.conf.numpy()
-        ref_labels = [VOCABULARY[int(c) % len(VOCABULARY)] for c in ref.cls.numpy()]
+        # ultralytics clips to the image as we do, but keeps boxes of no area (the random head gives
+        # many); every backend's output drops those (detectors.base.make_boxes).
+        sized = ((ref.xyxy[:, 2] > ref.xyxy[:, 0]) & (ref.xyxy[:, 3] > ref.xyxy[:, 1])).numpy()
+        ref_xyxy, ref_scores = ref.xyxy.numpy()[sized], ref.conf.numpy()[sized]
+        ref_labels = [VOCABULARY[int(c) % len(VOCABULARY)] for c in ref.cls.numpy()[sized]]
         assert len(boxes) == len(ref_xyxy)
         total += len(boxes)
         ours = _sorted(boxes)
@@ -234,7 +237,7 @@ def test_ultralytics_backend_matches_onnx_on_square_images(yolo_files):
     ours = create_detector(f"ultralytics:{pt}", score_threshold=0.25, nms_iou=0.5).detect(images)
     onnx = create_detector(f"onnx:{onnx_path}", score_threshold=0.25, nms_iou=0.5).detect(images)
     for a, b in zip(ours, onnx):
-        assert len(a) > 50 and abs(len(a) - len(b)) <= 2
+        assert len(a) >= 10 and abs(len(a) - len(b)) <= 2  # the random head's boxes of no area are dropped
         # Scores from torch and onnxruntime differ in the last bits, so near-ties may swap: match each
         # box to its nearest one of the other path instead of comparing in order.
         distance = np.abs(a.xyxy[:, None, :] - b.xyxy[None, :, :]).max(axis=2)

@@ -25,7 +25,10 @@ def tiny(tmp_path_factory):
     torch.manual_seed(0)
     config = DefaultDetectorConfig(classes=("car", "pedestrian"), width=192, height=64, head_convs=1)
     weights = root / "tiny.pt"
-    save_checkpoint(weights, build_model(config), config)
+    model = build_model(config)
+    with torch.no_grad():  # an untrained FCOS regresses ReLU(<0) = 0: boxes of no area, which detectors drop
+        model.head.regression_head.bbox_reg.bias.fill_(0.5)
+    save_checkpoint(weights, model, config)
     return root, weights
 
 
@@ -89,7 +92,7 @@ def test_detect_skips_and_reports_a_corrupt_image(tiny, tmp_path):
     with open(tmp_path / "kitti_dets.errors.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert [row["frame_id"] for row in rows] == ["000002"]
-    assert "000002.png" in rows[0]["error"] and "cannot decode" in rows[0]["error"]
+    assert "000002.png" in rows[0]["error"] and "not a readable image" in rows[0]["error"]
     assert sorted(p.name for p in out.iterdir()) == ["000000.txt", "000001.txt", "000003.txt", "000004.txt"]
     assert all(len(p.read_text().splitlines()) > 0 for p in out.iterdir())
 
@@ -167,9 +170,9 @@ def test_file_backend_reads_back_what_detect_wrote(tiny, tmp_path):
                  "--out", str(out), "--score-threshold", "0.0"]) == 0
     dataset = open_dataset(f"kitti:{root / 'kitti'}")
     direct = create_detector(f"default:{weights}", score_threshold=0.0)
-    from dqi.detectors.base import read_image
+    from dqi._util.images import read_bgr
 
-    images = [read_image(frame.image_path) for frame in dataset.frames]
+    images = [read_bgr(frame.image_path) for frame in dataset.frames]
     expected = direct.detect(images)
     from_file = create_detector(f"file:{out}", dataset=dataset)
     assert not from_file.needs_images
@@ -229,7 +232,7 @@ def test_default_checkpoint_round_trip_and_mismatch(tmp_path):
 def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     """On fresh scenes (a seed never used in training) it finds most large, fully visible cars."""
     from dqi.datasets import open_dataset
-    from dqi.detectors.base import read_image
+    from dqi._util.images import read_bgr
     from dqi.detectors.evaluation import box_iou
 
     assert main(["synth", str(tmp_path / "fresh"), "--n", "8", "--seed", "4242", "--size", "621x188",
@@ -239,7 +242,7 @@ def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     found = total = 0
     for frame in dataset.frames:
         truth = dataset.ground_truth(frame)
-        boxes = detector.detect([read_image(frame.image_path)])[0]
+        boxes = detector.detect([read_bgr(frame.image_path)])[0]
         heights = truth.xyxy[:, 3] - truth.xyxy[:, 1]
         large = [i for i, label in enumerate(truth.labels) if label == "car" and heights[i] >= 40
                  and truth.occlusion[i] == 0 and truth.truncation[i] < 0.1 and not truth.ignore[i]]

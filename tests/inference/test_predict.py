@@ -177,7 +177,7 @@ def test_workers_give_the_same_bytes_and_report_unreadable_images(setup, onnx_mo
     two = tmp_path / "two.csv"
     written, failed = predict_to_csv(run, str(folder), two, batch=3, workers=2, block_size=2, progress=False)
     assert written == 7 and [(item.source, item.error) for item in failed] == [
-        (str(folder / "03b.png"), "not a readable image")]
+        (str(folder / "03b.png"), "not a readable image (not a known image format)")]
     assert two.read_bytes() == one.read_bytes()
     table = pd.read_csv(one)
     assert table["source"].tolist() == [str(folder / f"{i:02d}.png") for i in range(7)]

@@ -100,9 +100,9 @@ def test_segment_features_keep_the_largest_segments_in_label_order():
 
 
 def test_bad_inputs_raise_data_errors():
-    with pytest.raises(DataError, match="uint8 RGB"):
+    with pytest.raises(DataError, match=r"uint8 \(H, W, 3\) RGB array, got shape \(8, 8, 3\) and dtype float32"):
         superpixels.slic(np.zeros((8, 8, 3), np.float32), 4)
-    with pytest.raises(DataError, match="uint8 RGB"):
+    with pytest.raises(DataError, match=r"uint8 \(H, W, 3\) RGB array, got shape \(8, 8\) and dtype uint8"):
         superpixels.slic(np.zeros((8, 8), np.uint8), 4)
     with pytest.raises(DataError, match="do not fit"):
         superpixels.segment_features(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 7), np.int32), 4)

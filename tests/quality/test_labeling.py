@@ -143,7 +143,7 @@ def test_failed_frames_are_listed_and_the_others_go_on(kitti, tmp_path):
     assert table["frame_id"].tolist() == ["000000", "000001", "000003", "000005"]
     failed = list(csv.DictReader(errors.open()))
     assert [row["frame_id"] for row in failed] == ["000002", "000004"]
-    assert failed[0]["file"].endswith("000002.png") and "unreadable image" in failed[0]["reason"]
+    assert failed[0]["file"].endswith("000002.png") and "not a readable image" in failed[0]["reason"]
     assert failed[1]["file"].endswith("000004.txt") and ":4:" in failed[1]["reason"]
     assert "expected 15 or 16" in failed[1]["reason"]
     # fixed, the next run computes only the two failed frames
@@ -188,11 +188,16 @@ def test_bad_flags_and_inputs_exit_2(kitti, tmp_path, capsys):
     assert main(["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--out", out,
                  "--iou", "0"]) == 2
     assert "--iou" in capsys.readouterr().err
+    # A bad detection entry fails its frame (errors file, exit 1), not the run.
     bad = results / "000001.txt"
     bad.write_text(bad.read_text() + "Car 0 0 0 1 1 5 5 1 1 1 1 1 1 1 nan\n")
-    assert main(["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--out", out]) == 2
-    err = capsys.readouterr().err
-    assert "000001.txt:4" in err and "nan" in err
+    assert main(["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--out", out,
+                 "--workers", "1", "--no-progress"]) == 1
+    failed = list(csv.DictReader(open(tmp_path / "labels.errors.csv", encoding="utf-8")))
+    assert [row["frame_id"] for row in failed] == ["000001"]
+    assert failed[0]["file"].endswith("000001.txt") and "000001.txt:4" in failed[0]["reason"] \
+        and "nan" in failed[0]["reason"]
+    assert "000001" not in pd.read_parquet(out)["frame_id"].tolist() and len(pd.read_parquet(out)) == 5
 
 
 def test_readme_api_example_runs(tmp_path):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import skimage.data
 
+from dqi.errors import DataError
 from dqi.quality.saliency import NEIGHBOURHOODS, fine_grained, reference
 
 
@@ -171,21 +172,21 @@ def test_bgra_is_converted_from_bgra():
 
 @pytest.mark.parametrize("shape", [(20, 30, 2), (20, 30, 5), (20, 30, 3, 1), (20,)])
 def test_other_channel_counts_raise_naming_shape_and_dtype(shape):
-    with pytest.raises(ValueError, match=re.escape(f"shape {shape} and dtype uint8")):
+    with pytest.raises(DataError, match=re.escape(f"shape {shape} and dtype uint8")):
         fine_grained(np.zeros(shape, np.uint8))
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.uint16, np.int8, bool])
 def test_non_uint8_dtypes_raise_naming_dtype_and_shape(dtype):
-    with pytest.raises(ValueError, match=re.escape(f"dtype {np.dtype(dtype)} and shape (20, 30, 3)")):
+    with pytest.raises(DataError, match=re.escape(f"shape (20, 30, 3) and dtype {np.dtype(dtype)}")):
         fine_grained(np.zeros((20, 30, 3), dtype))
 
 
 @pytest.mark.parametrize("shape", [(0, 5), (5, 0), (0, 0, 3)])
 def test_empty_images_raise(shape):
-    with pytest.raises(ValueError, match="empty"):
+    with pytest.raises(DataError, match=re.escape(f"empty image of shape {shape}")):
         fine_grained(np.zeros(shape, np.uint8))
-    with pytest.raises(ValueError, match="empty"):
+    with pytest.raises(DataError, match=re.escape(f"empty image of shape {shape}")):
         reference(np.zeros(shape, np.uint8))
 
 

@@ -120,7 +120,7 @@ def test_stats_bad_input(label_file, tmp_path):
     bad = pd.read_parquet(label_file)
     bad.loc[3, "dqi"] = np.nan
     bad.to_parquet(tmp_path / "bad.parquet")
-    with pytest.raises(DataError, match=r"bad.parquet:4: dqi is not a finite number in row 3"):
+    with pytest.raises(DataError, match=r"bad.parquet:4: 1 row\(s\) have a missing or non-finite dqi, the first row 4"):
         run_stats([tmp_path / "bad.parquet"], tmp_path / "out")
     (tmp_path / "corrupt.parquet").write_bytes(b"PAR1 not really")
     with pytest.raises(DataError, match="corrupt.parquet: cannot read label file"):
@@ -313,7 +313,7 @@ def test_unreadable_frames_are_reported(world, tmp_path):
     with pytest.raises(DataError, match="no frame could be studied"):
         run_artifact_study(dataset, detector, tmp_path / "out", artifacts=["fog"], levels=[0, 1], progress=False)
     errors = pd.read_csv(tmp_path / "out" / "errors.csv", dtype=str)
-    assert sorted(errors.frame_id) == ["000000", "000001"] and errors.error.str.contains("cannot decode image").all()
+    assert sorted(errors.frame_id) == ["000000", "000001"] and errors.error.str.contains("not a readable image").all()
 
 
 def test_artifacts_command(world, tmp_path, capsys):

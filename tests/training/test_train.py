@@ -192,17 +192,17 @@ def test_cli_config_file_and_errors(toy_labels, tmp_path, capsys):
 def test_bad_labels_are_reported(tmp_path, toy_labels):
     table = pd.read_parquet(toy_labels)
     table.drop(columns=["dqi"]).to_parquet(tmp_path / "nodqi.parquet")
-    with pytest.raises(DataError, match="missing column.*dqi"):
+    with pytest.raises(DataError, match="lacks the column.*dqi"):
         train(tiny_config(tmp_path / "nodqi.parquet", tmp_path / "a"))
     table.loc[3, "dqi"] = float("nan")
     table.to_parquet(tmp_path / "nan.parquet")
-    with pytest.raises(DataError, match="nan.parquet:4: 1 rows have a missing or non-finite dqi, the first frame '003"):
+    with pytest.raises(DataError, match=r"nan.parquet:4: 1 row\(s\) have a missing or non-finite dqi, the first row 4 \(frame '003"):
         train(tiny_config(tmp_path / "nan.parquet", tmp_path / "b"))
     table = pd.read_parquet(toy_labels)
     Path(table.loc[0, "image_path"]).with_name("broken.png").write_bytes(b"not a png")
     table.loc[0, "image_path"] = str(Path(table.loc[0, "image_path"]).with_name("broken.png"))
     table.to_parquet(tmp_path / "broken.parquet")
-    with pytest.raises(DataError, match="broken.png: image not a readable image"):
+    with pytest.raises(DataError, match="broken.png: not a readable image"):
         train(tiny_config(tmp_path / "broken.parquet", tmp_path / "c", epochs=1))
 
 

@@ -1,1 +1,1 @@
-"""Plumbing every stage shares: atomic files, the one journal, parallel blocks, OpenCV checks."""
+"""Plumbing every stage shares: atomic files, the one journal, parallel blocks, OpenCV and image checks."""

@@ -10,6 +10,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from dqi._util.images import read_header
 from dqi.errors import DataError
 from dqi.types import Boxes, Frame, GroundTruth
 
@@ -67,14 +68,13 @@ class Dataset:
 def image_size(path: Path) -> tuple[int, int]:
     """(width, height) from the image file's header without decoding it; (0, 0) when unreadable.
 
-    An unreadable or missing image is reported when a command reads its pixels, frame by frame.
+    Any failure of the header read (`dqi._util.images.read_header`: missing, not an image, a forged
+    header, a decompression bomb) leaves the frame in the dataset with size (0, 0); it fails, frame by
+    frame, when a command reads its pixels with `read_bgr`, which refuses the same files.
     """
-    from PIL import Image, UnidentifiedImageError
-
     try:
-        with Image.open(path) as image:
-            return int(image.width), int(image.height)
-    except (OSError, UnidentifiedImageError, ValueError):
+        return read_header(path)
+    except DataError:
         return 0, 0
 
 

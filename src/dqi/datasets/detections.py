@@ -2,7 +2,9 @@
 
 Every problem raises DataError naming the file and the line (KITTI) or entry (JSON list index, from 0).
 With a dataset, detections are matched to its frames, boxes are checked against and clipped to the
-frame size, and every frame gets an entry (`Boxes.empty()` when it has no detections).
+frame size, and every frame gets an entry (`Boxes.empty()` when it has no detections). A caller that
+can fail one frame (`dqi label`) passes `frame_errors`: a bad entry of a known frame then fails that
+frame alone; what cannot be tied to a frame (bad JSON, an unknown image id) still fails the file.
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ KITTI_TYPE_OF = {"car": "Car", "van": "Van", "truck": "Truck", "pedestrian": "Pe
 class _Frames:
     """Resolves the ids a detection file uses to the frames of a dataset (or keeps them without one)."""
 
-    def __init__(self, dataset: Dataset | None, path: Path) -> None:
+    def __init__(self, dataset: Dataset | None, path: Path, errors: dict[str, DataError] | None = None) -> None:
         self.dataset = dataset
         self.path = path
+        self.errors = errors
         self.by_key: dict[str, Frame] = {}
         if dataset is None:
             return
@@ -67,13 +70,20 @@ class _Frames:
                             f"at {self.dataset.root}", self.path, line)
         return frame.frame_id, frame.width, frame.height
 
+    def fail(self, frame_id: str, error: DataError) -> None:
+        """A bad entry of frame `frame_id`: that frame's error (the first one kept) when collecting, else raised."""
+        if self.errors is None:
+            raise error
+        self.errors.setdefault(frame_id, error)
+
     def result(self, rows: dict[str, list]) -> dict[str, Boxes]:
         ids = [frame.frame_id for frame in self.dataset.frames] if self.dataset is not None else sorted(rows)
-        return {frame_id: make_boxes(rows.get(frame_id, [])) for frame_id in ids}
+        failed = self.errors or {}
+        return {frame_id: make_boxes(rows.get(frame_id, [])) for frame_id in ids if frame_id not in failed}
 
 
-def read_detections(path: str | Path, dataset: Dataset | None = None, *,
-                    class_map: ClassMap | None = None) -> dict[str, Boxes]:
+def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_map: ClassMap | None = None,
+                    frame_errors: dict[str, DataError] | None = None) -> dict[str, Boxes]:
     """Detections keyed by frame id, the file format found from its content.
 
     Args:
@@ -83,13 +93,17 @@ def read_detections(path: str | Path, dataset: Dataset | None = None, *,
         dataset: frames to match; without it, ids are taken as written and boxes are not clipped.
         class_map: maps the file's class names to the vocabulary (default `ClassMap.default()`);
             detections of no vocabulary class are dropped.
+        frame_errors: when given, a bad entry of a known frame (a box outside the image, a bad score,
+            a malformed line) is stored here as frame_id -> DataError and that frame left out of the
+            result, instead of failing the whole file.
 
     Returns:
-        frame_id -> Boxes (xyxy pixels, clipped to the frame); with a dataset, one entry per frame.
+        frame_id -> Boxes (xyxy pixels, clipped to the frame); with a dataset, one entry per frame
+        (less the frames of `frame_errors`).
     """
     path = Path(path)
     class_map = class_map or ClassMap.default()
-    frames = _Frames(dataset, path)
+    frames = _Frames(dataset, path, frame_errors)
     if path.is_dir():
         return frames.result(_read_kitti_folder(path, frames, class_map))
     if not path.exists():
@@ -125,22 +139,30 @@ def _read_kitti_folder(folder: Path, frames: _Frames, class_map: ClassMap) -> di
     rows: dict[str, list] = {}
     for file in sorted(folder.glob("*.txt")):
         frame_id, width, height = frames.resolve(file.stem, None, f"result file {file.name}: ")
-        entries = rows.setdefault(frame_id, [])
         try:
-            text = file.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as error:
-            raise DataError(f"cannot read result file: {error}", file) from None
-        for line, content in enumerate(text.splitlines(), start=1):
-            if not content.strip():
-                continue
-            obj = parse_line(content, file, line, fields=(16,))
-            box = check_box(obj.box, width, height, file, line)
-            if not 0.0 <= obj.score <= 1.0:
-                raise DataError(f"score {obj.score:g} is outside [0, 1]", file, line)
-            label = class_map.map("kitti", obj.type)
-            if label is not None:
-                entries.append((box, obj.score, label))
+            rows.setdefault(frame_id, []).extend(_read_kitti_file(file, width, height, class_map))
+        except DataError as error:
+            frames.fail(frame_id, error)
     return rows
+
+
+def _read_kitti_file(file: Path, width: int, height: int, class_map: ClassMap) -> list:
+    try:
+        text = file.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise DataError(f"cannot read result file: {error}", file) from None
+    entries = []
+    for line, content in enumerate(text.splitlines(), start=1):
+        if not content.strip():
+            continue
+        obj = parse_line(content, file, line, fields=(16,))
+        box = check_box(obj.box, width, height, file, line)
+        if not 0.0 <= obj.score <= 1.0:
+            raise DataError(f"score {obj.score:g} is outside [0, 1]", file, line)
+        label = class_map.map("kitti", obj.type)
+        if label is not None:
+            entries.append((box, obj.score, label))
+    return entries
 
 
 def _xywh_box(value, path: Path, where: str) -> tuple[float, float, float, float]:
@@ -160,22 +182,26 @@ def _read_coco(data: list, path: Path, frames: _Frames, class_map: ClassMap,
         where = f"entry {index}: "
         image_id = field(entry, "image_id", path, index, (int, str))
         frame_id, width, height = frames.resolve(image_id, None, where)
-        if categories is not None:
-            category_id = field(entry, "category_id", path, index, int)
-            if category_id not in categories:
-                raise DataError(f"{where}category_id {category_id} is not in the dataset's categories", path)
-            label = class_map.map("coco", categories[category_id])
-        elif "category_name" in entry:
-            label = class_map.map("coco", field(entry, "category_name", path, index, str))
-        else:
-            category_id = field(entry, "category_id", path, index, int)
-            if category_id not in COCO_CATEGORIES:
-                raise DataError(f"{where}category_id {category_id} is not a COCO category id (1-90) and the "
-                                "entry has no category_name", path)
-            label = class_map.map("coco", COCO_CATEGORIES[category_id])
-        box = check_box(_xywh_box(entry.get("bbox"), path, where), width, height, path, None, where)
-        score = _score(field(entry, "score", path, index, (int, float)), path, None, where)
         entries = rows.setdefault(frame_id, [])
+        try:
+            if categories is not None:
+                category_id = field(entry, "category_id", path, index, int)
+                if category_id not in categories:
+                    raise DataError(f"{where}category_id {category_id} is not in the dataset's categories", path)
+                label = class_map.map("coco", categories[category_id])
+            elif "category_name" in entry:
+                label = class_map.map("coco", field(entry, "category_name", path, index, str))
+            else:
+                category_id = field(entry, "category_id", path, index, int)
+                if category_id not in COCO_CATEGORIES:
+                    raise DataError(f"{where}category_id {category_id} is not a COCO category id (1-90) and the "
+                                    "entry has no category_name", path)
+                label = class_map.map("coco", COCO_CATEGORIES[category_id])
+            box = check_box(_xywh_box(entry.get("bbox"), path, where), width, height, path, None, where)
+            score = _score(field(entry, "score", path, index, (int, float)), path, None, where)
+        except DataError as error:
+            frames.fail(frame_id, error)
+            continue
         if label is not None:
             entries.append((box, score, label))
     return rows
@@ -195,22 +221,32 @@ def _read_bdd_frames(data: list, path: Path, frames: _Frames, class_map: ClassMa
     for index, entry in enumerate(data):
         name = field(entry, "name", path, index, str, "frame")
         frame_id, width, height = frames.resolve(name, None, f"frame {index}: ")
-        entries = rows.setdefault(frame_id, [])
-        labels = entry.get("labels") or []
-        if not isinstance(labels, list):
-            raise DataError(f"frame {index} ({name}): labels is not a list", path)
-        for number_, label_entry in enumerate(labels):
-            where = f"frame {index} ({name}) label {number_}: "
-            category = field(label_entry, "category", path, number_, str, f"frame {index} ({name}) label")
-            if "box2d" not in label_entry:
-                continue  # lane and drivable-area labels carry poly2d, not boxes
-            box = check_box(_xyxy_mapping(label_entry["box2d"], path, where), width, height, path, None, where)
-            score = _score(field(label_entry, "score", path, number_, (int, float), f"frame {index} ({name}) label"),
-                           path, None, where)
-            label = class_map.map("bdd100k", category)
-            if label is not None:
-                entries.append((box, score, label))
+        try:
+            rows.setdefault(frame_id, []).extend(_bdd_frame_labels(entry, index, name, width, height, path,
+                                                                   class_map))
+        except DataError as error:
+            frames.fail(frame_id, error)
     return rows
+
+
+def _bdd_frame_labels(entry: dict, index: int, name: str, width: int, height: int, path: Path,
+                      class_map: ClassMap) -> list:
+    labels = entry.get("labels") or []
+    if not isinstance(labels, list):
+        raise DataError(f"frame {index} ({name}): labels is not a list", path)
+    entries = []
+    for number_, label_entry in enumerate(labels):
+        where = f"frame {index} ({name}) label {number_}: "
+        category = field(label_entry, "category", path, number_, str, f"frame {index} ({name}) label")
+        if "box2d" not in label_entry:
+            continue  # lane and drivable-area labels carry poly2d, not boxes
+        box = check_box(_xyxy_mapping(label_entry["box2d"], path, where), width, height, path, None, where)
+        score = _score(field(label_entry, "score", path, number_, (int, float), f"frame {index} ({name}) label"),
+                       path, None, where)
+        label = class_map.map("bdd100k", category)
+        if label is not None:
+            entries.append((box, score, label))
+    return entries
 
 
 def _read_bdd_flat(data: list, path: Path, frames: _Frames, class_map: ClassMap) -> dict[str, list]:
@@ -219,14 +255,18 @@ def _read_bdd_flat(data: list, path: Path, frames: _Frames, class_map: ClassMap)
         where = f"entry {index}: "
         name = field(entry, "name", path, index, str)
         frame_id, width, height = frames.resolve(name, None, where)
-        category = field(entry, "category", path, index, str)
-        bbox = field(entry, "bbox", path, index, list)
-        if len(bbox) != 4:
-            raise DataError(f"{where}bbox must be [x1, y1, x2, y2], got {bbox!r}", path)
-        box = check_box(tuple(number(v, path, None, "bbox value", where) for v in bbox), width, height, path,
-                        None, where)
-        score = _score(field(entry, "score", path, index, (int, float)), path, None, where)
         entries = rows.setdefault(frame_id, [])
+        try:
+            category = field(entry, "category", path, index, str)
+            bbox = field(entry, "bbox", path, index, list)
+            if len(bbox) != 4:
+                raise DataError(f"{where}bbox must be [x1, y1, x2, y2], got {bbox!r}", path)
+            box = check_box(tuple(number(v, path, None, "bbox value", where) for v in bbox), width, height, path,
+                            None, where)
+            score = _score(field(entry, "score", path, index, (int, float)), path, None, where)
+        except DataError as error:
+            frames.fail(frame_id, error)
+            continue
         label = class_map.map("bdd100k", category)
         if label is not None:
             entries.append((box, score, label))

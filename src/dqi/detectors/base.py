@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
+from dqi._util.images import check_image
 from dqi.errors import DataError
 from dqi.types import Boxes, Frame
 
@@ -48,32 +48,10 @@ class Detector(ABC):
 
 
 def check_images(images: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """Validate a batch of BGR uint8 images; raises ValueError naming the index, shape and dtype."""
+    """Validate a batch of BGR uint8 (H, W, 3) images; DataError naming the index, shape and dtype."""
     if isinstance(images, np.ndarray):
-        raise ValueError("detect() takes a list of images, got one array; wrap it in a list")
-    checked = []
-    for i, image in enumerate(images):
-        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3 \
-                or image.shape[0] == 0 or image.shape[1] == 0:
-            shape = getattr(image, "shape", None)
-            dtype = getattr(image, "dtype", type(image).__name__)
-            raise ValueError(f"image {i}: expected a BGR uint8 array (H, W, 3), got shape {shape} dtype {dtype}")
-        checked.append(image)
-    return checked
-
-
-def read_image(path: str | Path) -> np.ndarray:
-    """Decode an image file to BGR uint8; raises DataError naming the file when it cannot."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise DataError("image file not found", path)
-    data = np.fromfile(str(path), np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if image is None:
-        raise DataError("cannot decode image (corrupt or not an image)", path)
-    return image
+        raise DataError("detect() takes a list of images, got one array; wrap it in a list")
+    return [check_image(image, what=f"image {i}") for i, image in enumerate(images)]
 
 
 def nms(xyxy: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
@@ -110,11 +88,18 @@ def batched_nms(xyxy: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou: 
 
 def make_boxes(xyxy: np.ndarray, scores: np.ndarray, names: Sequence[str | None], *,
                score_threshold: float, image_shape: tuple[int, ...] | None = None) -> Boxes:
-    """Boxes above the threshold whose class maps into the vocabulary (name not None), clipped to the image."""
+    """The boxes a detector returns: every backend's output passes through here.
+
+    Kept: score >= `score_threshold`, a class in the vocabulary (name not None) and, after clipping to
+    the image (when `image_shape` (H, W, ...) is given), a width and a height above zero. A detector
+    may return boxes wholly outside a tiny image, which clip to zero size; they cover no pixel, so
+    they are dropped here rather than refused later by `dqi label`. NaN coordinates are dropped too.
+    """
     xyxy = np.asarray(xyxy, np.float32).reshape(-1, 4)
     scores = np.asarray(scores, np.float32).reshape(-1)
-    keep = np.array([name is not None for name in names], bool) & (scores >= score_threshold)
+    keep = np.array([name is not None for name in names], bool).reshape(-1) & (scores >= score_threshold)
     if image_shape is not None and len(xyxy):
         height, width = image_shape[:2]
         xyxy = np.clip(xyxy, 0, [width, height, width, height]).astype(np.float32)
+    keep &= (xyxy[:, 2] - xyxy[:, 0] > 0) & (xyxy[:, 3] - xyxy[:, 1] > 0)
     return Boxes(xyxy[keep], scores[keep], tuple(name for name, k in zip(names, keep) if k))

@@ -87,8 +87,8 @@ def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, 
 
 def detect_block(recipe, frames: list[Frame]) -> list[dict]:
     """Journal records of a block of frames: detections, or the error of an unreadable image; runs in a worker."""
+    from dqi._util.images import read_bgr
     from dqi._util.parallel import per_process
-    from dqi.detectors.base import read_image
 
     detector = per_process(recipe)
     records, good, images = [], [], []
@@ -97,7 +97,7 @@ def detect_block(recipe, frames: list[Frame]) -> list[dict]:
             good.append(frame)
             continue
         try:
-            images.append(read_image(frame.image_path))
+            images.append(read_bgr(frame.image_path))
             good.append(frame)
         except DataError as error:
             records.append({"frame_id": frame.frame_id, "error": str(error)})

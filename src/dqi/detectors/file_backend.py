@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi.detectors.base import Detector, batched_nms
+from dqi.detectors.base import Detector, batched_nms, make_boxes
 from dqi.errors import ConfigError
 from dqi.types import Boxes, Frame
 
@@ -43,12 +43,14 @@ class FileDetector(Detector):
         results = []
         for frame in frames:
             boxes = self.detections.get(frame.frame_id, Boxes.empty())
-            keep = np.flatnonzero(boxes.scores >= self.score_threshold)
-            if self.nms_iou is not None and len(keep):
+            # through the same filter as every backend's output (a frame of unknown size is not clipped)
+            shape = (frame.height, frame.width) if frame.width > 0 and frame.height > 0 else None
+            boxes = make_boxes(boxes.xyxy, boxes.scores, boxes.labels, score_threshold=self.score_threshold,
+                               image_shape=shape)
+            if self.nms_iou is not None and len(boxes):
                 classes = np.unique(np.array(boxes.labels), return_inverse=True)[1]
-                kept = batched_nms(boxes.xyxy[keep], boxes.scores[keep], classes[keep], self.nms_iou)
-                keep = keep[np.sort(kept)]
-            if len(keep) != len(boxes):
-                boxes = Boxes(boxes.xyxy[keep], boxes.scores[keep], tuple(boxes.labels[i] for i in keep))
+                keep = np.sort(batched_nms(boxes.xyxy, boxes.scores, classes, self.nms_iou))
+                if len(keep) != len(boxes):
+                    boxes = Boxes(boxes.xyxy[keep], boxes.scores[keep], tuple(boxes.labels[i] for i in keep))
             results.append(boxes)
         return results

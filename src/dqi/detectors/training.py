@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.images import parse_size, read_bgr
 from dqi.errors import ConfigError, DataError
 
 MIN_BOX_PX = 2.0  # boxes thinner than this carry no learnable signal at the model's strides
@@ -49,16 +50,6 @@ class TrainDetectorConfig:
     minutes: float = 45.0
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--size must look like 621x188, got {text!r}") from None
-    if width < 32 or height < 32:
-        raise ConfigError(f"--size must be at least 32x32, got {text!r}")
-    return width, height
-
-
 def generate_scenes(folder: Path, n: int, seed: int, size: tuple[int, int]) -> Path:
     """Write `n` synthetic scenes with `dqi synth` (skipped when a finished set is already there)."""
     marker = folder / ".dqi-complete.json"
@@ -76,17 +67,12 @@ def generate_scenes(folder: Path, n: int, seed: int, size: tuple[int, int]) -> P
 
 def load_scenes(folder: Path) -> tuple[list[np.ndarray], list]:
     """Images (BGR) and ground truth of a KITTI-layout folder, through the project's KITTI reader."""
-    import cv2
-
     from dqi.datasets import open_dataset
 
     dataset = open_dataset(f"kitti:{folder}")
     images, truths = [], []
     for frame in dataset.frames:
-        image = cv2.imread(frame.image_path, cv2.IMREAD_COLOR)
-        if image is None:
-            raise DataError("cannot decode image", frame.image_path)
-        images.append(image)
+        images.append(read_bgr(frame.image_path))
         truths.append(dataset.ground_truth(frame))
     return images, truths
 

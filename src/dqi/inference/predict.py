@@ -36,6 +36,7 @@ import numpy as np
 
 from dqi._util import journal
 from dqi._util.files import atomic_path, resolve_checkpoint
+from dqi._util.images import read_bgr
 from dqi._util.parallel import (
     add_backend_arguments,
     check_backend_arguments,
@@ -126,14 +127,15 @@ def _video_frames(path: str) -> Iterator[FrameItem]:
 
 def iter_frames(sources: list[tuple[str, str]]) -> Iterator[FrameItem]:
     """The frames of every source in order; unreadable ones carry `error` instead of an image."""
-    import cv2
-
     for kind, path in sources:
         if kind == "video":
             yield from _video_frames(path)
             continue
-        image = cv2.imread(path, cv2.IMREAD_COLOR)
-        yield FrameItem(path, 0, math.nan, image, None if image is not None else "not a readable image")
+        try:
+            item = FrameItem(path, 0, math.nan, read_bgr(path), None)
+        except DataError as error:
+            item = FrameItem(path, 0, math.nan, None, error.message)
+        yield item
 
 
 def _count_frames(sources: list[tuple[str, str]]) -> int | None:
@@ -168,8 +170,6 @@ class _Task:
 
 def _score_block(model, block: list[list[_Task]]) -> list[dict]:
     """Journal records of a block: each inner list is one network batch (its unreadable images left out)."""
-    import cv2
-
     predictor = per_process(model) if isinstance(model, PredictorRecipe) else model
     records: list[dict] = []
     for batch in block:
@@ -178,14 +178,12 @@ def _score_block(model, block: list[list[_Task]]) -> list[dict]:
             image = task.image
             if image is None:
                 try:
-                    image = cv2.imread(task.path, cv2.IMREAD_COLOR)
-                except cv2.error:  # some decoders raise on a corrupt file where most return None
-                    image = None
-            if image is None:
-                records.append({"source": task.source, "frame": task.frame, "error": "not a readable image"})
-            else:
-                good.append(task)
-                images.append(image)
+                    image = read_bgr(task.path)
+                except DataError as error:
+                    records.append({"source": task.source, "frame": task.frame, "error": error.message})
+                    continue
+            good.append(task)
+            images.append(image)
         if good:
             scores = np.asarray(predictor.predict(images), np.float64).reshape(-1)
             records.extend({"source": task.source, "frame": task.frame,

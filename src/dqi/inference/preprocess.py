@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dqi._util.images import check_image
 from dqi.errors import ConfigError, DataError
 from dqi.inference import superpixels
 
@@ -135,7 +136,7 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
     """
     import cv2
 
-    superpixels.check_rgb(image_rgb)
+    check_image(image_rgb, color="BGR" if bgr else "RGB")
     start = time.perf_counter()
     size = config.image_size
     # Bilinear: OpenCV's INTER_AREA is 10-50x slower when both sides shrink by a non-integer factor.

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import dqi
+from dqi._util.images import check_image
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 
@@ -136,10 +137,8 @@ class Predictor:
             raise DataError("no images to predict")
         samples = []
         for index, image in enumerate(images_bgr):
-            if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-                raise DataError(f"image {index}: expected uint8 BGR (H, W, 3), got shape "
-                                f"{getattr(image, 'shape', None)} dtype {getattr(image, 'dtype', None)}")
-            samples.append(preprocess(image, self.preprocess_config, timings, bgr=True))
+            samples.append(preprocess(check_image(image, what=f"image {index}"), self.preprocess_config, timings,
+                                      bgr=True))
         return stack(samples)
 
     def run_network(self, batch: dict[str, np.ndarray]) -> np.ndarray:

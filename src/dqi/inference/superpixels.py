@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dqi._util.images import check_image
 from dqi.errors import DataError
 
-__all__ = ["SegmentFeatures", "slic", "segment_features", "backend", "check_rgb"]
+__all__ = ["SegmentFeatures", "slic", "segment_features", "backend"]
 
 
 @functools.cache
@@ -51,15 +52,6 @@ def backend() -> str:
     return "fast-slic/avx2" if cls.__name__ == "SlicAvx2" else "fast-slic"
 
 
-def check_rgb(image_rgb: np.ndarray) -> None:
-    """Raise DataError unless `image_rgb` is a non-empty uint8 (H, W, 3) array."""
-    if not isinstance(image_rgb, np.ndarray) or image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 \
-            or image_rgb.shape[2] != 3 or image_rgb.shape[0] == 0 or image_rgb.shape[1] == 0:
-        shape = getattr(image_rgb, "shape", None)
-        dtype = getattr(image_rgb, "dtype", type(image_rgb).__name__)
-        raise DataError(f"expected a uint8 RGB image of shape (H, W, 3), got shape {shape} dtype {dtype}")
-
-
 def slic(image_rgb: np.ndarray, n_segments: int, compactness: float = 10.0, *,
          use_fast_slic: bool | None = None) -> np.ndarray:
     """Segment an image into about `n_segments` SLIC superpixels.
@@ -75,7 +67,7 @@ def slic(image_rgb: np.ndarray, n_segments: int, compactness: float = 10.0, *,
     Returns:
         int32 (H, W) labels, consecutive from 0 to K - 1 (every value in that range occurs).
     """
-    check_rgb(image_rgb)
+    check_image(image_rgb, color="RGB")
     if n_segments < 1:
         raise DataError(f"n_segments must be >= 1, got {n_segments}")
     cls = _fast_slic_class() if use_fast_slic is not False else None
@@ -165,7 +157,7 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
     Returns:
         SegmentFeatures with (N, ...) arrays and the (H, W, 3) mean-colour image.
     """
-    check_rgb(image_rgb)
+    check_image(image_rgb, color="RGB")
     height, width = image_rgb.shape[:2]
     if labels.shape != (height, width) or not np.issubdtype(labels.dtype, np.integer):
         raise DataError(f"labels of shape {labels.shape} dtype {labels.dtype} do not fit an image of "

@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from dqi.errors import ConfigError, DataError
+from dqi.quality.labels import read_labels
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
            "plot_operating_points", "add_arguments", "run"]
@@ -202,15 +203,7 @@ def plot_operating_points(table: pd.DataFrame, suggested: pd.Series, path: str |
 
 
 def _read_labels(path: Path, condition: Condition) -> pd.DataFrame:
-    if not path.is_file():
-        raise DataError("label file not found", path)
-    try:
-        labels = pd.read_parquet(path)
-    except Exception as error:  # pyarrow raises several types for a file that is not Parquet
-        raise DataError(f"not a readable Parquet label file: {error}", path) from error
-    for column in ("frame_id", "image_path"):
-        if column not in labels.columns:
-            raise DataError(f"label file lacks the column {column!r} (is it `dqi label` output?)", path)
+    labels = read_labels(path, required=("frame_id", "image_path"))
     if condition.column not in labels.columns:
         numeric = [c for c in labels.columns if pd.api.types.is_numeric_dtype(labels[c])]
         close = difflib.get_close_matches(condition.column, numeric, n=3)

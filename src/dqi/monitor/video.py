@@ -23,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dqi._util.images import read_bgr
 from dqi.errors import DataError
 from dqi.inference.predict import IMAGE_EXTENSIONS
 
@@ -184,10 +185,11 @@ class FolderSource(FrameSource):
             return None
         path = self._files[self.next_index]
         start = time.perf_counter()
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        try:
+            image = read_bgr(path)
+        except DataError as error:
+            raise DataError(f"frame {self.next_index}: {error.message}", path) from None
         seconds = time.perf_counter() - start
-        if image is None:
-            raise DataError(f"frame {self.next_index} is not a readable image", path)
         frame = SourceFrame(self.next_index, self.next_index / self.fps, image, seconds)
         self.next_index += 1
         return frame

@@ -1,7 +1,8 @@
 """The Detection Quality Index: exact fine-grained saliency, the DQI of a frame, labelling a dataset.
 
 `saliency` (paper eq. 2-5), `index` (eq. 1 and the matching of detections to ground truth),
-`labeling` (`dqi label`: a dataset and its detections -> one Parquet row per frame). Torch-free.
+`labeling` (`dqi label`: a dataset and its detections -> one Parquet row per frame), `labels` (the one
+reader of those files). Torch-free.
 """
 
 from __future__ import annotations

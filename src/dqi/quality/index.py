@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dqi._util.images import check_image
 from dqi.datasets.classmap import DONTCARE
 from dqi.errors import ConfigError, DataError
 from dqi.quality.saliency import fine_grained
@@ -194,16 +195,6 @@ def detection_stats(detections: Boxes, ground_truth: GroundTruth, *, iou: float 
                           precision=precision, recall=recall, f1=f1, ap50=ap)
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3, 4))):
-        raise DataError(f"compute_dqi needs a uint8 BGR (H, W, 3) or gray (H, W) image, got dtype {image.dtype} "
-                        f"and shape {image.shape}")
-    if image.shape[0] == 0 or image.shape[1] == 0:
-        raise DataError(f"compute_dqi got an empty image of shape {image.shape}")
-    return image
-
-
 def integer_box(box: np.ndarray, width: int, height: int) -> tuple[int, int, int, int]:
     """Pixel box of a float xyxy box: floor of the clipped top-left, ceil of the clipped bottom-right.
 
@@ -231,7 +222,7 @@ def counted_detections(detections: Boxes, ground_truth: GroundTruth | None, *, m
 
 def object_map(image: np.ndarray, detections: Boxes, counted: np.ndarray | None = None) -> np.ndarray:
     """O of eq. 1 as a float32 (H, W) map on the [0, 255 * sum(c_i)] scale (for plots; DQI does not need it)."""
-    image = _check_image(image)
+    image = check_image(image, channels=(1, 3, 4), what="compute_dqi image")
     height, width = image.shape[:2]
     o_map = np.zeros((height, width), np.float64)
     counted = np.ones(len(detections), bool) if counted is None else np.asarray(counted, bool)
@@ -258,7 +249,7 @@ def compute_dqi(image: np.ndarray, detections: Boxes, ground_truth: GroundTruth 
     Returns:
         DQIRecord on the [0, 255] saliency scale; `stats` is None in mode "all" without ground truth.
     """
-    image = _check_image(image)
+    image = check_image(image, channels=(1, 3, 4), what="compute_dqi image")
     iou = _check_iou(iou)
     counted, matching = counted_detections(detections, ground_truth, mode=mode, iou=iou,
                                            class_agnostic=class_agnostic)

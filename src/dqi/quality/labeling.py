@@ -4,7 +4,8 @@ The run is resumable: finished rows go to a journal, `<out>.partial/` (one Parqu
 each written to a temporary name and renamed), and frames found there or in an existing output of
 the same settings are not computed again. When every frame is done the journal is consolidated into
 `out` (temporary file + `os.replace`, so `out` is never half written) and removed. A frame that fails
-(unreadable image, malformed label file) goes to the errors file and is tried again by the next run.
+(unreadable image, malformed label file, a bad entry of its detections) goes to the errors file and is
+tried again by the next run.
 Columns: docs/design.md and docs/labels.md.
 """
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from dqi import DQI_DEFINITION_VERSION
 from dqi._util.files import atomic_path, write_atomic
+from dqi._util.images import read_bgr
 from dqi._util.parallel import (
     BACKENDS,
     add_backend_arguments,
@@ -110,16 +112,10 @@ def settings_hash(*, mode: str, iou: float, class_agnostic: bool, dataset_name: 
 
 def _label_block(job: _Job, block: list[tuple[Frame, GroundTruth, Boxes]]) -> list[dict | FrameError]:
     """Rows (or errors) of a block of frames; runs in a worker."""
-    import cv2
-
     results: list[dict | FrameError] = []
     for frame, truth, boxes in block:
-        image = cv2.imread(frame.image_path, cv2.IMREAD_COLOR)
-        if image is None:
-            results.append(FrameError(frame.frame_id, frame.image_path,
-                                      "unreadable image (missing, truncated or not an image)"))
-            continue
         try:
+            image = read_bgr(frame.image_path)
             # one thread per frame: parallel over frames, never within one (no waiting on a straggler thread)
             record = compute_dqi(image, boxes, truth, mode=job.mode, iou=job.iou, class_agnostic=job.class_agnostic,
                                  threads=1)
@@ -233,9 +229,14 @@ def _finished_rows(out: Path, journal: Journal, digest: str, overwrite: bool) ->
     return done
 
 
-def _pending_items(dataset, frames, detections, errors: list[FrameError]) -> Iterator[tuple[Frame, GroundTruth, Boxes]]:
-    """(frame, ground truth, detections) of frames still to do; a label file that fails is an error."""
+def _pending_items(dataset, frames, detections, errors: list[FrameError],
+                   detection_errors: Mapping[str, DataError]) -> Iterator[tuple[Frame, GroundTruth, Boxes]]:
+    """(frame, ground truth, detections) of frames still to do; a bad detection entry or label file is an error."""
     for frame in frames:
+        error = detection_errors.get(frame.frame_id)
+        if error is not None:
+            errors.append(FrameError(frame.frame_id, error.path or frame.image_path, str(error)))
+            continue
         try:
             truth = dataset.ground_truth(frame)
         except DataError as error:
@@ -285,8 +286,9 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     class_map = class_map or ClassMap.default()
     if isinstance(dataset, str):
         dataset = open_dataset(dataset, class_map=class_map)
+    detection_errors: dict[str, DataError] = {}  # a bad entry fails its frame, not the run
     if not isinstance(detections, Mapping):
-        detections = read_detections(detections, dataset, class_map=class_map)
+        detections = read_detections(detections, dataset, class_map=class_map, frame_errors=detection_errors)
     if not dataset.frames:
         raise ConfigError(f"{dataset!r} has no frames")
     attribute_names = tuple(dataset.attribute_names)
@@ -326,7 +328,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         opencv_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)
     try:
-        items = _pending_items(dataset, todo, detections, label_errors)
+        items = _pending_items(dataset, todo, detections, label_errors, detection_errors)
         fn = partial(_label_block, job)
         for results in map_blocks(fn, items, backend=backend, workers=workers, block_size=block_size,
                                   ray_address=ray_address, initializer=limit_threads):

@@ -24,6 +24,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from dqi._util.images import check_image
 from dqi._util.opencv import require_contrib
 
 NEIGHBOURHOODS = (12, 24, 48, 28, 56, 112)
@@ -37,14 +38,7 @@ _pool_owner: tuple[int, ThreadPoolExecutor] | None = None  # (pid, pool): a fork
 
 def _as_gray_or_bgr(image: np.ndarray) -> np.ndarray:
     """Validate an image and return it as contiguous (H, W) gray or (H, W, 3) BGR uint8."""
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise ValueError(f"fine_grained needs a uint8 image, got dtype {image.dtype} and shape {image.shape}")
-    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3, 4))):
-        raise ValueError(f"fine_grained needs a (H, W) gray, (H, W, 3) BGR or (H, W, 4) BGRA image, "
-                         f"got shape {image.shape} and dtype {image.dtype}")
-    if image.size == 0:
-        raise ValueError(f"fine_grained got an empty image of shape {image.shape} and dtype {image.dtype}")
+    image = check_image(image, channels=(1, 3, 4), what="fine_grained image")
     if image.ndim == 3 and image.shape[2] == 4:
         image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGRA2BGR)
     if image.ndim == 3 and image.shape[2] == 1:
@@ -167,8 +161,9 @@ def fine_grained(image: np.ndarray, *, exact: bool = True, threads: int | None =
         (OpenCV divides 0 by 0 there, or returns float32 rounding noise on large constant images).
 
     Raises:
-        ValueError: the dtype is not uint8, the channel count is not 1, 3 or 4, the image is empty, or
-            threads is not a positive integer.
+        DataError: not a numpy array, the dtype is not uint8, the channel count is not 1, 3 or 4, or the
+            image is empty (`dqi._util.images.check_image`).
+        ValueError: threads is not a positive integer.
     """
     if threads is None:
         threads = os.cpu_count() or 1

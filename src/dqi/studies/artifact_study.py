@@ -187,12 +187,12 @@ def study_block(job: StudyJob, items: list) -> list[dict]:
     """
     import cv2
 
-    from dqi.detectors.base import read_image
+    from dqi._util.images import read_bgr
 
     results, images, kept = [], [], []
     for artifact, level, frame, truth in items:
         try:
-            bgr = read_image(frame.image_path)
+            bgr = read_bgr(frame.image_path)
         except DataError as error:
             results.append({"frame_id": frame.frame_id, "error": str(error)})
             continue

@@ -25,19 +25,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from dqi._util.images import check_image
 from dqi.errors import ConfigError
 
 #: Width (pixels) at which Automold's pixel constants are taken as they are.
 REFERENCE_WIDTH = 1242
-
-
-def _check_image(image: np.ndarray) -> np.ndarray:
-    if not isinstance(image, np.ndarray):
-        raise ValueError(f"an artifact needs a numpy uint8 RGB image, got {type(image).__name__}")
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
-        raise ValueError(f"an artifact needs a uint8 (H, W, 3) RGB image, got dtype {image.dtype} "
-                         f"and shape {image.shape}")
-    return image
 
 
 def _check_coefficient(c: float) -> float:
@@ -283,7 +275,7 @@ def sample_params(name: str, image_shape: tuple[int, ...], c: float, rng: np.ran
 def apply(name: str, image: np.ndarray, params: dict) -> np.ndarray:
     """Apply artifact `name` with `params` from `sample_params` to a uint8 (H, W, 3) RGB image."""
     kind = _kind(name)
-    image = _check_image(image)
+    image = check_image(image, color="RGB", what="artifact image")
     if params.get("name", name) != name:
         raise ValueError(f"parameters of artifact {params.get('name')!r} given to {name!r}")
     if _check_coefficient(params.get("c", 0.0)) == 0.0:
@@ -293,7 +285,7 @@ def apply(name: str, image: np.ndarray, params: dict) -> np.ndarray:
 
 def apply_artifact(name: str, image: np.ndarray, c: float, seed: int | None = None) -> np.ndarray:
     """Artifact `name` at coefficient c in [0, 1] on a uint8 RGB image; the same seed gives the same image."""
-    image = _check_image(image)
+    image = check_image(image, color="RGB", what="artifact image")
     return apply(name, image, sample_params(name, image.shape, c, np.random.default_rng(seed)))
 
 

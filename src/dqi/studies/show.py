@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.images import read_bgr
 from dqi.errors import ConfigError, DataError
 from dqi.studies import read_labels, write_study_json
 
@@ -26,13 +27,12 @@ def _caption(row) -> str:
 
 def panel(row, detections: dict | None = None) -> dict:
     """The image, saliency map, boxes and caption of one label row, for `plots.image_grid`."""
-    import cv2
-
     from dqi.quality.saliency import fine_grained
 
-    image = cv2.imread(str(row["image_path"]), cv2.IMREAD_COLOR)
-    if image is None:
-        raise DataError(f"cannot read the image of frame {row['frame_id']!r}", row["image_path"])
+    try:
+        image = read_bgr(row["image_path"])
+    except DataError as error:
+        raise DataError(f"frame {row['frame_id']!r}: {error.message}", error.path) from None
     boxes = detections.get(str(row["frame_id"])) if detections else None
     return {"image": image[:, :, ::-1], "saliency": fine_grained(image), "caption": _caption(row),
             "boxes": np.zeros((0, 4)) if boxes is None else boxes.xyxy,

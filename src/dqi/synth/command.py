@@ -4,15 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from dqi.errors import ConfigError
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'1242x375' -> (1242, 375)."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(part.strip().isdigit() for part in parts):
-        raise ConfigError(f"--size must look like WIDTHxHEIGHT, e.g. 1242x375, got {text!r}")
-    return int(parts[0]), int(parts[1])
+from dqi._util.images import parse_size
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

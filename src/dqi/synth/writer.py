@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dqi._util.files import atomic_path, write_atomic
+from dqi._util.images import check_size
 from dqi.errors import ConfigError, DataError
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import KITTI_SIZE, Camera, SceneParams, sample_scene
@@ -116,9 +117,7 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
         raise ConfigError(f"n must be a non-negative integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-    width, height = (int(v) for v in size)
-    if not (32 <= width <= 8192 and 16 <= height <= 8192):
-        raise ConfigError(f"size must be between 32x16 and 8192x8192 pixels, got {width}x{height}")
+    width, height = check_size(*(int(v) for v in size))
     if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
         raise ConfigError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)

@@ -15,67 +15,20 @@ import numpy as np
 import pandas as pd
 import torch
 
+from dqi._util.images import read_rgb
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess
 
-__all__ = ["REQUIRED_COLUMNS", "read_labels", "read_image_rgb", "DQIDataset", "read_split", "write_split"]
+__all__ = ["REQUIRED_COLUMNS", "DQIDataset", "read_split", "write_split"]
 
 REQUIRED_COLUMNS = ("frame_id", "image_path", "dqi")
-
-
-def read_labels(path: str | os.PathLike) -> pd.DataFrame:
-    """Read a label Parquet file and check what training needs of it.
-
-    Returns:
-        the table with `frame_id` as str, `dqi` as float64, in file order.
-
-    Raises:
-        DataError: missing file, unreadable Parquet, missing columns, duplicate frame ids, non-finite DQI.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DataError("label file not found", path)
-    try:
-        table = pd.read_parquet(path)
-    except Exception as error:  # pyarrow raises several unrelated types for a corrupt file
-        raise DataError(f"cannot read Parquet: {error}", path) from error
-    missing = [column for column in REQUIRED_COLUMNS if column not in table.columns]
-    if missing:
-        raise DataError(f"missing column(s) {', '.join(missing)}; a label file from `dqi label` has them", path)
-    if table.empty:
-        raise DataError("label file has no rows", path)
-    table = table.reset_index(drop=True)
-    table["frame_id"] = table["frame_id"].astype(str)
-    duplicated = table["frame_id"].duplicated()
-    if duplicated.any():
-        first = int(np.flatnonzero(duplicated.to_numpy())[0])
-        raise DataError(f"frame_id {table['frame_id'][first]!r} appears more than once", path, first + 1)
-    dqi = pd.to_numeric(table["dqi"], errors="coerce").to_numpy(np.float64)
-    bad = ~np.isfinite(dqi)
-    if bad.any():
-        first = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{int(bad.sum())} rows have a missing or non-finite dqi, the first frame "
-                        f"{table['frame_id'][first]!r}: {table['dqi'][first]!r}", path, first + 1)
-    table["dqi"] = dqi
-    return table
-
-
-def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
-    """uint8 (H, W, 3) RGB image; DataError naming the file when it is missing or not an image."""
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        reason = "not found" if not os.path.exists(path) else "not a readable image"
-        raise DataError(f"image {reason}", path)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 class DQIDataset(torch.utils.data.Dataset):
     """Frames of a label table as model inputs.
 
     Args:
-        labels: table with at least `frame_id`, `image_path`, `dqi` (see `read_labels`).
+        labels: table with at least `frame_id`, `image_path`, `dqi` (see `dqi.quality.labels.read_labels`).
         config: the model's preprocessing settings.
         frame_ids: the frames to serve, in this order (a split); all frames when None.
 
@@ -101,7 +54,7 @@ class DQIDataset(torch.utils.data.Dataset):
         return len(self.frame_ids)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        inputs = preprocess(read_image_rgb(self.image_paths[index]), self.config)
+        inputs = preprocess(read_rgb(self.image_paths[index]), self.config)
         item = {key: torch.from_numpy(value) for key, value in inputs.items()}
         item["target"] = torch.tensor(self.targets[index])
         item["index"] = torch.tensor(index, dtype=torch.int64)

@@ -18,6 +18,7 @@ import torch
 
 from dqi.errors import DataError
 from dqi.metrics import METRIC_NAMES, evaluate, format_table
+from dqi.quality.labels import read_labels
 from dqi.training import data as dqi_data
 
 __all__ = ["predict_dataset", "evaluate_run", "add_arguments", "run"]
@@ -57,7 +58,7 @@ def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split
     if checkpoint not in ("best", "last"):
         raise DataError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
     model, ckpt = load_model(run_dir / f"{checkpoint}.pt")
-    table = dqi_data.read_labels(labels)
+    table = read_labels(labels, required=dqi_data.REQUIRED_COLUMNS)
     frame_ids = dqi_data.read_split(run_dir / "split.csv")["val"] if split == "val" else None
     dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids)
     pred = predict_dataset(model, dataset, batch_size=batch_size, workers=workers, device=resolve_device(device))

@@ -23,6 +23,7 @@ from torch import nn
 
 from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES, evaluate
+from dqi.quality.labels import read_labels
 from dqi.training import data as dqi_data
 from dqi.training.distributed import Distributed, resolve_device
 
@@ -126,7 +127,7 @@ class Trainer:
         if config.batch_size % self.dist.world_size:
             raise ConfigError(f"batch_size {config.batch_size} is not a multiple of the {self.dist.world_size} ranks")
         self.dist.init_process_group(self.device)
-        self.labels = dqi_data.read_labels(config.labels)
+        self.labels = read_labels(config.labels, required=dqi_data.REQUIRED_COLUMNS)
         self.split = self._split()
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
