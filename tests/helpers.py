@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -18,6 +20,20 @@ LINES_000001 = [
     "Misc 0.00 1 1.00 10.00 20.00 30.00 40.00 1.0 1.0 1.0 1.0 1.0 10.0 0.0",
     "Person_sitting 0.00 1 1.00 100.00 150.00 120.00 170.00 1.0 1.0 1.0 1.0 1.0 10.0 0.0",
 ]
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A PNG whose IHDR claims width x height RGB pixels, with one tiny IDAT: a few dozen bytes.
+
+    Built chunk by chunk (PNG spec 5.3: length, type, data, CRC-32 of type + data), so a test can forge
+    a decompression bomb's header without allocating its pixels.
+    """
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB, no interlace
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 16))
+            + chunk(b"IEND", b""))
 
 
 def write_image(path, width, height):

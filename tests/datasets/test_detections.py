@@ -202,3 +202,37 @@ def test_kitti_writer_round_trip(tmp_path, kitti):
 def test_coco_writer_rejects_unknown_frames(tmp_path, kitti):
     with pytest.raises(DataError, match="'000009'"):
         write_coco_results(tmp_path / "d.json", {"000009": Boxes.empty()}, kitti)
+
+
+def test_frame_errors_fail_the_frame_of_a_bad_entry_in_every_format(tmp_path, kitti):
+    """With `frame_errors`, a bad entry of a known frame fails that frame; the others are read as usual."""
+    ok = "Car -1 -1 -10 1 1 2 2 -1 -1 -1 -1000 -1000 -1000 -10 0.5"
+    folder = write_results(tmp_path / "dets", {"000000.txt": [ok], "000001.txt": [ok, ok.replace("0.5", "7")]})
+    errors: dict = {}
+    dets = read_detections(folder, kitti, frame_errors=errors)
+    assert sorted(dets) == ["000000"] and len(dets["000000"]) == 1
+    assert list(errors) == ["000001"] and errors["000001"].line == 2 and "outside [0, 1]" in errors["000001"].message
+
+    coco = tmp_path / "coco.json"
+    coco.write_text(json.dumps([GOOD, {**GOOD, "bbox": [700, 2, 3, 4]}, {**GOOD, "bbox": [1, 2, -3, 4]},
+                                {**GOOD, "image_id": 0}]))
+    errors = {}
+    dets = read_detections(coco, kitti, frame_errors=errors)
+    assert sorted(dets) == ["000000"] and list(errors) == ["000001"]
+    assert "entry 1: box" in str(errors["000001"]) and "wholly outside" in str(errors["000001"])  # the first kept
+    bdd = [{"name": "a.jpg", "labels": [{"category": "car", "box2d": {"x1": 1, "y1": 2, "x2": 3, "y2": 4},
+                                         "score": 2.0}]},
+           {"name": "b.jpg", "labels": [{"category": "car", "box2d": {"x1": 1, "y1": 2, "x2": 3, "y2": 4},
+                                         "score": 0.5}]}]
+    flat = [{"name": "a.jpg", "category": "car", "bbox": [5, 2, 3, 4], "score": 0.5},
+            {"name": "b.jpg", "category": "car", "bbox": [1, 2, 3, 4], "score": 0.5}]
+    for entries, fragment in ((bdd, "frame 0 (a.jpg) label 0: score 2 is outside"), (flat, "entry 0: box has x2 < x1")):
+        path = tmp_path / "bdd.json"
+        path.write_text(json.dumps(entries))
+        errors = {}
+        dets = read_detections(path, frame_errors=errors)
+        assert sorted(dets) == ["b.jpg"] and list(errors) == ["a.jpg"] and fragment in str(errors["a.jpg"])
+    # What cannot be tied to a frame still fails the file.
+    coco.write_text(json.dumps([GOOD, {**GOOD, "image_id": 17}]))
+    with pytest.raises(DataError, match="image id 17 matches no frame"):
+        read_detections(coco, kitti, frame_errors={})

@@ -7,7 +7,7 @@ import pytest
 
 from dqi.datasets.classmap import VOCABULARY
 from dqi.detectors import create_detector, get_preset
-from dqi.detectors.base import batched_nms, nms
+from dqi.detectors.base import batched_nms, make_boxes, nms
 from dqi.errors import ConfigError, DataError
 
 
@@ -40,6 +40,26 @@ def test_nms_matches_torchvision(iou):
     expected = torchvision.ops.batched_nms(torch.from_numpy(boxes), torch.from_numpy(scores),
                                            torch.from_numpy(classes), iou).numpy()
     np.testing.assert_array_equal(batched_nms(boxes, scores, classes, iou), expected)
+
+
+def test_boxes_are_clipped_to_a_1x1_image_and_those_of_no_area_dropped():
+    xyxy = [[0, 0, 1, 1],           # the whole pixel
+            [-5, -5, 0.5, 3],       # reaches past the border: clipped to [0, 0, 0.5, 1]
+            [1, 0, 1, 1],           # zero width on the right edge
+            [0, 1, 1, 1],           # zero height on the bottom edge
+            [2, 2, 5, 5],           # wholly outside: clips to [1, 1, 1, 1]
+            [0.6, 0, 0.2, 1],       # x2 < x1
+            [np.nan, 0, 1, 1],      # not a box
+            [0.25, 0.25, 0.75, 0.5]]
+    boxes = make_boxes(np.array(xyxy, np.float32), np.linspace(0.9, 0.2, 8), ["car"] * 7 + [None],
+                       score_threshold=0.0, image_shape=(1, 1, 3))
+    np.testing.assert_array_equal(boxes.xyxy, [[0, 0, 1, 1], [0, 0, 0.5, 1]])
+    np.testing.assert_allclose(boxes.scores, [0.9, 0.8])
+    assert boxes.labels == ("car", "car")
+    # Without an image size nothing is clipped, but boxes of no area still go.
+    unclipped = make_boxes(np.array(xyxy, np.float32), np.ones(8), ["car"] * 8, score_threshold=0.5)
+    np.testing.assert_array_equal(unclipped.xyxy, [[0, 0, 1, 1], [-5, -5, 0.5, 3], [2, 2, 5, 5],
+                                                   [0.25, 0.25, 0.75, 0.5]])
 
 
 # --- factory, presets -----------------------------------------------------------------------------

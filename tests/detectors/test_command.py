@@ -13,6 +13,7 @@ from dqi.detectors import create_detector
 from dqi.detectors.command import journal_path
 from dqi.detectors.default_model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_model, save_checkpoint
 from dqi.errors import ConfigError
+from tests.helpers import png_claiming
 
 
 @pytest.fixture(scope="module")
@@ -231,8 +232,8 @@ def test_default_checkpoint_round_trip_and_mismatch(tmp_path):
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="default detector weights not trained yet")
 def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     """On fresh scenes (a seed never used in training) it finds most large, fully visible cars."""
-    from dqi.datasets import open_dataset
     from dqi._util.images import read_bgr
+    from dqi.datasets import open_dataset
     from dqi.detectors.evaluation import box_iou
 
     assert main(["synth", str(tmp_path / "fresh"), "--n", "8", "--seed", "4242", "--size", "621x188",
@@ -279,3 +280,47 @@ def test_train_detector_resume_takes_the_same_steps(tmp_path):
     with pytest.raises(ConfigError, match="belongs to another run"):
         train(tmp_path / "broken", TrainDetectorConfig(scenes=3, width=96, height=64, seed=6, batch=2, steps=2,
                                                        minutes=0.0), threads=1, progress=False)
+
+
+def test_a_forged_image_header_is_one_failed_frame_of_detect(tiny, tmp_path):
+    """A PNG claiming 40000 x 40000 pixels is refused from its header, before OpenCV allocates anything."""
+    import shutil
+
+    root, weights = tiny
+    kitti = tmp_path / "kitti"
+    shutil.copytree(root / "kitti", kitti)
+    (kitti / "image_2" / "000001.png").write_bytes(png_claiming(40000, 40000))
+    out = tmp_path / "dets.json"
+    assert main(["detect", "--dataset", f"kitti:{kitti}", "--detector", f"default:{weights}", "--out", str(out),
+                 "--score-threshold", "0"]) == 1
+    with open(tmp_path / "dets.json.errors.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [row["frame_id"] for row in rows] == ["000001"] and "decompression bomb" in rows[0]["error"]
+    assert {entry["image_id"] for entry in _coco(out)} == {0, 2, 3, 4}
+
+
+def test_detect_then_label_on_a_1x1_image(tiny, tmp_path):
+    """Boxes a detector returns for a 1x1 image are clipped to it; those of no area are dropped; label runs."""
+    import shutil
+
+    import cv2
+    import pandas as pd
+
+    root, weights = tiny
+    kitti = tmp_path / "kitti"
+    shutil.copytree(root / "kitti", kitti)
+    cv2.imwrite(str(kitti / "image_2" / "000005.png"), np.full((1, 1, 3), 90, np.uint8))
+    (kitti / "label_2" / "000005.txt").write_text("")
+    out = tmp_path / "dets.json"
+    assert main(["detect", "--dataset", f"kitti:{kitti}", "--detector", f"default:{weights}", "--out", str(out),
+                 "--score-threshold", "0"]) == 0
+    tiny_boxes = [entry["bbox"] for entry in _coco(out) if entry["image_id"] == 5]
+    assert tiny_boxes, "the detector returns boxes for the 1x1 image too"
+    for x, y, w, h in tiny_boxes:
+        assert 0 <= x < 1 and 0 <= y < 1 and 0 < w <= 1 - x + 1e-3 and 0 < h <= 1 - y + 1e-3
+    assert all(entry["bbox"][2] > 0 and entry["bbox"][3] > 0 for entry in _coco(out))
+    labels = tmp_path / "labels.parquet"
+    assert main(["label", "--dataset", f"kitti:{kitti}", "--detections", str(out), "--out", str(labels),
+                 "--workers", "1", "--no-progress"]) == 0
+    table = pd.read_parquet(labels).set_index("frame_id")
+    assert len(table) == 6 and table.loc["000005", "n_det"] == len(tiny_boxes)

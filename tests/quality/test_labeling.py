@@ -18,9 +18,10 @@ import pytest
 from dqi.cli import main
 from dqi.datasets import open_dataset, read_detections
 from dqi.datasets.classmap import ClassMap
+from dqi.errors import DataError
 from dqi.quality.index import compute_dqi
 from dqi.quality.labeling import COLUMNS, label_dataset
-from tests.helpers import HEIGHT, WIDTH, write_dataset
+from tests.helpers import HEIGHT, WIDTH, png_claiming, write_dataset
 
 
 @pytest.fixture
@@ -214,3 +215,43 @@ def test_readme_api_example_runs(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "3 frames labelled, 0 failed" in run.stdout and run.stdout.startswith("DQI ")
     assert len(pd.read_parquet(tmp_path / "data" / "labels.parquet")) == 3
+
+
+def test_a_forged_image_header_fails_its_frame_not_the_dataset(kitti, tmp_path):
+    """A PNG claiming 40000 x 40000 pixels (PIL's DecompressionBombError) is one failed frame."""
+    root, results, _ = kitti
+    (root / "image_2" / "000003.png").write_bytes(png_claiming(40000, 40000))
+    dataset = open_dataset(f"kitti:{root}")
+    assert len(dataset.frames) == 6 and (dataset.frame("000003").width, dataset.frame("000003").height) == (0, 0)
+    out = tmp_path / "labels.parquet"
+    assert main(["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--out", str(out),
+                 "--workers", "2", "--no-progress"]) == 1
+    failed = list(csv.DictReader(open(tmp_path / "labels.errors.csv", encoding="utf-8")))
+    assert [row["frame_id"] for row in failed] == ["000003"]
+    assert failed[0]["file"].endswith("000003.png") and "decompression bomb" in failed[0]["reason"]
+    assert pd.read_parquet(out)["frame_id"].tolist() == ["000000", "000001", "000002", "000004", "000005"]
+
+
+def test_a_bad_detection_entry_fails_its_frame_on_a_1x1_image(kitti, tmp_path):
+    """A box wholly outside a 1x1 image fails that frame only; a box covering the pixel is labelled."""
+    root, _, coco_path = kitti
+    for frame_id in ("000006", "000007"):
+        cv2.imwrite(str(root / "image_2" / f"{frame_id}.png"), np.full((1, 1, 3), 200, np.uint8))
+        (root / "label_2" / f"{frame_id}.txt").write_text("")
+    entries = json.loads(coco_path.read_text())
+    entries += [{"image_id": 6, "category_id": 3, "bbox": [1.0, 0.0, 0.5, 1.0], "score": 0.9},
+                {"image_id": 7, "category_id": 3, "bbox": [0.0, 0.0, 1.0, 1.0], "score": 0.8}]
+    detections = tmp_path / "detections.json"
+    detections.write_text(json.dumps(entries))
+    out = tmp_path / "labels.parquet"
+    assert main(["label", "--dataset", f"kitti:{root}", "--detections", str(detections), "--out", str(out),
+                 "--mode", "all", "--workers", "1", "--no-progress"]) == 1
+    failed = list(csv.DictReader(open(tmp_path / "labels.errors.csv", encoding="utf-8")))
+    assert [row["frame_id"] for row in failed] == ["000006"]
+    assert failed[0]["file"] == str(detections) and "lies wholly outside the 1x1 image" in failed[0]["reason"]
+    table = pd.read_parquet(out).set_index("frame_id")
+    assert sorted(table.index) == [f"{i:06d}" for i in range(6)] + ["000007"]
+    assert table.loc["000007", "n_det"] == 1 and table.loc["000007", "n_counted"] == 1
+    # Without a caller that can fail one frame, the file as a whole is refused, naming the entry.
+    with pytest.raises(DataError, match=r"detections.json: entry \d+: box .* lies wholly outside the 1x1 image"):
+        read_detections(detections, open_dataset(f"kitti:{root}"))

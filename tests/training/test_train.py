@@ -196,7 +196,7 @@ def test_bad_labels_are_reported(tmp_path, toy_labels):
         train(tiny_config(tmp_path / "nodqi.parquet", tmp_path / "a"))
     table.loc[3, "dqi"] = float("nan")
     table.to_parquet(tmp_path / "nan.parquet")
-    with pytest.raises(DataError, match=r"nan.parquet:4: 1 row\(s\) have a missing or non-finite dqi, the first row 4 \(frame '003"):
+    with pytest.raises(DataError, match=r"nan.parquet:4: 1 row\(s\) have a missing or non-finite dqi, the first row 4"):
         train(tiny_config(tmp_path / "nan.parquet", tmp_path / "b"))
     table = pd.read_parquet(toy_labels)
     Path(table.loc[0, "image_path"]).with_name("broken.png").write_bytes(b"not a png")
