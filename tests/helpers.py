@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import errno
 import json
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -33,6 +35,20 @@ def cut_writes_short(monkeypatch, name: str) -> None:
         raise OSError(errno.ENOSPC, "No space left on device", str(self))
 
     monkeypatch.setattr(Path, "write_text", half_then_fail)
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A PNG whose IHDR claims width x height RGB pixels, with one tiny IDAT: a few dozen bytes.
+
+    Built chunk by chunk (PNG spec 5.3: length, type, data, CRC-32 of type + data), so a test can forge
+    a decompression bomb's header without allocating its pixels.
+    """
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB, no interlace
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 16))
+            + chunk(b"IEND", b""))
 
 
 def write_image(path, width, height):

@@ -7,7 +7,7 @@ import pytest
 
 from dqi.datasets.classmap import VOCABULARY
 from dqi.detectors import create_detector, get_preset
-from dqi.detectors.base import batched_nms, nms
+from dqi.detectors.base import batched_nms, make_boxes, nms
 from dqi.errors import ConfigError, DataError
 
 
@@ -40,6 +40,26 @@ def test_nms_matches_torchvision(iou):
     expected = torchvision.ops.batched_nms(torch.from_numpy(boxes), torch.from_numpy(scores),
                                            torch.from_numpy(classes), iou).numpy()
     np.testing.assert_array_equal(batched_nms(boxes, scores, classes, iou), expected)
+
+
+def test_boxes_are_clipped_to_a_1x1_image_and_those_of_no_area_dropped():
+    xyxy = [[0, 0, 1, 1],           # the whole pixel
+            [-5, -5, 0.5, 3],       # reaches past the border: clipped to [0, 0, 0.5, 1]
+            [1, 0, 1, 1],           # zero width on the right edge
+            [0, 1, 1, 1],           # zero height on the bottom edge
+            [2, 2, 5, 5],           # wholly outside: clips to [1, 1, 1, 1]
+            [0.6, 0, 0.2, 1],       # x2 < x1
+            [np.nan, 0, 1, 1],      # not a box
+            [0.25, 0.25, 0.75, 0.5]]
+    boxes = make_boxes(np.array(xyxy, np.float32), np.linspace(0.9, 0.2, 8), ["car"] * 7 + [None],
+                       score_threshold=0.0, image_shape=(1, 1, 3))
+    np.testing.assert_array_equal(boxes.xyxy, [[0, 0, 1, 1], [0, 0, 0.5, 1]])
+    np.testing.assert_allclose(boxes.scores, [0.9, 0.8])
+    assert boxes.labels == ("car", "car")
+    # Without an image size nothing is clipped, but boxes of no area still go.
+    unclipped = make_boxes(np.array(xyxy, np.float32), np.ones(8), ["car"] * 8, score_threshold=0.5)
+    np.testing.assert_array_equal(unclipped.xyxy, [[0, 0, 1, 1], [-5, -5, 0.5, 3], [2, 2, 5, 5],
+                                                   [0.25, 0.25, 0.75, 0.5]])
 
 
 # --- factory, presets -----------------------------------------------------------------------------
@@ -143,7 +163,7 @@ def test_detect_rejects_bad_images():
     from dqi.detectors.torchvision_backend import _run_torch_model
 
     model = ssdlite320_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=2).eval()
-    with pytest.raises(ValueError, match=r"image 1: expected a BGR uint8 array \(H, W, 3\), got shape \(8, 8\)"):
+    with pytest.raises(DataError, match=r"image 1: expected a uint8 \(H, W, 3\) BGR array, got shape \(8, 8\)"):
         from dqi.detectors.base import check_images
 
         _run_torch_model(model, torch.device("cpu"), check_images([_scene(0), np.zeros((8, 8), np.uint8)]),
@@ -214,8 +234,11 @@ def test_onnx_backend_matches_ultralytics_on_the_same_export(yolo_files):
     total = 0
     for image, boxes in zip(images, results):
         ref = reference_model.predict(image, imgsz=640, conf=0.25, iou=0.5, verbose=False, save=False)[0].boxes
-        ref_xyxy, ref_scores = ref.xyxy.numpy(), ref.conf.numpy()
-        ref_labels = [VOCABULARY[int(c) % len(VOCABULARY)] for c in ref.cls.numpy()]
+        # ultralytics clips to the image as we do, but keeps boxes of no area (the random head gives
+        # many); every backend's output drops those (detectors.base.make_boxes).
+        sized = ((ref.xyxy[:, 2] > ref.xyxy[:, 0]) & (ref.xyxy[:, 3] > ref.xyxy[:, 1])).numpy()
+        ref_xyxy, ref_scores = ref.xyxy.numpy()[sized], ref.conf.numpy()[sized]
+        ref_labels = [VOCABULARY[int(c) % len(VOCABULARY)] for c in ref.cls.numpy()[sized]]
         assert len(boxes) == len(ref_xyxy)
         total += len(boxes)
         ours = _sorted(boxes)
@@ -234,7 +257,7 @@ def test_ultralytics_backend_matches_onnx_on_square_images(yolo_files):
     ours = create_detector(f"ultralytics:{pt}", score_threshold=0.25, nms_iou=0.5).detect(images)
     onnx = create_detector(f"onnx:{onnx_path}", score_threshold=0.25, nms_iou=0.5).detect(images)
     for a, b in zip(ours, onnx):
-        assert len(a) > 50 and abs(len(a) - len(b)) <= 2
+        assert len(a) >= 10 and abs(len(a) - len(b)) <= 2  # the random head's boxes of no area are dropped
         # Scores from torch and onnxruntime differ in the last bits, so near-ties may swap: match each
         # box to its nearest one of the other path instead of comparing in order.
         distance = np.abs(a.xyxy[:, None, :] - b.xyxy[None, :, :]).max(axis=2)

@@ -13,6 +13,7 @@ from dqi.detectors import create_detector
 from dqi.detectors.command import journal_path
 from dqi.detectors.default_model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_model, save_checkpoint
 from dqi.errors import ConfigError
+from tests.helpers import png_claiming
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +26,10 @@ def tiny(tmp_path_factory):
     torch.manual_seed(0)
     config = DefaultDetectorConfig(classes=("car", "pedestrian"), width=192, height=64, head_convs=1)
     weights = root / "tiny.pt"
-    save_checkpoint(weights, build_model(config), config)
+    model = build_model(config)
+    with torch.no_grad():  # an untrained FCOS regresses ReLU(<0) = 0: boxes of no area, which detectors drop
+        model.head.regression_head.bbox_reg.bias.fill_(0.5)
+    save_checkpoint(weights, model, config)
     return root, weights
 
 
@@ -89,7 +93,7 @@ def test_detect_skips_and_reports_a_corrupt_image(tiny, tmp_path):
     with open(tmp_path / "kitti_dets.errors.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert [row["frame_id"] for row in rows] == ["000002"]
-    assert "000002.png" in rows[0]["error"] and "cannot decode" in rows[0]["error"]
+    assert "000002.png" in rows[0]["error"] and "not a readable image" in rows[0]["error"]
     assert sorted(p.name for p in out.iterdir()) == ["000000.txt", "000001.txt", "000003.txt", "000004.txt"]
     assert all(len(p.read_text().splitlines()) > 0 for p in out.iterdir())
 
@@ -167,9 +171,9 @@ def test_file_backend_reads_back_what_detect_wrote(tiny, tmp_path):
                  "--out", str(out), "--score-threshold", "0.0"]) == 0
     dataset = open_dataset(f"kitti:{root / 'kitti'}")
     direct = create_detector(f"default:{weights}", score_threshold=0.0)
-    from dqi.detectors.base import read_image
+    from dqi._util.images import read_bgr
 
-    images = [read_image(frame.image_path) for frame in dataset.frames]
+    images = [read_bgr(frame.image_path) for frame in dataset.frames]
     expected = direct.detect(images)
     from_file = create_detector(f"file:{out}", dataset=dataset)
     assert not from_file.needs_images
@@ -228,8 +232,8 @@ def test_default_checkpoint_round_trip_and_mismatch(tmp_path):
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="default detector weights not trained yet")
 def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     """On fresh scenes (a seed never used in training) it finds most large, fully visible cars."""
+    from dqi._util.images import read_bgr
     from dqi.datasets import open_dataset
-    from dqi.detectors.base import read_image
     from dqi.detectors.evaluation import box_iou
 
     assert main(["synth", str(tmp_path / "fresh"), "--n", "8", "--seed", "4242", "--size", "621x188",
@@ -239,7 +243,7 @@ def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     found = total = 0
     for frame in dataset.frames:
         truth = dataset.ground_truth(frame)
-        boxes = detector.detect([read_image(frame.image_path)])[0]
+        boxes = detector.detect([read_bgr(frame.image_path)])[0]
         heights = truth.xyxy[:, 3] - truth.xyxy[:, 1]
         large = [i for i, label in enumerate(truth.labels) if label == "car" and heights[i] >= 40
                  and truth.occlusion[i] == 0 and truth.truncation[i] < 0.1 and not truth.ignore[i]]
@@ -276,3 +280,47 @@ def test_train_detector_resume_takes_the_same_steps(tmp_path):
     with pytest.raises(ConfigError, match="belongs to another run"):
         train(tmp_path / "broken", TrainDetectorConfig(scenes=3, width=96, height=64, seed=6, batch=2, steps=2,
                                                        minutes=0.0), threads=1, progress=False)
+
+
+def test_a_forged_image_header_is_one_failed_frame_of_detect(tiny, tmp_path):
+    """A PNG claiming 40000 x 40000 pixels is refused from its header, before OpenCV allocates anything."""
+    import shutil
+
+    root, weights = tiny
+    kitti = tmp_path / "kitti"
+    shutil.copytree(root / "kitti", kitti)
+    (kitti / "image_2" / "000001.png").write_bytes(png_claiming(40000, 40000))
+    out = tmp_path / "dets.json"
+    assert main(["detect", "--dataset", f"kitti:{kitti}", "--detector", f"default:{weights}", "--out", str(out),
+                 "--score-threshold", "0"]) == 1
+    with open(tmp_path / "dets.json.errors.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [row["frame_id"] for row in rows] == ["000001"] and "decompression bomb" in rows[0]["error"]
+    assert {entry["image_id"] for entry in _coco(out)} == {0, 2, 3, 4}
+
+
+def test_detect_then_label_on_a_1x1_image(tiny, tmp_path):
+    """Boxes a detector returns for a 1x1 image are clipped to it; those of no area are dropped; label runs."""
+    import shutil
+
+    import cv2
+    import pandas as pd
+
+    root, weights = tiny
+    kitti = tmp_path / "kitti"
+    shutil.copytree(root / "kitti", kitti)
+    cv2.imwrite(str(kitti / "image_2" / "000005.png"), np.full((1, 1, 3), 90, np.uint8))
+    (kitti / "label_2" / "000005.txt").write_text("")
+    out = tmp_path / "dets.json"
+    assert main(["detect", "--dataset", f"kitti:{kitti}", "--detector", f"default:{weights}", "--out", str(out),
+                 "--score-threshold", "0"]) == 0
+    tiny_boxes = [entry["bbox"] for entry in _coco(out) if entry["image_id"] == 5]
+    assert tiny_boxes, "the detector returns boxes for the 1x1 image too"
+    for x, y, w, h in tiny_boxes:
+        assert 0 <= x < 1 and 0 <= y < 1 and 0 < w <= 1 - x + 1e-3 and 0 < h <= 1 - y + 1e-3
+    assert all(entry["bbox"][2] > 0 and entry["bbox"][3] > 0 for entry in _coco(out))
+    labels = tmp_path / "labels.parquet"
+    assert main(["label", "--dataset", f"kitti:{kitti}", "--detections", str(out), "--out", str(labels),
+                 "--workers", "1", "--no-progress"]) == 0
+    table = pd.read_parquet(labels).set_index("frame_id")
+    assert len(table) == 6 and table.loc["000005", "n_det"] == len(tiny_boxes)

@@ -158,6 +158,7 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
 
     from dqi._util import journal
     from dqi._util.files import write_atomic
+    from dqi._util.images import read_bgr
     from dqi.datasets import open_dataset
     from dqi.studies.artifacts import apply
 
@@ -187,7 +188,7 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
                 errors.append({"frame_id": frame.frame_id, "error": "frame id cannot be a file name"})
                 continue
             try:
-                bgr = _read_bgr(frame.image_path)
+                bgr = read_bgr(frame.image_path)
                 truth_text = _label_text(dataset, frame)
             except DataError as error:
                 errors.append({"frame_id": frame.frame_id, "error": str(error)})
@@ -214,15 +215,6 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
                "degraded": len(records) - by_artifact.get("none", 0), "by_artifact": by_artifact, "errors": errors}
     write_atomic(out / DONE, json.dumps(summary, indent=2) + "\n")  # last: the folder is complete
     return summary
-
-
-def _read_bgr(path: str) -> np.ndarray:
-    import cv2
-
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
-    if image is None or image.size == 0:
-        raise DataError("image cannot be read", path)
-    return image
 
 
 def _label_text(dataset, frame) -> str:
