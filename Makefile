@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q pip==$(PIP_VERSION)
 	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q --no-deps bdd100k==1.0.1  # only its det.toml is used (tests); see pyproject.toml
 	$(BIN)/pip install -q cython==3.3.2
 	-$(BIN)/pip install -q --no-build-isolation fast-slic==0.4.0
 	$(MAKE) --no-print-directory contrib

@@ -10,7 +10,8 @@ from pathlib import Path
 import dqi
 
 TORCH_FREE = ("dqi.quality", "dqi.inference", "dqi.monitor", "dqi.datasets", "dqi.synth", "dqi.studies", "dqi._util")
-TORCH_FREE_MODULES = ("dqi", "dqi.types", "dqi.errors", "dqi.metrics", "dqi.cli")
+TORCH_FREE_MODULES = ("dqi", "dqi.types", "dqi.errors", "dqi.metrics", "dqi.cli", "dqi.detectors",
+                      "dqi.detectors.metrics")
 
 
 def modules_of(package: str) -> list[str]:

@@ -95,6 +95,8 @@ class GroundTruth:
         ignore: (N,) bool; True for ignore regions (KITTI `DontCare`, COCO crowd).
         truncation: (N,) float32 in [0, 1], NaN where the format has none.
         occlusion: (N,) float32 (KITTI 0-3, BDD100K 0/1, nuScenes visibility), NaN where none.
+        source_labels: (N,) the class names as the annotation writes them (KITTI "Person_sitting"), which
+            evaluation rules may need (`dqi.detectors.metrics.MatchRules`); "" where the reader keeps none.
     """
 
     xyxy: np.ndarray
@@ -102,6 +104,7 @@ class GroundTruth:
     ignore: np.ndarray | None = None
     truncation: np.ndarray | None = None
     occlusion: np.ndarray | None = None
+    source_labels: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         xyxy = _frozen_array(self.xyxy, np.float32, (4,), "xyxy")
@@ -118,8 +121,12 @@ class GroundTruth:
             if len(array) != n:
                 raise ValueError(f"{name} has {len(array)} entries for {n} boxes")
             object.__setattr__(self, name, array)
+        source_labels = ("",) * n if self.source_labels is None else tuple(str(name) for name in self.source_labels)
+        if len(source_labels) != n:
+            raise ValueError(f"source_labels has {len(source_labels)} entries for {n} boxes")
         object.__setattr__(self, "xyxy", xyxy)
         object.__setattr__(self, "labels", labels)
+        object.__setattr__(self, "source_labels", source_labels)
 
     def __len__(self) -> int:
         return len(self.labels)

@@ -50,7 +50,7 @@ def test_frames_attributes_and_ground_truth(tmp_path):
     assert (frame.width, frame.height, frame.relative_path) == (640, 480, "b1c9c847-3bda4659.jpg")
     assert dataset.root == (root / "images" / "100k" / "val").resolve()
     gt = dataset.ground_truth(frame)
-    assert gt.labels == ("car", "cyclist", DONTCARE, "traffic light")
+    assert gt.labels == ("car", "cyclist", "car", "traffic light")  # "other vehicle": an ignore region of cars
     np.testing.assert_array_equal(gt.xyxy, np.array([[45.5, 254.2, 357.8, 477.9], [0, 10, 20, 30], [1, 2, 3, 4],
                                                      [600, 50, 610, 70]], np.float32))
     assert gt.ignore.tolist() == [False, False, True, False]
@@ -99,7 +99,9 @@ def bad_label(tmp_path, label):
     ({"category": "car", "box2d": {"x1": 1, "y1": 1, "x2": 4}}, "label 1: box2d must be"),
     ({"box2d": {"x1": 1, "y1": 1, "x2": 4, "y2": 2}}, "label 1 has no 'category'"),
     ({"category": "car", "attributes": {"occluded": "yes"}, "box2d": {"x1": 1, "y1": 1, "x2": 4, "y2": 2}},
-     "occluded/truncated must be true or false"),
+     "attribute .occluded. must be true or false"),
+    ({"category": "car", "attributes": {"crowd": 1}, "box2d": {"x1": 1, "y1": 1, "x2": 4, "y2": 2}},
+     "attribute .crowd. must be true or false"),
 ])
 def test_malformed_labels_name_the_frame_and_label(tmp_path, label, message):
     import re
@@ -118,3 +120,86 @@ def test_malformed_files(tmp_path):
     make_bdd(root, frames={"name": "x"})
     with pytest.raises(DataError, match="JSON list of frames"):
         open_dataset(f"bdd100k:{root}")
+
+
+# ---------------------------------------------------------------- the toolkit's rules (bdd100k/configs/det.toml)
+
+def toolkit_det_config() -> dict:
+    """det.toml of the installed bdd100k wheel, found and read without importing the package."""
+    import importlib.metadata
+    import importlib.util
+    from pathlib import Path
+
+    tomllib = pytest.importorskip("tomllib", reason="tomllib is in the standard library from Python 3.11")
+
+    spec = importlib.util.find_spec("bdd100k")  # locates a top-level package without running it
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("bdd100k is not installed: pip install --no-deps bdd100k==1.0.1 (make test does)")
+    assert importlib.metadata.version("bdd100k") == "1.0.1", "the pin in pyproject.toml / Makefile"
+    path = Path(next(iter(spec.submodule_search_locations))) / "configs" / "det.toml"
+    return tomllib.loads(path.read_text(encoding="utf-8"))
+
+
+def leaf_categories(categories: list[dict]) -> list[str]:
+    names = []
+    for category in categories:
+        names.extend(leaf_categories(category["subcategories"]) if "subcategories" in category else [category["name"]])
+    return names
+
+
+def test_our_rules_equal_the_toolkit_det_config():
+    import sys
+
+    from dqi.datasets.bdd100k import CROWD_ATTRIBUTES, IGNORED_MAPPING
+    from dqi.datasets.classmap import ClassMap
+
+    config = toolkit_det_config()
+    assert "bdd100k" not in sys.modules
+    class_map = ClassMap.default()
+    classes = leaf_categories(config["scalabel"]["categories"])
+    assert len(classes) == 10
+    # every evaluated category is a vocabulary class of its own
+    assert all(class_map.map("bdd100k", name) is not None for name in classes)
+    assert len({class_map.map("bdd100k", name) for name in classes}) == len(classes)
+    # [name_mapping]: each old name reads as the category it is renamed to
+    assert config["name_mapping"] == {"bike": "bicycle", "caravan": "car", "motor": "motorcycle",
+                                      "person": "pedestrian", "van": "car"}
+    for name, target in config["name_mapping"].items():
+        assert class_map.map("bdd100k", name) == class_map.map("bdd100k", target), name
+    # [ignored_mapping]: ignore regions of the class they map to, and no object class of their own
+    assert IGNORED_MAPPING == config["ignored_mapping"]
+    assert all(class_map.map("bdd100k", name) is None for name in IGNORED_MAPPING)
+    assert all(target in classes for target in IGNORED_MAPPING.values())
+    # ignored boxes are kept as (crowd) ignore regions, not removed, not a class of their own
+    assert config["remove_ignored"] is False and config["ignored_as_class"] is False
+    assert "crowd" in {attribute["name"] for attribute in config["scalabel"]["attributes"]}
+    assert "crowd" in CROWD_ATTRIBUTES
+
+
+def test_ignore_regions_keep_their_class_and_crowd_boxes_are_ignored(tmp_path):
+    from dqi.detectors.metrics import FALSE_POSITIVE, IGNORED, TRUE_POSITIVE, match_detections
+    from dqi.types import Boxes
+
+    def label(category, box, **attributes):
+        return {"category": category, "attributes": attributes,
+                "box2d": dict(zip(("x1", "y1", "x2", "y2"), box))}
+
+    frames = [{"name": "b1c9c847-3bda4659.jpg", "labels": [
+        label("van", (0, 0, 50, 40)), label("caravan", (60, 0, 110, 40)),
+        label("other person", (200, 0, 220, 60)), label("trailer", (300, 0, 380, 50)),
+        label("pedestrian", (400, 0, 420, 60), crowd=True), label("car", (500, 0, 560, 40), ignored=True),
+        label("bus", (0, 100, 100, 200), crowd=False)]}, FRAMES[1]]
+    dataset = open_dataset(f"bdd100k:{make_bdd(tmp_path / 'bdd', frames)}")
+    truth = dataset.ground_truth("b1c9c847-3bda4659")
+    assert truth.labels == ("car", "car", "pedestrian", "truck", "pedestrian", "car", "bus")
+    assert truth.ignore.tolist() == [False, False, True, True, True, True, False]
+    assert truth.source_labels == ("van", "caravan", "other person", "trailer", "pedestrian", "car", "bus")
+    assert DONTCARE not in truth.labels
+    # a region absorbs detections of its own class only: a car on "other person" is a false positive
+    detections = Boxes(np.array([[0, 0, 50, 40], [202, 2, 218, 58], [202, 2, 218, 58], [305, 5, 375, 45],
+                                 [401, 1, 419, 59], [400, 0, 420, 60]], np.float32),
+                       np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4], np.float32),
+                       ("car", "pedestrian", "car", "truck", "pedestrian", "pedestrian"))
+    outcome = match_detections(detections, truth).outcome.tolist()
+    assert outcome == [TRUE_POSITIVE, IGNORED, FALSE_POSITIVE, IGNORED, IGNORED, IGNORED]
+    assert match_detections(detections, truth).n_gt == 3  # van, caravan, bus

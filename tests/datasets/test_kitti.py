@@ -39,6 +39,8 @@ def test_ground_truth_values(tmp_path):
     np.testing.assert_array_equal(gt.truncation, np.array([0.0, 0.3, np.nan, 0.0], np.float32))
     np.testing.assert_array_equal(gt.occlusion, np.array([0, 2, np.nan, 1], np.float32))
     assert len(dataset.ground_truth("000000")) == 0
+    # the types as written, for KITTI's evaluation rules (Person_sitting is neutral at every difficulty)
+    assert gt.source_labels == ("Car", "Pedestrian", "DontCare", "Person_sitting")
 
 
 def test_training_folder_and_attributes(tmp_path):
@@ -65,6 +67,12 @@ def bad_label(tmp_path, line):
     ("Car 0.00 0 -1.58 587.01 173.33 500.00 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "x2 < x1"),
     ("Car 0.00 0 -1.58 650.00 173.33 700.00 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "wholly outside"),
     ("Car 0.00 0 -1.58 nan 173.33 700.00 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "not finite"),
+    # issue 16: truncation outside [0, 1] and occlusion outside 0-3 (-1 only for DontCare)
+    ("Car 5.0 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", r"truncated.*\[0, 1\].*5.0"),
+    ("Car -0.2 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "truncated.*-0.2"),
+    ("Car 0.00 7 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "occluded.*0, 1, 2 or 3.*7"),
+    ("Car 0.00 1.5 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "occluded.*1.5"),
+    ("Car -1 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59", "-1 is for DontCare"),
 ])
 def test_malformed_label_lines_name_file_and_line(tmp_path, line, message):
     import re

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dqi.detectors.evaluation import average_precision, box_iou, mean_average_precision
+from dqi.detectors.evaluation import voc_ap, voc_map
+from dqi.detectors.metrics import box_iou
 from dqi.types import Boxes, GroundTruth
 
 
@@ -27,14 +28,14 @@ def test_hand_worked_precision_recall_curve():
     # 1/2, 1/2, 1. All-point AP = 1/2 * 1 + 1/2 * 2/3 = 5/6.
     truths = [_gt([[0, 0, 10, 10], [20, 0, 30, 10]], ("car", "car"))]
     dets = [_det([[0, 0, 10, 10], [50, 50, 60, 60], [20, 0, 30, 10]], [0.9, 0.8, 0.7], ("car", "car", "car"))]
-    assert average_precision(dets, truths)[0] == pytest.approx(5 / 6)
+    assert voc_ap(dets, truths)[0] == pytest.approx(5 / 6)
     # A duplicate of a matched truth is a false positive; a detection on an ignore region is neither.
     truths = [_gt([[0, 0, 10, 10], [40, 40, 60, 60]], ("car", "dontcare"), ignore=[False, True])]
     dets = [_det([[0, 0, 10, 10], [0, 0, 10, 10], [41, 41, 59, 59]], [0.9, 0.95, 0.99], ("car",) * 3)]
     # 0.99 lies on the ignore region (skipped), 0.95 is the TP, 0.9 the duplicate FP: precision 1 at recall 1.
-    assert average_precision(dets, truths) == (pytest.approx(1.0), 1)
+    assert voc_ap(dets, truths) == (pytest.approx(1.0), 1)
     dets = [_det([[0, 0, 10, 10], [1, 0, 10, 10]], [0.9, 0.8], ("car", "car"))]
-    assert average_precision(dets, truths)[0] == pytest.approx(1.0), "a later duplicate cannot lower all-point AP"
+    assert voc_ap(dets, truths)[0] == pytest.approx(1.0), "a later duplicate cannot lower all-point AP"
 
 
 def _plain_ap(dets, truths, label):
@@ -81,7 +82,7 @@ def test_random_cases_match_a_plain_implementation():
         boxes = gt[picks] + rng.normal(0, 6, (k, 4))
         det_labels = tuple(labels[p] if rng.random() < 0.8 else "car" for p in picks)
         dets.append(_det(boxes, rng.random(k), det_labels))
-    result = mean_average_precision(dets, truths)
+    result = voc_map(dets, truths)
     for label in ("car", "pedestrian"):
         assert result[label] == pytest.approx(_plain_ap(dets, truths, label), abs=1e-9)
     assert result["mAP"] == pytest.approx((result["car"] + result["pedestrian"]) / 2)

@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 import dqi
+from dqi.detectors.metrics import ap_coco101, box_iou
 from dqi.errors import ConfigError, DataError
 from dqi.quality.index import (
     FALSE_POSITIVE,
     IGNORED,
     TRUE_POSITIVE,
-    average_precision,
-    box_iou,
     compute_dqi,
     detection_stats,
     match_detections,
@@ -32,6 +31,14 @@ def plain_iou(a, b) -> float:
     inter = ix * iy
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return inter / union if union > 0 else 0.0
+
+
+def plain_ioa(a, b) -> float:
+    """Intersection over the area of `a` (a detection's share inside an ignore region)."""
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    area = (a[2] - a[0]) * (a[3] - a[1])
+    return ix * iy / area if area > 0 else 0.0
 
 
 def plain_match(det_boxes, det_scores, det_labels, gt_boxes, gt_labels, gt_ignore, thr, agnostic):
@@ -52,7 +59,7 @@ def plain_match(det_boxes, det_scores, det_labels, gt_boxes, gt_labels, gt_ignor
             outcome[d] = "tp"
             continue
         if any(gt_ignore[g] and (agnostic or gt_labels[g] in (det_labels[d], "dontcare"))
-               and plain_iou(det_boxes[d], gt_boxes[g]) >= thr for g in range(len(gt_boxes))):
+               and plain_ioa(det_boxes[d], gt_boxes[g]) >= thr for g in range(len(gt_boxes))):
             outcome[d] = "ignored"
     return outcome
 
@@ -177,7 +184,13 @@ def test_compute_dqi_matches_plain_implementation(seed, mode):
     stats = record.stats
     assert (stats.n_gt, stats.n_det, stats.tp, stats.fp, stats.fn) == (n_gt, len(scores), tp, fp, n_gt - tp)
     kept = [i for i, o in enumerate(outcome) if o != "ignored"]
-    want_ap = plain_ap([float(scores[i]) for i in kept], [outcome[i] == "tp" for i in kept], n_gt)
+    # class-aware AP: the mean over the frame's classes of each class's AP (pycocotools' per-image rule)
+    classes = sorted({label for label, flag in zip(gt_labels, ignore) if not flag})
+    per_class = [plain_ap([float(scores[i]) for i in kept if det_labels[i] == c],
+                          [outcome[i] == "tp" for i in kept if det_labels[i] == c],
+                          sum(label == c and not flag for label, flag in zip(gt_labels, ignore))) for c in classes]
+    want_ap = (sum(per_class) / len(per_class) if classes
+               else plain_ap([float(scores[i]) for i in kept], [outcome[i] == "tp" for i in kept], 0))
     assert stats.ap50 == pytest.approx(want_ap, abs=1e-12)
 
 
@@ -335,10 +348,10 @@ def test_box_iou_against_plain():
 
 def test_ap_hand_computed():
     # ranked: TP (r=.5, p=1), FP (r=.5, p=.5), TP (r=1, p=2/3); envelope 1 up to r=.5, then 2/3
-    ap = average_precision([0.9, 0.8, 0.7], [True, False, True], n_gt=2)
+    ap = ap_coco101([0.9, 0.8, 0.7], [True, False, True], n_gt=2)
     assert ap == pytest.approx((51 * 1.0 + 50 * (2 / 3)) / 101, abs=1e-12)
     # one of three objects found, with the first detection: precision 1 up to recall 1/3 (34 points)
-    assert average_precision([0.5], [True], n_gt=3) == pytest.approx(34 / 101, abs=1e-12)
+    assert ap_coco101([0.5], [True], n_gt=3) == pytest.approx(34 / 101, abs=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -348,7 +361,7 @@ def test_ap_against_plain(seed):
     scores = rng.integers(0, 10, n).astype(float) / 10
     is_tp = (rng.uniform(size=n) < 0.6).tolist()
     n_gt = sum(is_tp) + int(rng.integers(0, 4))
-    assert average_precision(scores, is_tp, n_gt) == pytest.approx(plain_ap(scores.tolist(), is_tp, n_gt),
+    assert ap_coco101(scores, is_tp, n_gt) == pytest.approx(plain_ap(scores.tolist(), is_tp, n_gt),
                                                                    abs=1e-12)
 
 

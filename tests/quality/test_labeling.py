@@ -180,6 +180,47 @@ def test_class_map_changes_what_matches(kitti, tmp_path):
     assert ClassMap.from_yaml(yaml_path).map("kitti", "Pedestrian") is None
 
 
+def test_kitti_difficulty_is_a_setting_and_leaves_low_objects_neither_found_nor_missed(kitti, tmp_path, capsys):
+    from dqi.detectors.metrics import kitti_rules
+
+    root, results, _ = kitti
+    default, moderate = tmp_path / "default.parquet", tmp_path / "moderate.parquet"
+    base = ["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--workers", "1", "--no-progress"]
+    assert main([*base, "--out", str(default)]) == 0
+    assert main([*base, "--out", str(moderate), "--kitti-difficulty", "moderate", "--limit", "2"]) == 0
+    settings = json.loads((tmp_path / "moderate.parquet.partial" / "settings.json").read_text())
+    assert settings["kitti_difficulty"] == "moderate" and settings["stats_version"] == 2
+    assert main([*base, "--out", str(moderate), "--limit", "2"]) == 2  # the journal's difficulty differs
+    assert "other settings" in capsys.readouterr().err
+    assert main([*base, "--out", str(moderate), "--kitti-difficulty", "moderate"]) == 0
+    plain, levelled = pd.read_parquet(default), pd.read_parquet(moderate)
+    assert plain["settings_hash"].iloc[0] != levelled["settings_hash"].iloc[0]
+    # every object of these frames is under 25 px: at "moderate" none counts, no detection is TP or FP
+    assert (plain["n_gt"] == 2).all() and (plain["tp"] > 0).any()
+    assert (levelled[["n_gt", "tp", "fp", "fn", "n_counted"]] == 0).all().all()
+    assert (levelled["dqi"] == levelled["saliency_term"]).all()
+    dataset = open_dataset(f"kitti:{root}")
+    detections = read_detections(results, dataset)
+    for row in levelled.to_dict("records"):
+        frame = dataset.frame(row["frame_id"])
+        record = compute_dqi(cv2.imread(frame.image_path), detections[frame.frame_id], dataset.ground_truth(frame),
+                             rules=kitti_rules("moderate"))
+        assert row["dqi"] == pytest.approx(record.dqi, rel=1e-12)
+
+
+def test_kitti_difficulty_needs_a_kitti_dataset(tmp_path, capsys):
+    from tests.helpers import write_image
+
+    write_image(tmp_path / "images" / "a.jpg", 64, 48)
+    labels, predictions = tmp_path / "labels.json", tmp_path / "preds.json"
+    labels.write_text(json.dumps([{"name": "a.jpg", "labels": []}]))
+    predictions.write_text("[]")
+    assert main(["label", "--dataset", f"bdd100k:{labels}@{tmp_path / 'images'}", "--detections", str(predictions),
+                 "--out",
+                 str(tmp_path / "l.parquet"), "--kitti-difficulty", "easy", "--no-progress"]) == 2
+    assert "needs a kitti: dataset" in capsys.readouterr().err
+
+
 def test_bad_flags_and_inputs_exit_2(kitti, tmp_path, capsys):
     root, results, _ = kitti
     out = str(tmp_path / "labels.parquet")

@@ -330,6 +330,26 @@ def test_artifacts_command(world, tmp_path, capsys):
     assert "did you mean fog" in capsys.readouterr().err
 
 
+def test_artifacts_kitti_difficulty_reaches_the_matching(world, tmp_path):
+    from dqi.detectors.metrics import kitti_rules, match_detections
+
+    root, dataset = world
+    out = tmp_path / "hard"
+    assert main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
+                 "--artifact", "fog", "--levels", "0", "--out", str(out), "--limit", "4",
+                 "--kitti-difficulty", "hard"]) == 0
+    assert json.loads((out / "settings.json").read_text())["kitti_difficulty"] == "hard"
+    frames = pd.read_csv(out / "frames.csv", dtype={"frame_id": str}).set_index("frame_id")
+    detector = create_detector(f"file:{root / 'dets'}", dataset=dataset)
+    fewer = 0
+    for frame in dataset.frames[:4]:
+        truth, found = dataset.ground_truth(frame), detector.detect([], [frame])[0]
+        hard = match_detections(found, truth, rules=kitti_rules("hard"))
+        assert (frames.loc[frame.frame_id, "n_gt"], frames.loc[frame.frame_id, "tp"]) == (hard.n_gt, hard.tp.sum())
+        fewer += hard.n_gt < match_detections(found, truth).n_gt
+    assert fewer > 0  # the synthetic world has small and occluded objects that "hard" leaves out
+
+
 def test_artifacts_with_workers_and_ray_write_the_same_tables(world, tmp_path, ray_cluster):
     """2 local processes, and Ray resuming a journal the local backend began, give byte-identical tables."""
     root, _ = world

@@ -118,14 +118,15 @@ def make_boxes(rows: list[tuple[tuple[float, float, float, float], float, str]])
                  tuple(row[2] for row in rows))
 
 
-def make_ground_truth(rows: list[tuple[tuple[float, float, float, float], str, bool, float, float]]) -> GroundTruth:
-    """GroundTruth from (xyxy, label, ignore, truncation, occlusion) rows."""
+def make_ground_truth(rows: list[tuple]) -> GroundTruth:
+    """GroundTruth from (xyxy, label, ignore, truncation, occlusion[, source label]) rows."""
     if not rows:
         return GroundTruth.empty()
     return GroundTruth(np.array([row[0] for row in rows], np.float32), tuple(row[1] for row in rows),
                        ignore=np.array([row[2] for row in rows], bool),
                        truncation=np.array([row[3] for row in rows], np.float32),
-                       occlusion=np.array([row[4] for row in rows], np.float32))
+                       occlusion=np.array([row[4] for row in rows], np.float32),
+                       source_labels=tuple(row[5] if len(row) > 5 else "" for row in rows))
 
 
 def read_json(path: Path):

@@ -2,8 +2,16 @@
 
 A frame is `{name, attributes: {weather, scene, timeofday}, labels: [{id, category,
 attributes: {occluded, truncated}, box2d: {x1, y1, x2, y2}}]}`; frames may lack `labels`, and labels
-without `box2d` (lanes, drivable area) are skipped. Like BDD100K's own evaluation, "other person",
-"other vehicle" and "trailer" boxes are ignore regions (unless the class map gives them a class).
+without `box2d` (lanes, drivable area) are skipped.
+
+Ground truth follows the toolkit's detection config (`bdd100k/configs/det.toml` of bdd100k 1.0.1, which its
+evaluation hands to pycocotools through scalabel's COCO conversion):
+- `[name_mapping]` renames categories (van, caravan -> car; bike, motor, person): in the class map;
+- `[ignored_mapping]` turns "other person", "other vehicle" and "trailer" into ignore regions that keep the
+  class they map to (`IGNORED_MAPPING`), so they absorb detections of that class only (unless the class
+  map gives the category a class of its own);
+- a label whose `crowd` or `ignored` attribute is true is an ignore region of its class (COCO's iscrowd).
+tests/datasets/test_bdd100k.py checks these tables against the installed toolkit's file.
 """
 
 from __future__ import annotations
@@ -13,12 +21,15 @@ from functools import partial
 from pathlib import Path
 
 from dqi.datasets.base import Dataset, check_box, field, image_size, make_ground_truth, number, read_json, split_spec
-from dqi.datasets.classmap import DONTCARE, ClassMap
+from dqi.datasets.classmap import ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
 
 FRAME_ATTRIBUTES = ("weather", "scene", "timeofday")
-IGNORED_CATEGORIES = ("other person", "other vehicle", "trailer")
+# det.toml [ignored_mapping]: category -> the toolkit class whose ignore region it becomes
+IGNORED_MAPPING = {"other person": "pedestrian", "other vehicle": "car", "trailer": "truck"}
+# scalabel's check_crowd / check_ignored: label attributes that make a box iscrowd
+CROWD_ATTRIBUTES = ("crowd", "ignored")
 SYNTAX = "bdd100k:LABELS.json@IMAGE_DIR or bdd100k:ROOT (ROOT/labels/det_20/det_val.json, ROOT/images/100k/val)"
 
 
@@ -69,12 +80,14 @@ def _load(raw_labels: dict, path: Path, class_map: ClassMap, frame: Frame) -> Gr
     return _ground_truth(labels, frame, path, f"frame {index} ({name})", class_map)
 
 
-def _flag(value, path: Path, where: str) -> float:
+def _flag(attributes: dict, key: str, path: Path, where: str) -> float:
+    """A label's boolean attribute as 1.0 / 0.0, NaN when absent."""
+    value = attributes.get(key)
     if value is None:
         return math.nan
     if isinstance(value, bool):
         return float(value)
-    raise DataError(f"{where}: occluded/truncated must be true or false, got {value!r}", path)
+    raise DataError(f"{where}: attribute {key!r} must be true or false, got {value!r}", path)
 
 
 def _ground_truth(labels: list, frame: Frame, path: Path, where: str, class_map: ClassMap) -> GroundTruth:
@@ -92,11 +105,15 @@ def _ground_truth(labels: list, frame: Frame, path: Path, where: str, class_map:
         attributes = label.get("attributes") or {}
         if not isinstance(attributes, dict):
             raise DataError(f"{here}: attributes is not an object", path)
-        occluded = _flag(attributes.get("occluded"), path, here)
-        truncated = _flag(attributes.get("truncated"), path, here)
+        occluded = _flag(attributes, "occluded", path, here)
+        truncated = _flag(attributes, "truncated", path, here)
+        crowd = any(_flag(attributes, key, path, here) == 1.0 for key in CROWD_ATTRIBUTES)
         name = class_map.map("bdd100k", category)
         if name is not None:
-            rows.append((box, name, False, truncated, occluded))
-        elif category.strip().lower() in IGNORED_CATEGORIES:
-            rows.append((box, DONTCARE, True, truncated, occluded))
+            rows.append((box, name, crowd, truncated, occluded, category))
+            continue
+        region = IGNORED_MAPPING.get(category.strip().lower())
+        region = None if region is None else class_map.map("bdd100k", region)
+        if region is not None:
+            rows.append((box, region, True, truncated, occluded, category))
     return make_ground_truth(rows)

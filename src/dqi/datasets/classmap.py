@@ -3,7 +3,8 @@
 Readers and detectors return vocabulary names only, so `dqi.quality.index` can match a COCO detector's
 "person" against a KITTI "Pedestrian". A name that maps to None is not a vocabulary class: readers
 drop such ground-truth objects and detections (see docs/datasets.md). `DONTCARE` labels class-less
-ignore regions (KITTI `DontCare`); ignore regions that have a class (COCO crowd) keep it.
+ignore regions (KITTI `DontCare`); ignore regions that have a class (COCO and BDD100K crowd, BDD100K
+"other person") keep it.
 
 The map of a source is looked up by the name in lower case; a name absent from the map that is
 itself a vocabulary name (spaces or underscores) maps to itself, so result files written with
@@ -69,8 +70,9 @@ _DEFAULT: dict[str, dict[str, str | None]] = {
         "car": "car", "truck": "truck", "bus": "bus", "train": "train", "pedestrian": "pedestrian",
         "rider": "cyclist", "motorcycle": "motorcycle", "bicycle": "bicycle",
         "traffic light": "traffic light", "traffic sign": "traffic sign",
-        # names of the older BDD100K 2018 detection labels
-        "person": "pedestrian", "bike": "bicycle", "motor": "motorcycle",
+        # the toolkit's det.toml [name_mapping] (bdd100k 1.0.1): older names, and van/caravan counted as cars
+        "person": "pedestrian", "bike": "bicycle", "motor": "motorcycle", "van": "car", "caravan": "car",
+        # det.toml [ignored_mapping]: ignore regions of a class (dqi.datasets.bdd100k.IGNORED_MAPPING)
         "other vehicle": None, "other person": None, "trailer": None,
     },
     "nuscenes": dict(_NUSCENES),

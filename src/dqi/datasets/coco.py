@@ -83,7 +83,8 @@ def _load(annotations: dict, path: Path, categories: dict, class_map: ClassMap, 
         crowd = entry.get("iscrowd", 0)
         if crowd not in (0, 1):
             raise DataError(f"{where}iscrowd must be 0 or 1, got {crowd!r}", path)
-        label = class_map.map("coco", categories[entry["category_id"]])
+        category = categories[entry["category_id"]]
+        label = class_map.map("coco", category)
         if label is not None:
-            rows.append((box, label, bool(crowd), math.nan, math.nan))
+            rows.append((box, label, bool(crowd), math.nan, math.nan, category))
     return make_ground_truth(rows)

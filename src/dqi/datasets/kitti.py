@@ -3,7 +3,9 @@
 A label line has 15 space-separated fields (devkit `readme.txt`): type, truncated [0, 1], occluded
 (0 visible, 1 partly, 2 largely occluded, 3 unknown), alpha, bbox left top right bottom (pixels),
 dimensions h w l, location x y z, rotation_y; result files add a 16th, score. `DontCare` boxes are
-ignore regions, with -1 truncation and occlusion (stored as NaN).
+ignore regions, with -1 truncation and occlusion (stored as NaN); other values outside those ranges are a
+DataError. The type as written is kept (`GroundTruth.source_labels`) for KITTI's evaluation rules
+(`dqi.detectors.metrics.kitti_rules`: Person_sitting, difficulty levels).
 """
 
 from __future__ import annotations
@@ -44,6 +46,11 @@ def parse_line(text: str, path: Path, line: int, fields: tuple[int, ...] = (15, 
     values = [number(part, path, line, f"field {i + 2} ({_NUMERIC_FIELDS[i]})")
               for i, part in enumerate(parts[1:])]
     truncated, occluded = values[0], values[1]
+    # devkit readme.txt: truncated is a float in [0, 1], occluded one of 0-3; -1 marks DontCare (and result files)
+    if not (0.0 <= truncated <= 1.0 or truncated == -1.0):
+        raise DataError(f"field 2 (truncated) must lie in [0, 1] (or be -1 for DontCare), got {parts[1]}", path, line)
+    if occluded not in (-1.0, 0.0, 1.0, 2.0, 3.0):
+        raise DataError(f"field 3 (occluded) must be 0, 1, 2 or 3 (or -1 for DontCare), got {parts[2]}", path, line)
     return KittiObject(type=parts[0], box=(values[3], values[4], values[5], values[6]),
                        truncated=math.nan if truncated < 0 else truncated,
                        occluded=math.nan if occluded < 0 else occluded,
@@ -104,11 +111,14 @@ def read_label_file(path: Path, frame: Frame, class_map: ClassMap) -> GroundTrut
         obj = parse_line(line, path, number_)
         box = check_box(obj.box, frame.width, frame.height, path, number_)
         if obj.type == "DontCare":
-            rows.append((box, DONTCARE, True, math.nan, math.nan))
+            rows.append((box, DONTCARE, True, math.nan, math.nan, obj.type))
             continue
+        if math.isnan(obj.truncated):
+            raise DataError(f"a {obj.type} object needs a truncation in [0, 1]; -1 is for DontCare only", path,
+                            number_)
         label = class_map.map("kitti", obj.type)
         if label is not None:
-            rows.append((box, label, False, obj.truncated, obj.occluded))
+            rows.append((box, label, False, obj.truncated, obj.occluded, obj.type))
     return make_ground_truth(rows)
 
 

@@ -218,9 +218,11 @@ def _load_nuscenes(boxes: dict, path: Path, class_map: ClassMap, frame: Frame) -
     for index, entry in boxes.get(frame.frame_id, []):
         where = f"entry {index}: "
         box = _corner_box(entry, "bbox_corners", path, index, frame)
-        label = class_map.map("nuscenes", field(entry, "category_name", path, index, str))
+        category = field(entry, "category_name", path, index, str)
+        label = class_map.map("nuscenes", category)
         if label is not None:
-            rows.append((box, label, False, math.nan, _occlusion(entry.get("visibility_token"), path, where)))
+            rows.append((box, label, False, math.nan, _occlusion(entry.get("visibility_token"), path, where),
+                         category))
     return make_ground_truth(rows)
 
 
@@ -277,9 +279,10 @@ def _load_nuimages(objects: dict, objects_path: Path, categories: dict, class_ma
     rows = []
     for index, entry in objects.get(frame.frame_id, []):
         box = _corner_box(entry, "bbox", objects_path, index, frame)
-        label = class_map.map("nuimages", categories[entry["category_token"]])
+        category = categories[entry["category_token"]]
+        label = class_map.map("nuimages", category)
         if label is not None:
-            rows.append((box, label, False, math.nan, math.nan))
+            rows.append((box, label, False, math.nan, math.nan, category))
     return make_ground_truth(rows)
 
 

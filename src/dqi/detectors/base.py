@@ -81,20 +81,16 @@ def nms(xyxy: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
 
     A box is dropped when its IoU with a kept, higher-scoring box is greater than `iou`.
     """
+    from dqi.detectors.metrics import box_iou
+
     xyxy = np.asarray(xyxy, np.float32).reshape(-1, 4)
     order = np.argsort(-np.asarray(scores, np.float32), kind="stable")
-    x1, y1, x2, y2 = xyxy.T
-    areas = (x2 - x1) * (y2 - y1)
     keep = []
     while order.size:
         best = order[0]
         keep.append(best)
         rest = order[1:]
-        w = np.clip(np.minimum(x2[best], x2[rest]) - np.maximum(x1[best], x1[rest]), 0, None)
-        h = np.clip(np.minimum(y2[best], y2[rest]) - np.maximum(y1[best], y1[rest]), 0, None)
-        inter = w * h
-        overlap = inter / np.maximum(areas[best] + areas[rest] - inter, np.float32(1e-9))
-        order = rest[overlap <= iou]
+        order = rest[box_iou(xyxy[best:best + 1], xyxy[rest])[0] <= iou]
     return np.asarray(keep, np.int64)
 
 

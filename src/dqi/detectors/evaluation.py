@@ -1,8 +1,9 @@
-"""Dataset-level average precision at one IoU (Pascal VOC all-point), for judging a detector.
+"""Dataset-level AP at one IoU, Pascal VOC all-point (`dqi.detectors.metrics.ap_voc_all_point`), for judging a detector.
 
-Per-frame statistics live in `dqi.quality.index`; this is the whole-dataset number the default detector is
-reported with. Ignore regions (KITTI DontCare) neither count as misses nor turn detections on them
-into false positives.
+Per-frame statistics (COCO's 101-point AP) live in `dqi.detectors.metrics`; this is the whole-dataset
+number the default detector is reported with, and every table here names its rule ("VOC all-point").
+Ignore regions (KITTI DontCare) neither count as misses nor turn detections on them into false
+positives; `min_height` applies KITTI's height cut alone (not its occlusion and truncation levels).
 """
 
 from __future__ import annotations
@@ -11,33 +12,15 @@ import time
 
 import numpy as np
 
+from dqi.detectors.metrics import ap_voc_all_point, box_ioa, box_iou
 from dqi.types import Boxes, GroundTruth
 
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of every box in a (N, 4) with every box in b (M, 4), xyxy pixels -> (N, M)."""
-    a = np.asarray(a, np.float64).reshape(-1, 4)
-    b = np.asarray(b, np.float64).reshape(-1, 4)
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
-    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+AP_RULE = "VOC all-point"
 
 
-def _intersection_over_det(det: np.ndarray, regions: np.ndarray) -> np.ndarray:
-    lt = np.maximum(det[:, None, :2], regions[None, :, :2])
-    rb = np.minimum(det[:, None, 2:], regions[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area = np.prod(np.clip(det[:, 2:] - det[:, :2], 0, None), axis=1)
-    return inter / np.maximum(area[:, None], 1e-12)
-
-
-def average_precision(detections: list[Boxes], truths: list[GroundTruth], *, iou: float = 0.5,
-                      label: str | None = None, min_height: float = 0.0) -> tuple[float, int]:
-    """AP of one class (or of all classes as one when `label` is None) over a dataset.
+def voc_ap(detections: list[Boxes], truths: list[GroundTruth], *, iou: float = 0.5,
+           label: str | None = None, min_height: float = 0.0) -> tuple[float, int]:
+    """VOC all-point AP of one class (or of all classes as one when `label` is None) over a dataset.
 
     Args:
         detections, truths: one entry per image, in the same order.
@@ -47,7 +30,7 @@ def average_precision(detections: list[Boxes], truths: list[GroundTruth], *, iou
     Returns:
         (AP in [0, 1], number of ground-truth objects counted); AP is NaN when there are none.
     """
-    records = []  # (score, is_tp) of every counted detection
+    scores, hits = [], []  # of every counted detection
     n_truth = 0
     for det, truth in zip(detections, truths):
         keep_det = np.ones(len(det), bool) if label is None else np.array([x == label for x in det.labels], bool)
@@ -65,45 +48,32 @@ def average_precision(detections: list[Boxes], truths: list[GroundTruth], *, iou
         order = np.argsort(-det_scores, kind="stable")
         det_boxes, det_scores = det_boxes[order], det_scores[order]
         taken = np.zeros(len(gt), bool)
-        ious = box_iou(det_boxes, gt) if len(gt) else np.zeros((len(det_boxes), 0))
-        covered = (_intersection_over_det(det_boxes, truth.xyxy[neutral].astype(np.float64))
-                   if neutral.any() else np.zeros((len(det_boxes), 0)))
+        ious = box_iou(det_boxes, gt)
+        covered = box_ioa(det_boxes, truth.xyxy[neutral])
         det_heights = det_boxes[:, 3] - det_boxes[:, 1]
         for i in range(len(det_boxes)):
-            candidates = np.where(~taken, ious[i], -1.0) if len(gt) else np.zeros(0)
+            candidates = np.where(~taken, ious[i], -1.0)
             best = int(np.argmax(candidates)) if len(candidates) else -1
             if best >= 0 and candidates[best] >= iou:
                 taken[best] = True
-                records.append((float(det_scores[i]), True))
+                scores.append(float(det_scores[i]))
+                hits.append(True)
             elif (covered.shape[1] and covered[i].max() >= 0.5) or (min_height > 0 and det_heights[i] < min_height):
                 continue
             else:
-                records.append((float(det_scores[i]), False))
-    if n_truth == 0:
-        return float("nan"), 0
-    if not records:
-        return 0.0, n_truth
-    records.sort(key=lambda r: -r[0])
-    tp = np.cumsum([r[1] for r in records], dtype=np.float64)
-    fp = np.cumsum([not r[1] for r in records], dtype=np.float64)
-    recall = tp / n_truth
-    precision = tp / np.maximum(tp + fp, 1e-12)
-    # VOC 2010+ all-point interpolation: area under the monotone precision envelope.
-    recall = np.concatenate([[0.0], recall, [1.0]])
-    precision = np.concatenate([[0.0], precision, [0.0]])
-    precision = np.maximum.accumulate(precision[::-1])[::-1]
-    steps = np.where(recall[1:] != recall[:-1])[0]
-    return float(np.sum((recall[steps + 1] - recall[steps]) * precision[steps + 1])), n_truth
+                scores.append(float(det_scores[i]))
+                hits.append(False)
+    return ap_voc_all_point(scores, hits, n_truth), n_truth
 
 
-def mean_average_precision(detections: list[Boxes], truths: list[GroundTruth], *, iou: float = 0.5,
-                           min_height: float = 0.0) -> dict[str, float]:
-    """Class-agnostic AP (key "agnostic"), the AP of each class with ground truth, and their mean ("mAP")."""
-    result = {"agnostic": average_precision(detections, truths, iou=iou, min_height=min_height)[0]}
+def voc_map(detections: list[Boxes], truths: list[GroundTruth], *, iou: float = 0.5,
+            min_height: float = 0.0) -> dict[str, float]:
+    """VOC all-point APs: class-agnostic (key "agnostic"), of each class with ground truth, and their mean ("mAP")."""
+    result = {"agnostic": voc_ap(detections, truths, iou=iou, min_height=min_height)[0]}
     classes = sorted({label for truth in truths for label, ig in zip(truth.labels, truth.ignore) if not ig})
     per_class = {}
     for label in classes:
-        ap, n = average_precision(detections, truths, iou=iou, label=label, min_height=min_height)
+        ap, n = voc_ap(detections, truths, iou=iou, label=label, min_height=min_height)
         if n:
             per_class[label] = ap
     result.update(per_class)
@@ -157,7 +127,7 @@ def conditions() -> tuple[list[tuple[str, float, object]], str]:
 
 def evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[int, int],
                         threads: int = 2, batch: int = 4) -> dict:
-    """mAP@0.5 of a default-detector checkpoint on `n` fresh scenes of `seed`, clean and degraded.
+    """VOC all-point AP@0.5 of a default-detector checkpoint on `n` fresh scenes of `seed`, clean and degraded.
 
     `threads`: torch's threads while evaluating (restored afterwards).
     """
@@ -178,7 +148,7 @@ def _evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[i
     detector = DefaultDetector(model_path, score_threshold=0.05)
     table, source = conditions()
     results = {"scenes": n, "seed": seed, "size": list(size), "artifact_source": source,
-               "score_threshold": 0.05, "rows": []}
+               "score_threshold": 0.05, "ap_rule": AP_RULE, "iou": 0.5, "rows": []}
     for name, level, function in tqdm(table, desc="evaluate", unit="condition"):
         rng = np.random.default_rng([seed, 3])
         degraded = images if function is None else [
@@ -190,16 +160,17 @@ def _evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[i
             detections.extend(detector.detect(degraded[start:start + batch]))
         seconds = time.perf_counter() - started
         row = {"condition": name, "level": level, "ms_per_image": 1000 * seconds / len(degraded),
-               "all": mean_average_precision(detections, truths),
-               "height>=25px": mean_average_precision(detections, truths, min_height=25.0)}
+               "all": voc_map(detections, truths),
+               "height>=25px": voc_map(detections, truths, min_height=25.0)}
         results["rows"].append(row)
     return results
 
 
 def format_table(results: dict) -> str:
-    """Markdown table of `evaluate_conditions` results."""
+    """Markdown table of `evaluate_conditions` results; the headers name the AP rule (VOC all-point, IoU 0.5)."""
     classes = sorted({k for row in results["rows"] for k in row["all"] if k not in ("agnostic", "mAP")})
-    head = ["condition", "agnostic AP", "mAP", *classes, "agnostic AP (h>=25px)", "mAP (h>=25px)"]
+    head = ["condition", "agnostic AP50 (VOC)", "mAP50 (VOC)", *(f"{c} AP50" for c in classes),
+            "agnostic AP50 (VOC, h>=25px)", "mAP50 (VOC, h>=25px)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in results["rows"]:
         label = row["condition"] if row["condition"] == "clean" else f"{row['condition']} {row['level']:g}"

@@ -35,6 +35,7 @@ from dqi._util.parallel import (
     map_blocks,
 )
 from dqi.datasets.classmap import ClassMap
+from dqi.detectors.metrics import STATS_VERSION, MatchRules, add_kitti_difficulty_argument, kitti_rules
 from dqi.errors import ConfigError, DataError, DQIError
 from dqi.quality.index import MODES, compute_dqi
 from dqi.types import Boxes, Frame, GroundTruth
@@ -85,19 +86,21 @@ class _Job:
     dataset: str
     attribute_names: tuple[str, ...]
     settings_hash: str
+    rules: MatchRules | None = None
 
 
 def settings_hash(*, mode: str, iou: float, class_agnostic: bool, dataset_name: str, class_map: ClassMap,
-                  detections: Mapping[str, Boxes]) -> str:
+                  detections: Mapping[str, Boxes], kitti_difficulty: str | None = None) -> str:
     """SHA-256 (16 hex digits) of everything a row's values depend on but the image and label files.
 
-    Covers the DQI definition version, mode, IoU, class-agnostic flag, dataset format, class map and the
-    content of every frame's detections (frames without detections do not enter, so new empty frames
-    can join a resumed run).
+    Covers the DQI definition version, the matching rules' version, mode, IoU, class-agnostic flag, KITTI
+    difficulty, dataset format, class map and the content of every frame's detections (frames without
+    detections do not enter, so new empty frames can join a resumed run).
     """
     digest = hashlib.sha256()
-    header = {"dqi_version": DQI_DEFINITION_VERSION, "mode": mode, "iou": float(iou),
-              "class_agnostic": bool(class_agnostic), "dataset": dataset_name,
+    header = {"dqi_version": DQI_DEFINITION_VERSION, "stats_version": STATS_VERSION, "mode": mode,
+              "iou": float(iou), "class_agnostic": bool(class_agnostic), "kitti_difficulty": kitti_difficulty,
+              "dataset": dataset_name,
               "class_map": {source: dict(sorted(table.items())) for source, table in sorted(class_map.tables.items())}}
     digest.update(json.dumps(header, sort_keys=True).encode())
     for frame_id in sorted(detections):
@@ -122,7 +125,7 @@ def _label_block(job: _Job, block: list[tuple[Frame, GroundTruth, Boxes]]) -> li
         try:
             # one thread per frame: parallel over frames, never within one (no waiting on a straggler thread)
             record = compute_dqi(image, boxes, truth, mode=job.mode, iou=job.iou, class_agnostic=job.class_agnostic,
-                                 threads=1)
+                                 rules=job.rules, threads=1)
         except DataError as error:
             results.append(FrameError(frame.frame_id, frame.image_path, str(error)))
             continue
@@ -245,7 +248,8 @@ def _pending_items(dataset, frames, detections, errors: list[FrameError]) -> Ite
 
 
 def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou: float = 0.5,
-                  class_agnostic: bool = False, class_map: ClassMap | None = None, workers: int | None = None,
+                  class_agnostic: bool = False, kitti_difficulty: str | None = None,
+                  class_map: ClassMap | None = None, workers: int | None = None,
                   backend: str = "local", ray_address: str | None = None, block_size: int = 8,
                   json_path: str | Path | None = None, errors_path: str | Path | None = None,
                   overwrite: bool = False, limit: int | None = None, journal_every: int = 64,
@@ -257,6 +261,8 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         detections: a results file/folder for `dqi.datasets.read_detections`, or frame_id -> Boxes.
         out: the Parquet label file.
         mode, iou, class_agnostic: as in `dqi.compute_dqi`.
+        kitti_difficulty: easy, moderate or hard: match by KITTI's evaluation rules at that level
+            (`dqi.detectors.metrics.kitti_rules`; a KITTI-format dataset only); None: every object counts.
         class_map: maps dataset and detector class names to the vocabulary (default: the project's).
         workers: processes (local) or CPUs (Ray); default: all cores (Ray: of the cluster, or of this machine
             for a Ray started here).
@@ -289,13 +295,18 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         detections = read_detections(detections, dataset, class_map=class_map)
     if not dataset.frames:
         raise ConfigError(f"{dataset!r} has no frames")
+    rules = None
+    if kitti_difficulty is not None:
+        if dataset.name != "kitti":
+            raise ConfigError(f"--kitti-difficulty needs a kitti: dataset, got a {dataset.name} one")
+        rules = kitti_rules(kitti_difficulty)
     attribute_names = tuple(dataset.attribute_names)
     digest = settings_hash(mode=mode, iou=iou, class_agnostic=class_agnostic, dataset_name=dataset.name,
-                           class_map=class_map, detections=detections)
+                           class_map=class_map, detections=detections, kitti_difficulty=kitti_difficulty)
     if backend == "local":
         workers = workers or default_workers()  # Ray without --workers: all of the cluster's CPUs
     job = _Job(mode=mode, iou=float(iou), class_agnostic=bool(class_agnostic), dataset=dataset.name,
-               attribute_names=attribute_names, settings_hash=digest)
+               attribute_names=attribute_names, settings_hash=digest, rules=rules)
     errors_path = Path(errors_path) if errors_path is not None else out.with_name(out.stem + ".errors.csv")
 
     journal = Journal(out)
@@ -307,7 +318,8 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     stopped_early = limit is not None and len(todo) > limit
     todo = todo[:limit] if limit is not None else todo
     journal.start({"settings_hash": digest, "mode": mode, "iou": float(iou), "class_agnostic": bool(class_agnostic),
-                   "dataset": dataset.name, "dqi_version": DQI_DEFINITION_VERSION})
+                   "kitti_difficulty": kitti_difficulty, "dataset": dataset.name, "dqi_version": DQI_DEFINITION_VERSION,
+                   "stats_version": STATS_VERSION})
 
     errors: list[FrameError] = []
     label_errors: list[FrameError] = []
@@ -384,6 +396,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tp: count true positives only (the paper's, default); all: every detection")
     parser.add_argument("--iou", type=float, default=0.5, help="IoU of a true positive (default 0.5)")
     parser.add_argument("--class-agnostic", action="store_true", help="match detections across classes")
+    add_kitti_difficulty_argument(parser)
     parser.add_argument("--class-map", help="YAML class map laid over the default (docs/datasets.md)")
     add_backend_arguments(parser, workers_help="processes (Ray: CPUs); default all cores")
     parser.add_argument("--json", dest="json_path", help="also write the paper authors' JSON label format")
@@ -402,7 +415,8 @@ def run(args: argparse.Namespace) -> int:
     class_map = ClassMap.from_yaml(args.class_map) if args.class_map else None
     try:
         result = label_dataset(args.dataset, args.detections, args.out, mode=args.mode, iou=args.iou,
-                               class_agnostic=args.class_agnostic, class_map=class_map, workers=args.workers,
+                               class_agnostic=args.class_agnostic, kitti_difficulty=args.kitti_difficulty,
+                               class_map=class_map, workers=args.workers,
                                backend=args.backend, ray_address=args.ray_address, block_size=args.block_size,
                                json_path=args.json_path, errors_path=args.errors_path, overwrite=args.overwrite,
                                limit=args.limit, journal_every=args.journal_every, progress=not args.no_progress)

@@ -8,8 +8,8 @@ resumes where it stopped. At the end:
 
 - `frames.csv`: the journal as a table (no parameters);
 - `levels.csv`: per artifact and level, the mean and std of DQI and its terms, mean predicted DQI,
-  mean F1 and recall, and the detection mAP@0.5 of the level (AP per class over all frames, COCO's
-  101-point rule, averaged over the classes present);
+  mean F1 and recall, and the detection mAP@0.5 of the level, column `map50` (AP per class over all
+  frames by COCO's 101-point rule, `dqi.detectors.metrics.ap_coco101`, averaged over the classes present);
 - `summary.csv`: per artifact the change of mean DQI from the lowest to the highest level, the
   Spearman correlation of level and per-frame DQI, and what the paper found;
 - `artifact_trends.png` and `study.json`.
@@ -40,6 +40,7 @@ from dqi._util.parallel import (
     per_process,
     runs_elsewhere,
 )
+from dqi.detectors.metrics import STATS_VERSION, MatchRules, add_kitti_difficulty_argument, kitti_rules
 from dqi.errors import ConfigError, DataError
 from dqi.studies import artifacts as artifact_registry
 from dqi.studies import split_names, write_study_json
@@ -75,8 +76,8 @@ def frame_seed(seed: int, artifact: str, level: float, frame_id: str) -> int:
 
 
 def dataset_map50(records: Sequence[dict]) -> float:
-    """mAP@0.5 over frames: per class AP of the pooled ranked detections, averaged over classes with objects."""
-    from dqi.quality.index import average_precision
+    """COCO 101-point mAP@0.5 over frames: per class AP of the pooled ranked detections, mean over classes present."""
+    from dqi.detectors.metrics import ap_coco101
 
     scores: dict[str, list[float]] = {}
     hits: dict[str, list[bool]] = {}
@@ -87,7 +88,7 @@ def dataset_map50(records: Sequence[dict]) -> float:
         for label, score, is_tp in record["matches"]:
             scores.setdefault(label, []).append(float(score))
             hits.setdefault(label, []).append(bool(is_tp))
-    aps = [average_precision(np.asarray(scores.get(c, [])), np.asarray(hits.get(c, []), bool), n)
+    aps = [ap_coco101(np.asarray(scores.get(c, [])), np.asarray(hits.get(c, []), bool), n)
            for c, n in sorted(n_gt.items()) if n > 0]
     return float(np.mean(aps)) if aps else float("nan")
 
@@ -138,16 +139,14 @@ def _check_settings(out: Path, settings: dict) -> None:
         path.write_text(json.dumps(settings, indent=2))
 
 
-def _frame_record(artifact, level, frame, seed, params, image, boxes, ground_truth, predicted) -> dict:
-    from dqi.quality.index import IGNORED, compute_dqi, match_detections
+def _frame_record(artifact, level, frame, seed, params, image, boxes, ground_truth, predicted, rules=None) -> dict:
+    from dqi.detectors.metrics import IGNORED, counted_per_class, match_detections
+    from dqi.quality.index import compute_dqi
 
-    record = compute_dqi(image, boxes, ground_truth)
-    matching = match_detections(boxes, ground_truth)
+    record = compute_dqi(image, boxes, ground_truth, rules=rules)
+    matching = match_detections(boxes, ground_truth, rules=rules)
     kept = matching.outcome != IGNORED
-    regular = ~ground_truth.ignore
-    gt_counts: dict[str, int] = {}
-    for label in np.asarray(ground_truth.labels, dtype=object)[regular]:
-        gt_counts[label] = gt_counts.get(label, 0) + 1
+    gt_counts = counted_per_class(ground_truth, matching)
     stats = record.stats
     return {"artifact": artifact, "level": level, "frame_id": frame.frame_id, "seed": seed, "dqi": record.dqi,
             "saliency_term": record.saliency_term, "object_term": record.object_term, "n_counted": record.n_counted,
@@ -169,6 +168,7 @@ class StudyJob:
     detector: object
     predictor: object | None
     seed: int
+    rules: MatchRules | None = None  # None: every object counts
 
 
 def _is_model(thing) -> bool:
@@ -205,7 +205,7 @@ def study_block(job: StudyJob, items: list) -> list[dict]:
         return results
     boxes = _model(job.detector).detect(images, [item[2] for item in kept])
     predicted = [None] * len(images) if job.predictor is None else list(_model(job.predictor).predict(images))
-    return results + [_frame_record(a, v, f, s, p, image, b, gt, None if y is None else float(y))
+    return results + [_frame_record(a, v, f, s, p, image, b, gt, None if y is None else float(y), job.rules)
                       for (a, v, f, s, p, gt), image, b, y in zip(kept, images, boxes, predicted)]
 
 
@@ -218,7 +218,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
                        frame_ids: Sequence[str] | None = None, limit: int | None = None, predictor=None,
                        seed: int = 0, batch_size: int = 8, settings: dict | None = None,
                        progress: bool = True, backend: str = "local", workers: int | None = None,
-                       ray_address: str | None = None, ray_options: dict | None = None) -> Path:
+                       ray_address: str | None = None, ray_options: dict | None = None,
+                       kitti_difficulty: str | None = None) -> Path:
     """Run the study (resuming a journal in `out`) and write its tables and plot; returns `levels.csv`.
 
     Args:
@@ -232,6 +233,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         batch_size: frames per detector call, and per task of a worker.
         settings: what identifies the study (dataset, detector, model); a journal of other settings is refused.
         backend, workers, ray_address, ray_options: as in `dqi._util.parallel.map_blocks` (default: this process).
+        kitti_difficulty: easy, moderate or hard: match by KITTI's evaluation rules at that level
+            (`dqi.detectors.metrics.kitti_rules`, a KITTI-format dataset only); None: every object counts.
     """
     from tqdm import tqdm
 
@@ -251,8 +254,14 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         raise DataError(f"no frames to study in {dataset!r}")
     if runs_elsewhere(backend, workers) and any(map(_is_model, (detector, predictor))):
         raise ConfigError("workers build their own models: pass a DetectorRecipe / PredictorRecipe, not a model")
+    rules = None
+    if kitti_difficulty is not None:
+        if dataset.name != "kitti":
+            raise ConfigError(f"--kitti-difficulty needs a kitti: dataset, got a {dataset.name} one")
+        rules = kitti_rules(kitti_difficulty)
     _check_settings(out, {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
-                          "predicted": predictor is not None})
+                          "predicted": predictor is not None, "kitti_difficulty": kitti_difficulty,
+                          "stats_version": STATS_VERSION})
     journal = _Journal(out / _JOURNAL)
     journal.load()
     identity = {f: r for (_, v, f), r in journal.records.items() if v == 0.0}
@@ -292,7 +301,7 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
                 continue
             yield artifact, level, frame, truth
 
-    job = StudyJob(detector, predictor, seed)
+    job = StudyJob(detector, predictor, seed, rules)
     try:
         for results in map_blocks(functools.partial(study_block, job), items(), backend=backend,
                                   workers=model_workers(backend, workers), block_size=batch_size,
@@ -425,6 +434,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (with Ray: each task asks for one GPU)")
     add_backend_arguments(parser, block_size=False,
                           workers_help="local: processes (default 1, this process); ray: CPUs (default all)")
+    add_kitti_difficulty_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -455,7 +465,7 @@ def run(args: argparse.Namespace) -> int:
     settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
     path = run_artifact_study(dataset, recipe, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
                               limit=args.limit, predictor=predictor, seed=args.seed, batch_size=args.batch_size,
-                              settings=settings, **parallel)
+                              settings=settings, kitti_difficulty=args.kitti_difficulty, **parallel)
     import pandas as pd
 
     print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
