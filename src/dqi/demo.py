@@ -214,7 +214,8 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
                                                               for r in table.itertuples()))
     trends = out / "studies" / "artifacts" / "summary.csv"
     if trends.is_file():
-        lines.append(f"{'artifact':<10}{'DQI from':>10}{'to':>8}{'change':>9}{'mAP from':>10}{'to':>7}  paper")
+        lines.append(f"{'artifact':<10}{'DQI from':>10}{'to':>8}{'change':>9}{'mAP from':>10}{'to':>7}  paper"
+                     "   (mAP@0.5: COCO 101-point)")
         for r in pd.read_csv(trends).itertuples():
             lines.append(f"{r.artifact:<10}{r.dqi_from:>10.2f}{r.dqi_to:>8.2f}{r.change_pct:>8.1f}%"
                          f"{r.map50_from:>10.3f}{r.map50_to:>7.3f}  {r.paper} ({r.measured})")

@@ -230,7 +230,7 @@ def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     """On fresh scenes (a seed never used in training) it finds most large, fully visible cars."""
     from dqi.datasets import open_dataset
     from dqi.detectors.base import read_image
-    from dqi.detectors.evaluation import box_iou
+    from dqi.detectors.metrics import box_iou
 
     assert main(["synth", str(tmp_path / "fresh"), "--n", "8", "--seed", "4242", "--size", "621x188",
                  "--no-progress"]) == 0
