@@ -55,6 +55,12 @@ def test_onnx_matches_torch_within_1e4(tmp_path, name, preset, overrides):
     assert summary["inputs"] == names  # what the runtime feeds
 
 
+def test_paper_graph_takes_the_padding_mask(tmp_path):
+    path = tmp_path / "model.onnx"
+    summary = export_onnx(create_model("spanet", preset="paper", **TINY).eval(), path, check=False)
+    assert summary["inputs"] == ["pixels", "sp_features", "sp_size", "sp_pos", "sp_mask"]
+
+
 def test_metadata_holds_what_the_runtime_needs(tmp_path):
     model = create_model("spanet", preset="official", **TINY)
     path = tmp_path / "model.onnx"
@@ -64,7 +70,9 @@ def test_metadata_holds_what_the_runtime_needs(tmp_path):
     assert json.loads(meta["dqi.model_config"]) == model.config.to_dict()
     assert meta["dqi.model_name"] == "spanet" and meta["dqi.preset"] == "official"
     assert meta["dqi.definition_version"] == dqi.DQI_DEFINITION_VERSION and meta["dqi.version"] == dqi.__version__
-    assert json.loads(meta["dqi.inputs"]) == ["pixels", "sp_features", "sp_size", "sp_pos", "sp_mask"]
+    # the release attends to its padding: no mask input (the runtime feeds what dqi.inputs lists)
+    assert json.loads(meta["dqi.inputs"]) == ["pixels", "sp_features", "sp_size", "sp_pos"]
+    assert json.loads(meta["dqi.preprocess"])["superpixels_at"] == "native"
     assert meta["dqi.quantized"] == ""
     assert (float(meta["dqi.target_mean"]), float(meta["dqi.target_std"])) == (0.0, 1.0)
 

@@ -60,36 +60,53 @@ def test_presets_follow_the_paper_and_the_released_code():
     assert (paper.preprocess.image_size, paper.patch_size, paper.heads, paper.depth, paper.dim) == (512, 32, 8, 2, 1024)
     assert paper.preprocess.n_superpixels == 500 and paper.head_hidden == 18 and paper.head == "paper"
     assert paper.preprocess.channels == 3 and paper.preprocess.size_bins == 0
+    assert paper.mask_padding and paper.branch_norm and paper.preprocess.superpixels_at == "input"
     assert official.depth == 6 and official.sp_depth == 6 and official.preprocess.channels == 6
-    assert official.preprocess.size_bins > 0 and official.preprocess.position_bins > 0 and official.head == "official"
+    assert official.preprocess.native_frame == (1280, 720) and official.preprocess.superpixels_at == "native"
+    assert official.head == "official" and not official.mask_padding and not official.branch_norm
     assert small.preprocess.image_size <= 256 and small.dim == 192
     model = create_model("spanet", preset="paper")
     assert model.pixel.pos.shape == (1, 256 + 1, 1024)  # 256 patch tokens + class token
-    official_model = create_model("spanet", preset="official", image_size=64, n_superpixels=8)
-    assert [m.out_features for m in official_model.pixel_head if isinstance(m, torch.nn.Linear)] == [512, 18]
-    assert official_model.sp_head.out_features == 18 and official_model.head[-1].in_features == 36
+    # tests/models/test_official.py pins every shape of the full official network
 
 
-@pytest.mark.parametrize("preset", ["paper", "official"])
-def test_padded_segments_do_not_change_the_output(preset):
+@pytest.mark.parametrize("preset, overrides", [("paper", {}), ("official", dict(mask_padding=True))])
+def test_padded_segments_do_not_change_the_output(preset, overrides):
     torch.manual_seed(0)
-    model = create_model("spanet", preset=preset, **TINY).eval()
-    batch = _batch(model, 1)
-    batch["sp_mask"][0, 6:] = False  # pretend only 6 segments are real
-    padded = ~batch["sp_mask"]
-    changed = {key: value.clone() for key, value in batch.items()}
-    changed["sp_features"][padded] = torch.rand_like(changed["sp_features"][padded]) * 5
-    if preset == "paper":
-        changed["sp_size"][padded] = 9.0
-        changed["sp_pos"][padded] = 0.5
-    else:
-        changed["sp_size"][padded] = 1
-        changed["sp_pos"][padded] = 3
+    model = create_model("spanet", preset=preset, **TINY, **overrides).eval()
+    batch, changed = _padded_and_changed(model)
     with torch.no_grad():
         base, other = model(batch), model(changed)
         torch.testing.assert_close(base, other, atol=1e-6, rtol=0)
         changed["sp_features"][0, 0] += 1.0  # a real segment does matter
         assert not torch.allclose(base, model(changed), atol=1e-6)
+
+
+def test_the_released_network_attends_to_its_padding():
+    torch.manual_seed(0)
+    model = create_model("spanet", preset="official", **TINY).eval()
+    assert not model.config.mask_padding
+    batch, changed = _padded_and_changed(model)
+    with torch.no_grad():
+        assert not torch.allclose(model(batch), model(changed), atol=1e-4)
+        without_mask = {key: value for key, value in batch.items() if key != "sp_mask"}
+        torch.testing.assert_close(model(batch), model({**without_mask, "sp_mask": ~batch["sp_mask"]}))
+
+
+def _padded_and_changed(model) -> tuple[dict, dict]:
+    """A one-image batch whose segments 6.. are padding, and a copy with other values in the padding."""
+    batch = _batch(model, 1)
+    batch["sp_mask"][0, 6:] = False  # pretend only 6 segments are real
+    padded = ~batch["sp_mask"]
+    changed = {key: value.clone() for key, value in batch.items()}
+    changed["sp_features"][padded] = torch.rand_like(changed["sp_features"][padded]) * 5
+    if changed["sp_size"].dtype.is_floating_point:
+        changed["sp_size"][padded] = 9.0
+        changed["sp_pos"][padded] = 0.5
+    else:
+        changed["sp_size"][padded] = 1
+        changed["sp_pos"][padded] = 3
+    return batch, changed
 
 
 @pytest.mark.parametrize("preset", ["paper", "official"])

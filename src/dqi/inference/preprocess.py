@@ -7,12 +7,18 @@ Keys (N = config.n_superpixels, S = config.image_size, C = 6 when config.superpi
   channels 3-5 are the mean-colour image (each pixel its superpixel's mean), normalised the same way.
 - only when N > 0:
   - "sp_features": float32 (N, 6), per-segment RGB mean and std in [0, 1];
-  - "sp_size": float32 (N,) segment size relative to the mean segment size (pixels / (P*P/N), P the
-    side SLIC runs on: `superpixel_size`, or S when it is 0), or
-    int64 (N,) bin index in [0, size_bins) when `size_bins` > 0;
-  - "sp_pos": float32 (N, 2) centroid x/W, y/H in (0, 1), or int64 (N, 2) bin indices in
-    [0, position_bins) when `position_bins` > 0;
+  - "sp_size": float32 (N,) segment size relative to the mean segment size (pixels / (h*w/N), h x w
+    the image SLIC runs on: see `superpixels_at`), or
+    int64 (N,) bin index in [0, size_bins) when `size_bins` > 0, or
+    int64 (N,) pixel count in the `native_frame` W x H, in [0, W*H), when it is set;
+  - "sp_pos": float32 (N, 2) centroid x/w, y/h in (0, 1), or int64 (N, 2) bin indices in
+    [0, position_bins) when `position_bins` > 0, or int64 (N, 2) centroid pixel column in [0, W)
+    and row in [0, H) of the `native_frame` when it is set;
   - "sp_mask": bool (N,), True for real segments (padding rows are zero and False).
+
+SLIC and the segment features run on the resized S x S image (`superpixels_at="input"`, optionally
+shrunk to `superpixel_size`) or on the frame as given (`"native"`, as the released code does; frames
+whose longer side exceeds `superpixel_max_side` are shrunk first, aspect kept).
 """
 
 from __future__ import annotations
@@ -28,11 +34,13 @@ import numpy as np
 from dqi.errors import ConfigError, DataError
 from dqi.inference import superpixels
 
-__all__ = ["PreprocessConfig", "preprocess", "stack", "SIZE_RANGE"]
+__all__ = ["PreprocessConfig", "preprocess", "stack", "SIZE_RANGE", "SUPERPIXELS_AT"]
 
 # Relative segment sizes (pixels / mean segment size) map linearly onto size bins over [0, SIZE_RANGE);
 # larger segments fall into the last bin.
 SIZE_RANGE = 4.0
+
+SUPERPIXELS_AT = ("input", "native")  # where SLIC runs: the resized S x S input or the frame as given
 
 
 @dataclass(frozen=True)
@@ -42,14 +50,22 @@ class PreprocessConfig:
     Attributes:
         image_size: S, side of the square the image is resized to (pixels).
         n_superpixels: N, SLIC segments and rows of the superpixel inputs; 0 = no superpixel branch.
-        superpixel_size: side of the square image SLIC and the segment features are computed on
-            (0 = image_size); smaller is faster (sizes and centroids are relative, so they keep
-            their meaning), the mean-colour image is then upsampled (nearest).
+        superpixel_size: with superpixels_at "input": side of the square image SLIC and the segment
+            features are computed on (0 = image_size); smaller is faster (sizes and centroids are
+            relative, so they keep their meaning), the mean-colour image is then upsampled (nearest).
         superpixel_image: add the mean-colour image as 3 more pixel channels (the released code).
         compactness: SLIC compactness.
         size_bins: > 0: "sp_size" is a bin index for a learned lookup table; 0: a float.
         position_bins: > 0: "sp_pos" holds x and y bin indices; 0: floats in (0, 1).
         mean, std: per-channel RGB normalisation of pixels in [0, 1] (ImageNet's by default).
+        superpixels_at: "input" (SLIC on the resized S x S image) or "native" (on the frame as given,
+            as the released code does; its mean-colour image is then resized like the pixels).
+        superpixel_max_side: with "native": a frame whose longer side exceeds this many pixels is
+            shrunk to it (INTER_AREA, aspect kept) before SLIC, to bound its cost; 0 = never.
+        native_frame: (width, height) in pixels of the frame that indexes the released code's
+            learned size, x and y tables (its `original_width`, `original_height`): "sp_size" is
+            then the segment's pixel count and "sp_pos" its centroid's integer pixel column and row
+            in that frame (a segmented image of another size is scaled to it). (0, 0): not used.
     """
 
     image_size: int = 512
@@ -61,6 +77,9 @@ class PreprocessConfig:
     position_bins: int = 0
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    superpixels_at: str = "input"
+    superpixel_max_side: int = 1280
+    native_frame: tuple[int, int] = (0, 0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mean", tuple(float(v) for v in self.mean))
@@ -79,6 +98,30 @@ class PreprocessConfig:
                               f"{self.position_bins}")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
             raise ConfigError(f"mean and std need 3 values, std > 0; got {self.mean}, {self.std}")
+        self._check_superpixel_options()
+
+    def _check_superpixel_options(self) -> None:
+        """`superpixels_at`, `superpixel_max_side` and `native_frame` (a tuple of two ints afterwards)."""
+        if self.superpixels_at not in SUPERPIXELS_AT:
+            raise ConfigError(f"superpixels_at must be one of {', '.join(SUPERPIXELS_AT)}, "
+                              f"got {self.superpixels_at!r}")
+        if self.superpixels_at == "native" and self.superpixel_size:
+            raise ConfigError("superpixel_size is the square SLIC side of superpixels_at='input'; with "
+                              "'native' bound the segmented size with superpixel_max_side")
+        if isinstance(self.superpixel_max_side, bool) or not isinstance(self.superpixel_max_side, int) \
+                or not (self.superpixel_max_side == 0 or self.superpixel_max_side >= 8):
+            raise ConfigError(f"superpixel_max_side must be 0 (no limit) or an integer >= 8, "
+                              f"got {self.superpixel_max_side!r}")
+        frame = self.native_frame
+        if isinstance(frame, (str, bytes)) or not hasattr(frame, "__len__") or len(frame) != 2 \
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in frame) \
+                or not (tuple(frame) == (0, 0) or min(frame) >= 1):
+            raise ConfigError(f"native_frame must be (width, height) in pixels, >= 1 each, or (0, 0); got {frame!r}")
+        object.__setattr__(self, "native_frame", tuple(frame))
+        if self.native_frame != (0, 0) and (self.size_bins or self.position_bins):
+            raise ConfigError("native_frame and size_bins/position_bins are two encodings of sp_size and sp_pos: "
+                              f"set one, got native_frame {self.native_frame}, size_bins {self.size_bins}, "
+                              f"position_bins {self.position_bins}")
 
     @property
     def channels(self) -> int:
@@ -89,6 +132,7 @@ class PreprocessConfig:
         """Plain dict (lists for tuples) for YAML, JSON and checkpoints."""
         out = dataclasses.asdict(self)
         out["mean"], out["std"] = list(self.mean), list(self.std)
+        out["native_frame"] = list(self.native_frame)
         return out
 
     @classmethod
@@ -128,7 +172,8 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
         config: the model's preprocessing settings.
         timings: when given, seconds spent per stage are added to its keys "resize",
             "superpixels" and "features".
-        bgr: the image is BGR; it is converted after resizing (cheaper than before).
+        bgr: the image is BGR; it is converted after resizing (cheaper than before; for native
+            superpixels, the frame after `superpixel_max_side`).
 
     Returns:
         dict of numpy arrays without a batch axis.
@@ -152,28 +197,19 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
     after_slic = after_resize
     n = config.n_superpixels
     if n > 0:
-        side = config.superpixel_size or size
-        small = resized if side == size else cv2.resize(resized, (side, side), interpolation=cv2.INTER_AREA)
-        labels = superpixels.slic(small, n, config.compactness)
+        segmented = _image_to_segment(image_rgb, resized, config, bgr)
+        labels = superpixels.slic(segmented, n, config.compactness)
         after_slic = time.perf_counter()
-        seg = superpixels.segment_features(small, labels, n, with_mean_image=config.superpixel_image)
-        out["sp_features"] = seg.features
-        relative = seg.size / (side * side / n)
-        if config.size_bins > 0:
-            bins = np.floor(relative * (config.size_bins / SIZE_RANGE))
-            out["sp_size"] = np.clip(bins, 0, config.size_bins - 1).astype(np.int64)
-        else:
-            out["sp_size"] = relative.astype(np.float32)
-        if config.position_bins > 0:
-            bins = np.floor(seg.centroid * config.position_bins)
-            out["sp_pos"] = np.clip(bins, 0, config.position_bins - 1).astype(np.int64)
-        else:
-            out["sp_pos"] = seg.centroid
-        out["sp_mask"] = seg.mask
+        seg = superpixels.segment_features(segmented, labels, n, with_mean_image=config.superpixel_image)
+        out.update(_segment_inputs(seg, segmented.shape[:2], config))
         if config.superpixel_image:
             mean_image = seg.mean_image
-            if side != size:  # the same as upsampling the labels (nearest)
-                mean_image = cv2.resize(mean_image, (size, size), interpolation=cv2.INTER_NEAREST)
+            if mean_image.shape[:2] != (size, size):
+                # "input": upsampling the mean image (nearest) is upsampling the labels; "native": the
+                # released code resizes it with the frame (bilinear)
+                like_pixels = config.superpixels_at == "native"
+                mean_image = cv2.resize(mean_image, (size, size),
+                                        interpolation=cv2.INTER_LINEAR if like_pixels else cv2.INTER_NEAREST)
             extra = ((mean_image - np.asarray(config.mean, np.float32)) /
                      np.asarray(config.std, np.float32)).transpose(2, 0, 1)
             out["pixels"] = np.concatenate([out["pixels"], extra.astype(np.float32)], axis=0)
@@ -182,6 +218,58 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
         timings["resize"] = timings.get("resize", 0.0) + (after_resize - start)
         timings["superpixels"] = timings.get("superpixels", 0.0) + (after_slic - after_resize)
         timings["features"] = timings.get("features", 0.0) + (end - after_slic)
+    return out
+
+
+def _image_to_segment(image: np.ndarray, resized_rgb: np.ndarray, config: PreprocessConfig, bgr: bool) -> np.ndarray:
+    """The uint8 RGB (h, w, 3) image SLIC runs on: the resized input (or its `superpixel_size` copy), or the
+    frame itself (`superpixels_at="native"`), shrunk to `superpixel_max_side` when it is longer."""
+    import cv2
+
+    if config.superpixels_at == "input":
+        side = config.superpixel_size or config.image_size
+        if side == config.image_size:
+            return resized_rgb
+        return cv2.resize(resized_rgb, (side, side), interpolation=cv2.INTER_AREA)
+    height, width = image.shape[:2]
+    cap = config.superpixel_max_side
+    if cap and max(height, width) > cap:
+        scale = cap / max(height, width)
+        target = (max(1, round(width * scale)), max(1, round(height * scale)))
+        # INTER_AREA: averaging, no aliasing in the segments' colour statistics (about 4 ms on a 1600 x 900 frame)
+        image = cv2.resize(image, target, interpolation=cv2.INTER_AREA)
+    if bgr:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(image)
+
+
+def _segment_inputs(seg: superpixels.SegmentFeatures, shape: tuple[int, int],
+                    config: PreprocessConfig) -> dict[str, np.ndarray]:
+    """"sp_features", "sp_size", "sp_pos", "sp_mask" of segments found on an image of `shape` (h, w)."""
+    n = config.n_superpixels
+    height, width = shape
+    out = {"sp_features": seg.features}
+    if config.native_frame != (0, 0):  # the released code: pixel count and integer centroid of the native frame
+        frame_w, frame_h = config.native_frame
+        counts = seg.size.astype(np.int64) * (frame_w * frame_h) // (height * width)  # integers: exact at native size
+        out["sp_size"] = np.clip(counts, 0, frame_w * frame_h - 1)
+        scale = np.array([frame_w / width, frame_h / height])
+        pixel = np.floor(seg.centroid_px * scale).astype(np.int64)  # the release's `.int()` of the mean index
+        out["sp_pos"] = np.clip(pixel, 0, np.array([frame_w - 1, frame_h - 1]))
+        out["sp_mask"] = seg.mask
+        return out
+    relative = seg.size / (height * width / n)
+    if config.size_bins > 0:
+        bins = np.floor(relative * (config.size_bins / SIZE_RANGE))
+        out["sp_size"] = np.clip(bins, 0, config.size_bins - 1).astype(np.int64)
+    else:
+        out["sp_size"] = relative.astype(np.float32)
+    if config.position_bins > 0:
+        bins = np.floor(seg.centroid * config.position_bins)
+        out["sp_pos"] = np.clip(bins, 0, config.position_bins - 1).astype(np.int64)
+    else:
+        out["sp_pos"] = seg.centroid
+    out["sp_mask"] = seg.mask
     return out
 
 

@@ -126,6 +126,8 @@ class SegmentFeatures:
         mean_image: float32 (H, W, 3) in [0, 1]: each pixel replaced by its segment's mean colour
             (all segments, also those dropped by truncation); None when not asked for.
         n_segments: number of segments in the labelling before padding/truncation.
+        centroid_px: float64 (N, 2): mean column and row index of each segment's pixels (0 for
+            padding), unrounded, for the released code's integer pixel-coordinate encoding.
     """
 
     features: np.ndarray
@@ -134,6 +136,7 @@ class SegmentFeatures:
     mask: np.ndarray
     mean_image: np.ndarray
     n_segments: int
+    centroid_px: np.ndarray | None = None
 
 
 @functools.lru_cache(maxsize=8)
@@ -192,8 +195,10 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
     mean /= 255.0
     std /= 255.0
     cols, rows = _pixel_coordinates(height, width)
-    cx = (np.bincount(flat, weights=cols, minlength=k) / safe + 0.5) / width
-    cy = (np.bincount(flat, weights=rows, minlength=k) / safe + 0.5) / height
+    mean_col = np.bincount(flat, weights=cols, minlength=k) / safe
+    mean_row = np.bincount(flat, weights=rows, minlength=k) / safe
+    cx = (mean_col + 0.5) / width
+    cy = (mean_row + 0.5) / height
     mean_image = None
     if with_mean_image:
         mean_image = np.take(mean.astype(np.float32), flat, axis=0).reshape(height, width, 3)
@@ -210,6 +215,9 @@ def segment_features(image_rgb: np.ndarray, labels: np.ndarray, max_segments: in
     centroid = np.zeros((max_segments, 2), np.float32)
     centroid[:n, 0] = cx[keep]
     centroid[:n, 1] = cy[keep]
+    centroid_px = np.zeros((max_segments, 2))
+    centroid_px[:n, 0] = mean_col[keep]
+    centroid_px[:n, 1] = mean_row[keep]
     mask = np.zeros(max_segments, bool)
     mask[:n] = count[keep] > 0
-    return SegmentFeatures(features, size, centroid, mask, mean_image, int((count > 0).sum()))
+    return SegmentFeatures(features, size, centroid, mask, mean_image, int((count > 0).sum()), centroid_px)

@@ -58,7 +58,7 @@ def _base_config(name: str, preset: str | None):
     config = PRESETS[preset]
     if name == "vit":  # the paper's ViT baseline: no superpixel branch, 3-channel pixels
         prep = dataclasses.replace(config.preprocess, n_superpixels=0, superpixel_image=False,
-                                   size_bins=0, position_bins=0)
+                                   size_bins=0, position_bins=0, native_frame=(0, 0))
         config = dataclasses.replace(config, name="vit", preprocess=prep)
     return config
 
@@ -79,7 +79,7 @@ def _apply_overrides(config, overrides: dict):
             raise ConfigError(f"unknown option {key!r} for model {config.name!r} ({hint})")
     prep = config.preprocess
     if prep_kw.get("n_superpixels", None) == 0:  # no superpixel branch: no superpixel inputs either
-        prep_kw = {"superpixel_image": False, "size_bins": 0, "position_bins": 0, **prep_kw}
+        prep_kw = {"superpixel_image": False, "size_bins": 0, "position_bins": 0, "native_frame": (0, 0), **prep_kw}
     try:
         prep = dataclasses.replace(prep, **prep_kw)
         return dataclasses.replace(config, preprocess=prep, **model_kw)

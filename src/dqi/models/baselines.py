@@ -30,7 +30,8 @@ from torch import Tensor, nn
 
 from dqi.errors import ConfigError
 from dqi.inference.preprocess import PreprocessConfig
-from dqi.models.spanet import Transformer, check_target_scale, config_from_dict, config_to_dict, to_dqi
+from dqi.models.layers import Transformer
+from dqi.models.spanet import check_target_scale, config_from_dict, config_to_dict, to_dqi
 
 __all__ = ["HyperIQAConfig", "HyperIQA", "DBCNNConfig", "DBCNN", "TReSConfig", "TReS", "load_backbone_weights"]
 

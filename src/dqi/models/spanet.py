@@ -5,9 +5,15 @@ One configurable model, three presets (see `PRESETS` and docs/spanet.md):
   feature; 500 SLIC segments of 6 values (RGB mean, std) with a size + 2D-position encoding and a
   transformer over the segment tokens (padding masked); both features normalised and concatenated
   into a feed-forward head 18 -> 1.
-- `official`: the authors' released code: depth 6, a 6-channel pixel input (RGB plus the superpixel
-  mean-colour image), learned lookup tables for size and x/y, head 1024 -> 512 -> 18 concatenated
-  with an 18-d superpixel token -> 36 -> 1.
+- `official`: the authors' released network (CeZh/Camera_Perception_Quality at 22a6e61), layer for
+  layer, 33,683,225 parameters with its BDD100K tables: a 6-channel pixel input (RGB and the
+  superpixel mean-colour image), a 6-layer 1024-d ViT with 8 heads of 64 (attention width 512) and
+  MLP 1024; an 18-d superpixel token (6 colour statistics and 3 learned 1-d scalars looked up by
+  native pixel count, column and row, concatenated, 9 -> 18 -> 18, plus a 501 x 18 token-index
+  embedding) through a 6-layer transformer of width 18 (attention 512, MLP 1024) that attends to
+  the padding; no LayerNorm on either branch output; head 1024 -> 512 -> 18, concatenated with the
+  superpixel token, 36 -> 36 -> 1; dropout 0.1 on the embeddings and 0.2 in the head. Superpixels
+  are computed on the native frame.
 - `small`: a CPU-sized variant (192 px, 16-px patches, width 192, depth 3, 128 segments).
 `n_superpixels=0` drops the superpixel branch (the paper's ViT baseline, model name "vit").
 
@@ -29,11 +35,13 @@ from torch import Tensor, nn
 
 from dqi.errors import ConfigError
 from dqi.inference.preprocess import PreprocessConfig, check_keys
+from dqi.models.layers import FourierEncoding, Transformer
 
 __all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict",
-           "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS"]
+           "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS", "SP_EMBEDDINGS"]
 
 PATCH_EMBEDDINGS = ("linear", "layernorm")
+SP_EMBEDDINGS = ("paper", "official")
 
 
 def config_to_dict(config) -> dict:
@@ -80,10 +88,24 @@ class SPANetConfig:
         patch_size: ViT patch side in pixels (image_size must be a multiple).
         dim, depth, heads, mlp_dim: pixel ViT width (= its output feature size), layers, heads, MLP width.
         sp_dim, sp_depth, sp_heads, sp_mlp_dim: the same for the superpixel transformer.
-        position_encoding: add the size and centroid encoding to the superpixel tokens.
-        head: "paper" (concat -> hidden -> 1) or "official" (pixel 512 -> 18, superpixel 18, 36 -> 1).
-        head_hidden: hidden size of the regression head (18 in the paper).
-        dropout: dropout in attention, MLPs and the head.
+        attention_dim, sp_attention_dim: attention width (heads x head size) of each transformer;
+            0 = its token width. The release: 512 (8 heads of 64) in both.
+        position_encoding: encode the segments' size and centroid.
+        sp_embedding: "paper" (Linear(6, sp_dim) plus an added size + position encoding: Fourier
+            features, or lookup tables with size_bins/position_bins) or "official" (the released code:
+            the 6 values and 3 learned scalars indexed by the preprocess `native_frame` pixel count,
+            column and row, concatenated, Linear(9, sp_dim), Dropout, Linear(sp_dim, sp_dim), plus a
+            learned (N + 1, sp_dim) embedding of the token index).
+        mask_padding: padded segments are never attended to (the release attends to them).
+        branch_norm: each branch's transformer ends with a LayerNorm ("both features normalised");
+            the release has none.
+        head: "paper" (concat -> head_hidden -> 1) or "official" (the release: pixel feature -> Dropout,
+            Linear head_hidden, Dropout, GELU, Linear sp_dim; concatenated with the superpixel token;
+            Linear 2 sp_dim, Dropout, GELU, Linear 1).
+        head_hidden: hidden size of the regression head (18 in the paper, 512 in the release).
+        dropout: dropout in attention weights and MLPs.
+        embedding_dropout: dropout on the token embeddings (the release: 0.1).
+        head_dropout: dropout in the head (the release: 0.2); None = `dropout`.
         patch_embedding: "linear" (the paper's ViT, Dosovitskiy et al.: a linear projection of the raw
             patch) or "layernorm" (LayerNorm, Linear, LayerNorm: what checkpoints made before this
             field existed use; it removes each patch's brightness and contrast).
@@ -110,6 +132,14 @@ class SPANetConfig:
     target_mean: float = 0.0
     target_std: float = 1.0
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    # Added for the released network; their defaults are what configs saved before them meant.
+    attention_dim: int = 0
+    sp_attention_dim: int = 0
+    sp_embedding: str = "paper"
+    mask_padding: bool = True
+    branch_norm: bool = True
+    embedding_dropout: float = 0.0
+    head_dropout: float | None = None
 
     def __post_init__(self) -> None:
         check_target_scale(self)
@@ -119,13 +149,34 @@ class SPANetConfig:
         if self.preprocess.image_size % self.patch_size:
             raise ConfigError(f"image_size {self.preprocess.image_size} is not a multiple of patch_size "
                               f"{self.patch_size}")
-        for width, heads, what in ((self.dim, self.heads, "dim"), (self.sp_dim, self.sp_heads, "sp_dim")):
+        for width, heads, what in ((self.attention_dim or self.dim, self.heads, "dim"),
+                                   (self.sp_attention_dim or self.sp_dim, self.sp_heads, "sp_dim")):
             if heads < 1 or width % heads:
-                raise ConfigError(f"{what} {width} is not a multiple of its heads {heads}")
+                raise ConfigError(f"{what} attention width {width} is not a multiple of its heads {heads}")
         if self.head not in ("paper", "official"):
             raise ConfigError(f"head must be 'paper' or 'official', got {self.head!r}")
         if self.name not in ("spanet", "vit"):
             raise ConfigError(f"SPANetConfig.name must be 'spanet' or 'vit', got {self.name!r}")
+        if self.sp_embedding not in SP_EMBEDDINGS:
+            raise ConfigError(f"sp_embedding must be one of {', '.join(SP_EMBEDDINGS)}, got {self.sp_embedding!r}")
+        for key in ("dropout", "embedding_dropout", "head_dropout"):
+            value = getattr(self, key)
+            if value is not None and not 0.0 <= value < 1.0:
+                raise ConfigError(f"{key} must be in [0, 1), got {value}")
+        prep = self.preprocess
+        if prep.n_superpixels > 0 and self.position_encoding:
+            native = prep.native_frame != (0, 0)
+            if self.sp_embedding == "official" and not native:
+                raise ConfigError("sp_embedding 'official' indexes its size, x and y tables by native pixel count "
+                                  "and coordinates: set preprocess native_frame (width, height)")
+            if self.sp_embedding == "paper" and native:
+                raise ConfigError("native_frame indexes the 1-d tables of sp_embedding 'official'; sp_embedding "
+                                  "'paper' encodes floats (Fourier) or size_bins/position_bins")
+
+    @property
+    def head_p(self) -> float:
+        """Dropout probability in the head."""
+        return self.dropout if self.head_dropout is None else self.head_dropout
 
     def to_dict(self) -> dict:
         return config_to_dict(self)
@@ -134,14 +185,22 @@ class SPANetConfig:
     def from_dict(cls, data: dict) -> SPANetConfig:
         if isinstance(data, Mapping) and "patch_embedding" not in data:
             data = {**data, "patch_embedding": "layernorm"}  # saved before the field existed: the old embedding
+        if isinstance(data, Mapping) and data.get("head") == "official" and "sp_embedding" not in data:
+            raise ConfigError("this config is of the former `official` preset (58.3 M parameters, not the "
+                              "released network), which dqi no longer builds: train the new `official` again")
         return config_from_dict(cls, data)
 
 
 PRESETS: dict[str, SPANetConfig] = {
     "paper": SPANetConfig(preset="paper"),
+    # The release at 22a6e61, configs/bdd100k/super_vit_linear.yaml (its default dataset); only the size,
+    # x and y tables depend on native_frame: KITTI's 1242 x 375 gives 33,226,992 parameters.
     "official": SPANetConfig(
-        preset="official", depth=6, sp_depth=6, head="official",
-        preprocess=PreprocessConfig(superpixel_image=True, size_bins=64, position_bins=64)),
+        preset="official", depth=6, mlp_dim=1024, attention_dim=512,
+        sp_dim=18, sp_depth=6, sp_heads=8, sp_mlp_dim=1024, sp_attention_dim=512,
+        sp_embedding="official", mask_padding=False, branch_norm=False,
+        head="official", head_hidden=512, embedding_dropout=0.1, head_dropout=0.2,
+        preprocess=PreprocessConfig(superpixel_image=True, superpixels_at="native", native_frame=(1280, 720))),
     "small": SPANetConfig(
         preset="small", patch_size=16, dim=192, depth=3, heads=3, mlp_dim=384,
         sp_dim=64, sp_depth=2, sp_heads=4, sp_mlp_dim=128,
@@ -149,58 +208,8 @@ PRESETS: dict[str, SPANetConfig] = {
 }
 
 
-class Attention(nn.Module):
-    """Multi-head self-attention; `key_mask` (B, N) bool marks the tokens that may be attended to."""
-
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.heads = heads
-        self.scale = (dim // heads) ** -0.5
-        self.qkv = nn.Linear(dim, 3 * dim, bias=False)
-        self.out = nn.Linear(dim, dim)
-        self.drop = nn.Dropout(dropout)
-
-    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        q, k, v = rearrange(self.qkv(x), "b n (three h d) -> three b h n d", three=3, h=self.heads).unbind(0)
-        logits = torch.matmul(q, k.transpose(-1, -2)) * self.scale  # b h n n
-        if key_mask is not None:
-            logits = logits.masked_fill(~key_mask[:, None, None, :], torch.finfo(logits.dtype).min)
-        weights = self.drop(logits.softmax(dim=-1))
-        return self.out(rearrange(torch.matmul(weights, v), "b h n d -> b n (h d)"))
-
-
-class Block(nn.Module):
-    """Pre-norm transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
-
-    def __init__(self, dim: int, heads: int, mlp_dim: int, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
-        self.attn = Attention(dim, heads, dropout)
-        self.norm2 = nn.LayerNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(dim, mlp_dim), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(mlp_dim, dim), nn.Dropout(dropout))
-
-    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        x = x + self.attn(self.norm1(x), key_mask)
-        return x + self.mlp(self.norm2(x))
-
-
-class Transformer(nn.Module):
-    """`depth` blocks and a final LayerNorm: (B, N, dim) -> (B, N, dim)."""
-
-    def __init__(self, dim: int, depth: int, heads: int, mlp_dim: int, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.blocks = nn.ModuleList(Block(dim, heads, mlp_dim, dropout) for _ in range(depth))
-        self.norm = nn.LayerNorm(dim)
-
-    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        for block in self.blocks:
-            x = block(x, key_mask)
-        return self.norm(x)
-
-
 class PixelViT(nn.Module):
-    """ViT over image patches: (B, C, S, S) -> (B, dim), the normalised class token."""
+    """ViT over image patches: (B, C, S, S) -> (B, dim), the class token (normalised with `branch_norm`)."""
 
     def __init__(self, config: SPANetConfig) -> None:
         super().__init__()
@@ -214,68 +223,92 @@ class PixelViT(nn.Module):
                                        nn.LayerNorm(config.dim))
         self.cls = nn.Parameter(torch.zeros(1, 1, config.dim))
         self.pos = nn.Parameter(torch.randn(1, n_patches + 1, config.dim) * 0.02)
-        self.transformer = Transformer(config.dim, config.depth, config.heads, config.mlp_dim, config.dropout)
+        self.drop = nn.Dropout(config.embedding_dropout)
+        self.transformer = Transformer(config.dim, config.depth, config.heads, config.mlp_dim, config.dropout,
+                                       inner=config.attention_dim or None, final_norm=config.branch_norm)
 
     def forward(self, pixels: Tensor) -> Tensor:
         p = self.patch_size
         tokens = self.embed(rearrange(pixels, "b c (h p1) (w p2) -> b (h w) (p1 p2 c)", p1=p, p2=p))
         tokens = torch.cat([self.cls.expand(tokens.shape[0], -1, -1), tokens], dim=1) + self.pos
-        return self.transformer(tokens)[:, 0]
-
-
-class FourierEncoding(nn.Module):
-    """Sinusoids of a few scalars, projected: (B, N, k) in about [0, 1] -> (B, N, dim)."""
-
-    def __init__(self, n_inputs: int, dim: int, n_frequencies: int = 8) -> None:
-        super().__init__()
-        self.register_buffer("frequencies", math.pi * 2.0 ** torch.arange(n_frequencies), persistent=False)
-        self.proj = nn.Linear(2 * n_frequencies * n_inputs, dim)
-
-    def forward(self, values: Tensor) -> Tensor:
-        angles = rearrange(values[..., None] * self.frequencies, "b n k f -> b n (k f)")
-        return self.proj(torch.cat([angles.sin(), angles.cos()], dim=-1))
+        return self.transformer(self.drop(tokens))[:, 0]
 
 
 class SuperpixelTransformer(nn.Module):
     """Transformer over segment tokens: features (B, N, 6), size (B, N), pos (B, N, 2), mask (B, N) -> (B, sp_dim).
 
-    Padded segments (mask False) are never attended to; the output is the normalised class token,
-    so they cannot change it.
+    The output is the class token. With `mask_padding`, padded segments (mask False) are never attended
+    to, so they cannot change it; the release attends to its zero padding.
+
+    Token embeddings (`sp_embedding`):
+    - "paper": Linear(6, sp_dim) + encoding(size, pos), where the encoding is Fourier features of the
+      relative size and centroid (float inputs) or learned sp_dim-wide lookup tables of their bins.
+    - "official": [features, size_table[size], x_table[pos x], y_table[pos y]] (B, N, 9), tables of one
+      learned scalar per native pixel count (W*H), column (W) and row (H) -> Linear(9, sp_dim), Dropout,
+      Linear(sp_dim, sp_dim); after the class token, a learned (N + 1, sp_dim) token-index embedding is added.
     """
 
     def __init__(self, config: SPANetConfig) -> None:
         super().__init__()
         prep, dim = config.preprocess, config.sp_dim
-        self.embed = nn.Linear(6, dim)
+        self.official = config.sp_embedding == "official"
         self.position_encoding = config.position_encoding
-        self.lookup = prep.size_bins > 0
-        if self.position_encoding and self.lookup != (prep.position_bins > 0):
-            raise ConfigError("size_bins and position_bins must both be 0 (Fourier encoding) or both > 0 "
-                              f"(lookup tables), got {prep.size_bins} and {prep.position_bins}")
-        if self.position_encoding and self.lookup:  # the released code's learned tables
-            self.size_table = nn.Embedding(prep.size_bins, dim)
-            self.x_table = nn.Embedding(prep.position_bins, dim)
-            self.y_table = nn.Embedding(prep.position_bins, dim)
-        elif self.position_encoding:  # size (relative to the mean segment, about 1) and centroid x, y
-            self.encoding = FourierEncoding(3, dim)
+        self.mask_padding = config.mask_padding
+        if self.official:
+            if self.position_encoding:  # validated by SPANetConfig: native_frame is set
+                width, height = prep.native_frame
+                self.size_table = nn.Embedding(width * height, 1)
+                self.x_table = nn.Embedding(width, 1)
+                self.y_table = nn.Embedding(height, 1)
+            self.embed = nn.Sequential(nn.Linear(6 + 3, dim), nn.Dropout(config.embedding_dropout), nn.Linear(dim, dim))
+            self.index = nn.Parameter(torch.randn(1, prep.n_superpixels + 1, dim) * 0.02)
+        else:
+            self.embed = nn.Linear(6, dim)
+            self.lookup = prep.size_bins > 0
+            if self.position_encoding and self.lookup != (prep.position_bins > 0):
+                raise ConfigError("size_bins and position_bins must both be 0 (Fourier encoding) or both > 0 "
+                                  f"(lookup tables), got {prep.size_bins} and {prep.position_bins}")
+            if self.position_encoding and self.lookup:
+                self.size_table = nn.Embedding(prep.size_bins, dim)
+                self.x_table = nn.Embedding(prep.position_bins, dim)
+                self.y_table = nn.Embedding(prep.position_bins, dim)
+            elif self.position_encoding:  # size (relative to the mean segment, about 1) and centroid x, y
+                self.encoding = FourierEncoding(3, dim)
         self.cls = nn.Parameter(torch.zeros(1, 1, dim))
-        self.transformer = Transformer(dim, config.sp_depth, config.sp_heads, config.sp_mlp_dim, config.dropout)
+        self.drop = nn.Dropout(config.embedding_dropout)
+        self.transformer = Transformer(dim, config.sp_depth, config.sp_heads, config.sp_mlp_dim, config.dropout,
+                                       inner=config.sp_attention_dim or None, final_norm=config.branch_norm)
 
     def encode(self, size: Tensor, pos: Tensor) -> Tensor:
-        """Size and 2D-position encoding: size (B, N), pos (B, N, 2) -> (B, N, sp_dim)."""
+        """The "paper" size and 2D-position encoding: size (B, N), pos (B, N, 2) -> (B, N, sp_dim)."""
         if self.lookup:
             size, pos = size.long(), pos.long()
             return self.size_table(size) + self.x_table(pos[..., 0]) + self.y_table(pos[..., 1])
         size = torch.log1p(size.float()) / math.log(1.0 + 8.0)  # relative sizes 0..8 -> 0..1
         return self.encoding(torch.cat([size[..., None], pos.float()], dim=-1))
 
-    def forward(self, features: Tensor, size: Tensor, pos: Tensor, mask: Tensor) -> Tensor:
-        tokens = self.embed(features)
+    def tokens(self, features: Tensor, size: Tensor, pos: Tensor) -> Tensor:
+        """Segment tokens with the class token first: (B, N + 1, sp_dim)."""
+        batch = features.shape[0]
+        cls = repeat(self.cls, "1 1 d -> b 1 d", b=batch)
+        if not self.official:
+            tokens = self.embed(features)
+            if self.position_encoding:
+                tokens = tokens + self.encode(size, pos)
+            return torch.cat([cls, tokens], dim=1)
         if self.position_encoding:
-            tokens = tokens + self.encode(size, pos)
-        batch = tokens.shape[0]
-        tokens = torch.cat([repeat(self.cls, "1 1 d -> b 1 d", b=batch), tokens], dim=1)
-        key_mask = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1).bool()
+            size, pos = size.long(), pos.long()
+            scalars = torch.cat([self.size_table(size), self.x_table(pos[..., 0]), self.y_table(pos[..., 1])], dim=-1)
+        else:  # the same layers, the three scalars held at zero
+            scalars = features.new_zeros(*features.shape[:2], 3)
+        tokens = self.embed(torch.cat([features, scalars], dim=-1))  # b n (6 + 3) -> b n d
+        return torch.cat([cls, tokens], dim=1) + self.index
+
+    def forward(self, features: Tensor, size: Tensor, pos: Tensor, mask: Tensor) -> Tensor:
+        tokens = self.drop(self.tokens(features, size, pos))
+        key_mask = None
+        if self.mask_padding:
+            key_mask = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1).bool()
         return self.transformer(tokens, key_mask)[:, 0]
 
 
@@ -287,27 +320,27 @@ class SPANet(nn.Module):
         self.config = config
         self.pixel = PixelViT(config)
         self.superpixel = SuperpixelTransformer(config) if config.preprocess.n_superpixels > 0 else None
-        hidden, dropout = config.head_hidden, config.dropout
-        sp_dim = config.sp_dim if self.superpixel is not None else 0
+        hidden, p = config.head_hidden, config.head_p
         if config.head == "paper":
-            self.head = nn.Sequential(nn.Linear(config.dim + sp_dim, hidden), nn.GELU(), nn.Dropout(dropout),
+            sp_dim = config.sp_dim if self.superpixel is not None else 0
+            self.head = nn.Sequential(nn.Linear(config.dim + sp_dim, hidden), nn.GELU(), nn.Dropout(p),
                                       nn.Linear(hidden, 1))
-        else:
-            self.pixel_head = nn.Sequential(nn.Linear(config.dim, 512), nn.GELU(), nn.Dropout(dropout),
-                                            nn.Linear(512, hidden))
-            self.sp_head = nn.Linear(config.sp_dim, hidden) if self.superpixel is not None else None
-            width = 2 * hidden if self.superpixel is not None else hidden
-            self.head = nn.Sequential(nn.GELU(), nn.Linear(width, 1))
+        else:  # the release's regressor: the pixel feature is brought to the superpixel token's width
+            out = config.sp_dim if self.superpixel is not None else 1
+            self.pixel_head = nn.Sequential(nn.Dropout(p), nn.Linear(config.dim, hidden), nn.Dropout(p), nn.GELU(),
+                                            nn.Linear(hidden, out))
+            fused = 2 * config.sp_dim
+            self.head = nn.Identity() if self.superpixel is None else nn.Sequential(
+                nn.Linear(fused, fused), nn.Dropout(p), nn.GELU(), nn.Linear(fused, 1))
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """batch: "pixels" (B, C, S, S) and, with superpixels, "sp_features" (B, N, 6), "sp_size" (B, N),
-        "sp_pos" (B, N, 2), "sp_mask" (B, N) bool. Returns the predicted DQI, (B,), in DQI units."""
-        features = [self.pixel(batch["pixels"])]  # each branch ends with a LayerNorm: "normalised"
+        """batch: "pixels" (B, C, S, S) and, with superpixels, "sp_features" (B, N, 6), "sp_size" (B,
+        N) and "sp_pos" (B, N, 2) (float, or int64 indices), "sp_mask" (B, N) bool. Returns the
+        predicted DQI, (B,), in DQI units."""
+        features = [self.pixel(batch["pixels"])]
         if self.superpixel is not None:
             features.append(self.superpixel(batch["sp_features"], batch["sp_size"], batch["sp_pos"],
                                             batch["sp_mask"]))
         if self.config.head == "official":
-            features[0] = self.pixel_head(features[0])
-            if self.superpixel is not None:
-                features[1] = self.sp_head(features[1])
+            features[0] = self.pixel_head(features[0])  # (B, sp_dim), or (B, 1) without superpixels
         return to_dqi(self.head(torch.cat(features, dim=-1)).squeeze(-1), self.config)
