@@ -5,11 +5,14 @@ superpixels, segment features, network), frames/s against the targets of the SPA
 (`paper` >= 15 frames/s with onnxruntime, `small` >= 50; `paper@256`: the paper preset with SLIC and
 the segment features on a 256 x 256 copy, `superpixel_size=256`), parameter counts, the int8-vs-fp32 output
 difference, and training images/s (forward + backward + Adam step, preprocessing excluded).
+`--superpixels-only` prints just the cost of SLIC + segment features per frame where they are
+computed: on the resized input (S x S) or on the native frame (`superpixels_at="native"`, the
+`official` default), with and without the `superpixel_max_side` cap.
 Untrained weights: latency does not depend on them. "CPU ms" is this process's CPU time per frame:
 with one thread (the default here) it is about what a frame takes on an idle core, while the
 wall-clock columns include waiting for the other processes on a shared machine.
 
-    .venv/bin/python benchmarks/bench_spanet.py [--presets small,paper,official] [--frames 20]
+    .venv/bin/python benchmarks/bench_spanet.py [--presets small,paper,official] [--frames 20] [--superpixels-only]
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import numpy as np
 import torch
 
 from dqi.inference import superpixels
-from dqi.inference.preprocess import preprocess, stack
+from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 from dqi.inference.runtime import STAGES, Predictor
 from dqi.models import create_model
 from dqi.models.export import export_onnx, sample_image
@@ -99,6 +102,55 @@ def _train_images_per_second(model, batch_size: int, steps: int) -> float:
     return batch_size * steps / (time.perf_counter() - start)
 
 
+# (label, frame height, width, PreprocessConfig keywords): where SLIC and the segment features run
+SUPERPIXEL_CASES = (
+    ("input 192 (small)", 375, 1242, dict(image_size=192, n_superpixels=128)),
+    ("input 512 (paper)", 375, 1242, dict(image_size=512, n_superpixels=500)),
+    ("input 512, superpixel_size 256", 375, 1242, dict(image_size=512, n_superpixels=500, superpixel_size=256)),
+    ("native (official)", 375, 1242, dict(n_superpixels=500, superpixels_at="native")),
+    ("native, cap 640", 375, 1242, dict(n_superpixels=500, superpixels_at="native", superpixel_max_side=640)),
+    ("input 512 (paper)", 900, 1600, dict(image_size=512, n_superpixels=500)),
+    ("native, cap 1280 (official)", 900, 1600, dict(n_superpixels=500, superpixels_at="native")),
+    ("native, no cap", 900, 1600, dict(n_superpixels=500, superpixels_at="native", superpixel_max_side=0)),
+)
+
+
+def _cpu_ms(frame: np.ndarray, config: PreprocessConfig, frames: int,
+            seconds: dict[str, float] | None = None) -> float:
+    """CPU milliseconds of this process per `preprocess` call (after 2 warm-up calls)."""
+    for _ in range(2):
+        preprocess(frame, config, bgr=True)
+    start = time.process_time()
+    for _ in range(frames):
+        preprocess(frame, config, seconds, bgr=True)
+    return 1000 * (time.process_time() - start) / frames
+
+
+def superpixel_cost(frames: int) -> None:
+    """Print the per-frame cost of SLIC + segment features where they are computed (SUPERPIXEL_CASES).
+
+    Wall-clock ms come from `preprocess`'s own "superpixels" and "features" stages; CPU ms are the
+    process's CPU time of the whole `preprocess` minus that of the same call without superpixels
+    (one thread: about what an idle core takes, whatever the other processes on the machine do).
+    """
+    print("\n| frame | superpixels computed on | segmented pixels | SLIC ms | features ms | SLIC + features CPU ms |")
+    print("|---|---|---|---|---|---|")
+    for label, height, width, options in SUPERPIXEL_CASES:
+        config = PreprocessConfig(**options)
+        frame = np.ascontiguousarray(sample_image(height, width, seed=7)[..., ::-1])
+        if config.superpixels_at == "native":
+            cap = config.superpixel_max_side
+            scale = min(1.0, cap / max(height, width)) if cap else 1.0
+            pixels = round(width * scale) * round(height * scale)
+        else:
+            pixels = (config.superpixel_size or config.image_size) ** 2
+        seconds = {"superpixels": 0.0, "features": 0.0}
+        cpu = _cpu_ms(frame, config, frames, seconds)
+        cpu -= _cpu_ms(frame, PreprocessConfig(image_size=config.image_size, n_superpixels=0), frames)
+        slic_ms, features_ms = (1000 * seconds[key] / frames for key in ("superpixels", "features"))
+        print(f"| {width}x{height} | {label} | {pixels:,} | {slic_ms:.1f} | {features_ms:.1f} | {cpu:.1f} |")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", default="small,paper,paper@256,official",
@@ -108,11 +160,16 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch and onnxruntime threads (default 1: on a shared 2-core machine more threads "
                              "thrash; pass 2 on an idle one)")
+    parser.add_argument("--superpixels-only", action="store_true",
+                        help="only the superpixel cost table (input vs native resolution); no models")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     print(f"machine: {_machine()}; torch {torch.__version__} ({torch.get_num_threads()} threads), "
           f"SLIC: {superpixels.backend()}")
+    superpixel_cost(args.frames)
+    if args.superpixels_only:
+        return 0
     frame = np.ascontiguousarray(sample_image(375, 1242, seed=7)[..., ::-1])  # decoded BGR frame
     rows, extra = [], []
     with tempfile.TemporaryDirectory() as scratch:

@@ -109,7 +109,7 @@ class Predictor:
         if n > 0:
             expected.update(sp_features=[n, 6], sp_size=[n], sp_pos=[n, 2], sp_mask=[n])
         graph = {item.name: item.shape[1:] for item in self._session.get_inputs()}
-        # inputs the network ignores (positions without position encoding) are not in the graph
+        # inputs the network ignores (positions without position encoding, the mask of `official`) are not in the graph
         if "pixels" not in graph or not set(graph) <= set(expected) or set(self._names) != set(graph):
             raise DataError(f"ONNX inputs {sorted(graph)} do not match its dqi metadata (expects "
                             f"{sorted(expected)})", self.path)

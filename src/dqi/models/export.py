@@ -113,7 +113,8 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             final = Path(scratch) / "model.int8.onnx"
             quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8, per_channel=True)
         proto = onnx.load(str(final))
-        # The exporter drops inputs the network ignores (sp_size and sp_pos without position encoding).
+        # The exporter drops inputs the network ignores (sp_size and sp_pos without position encoding, sp_mask
+        # when the padding is attended to, as in `official`).
         initializers = {item.name for item in proto.graph.initializer}
         graph_names = [item.name for item in proto.graph.input if item.name not in initializers]
         metadata = {
