@@ -45,14 +45,67 @@ def test_every_model_maps_a_batch_to_one_value_per_image(name, preset, overrides
     assert not torch.allclose(out[0], out[1])  # different images, different outputs
 
 
-@pytest.mark.parametrize("name, preset", [("spanet", "paper"), ("spanet", "official"), ("tres", None)])
-def test_models_train_end_to_end(name, preset):
+def _brightness_data(model, n: int, seed: int = 0) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """n sample images darkened by a random gain, through the model's preprocessing; target 40 + mean grey / 4."""
+    rng = np.random.default_rng(seed)
+    images = [(sample_image(48, 64, seed=seed * 1000 + i) * rng.uniform(0.25, 1.0)).astype(np.uint8) for i in range(n)]
+    arrays = stack([preprocess(image, model.config.preprocess) for image in images])
+    targets = torch.tensor([40.0 + image.mean() / 4.0 for image in images], dtype=torch.float32)
+    return {key: torch.from_numpy(value) for key, value in arrays.items()}, targets
+
+
+@pytest.mark.parametrize("name, preset, overrides", [
+    ("spanet", "paper", TINY), ("spanet", "official", TINY),
+    ("vit", "small", dict(image_size=32, patch_size=16, dim=16, heads=2, depth=1, mlp_dim=32))])
+def test_models_learn_a_signal_they_see(name, preset, overrides):
+    # 32 training and 16 held-out images whose target is their brightness (std ~5.5 DQI). The model starts
+    # at the training mean (target_mean / target_std, as `dqi train` sets them), so its held-out loss
+    # starts near the targets' variance; 40 full-batch Adam steps must take it far below: only learning
+    # brightness from the pixels can. Measured: variance 30.5, before 33.9 / 32.3 / 39.9, after 4.6 / 5.8 / 7.7.
     torch.manual_seed(0)
-    overrides = TINY if name == "spanet" else dict(image_size=32)
-    model = create_model(name, preset=preset, **overrides).train()
-    model(_batch(model)).sum().backward()
-    grads = {n: p.grad for n, p in model.named_parameters()}
-    assert all(g is not None for g in grads.values()), [n for n, g in grads.items() if g is None]
+    probe = create_model(name, preset=preset, **overrides)
+    inputs, targets = _brightness_data(probe, 48)
+    train = {key: value[:32] for key, value in inputs.items()}
+    val = {key: value[32:] for key, value in inputs.items()}
+    mean, std = float(targets[:32].mean()), float(targets[:32].std())
+    model = create_model(name, preset=preset, target_mean=mean, target_std=std, **overrides)
+
+    def val_loss() -> float:
+        model.eval()
+        with torch.no_grad():
+            return float(((model(val) - targets[32:]) ** 2).mean())
+
+    before, variance = val_loss(), float(targets[32:].var(unbiased=False))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(40):
+        model.train()
+        loss = (((model(train) - targets[:32]) / std) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+        optimizer.step()
+    after = val_loss()
+    assert before > 0.8 * variance  # it did start without the signal
+    assert after < 0.4 * variance, (before, after, variance)
+
+
+def test_a_baseline_fits_a_batch():
+    # TReS's ResNet-50 is too slow to train on held-out data here; a few steps on one batch of 4 must still
+    # pull its loss down through every parameter. Measured: 4.9 -> 0.14 (standardised units) after 6 steps.
+    torch.manual_seed(0)
+    model = create_model("tres", image_size=32, dropout=0.0, target_mean=50.0, target_std=5.0).train()
+    inputs, targets = _brightness_data(model, 4, seed=1)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(7):
+        loss = (((model(inputs) - targets) / 5.0) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+        assert not missing, missing
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
 
 
 def test_presets_follow_the_paper_and_the_released_code():

@@ -1,5 +1,6 @@
 """Training and evaluating the online predictors on DQI labels: `dqi train`, `dqi eval`, `dqi ablate`.
 
-`config` (TrainConfig), `train` (the command), `trainer` (the loop), `distributed` (torchrun/DDP),
-`data` (the one torch Dataset), `evaluate`, `ablate`.
+`config` (TrainConfig), `recipe` (learning rate, LDS weights, target scale), `trainer` (the loop and its
+session), `train` (the command), `distributed` (torchrun/DDP), `data` (the one torch Dataset, split.csv),
+`evaluate`, `ablate`.
 """

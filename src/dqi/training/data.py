@@ -18,7 +18,8 @@ import torch
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess
 
-__all__ = ["REQUIRED_COLUMNS", "read_labels", "read_image_rgb", "DQIDataset", "read_split", "write_split"]
+__all__ = ["REQUIRED_COLUMNS", "read_labels", "read_image_rgb", "DQIDataset", "SPLITS", "read_split",
+           "write_split"]
 
 REQUIRED_COLUMNS = ("frame_id", "image_path", "dqi")
 
@@ -108,23 +109,30 @@ class DQIDataset(torch.utils.data.Dataset):
         return item
 
 
-def write_split(path: str | os.PathLike, train_ids, val_ids) -> None:
-    """RUN/split.csv: columns `frame_id`, `split` ("train" or "val")."""
-    table = pd.DataFrame({"frame_id": [*map(str, train_ids), *map(str, val_ids)],
-                          "split": ["train"] * len(train_ids) + ["val"] * len(val_ids)})
+SPLITS = ("train", "val", "test")
+
+
+def write_split(path: str | os.PathLike, train_ids, val_ids, test_ids=()) -> None:
+    """RUN/split.csv: columns `frame_id`, `split` ("train", "val" or "test"), in that order of parts."""
+    parts = {"train": list(map(str, train_ids)), "val": list(map(str, val_ids)), "test": list(map(str, test_ids))}
+    table = pd.DataFrame({"frame_id": [frame_id for name in SPLITS for frame_id in parts[name]],
+                          "split": [name for name in SPLITS for _ in parts[name]]})
     table.to_csv(path, index=False)
 
 
 def read_split(path: str | os.PathLike) -> dict[str, list[str]]:
-    """Inverse of `write_split`: {"train": [...], "val": [...]} in file order."""
+    """Inverse of `write_split`: {"train": [...], "val": [...], "test": [...]} in file order.
+
+    A run folder from before the three-way split has train and val rows only: its "test" list is empty.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError("split file not found", path)
     table = pd.read_csv(path, dtype={"frame_id": str, "split": str}, keep_default_na=False)
     if list(table.columns) != ["frame_id", "split"]:
         raise DataError(f"expected columns frame_id,split, got {','.join(map(str, table.columns))}", path)
-    bad = ~table["split"].isin(["train", "val"])
+    bad = ~table["split"].isin(SPLITS)
     if bad.any():
         first = int(np.flatnonzero(bad.to_numpy())[0])
-        raise DataError(f"split must be train or val, got {table['split'][first]!r}", path, first + 2)
-    return {name: table.loc[table["split"] == name, "frame_id"].tolist() for name in ("train", "val")}
+        raise DataError(f"split must be train, val or test, got {table['split'][first]!r}", path, first + 2)
+    return {name: table.loc[table["split"] == name, "frame_id"].tolist() for name in SPLITS}

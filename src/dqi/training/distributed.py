@@ -80,10 +80,14 @@ class Distributed:
         return cls(int(os.environ.get("RANK", "0")), world_size, int(os.environ.get("LOCAL_RANK", "0")))
 
     # -- process group -----------------------------------------------------------------------------
-    def init_process_group(self, device: torch.device) -> None:
-        """Join the process group (NCCL on CUDA, gloo on the CPU) unless it exists or the world is 1."""
+    def init_process_group(self, device: torch.device) -> bool:
+        """Join the process group (NCCL on CUDA, gloo on the CPU) unless it exists or the world is 1.
+
+        Returns:
+            whether this call started it (its caller then owns it and closes it with `close`).
+        """
         if not self.enabled or torch.distributed.is_initialized():
-            return
+            return False
         if device.type == "cuda":
             torch.cuda.set_device(device)
             torch.distributed.init_process_group("nccl", device_id=device)
@@ -92,6 +96,7 @@ class Distributed:
             local_world = int(os.environ.get("LOCAL_WORLD_SIZE", self.world_size))
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
             torch.distributed.init_process_group("gloo")
+        return True
 
     def close(self) -> None:
         if self.enabled and torch.distributed.is_initialized():

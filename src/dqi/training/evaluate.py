@@ -1,8 +1,11 @@
 """`dqi eval RUN --labels FILE`: score a trained run on DQI labels (R2, SRCC, PLCC, KRCC, RMSE).
 
-By default the run's best checkpoint is scored on the validation frames of its own split
-(RUN/split.csv), which is how the paper's Tables 2-5 report; `--split all` scores every frame of
-the label file (another dataset, say). The result goes to RUN/eval.json (or `--out`).
+By default the run's best checkpoint is scored on the test frames of its own split (RUN/split.csv),
+which neither training nor the choice of the best epoch saw; `--split val` scores the validation
+frames the best epoch was chosen on (how the paper's Tables 2-5 report, an optimistic figure), `--split
+all` every frame of the label file (another dataset, say). A run folder from before the three-way
+split has no test frames: by default its validation frames are scored, with a note saying so, and
+`--split test` is refused. The result goes to RUN/eval.json (or `--out`).
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -39,42 +43,59 @@ def predict_dataset(model: torch.nn.Module, dataset: dqi_data.DQIDataset, *, bat
     return torch.cat(preds).numpy().astype(np.float64)
 
 
-def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split: str = "val",
+def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split: str | None = None,
                  checkpoint: str = "best", batch_size: int = 16, workers: int = 0, device: str = "auto",
                  predictions: str | os.PathLike | None = None) -> dict:
-    """Score the `checkpoint` ("best" or "last") of a run on the `split` ("val" or "all") frames of `labels`.
+    """Score the `checkpoint` ("best" or "last") of a run on the `split` frames of `labels`.
+
+    Args:
+        split: "test", "val" or "all"; None: "test", or "val" for a run whose split.csv has no test frames.
 
     Returns:
-        dict with "run", "checkpoint", "epoch", "model", "preset", "parameters", "split", "n", "labels"
-        and "metrics" (the keys of `dqi.metrics.evaluate`).
+        dict with "run", "checkpoint", "epoch", "model", "preset", "parameters", "split" (the one scored),
+        "n", "labels", "metrics" (the keys of `dqi.metrics.evaluate`) and, when None fell back to "val", "note".
     """
     from dqi.models.checkpoint import load_model
     from dqi.training.distributed import resolve_device
 
     run_dir = Path(run_dir)
-    if split not in ("val", "all"):
-        raise DataError(f"split must be 'val' or 'all', got {split!r}")
+    if split not in (None, "test", "val", "all"):
+        raise DataError(f"split must be 'test', 'val' or 'all', got {split!r}")
     if checkpoint not in ("best", "last"):
         raise DataError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
+    frame_ids, note = None, None
+    if split != "all":
+        parts = dqi_data.read_split(run_dir / "split.csv")
+        if split is None and not parts["test"]:
+            split, note = "val", (f"{run_dir / 'split.csv'} has no test frames (a two-way train/val split): "
+                                  "scored its validation frames, on which the best epoch was chosen")
+        elif split == "test" and not parts["test"]:
+            raise DataError("no test frames: a two-way train/val split (a run from before the three-way split, "
+                            "or test_fraction 0); score it with --split val", run_dir / "split.csv")
+        split = split or "test"
+        frame_ids = parts[split]
     model, ckpt = load_model(run_dir / f"{checkpoint}.pt")
     table = dqi_data.read_labels(labels)
-    frame_ids = dqi_data.read_split(run_dir / "split.csv")["val"] if split == "val" else None
     dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids)
     pred = predict_dataset(model, dataset, batch_size=batch_size, workers=workers, device=resolve_device(device))
     if predictions is not None:
         pd.DataFrame({"frame_id": dataset.frame_ids, "dqi": dataset.targets, "pred": pred}).to_csv(
             predictions, index=False)
-    return {"run": str(run_dir), "checkpoint": checkpoint, "epoch": int(ckpt.get("epoch", 0)),
-            "model": ckpt["model_name"], "preset": getattr(model.config, "preset", None),
-            "parameters": sum(p.numel() for p in model.parameters()), "split": split, "n": len(dataset),
-            "labels": str(labels), "metrics": evaluate(pred, dataset.targets)}
+    result = {"run": str(run_dir), "checkpoint": checkpoint, "epoch": int(ckpt.get("epoch", 0)),
+              "model": ckpt["model_name"], "preset": getattr(model.config, "preset", None),
+              "parameters": sum(p.numel() for p in model.parameters()), "split": split, "n": len(dataset),
+              "labels": str(labels), "metrics": evaluate(pred, dataset.targets)}
+    if note:
+        result["note"] = note
+    return result
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", help="run folder of `dqi train`")
     parser.add_argument("--labels", required=True, help="label Parquet file")
-    parser.add_argument("--split", choices=["val", "all"], default="val",
-                        help="the run's validation frames (default) or every frame of the labels")
+    parser.add_argument("--split", choices=["test", "val", "all"], default=None,
+                        help="the run's test frames (default; val for a run with a two-way split.csv), its "
+                             "validation frames, or every frame of the labels")
     parser.add_argument("--checkpoint", choices=["best", "last"], default="best")
     parser.add_argument("--out", help="JSON output (default RUN/eval.json)")
     parser.add_argument("--predictions", metavar="FILE.csv", help="also write per-frame predictions")
@@ -86,6 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     result = evaluate_run(args.run, args.labels, split=args.split, checkpoint=args.checkpoint, batch_size=args.batch,
                           workers=args.workers, device=args.device, predictions=args.predictions)
+    if "note" in result:
+        print(f"note: {result['note']}", file=sys.stderr)
     label = result["model"] + (f" ({result['preset']})" if result["preset"] else "")
     print(f"{result['run']}: {result['checkpoint']} checkpoint (epoch {result['epoch']}), "
           f"{result['n']} {result['split']} frames")

@@ -1,19 +1,20 @@
-"""The training loop of `dqi train`: `Trainer` and the recipe's pieces (learning rate, LDS weights, target scale).
+"""The training loop of `dqi train`: `Trainer`, whose session owns the process group and the global RNGs.
 
-`dqi.training.train` holds the config and the command line and re-exports everything here; the torchrun/DDP
-plumbing is `dqi.training.distributed`. What a run folder holds and why a resumed run ends with the weights
-of an uninterrupted one: see `dqi.training.train` and docs/training.md.
+`dqi.training.config` holds `TrainConfig`, `dqi.training.recipe` the learning rate, LDS weights and
+target scale, `dqi.training.distributed` the torchrun/DDP plumbing; `dqi.training.train` is the command
+and re-exports them. What a run folder holds and why a resumed run ends with the weights of an
+uninterrupted one: see `dqi.training.train` and docs/training.md.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import random
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -24,54 +25,16 @@ from torch import nn
 from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES, evaluate
 from dqi.training import data as dqi_data
+from dqi.training.config import TrainConfig
 from dqi.training.distributed import Distributed, resolve_device
+from dqi.training.recipe import lds_weights, lr_factor, target_scale
 
-if TYPE_CHECKING:
-    from dqi.training.train import TrainConfig
-
-__all__ = ["Trainer", "cosine_lr", "lds_weights", "target_scale"]
+__all__ = ["Trainer"]
 
 # Keys of a train config that may change between a run and its resume without changing its result.
 _RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
-
-
-def cosine_lr(step: int, total_steps: int, lr: float, lr_min: float) -> float:
-    """Learning rate of optimizer step `step` (0-based) of `total_steps`: `lr` at the first, `lr_min` at the last."""
-    progress = step / max(1, total_steps - 1)
-    return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
-
-
-def _lr_factor(step: int, total_steps: int, lr: float, lr_min: float) -> float:
-    return cosine_lr(step, total_steps, lr, lr_min) / lr
-
-
-def lds_weights(targets: np.ndarray, kernel_size: int = 5, sigma: float = 2.0, bin_width: float = 1.0) -> np.ndarray:
-    """Label-distribution smoothing weights (Yang et al., "Delving into Deep Imbalanced Regression", 2021).
-
-    The targets are binned (`bin_width` DQI units), the square root of the bin counts is smoothed
-    with a Gaussian window (`kernel_size` bins, `sigma`; peak 1), and each sample weighs the inverse
-    of its bin's smoothed value, scaled so the weights average 1. These are the settings of the DIR
-    code's "sqrt_inv + LDS gaussian 5/2" option that the authors' BDD100K config switches on.
-
-    Returns:
-        float32 (N,) weights, mean 1.
-    """
-    targets = np.asarray(targets, np.float64)
-    bins = np.floor((targets - targets.min()) / bin_width).astype(np.int64)
-    counts = np.bincount(bins).astype(np.float64)
-    half = kernel_size // 2
-    offsets = np.arange(-half, half + 1, dtype=np.float64)
-    window = np.exp(-offsets ** 2 / (2.0 * sigma ** 2))
-    smoothed = np.convolve(np.sqrt(counts), window / window.max(), mode="same")
-    weights = 1.0 / smoothed[bins]
-    return (weights * (len(weights) / weights.sum())).astype(np.float32)
-
-
-def target_scale(targets: np.ndarray) -> dict[str, float]:
-    """{"target_mean", "target_std"} of training targets (population std; 1 when they are all equal)."""
-    targets = np.asarray(targets, np.float64)
-    std = float(targets.std()) if len(targets) > 1 else 0.0
-    return {"target_mean": float(targets.mean()), "target_std": std if std > 1e-6 else 1.0}
+# What a run saved before a train config field existed did: its value when comparing a resume.
+_BEFORE_THE_FIELD = {"test_fraction": 0.0}
 
 
 def _output_layer(model: nn.Module) -> nn.Linear | None:
@@ -105,16 +68,46 @@ def _set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-class Trainer:
-    """One training run; `run()` trains to the last epoch and returns the run folder.
+@contextlib.contextmanager
+def _seeded_rngs(seed: int, device: torch.device):
+    """The global RNGs (torch's CPU and `device` generators, numpy, random) seeded for a training session,
+    and the caller's states given back after it.
 
-    Build it, then `run()`. `model` is the bare network (its BatchNorm layers SyncBatchNorm under NCCL),
-    `network` what is trained (DistributedDataParallel around `model` under torchrun), `config` the TrainConfig.
+    Model initialisation and dropout draw on torch's global generators (the data order and the loaders
+    have their own), so a session's draws depend on `seed` alone, and the caller's draws after it are
+    what they would have been without it.
+    """
+    numpy_state, python_state = np.random.get_state(), random.getstate()
+    with torch.random.fork_rng(devices=[device.index] if device.type == "cuda" else []):
+        torch.default_generator.manual_seed(seed)
+        if device.type == "cuda":
+            torch.cuda.default_generators[device.index].manual_seed(seed)
+        np.random.seed(seed)
+        random.seed(seed)
+        try:
+            yield
+        finally:
+            np.random.set_state(numpy_state)
+            random.setstate(python_state)
+
+
+class Trainer:
+    """One training run. A session (`with Trainer(config) as trainer:`) holds the process group and the RNGs.
+
+    Building a Trainer only checks the config and resolves the device: no process group, no RNG, no file.
+    Entering it joins the process group under torchrun (and leaves it on exit, if this Trainer started
+    it; a group the caller started stays), seeds the global RNGs (the caller's states come back on
+    exit), reads the labels, splits them, builds the model, loaders and optimizer, and on `resume`
+    loads `last.pt`. An error anywhere in the session, setup included, closes it the same way.
+    `run()` trains to the last epoch and returns the run folder; called outside a session, it opens
+    one for itself, so `Trainer(config).run()` is a whole run.
+
+    In a session: `model` is the bare network (its BatchNorm layers SyncBatchNorm under NCCL),
+    `network` what is trained (DistributedDataParallel around `model` under torchrun), `split` the
+    frame ids of "train", "val" and "test" (the trainer never reads the test frames).
     """
 
     def __init__(self, config: TrainConfig) -> None:
-        from dqi.models import create_model
-
         if not config.labels or not config.out:
             raise ConfigError("labels and out are required")
         self.config = config
@@ -125,12 +118,35 @@ class Trainer:
             raise ConfigError("--amp needs a CUDA device")
         if config.batch_size % self.dist.world_size:
             raise ConfigError(f"batch_size {config.batch_size} is not a multiple of the {self.dist.world_size} ranks")
-        self.dist.init_process_group(self.device)
+        self._session: contextlib.ExitStack | None = None
+        self._folder_written = False
+
+    # -- the session -------------------------------------------------------------------------------
+    def __enter__(self) -> Trainer:
+        if self._session is not None:
+            raise RuntimeError("this Trainer's session is open already")
+        with contextlib.ExitStack() as session:  # closed at once if the setup raises
+            if self.dist.init_process_group(self.device):
+                session.callback(self.dist.close)  # only a group this trainer started
+            session.enter_context(_seeded_rngs(self.config.seed, self.device))
+            self._setup()
+            self._session = session.pop_all()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    def _setup(self) -> None:
+        from dqi.models import create_model
+
+        config = self.config
+        last = self.out / "last.pt"
+        if last.is_file() and not config.resume:
+            raise ConfigError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
         self.labels = dqi_data.read_labels(config.labels)
         self.split = self._split()
-        torch.manual_seed(config.seed)
-        np.random.seed(config.seed)
-        random.seed(config.seed)
         train_targets = self.labels.set_index("frame_id").loc[self.split["train"], "dqi"].to_numpy(np.float64)
         overrides = config.model_overrides()
         if config.standardize_target:
@@ -159,7 +175,7 @@ class Trainer:
         self.total_steps = self.steps_per_epoch * config.epochs
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, functools.partial(
-            _lr_factor, total_steps=self.total_steps, lr=config.lr, lr_min=config.lr_min))
+            lr_factor, total_steps=self.total_steps, lr=config.lr, lr_min=config.lr_min))
         self.amp_dtype = None
         if config.amp:
             self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
@@ -167,20 +183,22 @@ class Trainer:
         self.start_epoch = 0
         self.best_srcc = -math.inf
         self.history: list[dict] = []
+        if config.resume and last.is_file():
+            self._load(last)
 
-    # -- setup -----------------------------------------------------------------------------------
     def _split(self) -> dict[str, list[str]]:
         from dqi.datasets import split_frames
 
         path = self.out / "split.csv"
         if self.config.resume and path.is_file():
-            return dqi_data.read_split(path)
-        train_ids, val_ids = split_frames(self.labels["frame_id"].tolist(),
-                                          train_fraction=1.0 - self.config.val_fraction, seed=self.config.split_seed)
-        split = {"train": list(map(str, train_ids)), "val": list(map(str, val_ids))}
+            return dqi_data.read_split(path)  # a run from before the three-way split has no test frames
+        parts = split_frames(self.labels["frame_id"].tolist(), val_fraction=self.config.val_fraction,
+                             test_fraction=self.config.test_fraction, seed=self.config.split_seed)
+        split = {name: list(getattr(parts, name)) for name in ("train", "val", "test")}
         if len(split["train"]) < 1 or len(split["val"]) < 2:
-            raise DataError(f"split of {len(self.labels)} frames gives {len(split['train'])} train and "
-                            f"{len(split['val'])} validation frames; need >= 1 and >= 2", self.config.labels)
+            raise DataError(f"split of {len(self.labels)} frames gives {len(split['train'])} train, "
+                            f"{len(split['val'])} validation and {len(split['test'])} test frames; need >= 1 train "
+                            "and >= 2 validation frames", self.config.labels)
         return split
 
     def _loader(self, dataset, sampler) -> torch.utils.data.DataLoader:
@@ -194,15 +212,10 @@ class Trainer:
 
     # -- run folder --------------------------------------------------------------------------------
     def _prepare_folder(self) -> None:
-        last = self.out / "last.pt"
-        if last.is_file() and not self.config.resume:
-            raise ConfigError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
-        if self.config.resume and last.is_file():
-            self._load(last)
         if not self.dist.main:
             return
         self.out.mkdir(parents=True, exist_ok=True)
-        dqi_data.write_split(self.out / "split.csv", self.split["train"], self.split["val"])
+        dqi_data.write_split(self.out / "split.csv", self.split["train"], self.split["val"], self.split["test"])
         config = {"model_name": self.config.model, "model": self.model.config.to_dict(), "train": self.config.to_dict()}
         (self.out / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
 
@@ -214,7 +227,7 @@ class Trainer:
                                    "history") if key not in checkpoint]
         if missing:
             raise DataError(f"not a `dqi train` checkpoint, cannot resume: missing {', '.join(missing)}", path)
-        saved = checkpoint["train_config"]
+        saved = {**_BEFORE_THE_FIELD, **checkpoint["train_config"]}
         changed = sorted(key for key, value in self.config.to_dict().items()
                          if key not in _RESUMABLE_CHANGES and saved.get(key) != value)
         if changed:
@@ -314,14 +327,22 @@ class Trainer:
     def run(self, stop_after_epochs: int | None = None) -> Path:
         """Train from the first unfinished epoch to the last; returns the run folder.
 
+        Outside a session, opens one for itself and closes it on return or on any error.
+
         Args:
-            stop_after_epochs: return after this many epochs of this session (a job under a time
-                limit, or a test of `resume`); `resume` continues where it stopped.
+            stop_after_epochs: return after this many epochs of this call (a job under a time
+                limit, or a test of `resume`); another `run()` in the same session, or `resume`
+                in a later one, continues where it stopped.
         """
         from tqdm import tqdm
 
-        self._prepare_folder()
-        self.dist.barrier()
+        if self._session is None:
+            with self:
+                return self.run(stop_after_epochs)
+        if not self._folder_written:
+            self._prepare_folder()
+            self.dist.barrier()
+            self._folder_written = True
         config = self.config
         if self.start_epoch >= config.epochs:
             if self.dist.main:
@@ -358,6 +379,7 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
+        self.start_epoch = end_epoch
         self.dist.check_replicas(self.model)
         if self.dist.main and end_epoch == config.epochs:
             self._write_summary(time.perf_counter() - run_start)
@@ -370,7 +392,8 @@ class Trainer:
                    "parameters": sum(p.numel() for p in self.model.parameters()),
                    "epochs": self.config.epochs, "best_epoch": int(best["epoch"]),
                    "best_val": {name: float(best[f"val_{name}"]) for name in METRIC_NAMES},
-                   "n_train": len(self.train_set), "n_val": len(self.val_set), "labels": str(self.config.labels),
+                   "n_train": len(self.train_set), "n_val": len(self.val_set),
+                   "n_test": len(self.split["test"]), "labels": str(self.config.labels),
                    "device": str(self.device), "world_size": self.dist.world_size, "seconds_this_session": seconds}
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
         print(f"best epoch {summary['best_epoch']}: " + "  ".join(

@@ -1,0 +1,217 @@
+"""`TrainConfig`: everything `dqi train` needs, and its loading from YAML with keys and value types checked.
+
+A value of the wrong type gets one `ConfigError` naming the key, the file and the type wanted; the
+string "false" is not a boolean, "0" not an integer, "fast" not a number (an integer is a number).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from dqi.errors import ConfigError
+from dqi.inference.preprocess import check_keys
+
+__all__ = ["TrainConfig", "check_field_types", "read_config_file"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything `dqi train` needs; loaded from YAML with unknown keys and ill-typed values rejected.
+
+    Attributes:
+        labels: label Parquet file (`dqi label`).
+        out: run folder.
+        model, preset: passed to `dqi.models.create_model` (preset None: SPA-NET's "paper"; baselines have none).
+        epochs, batch_size: epochs and the global batch (split over the ranks under torchrun).
+        lr, lr_min: cosine learning rate from `lr` (first step) to `lr_min` (last step).
+        loss, huber_delta: "huber" (delta in DQI units) or "mse".
+        lds, lds_kernel_size, lds_sigma: label-distribution smoothing weights of the loss (Yang et al. 2021,
+            `dqi.training.recipe.lds_weights`).
+        seed: model initialisation, dropout and per-epoch data order.
+        grad_clip: max gradient norm; 0 turns clipping off.
+        workers: DataLoader worker processes per rank (superpixels are computed there).
+        val_fraction, test_fraction, split_seed: the train/val/test split by frame (`dqi.datasets.split_frames`;
+            train is the rest, 0.6 by default). The best epoch is chosen on val; `dqi eval` reports on test.
+            `test_fraction: 0` is the paper's two-way split.
+        device: "auto", "cpu", "cuda" or "cuda:N".
+        amp: mixed precision (CUDA only).
+        resume: continue from RUN/last.pt.
+        backbone_weights: local ImageNet weights for the baselines' backbones.
+        n_superpixels, position_encoding, image_size: common model overrides (None = the preset's).
+        overrides: any other model config fields, e.g. {"dim": 64, "depth": 1}.
+        init_output_bias: start the output layer's bias at the mean training DQI.
+        standardize_target: store the mean and standard deviation of the training targets in the model
+            config (`target_mean`, `target_std`: the network's output is de-standardised with them, so
+            predictions are DQI units) and compute the loss on standardised values, the Huber delta
+            becoming `huber_delta / target_std`. Off: mean 0, std 1, the loss in DQI units.
+    """
+
+    labels: str = ""
+    out: str = ""
+    model: str = "spanet"
+    preset: str | None = None
+    epochs: int = 50
+    batch_size: int = 16
+    lr: float = 2e-5
+    lr_min: float = 1e-6
+    loss: str = "huber"
+    huber_delta: float = 20.0
+    lds: bool = False
+    lds_kernel_size: int = 5
+    lds_sigma: float = 2.0
+    seed: int = 0
+    grad_clip: float = 1.0
+    workers: int = 2
+    val_fraction: float = 0.2
+    test_fraction: float = 0.2
+    split_seed: int = 0
+    device: str = "auto"
+    amp: bool = False
+    resume: bool = False
+    backbone_weights: str | None = None
+    n_superpixels: int | None = None
+    position_encoding: bool | None = None
+    image_size: int | None = None
+    overrides: dict = field(default_factory=dict)
+    init_output_bias: bool = True
+    standardize_target: bool = True
+
+    def __post_init__(self) -> None:
+        # Python callers and flags reach here without a file; YAML values were checked with theirs already.
+        for key, value in check_field_types(type(self), dataclasses.asdict(self), "train config").items():
+            setattr(self, key, value)
+        if self.loss not in ("huber", "mse"):
+            raise ConfigError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
+        checks = [(self.epochs >= 1, "epochs must be >= 1"), (self.batch_size >= 1, "batch_size must be >= 1"),
+                  (self.lr > 0 and 0 <= self.lr_min <= self.lr, "need 0 <= lr_min <= lr and lr > 0"),
+                  (0 < self.val_fraction < 1, "val_fraction must be in (0, 1)"),
+                  (0 <= self.test_fraction < 1, "test_fraction must be in [0, 1)"),
+                  (self.val_fraction + self.test_fraction < 1, "val_fraction + test_fraction must be < 1"),
+                  (self.huber_delta > 0, "huber_delta must be > 0"), (self.grad_clip >= 0, "grad_clip must be >= 0"),
+                  (self.workers >= 0, "workers must be >= 0"),
+                  (self.lds_kernel_size >= 1 and self.lds_kernel_size % 2 == 1, "lds_kernel_size must be odd"),
+                  (self.lds_sigma > 0, "lds_sigma must be > 0")]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f"{message} (train config: {self._short()})")
+
+    def _short(self) -> str:
+        return ", ".join(f"{key}={value}" for key, value in dataclasses.asdict(self).items()
+                         if key in ("epochs", "batch_size", "lr", "lr_min", "val_fraction", "test_fraction"))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict, source: str = "train config") -> TrainConfig:
+        """From a mapping of field values; `source` (a file name) is named in errors."""
+        check_keys(cls, values, source)
+        return cls(**check_field_types(cls, values, source))
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> TrainConfig:
+        return cls.from_dict(read_config_file(path), str(path))
+
+    def model_overrides(self) -> dict:
+        """Keyword arguments for `create_model` besides name and preset."""
+        overrides = dict(self.overrides)
+        for key in ("n_superpixels", "image_size", "position_encoding", "backbone_weights"):
+            if getattr(self, key) is not None:
+                overrides[key] = getattr(self, key)
+        return overrides
+
+
+def read_config_file(path: str | os.PathLike) -> dict:
+    """The mapping of a train config YAML file, its keys and value types checked (errors name the file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        values = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {error}") from error
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: expected a mapping of train config keys")
+    check_keys(TrainConfig, values, str(path))
+    return check_field_types(TrainConfig, values, str(path))
+
+
+# -- value types -----------------------------------------------------------------------------------
+_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a mapping"}
+
+
+def _accepted(annotation) -> tuple[set[type], bool]:
+    """(types, None allowed) of a field annotation such as `int`, `str | None`, `dict`."""
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        members = typing.get_args(annotation)
+    else:
+        members = (annotation,)
+    plain = {typing.get_origin(member) or member for member in members}
+    return plain - {type(None)}, type(None) in plain
+
+
+def _fits(value, wanted: type) -> bool:
+    if wanted is bool:
+        return isinstance(value, bool)
+    if wanted is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if wanted is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, wanted)
+
+
+def _described(value, wanted: set[type]) -> str:
+    """What a wrong value is, with the likely fix for a number or boolean that YAML read as text."""
+    if not isinstance(value, str):
+        return f"{value!r} ({type(value).__name__})"
+    text = f"the string {value!r}"
+    if bool in wanted and value.lower() in ("true", "false", "yes", "no", "on", "off"):
+        return text + " (write it without quotes)"
+    if not wanted & {int, float}:
+        return text
+    try:
+        number = float(value)
+        bare = yaml.safe_load(value)
+    except (ValueError, yaml.YAMLError):
+        return text
+    if isinstance(bare, (int, float)) and not isinstance(bare, bool):
+        return text + " (write it without quotes)"
+    if math.isfinite(number):  # PyYAML reads 2e-5 (no dot, no sign) as text, 2.0e-05 as a number
+        return text + f" (YAML reads {value} as text; write {yaml.safe_dump(number).splitlines()[0]})"
+    return text
+
+
+def check_field_types(cls, values: dict, source: str) -> dict:
+    """`values` checked against the field annotations of dataclass `cls`; integers for float fields become floats.
+
+    Args:
+        cls: a dataclass whose annotations are bool, int, float, str, dict or their `| None` forms.
+        values: field name -> value (unknown names are left to `check_keys`).
+        source: named in the error, e.g. the config file.
+
+    Raises:
+        ConfigError: "SOURCE: KEY must be TYPE, got VALUE".
+    """
+    hints = typing.get_type_hints(cls)
+    checked = dict(values)
+    for key, value in values.items():
+        if key not in hints:
+            continue
+        wanted, optional = _accepted(hints[key])
+        if value is None and optional:
+            continue
+        if not any(_fits(value, kind) for kind in wanted):
+            words = " or ".join(_WORDS.get(kind, kind.__name__) for kind in sorted(wanted, key=str))
+            raise ConfigError(f"{source}: {key} must be {words}{' (or null)' if optional else ''}, "
+                              f"got {_described(value, wanted)}")
+        if float in wanted and int not in wanted:
+            checked[key] = float(value)
+    return checked
