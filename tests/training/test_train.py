@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import random
+import shutil
 import subprocess
 import sys
 import time
@@ -22,11 +24,14 @@ import torch
 import yaml
 
 from dqi.cli import main
+from dqi.datasets import split_frames
 from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES
-from dqi.training.train import Trainer, cosine_lr, lds_weights, train
+from dqi.training.train import Trainer, cosine_lr, train
 from tests.helpers import TINY_SPANET as TINY
 from tests.helpers import tiny_config, write_toy_labels
+
+TOY_SPLIT = split_frames([f"{i:03d}" for i in range(40)])  # the default 0.6 / 0.2 / 0.2: 19 / 11 / 10 frames
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +50,7 @@ def test_learns_brightness(trained_run):
     metrics = pd.read_csv(trained_run / "metrics.csv")
     assert list(metrics["epoch"]) == [1, 2, 3, 4, 5, 6]
     assert list(metrics.columns) == ["epoch", "lr", "train_loss", *[f"val_{m}" for m in METRIC_NAMES], "seconds"]
-    # Measured on a 2-core CPU: loss 15.9 -> 9.7, best validation SRCC 0.80, R2 0.29 (16 frames).
+    # Measured on a 2-core CPU: loss 6.2 -> 1.5, best validation SRCC 0.95, R2 0.80 (11 frames; test SRCC 0.93).
     assert metrics["train_loss"].iloc[-1] < 0.7 * metrics["train_loss"].iloc[0]
     assert metrics["val_srcc"].max() > 0.75
     assert metrics["val_r2"].max() > 0.2
@@ -53,17 +58,16 @@ def test_learns_brightness(trained_run):
     best = metrics.loc[metrics["val_srcc"].idxmax()]
     assert summary["best_epoch"] == best["epoch"]
     assert summary["best_val"]["srcc"] == pytest.approx(best["val_srcc"])
-    assert (summary["n_train"], summary["n_val"]) == (24, 16)
+    assert (summary["n_train"], summary["n_val"], summary["n_test"]) == tuple(map(len, TOY_SPLIT)) == (19, 11, 10)
 
 
 def test_run_folder_contents(trained_run, toy_labels):
-    from dqi.datasets import split_frames
     from dqi.models.checkpoint import load_model
 
     split = pd.read_csv(trained_run / "split.csv", dtype=str)
-    train_ids, val_ids = split_frames([f"{i:03d}" for i in range(40)], train_fraction=0.6, seed=0)
-    assert split.loc[split["split"] == "train", "frame_id"].tolist() == list(train_ids)
-    assert split.loc[split["split"] == "val", "frame_id"].tolist() == list(val_ids)
+    assert split["split"].unique().tolist() == ["train", "val", "test"]
+    for name in ("train", "val", "test"):
+        assert split.loc[split["split"] == name, "frame_id"].tolist() == list(getattr(TOY_SPLIT, name))
     for name in ("last.pt", "best.pt"):
         checkpoint = torch.load(trained_run / name, map_location="cpu", weights_only=True)
         for key in ("state_dict", "config", "optimizer", "scheduler", "rng", "epoch", "train_config"):
@@ -79,19 +83,78 @@ def test_run_folder_contents(trained_run, toy_labels):
     assert checkpoint["epoch"] == pd.read_csv(trained_run / "metrics.csv")["val_srcc"].idxmax() + 1
 
 
-def test_eval_command_matches_best_epoch(trained_run, toy_labels, capsys):
-    assert main(["eval", str(trained_run), "--labels", str(toy_labels)]) == 0
+def test_eval_command_reports_test_frames_and_matches_the_best_epoch_on_val(trained_run, toy_labels, capsys, tmp_path):
+    predictions = tmp_path / "test_preds.csv"
+    assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--predictions", str(predictions)]) == 0
     printed = capsys.readouterr().out
     assert "| | R2 | SRCC | PLCC | KRCC | RMSE |" in printed and "| spanet (small) |" in printed
     result = json.loads((trained_run / "eval.json").read_text())
+    assert result["split"] == "test" and result["n"] == 10 and result["model"] == "spanet" and "note" not in result
+    assert pd.read_csv(predictions, dtype={"frame_id": str})["frame_id"].tolist() == list(TOY_SPLIT.test)
+    out = trained_run.parent / "val.json"
+    assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--split", "val", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
     metrics = pd.read_csv(trained_run / "metrics.csv")
     best = metrics.loc[metrics["val_srcc"].idxmax()]
-    assert result["n"] == 16 and result["split"] == "val" and result["model"] == "spanet"
+    assert result["n"] == 11 and result["split"] == "val"
     for name in METRIC_NAMES:  # the same checkpoint on the same frames: the same numbers
         assert result["metrics"][name] == pytest.approx(best[f"val_{name}"], abs=1e-5)
     out = trained_run.parent / "all.json"
     assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--split", "all", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["n"] == 40
+
+
+def test_eval_reads_a_run_with_a_two_way_split(trained_run, toy_labels, capsys, tmp_path):
+    # A run folder from before the three-way split: split.csv holds train and val rows only.
+    old = tmp_path / "old_run"
+    old.mkdir()
+    shutil.copy(trained_run / "best.pt", old / "best.pt")
+    split = pd.read_csv(trained_run / "split.csv", dtype=str)
+    split[split["split"] != "test"].to_csv(old / "split.csv", index=False)
+    assert main(["eval", str(old), "--labels", str(toy_labels)]) == 0
+    assert "has no test frames (a two-way train/val split)" in capsys.readouterr().err
+    result = json.loads((old / "eval.json").read_text())
+    assert result["split"] == "val" and result["n"] == 11 and "two-way" in result["note"]
+    assert main(["eval", str(old), "--labels", str(toy_labels), "--split", "test"]) == 2
+    assert "split.csv: no test frames" in capsys.readouterr().err
+
+
+def test_a_session_leaves_the_callers_rngs_alone(toy_labels, tmp_path):
+    def draws():
+        return torch.rand(4).tolist(), np.random.random_sample(3).tolist(), [random.random() for _ in range(3)]
+
+    def seed_all():
+        torch.manual_seed(123)
+        np.random.seed(5)
+        random.seed(7)
+
+    seed_all()
+    expected = draws()
+    seed_all()
+    trainer = Trainer(tiny_config(toy_labels, tmp_path / "rng", epochs=1, seed=11))
+    assert not (tmp_path / "rng").exists()  # building one touches nothing
+    with trainer:
+        assert torch.initial_seed() == 11  # the session's own seed, whatever the caller's
+        trainer.run()
+    assert draws() == expected
+    # A setup that fails (after the RNGs were seeded) gives the caller's states back the same way.
+    seed_all()
+    failing = Trainer(tiny_config(tmp_path / "missing.parquet", tmp_path / "failed"))
+    with pytest.raises(DataError, match="missing.parquet: label file not found"), failing:
+        pass
+    assert failing._session is None and draws() == expected
+
+
+def test_run_twice_in_one_session_continues(toy_labels, tmp_path):
+    straight = train(tiny_config(toy_labels, tmp_path / "straight", epochs=2))
+    with Trainer(tiny_config(toy_labels, tmp_path / "twice", epochs=2)) as trainer:
+        trainer.run(stop_after_epochs=1)
+        assert torch.load(tmp_path / "twice" / "last.pt", weights_only=True)["epoch"] == 1
+        trainer.run()
+    a = torch.load(straight / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "twice" / "last.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[key], b[key]) for key in a)
+    assert pd.read_csv(tmp_path / "twice" / "metrics.csv")["epoch"].tolist() == [1, 2]
 
 
 def test_killed_run_resumes_to_the_uninterrupted_result(toy_labels, tmp_path):
@@ -120,7 +183,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(toy_labels, tmp_path):
     assert a["state_dict"].keys() == b["state_dict"].keys()
     for key in a["state_dict"]:
         assert torch.equal(a["state_dict"][key], b["state_dict"][key]), key
-    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 12
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 10  # 2 epochs of 5 steps (19 frames)
     columns = ["epoch", "lr", "train_loss", "val_srcc", "val_rmse"]
     pd.testing.assert_frame_equal(pd.read_csv(straight / "metrics.csv")[columns],
                                   pd.read_csv(tmp_path / "killed" / "metrics.csv")[columns])
@@ -130,38 +193,17 @@ def test_lr_schedule_start_and_end(toy_labels, tmp_path):
     assert cosine_lr(0, 11, 2e-5, 1e-6) == pytest.approx(2e-5)
     assert cosine_lr(5, 11, 2e-5, 1e-6) == pytest.approx((2e-5 + 1e-6) / 2)
     assert cosine_lr(10, 11, 2e-5, 1e-6) == pytest.approx(1e-6)
-    trainer = Trainer(tiny_config(toy_labels, tmp_path / "lr", epochs=3, lr=2e-5, lr_min=1e-6))
-    assert trainer.total_steps == 3 * 6  # 24 train frames, batch 4
-    rates = []
-    for _ in range(trainer.total_steps):
-        rates.append(trainer.optimizer.param_groups[0]["lr"])
-        trainer.optimizer.step()
-        trainer.scheduler.step()
-    expected = [1e-6 + (2e-5 - 1e-6) * 0.5 * (1 + math.cos(math.pi * t / 17)) for t in range(18)]
+    with Trainer(tiny_config(toy_labels, tmp_path / "lr", epochs=3, lr=2e-5, lr_min=1e-6)) as trainer:
+        assert trainer.total_steps == 3 * 5  # 19 train frames, batch 4
+        rates = []
+        for _ in range(trainer.total_steps):
+            rates.append(trainer.optimizer.param_groups[0]["lr"])
+            trainer.optimizer.step()
+            trainer.scheduler.step()
+    expected = [1e-6 + (2e-5 - 1e-6) * 0.5 * (1 + math.cos(math.pi * t / 14)) for t in range(15)]
     assert rates == pytest.approx(expected, rel=1e-9)
     assert rates[0] == pytest.approx(2e-5) and rates[-1] == pytest.approx(1e-6)
     assert all(a > b for a, b in zip(rates, rates[1:]))  # it moves, unlike the released code's
-
-
-def test_lds_weights_against_plain_computation():
-    targets = np.array([10.2, 10.7, 11.1, 11.3, 11.9, 12.0, 20.5, 35.0])
-    weights = lds_weights(targets, kernel_size=5, sigma=2.0)
-    bins = np.floor(targets - targets.min()).astype(int)
-    counts = np.bincount(bins).astype(float)
-    smoothed = np.zeros_like(counts)
-    for b in range(len(counts)):
-        for offset in range(-2, 3):
-            if 0 <= b + offset < len(counts):
-                smoothed[b] += math.sqrt(counts[b + offset]) * math.exp(-offset ** 2 / 8.0)
-    expected = 1.0 / smoothed[bins]
-    np.testing.assert_allclose(weights, expected * len(targets) / expected.sum(), rtol=1e-6)
-    assert weights.mean() == pytest.approx(1.0)
-    assert weights[-1] > weights[0]  # the lone high DQI weighs more than the crowded low ones
-
-
-def test_lds_training_runs(toy_labels, tmp_path):
-    run = train(tiny_config(toy_labels, tmp_path / "lds", epochs=1, lds=True, loss="mse"))
-    assert torch.load(run / "last.pt", weights_only=True)["train_config"]["lds"] is True
 
 
 def test_cli_config_file_and_errors(toy_labels, tmp_path, capsys):
@@ -216,18 +258,20 @@ def test_standardised_target_learns_the_spread_and_predicts_dqi_units(toy_labels
     assert model.config.target_mean == pytest.approx(train_dqi.mean(), rel=1e-12)
     assert model.config.target_std == pytest.approx(train_dqi.std(), rel=1e-12)
     # The loss on standardised values, delta = huber_delta / std, is the DQI-unit Huber over std ** 2.
-    trainer = Trainer(tiny_config(toy_labels, tmp_path / "loss", epochs=1, lr=2e-5, lr_min=1e-6))
-    pred, target = torch.tensor([50.0, 60.0, 80.0]), torch.tensor([52.0, 50.0, 61.0])
-    std = trainer.target_std
-    expected = torch.nn.functional.huber_loss(pred, target, delta=5.0, reduction="none") / std ** 2
-    torch.testing.assert_close(trainer._loss(pred, target), expected)
-    # At the paper's rate of 2e-5 the raw-DQI network barely leaves its constant start in 6 steps; the
-    # standardised one spreads its predictions several times as fast (measured: 0.46 vs 0.075 DQI std).
-    trainer.run()
-    spread = trainer.predict(trainer.val_loader)[0].std()
-    raw = Trainer(tiny_config(toy_labels, tmp_path / "raw", epochs=1, lr=2e-5, lr_min=1e-6, standardize_target=False))
-    assert (raw.model.config.target_mean, raw.model.config.target_std) == (0.0, 1.0)
-    raw.run()
-    raw_pred, val_target = raw.predict(raw.val_loader)
+    with Trainer(tiny_config(toy_labels, tmp_path / "loss", epochs=1, lr=2e-5, lr_min=1e-6)) as trainer:
+        pred, target = torch.tensor([50.0, 60.0, 80.0]), torch.tensor([52.0, 50.0, 61.0])
+        std = trainer.target_std
+        expected = torch.nn.functional.huber_loss(pred, target, delta=5.0, reduction="none") / std ** 2
+        torch.testing.assert_close(trainer._loss(pred, target), expected)
+        # At the paper's rate of 2e-5 the raw-DQI network barely leaves its constant start in 5 steps; the
+        # standardised one spreads its predictions several times as fast (measured: 0.46 vs 0.075 DQI std).
+        trainer.run()
+        spread = trainer.predict(trainer.val_loader)[0].std()
+        mean = trainer.predict(trainer.val_loader)[0].mean()
+    with Trainer(tiny_config(toy_labels, tmp_path / "raw", epochs=1, lr=2e-5, lr_min=1e-6,
+                             standardize_target=False)) as raw:
+        assert (raw.model.config.target_mean, raw.model.config.target_std) == (0.0, 1.0)
+        raw.run()
+        raw_pred, val_target = raw.predict(raw.val_loader)
     assert spread > 4 * raw_pred.std(), (spread, raw_pred.std())
-    assert abs(trainer.predict(trainer.val_loader)[0].mean() - val_target.mean()) < val_target.std()  # DQI units
+    assert abs(mean - val_target.mean()) < val_target.std()  # DQI units

@@ -270,18 +270,21 @@ class Trainer:
                                             reduction="none")
         return nn.functional.mse_loss(pred, target, reduction="none")
 
+    def _batch_loss(self, batch: dict) -> torch.Tensor:
+        """Mean over a batch (on the device) of each frame's loss times its weight: LDS's, or 1 without `lds`."""
+        weights = self.weights[batch["index"].cpu()].to(self.device)
+        with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                            enabled=self.amp_dtype is not None):
+            pred = self.network(batch).float()
+        return (self._loss(pred, batch["target"]) * weights).mean()
+
     def _train_epoch(self, epoch: int, bar) -> float:
         self.network.train()
         self.train_sampler.set_epoch(epoch)
         loss_sum = count = 0.0
         for batch in self.train_loader:
             batch = self._to_device(batch)
-            weights = self.weights[batch["index"].cpu()].to(self.device)
-            with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
-                                enabled=self.amp_dtype is not None):
-                pred = self.network(batch).float()
-            per_sample = self._loss(pred, batch["target"])
-            loss = (per_sample * weights).mean()
+            loss = self._batch_loss(batch)
             if not torch.isfinite(loss):
                 raise DataError(f"loss became {loss.item()} at epoch {epoch + 1}; lower --lr or check the labels",
                                 self.config.labels)
@@ -293,8 +296,8 @@ class Trainer:
             self.scaler.step(self.optimizer)
             self.scaler.update()
             self.scheduler.step()
-            loss_sum += float(loss.detach()) * len(pred)
-            count += len(pred)
+            loss_sum += float(loss.detach()) * len(batch["target"])
+            count += len(batch["target"])
             if bar is not None:
                 bar.set_postfix(epoch=f"{epoch + 1}/{self.config.epochs}",
                                 loss=f"{loss.item() * self.target_std ** 2:.3g}",
