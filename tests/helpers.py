@@ -137,7 +137,7 @@ def write_dataset(root: Path, n: int = 6, seed: int = 0, size=(WIDTH, HEIGHT)) -
 
 
 # A DBCNN small enough for a unit test: VGG-16 at 32 px and a 2-layer S-CNN (conv-BN-ReLU, 8 channels).
-# A global batch of 10 is all 10 training frames: one step per epoch, 5 frames on each rank.
+# A global batch of 10 holds all 6 training frames of 16 (the default split): one step per epoch, 3 frames on each rank.
 def bn_config(labels: Path, out: Path, **changes):
     from dqi.training.train import TrainConfig
 

@@ -1,11 +1,13 @@
 """dqi train under torchrun: 2 CPU processes (gloo) against one process with the same global batch.
 
-One torchrun launch runs three trainings (the process group is kept between them): a 2-epoch run,
-then the same run stopped after epoch 1 and resumed. Each rank saves its final weights, so the test
+One torchrun launch runs three trainings in a process group the script starts (the trainers keep it;
+a trainer whose setup fails first closes the group it joined itself): a 2-epoch run, then the same
+run stopped after epoch 1 and resumed. Each rank saves its final weights, so the test
 can check that the ranks agree with each other, that resume gives the uninterrupted result, and
 that the 2-rank run equals a single-process run up to float summation order (tolerance 1e-4).
 
-A second launch trains a tiny DBCNN, whose S-CNN stream has BatchNorm: on gloo each rank keeps its
+A second launch trains a tiny DBCNN, each run in a process group of its own (the trainer joins and
+leaves it), whose S-CNN stream has BatchNorm: on gloo each rank keeps its
 own BatchNorm and the trainer averages the running statistics over the ranks after every epoch
 (`dqi.training.distributed`). The CUDA path (SyncBatchNorm under NCCL) needs GPUs and is not tested here.
 """
@@ -35,14 +37,29 @@ import torch.distributed as dist
 
 sys.path.insert(0, {tests!r})  # the repository root: `tests` is a package
 from tests.helpers import tiny_config
+from dqi.errors import DataError
 from dqi.training.train import Trainer
 
 labels, out = Path({labels!r}), Path({out!r})
+# A trainer whose setup fails after it joined the process group leaves the group. (A spy on the real
+# init_process_group shows the trainer did join one.)
+joined, init_process_group = [], dist.init_process_group
+dist.init_process_group = lambda *args, **kwargs: joined.append(args) or init_process_group(*args, **kwargs)
+try:
+    with Trainer(tiny_config(out / "missing.parquet", out / "failed")):
+        raise AssertionError("the missing label file was not reported")
+except DataError:
+    pass
+dist.init_process_group = init_process_group
+assert joined == [("gloo",)] and not dist.is_initialized(), (joined, dist.is_initialized())
+# A group the caller started is the caller's: the three runs share it, and it outlives them.
+dist.init_process_group("gloo")
 runs = {{"straight": Trainer(tiny_config(labels, out / "straight"))}}
 runs["straight"].run()
 Trainer(tiny_config(labels, out / "resumed")).run(stop_after_epochs=1)
 runs["resumed"] = Trainer(tiny_config(labels, out / "resumed", resume=True))
 runs["resumed"].run()
+assert dist.is_initialized()
 rank = dist.get_rank()
 for name, trainer in runs.items():
     torch.save(trainer.model.state_dict(), out / f"{{name}}_rank{{rank}}.pt")
@@ -51,8 +68,10 @@ dist.destroy_process_group()
 """
 
 
-# Epoch 1, then a resume to epoch 3; each rank saves its model after both.
+# Epoch 1, then a resume to epoch 3; each rank saves its model after both. Each run is its own session:
+# it joins a process group and leaves it, so the resume joins a second one.
 BN_SCRIPT = """
+import os
 import sys
 from pathlib import Path
 
@@ -64,14 +83,16 @@ from tests.helpers import bn_config
 from dqi.training.train import Trainer
 
 labels, out = Path({labels!r}), Path({out!r})
+rank = int(os.environ["RANK"])
 first = Trainer(bn_config(labels, out / "bn"))
 first.run(stop_after_epochs=1)
-torch.save(first.model.state_dict(), out / f"bn_epoch1_rank{{dist.get_rank()}}.pt")
+assert not dist.is_initialized()
+torch.save(first.model.state_dict(), out / f"bn_epoch1_rank{{rank}}.pt")
 resumed = Trainer(bn_config(labels, out / "bn", resume=True))
 resumed.run()
-torch.save(resumed.model.state_dict(), out / f"bn_rank{{dist.get_rank()}}.pt")
-print(f"rank {{dist.get_rank()}} of {{dist.get_world_size()}} done")
-dist.destroy_process_group()
+assert not dist.is_initialized()
+torch.save(resumed.model.state_dict(), out / f"bn_rank{{rank}}.pt")
+print(f"rank {{rank}} of {{os.environ['WORLD_SIZE']}} done")
 """
 
 
@@ -97,7 +118,7 @@ def _torchrun(script: str, root: Path, labels: Path) -> tuple[Path, str]:
 
 @pytest.fixture(scope="module")
 def ddp_labels(tmp_path_factory) -> Path:
-    return write_toy_labels(tmp_path_factory.mktemp("images"), n=16, seed=2)  # 10 train frames: batches of 4, 4, 2
+    return write_toy_labels(tmp_path_factory.mktemp("images"), n=16, seed=2)  # 6 train frames: batches of 4, 2
 
 
 @pytest.fixture(scope="module")

@@ -26,6 +26,7 @@ LayerNorm only) needs care under DDP, which all-reduces gradients but not the ru
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 from dataclasses import dataclass
 
@@ -37,6 +38,7 @@ from dqi.errors import ConfigError
 __all__ = ["Distributed", "resolve_device"]
 
 _BATCHNORM = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)  # SyncBatchNorm is none of these
+_GROUPS = itertools.count()  # process groups this process has opened (`init_process_group`)
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -88,14 +90,21 @@ class Distributed:
         """
         if not self.enabled or torch.distributed.is_initialized():
             return False
+        # torch names every new default group alike (it resets its count when one is destroyed), so a
+        # second group in this process would meet under the first one's keys in torchrun's store and
+        # could read their stale addresses (seen: 2 hangs in 3 launches). A prefix per group keeps them
+        # apart; every rank opens the same sequence of groups, so they agree on it.
+        store, _, _ = next(torch.distributed.rendezvous("env://"))
+        options = {"store": torch.distributed.PrefixStore(f"dqi/group{next(_GROUPS)}", store),
+                   "rank": self.rank, "world_size": self.world_size}
         if device.type == "cuda":
             torch.cuda.set_device(device)
-            torch.distributed.init_process_group("nccl", device_id=device)
+            torch.distributed.init_process_group("nccl", device_id=device, **options)
         else:
             # Two processes sharing the cores each get their share of intra-op threads.
             local_world = int(os.environ.get("LOCAL_WORLD_SIZE", self.world_size))
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
-            torch.distributed.init_process_group("gloo")
+            torch.distributed.init_process_group("gloo", **options)
         return True
 
     def close(self) -> None:
