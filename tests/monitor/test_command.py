@@ -111,7 +111,8 @@ def world(tmp_path_factory):
     with torch_threads(1):
         run = train(TrainConfig(labels=str(train_labels), out=str(root / "run"), preset="small", epochs=16,
                                 batch_size=8, lr=1e-2, lr_min=1e-4, huber_delta=30.0, workers=0, image_size=32,
-                                n_superpixels=8, overrides=dict(TINY), val_fraction=0.2, seed=0))
+                                n_superpixels=8, overrides=dict(TINY), val_fraction=0.2, test_fraction=0.0,
+                                seed=0))
     model, _ = load_model(run)
     onnx_path = export_onnx(model.eval(), root / "model.onnx")["path"]
     predictions = root / "held_out_preds.csv"

@@ -264,7 +264,7 @@ def test_standardised_target_learns_the_spread_and_predicts_dqi_units(toy_labels
         expected = torch.nn.functional.huber_loss(pred, target, delta=5.0, reduction="none") / std ** 2
         torch.testing.assert_close(trainer._loss(pred, target), expected)
         # At the paper's rate of 2e-5 the raw-DQI network barely leaves its constant start in 5 steps; the
-        # standardised one spreads its predictions several times as fast (measured: 0.46 vs 0.075 DQI std).
+        # standardised one spreads its predictions several times as fast (measured: 0.26 vs 0.047 DQI std).
         trainer.run()
         spread = trainer.predict(trainer.val_loader)[0].std()
         mean = trainer.predict(trainer.val_loader)[0].mean()
