@@ -2,7 +2,7 @@
 
     nice -n 5 .venv/bin/python benchmarks/table2.py --out runs/table2
 
-One world, one detector, one label file, one split (`dqi train`'s default: 60/40 by frame id, seed 0)
+One world, one detector, one label file, one split (`dqi train`'s default: 0.6 / 0.2 / 0.2 by frame id, seed 0)
 and one training recipe for every model; only the architecture changes. Steps (each skipped when its
 output is complete, and the commands that can resume pick up a killed run, so rerunning continues):
 
@@ -10,7 +10,7 @@ output is complete, and the commands that can resume pick up a killed run, so re
    default detector was trained at);
 2. `dqi detect --detector default`, 3. `dqi label`;
 4. per model `dqi train` (same epochs, batch, learning-rate schedule, seed, image size) and `dqi eval`
-   (best-SRCC checkpoint on the validation frames);
+   (the best-SRCC checkpoint, chosen on the validation frames, scored on the test frames);
 5. the markdown table, printed and written to OUT/table2.md (with OUT/table2.csv, OUT/timings.csv).
 
 Not a `bench_*` script: `make bench` does not run it (it takes about half an hour on a 2-core CPU).
