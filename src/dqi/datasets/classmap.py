@@ -79,6 +79,9 @@ _DEFAULT: dict[str, dict[str, str | None]] = {
         **{name: None for name in COCO_CATEGORIES.values()},
         "person": "pedestrian", "bicycle": "bicycle", "car": "car", "motorcycle": "motorcycle", "bus": "bus",
         "train": "train", "truck": "truck", "traffic light": "traffic light", "stop sign": "traffic sign",
+        # Darknet's coco.names spells six of COCO's names its own way
+        "motorbike": "motorcycle", "aeroplane": None, "sofa": None, "pottedplant": None, "diningtable": None,
+        "tvmonitor": None,
     },
 }
 

@@ -5,6 +5,8 @@ Specs:
     torchvision:<arch>[:<weights.pt>]        Faster R-CNN, RetinaNet, FCOS, SSD, SSDlite (COCO classes)
     ultralytics:<weights.pt|model.yaml>      YOLOv5u/8/11, RT-DETR (optional extra `dqi[yolo]`)
     onnx:<model.onnx>                        YOLO-format ONNX exports through onnxruntime
+    darknet:<model.cfg>@<model.weights>      Darknet YOLOv3/v4 (and -tiny) in PyTorch
+    yolov4-tiny                              COCO YOLOv4-tiny (files of the extra `dqi[yolov4]`)
     file:<detections>                        precomputed results (needs `dataset=`)
 
 Example:
@@ -22,13 +24,16 @@ from dqi.detectors.base import Detector
 from dqi.detectors.presets import PRESETS, get_preset, resolve_thresholds
 from dqi.errors import ConfigError
 
-BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "file")
+BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "darknet", "file")
+# detector specs that name a ready model rather than a backend
+NAMED = ("default", "yolov4-tiny")
 
 __all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "for_workers", "get_preset"]
 
 
 def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
-                    score_threshold: float | None = None, nms_iou: float | None = None, dataset=None) -> Detector:
+                    score_threshold: float | None = None, nms_iou: float | None = None, dataset=None,
+                    input_size: str | tuple[int, int] | None = None, names: str | None = None) -> Detector:
     """Build the detector a spec string names.
 
     Args:
@@ -37,6 +42,8 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
         preset: "yolov4" or "dino" (the paper's thresholds); explicit thresholds override it.
         score_threshold, nms_iou: override the backend's defaults.
         dataset: the `dqi.datasets.Dataset` a `file:` spec's frame ids refer to.
+        input_size: darknet and yolov4-tiny only: network input "WxH" (multiples of 32; default the cfg's).
+        names: darknet only: a `.names` file of the classes (default COCO's 80).
     Raises:
         ConfigError: unknown backend, architecture or preset. DataError: missing or mismatched weights.
     """
@@ -45,16 +52,26 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
     backend, _, rest = spec.strip().partition(":")
     score_threshold, nms_iou = resolve_thresholds(preset, score_threshold, nms_iou)
     thresholds = {"score_threshold": score_threshold, "nms_iou": nms_iou}
+    darknet = backend == "darknet" or spec.strip() == "yolov4-tiny"
+    if not darknet and (input_size is not None or names is not None):
+        raise ConfigError(f"--input-size and --names apply to darknet: and yolov4-tiny detectors, not {spec!r}")
+    if spec.strip() == "yolov4-tiny":
+        from dqi.detectors.darknet import DarknetDetector, yolov4_tiny_files
+
+        cfg, weights, coco_names = yolov4_tiny_files()
+        return DarknetDetector(cfg, weights, names=names or coco_names, input_size=input_size, device=device,
+                               spec="yolov4-tiny", **thresholds)
     if backend == "default":
         from dqi.detectors.torchvision_backend import DefaultDetector
 
         return DefaultDetector(rest or None, device=device, **thresholds)
     if backend not in BACKENDS:
-        close = difflib.get_close_matches(backend, BACKENDS, n=3, cutoff=0.5)
+        close = difflib.get_close_matches(backend, (*BACKENDS, *NAMED), n=3, cutoff=0.5)
         hint = f" (did you mean {', '.join(close)}?)" if close else ""
         raise ConfigError(f"unknown detector backend {backend!r} in {spec!r}{hint}; "
-                          f"specs: default, torchvision:<arch>[:<weights.pt>], ultralytics:<weights.pt|model.yaml>, "
-                          f"onnx:<model.onnx>, file:<detections>")
+                          f"specs: default, yolov4-tiny, torchvision:<arch>[:<weights.pt>], "
+                          f"ultralytics:<weights.pt|model.yaml>, onnx:<model.onnx>, darknet:<cfg>@<weights>, "
+                          f"file:<detections>")
     if not rest:
         raise ConfigError(f"detector spec {spec!r} names no model: write {backend}:<...>")
     if backend == "torchvision":
@@ -70,6 +87,12 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
         from dqi.detectors.onnx_backend import OnnxYoloDetector
 
         return OnnxYoloDetector(rest, device=device, **thresholds)
+    if backend == "darknet":
+        from dqi.detectors.darknet import DarknetDetector, parse_spec
+
+        cfg, weights = parse_spec(rest)
+        return DarknetDetector(cfg, weights, names=names, input_size=input_size, device=device, spec=spec.strip(),
+                               **thresholds)
     from dqi.detectors.file_backend import FileDetector
 
     return FileDetector(rest, dataset, **thresholds)
@@ -89,6 +112,8 @@ class DetectorRecipe:
     score_threshold: float | None = None
     nms_iou: float | None = None
     dataset: str | None = None
+    input_size: str | None = None
+    names: str | None = None
 
     def __call__(self) -> Detector:
         dataset = None
@@ -97,7 +122,8 @@ class DetectorRecipe:
 
             dataset = open_dataset(self.dataset)
         return create_detector(self.spec, device=self.device, preset=self.preset,
-                               score_threshold=self.score_threshold, nms_iou=self.nms_iou, dataset=dataset)
+                               score_threshold=self.score_threshold, nms_iou=self.nms_iou, dataset=dataset,
+                               input_size=self.input_size, names=self.names)
 
 
 def for_workers(recipe: DetectorRecipe, backend: str, workers: int | None) -> tuple[Detector, DetectorRecipe, dict]:

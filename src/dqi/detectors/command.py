@@ -31,8 +31,12 @@ JOURNAL_VERSION = 1
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help="dataset spec, e.g. kitti:PATH")
     parser.add_argument("--detector", default="default",
-                        help="detector spec: default, torchvision:ARCH[:WEIGHTS], ultralytics:MODEL, onnx:MODEL, "
-                             "file:DETECTIONS (default: default)")
+                        help="detector spec: default, yolov4-tiny, torchvision:ARCH[:WEIGHTS], ultralytics:MODEL, "
+                             "onnx:MODEL, darknet:CFG@WEIGHTS, file:DETECTIONS (default: default)")
+    parser.add_argument("--input-size", metavar="WxH", default=None,
+                        help="darknet and yolov4-tiny: network input size, multiples of 32 (default: the cfg's)")
+    parser.add_argument("--names", metavar="FILE", default=None,
+                        help="darknet: class names, one per line (default: COCO's 80 classes)")
     parser.add_argument("--out", required=True, type=Path,
                         help="output: a COCO results JSON file, or a folder with --format kitti")
     parser.add_argument("--format", choices=("coco", "kitti"), default="coco", help="output format (default coco)")
@@ -118,13 +122,16 @@ def run(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
     dataset = open_dataset(args.dataset)
     recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset,
-                            score_threshold=args.score_threshold, nms_iou=args.nms_iou, dataset=args.dataset)
+                            score_threshold=args.score_threshold, nms_iou=args.nms_iou, dataset=args.dataset,
+                            input_size=args.input_size, names=args.names)
     detector, worker_recipe, ray_options = for_workers(recipe, args.backend, args.workers)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     journal_file = journal_path(out)
     header = {"dqi_detect_journal": JOURNAL_VERSION, "dataset": args.dataset, "detector": detector.spec,
               "score_threshold": detector.score_threshold, "nms_iou": detector.nms_iou}
+    if args.input_size is not None or args.names is not None:  # only then: older journals stay valid
+        header.update({"input_size": list(detector.input_size), "names": args.names})
     if args.restart:
         journal_file.unlink(missing_ok=True)
     done, failed = read_journal(journal_file, header) if journal_file.exists() else ({}, {})
