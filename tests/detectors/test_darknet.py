@@ -369,3 +369,34 @@ def test_yolov4_tiny_batches_and_preset(yolov4_tiny):
     assert preset.spec == "yolov4-tiny" and preset.score_threshold == 0.4 and preset.input_size == (320, 320)
     small = preset.detect([bus])[0]
     assert "pedestrian" in small.labels and small.scores.min() >= 0.4
+
+
+def yolov3_tiny_cfg() -> str:
+    """YOLOv3-tiny's layer list (Redmon's published network), written out here layer by layer."""
+    def conv(filters, size=3, activation="leaky", norm=True):
+        return (f"[convolutional]\n{'batch_normalize=1' if norm else ''}\nfilters={filters}\nsize={size}\nstride=1\n"
+                f"pad=1\nactivation={activation}\n")
+
+    yolo = ("[yolo]\nmask={}\nanchors=10,14, 23,27, 37,58, 81,82, 135,169, 344,319\nclasses=80\nnum=6\n")
+    body = ""
+    for filters in (16, 32, 64, 128, 256):
+        body += conv(filters) + "[maxpool]\nsize=2\nstride=2\n"
+    body += conv(512) + "[maxpool]\nsize=2\nstride=1\n" + conv(1024) + conv(256, 1) + conv(512)
+    body += conv(255, 1, "linear", norm=False) + yolo.format("3,4,5") + "[route]\nlayers=-4\n" + conv(128, 1)
+    body += "[upsample]\nstride=2\n[route]\nlayers=-1,8\n" + conv(256) + conv(255, 1, "linear", norm=False)
+    return "[net]\nwidth=416\nheight=416\nchannels=3\n" + body + yolo.format("0,1,2")
+
+
+def test_yolov3_tiny_takes_exactly_the_published_weights_file(tmp_path):
+    """yolov3-tiny.weights is 35,434,956 bytes: a 20-byte header and 8,858,734 float32 values."""
+    cfg = tmp_path / "yolov3-tiny.cfg"
+    cfg.write_text(yolov3_tiny_cfg())
+    model = DarknetModel(parse_cfg(cfg)).eval()
+    assert model.shapes[11] == (512, 13, 13)  # size 2 stride 1 keeps 13x13: padded one column right, one row below
+    weights = tmp_path / "random.weights"
+    write_weights(weights, np.random.default_rng(0).normal(0, 0.01, 8_858_734).astype(np.float32))
+    assert weights.stat().st_size == 35_434_956
+    load_weights(model, weights)
+    with torch.no_grad():
+        rows = model(torch.rand(1, 3, 416, 416))
+    assert rows.shape == (1, 3 * (13 * 13 + 26 * 26), 85)
