@@ -315,3 +315,14 @@ def test_predict_block_retried_after_its_ray_worker_is_killed(setup, onnx_model,
     written = records_despite_a_kill(partial(_score_block, recipe), batches, tmp_path / "killed", block_size=4)
     assert sorted(r["source"] for r in written) == paths  # none lost, none twice
     assert sorted(written, key=lambda r: r["source"]) == _score_block(recipe, batches)  # batches kept whole
+
+
+def test_images_dataset_spec_is_the_same_input(setup, tmp_path):
+    root, run = setup
+    pattern = str(root / "images" / "frame_00*.png")
+    plain, spec = tmp_path / "plain.csv", tmp_path / "spec.csv"
+    assert main(["predict", str(run), pattern, "--out", str(plain)]) == 0
+    assert main(["predict", str(run), f"images:{pattern}", "--out", str(spec)]) == 0
+    assert main(["predict", str(run), f"images:{root / 'images'}", "--out", str(tmp_path / "folder.csv")]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(plain), pd.read_csv(spec))
+    assert len(pd.read_csv(tmp_path / "folder.csv")) >= 10

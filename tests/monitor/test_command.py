@@ -307,6 +307,21 @@ def test_folder_of_frames_with_its_own_frame_rate(world, tmp_path):
     np.testing.assert_allclose([r["raw"] for r in frames], expected, rtol=1e-5)
 
 
+def test_images_dataset_spec_plays_the_folder_in_natural_order(world, tmp_path):
+    capture = cv2.VideoCapture(str(world["video"]))
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(4):
+        ok, image = capture.read()
+        assert ok
+        cv2.imwrite(str(folder / f"f{i * 5}.png"), image)  # f5 before f10 and f15
+    plain, spec = tmp_path / "plain.jsonl", tmp_path / "spec.jsonl"
+    assert main(["monitor", str(world["onnx"]), str(folder), "--out", str(plain)]) == 0
+    assert main(["monitor", str(world["onnx"]), f"images:{folder}/*.png", "--out", str(spec)]) == 0
+    raws = [[r["raw"] for r in _records(path) if r["type"] == "frame"] for path in (plain, spec)]
+    assert len(raws[0]) == 4 and raws[0] == raws[1]
+
+
 def test_ctrl_c_keeps_the_records_and_a_summary(world, tmp_path):
     import signal
     import time

@@ -2,7 +2,8 @@
 
 Spec strings (docs/datasets.md): `kitti:ROOT`, `bdd100k:LABELS.json@IMAGES` or `bdd100k:ROOT`,
 `nuscenes:image_annotations.json@DATAROOT` or `nuscenes:DATAROOT`, `nuimages:TABLES@DATAROOT` or
-`nuimages:DATAROOT`, `coco:ANNOTATIONS.json@IMAGES` or `coco:ROOT`.
+`nuimages:DATAROOT`, `coco:ANNOTATIONS.json@IMAGES` or `coco:ROOT`; `images:DIR` or `images:GLOB` for
+plain images without ground truth.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ FORMATS: dict[str, tuple[str, str, str]] = {
                  "nuscenes:image_annotations.json@DATAROOT or nuscenes:DATAROOT"),
     "nuimages": ("dqi.datasets.nuscenes", "open_nuimages", "nuimages:TABLES_DIR@DATAROOT or nuimages:DATAROOT"),
     "coco": ("dqi.datasets.coco", "open_coco", "coco:ANNOTATIONS.json@IMAGE_DIR or coco:ROOT"),
+    "images": ("dqi.datasets.images", "open_images", "images:DIR or images:GLOB (no ground truth)"),
 }
 
 
@@ -35,18 +37,20 @@ def open_dataset(spec: str, *, class_map: ClassMap | None = None) -> Dataset:
     """Open a dataset from a spec string `FORMAT:PATH` (see docs/datasets.md for each format's PATH).
 
     Raises ConfigError for an unknown format or a path of the wrong layout, DataError for malformed files.
+    A spec that is a plain folder (no `FORMAT:`) is refused with a hint to write `images:DIR`.
     """
     name, sep, rest = spec.partition(":")
     name = name.strip().lower()
     if not sep or not rest:
-        raise ConfigError(f"dataset spec {spec!r} must be FORMAT:PATH, one of: "
+        hint = f" (a folder of images without labels: images:{spec})" if Path(spec).expanduser().is_dir() else ""
+        raise ConfigError(f"dataset spec {spec!r} must be FORMAT:PATH{hint}, one of: "
                           + "; ".join(syntax for _, _, syntax in FORMATS.values()))
     if name not in FORMATS:
         close = difflib.get_close_matches(name, list(FORMATS), n=3)
         hint = f" (did you mean {', '.join(close)}?)" if close else ""
         raise ConfigError(f"unknown dataset format {name!r} in {spec!r}{hint}; formats: {', '.join(FORMATS)}")
     module_name, opener, syntax = FORMATS[name]
-    if not Path(rest).expanduser().exists():
+    if name != "images" and not Path(rest).expanduser().exists():  # a glob pattern is checked by its opener
         for part in rest.rsplit("@", 1):
             if not Path(part).expanduser().exists():
                 raise ConfigError(f"{spec}: {part} does not exist (expected {syntax})")

@@ -10,7 +10,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from dqi.errors import DataError
+from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame, GroundTruth
 
 
@@ -18,16 +18,18 @@ class Dataset:
     """Frames of one dataset and lazy access to their ground truth.
 
     Attributes:
-        name: format name ('kitti', 'bdd100k', 'nuscenes', 'nuimages', 'coco').
+        name: format name ('kitti', 'bdd100k', 'nuscenes', 'nuimages', 'coco', 'images').
         root: image root; `Frame.relative_path` is relative to it.
         frames: all frames, sorted by frame_id.
         attribute_names: names of the attributes the frames carry (`Frame.attributes` keys).
         categories: COCO datasets only: category id -> category name, as the annotation file gives them.
+        has_ground_truth: False for plain images (`images:DIR`): `ground_truth()` then raises ConfigError.
     """
 
     def __init__(self, name: str, root: Path, frames: Sequence[Frame],
                  load_ground_truth: Callable[[Frame], GroundTruth], *,
-                 attribute_names: Sequence[str] = (), categories: Mapping[int, str] | None = None) -> None:
+                 attribute_names: Sequence[str] = (), categories: Mapping[int, str] | None = None,
+                 has_ground_truth: bool = True) -> None:
         self.name = name
         self.root = Path(root)
         self.frames: tuple[Frame, ...] = tuple(sorted(frames, key=lambda frame: frame.frame_id))
@@ -36,6 +38,7 @@ class Dataset:
         self._load_ground_truth = load_ground_truth
         self.attribute_names: tuple[str, ...] = tuple(attribute_names)
         self._categories = None if categories is None else dict(categories)
+        self.has_ground_truth = bool(has_ground_truth)
 
     @property
     def categories(self) -> Mapping[int, str] | None:
@@ -59,6 +62,9 @@ class Dataset:
 
     def ground_truth(self, frame: Frame | str) -> GroundTruth:
         """Annotated objects of a frame, parsed on each call; DataError names the file and line at fault."""
+        if not self.has_ground_truth:
+            raise ConfigError(f"the {self.name} dataset at {self.root} has no ground truth (label with --mode all; "
+                              "dqi artifacts takes the clean frames' detections instead: --pseudo-ground-truth)")
         if isinstance(frame, str):
             frame = self.frame(frame)
         return self._load_ground_truth(frame)

@@ -1,7 +1,8 @@
 """`dqi predict RUN_OR_MODEL INPUT --out preds.csv`: predicted DQI per frame of images or videos.
 
 INPUT is an image, a folder of images (sorted by name), a glob pattern (its matches sorted, images
-or videos) or a video file read with `cv2.VideoCapture`. The CSV has one row per frame:
+or videos), a video file read with `cv2.VideoCapture`, or an image dataset spec `images:DIR|GLOB`
+(`dqi.datasets.images`: the same files, in natural order). The CSV has one row per frame:
 `source, frame, timestamp, dqi` (frame: 0-based index within its source; timestamp: seconds from
 the start of a video, `frame / fps`, empty for images). A frame that cannot be read is reported on
 stderr and left out; the others go on, and the exit status is 1 when any was left out.
@@ -45,6 +46,7 @@ from dqi._util.parallel import (
     per_process,
     runs_elsewhere,
 )
+from dqi.datasets.images import IMAGE_EXTENSIONS, image_files
 from dqi.errors import ConfigError, DataError
 from dqi.inference.runtime import PredictorRecipe
 
@@ -53,7 +55,6 @@ __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe
 
 JOURNAL_VERSION = 1
 
-IMAGE_EXTENSIONS = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"})
 VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 
 
@@ -80,6 +81,8 @@ def open_predictor(path: str | os.PathLike):
 
 def _expand(input_spec: str) -> list[tuple[str, str]]:
     """(kind, path) of every source in INPUT; kind is "image" or "video"."""
+    if input_spec.startswith("images:"):
+        return [("image", str(p)) for p in image_files(input_spec.removeprefix("images:"))[1]]
     path = Path(input_spec)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
@@ -379,7 +382,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="RUN_OR_MODEL", help="run folder, .pt checkpoint or .onnx export")
-    parser.add_argument("input", metavar="INPUT", help="image, folder, glob pattern (quote it) or video file")
+    parser.add_argument("input", metavar="INPUT",
+                        help="image, folder, glob pattern (quote it), video file, or images:DIR|GLOB")
     parser.add_argument("--out", required=True, help="CSV output: source, frame, timestamp, dqi")
     parser.add_argument("--batch", type=int, default=16,
                         help="frames per network call (default 16); a block holds whole batches")

@@ -127,7 +127,8 @@ def format_latency_table(latency: dict[str, dict[str, float]]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="MODEL", help=".onnx export (no torch needed) or run folder / checkpoint")
-    parser.add_argument("source", metavar="SOURCE", help="video file, folder of frames in time order, or camera index")
+    parser.add_argument("source", metavar="SOURCE",
+                        help="video file, folder of frames in time order, images:DIR|GLOB, or camera index")
     smoothing = parser.add_argument_group("smoothing and alarm")
     smoothing.add_argument("--ema", type=float, default=0.2, help="weight of the newest frame in the EMA (default 0.2)")
     smoothing.add_argument("--window", type=int, default=15, help="sliding-window length, frames (default 15)")

@@ -168,12 +168,12 @@ def _natural_key(path: Path) -> list:
 class FolderSource(FrameSource):
     """Images of a folder in time order (natural sort of the file names), played at `fps`."""
 
-    def __init__(self, path: str | Path, *, fps: float | None = None) -> None:
+    def __init__(self, path: str | Path, *, fps: float | None = None, files: list[Path] | None = None) -> None:
         path = Path(path)
         self.name = str(path)
         self.fps = float(fps) if fps else 10.0
-        self._files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
-                             key=_natural_key)
+        self._files = files if files is not None else sorted(
+            (p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key)
         if not self._files:
             raise DataError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder", path)
         self.frame_count = len(self._files)
@@ -200,7 +200,7 @@ class FolderSource(FrameSource):
 
 
 def open_source(spec: str, *, fps: float | None = None) -> FrameSource:
-    """The source named by `spec`: a camera index ("0"), a folder of frames or a video file.
+    """The source named by `spec`: a camera index ("0"), a folder of frames, `images:DIR|GLOB` or a video file.
 
     Args:
         spec: what the user typed as SOURCE.
@@ -213,6 +213,11 @@ def open_source(spec: str, *, fps: float | None = None) -> FrameSource:
         raise DataError(f"fps must be a positive number, got {fps}")
     if spec.strip().isdigit():
         return CameraSource(int(spec), fps=fps)
+    if spec.startswith("images:"):  # an image dataset spec: a folder or a glob, in natural order
+        from dqi.datasets.images import image_files
+
+        root, files = image_files(spec.removeprefix("images:"))
+        return FolderSource(root, fps=fps, files=files)
     path = Path(spec)
     if path.is_dir():
         return FolderSource(path, fps=fps)

@@ -130,7 +130,10 @@ def _label_block(job: _Job, block: list[tuple[Frame, GroundTruth, Boxes]]) -> li
         row = {"frame_id": frame.frame_id, "image_path": frame.image_path, "relative_path": frame.relative_path,
                "dataset": job.dataset, "dqi": record.dqi, "saliency_term": record.saliency_term,
                "object_term": record.object_term, "n_counted": record.n_counted}
-        row.update({name: getattr(stats, name) for name in STAT_COLUMNS})
+        if stats is None:  # no ground truth (images:): only the detections are known
+            row.update({name: len(boxes) if name == "n_det" else None for name in STAT_COLUMNS})
+        else:
+            row.update({name: getattr(stats, name) for name in STAT_COLUMNS})
         row.update({f"attr_{name}": frame.attributes.get(name) for name in job.attribute_names})
         row.update({"settings_hash": job.settings_hash, "dqi_version": DQI_DEFINITION_VERSION})
         results.append(row)
@@ -143,7 +146,8 @@ def _table(rows: list[dict], attribute_names: tuple[str, ...]):
     columns = [*COLUMNS, *(f"attr_{name}" for name in attribute_names), "settings_hash", "dqi_version"]
     frame = pd.DataFrame(rows, columns=columns)
     for name in ("n_counted", "n_gt", "n_det", "tp", "fp", "fn"):
-        frame[name] = frame[name].astype(np.int64)
+        # missing (no ground truth) stays missing: a nullable integer column, never a made-up 0
+        frame[name] = frame[name].astype("Int64" if frame[name].isna().any() else np.int64)
     for name in ("dqi", "saliency_term", "object_term", "precision", "recall", "f1", "ap50"):
         frame[name] = frame[name].astype(np.float64)
     for name in columns:
@@ -236,6 +240,9 @@ def _finished_rows(out: Path, journal: Journal, digest: str, overwrite: bool) ->
 def _pending_items(dataset, frames, detections, errors: list[FrameError]) -> Iterator[tuple[Frame, GroundTruth, Boxes]]:
     """(frame, ground truth, detections) of frames still to do; a label file that fails is an error."""
     for frame in frames:
+        if not dataset.has_ground_truth:  # mode "all" only (label_dataset checks)
+            yield frame, None, detections.get(frame.frame_id, Boxes.empty())
+            continue
         try:
             truth = dataset.ground_truth(frame)
         except DataError as error:
@@ -289,6 +296,9 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         detections = read_detections(detections, dataset, class_map=class_map)
     if not dataset.frames:
         raise ConfigError(f"{dataset!r} has no frames")
+    if not dataset.has_ground_truth and mode != "all":
+        raise ConfigError(f"the {dataset.name} dataset at {dataset.root} has no ground truth, so no true positives "
+                          "to count: label it with --mode all (every detection counts)")
     attribute_names = tuple(dataset.attribute_names)
     digest = settings_hash(mode=mode, iou=iou, class_agnostic=class_agnostic, dataset_name=dataset.name,
                            class_map=class_map, detections=detections)

@@ -15,6 +15,12 @@ resumes where it stopped. At the end:
 - `artifact_trends.png` and `study.json`.
 
 Level 0 is the identity for every artifact, so it is computed once and shared.
+
+Without labels (an `images:` dataset, or `--pseudo-ground-truth SCORE` on any dataset) the ground truth
+of a frame is the detector's own detections on the clean frame with a score of at least SCORE (default
+0.5), computed once and kept in `pseudo_ground_truth.json`: the study then measures how far the artifacts
+move the detector away from what it sees in the clean frame. Every table says which ground truth it used
+(`ground_truth` column: `dataset` or `pseudo>=SCORE`), and so do `settings.json` and `study.json`.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import functools
 import hashlib
 import json
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +54,8 @@ from dqi.studies import split_names, write_study_json
 # What the paper reports (section "Synthetic Artifact Effects Evaluation").
 PAPER_TREND = {"darken": "falls", "fog": "falls", "speed": "falls slightly", "brighten": "rises"}
 _JOURNAL = "frames.jsonl"
+_PSEUDO = "pseudo_ground_truth.json"
+DEFAULT_PSEUDO_SCORE = 0.5
 
 
 def parse_levels(text: str) -> list[float]:
@@ -209,6 +218,53 @@ def study_block(job: StudyJob, items: list) -> list[dict]:
                       for (a, v, f, s, p, gt), image, b, y in zip(kept, images, boxes, predicted)]
 
 
+def clean_block(detector, frames: list) -> list[dict]:
+    """Detections on the unaltered frames of a block, as JSON records (or `{frame_id, error}`); runs in a worker."""
+    from dqi.detectors.base import read_image
+
+    records, images, kept = [], [], []
+    for frame in frames:
+        try:
+            images.append(read_image(frame.image_path))
+            kept.append(frame)
+        except DataError as error:
+            records.append({"frame_id": frame.frame_id, "error": str(error)})
+    for frame, boxes in zip(kept, _model(detector).detect(images, kept) if images else []):
+        records.append({"frame_id": frame.frame_id, "xyxy": boxes.xyxy.astype(np.float64).tolist(),
+                        "scores": boxes.scores.astype(np.float64).tolist(), "labels": list(boxes.labels)})
+    return records
+
+
+def pseudo_ground_truth(record: dict, score: float):
+    """GroundTruth of the clean frame's detections scoring at least `score` (no ignore regions)."""
+    from dqi.types import GroundTruth
+
+    xyxy = np.asarray(record["xyxy"], np.float32).reshape(-1, 4)
+    keep = np.asarray(record["scores"], np.float64) >= score
+    return GroundTruth(xyxy[keep], tuple(label for label, k in zip(record["labels"], keep) if k))
+
+
+def _pseudo_truths(out: Path, frames: list, detector, score: float, parallel: dict) -> dict:
+    """frame_id -> GroundTruth (or DataError) from the clean detections, computed once and kept in `out`."""
+    from dqi._util.files import write_atomic
+
+    path = out / _PSEUDO
+    records: dict[str, dict] = {}
+    if path.is_file():
+        try:
+            records = {r["frame_id"]: r for r in json.loads(path.read_text(encoding="utf-8"))["frames"]}
+        except (ValueError, KeyError, TypeError):
+            raise DataError("malformed pseudo ground truth; remove the file to compute it again", path) from None
+    todo = [frame for frame in frames if frame.frame_id not in records or "error" in records[frame.frame_id]]
+    if todo:
+        for block in map_blocks(functools.partial(clean_block, detector), todo, **parallel,
+                                initializer=limit_threads):
+            records.update((r["frame_id"], r) for r in block)
+        write_atomic(path, json.dumps({"score": score, "frames": [records[k] for k in sorted(records)]}) + "\n")
+    return {frame_id: DataError(r["error"]) if "error" in r else pseudo_ground_truth(r, score)
+            for frame_id, r in records.items()}
+
+
 def _shared_identity(twin: dict, artifact: str) -> dict:
     # level 0 is the identity: the same record under another artifact's name
     return {**twin, "artifact": artifact, "params": {"name": artifact, "c": 0.0}}
@@ -218,7 +274,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
                        frame_ids: Sequence[str] | None = None, limit: int | None = None, predictor=None,
                        seed: int = 0, batch_size: int = 8, settings: dict | None = None,
                        progress: bool = True, backend: str = "local", workers: int | None = None,
-                       ray_address: str | None = None, ray_options: dict | None = None) -> Path:
+                       ray_address: str | None = None, ray_options: dict | None = None,
+                       pseudo_ground_truth: float | None = None) -> Path:
     """Run the study (resuming a journal in `out`) and write its tables and plot; returns `levels.csv`.
 
     Args:
@@ -232,6 +289,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         batch_size: frames per detector call, and per task of a worker.
         settings: what identifies the study (dataset, detector, model); a journal of other settings is refused.
         backend, workers, ray_address, ray_options: as in `dqi._util.parallel.map_blocks` (default: this process).
+        pseudo_ground_truth: a score: the clean frame's detections at least this confident are the ground
+            truth (module docstring); needed for a dataset without ground truth, where it defaults to 0.5.
     """
     from tqdm import tqdm
 
@@ -251,8 +310,15 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         raise DataError(f"no frames to study in {dataset!r}")
     if runs_elsewhere(backend, workers) and any(map(_is_model, (detector, predictor))):
         raise ConfigError("workers build their own models: pass a DetectorRecipe / PredictorRecipe, not a model")
+    if pseudo_ground_truth is None and not dataset.has_ground_truth:
+        pseudo_ground_truth = DEFAULT_PSEUDO_SCORE
+    if pseudo_ground_truth is not None and not 0.0 <= float(pseudo_ground_truth) <= 1.0:
+        raise ConfigError(f"--pseudo-ground-truth must be a score in [0, 1], got {pseudo_ground_truth}")
+    ground_truth = "dataset" if pseudo_ground_truth is None else f"pseudo>={float(pseudo_ground_truth):g}"
+    # the key only when pseudo: a study made before it existed resumes as before
     _check_settings(out, {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
-                          "predicted": predictor is not None})
+                          "predicted": predictor is not None,
+                          **({} if pseudo_ground_truth is None else {"ground_truth": ground_truth})})
     journal = _Journal(out / _JOURNAL)
     journal.load()
     identity = {f: r for (_, v, f), r in journal.records.items() if v == 0.0}
@@ -277,6 +343,10 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     bar = tqdm(total=total, initial=total - len(todo) - sum(map(len, waiting.values())), desc="artifacts",
                unit="frame", disable=not progress)
     truths: dict[str, object] = {}
+    if pseudo_ground_truth is not None and todo:
+        parallel = {"backend": backend, "workers": model_workers(backend, workers), "block_size": batch_size,
+                    "ray_address": ray_address, "ray_options": ray_options}
+        truths = _pseudo_truths(out, frames, detector, float(pseudo_ground_truth), parallel)
 
     def items():
         for artifact, level, frame in todo:
@@ -314,7 +384,7 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     if errors:
         with open(out / "errors.csv", "w") as handle:
             handle.write("frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in sorted(set(errors))))
-    return write_tables(out, journal.records, artifacts, levels, {f.frame_id for f in frames})
+    return write_tables(out, journal.records, artifacts, levels, {f.frame_id for f in frames}, ground_truth)
 
 
 def _direction(change_pct: float) -> str:
@@ -331,8 +401,11 @@ def _dqi_version() -> str:
 
 
 def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Sequence[float],
-                 frame_ids: set[str]) -> Path:
-    """frames.csv, levels.csv, summary.csv and the trend plot from the journal's records."""
+                 frame_ids: set[str], ground_truth: str = "dataset") -> Path:
+    """frames.csv, levels.csv, summary.csv and the trend plot from the journal's records.
+
+    `ground_truth` ("dataset" or "pseudo>=SCORE") is written as a column of levels.csv and summary.csv.
+    """
     import pandas as pd
     from scipy import stats
 
@@ -353,7 +426,8 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
                 continue
             dqi = np.array([r["dqi"] for r in group])
             predicted = [r["predicted_dqi"] for r in group if r["predicted_dqi"] is not None]
-            rows.append({"artifact": artifact, "level": level, "n": len(group), "dqi_mean": dqi.mean(),
+            rows.append({"artifact": artifact, "level": level, "ground_truth": ground_truth, "n": len(group),
+                         "dqi_mean": dqi.mean(),
                          "dqi_std": dqi.std(ddof=1) if len(group) > 1 else 0.0,
                          "saliency_term_mean": np.mean([r["saliency_term"] for r in group]),
                          "object_term_mean": np.mean([r["object_term"] for r in group]),
@@ -375,7 +449,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
         summary.append({"artifact": artifact, "level_from": table.level.iloc[0], "level_to": table.level.iloc[-1],
                         "dqi_from": first, "dqi_to": last, "change_pct": change, "srcc_level_dqi": rho,
                         "map50_from": table.map50.iloc[0], "map50_to": table.map50.iloc[-1],
-                        "measured": measured, "paper": expected, "agrees": agrees})
+                        "measured": measured, "paper": expected, "agrees": agrees, "ground_truth": ground_truth})
     pd.DataFrame(rows).to_csv(out / "levels.csv", index=False, float_format="%.6g")
     pd.DataFrame(summary).to_csv(out / "summary.csv", index=False, float_format="%.6g")
     if trends:
@@ -383,7 +457,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
                                                                          f"({len(frame_ids)} frames)")
     settings = json.loads((out / "settings.json").read_text()) if (out / "settings.json").is_file() else {}
     write_study_json(out, "artifacts", {**settings, "artifacts": list(artifacts), "levels": list(levels),
-                                        "frames": len(frame_ids)},
+                                        "frames": len(frame_ids), "ground_truth": ground_truth},
                      "; ".join(f"{s['artifact']}: mean DQI {s['dqi_from']:.2f} -> {s['dqi_to']:.2f} "
                                f"({s['change_pct']:+.1f}%, paper: {s['paper']})" for s in summary))
     return out / "levels.csv"
@@ -423,6 +497,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the artifacts' random parameters")
     parser.add_argument("--batch-size", type=int, default=8, help="frames per detector call and per task (default 8)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (with Ray: each task asks for one GPU)")
+    parser.add_argument("--pseudo-ground-truth", nargs="?", const=DEFAULT_PSEUDO_SCORE, type=float, default=None,
+                        metavar="SCORE",
+                        help="take the clean frame's detections scoring >= SCORE (default 0.5) as the ground truth; "
+                             "always so for a dataset without labels (images:DIR)")
     add_backend_arguments(parser, block_size=False,
                           workers_help="local: processes (default 1, this process); ray: CPUs (default all)")
 
@@ -453,9 +531,14 @@ def run(args: argparse.Namespace) -> int:
                 "ray_options": ray_options}
     frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
     settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
+    pseudo = args.pseudo_ground_truth
+    if pseudo is None and not dataset.has_ground_truth:
+        pseudo = DEFAULT_PSEUDO_SCORE
+        print(f"artifacts: {args.dataset} has no labels: the ground truth is the clean frames' detections scoring "
+              f">= {pseudo:g} (--pseudo-ground-truth SCORE to change it)", file=sys.stderr)
     path = run_artifact_study(dataset, recipe, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
                               limit=args.limit, predictor=predictor, seed=args.seed, batch_size=args.batch_size,
-                              settings=settings, **parallel)
+                              settings=settings, pseudo_ground_truth=pseudo, **parallel)
     import pandas as pd
 
     print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
