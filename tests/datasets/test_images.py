@@ -115,6 +115,9 @@ def test_detect_label_and_artifacts_run_on_unlabelled_photos(photos, tmp_path, c
     n_pseudo = sum(np.sum(np.asarray(r["scores"]) >= 0.5) for r in pseudo["frames"])
     assert n_pseudo > 0  # the clean frame finds what it found (its own boxes); dense fog loses them
     assert clean == pytest.approx(1.0) and foggy < clean
+    assert main(["artifacts", "--dataset", spec, "--detector", "default", "--input-size", "416x416",
+                 "--out", str(tmp_path / "refused")]) == 2
+    assert "apply to darknet" in capsys.readouterr().err
     # a labelled dataset can be scored against the detector's clean view too
     kitti = tmp_path / "study_kitti"
     assert main(["artifacts", "--dataset", f"kitti:{photos.parent / 'synth'}", "--detector", "default",

@@ -486,6 +486,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help="dataset spec, e.g. kitti:PATH")
     parser.add_argument("--detector", default="default", help="detector spec (default: default)")
     parser.add_argument("--preset", help="detector thresholds preset (yolov4, dino)")
+    parser.add_argument("--input-size", metavar="WxH", default=None,
+                        help="darknet and yolov4-tiny: network input size, multiples of 32 (default: the cfg's)")
+    parser.add_argument("--names", metavar="FILE", default=None,
+                        help="darknet: class names, one per line (default: COCO's 80 classes)")
     parser.add_argument("--artifact", default="fog,darken,brighten,speed",
                         help=f"artifacts, comma separated, of: {', '.join(artifact_registry.ARTIFACTS)}")
     parser.add_argument("--levels", default="0:1:0.1", help="start:stop:step or a list (default 0:1:0.1)")
@@ -520,7 +524,8 @@ def run(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
     levels = parse_levels(args.levels)
     dataset = open_dataset(args.dataset)
-    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset)
+    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset,
+                            input_size=args.input_size, names=args.names)
     _, recipe, ray_options = for_workers(recipe, args.backend, args.workers)
     # one thread per worker (as dqi predict): the workers, not onnxruntime, share out the cores
     threads = 1 if runs_elsewhere(args.backend, args.workers) else None
@@ -531,6 +536,8 @@ def run(args: argparse.Namespace) -> int:
                 "ray_options": ray_options}
     frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
     settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
+    if args.input_size is not None or args.names is not None:  # only then: earlier studies resume as before
+        settings.update({"input_size": args.input_size, "names": args.names})
     pseudo = args.pseudo_ground_truth
     if pseudo is None and not dataset.has_ground_truth:
         pseudo = DEFAULT_PSEUDO_SCORE
