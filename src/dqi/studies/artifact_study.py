@@ -15,6 +15,12 @@ its settings in `settings.json`), so a killed run resumes where it stopped. At t
 - `artifact_trends.png` and `study.json`.
 
 Level 0 is the identity for every artifact, so it is computed once and shared.
+
+Without labels (an `images:` dataset, or `--pseudo-ground-truth SCORE` on any dataset) the ground truth
+of a frame is the detector's own detections on the clean frame with a score of at least SCORE (default
+0.5), computed once and kept in `pseudo_ground_truth.json`: the study then measures how far the artifacts
+move the detector away from what it sees in the clean frame. Every table says which ground truth it used
+(`ground_truth` column: `dataset` or `pseudo>=SCORE`), and so do `settings.json` and `study.json`.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import functools
 import hashlib
 import json
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +57,8 @@ from dqi.studies import split_names, write_study_json
 PAPER_TREND = {"darken": "falls", "fog": "falls", "speed": "falls slightly", "brighten": "rises"}
 _JOURNAL = "frames.jsonl"
 _FIX = "choose another --out, or delete the folder to start over"
+_PSEUDO = "pseudo_ground_truth.json"
+DEFAULT_PSEUDO_SCORE = 0.5
 
 
 def parse_levels(text: str) -> list[float]:
@@ -182,6 +191,53 @@ def study_block(job: StudyJob, items: list) -> list[dict]:
                       for (a, v, f, s, p, gt), image, b, y in zip(kept, images, boxes, predicted)]
 
 
+def clean_block(detector, frames: list) -> list[dict]:
+    """Detections on the unaltered frames of a block, as JSON records (or `{frame_id, error}`); runs in a worker."""
+    from dqi._util.images import read_bgr
+
+    records, images, kept = [], [], []
+    for frame in frames:
+        try:
+            images.append(read_bgr(frame.image_path))
+            kept.append(frame)
+        except DataError as error:
+            records.append({"frame_id": frame.frame_id, "error": str(error)})
+    for frame, boxes in zip(kept, _model(detector).detect(images, kept) if images else []):
+        records.append({"frame_id": frame.frame_id, "xyxy": boxes.xyxy.astype(np.float64).tolist(),
+                        "scores": boxes.scores.astype(np.float64).tolist(), "labels": list(boxes.labels)})
+    return records
+
+
+def pseudo_ground_truth(record: dict, score: float):
+    """GroundTruth of the clean frame's detections scoring at least `score` (no ignore regions)."""
+    from dqi.types import GroundTruth
+
+    xyxy = np.asarray(record["xyxy"], np.float32).reshape(-1, 4)
+    keep = np.asarray(record["scores"], np.float64) >= score
+    return GroundTruth(xyxy[keep], tuple(label for label, k in zip(record["labels"], keep) if k))
+
+
+def _pseudo_truths(out: Path, frames: list, detector, score: float, parallel: dict) -> dict:
+    """frame_id -> GroundTruth (or DataError) from the clean detections, computed once and kept in `out`."""
+    from dqi._util.files import write_atomic
+
+    path = out / _PSEUDO
+    records: dict[str, dict] = {}
+    if path.is_file():
+        try:
+            records = {r["frame_id"]: r for r in json.loads(path.read_text(encoding="utf-8"))["frames"]}
+        except (ValueError, KeyError, TypeError):
+            raise DataError("malformed pseudo ground truth; remove the file to compute it again", path) from None
+    todo = [frame for frame in frames if frame.frame_id not in records or "error" in records[frame.frame_id]]
+    if todo:
+        for block in map_blocks(functools.partial(clean_block, detector), todo, **parallel,
+                                initializer=limit_threads):
+            records.update((r["frame_id"], r) for r in block)
+        write_atomic(path, json.dumps({"score": score, "frames": [records[k] for k in sorted(records)]}) + "\n")
+    return {frame_id: DataError(r["error"]) if "error" in r else pseudo_ground_truth(r, score)
+            for frame_id, r in records.items()}
+
+
 def _shared_identity(twin: dict, artifact: str) -> dict:
     # level 0 is the identity: the same record under another artifact's name
     return {**twin, "artifact": artifact, "params": {"name": artifact, "c": 0.0}}
@@ -192,7 +248,7 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
                        seed: int = 0, batch_size: int = 8, settings: dict | None = None,
                        progress: bool = True, backend: str = "local", workers: int | None = None,
                        ray_address: str | None = None, ray_options: dict | None = None,
-                       kitti_difficulty: str | None = None) -> Path:
+                       kitti_difficulty: str | None = None, pseudo_ground_truth: float | None = None) -> Path:
     """Run the study (resuming a journal in `out`) and write its tables and plot; returns `levels.csv`.
 
     Args:
@@ -208,6 +264,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         backend, workers, ray_address, ray_options: as in `dqi._util.parallel.map_blocks` (default: this process).
         kitti_difficulty: easy, moderate or hard: match by KITTI's evaluation rules at that level
             (`dqi.detectors.metrics.kitti_rules`, a KITTI-format dataset only); None: every object counts.
+        pseudo_ground_truth: a score: the clean frame's detections at least this confident are the ground
+            truth (module docstring); needed for a dataset without ground truth, where it defaults to 0.5.
     """
     from tqdm import tqdm
 
@@ -232,10 +290,18 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
         if dataset.name != "kitti":
             raise ConfigError(f"--kitti-difficulty needs a kitti: dataset, got a {dataset.name} one")
         rules = kitti_rules(kitti_difficulty)
+    if pseudo_ground_truth is None and not dataset.has_ground_truth:
+        pseudo_ground_truth = DEFAULT_PSEUDO_SCORE
+    if pseudo_ground_truth is not None and not 0.0 <= float(pseudo_ground_truth) <= 1.0:
+        raise ConfigError(f"--pseudo-ground-truth must be a score in [0, 1], got {pseudo_ground_truth}")
+    ground_truth = "dataset" if pseudo_ground_truth is None else f"pseudo>={float(pseudo_ground_truth):g}"
+    # the key only when pseudo: a study made before it existed resumes as before
     journal.check_manifest(out / "settings.json", {**(settings or {}), "seed": seed, "dqi_version": _dqi_version(),
                                                    "predicted": predictor is not None,
                                                    "kitti_difficulty": kitti_difficulty,
-                                                   "stats_version": STATS_VERSION}, _FIX)
+                                                   "stats_version": STATS_VERSION,
+                                                   **({} if pseudo_ground_truth is None
+                                                      else {"ground_truth": ground_truth})}, _FIX)
     records = _read_journal(out / _JOURNAL)
     identity = {f: r for (_, v, f), r in records.items() if v == 0.0}
     # Level 0 of a frame is computed once, under the first artifact that needs it; the others wait for it.
@@ -258,6 +324,10 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     bar = tqdm(total=total, initial=total - len(todo) - sum(map(len, waiting.values())), desc="artifacts",
                unit="frame", disable=not progress)
     truths: dict[str, object] = {}
+    if pseudo_ground_truth is not None and todo:
+        parallel = {"backend": backend, "workers": model_workers(backend, workers), "block_size": batch_size,
+                    "ray_address": ray_address, "ray_options": ray_options}
+        truths = _pseudo_truths(out, frames, detector, float(pseudo_ground_truth), parallel)
 
     def items():
         for artifact, level, frame in todo:
@@ -302,7 +372,7 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     if errors:
         write_atomic(out / "errors.csv",
                      "frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in sorted(set(errors))))
-    return write_tables(out, records, artifacts, levels, {f.frame_id for f in frames})
+    return write_tables(out, records, artifacts, levels, {f.frame_id for f in frames}, ground_truth)
 
 
 def _direction(change_pct: float) -> str:
@@ -319,8 +389,11 @@ def _dqi_version() -> str:
 
 
 def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Sequence[float],
-                 frame_ids: set[str]) -> Path:
-    """frames.csv, levels.csv, summary.csv and the trend plot from the journal's records."""
+                 frame_ids: set[str], ground_truth: str = "dataset") -> Path:
+    """frames.csv, levels.csv, summary.csv and the trend plot from the journal's records.
+
+    `ground_truth` ("dataset" or "pseudo>=SCORE") is written as a column of levels.csv and summary.csv.
+    """
     import pandas as pd
     from scipy import stats
 
@@ -341,7 +414,8 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
                 continue
             dqi = np.array([r["dqi"] for r in group])
             predicted = [r["predicted_dqi"] for r in group if r["predicted_dqi"] is not None]
-            rows.append({"artifact": artifact, "level": level, "n": len(group), "dqi_mean": dqi.mean(),
+            rows.append({"artifact": artifact, "level": level, "ground_truth": ground_truth, "n": len(group),
+                         "dqi_mean": dqi.mean(),
                          "dqi_std": dqi.std(ddof=1) if len(group) > 1 else 0.0,
                          "saliency_term_mean": np.mean([r["saliency_term"] for r in group]),
                          "object_term_mean": np.mean([r["object_term"] for r in group]),
@@ -363,7 +437,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
         summary.append({"artifact": artifact, "level_from": table.level.iloc[0], "level_to": table.level.iloc[-1],
                         "dqi_from": first, "dqi_to": last, "change_pct": change, "srcc_level_dqi": rho,
                         "map50_from": table.map50.iloc[0], "map50_to": table.map50.iloc[-1],
-                        "measured": measured, "paper": expected, "agrees": agrees})
+                        "measured": measured, "paper": expected, "agrees": agrees, "ground_truth": ground_truth})
     write_csv(out / "levels.csv", pd.DataFrame(rows), float_format="%.6g")
     write_csv(out / "summary.csv", pd.DataFrame(summary), float_format="%.6g")
     if trends:
@@ -371,7 +445,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
                                                                          f"({len(frame_ids)} frames)")
     settings = journal.read_manifest(out / "settings.json", _FIX) or {}
     write_study_json(out, "artifacts", {**settings, "artifacts": list(artifacts), "levels": list(levels),
-                                        "frames": len(frame_ids)},
+                                        "frames": len(frame_ids), "ground_truth": ground_truth},
                      "; ".join(f"{s['artifact']}: mean DQI {s['dqi_from']:.2f} -> {s['dqi_to']:.2f} "
                                f"({s['change_pct']:+.1f}%, paper: {s['paper']})" for s in summary))
     return out / "levels.csv"
@@ -400,6 +474,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help="dataset spec, e.g. kitti:PATH")
     parser.add_argument("--detector", default="default", help="detector spec (default: default)")
     parser.add_argument("--preset", help="detector thresholds preset (yolov4, dino)")
+    parser.add_argument("--input-size", metavar="WxH", default=None,
+                        help="darknet and yolov4-tiny: network input size, multiples of 32 (default: the cfg's)")
+    parser.add_argument("--names", metavar="FILE", default=None,
+                        help="darknet: class names, one per line (default: COCO's 80 classes)")
     parser.add_argument("--artifact", default="fog,darken,brighten,speed",
                         help=f"artifacts, comma separated, of: {', '.join(artifact_registry.ARTIFACTS)}")
     parser.add_argument("--levels", default="0:1:0.1", help="start:stop:step or a list (default 0:1:0.1)")
@@ -411,6 +489,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the artifacts' random parameters")
     parser.add_argument("--batch-size", type=int, default=8, help="frames per detector call and per task (default 8)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (with Ray: each task asks for one GPU)")
+    parser.add_argument("--pseudo-ground-truth", nargs="?", const=DEFAULT_PSEUDO_SCORE, type=float, default=None,
+                        metavar="SCORE",
+                        help="take the clean frame's detections scoring >= SCORE (default 0.5) as the ground truth; "
+                             "always so for a dataset without labels (images:DIR)")
     add_backend_arguments(parser, block_size=False,
                           workers_help="local: processes (default 1, this process); ray: CPUs (default all)")
     add_kitti_difficulty_argument(parser)
@@ -431,7 +513,8 @@ def run(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
     levels = parse_levels(args.levels)
     dataset = open_dataset(args.dataset)
-    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset)
+    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset,
+                            input_size=args.input_size, names=args.names)
     _, recipe, ray_options = for_workers(recipe, args.backend, args.workers)
     # one thread per worker (as dqi predict): the workers, not onnxruntime, share out the cores
     threads = 1 if runs_elsewhere(args.backend, args.workers) else None
@@ -442,9 +525,17 @@ def run(args: argparse.Namespace) -> int:
                 "ray_options": ray_options}
     frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
     settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
+    if args.input_size is not None or args.names is not None:  # only then: earlier studies resume as before
+        settings.update({"input_size": args.input_size, "names": args.names})
+    pseudo = args.pseudo_ground_truth
+    if pseudo is None and not dataset.has_ground_truth:
+        pseudo = DEFAULT_PSEUDO_SCORE
+        print(f"artifacts: {args.dataset} has no labels: the ground truth is the clean frames' detections scoring "
+              f">= {pseudo:g} (--pseudo-ground-truth SCORE to change it)", file=sys.stderr)
     path = run_artifact_study(dataset, recipe, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
                               limit=args.limit, predictor=predictor, seed=args.seed, batch_size=args.batch_size,
-                              settings=settings, kitti_difficulty=args.kitti_difficulty, **parallel)
+                              settings=settings, kitti_difficulty=args.kitti_difficulty,
+                              pseudo_ground_truth=pseudo, **parallel)
     import pandas as pd
 
     print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
