@@ -1,7 +1,10 @@
 """The `dqi` command line: one sub-command per module, imported only when it runs.
 
-Each command module defines `add_arguments(parser)` and `run(args) -> int` (the exit status).
-Importing lazily keeps `dqi --help` fast and lets `dqi monitor model.onnx` run without torch.
+Each command module defines `add_arguments(parser)` and `run(args) -> int` (the exit status); `run` is a
+thin layer over a Python function that `dqi demo` and users call directly. The grammar every command
+follows (`--dataset SPEC`, `--labels FILE`, `--run PATH`, `--out FILE|DIR`, `--restart`, ...) is
+docs/cli.md, built from `dqi._util.arguments`. Importing lazily keeps `dqi --help` fast and lets
+`dqi monitor --run model.onnx` run without torch.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import difflib
 import importlib
 import sys
 
+from dqi._util.arguments import HelpFormatter, Parser
 from dqi.errors import DQIError
 
 # name -> (module, one-line help)
@@ -35,7 +39,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class _Parser(argparse.ArgumentParser):
+class _Parser(Parser):
     def error(self, message: str):  # noqa: D401 - argparse hook
         if "invalid choice" in message and self.prog.split()[-1] == "dqi":
             word = message.split("'")[1] if "'" in message else ""
@@ -46,23 +50,71 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """Build the parser; with `only`, import just that command's module."""
-    parser = _Parser(prog="dqi", description="Detection Quality Index toolkit")
+    """Build the parser; with `only`, import just that command's module (`dqi ONLY ...` then parses)."""
+    parser = _Parser(prog="dqi", description="Detection Quality Index toolkit", formatter_class=HelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module_name, help_text) in COMMANDS.items():
-        command = sub.add_parser(name, help=help_text, description=help_text)
+        # strict: an unknown flag is an error of the sub-command, shown with its usage
+        command = sub.add_parser(name, help=help_text, description=help_text, formatter_class=HelpFormatter,
+                                 strict=True)
         if name == only:
-            module = importlib.import_module(module_name)
-            module.add_arguments(command)
-            command.set_defaults(_run=module.run)
+            _add_command(command, module_name)
     return parser
+
+
+def command_parser(name: str) -> argparse.ArgumentParser:
+    """The parser of one sub-command, `prog` "dqi NAME", as `main` parses `dqi NAME ...` with it."""
+    module_name, help_text = COMMANDS[name]
+    parser = _Parser(prog=f"dqi {name}", description=help_text, formatter_class=HelpFormatter, strict=True)
+    _add_command(parser, module_name)
+    return parser
+
+
+def _add_command(parser: argparse.ArgumentParser, module_name: str) -> None:
+    module = importlib.import_module(module_name)
+    module.add_arguments(parser)
+    parser.set_defaults(_run=module.run)
+
+
+def command_line(name: str, options: dict) -> str:
+    """The shell line `dqi NAME ...` that parses to `options` (dest -> value; None and False are left out).
+
+    Built from the command's own parser, so a line written for a user to replay (`dqi demo`'s
+    commands.txt) uses the flags as they are spelled now; a dest the parser lacks is an error here.
+    """
+    import shlex
+
+    parser = command_parser(name)
+    flags = {action.dest: action for action in parser._actions
+             if action.option_strings and action.help is not argparse.SUPPRESS}
+    positionals = {action.dest: action for action in parser._actions
+                   if not action.option_strings and action.help is not argparse.SUPPRESS}
+    words, tail = ["dqi", name], []
+    for dest, value in options.items():
+        if value is None or value is False:
+            continue
+        action = flags.get(dest) or positionals.get(dest)
+        if action is None:
+            raise KeyError(f"dqi {name} has no option with dest {dest!r}")
+        values = [str(v) for v in value] if isinstance(value, list | tuple) else [str(value)]
+        if not action.option_strings:
+            tail.extend(values)
+        elif action.nargs == 0:
+            words.append(action.option_strings[0])
+        else:
+            words.extend([action.option_strings[0], *values])
+    return " ".join(shlex.quote(word) for word in [*words, *tail])
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and not argv[0].startswith("-") else None
-    parser = build_parser(command if command in COMMANDS else None)
-    args = parser.parse_args(argv)
+    if command in COMMANDS:
+        parser = command_parser(command)
+        args = parser.parse_args(argv[1:])
+    else:
+        parser = build_parser()
+        args = parser.parse_args(argv)
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 0 if command is None else 2

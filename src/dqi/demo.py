@@ -1,7 +1,7 @@
 """`dqi demo --out runs/demo`: the whole pipeline on the built-in synthetic world, one command.
 
-It runs the project's own commands in order, each in this process, and writes each command line
-to `OUT/commands.txt` so every step can be rerun by hand:
+It calls, in this process, the Python functions behind the project's commands, and writes the
+equivalent command line of each step to `OUT/commands.txt` so every step can be rerun by hand:
 
 1. `dqi synth`: the world (KITTI layout, scene attributes);
 2. `dqi detect`: the default detector over it;
@@ -11,22 +11,24 @@ to `OUT/commands.txt` so every step can be rerun by hand:
 6. `dqi artifacts`: the artifact study on held-out (validation) frames, with SPA-NET's prediction;
 7. `dqi report`: one HTML file with all of it.
 
-A step whose output is complete is skipped; the commands that can resume (detect, label, train,
-artifacts) pick up a killed run. The default detector must exist: without its weights the demo
-stops at once and says how to make them.
+A step whose output is complete is skipped; the steps that can resume (detect, label, train,
+artifacts) pick up a killed run; `--restart` removes what an earlier demo wrote and starts over.
+The default detector must exist: without its weights the demo stops at once and says how to make
+them. Detection, training and evaluation run on the CPU, so the tables do not depend on the machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shlex
+import shutil
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
+from dqi._util.arguments import add_loader_workers, add_out, add_restart, add_workers, positive_int
 from dqi.errors import ConfigError, DQIError
 
 
@@ -41,7 +43,8 @@ class DemoConfig:
         epochs, batch_size, lr, lr_min: training of both models (a higher rate than the paper's
             2e-5, which needs far more than a few epochs from scratch).
         artifact_frames: validation frames of the artifact study; levels: its coefficients.
-        workers: processes for labelling and data loading.
+        workers: processes for synthesis and labelling (None: every core).
+        loader_workers: DataLoader workers of training.
         detector: detector spec.
     """
 
@@ -56,17 +59,25 @@ class DemoConfig:
     artifact_frames: int = 12
     artifacts: str = "fog,darken,brighten,speed"
     levels: str = "0:1:0.25"
-    workers: int = 2
+    workers: int | None = None
+    loader_workers: int = 2
     detector: str = "default"
     image_size: int | None = None
 
 
-MODELS = (("spanet_small", ["--model", "spanet", "--preset", "small"]),
-          ("vit_small", ["--model", "vit", "--preset", "small"]))
+# what the demo writes into its folder; removed by --restart
+OUTPUTS = ("world", "detections.json", "detections.json.journal.jsonl", "detections.json.errors.csv",
+           "labels.parquet", "labels.parquet.partial", "labels.errors.csv", "runs", "studies", "report.html",
+           "commands.txt", "timings.csv", "demo.json")
+# the settings that do not change a result, so may differ between a demo and its resume
+_RUNTIME = ("out", "workers", "loader_workers")
+
+MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
+          ("vit_small", {"model": "vit", "preset": "small"}))
 
 
 class _Steps:
-    """Runs dqi commands in-process, logs them and their wall time, and skips those already done."""
+    """Runs the demo's steps, logs their command lines and wall time, and skips those already done."""
 
     def __init__(self, out: Path) -> None:
         self.out = out
@@ -74,10 +85,19 @@ class _Steps:
         out.mkdir(parents=True, exist_ok=True)
         self.log = out / "commands.txt"
 
-    def run(self, name: str, argv: list[str], done: Callable[[], bool], *, always: bool = False) -> None:
-        from dqi.cli import main
+    def run(self, name: str, command: str, options: dict, call: Callable[[dict], object], done: Callable[[], bool],
+            *, always: bool = False) -> None:
+        """Run step `name`: `call(options)`, logged as the `dqi COMMAND` line that does the same.
 
-        line = "dqi " + " ".join(shlex.quote(a) for a in argv)
+        `options` maps the command's argparse dests to values (`dqi.cli.command_line`); `call` gets the
+        same mapping, so the line written and the work done come from one place.
+        """
+        from dqi.cli import command_line
+
+        # paths as the strings a shell line gives, so the call sees what `dqi COMMAND` would parse
+        options = {key: [str(v) for v in value] if isinstance(value, list) else
+                   str(value) if isinstance(value, Path) else value for key, value in options.items()}
+        line = command_line(command, options)
         if not always and done():
             self.timings.append((name, 0.0, "done before"))
             print(f"[demo] {name}: done before, skipped", flush=True)
@@ -86,11 +106,15 @@ class _Steps:
         with open(self.log, "a") as handle:
             handle.write(line + "\n")
         start = time.perf_counter()
-        code = main(argv)
+        try:
+            call(options)
+        except DQIError as error:
+            raise DQIError(f"step {name!r} failed: {error}\n  {line}\nFinished steps are kept; fix the cause and "
+                           "run the demo again to go on.") from error
         seconds = time.perf_counter() - start
-        if code != 0 or not done():
-            raise DQIError(f"step {name!r} failed (exit status {code}): {line}\nFinished steps are kept; "
-                           f"fix the cause and run the demo again to go on.")
+        if not done():
+            raise DQIError(f"step {name!r} did not finish its output: {line}\nFinished steps are kept; fix the "
+                           "cause and run the demo again to go on.")
         self.timings.append((name, seconds, "ran"))
 
 
@@ -108,54 +132,130 @@ def check_detector(spec: str) -> None:
             from None
 
 
-def run_demo(config: DemoConfig) -> Path:
-    """Run (or resume) the demo; returns the path of the report."""
+def _synth(options: dict) -> None:
+    from dqi._util.parallel import default_workers
+    from dqi.synth import generate
+    from dqi.synth.command import parse_size
+
+    generate(options["out"], options["n"], options["seed"], size=parse_size(options["size"]),
+             workers=options["workers"] or default_workers(), progress=False)
+
+
+def _detect(options: dict) -> None:
+    from dqi.detectors.command import detect_dataset
+
+    result = detect_dataset(**options)
+    if result.failed:
+        raise DQIError(f"{result.failed} frames could not be read; see {result.errors_path}")
+
+
+def _label(options: dict) -> None:
+    from dqi.quality.labeling import label_dataset
+
+    result = label_dataset(options["dataset"], options["detections"], options["out"], workers=options["workers"],
+                           progress=not options["no_progress"])
+    if result.errors:
+        raise DQIError(f"{len(result.errors)} frames could not be labelled; see {result.errors_path}")
+
+
+def _train(options: dict) -> None:
+    from dqi.training.train import TrainConfig, train
+
+    train(TrainConfig(**options, resume=True))
+
+
+def _eval(options: dict) -> None:
+    from dqi.training.evaluate import write_eval
+
+    write_eval(options["run"], options["labels"], workers=options["loader_workers"], device=options["device"])
+
+
+def _study(name: str) -> Callable[[dict], object]:
+    def call(options: dict) -> None:
+        from dqi.studies import split_names
+
+        options = dict(options)
+        labels, out = options.pop("labels"), options.pop("out")
+        if name == "stats":
+            from dqi.studies.stats import run_stats
+
+            run_stats(labels, out, by=split_names(options["by"]))
+        elif name == "validate":
+            from dqi.studies.validate import run_validate
+
+            run_validate(labels, out)
+        else:
+            from dqi.studies.show import run_show
+
+            run_show(labels, out, **options)
+    return call
+
+
+def _artifacts(options: dict) -> None:
+    from dqi.studies.artifact_study import artifact_study
+
+    artifact_study(**options)
+
+
+def _report(options: dict) -> None:
+    from dqi.report.html import write_report
+
+    write_report(options["folders"], options["out"], title=options["title"])
+
+
+def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
+    """Run (or resume) the demo; returns the path of the report. `restart`: remove an earlier demo's outputs first."""
     out = Path(config.out)
     world, detections, labels = out / "world", out / "detections.json", out / "labels.parquet"
     runs, studies = out / "runs", out / "studies"
     if config.scenes < 10:
         raise ConfigError(f"--scenes must be at least 10 for a train/val split, got {config.scenes}")
     check_detector(config.detector)
+    if restart:
+        for name in OUTPUTS:
+            path = out / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
     _check_manifest(out, config)
     steps = _Steps(out)
     started = time.perf_counter()
-    steps.run("synth", ["synth", str(world), "--n", str(config.scenes), "--seed", str(config.seed), "--size",
-                        config.size, "--workers", str(config.workers), "--no-progress"],
-              lambda: _synth_done(world, config.scenes))
+    steps.run("synth", "synth", {"out": world, "n": config.scenes, "seed": config.seed, "size": config.size,
+                                 "workers": config.workers, "no_progress": True},
+              _synth, lambda: _synth_done(world, config.scenes))
     dataset = f"kitti:{world}"
-    steps.run("detect", ["detect", "--dataset", dataset, "--detector", config.detector, "--out", str(detections),
-                         "--batch", "8"], detections.is_file)
-    steps.run("label", ["label", "--dataset", dataset, "--detections", str(detections), "--out", str(labels),
-                        "--workers", str(config.workers), "--no-progress"], labels.is_file)
+    # the CPU for detection, training and evaluation: the demo's tables are the same on any machine
+    steps.run("detect", "detect", {"dataset": dataset, "detector": config.detector, "out": detections,
+                                   "batch_size": 8, "device": "cpu"}, _detect, detections.is_file)
+    steps.run("label", "label", {"dataset": dataset, "detections": detections, "out": labels,
+                                 "workers": config.workers, "no_progress": True}, _label, labels.is_file)
     for name, model in MODELS:
         run_dir = runs / name
-        train = ["train", "--labels", str(labels), *model, "--epochs", str(config.epochs), "--batch-size",
-                 str(config.batch_size), "--lr", str(config.lr), "--lr-min", str(config.lr_min), "--seed",
-                 str(config.seed), "--workers", str(config.workers), "--device", "cpu", "--out", str(run_dir)]
-        if config.image_size:
-            train += ["--image-size", str(config.image_size)]
-        if (run_dir / "last.pt").is_file():
-            train.append("--resume")
-        steps.run(f"train {name}", train, lambda d=run_dir: (d / "summary.json").is_file())
-        steps.run(f"eval {name}", ["eval", str(run_dir), "--labels", str(labels), "--workers", "0", "--device", "cpu"],
-                  lambda d=run_dir: (d / "eval.json").is_file())
-    label_studies = (("stats", ["--by", "timeofday,weather,exposure"]), ("validate", []),
-                     ("show", ["--n", "4", "--detections", str(detections), "--dataset", dataset]))
+        train = {"labels": labels, **model, "epochs": config.epochs, "batch_size": config.batch_size,
+                 "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed, "workers": config.loader_workers,
+                 "device": "cpu", "image_size": config.image_size, "out": run_dir}
+        steps.run(f"train {name}", "train", train, _train, lambda d=run_dir: (d / "summary.json").is_file())
+        steps.run(f"eval {name}", "eval", {"run": run_dir, "labels": labels, "loader_workers": 0, "device": "cpu"},
+                  _eval, lambda d=run_dir: (d / "eval.json").is_file())
+    label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
+                     ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
         folder = studies / study
-        steps.run(study, [study, str(labels), "--out", str(folder), *extra],
+        steps.run(study, study, {"labels": [labels], "out": folder, **extra}, _study(study),
                   lambda f=folder: (f / "study.json").is_file())
     folder = studies / "artifacts"
     spanet = runs / MODELS[0][0]
-    steps.run("artifacts", ["artifacts", "--dataset", dataset, "--detector", config.detector, "--artifact",
-                            config.artifacts, "--levels", config.levels, "--frames", str(spanet / "split.csv"),
-                            "--split", "val", "--limit", str(config.artifact_frames), "--model", str(spanet),
-                            "--seed", str(config.seed), "--out", str(folder)],
-              lambda: (folder / "summary.csv").is_file() and (folder / "study.json").is_file())
+    steps.run("artifacts", "artifacts", {"dataset": dataset, "detector": config.detector,
+                                         "artifacts": config.artifacts, "levels": config.levels,
+                                         "frames": spanet / "split.csv", "split": "val",
+                                         "limit": config.artifact_frames, "run": spanet, "seed": config.seed,
+                                         "device": "cpu", "out": folder},
+              _artifacts, lambda: (folder / "summary.csv").is_file() and (folder / "study.json").is_file())
     report = out / "report.html"
     _write_timings(out, steps.timings, time.perf_counter() - started)
-    steps.run("report", ["report", str(out), "--out", str(report), "--title", "dqi demo: the built-in world"],
-              report.is_file, always=True)
+    steps.run("report", "report", {"folders": [out], "out": report, "title": "dqi demo: the built-in world"},
+              _report, report.is_file, always=True)
     print(summary_table(out, steps.timings, time.perf_counter() - started))
     return report
 
@@ -164,7 +264,7 @@ def _check_manifest(out: Path, config: DemoConfig) -> None:
     """Refuse to mix two demos in one folder: steps are skipped by their outputs, which would be stale."""
     import dataclasses
 
-    wanted = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "workers")}
+    wanted = {k: v for k, v in dataclasses.asdict(config).items() if k not in _RUNTIME}
     path = out / "demo.json"
     if path.is_file():
         try:
@@ -226,28 +326,34 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = DemoConfig()
-    parser.add_argument("--out", default=defaults.out, help=f"output folder (default {defaults.out})")
-    parser.add_argument("--scenes", type=int, default=defaults.scenes, help=f"default {defaults.scenes}")
-    parser.add_argument("--size", default=defaults.size, help=f"scene size WxH (default {defaults.size})")
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--epochs", type=int, default=defaults.epochs, help=f"default {defaults.epochs}")
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    parser.add_argument("--lr", type=float, default=defaults.lr, help=f"default {defaults.lr}")
-    parser.add_argument("--lr-min", type=float, default=defaults.lr_min)
-    parser.add_argument("--artifact-frames", type=int, default=defaults.artifact_frames,
-                        help=f"validation frames of the artifact study (default {defaults.artifact_frames})")
-    parser.add_argument("--artifacts", default=defaults.artifacts, help=f"default {defaults.artifacts}")
-    parser.add_argument("--levels", default=defaults.levels, help=f"default {defaults.levels}")
-    parser.add_argument("--workers", type=int, default=defaults.workers)
-    parser.add_argument("--detector", default=defaults.detector, help="detector spec (default: default)")
-    parser.add_argument("--image-size", type=int, default=None, help="model input side (default: the preset's)")
+    add_out(parser, "DIR", "output folder; a rerun skips the finished steps", default=defaults.out)
+    parser.add_argument("--scenes", type=positive_int, metavar="N", default=defaults.scenes,
+                        help="synthetic scenes (60%% DQI-train, 40%% DQI-val)")
+    parser.add_argument("--size", metavar="WxH", default=defaults.size, help="scene size")
+    parser.add_argument("--seed", type=int, metavar="N", default=defaults.seed, help="world and training seed")
+    parser.add_argument("--epochs", type=positive_int, metavar="N", default=defaults.epochs,
+                        help="training epochs of each model")
+    parser.add_argument("--batch-size", type=positive_int, metavar="N", default=defaults.batch_size,
+                        help="training batch")
+    parser.add_argument("--lr", type=float, metavar="X", default=defaults.lr, help="initial learning rate")
+    parser.add_argument("--lr-min", type=float, metavar="X", default=defaults.lr_min,
+                        help="final learning rate of the cosine")
+    parser.add_argument("--artifact-frames", type=positive_int, metavar="N", default=defaults.artifact_frames,
+                        help="validation frames of the artifact study")
+    parser.add_argument("--artifacts", metavar="NAMES", default=defaults.artifacts,
+                        help="artifacts of the study, comma separated")
+    parser.add_argument("--levels", metavar="LEVELS", default=defaults.levels,
+                        help="artifact levels, start:stop:step or a comma list")
+    add_workers(parser, "processes of synthesis and labelling; auto: every core")
+    add_loader_workers(parser, defaults.loader_workers)
+    parser.add_argument("--detector", metavar="SPEC", default=defaults.detector, help="detector spec")
+    parser.add_argument("--image-size", type=positive_int, metavar="N", default=None,
+                        help="model input side (default: the preset's)")
+    add_restart(parser, "remove the outputs of an earlier demo in --out")
 
 
 def run(args: argparse.Namespace) -> int:
-    config = DemoConfig(out=args.out, scenes=args.scenes, size=args.size, seed=args.seed, epochs=args.epochs,
-                        batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min,
-                        artifact_frames=args.artifact_frames, artifacts=args.artifacts, levels=args.levels,
-                        workers=args.workers, detector=args.detector, image_size=args.image_size)
-    report = run_demo(config)
+    config = DemoConfig(**{item.name: getattr(args, item.name) for item in fields(DemoConfig)})
+    report = run_demo(config, restart=args.restart)
     print(f"dqi demo: open {report}", file=sys.stderr)
     return 0

@@ -101,14 +101,16 @@ def add_backend_arguments(parser, *, workers_help: str, block_size: bool = True)
 
     A command whose batch already sets how many items a task gets passes `block_size=False`.
     """
+    from dqi._util.arguments import add_workers, positive_int
+
     parser.add_argument("--backend", choices=BACKENDS, default="local",
-                        help="local processes or a Ray cluster (pip install 'dqi[ray]'); default local")
-    parser.add_argument("--ray-address", default=None,
+                        help="local processes or a Ray cluster (pip install 'dqi[ray]')")
+    parser.add_argument("--ray-address", metavar="ADDRESS", default=None,
                         help="with --backend ray: a running cluster (auto, HOST:6379, ray://HOST:10001); "
                              "default: start a local Ray")
-    parser.add_argument("--workers", type=int, default=None, help=workers_help)
+    add_workers(parser, workers_help)
     if block_size:
-        parser.add_argument("--block-size", type=int, default=8, help="items per task (default 8)")
+        parser.add_argument("--block-size", type=positive_int, metavar="N", default=8, help="items per task")
 
 
 def model_workers(backend: str, workers: int | None) -> int | None:

@@ -24,7 +24,8 @@ from dqi.errors import ConfigError
 
 BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "file")
 
-__all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "for_workers", "get_preset"]
+__all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "for_workers", "get_preset",
+           "resolve_device"]
 
 
 def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
@@ -73,6 +74,23 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
     from dqi.detectors.file_backend import FileDetector
 
     return FileDetector(rest, dataset, **thresholds)
+
+
+def resolve_device(spec: str, device: str) -> str:
+    """The device a command's `--device` names for the detector `spec`: "auto" is "cuda" when the
+    detector's runtime (onnxruntime for `onnx:`, torch otherwise) sees a GPU, else "cpu"; others as given."""
+    if device != "auto":
+        return device
+    backend = str(spec).strip().partition(":")[0]
+    if backend == "file":
+        return "cpu"
+    if backend == "onnx":
+        import onnxruntime
+
+        return "cuda" if "CUDAExecutionProvider" in onnxruntime.get_available_providers() else "cpu"
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 @dataclass(frozen=True)

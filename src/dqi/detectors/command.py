@@ -1,11 +1,14 @@
-"""`dqi detect`: run a detector over a dataset and write its detections (COCO results JSON or KITTI files).
+"""`dqi detect`: run a detector over a dataset and write its detections.
+
+`--out FILE` is the COCO results JSON; `--kitti-out DIR` (also, or instead) a folder of KITTI result
+files, one per frame. `detect_dataset` is the same as a Python function.
 
 Resumable: every finished batch is appended to a journal (`<out>.journal.jsonl`, one JSON line per
 frame, flushed to disk) whose first line records the settings; a rerun with the same settings skips
 the frames already there. Images that cannot be read are listed in `<out>.errors.csv`, skipped, and
 make the exit status 1 (as `dqi label` does); they are tried again on the next run.
 
-`--workers N` runs N detector processes here, `--backend ray` runs blocks of `--batch` frames as Ray
+`--workers N` runs N detector processes here, `--backend ray` runs blocks of `--batch-size` frames as Ray
 tasks (`dqi._util.parallel`); each worker builds the detector once. Either way this process alone writes
 the journal and the output, which are the same as with one process.
 """
@@ -16,11 +19,13 @@ import argparse
 import csv
 import functools
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dqi._util import journal
+from dqi._util.arguments import add_batch_size, add_dataset, add_device, add_limit, add_out, add_restart, deprecated
 from dqi._util.parallel import add_backend_arguments
 from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame
@@ -29,23 +34,27 @@ JOURNAL_VERSION = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="dataset spec, e.g. kitti:PATH")
-    parser.add_argument("--detector", default="default",
-                        help="detector spec: default, torchvision:ARCH[:WEIGHTS], ultralytics:MODEL, onnx:MODEL, "
-                             "file:DETECTIONS (default: default)")
-    parser.add_argument("--out", required=True, type=Path,
-                        help="output: a COCO results JSON file, or a folder with --format kitti")
-    parser.add_argument("--format", choices=("coco", "kitti"), default="coco", help="output format (default coco)")
-    parser.add_argument("--batch", type=int, default=4,
-                        help="images per detector call, and per task of a worker (default 4)")
-    parser.add_argument("--preset", default=None, help="thresholds of the paper: yolov4 or dino")
-    parser.add_argument("--score-threshold", type=float, default=None, help="override the score threshold")
-    parser.add_argument("--nms-iou", type=float, default=None, help="override the NMS IoU threshold")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
-    parser.add_argument("--restart", action="store_true", help="ignore the journal of an earlier run and start over")
+    add_dataset(parser)
+    parser.add_argument("--detector", metavar="SPEC", default="default",
+                        help="detector: default, torchvision:ARCH[:WEIGHTS], ultralytics:MODEL, onnx:MODEL, "
+                             "file:DETECTIONS (docs/detectors.md)")
+    add_out(parser, "FILE", "COCO results JSON to write", required=False)
+    parser.add_argument("--kitti-out", metavar="DIR", type=Path, default=None,
+                        help="also (or instead of --out) write KITTI result files, one per frame, to this folder")
+    add_batch_size(parser, 4, "images per detector call, and per task of a worker")
+    parser.add_argument("--preset", metavar="NAME", default=None, help="thresholds of the paper: yolov4 or dino")
+    parser.add_argument("--score-threshold", type=float, metavar="X", default=None,
+                        help="override the score threshold")
+    parser.add_argument("--nms-iou", type=float, metavar="X", default=None, help="override the NMS IoU threshold")
+    add_device(parser)
+    add_limit(parser, "frames of the dataset")
+    add_restart(parser)
     add_backend_arguments(parser, block_size=False,
-                          workers_help="local: detector processes (default 1, this process); ray: CPUs (default "
-                                       "all); with ray and a cuda --device each task asks Ray for one GPU")
+                          workers_help="detector processes; auto: 1 (this process, whose detector uses every "
+                                       "core), with --backend ray every CPU; with ray and a cuda --device each "
+                                       "task asks Ray for one GPU")
+    deprecated(parser, "--batch", "--batch-size")
+    deprecated(parser, "--format", "--kitti-out DIR", dest="format", choices=("coco", "kitti"))
 
 
 def journal_path(out: Path) -> Path:
@@ -106,38 +115,66 @@ def detect_block(recipe, frames: list[Frame]) -> list[dict]:
     return records
 
 
-def run(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class DetectResult:
+    """What one `detect_dataset` run wrote: frames detected, boxes, frames that failed and the files."""
+
+    frames: int
+    boxes: int
+    failed: int
+    outputs: tuple[Path, ...]
+    errors_path: Path | None
+
+
+def detect_dataset(dataset: str, out: str | Path | None = None, *, kitti_out: str | Path | None = None,
+                   detector: str = "default", batch_size: int = 4, preset: str | None = None,
+                   score_threshold: float | None = None, nms_iou: float | None = None, device: str = "auto",
+                   limit: int | None = None, restart: bool = False, backend: str = "local",
+                   workers: int | None = None, ray_address: str | None = None) -> DetectResult:
+    """Run `detector` over the dataset spec `dataset` (resuming its journal) and write the detections.
+
+    Args:
+        out: COCO results JSON; kitti_out: folder of KITTI result files (at least one of the two). The
+            journal and the errors CSV sit beside `out` (else beside `kitti_out`).
+        batch_size: images per detector call and per worker task.
+        device: "auto" (`dqi.detectors.resolve_device`), "cpu", "cuda" or "cuda:N".
+        limit: only the first N frames of the dataset.
+        restart: ignore the journal of an earlier run.
+        backend, workers, ray_address: as in `dqi._util.parallel.map_blocks`; workers None: 1 locally.
+    """
     from tqdm import tqdm
 
-    from dqi._util.parallel import check_backend_arguments, limit_threads, map_blocks, model_workers
+    from dqi._util.parallel import limit_threads, map_blocks, model_workers
     from dqi.datasets import open_dataset, write_coco_results, write_kitti_results
-    from dqi.detectors import DetectorRecipe, for_workers
+    from dqi.detectors import DetectorRecipe, for_workers, resolve_device
 
-    if args.batch < 1:
-        raise ConfigError(f"--batch must be at least 1, got {args.batch}")
-    check_backend_arguments(args)
-    dataset = open_dataset(args.dataset)
-    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset,
-                            score_threshold=args.score_threshold, nms_iou=args.nms_iou, dataset=args.dataset)
-    detector, worker_recipe, ray_options = for_workers(recipe, args.backend, args.workers)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    journal_file = journal_path(out)
-    header = {"dqi_detect_journal": JOURNAL_VERSION, "dataset": args.dataset, "detector": detector.spec,
-              "score_threshold": detector.score_threshold, "nms_iou": detector.nms_iou}
-    if args.restart:
+    if out is None and kitti_out is None:
+        raise ConfigError("give --out FILE (COCO results JSON) or --kitti-out DIR (KITTI result files)")
+    if batch_size < 1:
+        raise ConfigError(f"--batch-size must be at least 1, got {batch_size}")
+    opened = open_dataset(dataset)
+    frames = opened.frames[:limit] if limit is not None else opened.frames
+    recipe = DetectorRecipe(detector, device=resolve_device(detector, device), preset=preset,
+                            score_threshold=score_threshold, nms_iou=nms_iou, dataset=dataset)
+    built, worker_recipe, ray_options = for_workers(recipe, backend, workers)
+    primary = Path(out if out is not None else kitti_out)
+    primary.parent.mkdir(parents=True, exist_ok=True)
+    journal_file = journal_path(primary)
+    header = {"dqi_detect_journal": JOURNAL_VERSION, "dataset": dataset, "detector": built.spec,
+              "score_threshold": built.score_threshold, "nms_iou": built.nms_iou}
+    if restart:
         journal_file.unlink(missing_ok=True)
     done, failed = read_journal(journal_file, header) if journal_file.exists() else ({}, {})
     if done:
-        print(f"dqi detect: resuming, {len(done)} of {len(dataset.frames)} frames already done", file=sys.stderr)
-    pending = [frame for frame in dataset.frames if frame.frame_id not in done]
+        print(f"dqi detect: resuming, {len(done)} of {len(frames)} frames already done", file=sys.stderr)
+    pending = [frame for frame in frames if frame.frame_id not in done]
     with journal.open_append(journal_file, header) as handle, \
-            tqdm(total=len(pending), desc=f"detect ({detector.name})", unit="frame", disable=not pending) as bar:
+            tqdm(total=len(pending), desc=f"detect ({built.name})", unit="frame", disable=not pending) as bar:
         # the driver is the only writer of the journal: blocks come back in completion order and each is
         # appended once, so a block Ray retried after its worker died is not written twice
-        for records in map_blocks(functools.partial(detect_block, worker_recipe), pending, backend=args.backend,
-                                  workers=model_workers(args.backend, args.workers), block_size=args.batch,
-                                  ray_address=args.ray_address, ray_options=ray_options,
+        for records in map_blocks(functools.partial(detect_block, worker_recipe), pending, backend=backend,
+                                  workers=model_workers(backend, workers), block_size=batch_size,
+                                  ray_address=ray_address, ray_options=ray_options,
                                   initializer=limit_threads):
             for record in records:
                 if "error" in record:
@@ -149,22 +186,44 @@ def run(args: argparse.Namespace) -> int:
             journal.append(handle, records)
             bar.update(len(records))
 
-    results = {frame.frame_id: done[frame.frame_id] for frame in dataset.frames if frame.frame_id in done}
-    if args.format == "coco":
-        write_coco_results(out, results, dataset)
-    else:
-        write_kitti_results(out, results)
-    report = errors_path(out)
+    results = {frame.frame_id: done[frame.frame_id] for frame in frames if frame.frame_id in done}
+    outputs = []
+    if out is not None:
+        write_coco_results(Path(out), results, opened)
+        outputs.append(Path(out))
+    if kitti_out is not None:
+        write_kitti_results(Path(kitti_out), results)
+        outputs.append(Path(kitti_out))
+    report = errors_path(primary)
+    wanted = {frame.frame_id for frame in frames}
+    failed = {frame_id: error for frame_id, error in failed.items() if frame_id in wanted}
     if failed:
         with report.open("w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow(["frame_id", "image_path", "error"])
-            for frame in dataset.frames:
+            for frame in frames:
                 if frame.frame_id in failed:
                     writer.writerow([frame.frame_id, frame.image_path, failed[frame.frame_id]])
         print(f"dqi detect: {len(failed)} frame(s) failed and were skipped; see {report}", file=sys.stderr)
     elif report.exists():
         report.unlink()
-    n_boxes = sum(len(b) for b in results.values())
-    print(f"dqi detect: {len(results)} frames, {n_boxes} detections -> {out}")
-    return 1 if failed else 0
+    return DetectResult(frames=len(results), boxes=sum(len(b) for b in results.values()), failed=len(failed),
+                        outputs=tuple(outputs), errors_path=report if failed else None)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dqi._util.parallel import check_backend_arguments
+
+    check_backend_arguments(args)
+    out, kitti_out = args.out, args.kitti_out
+    if getattr(args, "format", "coco") == "kitti":  # the old `--format kitti --out DIR`
+        if kitti_out is not None:
+            raise ConfigError("--format kitti names the --out folder as the KITTI output: drop --kitti-out")
+        out, kitti_out = None, args.out
+    result = detect_dataset(args.dataset, out, kitti_out=kitti_out, detector=args.detector,
+                            batch_size=args.batch_size, preset=args.preset, score_threshold=args.score_threshold,
+                            nms_iou=args.nms_iou, device=args.device, limit=args.limit, restart=args.restart,
+                            backend=args.backend, workers=args.workers, ray_address=args.ray_address)
+    print(f"dqi detect: {result.frames} frames, {result.boxes} detections -> "
+          + ", ".join(str(path) for path in result.outputs))
+    return 1 if result.failed else 0

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.arguments import add_batch_size, add_restart, deprecated, positive_int
+from dqi.detectors.scenes import generate_scenes, load_scenes
 from dqi.errors import ConfigError, DataError
 
 MIN_BOX_PX = 2.0  # boxes thinner than this carry no learnable signal at the model's strides
@@ -57,38 +59,6 @@ def parse_size(text: str) -> tuple[int, int]:
     if width < 32 or height < 32:
         raise ConfigError(f"--size must be at least 32x32, got {text!r}")
     return width, height
-
-
-def generate_scenes(folder: Path, n: int, seed: int, size: tuple[int, int]) -> Path:
-    """Write `n` synthetic scenes with `dqi synth` (skipped when a finished set is already there)."""
-    marker = folder / ".dqi-complete.json"
-    wanted = {"n": n, "seed": seed, "size": list(size)}
-    if marker.is_file() and json.loads(marker.read_text()) == wanted:
-        return folder
-    from dqi.cli import main as cli_main
-
-    status = cli_main(["synth", str(folder), "--n", str(n), "--seed", str(seed), "--size", f"{size[0]}x{size[1]}"])
-    if status != 0:
-        raise DataError(f"dqi synth failed with status {status}", folder)
-    marker.write_text(json.dumps(wanted))
-    return folder
-
-
-def load_scenes(folder: Path) -> tuple[list[np.ndarray], list]:
-    """Images (BGR) and ground truth of a KITTI-layout folder, through the project's KITTI reader."""
-    import cv2
-
-    from dqi.datasets import open_dataset
-
-    dataset = open_dataset(f"kitti:{folder}")
-    images, truths = [], []
-    for frame in dataset.frames:
-        image = cv2.imread(frame.image_path, cv2.IMREAD_COLOR)
-        if image is None:
-            raise DataError("cannot decode image", frame.image_path)
-        images.append(image)
-        truths.append(dataset.ground_truth(frame))
-    return images, truths
 
 
 def _targets(truth, classes: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -267,28 +237,42 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     return final
 
 
+# what `train` and the evaluation write to a run folder: removed by --restart (the scenes are kept: they
+# depend on the seed and size alone, and are checked against their marker)
+RUN_FILES = ("last.pt", "model.pt", "metrics.csv", "eval.json")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, type=Path, help="run folder (resumes when it holds last.pt)")
-    parser.add_argument("--scenes", type=int, default=800, help="number of training scenes (default 800)")
-    parser.add_argument("--size", default="621x188", help="scene and model input size WxH (default 621x188)")
-    parser.add_argument("--minutes", type=float, default=45.0,
-                        help="training time budget (the schedule follows elapsed time; default 45)")
-    parser.add_argument("--steps", type=int, default=0, help="a step-based schedule of this many steps instead")
-    parser.add_argument("--replay", type=Path, default=None,
+    parser.add_argument("--out", metavar="DIR", required=True, type=Path,
+                        help="run folder; a rerun resumes from its last.pt")
+    parser.add_argument("--scenes", type=positive_int, metavar="N", default=800, help="number of training scenes")
+    parser.add_argument("--size", metavar="WxH", default="621x188", help="scene and model input size")
+    parser.add_argument("--minutes", type=float, metavar="X", default=45.0,
+                        help="training time budget (the schedule follows elapsed time)")
+    parser.add_argument("--steps", type=int, metavar="N", default=0,
+                        help="a step-based schedule of this many steps instead (0: use --minutes)")
+    parser.add_argument("--replay", metavar="FILE", type=Path, default=None,
                         help="repeat the per-step learning rates stored in a model.pt (exact reproduction)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the scenes, batch order and augmentation")
-    parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    parser.add_argument("--eval-scenes", type=int, default=200,
+    parser.add_argument("--seed", type=int, metavar="N", default=0,
+                        help="seed of the scenes, batch order and augmentation")
+    add_batch_size(parser, 4, "images per optimizer step")
+    parser.add_argument("--lr", type=float, metavar="X", default=1e-3, help="peak learning rate (AdamW)")
+    parser.add_argument("--threads", type=positive_int, metavar="N", default=2, help="torch CPU threads")
+    parser.add_argument("--eval-scenes", type=int, metavar="N", default=200,
                         help="held-out scenes to evaluate on at the end (0: skip)")
-    parser.add_argument("--eval-seed", type=int, default=1000, help="seed of the held-out scenes (not --seed)")
+    parser.add_argument("--eval-seed", type=int, metavar="N", default=1000,
+                        help="seed of the held-out scenes (not --seed)")
+    add_restart(parser, "remove the checkpoints and tables in --out (the scenes are kept)")
+    deprecated(parser, "--batch", "--batch-size")
 
 
 def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
-    if args.scenes < 1 or args.batch < 1 or args.steps < 0 or args.minutes <= 0:
-        raise ConfigError("--scenes and --batch must be positive, --steps >= 0, --minutes > 0")
+    if args.steps < 0 or args.minutes <= 0:
+        raise ConfigError("--steps must be >= 0 and --minutes > 0")
+    if args.restart:
+        for name in RUN_FILES:
+            (args.out / name).unlink(missing_ok=True)
     if args.eval_scenes and args.eval_seed == args.seed:
         raise ConfigError("--eval-seed must differ from --seed: evaluation scenes must be unseen")
     replay = None
@@ -301,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
         except (OSError, KeyError, TypeError, RuntimeError) as error:
             raise DataError(f"no per-step learning rates to replay ({error})", args.replay) from None
     config = TrainDetectorConfig(scenes=args.scenes, width=width, height=height, seed=args.seed,
-                                 batch=args.batch, lr=args.lr, steps=args.steps,
+                                 batch=args.batch_size, lr=args.lr, steps=args.steps,
                                  minutes=0.0 if args.steps else args.minutes)
     model_path = train(args.out, config, threads=args.threads, replay=replay)
     print(f"weights: {model_path}")

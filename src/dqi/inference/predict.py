@@ -1,4 +1,4 @@
-"""`dqi predict RUN_OR_MODEL INPUT --out preds.csv`: predicted DQI per frame of images or videos.
+"""`dqi predict --run PATH INPUT --out preds.csv`: predicted DQI per frame of images or videos.
 
 INPUT is an image, a folder of images (sorted by name), a glob pattern (its matches sorted, images
 or videos) or a video file read with `cv2.VideoCapture`. The CSV has one row per frame:
@@ -6,7 +6,7 @@ or videos) or a video file read with `cv2.VideoCapture`. The CSV has one row per
 the start of a video, `frame / fps`, empty for images). A frame that cannot be read is reported on
 stderr and left out; the others go on, and the exit status is 1 when any was left out.
 
-RUN_OR_MODEL is a run folder or checkpoint (`best.pt`; predicted with torch on the CPU) or an `.onnx`
+`--run` is a run folder or checkpoint (`best.pt`; predicted with torch on the CPU) or an `.onnx`
 export (predicted with onnxruntime, without importing torch); both through `dqi.inference.runtime.Predictor`.
 
 Scale-out and resume: the frames go through `dqi._util.parallel.map_blocks` (in this process by default,
@@ -14,8 +14,8 @@ Scale-out and resume: the frames go through `dqi._util.parallel.map_blocks` (in 
 `<out>.journal.jsonl` (first line: the settings; then one JSON line per frame or failure, flushed to
 disk), so a rerun with the same settings scores only the frames not in it. The CSV is written at the
 end, in input order, and is the same byte for byte whatever the backend, workers, block size or
-interruptions: frames go to the network in fixed batches of `--batch` consecutive frames of the
-input (a frame's score depends, in the last float digits, on the batch it was computed in).
+interruptions: frames go to the network in fixed batches of consecutive frames of the
+input, `--batch-size` (a frame's score depends, in the last float digits, on the batch it was computed in).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi._util import journal
+from dqi._util.arguments import add_batch_size, add_out, add_restart, add_run, deprecated, legacy_positional
 from dqi._util.files import atomic_path, resolve_checkpoint
 from dqi._util.parallel import (
     add_backend_arguments,
@@ -378,22 +379,21 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("model", metavar="RUN_OR_MODEL", help="run folder, .pt checkpoint or .onnx export")
+    add_run(parser)
+    legacy_positional(parser, "--run")
     parser.add_argument("input", metavar="INPUT", help="image, folder, glob pattern (quote it) or video file")
-    parser.add_argument("--out", required=True, help="CSV output: source, frame, timestamp, dqi")
-    parser.add_argument("--batch", type=int, default=16,
-                        help="frames per network call (default 16); a block holds whole batches")
-    add_backend_arguments(parser, workers_help="local processes (default 1: in this process); Ray: CPUs "
-                                               "(default the cluster's)")
-    parser.add_argument("--restart", action="store_true", help="ignore the journal of an earlier run and start over")
+    add_out(parser, "FILE", "CSV output: source, frame, timestamp, dqi; a rerun resumes (journal)")
+    add_batch_size(parser, 16, "frames per network call; a block holds whole batches")
+    add_backend_arguments(parser, workers_help="processes; auto: 1 (this process, whose model uses every core), "
+                                               "with --backend ray every CPU of the cluster")
+    add_restart(parser)
+    deprecated(parser, "--batch", "--batch-size")
 
 
 def run(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
-    if args.batch < 1:
-        raise ConfigError(f"--batch must be at least 1, got {args.batch}")
-    predictor = open_predictor(args.model)  # here too for workers and Ray: a bad model fails before any work
-    written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch, backend=args.backend,
+    predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
+    written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
                                      ray_address=args.ray_address, restart=args.restart)
     if written == 0:

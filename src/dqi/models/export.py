@@ -1,4 +1,4 @@
-"""`dqi export RUN --out model.onnx [--quantize]`: a trained network as ONNX, run later without torch.
+"""`dqi export --run DIR --out model.onnx [--quantize]`: a trained network as ONNX, run later without torch.
 
 The ONNX graph takes the arrays of `dqi.inference.preprocess` (inputs named by their keys, batch axis dynamic)
 and returns "dqi" (B,). Its metadata_props hold what `dqi.inference.runtime.Predictor` needs to prepare
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 import dqi
+from dqi._util.arguments import add_out, add_run, legacy_positional
 from dqi.errors import ConfigError, DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 
@@ -150,10 +151,11 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("run", help="run directory (uses RUN/best.pt) or checkpoint file")
-    parser.add_argument("--out", required=True, help="output .onnx file")
+    add_run(parser, help="trained model: a `dqi train` run folder (its best.pt) or a .pt checkpoint")
+    legacy_positional(parser, "--run")
+    add_out(parser, "FILE", "output .onnx file")
     parser.add_argument("--quantize", action="store_true", help="dynamic int8 quantisation (smaller, faster on CPU)")
-    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    parser.add_argument("--opset", type=int, metavar="N", default=17, help="ONNX opset")
 
 
 def run(args) -> int:

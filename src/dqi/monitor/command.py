@@ -1,6 +1,6 @@
-"""`dqi monitor MODEL SOURCE`: score a video stream frame by frame, smooth it and raise alarms.
+"""`dqi monitor --run PATH SOURCE`: score a video stream frame by frame, smooth it and raise alarms.
 
-MODEL is an `.onnx` export (onnxruntime; torch is never imported) or a run folder / checkpoint
+`--run` is an `.onnx` export (onnxruntime; torch is never imported) or a run folder / checkpoint
 (torch). SOURCE is a video file, a folder of frames in time order or a camera index. Output is
 JSON Lines, flushed line by line, on stdout or `--out`:
 
@@ -24,6 +24,7 @@ import sys
 import time
 from pathlib import Path
 
+from dqi._util.arguments import add_limit, add_run, deprecated, legacy_positional
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.core import Monitor, MonitorConfig
 
@@ -126,34 +127,39 @@ def format_latency_table(latency: dict[str, dict[str, float]]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("model", metavar="MODEL", help=".onnx export (no torch needed) or run folder / checkpoint")
+    add_run(parser, help="trained model: an .onnx export (no torch needed), a run folder or a .pt checkpoint")
+    legacy_positional(parser, "--run")
     parser.add_argument("source", metavar="SOURCE", help="video file, folder of frames in time order, or camera index")
     smoothing = parser.add_argument_group("smoothing and alarm")
-    smoothing.add_argument("--ema", type=float, default=0.2, help="weight of the newest frame in the EMA (default 0.2)")
-    smoothing.add_argument("--window", type=int, default=15, help="sliding-window length, frames (default 15)")
+    smoothing.add_argument("--ema", type=float, metavar="X", default=0.2, help="weight of the newest frame in the EMA")
+    smoothing.add_argument("--window", type=int, metavar="N", default=15, help="sliding-window length, frames")
     smoothing.add_argument("--smoothing", choices=("ema", "window"), default="ema",
-                           help="which smoothed DQI drives the alarm (default ema)")
-    smoothing.add_argument("--threshold", type=float, default=None,
+                           help="which smoothed DQI drives the alarm")
+    smoothing.add_argument("--threshold", type=float, metavar="X", default=None,
                            help="alarm when the smoothed DQI stays under this (default: no alarms)")
-    smoothing.add_argument("--operating-point", default=None, metavar="JSON",
+    smoothing.add_argument("--operating-point", default=None, metavar="FILE",
                            help="take the threshold from `dqi operating-points` (its operating_point.json)")
-    smoothing.add_argument("--k", type=int, default=10, help="consecutive low frames that raise an alarm (default 10)")
-    smoothing.add_argument("--release-k", type=int, default=10,
-                           help="consecutive frames at or above threshold + margin that release it (default 10)")
-    smoothing.add_argument("--margin", type=float, default=0.0, help="hysteresis band above the threshold, DQI units")
+    smoothing.add_argument("--k", type=int, metavar="N", default=10, help="consecutive low frames that raise an alarm")
+    smoothing.add_argument("--release-k", type=int, metavar="N", default=10,
+                           help="consecutive frames at or above threshold + margin that release it")
+    smoothing.add_argument("--margin", type=float, metavar="X", default=0.0,
+                           help="hysteresis band above the threshold, DQI units")
     output = parser.add_argument_group("output")
-    output.add_argument("--out", default=None, help="JSON Lines file (default: stdout)")
-    output.add_argument("--video-out", default=None, help="annotated video (.mp4 or .avi) with the DQI curve and alarm")
+    output.add_argument("--out", metavar="FILE", default=None, help="JSON Lines file (default: stdout)")
+    output.add_argument("--video-out", metavar="FILE", default=None,
+                        help="annotated video (.mp4 or .avi) with the DQI curve and alarm")
     output.add_argument("--live", action="store_true", help="a live status line on stderr")
     stream = parser.add_argument_group("stream")
     stream.add_argument("--realtime", action="store_true",
                         help="keep up with the source's frame rate, dropping (and counting) frames it cannot process")
-    stream.add_argument("--lag", type=int, default=2, help="frames that may wait in --realtime before one is dropped")
-    stream.add_argument("--max-frames", type=int, default=None, help="stop after N source frames")
-    stream.add_argument("--fps", type=float, default=None,
+    stream.add_argument("--lag", type=int, metavar="N", default=2,
+                        help="frames that may wait in --realtime before one is dropped")
+    add_limit(stream, "frames of the source")
+    stream.add_argument("--fps", type=float, metavar="X", default=None,
                         help="frame rate to assume (folders: default 10; files and cameras: what they report)")
-    stream.add_argument("--threads", type=int, default=None,
+    stream.add_argument("--threads", type=int, metavar="N", default=None,
                         help="onnxruntime threads (default: all cores but one, which decodes the video)")
+    deprecated(parser, "--max-frames", "--limit")
 
 
 def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:
@@ -168,8 +174,6 @@ def run(args: argparse.Namespace) -> int:
     from dqi.inference.runtime import Predictor
     from dqi.monitor.video import AnnotatedWriter, open_source, paced
 
-    if args.max_frames is not None and args.max_frames < 1:
-        raise ConfigError(f"--max-frames must be >= 1, got {args.max_frames}")
     if args.lag < 1:
         raise ConfigError(f"--lag must be >= 1, got {args.lag}")
     threshold = args.threshold
@@ -183,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
     # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
     threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
-    predictor = Predictor(args.model, threads=threads)
+    predictor = Predictor(args.run, threads=threads)
     if operating_point is not None:
         _check_model_matches(predictor, operating_point, args.operating_point)
     monitor = Monitor(predictor, config)
@@ -197,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     state = "ok"
     start = time.perf_counter()
     try:
-        for frame in paced(source, realtime=args.realtime, lag=args.lag, max_frames=args.max_frames,
+        for frame in paced(source, realtime=args.realtime, lag=args.lag, max_frames=args.limit,
                            dropped=dropped):
             began = time.perf_counter()
             record = monitor.update(frame.image, frame.timestamp, frame.index)
@@ -245,7 +249,7 @@ def _finish(monitor, source, sink, writer, args, state, failure, processed, drop
     try:
         event = monitor.close()
         summary = {"type": "summary", "status": state, "error": None if failure is None or state != "error"
-                   else str(failure), "source": source.name, "model": str(args.model),
+                   else str(failure), "source": source.name, "model": str(args.run),
                    "realtime": bool(args.realtime), "source_fps": source.fps,
                    "frames_read": processed + len(dropped), "frames_processed": processed,
                    "frames_dropped": len(dropped), "wall_s": wall, "fps": processed / wall if wall > 0 else 0.0,

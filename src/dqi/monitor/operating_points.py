@@ -1,4 +1,4 @@
-"""`dqi operating-points labels.parquet --pred preds.csv --bad "f1<0.5" --out DIR`: thresholds for a DQI monitor.
+"""`dqi operating-points --labels FILE --predictions preds.csv --bad "f1<0.5" --out DIR`: thresholds for a monitor.
 
 Frames whose real detection quality is bad (the `--bad` condition on a per-frame column of the label
 file) are the positives; a predicted DQI under the threshold t is an alarm. For every threshold
@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dqi._util.arguments import add_labels, add_out, deprecated, legacy_positional
 from dqi.errors import ConfigError, DataError
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
@@ -231,12 +232,16 @@ def _read_predictions(path: Path) -> pd.DataFrame:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("labels", help="label Parquet file (`dqi label`)")
-    parser.add_argument("--pred", required=True, help="predictions CSV (`dqi predict`: source, frame, timestamp, dqi)")
-    parser.add_argument("--bad", required=True, help='bad frames, <column><op><number> on the labels, e.g. "f1<0.5"')
-    parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--target-far", type=float, default=0.05,
-                        help="false alarm rate the suggested threshold may reach (default 0.05)")
+    add_labels(parser)
+    legacy_positional(parser, "--labels")
+    parser.add_argument("--predictions", metavar="FILE", required=True,
+                        help="predictions CSV (`dqi predict`: source, frame, timestamp, dqi)")
+    parser.add_argument("--bad", metavar="CONDITION", required=True,
+                        help='bad frames, <column><op><number> on the labels, e.g. "f1<0.5"')
+    add_out(parser, "DIR", "output folder: operating_points.csv, roc.png, operating_point.json")
+    parser.add_argument("--target-far", type=float, metavar="X", default=0.05,
+                        help="false alarm rate the suggested threshold may reach")
+    deprecated(parser, "--pred", "--predictions")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -244,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.target_far <= 1.0:
         raise ConfigError(f"--target-far must be in [0, 1], got {args.target_far}")
     labels = _read_labels(Path(args.labels), condition)
-    joined, how = join_predictions(labels, _read_predictions(Path(args.pred)), pred_path=args.pred)
+    joined, how = join_predictions(labels, _read_predictions(Path(args.predictions)), pred_path=args.predictions)
     known = joined[condition.column].notna().to_numpy()
     if not known.all():
         print(f"dqi operating-points: {int((~known).sum())} frames have no {condition.column}; left out",
@@ -268,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
                "detection_rate": float(suggested["detection_rate"]),
                "missed_frame_rate": float(suggested["missed_frame_rate"]), "auroc": area, "bad": str(condition),
                "n_bad": int(bad.sum()), "n_good": int((~bad).sum()), "n_labels": len(labels),
-               "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": str(args.pred),
+               "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": str(args.predictions),
                "dqi_definition_version": versions[0] if len(versions) == 1 else None}
     (out / "operating_point.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(f"AUROC {area:.3f} ({summary['n_bad']} bad, {summary['n_good']} good frames; joined on {how}, "

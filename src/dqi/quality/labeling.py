@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi import DQI_DEFINITION_VERSION
+from dqi._util.arguments import add_dataset, add_limit, add_out, add_restart, deprecated
 from dqi._util.files import atomic_path, write_atomic
 from dqi._util.parallel import (
     BACKENDS,
@@ -64,7 +65,7 @@ class LabelResult:
         n_resumed: frames whose rows came from the journal or an earlier output.
         n_computed: frames computed by this run (failed ones included).
         errors: frames that failed in this run.
-        complete: every frame was tried; False when `limit` stopped the run early (journal kept).
+        complete: every frame was tried; False when `stop_after` stopped the run early (journal kept).
         errors_path: the CSV listing `errors`.
     """
 
@@ -169,7 +170,7 @@ class Journal:
         try:
             return str(json.loads(path.read_text(encoding="utf-8"))["settings_hash"])
         except (OSError, ValueError, KeyError, TypeError) as error:
-            raise DataError(f"unreadable journal settings ({error}); remove {self.folder} or use --overwrite",
+            raise DataError(f"unreadable journal settings ({error}); remove {self.folder} or use --restart",
                             path) from None
 
     def start(self, settings: dict) -> None:
@@ -208,7 +209,7 @@ def _read_existing_output(out: Path) -> list[dict]:
     try:
         return pd.read_parquet(out).to_dict("records")
     except (OSError, ValueError) as error:
-        raise DataError(f"cannot read the existing label file ({error}); use --overwrite to replace it", out) from None
+        raise DataError(f"cannot read the existing label file ({error}); use --restart to replace it", out) from None
 
 
 def _finished_rows(out: Path, journal: Journal, digest: str, overwrite: bool) -> dict[str, dict]:
@@ -219,14 +220,14 @@ def _finished_rows(out: Path, journal: Journal, digest: str, overwrite: bool) ->
     journal_hash = journal.settings_hash()
     if journal_hash is not None and journal_hash != digest:
         raise ConfigError(f"{journal.folder} holds rows of other settings (hash {journal_hash}, now {digest}); "
-                          "use --overwrite to discard them, or another --out")
+                          "use --restart to discard them, or another --out")
     done: dict[str, dict] = {}
     if out.exists():
         previous = _read_existing_output(out)
         hashes = {str(row.get("settings_hash")) for row in previous} - {digest}
         if hashes:
             raise ConfigError(f"{out} was made with other settings (hash {', '.join(sorted(hashes))}, now {digest}); "
-                              "use --overwrite to replace it, or another --out")
+                              "use --restart to replace it, or another --out")
         done.update((row["frame_id"], row) for row in previous)
     for row in journal.read():
         done.setdefault(row["frame_id"], row)  # a row is kept once even if a crash left it twice
@@ -248,8 +249,8 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
                   class_agnostic: bool = False, class_map: ClassMap | None = None, workers: int | None = None,
                   backend: str = "local", ray_address: str | None = None, block_size: int = 8,
                   json_path: str | Path | None = None, errors_path: str | Path | None = None,
-                  overwrite: bool = False, limit: int | None = None, journal_every: int = 64,
-                  progress: bool = True) -> LabelResult:
+                  overwrite: bool = False, limit: int | None = None, stop_after: int | None = None,
+                  journal_every: int = 64, progress: bool = True) -> LabelResult:
     """Label every frame of a dataset with its DQI and detection statistics; resumable (module docstring).
 
     Args:
@@ -264,8 +265,9 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         block_size: frames per task.
         json_path: also write the paper authors' format [{"image_id": relative path, "perceptual_score": DQI}].
         errors_path: CSV of failed frames (frame_id, file, reason); default `<out stem>.errors.csv`.
-        overwrite: discard an existing output or journal made with other settings instead of refusing.
-        limit: compute at most this many frames in this run, then stop keeping the journal (for trials).
+        overwrite: start over: discard an existing output or journal (`--restart`), also of other settings.
+        limit: label only the first N frames of the dataset (frame_id order).
+        stop_after: compute at most this many frames in this run, then stop keeping the journal (for trials).
         journal_every: rows per journal chunk (a chunk is also written every 10 s): the most work a kill loses.
         progress: show a tqdm progress bar.
     """
@@ -277,8 +279,10 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         raise ConfigError(f"--iou must be in (0, 1], got {iou}")
     if backend not in BACKENDS:
         raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if limit is not None and limit < 0:
-        raise ConfigError(f"--limit must be >= 0, got {limit}")
+    if limit is not None and limit < 1:
+        raise ConfigError(f"--limit must be >= 1, got {limit}")
+    if stop_after is not None and stop_after < 0:
+        raise ConfigError(f"--stop-after must be >= 0, got {stop_after}")
     if journal_every < 1:
         raise ConfigError(f"--journal-every must be >= 1, got {journal_every}")
     out = Path(out)
@@ -289,6 +293,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
         detections = read_detections(detections, dataset, class_map=class_map)
     if not dataset.frames:
         raise ConfigError(f"{dataset!r} has no frames")
+    frames = dataset.frames[:limit] if limit is not None else dataset.frames
     attribute_names = tuple(dataset.attribute_names)
     digest = settings_hash(mode=mode, iou=iou, class_agnostic=class_agnostic, dataset_name=dataset.name,
                            class_map=class_map, detections=detections)
@@ -300,12 +305,12 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
 
     journal = Journal(out)
     done = _finished_rows(out, journal, digest, overwrite)
-    known = {frame.frame_id for frame in dataset.frames}
+    known = {frame.frame_id for frame in frames}
     done = {frame_id: row for frame_id, row in done.items() if frame_id in known}
     n_resumed = len(done)
-    todo = [frame for frame in dataset.frames if frame.frame_id not in done]
-    stopped_early = limit is not None and len(todo) > limit
-    todo = todo[:limit] if limit is not None else todo
+    todo = [frame for frame in frames if frame.frame_id not in done]
+    stopped_early = stop_after is not None and len(todo) > stop_after
+    todo = todo[:stop_after] if stop_after is not None else todo
     journal.start({"settings_hash": digest, "mode": mode, "iou": float(iou), "class_agnostic": bool(class_agnostic),
                    "dataset": dataset.name, "dqi_version": DQI_DEFINITION_VERSION})
 
@@ -317,7 +322,7 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     last_flush = time.monotonic()
     from tqdm import tqdm
 
-    bar = tqdm(total=len(dataset.frames), initial=n_resumed, unit="frame", desc="dqi label", disable=not progress,
+    bar = tqdm(total=len(frames), initial=n_resumed, unit="frame", desc="dqi label", disable=not progress,
                file=sys.stderr)
     in_process = backend == "local" and workers == 1
     if in_process:  # the work runs here: one OpenCV thread, as in a worker, restored afterwards
@@ -351,12 +356,12 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
     n_computed += len(label_errors)  # frames whose label file failed were tried too, in this process
     errors = sorted([*errors, *label_errors], key=lambda error: error.frame_id)
     _write_errors(errors_path, errors)
-    result = LabelResult(out=out, n_frames=len(dataset.frames), n_resumed=n_resumed, n_computed=n_computed,
+    result = LabelResult(out=out, n_frames=len(frames), n_resumed=n_resumed, n_computed=n_computed,
                          errors=tuple(errors), complete=not stopped_early,
                          errors_path=errors_path)
     if stopped_early:
         return result
-    rows = [done[frame.frame_id] for frame in dataset.frames if frame.frame_id in done]
+    rows = [done[frame.frame_id] for frame in frames if frame.frame_id in done]
     table = _table(rows, attribute_names)
     with atomic_path(out) as temp:
         table.to_parquet(temp, index=False)
@@ -376,25 +381,29 @@ def _write_errors(path: Path, errors: list[FrameError]) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="FORMAT:PATH, e.g. kitti:data/kitti (docs/datasets.md)")
-    parser.add_argument("--detections", required=True,
-                        help="COCO or BDD100K results JSON, or a folder of KITTI result files")
-    parser.add_argument("--out", required=True, help="Parquet label file to write")
+    add_dataset(parser)
+    parser.add_argument("--detections", metavar="PATH", required=True,
+                        help="COCO or BDD100K results JSON, or a folder of KITTI result files (`dqi detect`)")
+    add_out(parser, "FILE", "Parquet label file to write")
     parser.add_argument("--mode", choices=MODES, default="tp",
-                        help="tp: count true positives only (the paper's, default); all: every detection")
-    parser.add_argument("--iou", type=float, default=0.5, help="IoU of a true positive (default 0.5)")
+                        help="tp: count true positives only (the paper's); all: every detection")
+    parser.add_argument("--iou", type=float, metavar="X", default=0.5, help="IoU of a true positive")
     parser.add_argument("--class-agnostic", action="store_true", help="match detections across classes")
-    parser.add_argument("--class-map", help="YAML class map laid over the default (docs/datasets.md)")
-    add_backend_arguments(parser, workers_help="processes (Ray: CPUs); default all cores")
-    parser.add_argument("--json", dest="json_path", help="also write the paper authors' JSON label format")
-    parser.add_argument("--errors", dest="errors_path", help="CSV of failed frames (default <out stem>.errors.csv)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an output or journal made with other settings instead of refusing")
-    parser.add_argument("--limit", type=int, default=None,
+    parser.add_argument("--class-map", metavar="FILE", help="YAML class map laid over the default (docs/datasets.md)")
+    add_backend_arguments(parser, workers_help="processes; auto: every core (with --backend ray: every CPU of "
+                                               "the cluster)")
+    parser.add_argument("--json", metavar="FILE", dest="json_path",
+                        help="also write the paper authors' JSON label format")
+    parser.add_argument("--errors", metavar="FILE", dest="errors_path",
+                        help="CSV of failed frames (default: <out stem>.errors.csv)")
+    add_limit(parser, "frames of the dataset")
+    parser.add_argument("--stop-after", type=int, metavar="N", default=None,
                         help="compute at most N frames now and keep the journal; run again to continue")
-    parser.add_argument("--journal-every", type=int, default=64,
-                        help="rows per journal chunk (default 64): at most this much work is lost when killed")
+    add_restart(parser, "discard an earlier output or journal, also one made with other settings")
+    parser.add_argument("--journal-every", type=int, metavar="N", default=64,
+                        help="rows per journal chunk: at most this much work is lost when killed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    deprecated(parser, "--overwrite", "--restart")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -404,8 +413,9 @@ def run(args: argparse.Namespace) -> int:
         result = label_dataset(args.dataset, args.detections, args.out, mode=args.mode, iou=args.iou,
                                class_agnostic=args.class_agnostic, class_map=class_map, workers=args.workers,
                                backend=args.backend, ray_address=args.ray_address, block_size=args.block_size,
-                               json_path=args.json_path, errors_path=args.errors_path, overwrite=args.overwrite,
-                               limit=args.limit, journal_every=args.journal_every, progress=not args.no_progress)
+                               json_path=args.json_path, errors_path=args.errors_path, overwrite=args.restart,
+                               limit=args.limit, stop_after=args.stop_after, journal_every=args.journal_every,
+                               progress=not args.no_progress)
     except ImportError as error:
         if isinstance(error, DQIError):
             raise
@@ -416,7 +426,7 @@ def run(args: argparse.Namespace) -> int:
     if result.errors:
         print(f"dqi label: failed frames are listed in {result.errors_path}", file=sys.stderr)
     if not result.complete:
-        print(f"dqi label: stopped after --limit {args.limit}; the journal is kept, run again to finish",
+        print(f"dqi label: stopped after --stop-after {args.stop_after}; the journal is kept, run again to finish",
               file=sys.stderr)
     else:
         print(f"dqi label: wrote {result.out}", file=sys.stderr)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
+from dqi._util.arguments import add_out
 from dqi.errors import DataError
 
 METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
@@ -317,9 +318,9 @@ def write_report(folders: list[str | Path], out: str | Path, *, title: str = "dq
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("folders", nargs="+", metavar="RUN_DIR", help="training runs and study output folders")
-    parser.add_argument("--out", default="report.html", help="HTML file to write (default: report.html)")
-    parser.add_argument("--title", default="dqi report", help="title of the page")
+    parser.add_argument("folders", nargs="+", metavar="DIR", help="training runs and study output folders")
+    add_out(parser, "FILE", "HTML file to write", default="report.html")
+    parser.add_argument("--title", metavar="TEXT", default="dqi report", help="title of the page")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -30,6 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.arguments import (
+    add_batch_size,
+    add_dataset,
+    add_device,
+    add_limit,
+    add_out,
+    add_restart,
+    add_run,
+    deprecated,
+)
 from dqi._util.journal import check_settings
 from dqi._util.parallel import (
     add_backend_arguments,
@@ -408,57 +418,86 @@ def read_frame_ids(path: str | Path, split: str | None = None) -> list[str]:
     return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
 
+def artifact_study(dataset: str, out: str | Path, *, detector: str = "default", preset: str | None = None,
+                   artifacts: str | Sequence[str] = "fog,darken,brighten,speed", levels: str = "0:1:0.1",
+                   run: str | None = None, frames: str | None = None, split: str | None = None,
+                   limit: int | None = None, seed: int = 0, batch_size: int = 8, device: str = "auto",
+                   restart: bool = False, backend: str = "local", workers: int | None = None,
+                   ray_address: str | None = None) -> Path:
+    """`dqi artifacts` as a function: the study of the dataset spec `dataset` in `out`; returns `levels.csv`.
+
+    Args:
+        detector, preset: the detector spec and its threshold preset; device: its device ("auto": a GPU
+            when the detector's runtime sees one).
+        artifacts: names, a list or comma-separated; levels: "start:stop:step" or a comma list (`parse_levels`).
+        run: a trained model (run folder or .onnx) whose predicted DQI is added.
+        frames, split: a file of frame ids (`read_frame_ids`); limit: only the first N of the frames.
+        restart: drop the journal of an earlier study in `out` and start over.
+        backend, workers, ray_address: as in `dqi._util.parallel.map_blocks` (workers None: this process).
+    """
+    from dqi.datasets import open_dataset
+    from dqi.detectors import DetectorRecipe, for_workers, resolve_device
+    from dqi.inference.runtime import PredictorRecipe
+
+    if limit is not None and limit < 1:
+        raise ConfigError(f"--limit must be at least 1, got {limit}")
+    if batch_size < 1:
+        raise ConfigError(f"--batch-size must be at least 1, got {batch_size}")
+    names = split_names(artifacts) if isinstance(artifacts, str) else list(artifacts)
+    for name in names:
+        artifact_registry.get_artifact(name)
+    parsed_levels = parse_levels(levels)
+    opened = open_dataset(dataset)
+    recipe = DetectorRecipe(detector, device=resolve_device(detector, device), preset=preset, dataset=dataset)
+    _, recipe, ray_options = for_workers(recipe, backend, workers)
+    # one thread per worker (as dqi predict): the workers, not onnxruntime, share out the cores
+    threads = 1 if runs_elsewhere(backend, workers) else None
+    predictor = PredictorRecipe(str(run), threads=threads) if run else None
+    if predictor is not None:
+        per_process(predictor)  # a bad model file fails here, before any work is given out
+    if restart:
+        for name in (_JOURNAL, "settings.json"):
+            (Path(out) / name).unlink(missing_ok=True)
+    frame_ids = read_frame_ids(frames, split) if frames else None
+    settings = {"dataset": dataset, "detector": detector, "preset": preset, "model": run}
+    return run_artifact_study(opened, recipe, out, artifacts=names, levels=parsed_levels, frame_ids=frame_ids,
+                              limit=limit, predictor=predictor, seed=seed, batch_size=batch_size, settings=settings,
+                              backend=backend, workers=workers, ray_address=ray_address, ray_options=ray_options)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="dataset spec, e.g. kitti:PATH")
-    parser.add_argument("--detector", default="default", help="detector spec (default: default)")
-    parser.add_argument("--preset", help="detector thresholds preset (yolov4, dino)")
-    parser.add_argument("--artifact", default="fog,darken,brighten,speed",
+    add_dataset(parser)
+    parser.add_argument("--detector", metavar="SPEC", default="default", help="detector spec (docs/detectors.md)")
+    parser.add_argument("--preset", metavar="NAME", help="detector thresholds preset (yolov4, dino)")
+    parser.add_argument("--artifacts", metavar="NAMES", default="fog,darken,brighten,speed",
                         help=f"artifacts, comma separated, of: {', '.join(artifact_registry.ARTIFACTS)}")
-    parser.add_argument("--levels", default="0:1:0.1", help="start:stop:step or a list (default 0:1:0.1)")
-    parser.add_argument("--out", required=True, help="output folder (a run there is resumed)")
-    parser.add_argument("--model", help="a training run folder or exported ONNX file: adds the predicted DQI")
-    parser.add_argument("--frames", help="file of frame ids to use (text, or CSV with frame_id [and split])")
-    parser.add_argument("--split", help="with a CSV --frames: keep rows of this split (e.g. val)")
-    parser.add_argument("--limit", type=int, help="use only the first N frames")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the artifacts' random parameters")
-    parser.add_argument("--batch-size", type=int, default=8, help="frames per detector call and per task (default 8)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N] (with Ray: each task asks for one GPU)")
+    parser.add_argument("--levels", metavar="LEVELS", default="0:1:0.1", help="start:stop:step or a comma list")
+    add_out(parser, "DIR", "output folder; a rerun resumes the study there")
+    add_run(parser, required=False, help="a trained model (run folder, .pt or .onnx): adds its predicted DQI")
+    parser.add_argument("--frames", metavar="FILE", help="frame ids to use (text, or CSV with frame_id [and split])")
+    parser.add_argument("--split", metavar="NAME", help="with a CSV --frames: keep rows of this split (e.g. val)")
+    add_limit(parser, "frames (of --frames when given)")
+    parser.add_argument("--seed", type=int, metavar="N", default=0, help="seed of the artifacts' random parameters")
+    add_batch_size(parser, 8, "frames per detector call and per task")
+    add_device(parser, "auto (a GPU when the detector's runtime sees one), cpu, cuda or cuda:N (with Ray: each "
+                       "task asks for one GPU)")
+    add_restart(parser)
     add_backend_arguments(parser, block_size=False,
-                          workers_help="local: processes (default 1, this process); ray: CPUs (default all)")
+                          workers_help="processes; auto: 1 (this process, whose detector uses every core), with "
+                                       "--backend ray every CPU of the cluster")
+    deprecated(parser, "--artifact", "--artifacts")
+    deprecated(parser, "--model", "--run")
 
 
 def run(args: argparse.Namespace) -> int:
-    from dqi.datasets import open_dataset
-    from dqi.detectors import DetectorRecipe, for_workers
-    from dqi.inference.runtime import PredictorRecipe
-
-    if args.limit is not None and args.limit < 1:
-        raise ConfigError(f"--limit must be at least 1, got {args.limit}")
-    if args.batch_size < 1:
-        raise ConfigError(f"--batch-size must be at least 1, got {args.batch_size}")
-    names = split_names(args.artifact)
-    for name in names:
-        artifact_registry.get_artifact(name)
     check_backend_arguments(args)
-    levels = parse_levels(args.levels)
-    dataset = open_dataset(args.dataset)
-    recipe = DetectorRecipe(args.detector, device=args.device, preset=args.preset, dataset=args.dataset)
-    _, recipe, ray_options = for_workers(recipe, args.backend, args.workers)
-    # one thread per worker (as dqi predict): the workers, not onnxruntime, share out the cores
-    threads = 1 if runs_elsewhere(args.backend, args.workers) else None
-    predictor = PredictorRecipe(str(args.model), threads=threads) if args.model else None
-    if predictor is not None:
-        per_process(predictor)  # a bad model file fails here, before any work is given out
-    parallel = {"backend": args.backend, "workers": args.workers, "ray_address": args.ray_address,
-                "ray_options": ray_options}
-    frame_ids = read_frame_ids(args.frames, args.split) if args.frames else None
-    settings = {"dataset": args.dataset, "detector": args.detector, "preset": args.preset, "model": args.model}
-    path = run_artifact_study(dataset, recipe, args.out, artifacts=names, levels=levels, frame_ids=frame_ids,
-                              limit=args.limit, predictor=predictor, seed=args.seed, batch_size=args.batch_size,
-                              settings=settings, **parallel)
+    path = artifact_study(args.dataset, args.out, detector=args.detector, preset=args.preset,
+                          artifacts=args.artifacts, levels=args.levels, run=args.run, frames=args.frames,
+                          split=args.split, limit=args.limit, seed=args.seed, batch_size=args.batch_size,
+                          device=args.device, restart=args.restart, backend=args.backend, workers=args.workers,
+                          ray_address=args.ray_address)
     import pandas as pd
 
     print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print(f"artifacts: {path.parent}")
     return 0
-

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.arguments import add_dataset, add_labels, add_out, legacy_positional
 from dqi.errors import ConfigError, DataError
 from dqi.studies import read_labels, write_study_json
 
@@ -72,12 +73,14 @@ def run_show(paths: list[str | Path], out: str | Path, *, n: int = 6, seed: int 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("labels", nargs="+", help="label files written by `dqi label` (Parquet)")
-    parser.add_argument("--out", required=True, help="folder for the grids")
-    parser.add_argument("--n", type=int, default=6, help="frames per grid (default 6)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random sample")
-    parser.add_argument("--detections", help="detections to draw (KITTI result folder, COCO or BDD100K JSON)")
-    parser.add_argument("--dataset", help="dataset spec the detections refer to (e.g. kitti:PATH), optional")
+    add_labels(parser, many=True)
+    legacy_positional(parser, "--labels", nargs="*")
+    add_out(parser, "DIR", "folder for the grids")
+    parser.add_argument("--n", type=int, metavar="N", default=6, help="frames per grid")
+    parser.add_argument("--seed", type=int, metavar="N", default=0, help="seed of the random sample")
+    parser.add_argument("--detections", metavar="PATH",
+                        help="detections to draw (KITTI result folder, COCO or BDD100K JSON)")
+    add_dataset(parser, required=False, help="dataset FORMAT:PATH the detections refer to (optional)")
 
 
 def run(args: argparse.Namespace) -> int:

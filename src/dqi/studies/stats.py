@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.arguments import add_labels, add_out, legacy_positional
 from dqi.errors import ConfigError
 from dqi.studies import read_labels, split_names, write_study_json
 
@@ -98,17 +99,18 @@ def run_stats(paths: list[str | Path], out: str | Path, *, by: list[str] | None 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("labels", nargs="+", help="label files written by `dqi label` (Parquet)")
-    parser.add_argument("--out", required=True, help="folder for summary.csv and the plots")
-    parser.add_argument("--by", default="", help="attribute columns to group by, comma separated "
-                                                 "(default: every attr_* column)")
-    parser.add_argument("--bins", type=int, default=30, help="histogram bins (default 30)")
+    add_labels(parser, many=True)
+    legacy_positional(parser, "--labels", nargs="*")
+    add_out(parser, "DIR", "folder for summary.csv and the plots")
+    parser.add_argument("--by", metavar="COLUMNS", default=None,
+                        help="attribute columns to group by, comma separated (default: every attr_* column)")
+    parser.add_argument("--bins", type=int, metavar="N", default=30, help="histogram bins")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.bins < 1:
         raise ConfigError(f"--bins must be at least 1, got {args.bins}")
-    path = run_stats(args.labels, args.out, by=split_names(args.by), bins=args.bins)
+    path = run_stats(args.labels, args.out, by=split_names(args.by or ""), bins=args.bins)
     import pandas as pd
 
     with pd.option_context("display.width", 160, "display.max_columns", 12):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.arguments import add_labels, add_out, legacy_positional
 from dqi.errors import ConfigError, DataError
 from dqi.studies import read_labels, split_names, write_study_json
 
@@ -80,12 +81,13 @@ def run_validate(paths: list[str | Path], out: str | Path, *, against: list[str]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("labels", nargs="+", help="label files written by `dqi label` (Parquet)")
-    parser.add_argument("--out", required=True, help="folder for correlations.csv and the scatter plots")
-    parser.add_argument("--against", default=",".join(ACCURACY), help="accuracy columns (default: all of "
-                                                                      f"{','.join(ACCURACY)})")
-    parser.add_argument("--min-gt", type=int, default=1, help="leave out frames with fewer ground-truth "
-                                                              "objects (default 1)")
+    add_labels(parser, many=True)
+    legacy_positional(parser, "--labels", nargs="*")
+    add_out(parser, "DIR", "folder for correlations.csv and the scatter plots")
+    parser.add_argument("--against", metavar="COLUMNS", default=",".join(ACCURACY),
+                        help="per-frame accuracy columns, comma separated")
+    parser.add_argument("--min-gt", type=int, metavar="N", default=1,
+                        help="leave out frames with fewer ground-truth objects")
 
 
 def run(args: argparse.Namespace) -> int:

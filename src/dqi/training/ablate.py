@@ -20,8 +20,9 @@ from pathlib import Path
 
 import pandas as pd
 
+from dqi._util.arguments import add_restart
 from dqi.errors import ConfigError
-from dqi.training.train import TrainConfig, add_training_arguments, config_from_args, train
+from dqi.training.train import TrainConfig, add_training_arguments, clear_run, config_from_args, train
 
 __all__ = ["ablate", "add_arguments", "run"]
 
@@ -48,9 +49,15 @@ def _run_name(n_superpixels: int, position_encoding: bool) -> str:
     return f"sp{n_superpixels}_pos{'on' if position_encoding else 'off'}"
 
 
-def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encoding: bool) -> dict:
+def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encoding: bool,
+               cleared: set[str] | None) -> dict:
+    """One table row; `cleared`: with --restart, the runs already started over (a run shared by both tables
+    is trained once)."""
     run_dir = out / _run_name(n_superpixels, position_encoding)
     summary_path = run_dir / "summary.json"
+    if cleared is not None and run_dir.name not in cleared:
+        clear_run(run_dir)
+        cleared.add(run_dir.name)
     if summary_path.is_file():
         print(f"{run_dir}: finished, skipped")
     else:
@@ -74,13 +81,14 @@ def _write_table(rows: list[dict], first: str, path_stem: Path) -> None:
 
 
 def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (0, 100, 200, 300, 400, 500),
-           position_encoding: list[bool] | None = (True, False)) -> dict[str, Path]:
+           position_encoding: list[bool] | None = (True, False), *, restart: bool = False) -> dict[str, Path]:
     """Run both ablations with the training settings of `base` (its `out` is ignored).
 
     Args:
         superpixels: Table 4's segment counts; None or empty skips the table.
         position_encoding: Table 5's settings; None or empty skips it. Its segment count is
             `base.n_superpixels`, else the model preset's.
+        restart: train every run again from scratch instead of resuming or skipping it.
 
     Returns:
         {"superpixels": csv path, "position_encoding": csv path} of the tables written.
@@ -90,8 +98,9 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = {}
+    cleared = set() if restart else None
     if superpixels:
-        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True)} for k in superpixels]
+        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared)} for k in superpixels]
         _write_table(rows, "Superpixel Size", out / "ablation_superpixels")
         written["superpixels"] = out / "ablation_superpixels.csv"
     if position_encoding:
@@ -99,8 +108,9 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
         if k is None:
             k = create_model(base.model, preset=base.preset, **base.model_overrides()).config.preprocess.n_superpixels
         if k == 0:
-            raise ConfigError("the position-encoding ablation needs superpixels; pass --n-superpixels K > 0")
-        rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding", **_train_row(base, out, k, on)}
+            raise ConfigError("the position-encoding ablation needs superpixels; pass --n-superpixels N > 0")
+        rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding",
+                 **_train_row(base, out, k, on, cleared)}
                 for on in sorted(position_encoding)]  # off first, as in the paper
         _write_table(rows, "Position Encoding", out / "ablation_position_encoding")
         written["position_encoding"] = out / "ablation_position_encoding.csv"
@@ -109,11 +119,13 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_training_arguments(parser, position_encoding_flag=False)
-    parser.add_argument("--out", required=True, help="folder of the sub-runs and the tables")
-    parser.add_argument("--superpixels", default="0,100,200,300,400,500",
+    parser.add_argument("--out", metavar="DIR", required=True,
+                        help="folder of the sub-runs and the tables; a rerun skips finished runs, resumes the others")
+    parser.add_argument("--superpixels", metavar="N,N,...", default="0,100,200,300,400,500",
                         help="Table 4 segment counts, comma-separated; empty skips it")
-    parser.add_argument("--position-encoding", dest="encodings", default="on,off",
+    parser.add_argument("--position-encoding", metavar="on,off", dest="encodings", default="on,off",
                         help="Table 5 settings, comma-separated on/off; empty skips it")
+    add_restart(parser, "train every run in --out again")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,5 +133,5 @@ def run(args: argparse.Namespace) -> int:
     if any(k < 0 for k in superpixels):
         raise ConfigError(f"--superpixels must be >= 0, got {superpixels}")
     encodings = _parse_list(args.encodings, "position-encoding", _on_off) if args.encodings.strip() else []
-    ablate(config_from_args(args), args.out, superpixels, encodings)
+    ablate(config_from_args(args), args.out, superpixels, encodings, restart=args.restart)
     return 0

@@ -1,4 +1,4 @@
-"""`dqi eval RUN --labels FILE`: score a trained run on DQI labels (R2, SRCC, PLCC, KRCC, RMSE).
+"""`dqi eval --run DIR --labels FILE`: score a trained run on DQI labels (R2, SRCC, PLCC, KRCC, RMSE).
 
 By default the run's best checkpoint is scored on the validation frames of its own split
 (RUN/split.csv), which is how the paper's Tables 2-5 report; `--split all` scores every frame of
@@ -16,11 +16,20 @@ import numpy as np
 import pandas as pd
 import torch
 
+from dqi._util.arguments import (
+    add_batch_size,
+    add_device,
+    add_labels,
+    add_loader_workers,
+    add_out,
+    deprecated,
+    legacy_positional,
+)
 from dqi.errors import DataError
 from dqi.metrics import METRIC_NAMES, evaluate, format_table
 from dqi.training import data as dqi_data
 
-__all__ = ["predict_dataset", "evaluate_run", "add_arguments", "run"]
+__all__ = ["predict_dataset", "evaluate_run", "write_eval", "add_arguments", "run"]
 
 
 @torch.no_grad()
@@ -70,27 +79,38 @@ def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split
             "labels": str(labels), "metrics": evaluate(pred, dataset.targets)}
 
 
+def write_eval(run_dir: str | os.PathLike, labels: str | os.PathLike, out: str | os.PathLike | None = None,
+               **options) -> tuple[dict, Path]:
+    """`evaluate_run(run_dir, labels, **options)` written as JSON to `out` (default RUN/eval.json): (result, path)."""
+    result = evaluate_run(run_dir, labels, **options)
+    out = Path(out) if out else Path(run_dir) / "eval.json"
+    out.write_text(json.dumps(result, indent=2), encoding="utf-8")
+    return result, out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", help="run folder of `dqi train`")
-    parser.add_argument("--labels", required=True, help="label Parquet file")
+    parser.add_argument("--run", metavar="DIR", required=True, help="run folder of `dqi train`")
+    legacy_positional(parser, "--run")
+    add_labels(parser)
     parser.add_argument("--split", choices=["val", "all"], default="val",
-                        help="the run's validation frames (default) or every frame of the labels")
-    parser.add_argument("--checkpoint", choices=["best", "last"], default="best")
-    parser.add_argument("--out", help="JSON output (default RUN/eval.json)")
-    parser.add_argument("--predictions", metavar="FILE.csv", help="also write per-frame predictions")
-    parser.add_argument("--batch", type=int, default=16, help="batch size")
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers")
-    parser.add_argument("--device", default="auto")
+                        help="the run's validation frames (RUN/split.csv) or every frame of the labels")
+    parser.add_argument("--checkpoint", choices=["best", "last"], default="best", help="which checkpoint to score")
+    add_out(parser, "FILE", "JSON output (default: RUN/eval.json)", required=False)
+    parser.add_argument("--predictions", metavar="FILE", help="also write per-frame predictions (CSV)")
+    add_batch_size(parser, 16)
+    add_loader_workers(parser, 0)
+    add_device(parser)
+    deprecated(parser, "--batch", "--batch-size")
+    deprecated(parser, "--workers", "--loader-workers")
 
 
 def run(args: argparse.Namespace) -> int:
-    result = evaluate_run(args.run, args.labels, split=args.split, checkpoint=args.checkpoint, batch_size=args.batch,
-                          workers=args.workers, device=args.device, predictions=args.predictions)
+    result, out = write_eval(args.run, args.labels, args.out, split=args.split, checkpoint=args.checkpoint,
+                             batch_size=args.batch_size, workers=args.loader_workers, device=args.device,
+                             predictions=args.predictions)
     label = result["model"] + (f" ({result['preset']})" if result["preset"] else "")
     print(f"{result['run']}: {result['checkpoint']} checkpoint (epoch {result['epoch']}), "
           f"{result['n']} {result['split']} frames")
     print(format_table({label: result["metrics"]}, METRIC_NAMES))
-    out = Path(args.out) if args.out else Path(args.run) / "eval.json"
-    out.write_text(json.dumps(result, indent=2), encoding="utf-8")
     print(f"wrote {out}")
     return 0

@@ -7,7 +7,7 @@ over the run. Here the cosine is stepped once per optimizer step, from `lr` at t
 
 A run folder holds `config.yaml`, `split.csv`, `metrics.csv` (one row per epoch), `last.pt` (weights,
 optimizer, scheduler, RNG states, epoch, model and train config) and `best.pt` (highest validation
-SRCC), and `summary.json` at the end. `--resume` continues from `last.pt`; the data order of each
+SRCC), and `summary.json` at the end. A rerun continues from `last.pt` (`--restart` starts over); the data order of each
 epoch is drawn from `seed` and the epoch number alone, so a resumed run ends with the same weights
 as one that was never stopped.
 
@@ -22,20 +22,28 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
+from dqi._util.arguments import (
+    GivenAction,
+    add_labels,
+    add_restart,
+    deprecated,
+    given,
+    non_negative_int,
+    positive_int,
+)
 from dqi.errors import ConfigError
 from dqi.inference.preprocess import check_keys
 from dqi.training.distributed import resolve_device
 from dqi.training.trainer import Trainer, cosine_lr, lds_weights, target_scale
 
 __all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "target_scale", "resolve_device",
-           "add_training_arguments", "config_from_args", "add_arguments", "run"]
+           "add_training_arguments", "config_from_args", "clear_run", "add_arguments", "run"]
 
 
 @dataclass
@@ -163,33 +171,45 @@ def train(config: TrainConfig) -> Path:
 def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding_flag: bool = True) -> None:
     """The flags shared by `dqi train` and `dqi ablate`; their defaults are TrainConfig's (see `config_from_args`)."""
     defaults = TrainConfig()
-    add = functools.partial(parser.add_argument, default=argparse.SUPPRESS)
-    add("--labels", required=True, help="label Parquet file (`dqi label`)")
-    add("--model", help=f"spanet, vit, hyperiqa, dbcnn or tres (default {defaults.model})")
-    add("--preset", help="paper, official or small for spanet/vit (default paper); baselines have none")
-    add("--epochs", type=int, help=f"default {defaults.epochs}")
-    add("--batch-size", type=int, help=f"global batch (default {defaults.batch_size})")
-    add("--lr", type=float, help=f"initial learning rate (default {defaults.lr})")
-    add("--lr-min", type=float, help=f"final learning rate of the cosine (default {defaults.lr_min})")
-    add("--loss", choices=["huber", "mse"], help=f"default {defaults.loss}")
-    add("--huber-delta", type=float, help=f"Huber delta in DQI units (default {defaults.huber_delta})")
-    add("--lds", action="store_true", help="label-distribution smoothing weights (released BDD100K config)")
-    add("--seed", type=int, help=f"default {defaults.seed}")
-    add("--grad-clip", type=float, help=f"max gradient norm, 0 = off (default {defaults.grad_clip})")
-    add("--workers", type=int, help=f"DataLoader workers per process (default {defaults.workers})")
-    add("--val-fraction", type=float, help=f"default {defaults.val_fraction}")
-    add("--split-seed", type=int, help=f"default {defaults.split_seed}")
-    add("--device", help="auto, cpu, cuda or cuda:N (default auto)")
-    add("--amp", action="store_true", help="mixed precision (CUDA only)")
-    add("--config", dest="config_file", metavar="FILE.yaml", help="train config YAML; flags given override it")
+
+    def add(flag: str, *, dest: str | None = None, switch: bool | None = None, **kwargs) -> None:
+        # GivenAction: `config_from_args` lays only the flags given over a --config YAML
+        dest = dest or flag.lstrip("-").replace("-", "_")
+        if switch is not None:
+            kwargs.update(nargs=0, const=switch)
+        parser.add_argument(flag, dest=dest, action=GivenAction, default=getattr(defaults, dest, None), **kwargs)
+
+    add_labels(parser)
+    add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres")
+    add("--preset", metavar="NAME", help="paper, official or small for spanet/vit (none: paper); baselines have none")
+    add("--epochs", type=positive_int, metavar="N", help="epochs")
+    add("--batch-size", type=positive_int, metavar="N", help="global batch (split over the ranks under torchrun)")
+    add("--lr", type=float, metavar="X", help="initial learning rate")
+    add("--lr-min", type=float, metavar="X", help="final learning rate of the cosine")
+    add("--loss", choices=["huber", "mse"], help="loss of the regression")
+    add("--huber-delta", type=float, metavar="X", help="Huber delta in DQI units")
+    add("--lds", switch=True, help="label-distribution smoothing weights (released BDD100K config)")
+    add("--seed", type=int, metavar="N", help="model initialisation, dropout and per-epoch data order")
+    add("--grad-clip", type=float, metavar="X", help="max gradient norm, 0 = off")
+    # TrainConfig keeps the field name `workers` (config YAMLs and checkpoints use it); the flag is the grammar's
+    add("--loader-workers", dest="workers", type=non_negative_int, metavar="N",
+        help="DataLoader worker processes per rank (superpixels are computed there)")
+    add("--val-fraction", type=float, metavar="X", help="share of the frames held out for validation")
+    add("--split-seed", type=int, metavar="N", help="seed of the train/val split")
+    add("--device", metavar="DEVICE", help="auto (CUDA when there is a GPU, else cpu), cpu, cuda or cuda:N")
+    add("--amp", switch=True, help="mixed precision (CUDA only)")
+    parser.add_argument("--config", dest="config_file", metavar="FILE",
+                        help="train config YAML (TrainConfig fields); flags given override it")
     add("--backbone-weights", metavar="FILE", help="local ImageNet weights for a baseline's backbone")
-    add("--n-superpixels", type=int, metavar="K", help="SLIC segments; 0 = no superpixel branch")
+    add("--n-superpixels", type=non_negative_int, metavar="N",
+        help="SLIC segments; 0 = no superpixel branch (none: the preset's)")
     if position_encoding_flag:
-        add("--no-position-encoding", dest="position_encoding", action="store_false",
+        add("--no-position-encoding", dest="position_encoding", switch=False,
             help="turn off the superpixel size/position encoding")
-    add("--image-size", type=int, metavar="S", help="side of the resized square input")
-    add("--no-standardize-target", dest="standardize_target", action="store_false",
+    add("--image-size", type=positive_int, metavar="N", help="side of the resized square input (none: the preset's)")
+    add("--no-standardize-target", dest="standardize_target", switch=False,
         help="train on raw DQI values (target mean 0, std 1 in the model config) instead of standardised ones")
+    deprecated(parser, "--workers", "--loader-workers")
 
 
 def config_from_args(args: argparse.Namespace, **fixed) -> TrainConfig:
@@ -198,18 +218,35 @@ def config_from_args(args: argparse.Namespace, **fixed) -> TrainConfig:
     if getattr(args, "config_file", None):
         values.update(_read_yaml(args.config_file))
     names = {item.name for item in dataclasses.fields(TrainConfig)}
-    values.update({key: value for key, value in vars(args).items() if key in names})
+    flags = given(args) | {"labels", "out"}
+    values.update({key: value for key, value in vars(args).items() if key in names and key in flags})
     values.update(fixed)
     return TrainConfig.from_dict(values)
 
 
+# what a run folder holds (docs/training.md): removed by --restart before a run starts over
+RUN_FILES = ("last.pt", "best.pt", "summary.json", "metrics.csv", "split.csv", "config.yaml", "eval.json")
+
+
+def clear_run(out: str | os.PathLike) -> None:
+    """Remove what `dqi train` wrote to the run folder `out`, so a run there starts over (`--restart`).
+
+    Every rank calls it before the process group forms, so none can delete what another has begun to write.
+    """
+    for name in RUN_FILES:
+        (Path(out) / name).unlink(missing_ok=True)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_training_arguments(parser)
-    parser.add_argument("--out", required=True, default=argparse.SUPPRESS, help="run folder, e.g. runs/NAME")
-    parser.add_argument("--resume", action="store_true", default=argparse.SUPPRESS,
-                        help="continue the run in --out from its last.pt")
+    parser.add_argument("--out", metavar="DIR", required=True, help="run folder, e.g. runs/NAME; a rerun resumes it")
+    add_restart(parser, "remove the checkpoints and tables of the run in --out")
+    deprecated(parser, "--resume", "--restart", advice="a rerun resumes by default (--restart starts over)",
+               dest="resume", nargs=0, const=True, apply=lambda namespace, value: None)
 
 
 def run(args: argparse.Namespace) -> int:
-    train(config_from_args(args))
+    if args.restart:
+        clear_run(args.out)
+    train(config_from_args(args, resume=True))
     return 0
