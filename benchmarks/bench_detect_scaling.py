@@ -8,7 +8,7 @@ start (importing torch, loading the weights), which short runs do not amortise. 
 before timing (`ray.init` printed apart). On a machine with GPUs, `--device cuda` makes each Ray task
 ask for one.
 
-    python benchmarks/bench_detect_scaling.py [--frames 32] [--batch 4] [--no-ray] [--device cpu]
+    python benchmarks/bench_detect_scaling.py [--frames 32] [--batch-size 4] [--no-ray] [--device cpu]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from dqi.cli import main as dqi
 def run(root: Path, out: Path, args: argparse.Namespace, *extra: str) -> float:
     start = time.perf_counter()
     status = dqi(["detect", "--dataset", f"kitti:{root}", "--detector", "default", "--out", str(out),
-                  "--batch", str(args.batch), "--device", args.device, "--restart", *extra])
+                  "--batch-size", str(args.batch_size), "--device", args.device, "--restart", *extra])
     assert status == 0, status
     return time.perf_counter() - start
 
@@ -49,7 +49,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=32)
-    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-ray", action="store_true")
     args = parser.parse_args()
@@ -57,11 +57,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_detect_") as folder:
         work = Path(folder)
         root = work / "synth"
-        assert dqi(["synth", str(root), "--n", str(args.frames), "--seed", "0", "--size", "621x188",
+        assert dqi(["synth", "--out", str(root), "--n", str(args.frames), "--seed", "0", "--size", "621x188",
                     "--no-progress"]) == 0
         print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
               f"{torch.__version__} ({torch.get_num_threads()} threads), load average before "
-              f"{os.getloadavg()[0]:.1f}; {args.frames} frames 621x188, batch {args.batch}, device {args.device}")
+              f"{os.getloadavg()[0]:.1f}; {args.frames} frames 621x188, batch {args.batch_size}, device {args.device}")
         run(root, work / "warm.json", args)  # imports, weights, caches: not timed
         rows = [("local, 1 process", run(root, work / "one.json", args))]
         rows.append(("local, 2 workers", run(root, work / "two.json", args, "--workers", "2")))

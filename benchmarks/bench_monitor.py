@@ -59,7 +59,7 @@ def monitor(model: Path, video: Path, out: Path, *extra: str) -> dict:
     from dqi.cli import main
 
     with contextlib.redirect_stderr(io.StringIO()):
-        status = main(["monitor", str(model), str(video), "--out", str(out), *extra])
+        status = main(["monitor", "--run", str(model), str(video), "--out", str(out), *extra])
     if status != 0:
         raise SystemExit(f"dqi monitor exited with {status}")
     return json.loads(out.read_text().splitlines()[-1])
@@ -96,13 +96,13 @@ def main() -> int:
             from dqi.inference.runtime import Predictor
 
             config = Predictor(model).preprocess_config
-            monitor(model, video, folder / "warm.jsonl", "--max-frames", "3")  # onnxruntime warm-up
+            monitor(model, video, folder / "warm.jsonl", "--limit", "3")  # onnxruntime warm-up
             start = time.perf_counter()
-            every = monitor(model, video, folder / f"{preset}.jsonl", "--max-frames", str(args.slow_frames))
+            every = monitor(model, video, folder / f"{preset}.jsonl", "--limit", str(args.slow_frames))
             if every["fps"] >= FPS:  # fast enough to be worth the whole video
                 every = monitor(model, video, folder / f"{preset}.jsonl")
             frames = args.frames if every["fps"] >= FPS else 30
-            live = monitor(model, video, folder / f"{preset}_rt.jsonl", "--realtime", "--max-frames", str(frames))
+            live = monitor(model, video, folder / f"{preset}_rt.jsonl", "--realtime", "--limit", str(frames))
             seconds = time.perf_counter() - start
             latency = every["latency_ms"]
             rows.append({"preset": preset, "input": f"{config.image_size} px / {config.n_superpixels} sp",

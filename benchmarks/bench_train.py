@@ -9,7 +9,7 @@ For each preset (small, paper, official) it times, on synthetic 320x96 frames:
   runs in parallel and the rate approaches min(step, W x preprocess) when cores allow.
 Ratios are against `small`. A few steps per preset keep the script under ~2 minutes on 2 cores.
 
-    python benchmarks/bench_train.py [--batch 4] [--steps 2]
+    python benchmarks/bench_train.py [--batch-size 4] [--steps 2]
 """
 
 from __future__ import annotations
@@ -61,12 +61,12 @@ def bench(preset: str, batch: int, steps: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=2)
     args = parser.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__} "
-          f"({torch.get_num_threads()} threads), SLIC: {backend()}; batch {args.batch}, {args.steps} timed steps")
-    rows = [bench(preset, args.batch, args.steps) for preset in ("small", "paper", "official")]
+          f"({torch.get_num_threads()} threads), SLIC: {backend()}; batch {args.batch_size}, {args.steps} timed steps")
+    rows = [bench(preset, args.batch_size, args.steps) for preset in ("small", "paper", "official")]
     base = rows[0]
     print("| preset | params | input | segments | s/step | step img/s | preprocess img/s | sequential img/s "
           "| step vs small |")

@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = f"kitti:{world}"
     if not detections.is_file():
         timings.append(("detect", _cli(["detect", "--dataset", dataset, "--detector", args.detector, "--out",
-                                        str(detections), "--batch", "8"], log)))
+                                        str(detections), "--batch-size", "8", "--device", "cpu"], log)))
     if not labels.is_file():
         timings.append(("label", _cli(["label", "--dataset", dataset, "--detections", str(detections), "--out",
                                        str(labels), "--workers", str(args.workers), "--no-progress"], log)))
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise SystemExit(f"unknown --models {sorted(unknown)}; known: {', '.join(f for _, f, _, _ in MODELS)}")
     recipe = ["--epochs", str(args.epochs), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
-              "--lr-min", str(args.lr_min), "--seed", str(args.seed), "--workers", str(args.train_workers),
+              "--lr-min", str(args.lr_min), "--seed", str(args.seed), "--loader-workers", str(args.loader_workers),
               "--device", "cpu", "--image-size", str(args.image_size)]
     for _, folder, model, extra in MODELS:
         if folder not in wanted:
@@ -101,12 +101,10 @@ def run(args: argparse.Namespace) -> int:
                 config.parent.mkdir(exist_ok=True)
                 config.write_text(yaml.safe_dump({"overrides": overrides}), encoding="utf-8")
                 train += ["--config", str(config)]
-            if (run_dir / "last.pt").is_file():
-                train.append("--resume")
             timings.append((f"train {folder}", _cli(train, log)))
         if not (run_dir / "eval.json").is_file():
-            timings.append((f"eval {folder}", _cli(["eval", str(run_dir), "--labels", str(labels), "--workers", "0",
-                                                    "--device", "cpu"], log)))
+            timings.append((f"eval {folder}", _cli(["eval", "--run", str(run_dir), "--labels", str(labels),
+                                                    "--loader-workers", "0", "--device", "cpu"], log)))
     with open(out / "timings.csv", "a", encoding="utf-8") as handle:
         for name, seconds in timings:
             handle.write(f"{name},{seconds:.1f}\n")
@@ -165,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=96, help="input side of every model (a multiple of 32)")
     parser.add_argument("--paper-superpixels", type=int, default=500)
     parser.add_argument("--workers", type=int, default=2, help="processes for synth and labelling")
-    parser.add_argument("--train-workers", type=int, default=1, help="DataLoader workers of training")
+    parser.add_argument("--loader-workers", type=int, default=1, help="DataLoader workers of training")
     parser.add_argument("--models", default="", help="comma list of run folders (default: all)")
     parser.add_argument("--data-only", action="store_true", help="stop after the labels")
     parser.add_argument("--table-only", action="store_true", help="print the table of the finished runs")

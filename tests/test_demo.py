@@ -2,15 +2,17 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 
 import pandas as pd
 import pytest
 
-from dqi.cli import main
+from dqi.cli import build_parser, main
 from dqi.detectors.default_model import DEFAULT_WEIGHTS
 
 TINY = ["--scenes", "12", "--size", "160x64", "--epochs", "1", "--batch-size", "4", "--image-size", "64",
-        "--artifact-frames", "2", "--artifacts", "fog,darken", "--levels", "0,1", "--workers", "1"]
+        "--artifact-frames", "2", "--artifacts", "fog,darken", "--levels", "0,1", "--workers", "1",
+        "--loader-workers", "1"]
 
 
 def test_demo_stops_at_once_when_the_detector_weights_are_missing(tmp_path, capsys):
@@ -59,6 +61,14 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     commands = (out / "commands.txt").read_text().splitlines()
     assert [c.split()[1] for c in commands] == ["synth", "detect", "label", "train", "eval", "train", "eval",
                                                 "stats", "validate", "show", "artifacts", "report"]
+    # every line replays its step by hand: it parses under today's grammar, with no old spelling
+    for line in commands:
+        words = shlex.split(line)
+        args = build_parser(words[1]).parse_args(words[1:])
+        assert words[0] == "dqi" and args._run is not None
+    assert "deprecated" not in capsys.readouterr().err
+    train = build_parser("train").parse_args(shlex.split(commands[3])[1:])
+    assert (train.model, train.preset, train.epochs, train.image_size) == ("spanet", "small", 1, 64)
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
     assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 11

@@ -107,14 +107,18 @@ def command_line(name: str, options: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run `dqi ARGV...`; returns the exit status (2 for a bad flag, after argparse printed the usage)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv[0] if argv and not argv[0].startswith("-") else None
-    if command in COMMANDS:
-        parser = command_parser(command)
-        args = parser.parse_args(argv[1:])
-    else:
-        parser = build_parser()
-        args = parser.parse_args(argv)
+    try:
+        if command in COMMANDS:
+            parser = command_parser(command)
+            args = parser.parse_args(argv[1:])
+        else:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse's: --help, or a bad flag with the usage printed
+        return exit_.code if isinstance(exit_.code, int) else 2
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 0 if command is None else 2

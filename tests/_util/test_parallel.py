@@ -76,7 +76,7 @@ def test_ray_gives_the_same_rows_as_local_and_resumes_the_same_journal(ray_clust
     root, results, _ = write_dataset(tmp_path / "kitti", n=8)
     local = label_dataset(f"kitti:{root}", results, tmp_path / "local.parquet", workers=2, progress=False)
     out = tmp_path / "ray.parquet"
-    partial_run = label_dataset(f"kitti:{root}", results, out, workers=1, progress=False, limit=3)  # local ...
+    partial_run = label_dataset(f"kitti:{root}", results, out, workers=1, progress=False, stop_after=3)  # local ...
     assert not partial_run.complete
     status = main(["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--out", str(out),
                    "--backend", "ray", "--workers", "2", "--block-size", "2", "--no-progress"])  # ... then Ray

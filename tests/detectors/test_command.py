@@ -21,7 +21,8 @@ def tiny(tmp_path_factory):
     import torch
 
     root = tmp_path_factory.mktemp("detect")
-    assert main(["synth", str(root / "kitti"), "--n", "5", "--seed", "3", "--size", "192x64", "--no-progress"]) == 0
+    assert main(["synth", "--out", str(root / "kitti"), "--n", "5", "--seed", "3", "--size", "192x64", "--workers", "1",
+                 "--no-progress"]) == 0
     torch.manual_seed(0)
     config = DefaultDetectorConfig(classes=("car", "pedestrian"), width=192, height=64, head_convs=1)
     weights = root / "tiny.pt"
@@ -37,7 +38,7 @@ def test_detect_writes_coco_and_resumes(tiny, tmp_path):
     root, weights = tiny
     out = tmp_path / "dets.json"
     args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}", "--out", str(out),
-            "--batch", "2", "--score-threshold", "0"]
+            "--batch-size", "2", "--score-threshold", "0"]
     assert main(args) == 0
     first = _coco(out)
     image_ids = {entry["image_id"] for entry in first}
@@ -83,8 +84,8 @@ def test_detect_skips_and_reports_a_corrupt_image(tiny, tmp_path):
     shutil.copytree(root / "kitti", kitti)
     (kitti / "image_2" / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
     out = tmp_path / "kitti_dets"
-    args = ["detect", "--dataset", f"kitti:{kitti}", "--detector", f"default:{weights}", "--out", str(out),
-            "--format", "kitti", "--score-threshold", "0"]
+    args = ["detect", "--dataset", f"kitti:{kitti}", "--detector", f"default:{weights}", "--kitti-out", str(out),
+            "--score-threshold", "0"]
     assert main(args) == 1
     with open(tmp_path / "kitti_dets.errors.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
@@ -97,7 +98,7 @@ def test_detect_skips_and_reports_a_corrupt_image(tiny, tmp_path):
 def test_detect_workers_and_ray_write_what_one_process_writes(tiny, tmp_path, ray_cluster):
     """2 local processes, and Ray finishing a journal the local backend began, give the same output file."""
     root, weights = tiny
-    args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}", "--batch", "2",
+    args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}", "--batch-size", "2",
             "--score-threshold", "0"]
     from dqi._util.parallel import torch_threads
 
@@ -139,17 +140,15 @@ def test_detect_block_retried_after_its_ray_worker_is_killed(tiny, tmp_path, ray
         np.testing.assert_allclose(got["scores"], want["scores"], atol=1e-5)
 
 
-def test_detect_backend_flags_are_checked(tiny, tmp_path):
+def test_detect_backend_flags_are_checked(tiny, tmp_path, capsys):
     root, weights = tiny
     args = ["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}",
             "--out", str(tmp_path / "d.json")]
-    with pytest.raises(ConfigError, match="--workers must be at least 1"):
-        from dqi.detectors.command import add_arguments, run
-
-        parser = __import__("argparse").ArgumentParser()
-        add_arguments(parser)
-        run(parser.parse_args([*args[1:], "--workers", "0"]))
+    assert main([*args, "--workers", "0"]) == 2
+    assert "--workers: must be at least 1" in capsys.readouterr().err
     assert main([*args, "--ray-address", "auto"]) == 2  # --ray-address without --backend ray
+    assert main(["detect", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"default:{weights}"]) == 2
+    assert "--out FILE" in capsys.readouterr().err  # neither output given
 
 
 def _canonical(boxes):
@@ -232,8 +231,8 @@ def test_default_detector_finds_large_unoccluded_cars(tmp_path):
     from dqi.detectors.base import read_image
     from dqi.detectors.evaluation import box_iou
 
-    assert main(["synth", str(tmp_path / "fresh"), "--n", "8", "--seed", "4242", "--size", "621x188",
-                 "--no-progress"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "fresh"), "--n", "8", "--seed", "4242", "--size", "621x188",
+                 "--workers", "1", "--no-progress"]) == 0
     dataset = open_dataset(f"kitti:{tmp_path / 'fresh'}")
     detector = create_detector("default")
     found = total = 0

@@ -44,7 +44,7 @@ def test_single_image(setup, tmp_path):
     root, run = setup
     image = root / "images" / "frame_004.png"
     out = tmp_path / "one.csv"
-    assert main(["predict", str(run), str(image), "--out", str(out)]) == 0
+    assert main(["predict", "--run", str(run), str(image), "--out", str(out)]) == 0
     table = pd.read_csv(out)
     assert list(table.columns) == ["source", "frame", "timestamp", "dqi"]
     assert table["source"].tolist() == [str(image)] and table["frame"].tolist() == [0]
@@ -62,7 +62,7 @@ def test_folder_with_unreadable_file_goes_on(setup, tmp_path, capsys):
     (folder / "02b.png").write_bytes(b"\x89PNG truncated")
     (folder / "notes.txt").write_text("not an image, not listed")
     out = tmp_path / "folder.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2"]) == 1
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "2"]) == 1
     assert "02b.png frame 0: not a readable image" in capsys.readouterr().err
     table = pd.read_csv(out)
     assert table["source"].tolist() == [str(folder / f"{i:02d}.png") for i in range(5)]
@@ -73,8 +73,8 @@ def test_glob_and_batch_size_do_not_change_results(setup, tmp_path):
     root, run = setup
     pattern = str(root / "images" / "frame_00*.png")
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
-    assert main(["predict", str(run), pattern, "--out", str(a), "--batch", "3"]) == 0
-    assert main(["predict", str(run), pattern, "--out", str(b), "--batch", "16"]) == 0
+    assert main(["predict", "--run", str(run), pattern, "--out", str(a), "--batch-size", "3"]) == 0
+    assert main(["predict", "--run", str(run), pattern, "--out", str(b), "--batch-size", "16"]) == 0
     table_a, table_b = pd.read_csv(a), pd.read_csv(b)
     assert len(table_a) == 10 and table_a["source"].is_monotonic_increasing
     np.testing.assert_allclose(table_a["dqi"], table_b["dqi"], atol=1e-4)
@@ -98,7 +98,7 @@ def test_video(setup, tmp_path):
     capture.release()
     assert len(decoded) == 6
     out = tmp_path / "video.csv"
-    assert main(["predict", str(run), str(video), "--out", str(out), "--batch", "4"]) == 0
+    assert main(["predict", "--run", str(run), str(video), "--out", str(out), "--batch-size", "4"]) == 0
     table = pd.read_csv(out)
     assert table["frame"].tolist() == list(range(6))
     np.testing.assert_allclose(table["timestamp"], np.arange(6) / 10.0, atol=1e-6)
@@ -114,7 +114,8 @@ def test_onnx_model_predicts_without_torch(setup, tmp_path):
     image = root / "images" / "frame_001.png"
     out = tmp_path / "onnx.csv"
     code = ("import sys; from dqi.cli import main; "
-            f"status = main(['predict', {str(tmp_path / 'model.onnx')!r}, {str(image)!r}, '--out', {str(out)!r}]); "
+            f"status = main(['predict', '--run', {str(tmp_path / 'model.onnx')!r}, {str(image)!r}, "
+            f"'--out', {str(out)!r}]); "
             "assert 'torch' not in sys.modules, 'torch was imported'; sys.exit(status)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
@@ -123,11 +124,11 @@ def test_onnx_model_predicts_without_torch(setup, tmp_path):
 
 def test_missing_input_and_model(setup, tmp_path, capsys):
     _, run = setup
-    assert main(["predict", str(run), str(tmp_path / "nothing.png"), "--out", str(tmp_path / "x.csv")]) == 2
+    assert main(["predict", "--run", str(run), str(tmp_path / "nothing.png"), "--out", str(tmp_path / "x.csv")]) == 2
     assert "input not found" in capsys.readouterr().err
-    assert main(["predict", str(tmp_path / "norun"), str(tmp_path), "--out", str(tmp_path / "x.csv")]) == 2
+    assert main(["predict", "--run", str(tmp_path / "norun"), str(tmp_path), "--out", str(tmp_path / "x.csv")]) == 2
     assert "not found" in capsys.readouterr().err
-    assert main(["predict", str(run), str(tmp_path / "*.nomatch"), "--out", str(tmp_path / "x.csv")]) == 2
+    assert main(["predict", "--run", str(run), str(tmp_path / "*.nomatch"), "--out", str(tmp_path / "x.csv")]) == 2
     assert "matches no image" in capsys.readouterr().err
 
 
@@ -172,7 +173,7 @@ def test_workers_give_the_same_bytes_and_report_unreadable_images(setup, onnx_mo
     run = onnx_model
     folder = write_frames(setup, tmp_path / "frames")
     one = tmp_path / "one.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(one), "--batch", "3"]) == 1
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(one), "--batch-size", "3"]) == 1
     assert "03b.png frame 0: not a readable image" in capsys.readouterr().err
     two = tmp_path / "two.csv"
     written, failed = predict_to_csv(run, str(folder), two, batch=3, workers=2, block_size=2, progress=False)
@@ -192,9 +193,10 @@ def test_interrupted_run_resumes_only_the_missing_frames(setup, tmp_path):
     _, run = setup
     folder = write_frames(setup, tmp_path / "frames", corrupt=None)
     want = tmp_path / "want.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(want), "--batch", "2"]) == 0
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(want), "--batch-size", "2"]) == 0
     out = tmp_path / "out.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2", "--block-size", "4"]) == 0
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "2",
+                 "--block-size", "4"]) == 0
     assert out.read_bytes() == want.read_bytes()
     lines = journal_lines(out)
     assert len(lines) == 1 + 7
@@ -204,7 +206,8 @@ def test_interrupted_run_resumes_only_the_missing_frames(setup, tmp_path):
     tampered = (kept[1]["source"], kept[1]["frame"])
     journal_path(out).write_text("\n".join([lines[0], *map(json.dumps, kept), lines[6][:20]]))
     out.unlink()
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2", "--workers", "2"]) == 0
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "2",
+                 "--workers", "2"]) == 0
     after = journal_lines(out)
     assert after[:6] == [lines[0], *map(json.dumps, kept)] and len(after) == 6 + 2, "only frames 5 and 6 again"
     got, expected = pd.read_csv(out), pd.read_csv(want)
@@ -242,16 +245,16 @@ def test_changed_settings_are_refused_until_restart(setup, tmp_path, capsys):
     _, run = setup
     folder = write_frames(setup, tmp_path / "frames", n=3, corrupt=None)
     out = tmp_path / "out.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "2"]) == 0
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "2"]) == 0
     before = out.read_bytes()
     capsys.readouterr()
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "3"]) == 2
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "3"]) == 2
     err = capsys.readouterr().err
     assert f"{journal_path(out)} was written with other settings (batch: [2] now [3])" in err and "--restart" in err
-    assert main(["predict", str(run / "last.pt"), str(folder), "--out", str(out), "--batch", "2"]) == 2
+    assert main(["predict", "--run", str(run / "last.pt"), str(folder), "--out", str(out), "--batch-size", "2"]) == 2
     assert "other settings (model" in capsys.readouterr().err
     assert out.read_bytes() == before  # a refused run leaves the CSV alone
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--batch", "3", "--restart"]) == 0
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "3", "--restart"]) == 0
     header = json.loads(journal_lines(out)[0])
     assert header["batch"] == 3 and len(journal_lines(out)) == 1 + 3
     assert header["model_file"]["sha256"] == hashlib.sha256((run / "best.pt").read_bytes()).hexdigest()
@@ -261,16 +264,16 @@ def test_malformed_journal_line_names_the_line(setup, tmp_path, capsys):
     _, run = setup
     folder = write_frames(setup, tmp_path / "frames", n=3, corrupt=None)
     out = tmp_path / "out.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(out)]) == 0
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out)]) == 0
     lines = journal_lines(out)
     journal_path(out).write_text("\n".join([lines[0], lines[1], '{"source": 3}', lines[2]]) + "\n")
     capsys.readouterr()
-    assert main(["predict", str(run), str(folder), "--out", str(out)]) == 2
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert f"{journal_path(out)}:3: malformed journal line" in err and "--restart" in err
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--ray-address", "auto"]) == 2
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--ray-address", "auto"]) == 2
     assert "--ray-address needs --backend ray" in capsys.readouterr().err
-    assert main(["predict", str(run), str(folder), "--out", str(out), "--block-size", "0"]) == 2
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--block-size", "0"]) == 2
 
 
 # `ray_cluster` (tests/conftest.py): a local Ray of 2 CPUs, skipped where Ray is absent
@@ -279,21 +282,22 @@ def test_ray_gives_the_same_bytes_for_images_and_a_resumed_video(setup, onnx_mod
     run = onnx_model
     folder = write_frames(setup, tmp_path / "frames")
     local, remote = tmp_path / "local.csv", tmp_path / "ray.csv"
-    assert main(["predict", str(run), str(folder), "--out", str(local), "--batch", "3"]) == 1
-    assert main(["predict", str(run), str(folder), "--out", str(remote), "--batch", "3",
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(local), "--batch-size", "3"]) == 1
+    assert main(["predict", "--run", str(run), str(folder), "--out", str(remote), "--batch-size", "3",
                  "--backend", "ray", "--workers", "2", "--block-size", "1"]) == 1
     assert remote.read_bytes() == local.read_bytes()
 
     video = write_video(setup, tmp_path / "drive.avi", n=6)
     local, remote = tmp_path / "video_local.csv", tmp_path / "video_ray.csv"
-    assert main(["predict", str(run), str(video), "--out", str(local), "--batch", "2"]) == 0
-    assert main(["predict", str(run), str(video), "--out", str(remote), "--batch", "2", "--backend", "ray"]) == 0
+    assert main(["predict", "--run", str(run), str(video), "--out", str(local), "--batch-size", "2"]) == 0
+    assert main(["predict", "--run", str(run), str(video), "--out", str(remote), "--batch-size", "2",
+                 "--backend", "ray"]) == 0
     assert remote.read_bytes() == local.read_bytes()
     lines = journal_lines(remote)
     journal_path(remote).write_text("\n".join(lines[:4]) + "\n")  # frames 0-2 kept: 3-5 to do
     remote.unlink()
-    assert main(["predict", str(run), str(video), "--out", str(remote), "--batch", "2", "--backend", "ray",
-                 "--block-size", "2"]) == 0
+    assert main(["predict", "--run", str(run), str(video), "--out", str(remote), "--batch-size", "2",
+                 "--backend", "ray", "--block-size", "2"]) == 0
     assert remote.read_bytes() == local.read_bytes()
     # only the missing frames were scored; Ray's blocks finish in any order
     assert sorted(json.loads(line)["frame"] for line in journal_lines(remote)[4:]) == [3, 4, 5]

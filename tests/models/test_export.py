@@ -112,7 +112,7 @@ def test_export_command_on_a_run_directory(tmp_path, capsys):
     model = create_model("spanet", preset="small", **TINY)
     save_checkpoint(tmp_path / "run" / "best.pt", model, epoch=1)
     out = tmp_path / "model.onnx"
-    assert main(["export", str(tmp_path / "run"), "--out", str(out)]) == 0
+    assert main(["export", "--run", str(tmp_path / "run"), "--out", str(out)]) == 0
     assert out.is_file() and "max |diff|" in capsys.readouterr().out
-    assert main(["export", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    assert main(["export", "--run", str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "best.pt" in capsys.readouterr().err

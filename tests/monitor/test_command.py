@@ -2,7 +2,7 @@
 
 The chain is the one a user runs: synthetic scenes at several darkness levels -> DQI labels ->
 `dqi.training.train` (a tiny SPA-NET) -> `dqi.models.export` (ONNX) -> `dqi predict` on held-out frames ->
-`dqi operating-points` (threshold) -> `dqi monitor model.onnx drive.avi --operating-point ...`,
+`dqi operating-points` (threshold) -> `dqi monitor --run model.onnx drive.avi --operating-point ...`,
 the monitor in a subprocess that checks torch is never imported.
 
 Target: the DQI of eq. 1 computed on the scenes with the ground-truth boxes as the detections
@@ -115,21 +115,22 @@ def world(tmp_path_factory):
     model, _ = load_model(run)
     onnx_path = export_onnx(model.eval(), root / "model.onnx")["path"]
     predictions = root / "held_out_preds.csv"
-    assert main(["predict", onnx_path, str(root / "held_out"), "--out", str(predictions)]) == 0
-    assert main(["operating-points", str(held_out), "--pred", str(predictions), "--bad", "attr_darkness>=0.9",
-                 "--out", str(root / "op"), "--target-far", "0.05"]) == 0
+    assert main(["predict", "--run", onnx_path, str(root / "held_out"), "--out", str(predictions)]) == 0
+    assert main(["operating-points", "--labels", str(held_out), "--predictions", str(predictions),
+                 "--bad", "attr_darkness>=0.9", "--out", str(root / "op"), "--target-far", "0.05"]) == 0
     video, level = write_drive(root / "drive.avi")
     return {"root": root, "run": run, "onnx": Path(onnx_path), "op": root / "op" / "operating_point.json",
             "video": video, "level": level, "held_out": held_out}
 
 
 def _monitor(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    """`dqi monitor ...` in a fresh interpreter that fails if torch was imported."""
+    """`dqi monitor --run MODEL ...` (`args`: MODEL, then the rest) in a fresh interpreter that fails if torch
+    was imported."""
     code = ("import sys\nfrom dqi.cli import main\nrc = main(sys.argv[1:])\n"
             "assert 'torch' not in sys.modules, 'torch was imported'\nsys.exit(rc)")
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    result = subprocess.run([sys.executable, "-c", code, "monitor", *args], cwd=cwd, capture_output=True, env=env,
-                            timeout=120)
+    result = subprocess.run([sys.executable, "-c", code, "monitor", "--run", *args], cwd=cwd, capture_output=True,
+                            env=env, timeout=120)
     # decoded by hand: text mode would turn the live line's carriage returns into newlines
     return subprocess.CompletedProcess(result.args, result.returncode, result.stdout.decode(), result.stderr.decode())
 
@@ -179,9 +180,9 @@ def test_alarm_covers_the_dark_stretch_and_not_the_clear_ones(world):
 
 def test_run_folder_gives_the_same_scores_as_its_onnx_export(world):
     root = world["root"]
-    assert main(["monitor", str(world["run"]), str(world["video"]), "--max-frames", "5",
+    assert main(["monitor", "--run", str(world["run"]), str(world["video"]), "--limit", "5",
                  "--out", str(root / "torch.jsonl")]) == 0
-    assert main(["monitor", str(world["onnx"]), str(world["video"]), "--max-frames", "5",
+    assert main(["monitor", "--run", str(world["onnx"]), str(world["video"]), "--limit", "5",
                  "--out", str(root / "onnx.jsonl")]) == 0
     torch_raw = [r["raw"] for r in _records(root / "torch.jsonl") if r["type"] == "frame"]
     onnx_raw = [r["raw"] for r in _records(root / "onnx.jsonl") if r["type"] == "frame"]
@@ -298,7 +299,7 @@ def test_folder_of_frames_with_its_own_frame_rate(world, tmp_path):
         assert ok
         cv2.imwrite(str(folder / f"f{i}.png"), image)  # f2 before f10: natural order
     out = tmp_path / "folder.jsonl"
-    assert main(["monitor", str(world["onnx"]), str(folder), "--fps", "5", "--out", str(out)]) == 0
+    assert main(["monitor", "--run", str(world["onnx"]), str(folder), "--fps", "5", "--out", str(out)]) == 0
     frames = [r for r in _records(out) if r["type"] == "frame"]
     np.testing.assert_allclose([r["timestamp"] for r in frames], np.arange(12) / 5.0)
     from dqi.inference.runtime import Predictor
@@ -313,8 +314,9 @@ def test_ctrl_c_keeps_the_records_and_a_summary(world, tmp_path):
 
     out = tmp_path / "interrupted.jsonl"
     code = "import sys\nfrom dqi.cli import main\nsys.exit(main(sys.argv[1:]))"
-    process = subprocess.Popen([sys.executable, "-c", code, "monitor", str(world["onnx"]), str(world["video"]),
-                                "--realtime", "--fps", "10", "--out", str(out)], stderr=subprocess.PIPE,
+    process = subprocess.Popen([sys.executable, "-c", code, "monitor", "--run", str(world["onnx"]),
+                                str(world["video"]), "--realtime", "--fps", "10", "--out", str(out)],
+                               stderr=subprocess.PIPE,
                                env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
     deadline = time.monotonic() + 30
     while (not out.exists() or out.read_text().count("\n") < 5) and time.monotonic() < deadline:
@@ -333,10 +335,10 @@ def test_ctrl_c_keeps_the_records_and_a_summary(world, tmp_path):
 def test_bad_operating_point_file(world, tmp_path, capsys, content, message):
     path = tmp_path / "op.json"
     path.write_text(content)
-    assert main(["monitor", str(world["onnx"]), str(world["video"]), "--operating-point", str(path)]) == 2
+    assert main(["monitor", "--run", str(world["onnx"]), str(world["video"]), "--operating-point", str(path)]) == 2
     assert f"{path}: {message}" in capsys.readouterr().err
 
 
 def test_bad_settings_are_one_line(world, capsys):
-    assert main(["monitor", str(world["onnx"]), str(world["video"]), "--ema", "1.5"]) == 2
+    assert main(["monitor", "--run", str(world["onnx"]), str(world["video"]), "--ema", "1.5"]) == 2
     assert "bad monitor setting: ema must be in (0, 1]" in capsys.readouterr().err

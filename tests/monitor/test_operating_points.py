@@ -109,8 +109,8 @@ def _write_inputs(root: Path, n: int = 60, seed: int = 0) -> tuple[Path, Path, n
 def test_cli_end_to_end(tmp_path, capsys):
     labels, preds, f1, pred = _write_inputs(tmp_path)
     out = tmp_path / "op"
-    assert main(["operating-points", str(labels), "--pred", str(preds), "--bad", "f1<0.4", "--out", str(out),
-                 "--target-far", "0.1"]) == 0
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
+                 "--out", str(out), "--target-far", "0.1"]) == 0
     summary = json.loads((out / "operating_point.json").read_text())
     bad = f1 < 0.4
     assert summary["auroc"] == pytest.approx(roc_auc_score(bad, -pred), abs=1e-9)
@@ -132,14 +132,14 @@ def test_cli_joins_by_stem_when_the_dataset_moved_and_by_frame_id(tmp_path):
     moved = pd.read_csv(preds)
     moved["source"] = moved["source"].str.replace(str(tmp_path), "/elsewhere", regex=False)
     moved.to_csv(tmp_path / "moved.csv", index=False)
-    assert main(["operating-points", str(labels), "--pred", str(tmp_path / "moved.csv"), "--bad", "f1<0.4",
-                 "--out", str(tmp_path / "a")]) == 0
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(tmp_path / "moved.csv"),
+                 "--bad", "f1<0.4", "--out", str(tmp_path / "a")]) == 0
     a = json.loads((tmp_path / "a" / "operating_point.json").read_text())
     assert a["join"] == "file name stem = frame_id" and a["n_joined"] == 60
     by_id = moved.assign(frame_id=moved["source"].map(lambda p: Path(p).stem)).drop(columns="source")
     by_id.to_csv(tmp_path / "ids.csv", index=False)
-    assert main(["operating-points", str(labels), "--pred", str(tmp_path / "ids.csv"), "--bad", "f1<0.4",
-                 "--out", str(tmp_path / "b")]) == 0
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(tmp_path / "ids.csv"),
+                 "--bad", "f1<0.4", "--out", str(tmp_path / "b")]) == 0
     b = json.loads((tmp_path / "b" / "operating_point.json").read_text())
     assert b["join"] == "frame_id" and b["auroc"] == pytest.approx(a["auroc"])
 
@@ -154,14 +154,16 @@ def test_cli_bad_input_is_one_clear_message(tmp_path, capsys):
         (["--bad", "f1<0.5", "--target-far", "2"], "target-far"),
     ]
     for extra, message in cases:
-        assert main(["operating-points", str(labels), "--pred", str(preds), "--out", out, *extra]) == 2
+        assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds),
+                     "--out", out, *extra]) == 2
         assert message in capsys.readouterr().err
     lines = preds.read_text().splitlines()
     lines[3] = lines[3].rsplit(",", 1)[0] + ",nan"
     broken = tmp_path / "broken.csv"
     broken.write_text("\n".join(lines) + "\n")
-    assert main(["operating-points", str(labels), "--pred", str(broken), "--bad", "f1<0.5", "--out", out]) == 2
-    assert f"{broken}:4" in capsys.readouterr().err
-    assert main(["operating-points", str(tmp_path / "none.parquet"), "--pred", str(preds), "--bad", "f1<0.5",
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(broken), "--bad", "f1<0.5",
                  "--out", out]) == 2
+    assert f"{broken}:4" in capsys.readouterr().err
+    assert main(["operating-points", "--labels", str(tmp_path / "none.parquet"), "--predictions", str(preds),
+                 "--bad", "f1<0.5", "--out", out]) == 2
     assert "label file not found" in capsys.readouterr().err

@@ -94,7 +94,7 @@ def test_resume_after_a_limit_computes_only_the_rest(kitti, tmp_path):
     out = tmp_path / "labels.parquet"
     # once through the installed command in a subprocess: stops after 2 frames, output not written
     command = [sys.executable, "-m", "dqi.cli", "label", "--dataset", f"kitti:{root}", "--detections", str(results),
-               "--out", str(out), "--workers", "1", "--limit", "2", "--block-size", "1"]
+               "--out", str(out), "--workers", "1", "--stop-after", "2", "--block-size", "1"]
     first = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert first.returncode == 0, first.stderr
     assert "run again to finish" in first.stderr
@@ -154,15 +154,15 @@ def test_failed_frames_are_listed_and_the_others_go_on(kitti, tmp_path):
     assert len(pd.read_parquet(out)) == 6
 
 
-def test_other_settings_refuse_to_mix_unless_overwrite(kitti, tmp_path, capsys):
+def test_other_settings_refuse_to_mix_unless_restart(kitti, tmp_path, capsys):
     root, results, _ = kitti
     out = tmp_path / "labels.parquet"
-    label_dataset(f"kitti:{root}", results, out, workers=1, progress=False, limit=3)
+    label_dataset(f"kitti:{root}", results, out, workers=1, progress=False, stop_after=3)
     args = ["label", "--dataset", f"kitti:{root}", "--detections", str(results), "--out", str(out), "--workers", "1",
             "--no-progress", "--iou", "0.7"]
     assert main(args) == 2
     assert "other settings" in capsys.readouterr().err
-    assert main([*args, "--overwrite"]) == 0
+    assert main([*args, "--restart"]) == 0
     assert pd.read_parquet(out)["settings_hash"].nunique() == 1
     assert main(args[:-2] + ["--class-agnostic"]) == 2  # now the finished output refuses
     assert "other settings" in capsys.readouterr().err

@@ -125,7 +125,7 @@ def test_stats_bad_input(label_file, tmp_path):
     (tmp_path / "corrupt.parquet").write_bytes(b"PAR1 not really")
     with pytest.raises(DataError, match="corrupt.parquet: cannot read label file"):
         run_stats([tmp_path / "corrupt.parquet"], tmp_path / "out")
-    assert main(["stats", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["stats", "--labels", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "o")]) == 2
 
 
 def test_validate_matches_scipy(label_file, tmp_path):
@@ -168,11 +168,11 @@ def test_show_draws_highest_lowest_and_random(label_file, tmp_path):
 
 
 def test_study_commands_run_from_the_cli(label_file, tmp_path, capsys):
-    assert main(["stats", str(label_file), "--out", str(tmp_path / "stats"), "--by", "timeofday"]) == 0
+    assert main(["stats", "--labels", str(label_file), "--out", str(tmp_path / "stats"), "--by", "timeofday"]) == 0
     assert "night" in capsys.readouterr().out
-    assert main(["validate", str(label_file), "--out", str(tmp_path / "validate"), "--against", "f1"]) == 0
+    assert main(["validate", "--labels", str(label_file), "--out", str(tmp_path / "validate"), "--against", "f1"]) == 0
     assert "srcc" in capsys.readouterr().out
-    assert main(["show", str(label_file), "--out", str(tmp_path / "show"), "--n", "2"]) == 0
+    assert main(["show", "--labels", str(label_file), "--out", str(tmp_path / "show"), "--n", "2"]) == 0
     assert (tmp_path / "show" / "random.png").is_file()
 
 
@@ -320,13 +320,13 @@ def test_artifacts_command(world, tmp_path, capsys):
     root, _ = world
     out = tmp_path / "cli"
     code = main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
-                 "--artifact", "brighten,speed", "--levels", "0,1", "--out", str(out), "--limit", "2"])
+                 "--artifacts", "brighten,speed", "--levels", "0,1", "--out", str(out), "--limit", "2"])
     assert code == 0
     text = capsys.readouterr().out
     assert "brighten" in text and "speed" in text
     assert len(pd.read_csv(out / "frames.csv")) == 2 * 2 * 2
     assert main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
-                 "--artifact", "fgo", "--out", str(tmp_path / "x")]) == 2
+                 "--artifacts", "fgo", "--out", str(tmp_path / "x")]) == 2
     assert "did you mean fog" in capsys.readouterr().err
 
 
@@ -334,7 +334,7 @@ def test_artifacts_with_workers_and_ray_write_the_same_tables(world, tmp_path, r
     """2 local processes, and Ray resuming a journal the local backend began, give byte-identical tables."""
     root, _ = world
     args = ["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
-            "--artifact", "fog,darken", "--levels", "0,0.5,1", "--limit", "3", "--batch-size", "2"]
+            "--artifacts", "fog,darken", "--levels", "0,0.5,1", "--limit", "3", "--batch-size", "2"]
     tables = ("frames.csv", "levels.csv", "summary.csv")
     assert main([*args, "--out", str(tmp_path / "one")]) == 0
     want = {name: (tmp_path / "one" / name).read_bytes() for name in tables}

@@ -202,14 +202,15 @@ def test_the_kitti_reader_reads_the_output_unchanged(world):
 
 def test_cli_writes_the_dataset_and_rejects_bad_flags(tmp_path, capsys):
     out = tmp_path / "cli"
-    assert main(["synth", str(out), "--n", "2", "--size", "160x48", "--seed", "1", "--no-progress"]) == 0
+    assert main(["synth", "--out", str(out), "--n", "2", "--size", "160x48", "--seed", "1", "--workers", "1",
+                 "--no-progress"]) == 0
     assert sorted(p.name for p in (out / "image_2").iterdir()) == ["000000.png", "000001.png"]
     assert cv2.imread(str(out / "image_2" / "000001.png")).shape == (48, 160, 3)
     assert "2 scenes" in capsys.readouterr().out
-    assert main(["synth", str(out), "--n", "2", "--size", "160by48"]) == 2
+    assert main(["synth", "--out", str(out), "--n", "2", "--size", "160by48"]) == 2
     assert "WIDTHxHEIGHT" in capsys.readouterr().err
-    assert main(["synth", str(tmp_path / "neg"), "--n", "-1"]) == 2
-    assert main(["synth", str(tmp_path / "tiny"), "--n", "1", "--size", "8x8"]) == 2
+    assert main(["synth", "--out", str(tmp_path / "neg"), "--n", "-1"]) == 2
+    assert main(["synth", "--out", str(tmp_path / "tiny"), "--n", "1", "--size", "8x8"]) == 2
 
 
 def test_objects_never_overlap_on_the_ground():

@@ -19,7 +19,7 @@ def test_ablation_tables_and_resume(tmp_path, capsys):
     overrides = tmp_path / "tiny.yaml"
     overrides.write_text("overrides: " + json.dumps(TINY) + "\n")
     argv = ["ablate", "--labels", str(labels), "--out", str(out), "--preset", "small", "--config", str(overrides),
-            "--epochs", "1", "--batch-size", "4", "--lr", "3e-3", "--workers", "0", "--image-size", "32",
+            "--epochs", "1", "--batch-size", "4", "--lr", "3e-3", "--loader-workers", "0", "--image-size", "32",
             "--superpixels", "0,6", "--position-encoding", "on,off", "--n-superpixels", "6"]
     assert main(argv) == 0
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["sp0_poson", "sp6_posoff", "sp6_poson"]
@@ -54,6 +54,12 @@ def test_ablation_tables_and_resume(tmp_path, capsys):
     assert main(argv) == 0
     assert capsys.readouterr().out.count("finished, skipped") == 4  # Table 5's "on" row is looked up again
     assert stamps == {run: (out / run / "last.pt").stat().st_mtime_ns for run in configs}
+    # --restart trains the runs it is asked for again, and only those.
+    only_sp0 = [*argv[:argv.index("--superpixels")], "--superpixels", "0", "--position-encoding", "", "--restart"]
+    assert main(only_sp0) == 0
+    after = {run: (out / run / "last.pt").stat().st_mtime_ns for run in configs}
+    assert after["sp0_poson"] != stamps["sp0_poson"]
+    assert {k: after[k] for k in ("sp6_poson", "sp6_posoff")} == {k: stamps[k] for k in ("sp6_poson", "sp6_posoff")}
 
 
 def test_bad_lists_are_rejected(tmp_path, capsys):

@@ -80,7 +80,7 @@ def test_run_folder_contents(trained_run, toy_labels):
 
 
 def test_eval_command_matches_best_epoch(trained_run, toy_labels, capsys):
-    assert main(["eval", str(trained_run), "--labels", str(toy_labels)]) == 0
+    assert main(["eval", "--run", str(trained_run), "--labels", str(toy_labels)]) == 0
     printed = capsys.readouterr().out
     assert "| | R2 | SRCC | PLCC | KRCC | RMSE |" in printed and "| spanet (small) |" in printed
     result = json.loads((trained_run / "eval.json").read_text())
@@ -90,7 +90,8 @@ def test_eval_command_matches_best_epoch(trained_run, toy_labels, capsys):
     for name in METRIC_NAMES:  # the same checkpoint on the same frames: the same numbers
         assert result["metrics"][name] == pytest.approx(best[f"val_{name}"], abs=1e-5)
     out = trained_run.parent / "all.json"
-    assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--split", "all", "--out", str(out)]) == 0
+    assert main(["eval", "--run", str(trained_run), "--labels", str(toy_labels), "--split", "all",
+                 "--out", str(out)]) == 0
     assert json.loads(out.read_text())["n"] == 40
 
 
@@ -173,14 +174,16 @@ def test_cli_config_file_and_errors(toy_labels, tmp_path, capsys):
     assert main([*args, "--lr", "2e-3"]) == 0
     saved = torch.load(out / "last.pt", weights_only=True)["train_config"]
     assert saved["lr"] == 2e-3 and saved["batch_size"] == 8 and saved["n_superpixels"] == 4  # flag > YAML > default
-    assert main(args) == 2  # the run exists and --resume was not given
-    assert "--resume" in capsys.readouterr().err
-    assert main([*args, "--resume", "--lr", "5e-3"]) == 2  # a resume must not change the recipe
+    assert main(args) == 2  # a rerun resumes, and the YAML's rate is not the run's
+    assert "lr 0.002 -> 0.001" in capsys.readouterr().err
+    assert main([*args, "--lr", "5e-3"]) == 2  # a resume must not change the recipe
     assert "lr 0.002 -> 0.005" in capsys.readouterr().err
-    assert main([*args, "--resume", "--lr", "2e-3", "--workers", "1"]) == 0  # finished: nothing to do
+    assert main([*args, "--lr", "2e-3", "--loader-workers", "1"]) == 0  # finished: nothing to do
     (out / "last.pt").write_bytes(b"truncated")
-    assert main([*args, "--resume", "--lr", "2e-3"]) == 2
+    assert main([*args, "--lr", "2e-3"]) == 2
     assert "last.pt: not a readable checkpoint" in capsys.readouterr().err
+    assert main([*args, "--lr", "5e-3", "--restart"]) == 0  # starts over: other settings are welcome
+    assert torch.load(out / "last.pt", weights_only=True)["train_config"]["lr"] == 5e-3
     (tmp_path / "bad.yaml").write_text("epochs: 1\nlearning_rate: 0.1\n")
     assert main(["train", "--labels", str(toy_labels), "--out", str(tmp_path / "r2"),
                  "--config", str(tmp_path / "bad.yaml")]) == 2

@@ -42,9 +42,9 @@ class Parser(argparse.ArgumentParser):
         self.strict = strict
 
     def parse_known_args(self, args=None, namespace=None):
-        # A required flag that a deprecated positional may fill is checked here, after both had their chance.
+        # A required flag that an old spelling may fill is checked here, after both had their chance.
         relaxed = self._relaxed = [action for action in self._actions
-                                   if getattr(action, "legacy_positional", False) and action.required]
+                                   if getattr(action, "has_old_spelling", False) and action.required]
         for action in relaxed:
             action.required = False
         try:
@@ -53,6 +53,11 @@ class Parser(argparse.ArgumentParser):
             for action in relaxed:
                 action.required = True
             self._relaxed = []
+        positional = vars(namespace).pop("_from_positional", {})
+        twice = [dest for dest, value in positional.items() if getattr(namespace, dest) != value]
+        if twice:
+            flag = next(a for a in self._actions if a.dest == twice[0] and a.option_strings).option_strings[0]
+            self.error(f"give {flag} once, not also as a positional argument")
         missing = [action for action in relaxed if getattr(namespace, action.dest, None) in (None, [])]
         if missing:
             self.error("the following arguments are required: " + ", ".join(a.option_strings[0] for a in missing))
@@ -131,6 +136,8 @@ def deprecated(parser: argparse.ArgumentParser, old: str, new: str, *, advice: s
     copied from `new` (nargs=0 for a switch); `advice` replaces the warning's "use NEW".
     """
     target = parser._option_string_actions.get(new)
+    if target is not None:
+        target.has_old_spelling = True  # `Parser` checks `required` after the alias had its chance
     copied = {} if target is None else {"dest": target.dest, "type": target.type, "nargs": target.nargs,
                                         "const": target.const, "choices": target.choices, "metavar": target.metavar}
     copied.update(kwargs)
@@ -151,6 +158,8 @@ class _LegacyPositional(argparse.Action):
             parser.error(f"give {self.flag.option_strings[0]} once, not also as a positional argument")
         _warn(parser, f"a positional {self.flag.metavar}", f"use {self.flag.option_strings[0]} {self.flag.metavar}")
         setattr(namespace, self.flag.dest, values)
+        # the flag given after the positional would overwrite it: `Parser` compares the two at the end
+        namespace._from_positional = {**getattr(namespace, "_from_positional", {}), self.flag.dest: values}
 
 
 def legacy_positional(parser: argparse.ArgumentParser, flag: str, *, nargs: str = "?") -> None:
@@ -160,7 +169,7 @@ def legacy_positional(parser: argparse.ArgumentParser, flag: str, *, nargs: str 
     are more positional values than the required ones take.
     """
     action = parser._option_string_actions[flag]
-    action.legacy_positional = True  # `Parser` checks `required` after the positional had its chance
+    action.has_old_spelling = True  # `Parser` checks `required` after the positional had its chance
     parser.add_argument(f"legacy_{action.dest}", nargs=nargs, action=_LegacyPositional, flag=action)
 
 
