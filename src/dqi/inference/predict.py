@@ -14,8 +14,8 @@ Scale-out and resume: the frames go through `dqi._util.parallel.map_blocks` (in 
 `<out>.journal.jsonl` (first line: the settings; then one JSON line per frame or failure, flushed to
 disk), so a rerun with the same settings scores only the frames not in it. The CSV is written at the
 end, in input order, and is the same byte for byte whatever the backend, workers, block size or
-interruptions: frames go to the network in fixed batches of consecutive frames of the
-input, `--batch-size` (a frame's score depends, in the last float digits, on the batch it was computed in).
+interruptions: frames go to the network in fixed batches of `--batch-size` consecutive frames of the
+input (a frame's score depends, in the last float digits, on the batch it was computed in).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`dqi show labels.parquet --out DIR`: frames with their saliency map, boxes and DQI (paper Fig. 9-11).
+"""`dqi show --labels FILE --out DIR`: frames with their saliency map, boxes and DQI (paper Fig. 9-11).
 
 Writes `highest.png`, `lowest.png` and `random.png` (n frames each, one row per frame: the image
 with its detections, and its fine-grained saliency map) and `selection.csv` naming the frames.

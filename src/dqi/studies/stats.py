@@ -1,4 +1,4 @@
-"""`dqi stats labels.parquet [...] --out DIR`: DQI distribution per dataset and attribute (paper Fig. 12-14).
+"""`dqi stats --labels FILE [...] --out DIR`: DQI distribution per dataset and attribute (paper Fig. 12-14).
 
 Writes `summary.csv` (one row per group: n, mean, std, min, median, max of DQI and the mean of
 its two terms), `hist_datasets.png`, and per attribute column (`attr_timeofday`, `attr_weather`,

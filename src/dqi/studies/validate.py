@@ -1,4 +1,4 @@
-"""`dqi validate labels.parquet --out DIR`: does DQI track the frame's real detection accuracy?
+"""`dqi validate --labels FILE --out DIR`: does DQI track the frame's real detection accuracy?
 
 The paper never checked this. For DQI and each of its two terms, the SRCC, PLCC and KRCC (with
 p-values) against the per-frame F1, recall, precision and AP@0.5 of the label file, over the
