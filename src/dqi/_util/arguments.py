@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 __all__ = ["GivenAction", "HelpFormatter", "Parser", "add_batch_size", "add_dataset", "add_device", "add_labels",
            "add_limit", "add_loader_workers", "add_out", "add_restart", "add_run", "add_workers", "deprecated", "given",
-           "legacy_positional", "non_negative_int", "option_strings", "positive_int", "workers_count"]
+           "legacy_positional", "non_negative_int", "positive_int", "workers_count"]
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -256,8 +256,3 @@ def _int(text: str) -> int:
         return int(text)
     except (TypeError, ValueError):
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-
-
-def option_strings(parser: argparse.ArgumentParser) -> Sequence[str]:
-    """The visible option strings of `parser` (hidden aliases left out)."""
-    return [s for a in parser._actions if a.help is not argparse.SUPPRESS for s in a.option_strings]
