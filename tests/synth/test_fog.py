@@ -108,7 +108,8 @@ def _ids_of(params):
 
 def test_synth_command_writes_foggy_scenes_and_records_the_choice(tmp_path, capsys):
     out = tmp_path / "fog"
-    assert main(["synth", str(out), "--n", "3", "--size", "160x64", "--weather", "clear,foggy", "--no-progress"]) == 0
+    assert main(["synth", "--out", str(out), "--n", "3", "--size", "160x64", "--weather", "clear,foggy",
+                 "--no-progress"]) == 0
     with open(out / "attributes.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert {row["weather"] for row in rows} <= {"clear", "foggy"} and "fog_visibility" in rows[0]

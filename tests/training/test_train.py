@@ -85,14 +85,16 @@ def test_run_folder_contents(trained_run, toy_labels):
 
 def test_eval_command_reports_test_frames_and_matches_the_best_epoch_on_val(trained_run, toy_labels, capsys, tmp_path):
     predictions = tmp_path / "test_preds.csv"
-    assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--predictions", str(predictions)]) == 0
+    assert main(["eval", "--run", str(trained_run), "--labels", str(toy_labels),
+                 "--predictions", str(predictions)]) == 0
     printed = capsys.readouterr().out
     assert "| | R2 | SRCC | PLCC | KRCC | RMSE |" in printed and "| spanet (small) |" in printed
     result = json.loads((trained_run / "eval.json").read_text())
     assert result["split"] == "test" and result["n"] == 10 and result["model"] == "spanet" and "note" not in result
     assert pd.read_csv(predictions, dtype={"frame_id": str})["frame_id"].tolist() == list(TOY_SPLIT.test)
     out = trained_run.parent / "val.json"
-    assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--split", "val", "--out", str(out)]) == 0
+    assert main(["eval", "--run", str(trained_run), "--labels", str(toy_labels), "--split", "val",
+                 "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     metrics = pd.read_csv(trained_run / "metrics.csv")
     best = metrics.loc[metrics["val_srcc"].idxmax()]
@@ -100,7 +102,8 @@ def test_eval_command_reports_test_frames_and_matches_the_best_epoch_on_val(trai
     for name in METRIC_NAMES:  # the same checkpoint on the same frames: the same numbers
         assert result["metrics"][name] == pytest.approx(best[f"val_{name}"], abs=1e-5)
     out = trained_run.parent / "all.json"
-    assert main(["eval", str(trained_run), "--labels", str(toy_labels), "--split", "all", "--out", str(out)]) == 0
+    assert main(["eval", "--run", str(trained_run), "--labels", str(toy_labels), "--split", "all",
+                 "--out", str(out)]) == 0
     assert json.loads(out.read_text())["n"] == 40
 
 
@@ -111,11 +114,11 @@ def test_eval_reads_a_run_with_a_two_way_split(trained_run, toy_labels, capsys, 
     shutil.copy(trained_run / "best.pt", old / "best.pt")
     split = pd.read_csv(trained_run / "split.csv", dtype=str)
     split[split["split"] != "test"].to_csv(old / "split.csv", index=False)
-    assert main(["eval", str(old), "--labels", str(toy_labels)]) == 0
+    assert main(["eval", "--run", str(old), "--labels", str(toy_labels)]) == 0
     assert "has no test frames (a two-way train/val split)" in capsys.readouterr().err
     result = json.loads((old / "eval.json").read_text())
     assert result["split"] == "val" and result["n"] == 11 and "two-way" in result["note"]
-    assert main(["eval", str(old), "--labels", str(toy_labels), "--split", "test"]) == 2
+    assert main(["eval", "--run", str(old), "--labels", str(toy_labels), "--split", "test"]) == 2
     assert "split.csv: no test frames" in capsys.readouterr().err
 
 
@@ -232,14 +235,16 @@ def test_cli_config_file_and_errors(toy_labels, tmp_path, capsys):
     assert main([*args, "--lr", "2e-3"]) == 0
     saved = torch.load(out / "last.pt", weights_only=True)["train_config"]
     assert saved["lr"] == 2e-3 and saved["batch_size"] == 8 and saved["n_superpixels"] == 4  # flag > YAML > default
-    assert main(args) == 2  # the run exists and --resume was not given
-    assert "--resume" in capsys.readouterr().err
-    assert main([*args, "--resume", "--lr", "5e-3"]) == 2  # a resume must not change the recipe
+    assert main(args) == 2  # a rerun resumes, and the YAML's rate is not the run's
+    assert "lr 0.002 -> 0.001" in capsys.readouterr().err
+    assert main([*args, "--lr", "5e-3"]) == 2  # a resume must not change the recipe
     assert "lr 0.002 -> 0.005" in capsys.readouterr().err
-    assert main([*args, "--resume", "--lr", "2e-3", "--workers", "1"]) == 0  # finished: nothing to do
+    assert main([*args, "--lr", "2e-3", "--loader-workers", "1"]) == 0  # finished: nothing to do
     (out / "last.pt").write_bytes(b"truncated")
-    assert main([*args, "--resume", "--lr", "2e-3"]) == 2
+    assert main([*args, "--lr", "2e-3"]) == 2
     assert "last.pt: not a readable checkpoint" in capsys.readouterr().err
+    assert main([*args, "--lr", "5e-3", "--restart"]) == 0  # starts over: other settings are welcome
+    assert torch.load(out / "last.pt", weights_only=True)["train_config"]["lr"] == 5e-3
     (tmp_path / "bad.yaml").write_text("epochs: 1\nlearning_rate: 0.1\n")
     assert main(["train", "--labels", str(toy_labels), "--out", str(tmp_path / "r2"),
                  "--config", str(tmp_path / "bad.yaml")]) == 2

@@ -193,7 +193,7 @@ def add_kitti_difficulty_argument(parser) -> None:
                         help="match by KITTI's 2D evaluation at this level: objects below its height or beyond its "
                              "occlusion/truncation, and Person_sitting, are neither found nor missed; car and van "
                              "detections on each other's objects are neither TP nor FP (kitti: datasets only; "
-                             "default: every object counts, as the paper's DQI)")
+                             "none: every object counts, as the paper's DQI)")
 
 
 # ------------------------------------------------------------------------------------------- matching

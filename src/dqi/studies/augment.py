@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.arguments import add_dataset, add_out, add_restart
 from dqi.errors import ConfigError, DataError
 
 __all__ = ["AugmentSettings", "augment_dataset", "draw", "parse_levels", "ground_truth_lines"]
@@ -238,16 +239,17 @@ def _attributes_csv(records: Sequence[dict], source_names: Sequence[str]) -> str
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, metavar="SPEC", help="source dataset (any reader's spec)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (KITTI layout)")
+    add_dataset(parser)
+    add_out(parser, "DIR", "output folder (KITTI layout); a rerun resumes")
     parser.add_argument("--artifacts", required=True, metavar="NAMES",
                         help="comma-separated artifacts to draw from, e.g. fog,darken,brighten,noise")
     parser.add_argument("--levels", default="0:1", metavar="LOW:HIGH", help="coefficient range of a degraded frame")
-    parser.add_argument("--fraction", type=float, default=0.5, help="probability that a frame is degraded")
-    parser.add_argument("--seed", type=int, default=0, help="the draws depend on (seed, frame id, copy) only")
+    parser.add_argument("--fraction", type=float, metavar="X", default=0.5, help="probability that a frame is degraded")
+    parser.add_argument("--seed", type=int, metavar="N", default=0,
+                        help="the draws depend on (seed, frame id, copy) only")
     parser.add_argument("--copies", type=int, default=1, metavar="N", help="output frames per source frame")
     parser.add_argument("--class-map", metavar="FILE", help="YAML class map for the source reader")
-    parser.add_argument("--restart", action="store_true", help="discard a previous run's output in --out")
+    add_restart(parser, "discard a previous run's output in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
