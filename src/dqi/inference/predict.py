@@ -172,9 +172,13 @@ class _Task:
     image: np.ndarray | None = None
 
 
-def _score_block(model, block: list[list[_Task]]) -> list[dict]:
-    """Journal records of a block: each inner list is one network batch (its unreadable images left out)."""
+def _score_block(model, block: list[list[_Task]], detector=None) -> list[dict]:
+    """Journal records of a block: each inner list is one network batch (its unreadable images left out).
+
+    `detector`: a `dqi.detectors.DetectorRecipe` whose boxes feed a closed-form model's detection features.
+    """
     predictor = per_process(model) if isinstance(model, PredictorRecipe) else model
+    detect = per_process(detector) if detector is not None else None
     records: list[dict] = []
     for batch in block:
         good, images = [], []
@@ -189,7 +193,9 @@ def _score_block(model, block: list[list[_Task]]) -> list[dict]:
             good.append(task)
             images.append(image)
         if good:
-            scores = np.asarray(predictor.predict(images), np.float64).reshape(-1)
+            boxes = detect.detect(images) if detect is not None else None
+            scores = np.asarray(predictor.predict(images, detections=boxes) if boxes is not None
+                                else predictor.predict(images), np.float64).reshape(-1)
             records.extend({"source": task.source, "frame": task.frame,
                             "timestamp": None if math.isnan(task.timestamp) else task.timestamp,
                             "dqi": float(score)} for task, score in zip(good, scores, strict=True))
@@ -271,15 +277,19 @@ def _batches(sources: list[tuple[str, str]], batch: int, done, failures: list[Fr
         on_skip(len(group))
 
 
-def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, int], dict]) -> int:
-    """The CSV of the scored frames in input order (source order, then frame), atomically; rows written."""
+def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, int], dict],
+               column: str = "dqi") -> int:
+    """The CSV of the scored frames in input order (source order, then frame), atomically; rows written.
+
+    `column`: the name of the score column, the target the model learned (`dqi` by default).
+    """
     frames: dict[str, list[int]] = {}
     for source, frame in done:
         frames.setdefault(source, []).append(frame)
     rows = 0
     with atomic_path(out) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["source", "frame", "timestamp", "dqi"])
+        writer.writerow(["source", "frame", "timestamp", column])
         for _, source in sources:
             for frame in sorted(frames.get(source, ())):
                 record = done[(source, frame)]
@@ -292,7 +302,7 @@ def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, 
 def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
                    progress: bool = True, backend: str = "local", workers: int | None = None,
                    block_size: int = 8, ray_address: str | None = None,
-                   restart: bool = False) -> tuple[int, list[FrameItem]]:
+                   restart: bool = False, detector: str | None = None) -> tuple[int, list[FrameItem]]:
     """Score every frame of `input_spec` into the CSV `out`, resuming from `<out>.journal.jsonl`.
 
     Args:
@@ -303,6 +313,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
             (the default) scores in this process. A block holds `block_size` frames rounded up to whole
             batches.
         restart: delete the journal of an earlier run first.
+        detector: a detector spec run on every frame, for a model whose features need its boxes
+            (closed-form `online-dqi`, `confidence`); the CSV's score column is named by the model's target.
 
     Returns:
         (rows in the CSV, the frames this run could not read).
@@ -315,6 +327,15 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         raise ConfigError(f"block_size must be >= 1, got {block_size}")
     if isinstance(predictor, str | os.PathLike):
         predictor = open_predictor(predictor)
+    detector_recipe = None
+    if getattr(predictor, "needs_detections", False):
+        if detector is None:
+            raise ConfigError(f"{getattr(predictor, 'model_name', 'the model')} needs the detector's boxes of every "
+                              f"frame (features {', '.join(predictor.features)}): pass --detector SPEC")
+        from dqi.detectors import DetectorRecipe, resolve_device
+
+        detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"))
+        per_process(detector_recipe)  # a bad spec fails here, before any work
     sources = _expand(input_spec)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -336,6 +357,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
     else:  # an in-process predictor without a file: named by its type, resumed on trust
         header = {"dqi_predict_journal": JOURNAL_VERSION, "model": f"{type(predictor).__module__}."
                   f"{type(predictor).__qualname__}", "model_file": None, "input": str(input_spec), "batch": batch}
+    if detector_recipe is not None:  # only then: older journals stay valid
+        header["detector"] = detector
 
     journal_file = journal_path(out)
     if restart:
@@ -355,7 +378,7 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
             tqdm(total=_count_frames(sources), unit="frame", desc="predict", disable=not progress,
                  dynamic_ncols=True) as bar:
         groups = _batches(sources, batch, done, video_failures, bar.update)
-        fn = partial(_score_block, model)
+        fn = partial(_score_block, model, detector=detector_recipe)
         for results in map_blocks(fn, groups, backend=backend, workers=workers, block_size=-(-block_size // batch),
                                   ray_address=ray_address, initializer=limit_threads):
             records: list[dict] = []
@@ -375,7 +398,7 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         while video_failures:
             report(records, video_failures.pop(0))
         journal.append(handle, records)
-    written = _write_csv(out, sources, done)
+    written = _write_csv(out, sources, done, column=getattr(predictor, "target", "dqi"))
     return written, failed
 
 
@@ -388,6 +411,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_batch_size(parser, 16, "frames per network call; a block holds whole batches")
     add_backend_arguments(parser, workers_help="processes; auto: 1 (this process, whose model uses every core), "
                                                "with --backend ray every CPU of the cluster")
+    parser.add_argument("--detector", metavar="SPEC",
+                        help="run this detector on every frame: closed-form models whose features need its boxes "
+                             "(online-dqi, confidence)")
     add_restart(parser)
     deprecated(parser, "--batch", "--batch-size")
 
@@ -397,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
-                                     ray_address=args.ray_address, restart=args.restart)
+                                     ray_address=args.ray_address, restart=args.restart, detector=args.detector)
     if written == 0:
         raise DataError(f"no frame of {args.input} could be read ({len(failed)} tried)")
     print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped" if failed else ""))

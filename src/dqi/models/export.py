@@ -63,7 +63,7 @@ def sample_batch(config: PreprocessConfig, batch: int = 2) -> dict[str, np.ndarr
 
 
 def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int = 17,
-                check: bool = True) -> dict:
+                check: bool = True, target: str = "dqi") -> dict:
     """Write `model` (a dqi model in eval mode) as ONNX with its metadata; returns a summary.
 
     Args:
@@ -72,6 +72,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
         quantize: dynamic int8 quantisation of the weights (onnxruntime.quantization).
         opset: ONNX opset.
         check: run onnxruntime and torch on two sample images and report the largest difference.
+        target: the label column the model learned (metadata `dqi.target`; the output is still named "dqi").
 
     Returns:
         {"path", "inputs", "max_abs_diff" (None without check), "quantized"}.
@@ -130,6 +131,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             # repr: the shortest string that reads back as the same float
             "dqi.target_mean": repr(float(getattr(config, "target_mean", 0.0))),
             "dqi.target_std": repr(float(getattr(config, "target_std", 1.0))),
+            "dqi.target": target,
         }
         del proto.metadata_props[:]
         for key, value in metadata.items():
@@ -158,15 +160,50 @@ def add_arguments(parser) -> None:
     parser.add_argument("--opset", type=int, metavar="N", default=17, help="ONNX opset")
 
 
+def export_linear(run_dir: str | Path, path: str | Path, *, opset: int = 17) -> dict:
+    """The ONNX graph of a closed-form run (`dqi.inference.linear`), torch-free; returns a summary.
+
+    Its metadata name the online features (`dqi.features`) and say what they are (`dqi.feature_definitions`:
+    e.g. "exact saliency term S of eq. 1 ..."), so the runtime computes them before the graph.
+    """
+    import onnxruntime as ort
+
+    from dqi.inference.features import FEATURES
+    from dqi.inference.linear import load_linear, to_onnx
+
+    model = load_linear(run_dir)
+    metadata = {"dqi.features": json.dumps(list(model.features)), "dqi.model_name": model.name, "dqi.preset": "",
+                "dqi.definition_version": dqi.DQI_DEFINITION_VERSION, "dqi.version": dqi.__version__,
+                "dqi.inputs": json.dumps(["features"]), "dqi.target": model.target,
+                "dqi.feature_definitions": json.dumps({name: FEATURES[name] for name in model.features})}
+    data = to_onnx(model, metadata, opset=opset)
+    sample = np.random.default_rng(0).uniform(0, 100, (4, len(model.features))).astype(np.float32)
+    session = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    diff = float(np.abs(session.run(["dqi"], {"features": sample})[0] - model.predict(sample)).max())
+    with atomic_path(path) as temp:
+        Path(temp).write_bytes(data)
+    return {"path": str(path), "inputs": ["features"], "max_abs_diff": diff, "quantized": False}
+
+
 def run(args) -> int:
-    from dqi.models.checkpoint import load_model
+    from dqi.inference.linear import LINEAR_FILE
 
     if not str(args.out).endswith(".onnx"):
         raise ConfigError(f"--out must name a .onnx file, got {args.out}")
+    if (Path(args.run) / LINEAR_FILE).is_file():
+        if args.quantize:
+            raise ConfigError("--quantize is for networks; a closed-form model is a few numbers")
+        summary = export_linear(args.run, args.out, opset=args.opset)
+        print(f"wrote {summary['path']} (closed-form model; onnxruntime vs numpy max |diff| "
+              f"{summary['max_abs_diff']:.2e})")
+        return 0
+    from dqi.models.checkpoint import load_model
+
     model, checkpoint = load_model(args.run)
     if not hasattr(model, "config"):
         raise DataError("checkpoint model has no config", args.run)
-    summary = export_onnx(model, args.out, quantize=args.quantize, opset=args.opset)
+    target = (checkpoint.get("train_config") or {}).get("target", "dqi")
+    summary = export_onnx(model, args.out, quantize=args.quantize, opset=args.opset, target=target)
     print(f"wrote {summary['path']} (model {model.config.name}, preset {model.config.preset}, "
           f"inputs {', '.join(summary['inputs'])}{', int8' if args.quantize else ''}); "
           f"onnxruntime vs torch max |diff| on two sample images: {summary['max_abs_diff']:.2e}")

@@ -75,3 +75,26 @@ def read_labels(paths: str | os.PathLike | Sequence[str | os.PathLike],
         raise ConfigError("no label files given")
     return tables[0] if len(tables) == 1 else pd.concat(tables, ignore_index=True)
 
+
+
+def target_values(table, column: str, where: str | os.PathLike = ""):
+    """(N,) float64 of a numeric label column used as a learning target (`dqi`, `f1`, `object_term`, ...).
+
+    Raises:
+        DataError: no such column, or a frame whose value is missing or not finite (named): a predictor
+            cannot learn a target some frames lack (`dqi label --mode all` leaves `f1` empty, say).
+    """
+    import numpy as np
+    import pandas as pd
+
+    if column not in table.columns:
+        numeric = [c for c in table.columns if pd.api.types.is_numeric_dtype(table[c]) and c != "frame_id"]
+        raise DataError(f"the label file has no column {column!r} to learn; numeric columns: "
+                        f"{', '.join(map(str, numeric))}", where)
+    values = pd.to_numeric(table[column], errors="coerce").to_numpy(np.float64)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{int(bad.sum())} frames have no finite {column}, the first {table['frame_id'].iloc[first]!r}",
+                        where)
+    return values

@@ -52,6 +52,11 @@ class TrainConfig:
             config (`target_mean`, `target_std`: the network's output is de-standardised with them, so
             predictions are DQI units) and compute the loss on standardised values, the Huber delta
             becoming `huber_delta / target_std`. Off: mean 0, std 1, the loss in DQI units.
+        target: the label column to learn (`dqi`; or any numeric column: `object_term`, `f1`, `recall`,
+            `precision`, `ap50`, ...); it travels in the checkpoint, the ONNX metadata and predict's CSV.
+        detections, dataset: the detector's output on the labelled frames (a `dqi detect` file) and the
+            dataset spec it is keyed by: the closed-form models `online-dqi` and `confidence` need them
+            (`dqi.training.closed_form`).
     """
 
     labels: str = ""
@@ -83,6 +88,9 @@ class TrainConfig:
     overrides: dict = field(default_factory=dict)
     init_output_bias: bool = True
     standardize_target: bool = True
+    target: str = "dqi"
+    detections: str | None = None
+    dataset: str | None = None
 
     def __post_init__(self) -> None:
         # Python callers and flags reach here without a file; YAML values were checked with theirs already.

@@ -19,6 +19,7 @@ from dqi._util.files import write_csv
 from dqi._util.images import read_rgb
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess
+from dqi.quality.labels import target_values
 
 __all__ = ["REQUIRED_COLUMNS", "DQIDataset", "SPLITS", "read_split", "write_split"]
 
@@ -32,12 +33,13 @@ class DQIDataset(torch.utils.data.Dataset):
         labels: table with at least `frame_id`, `image_path`, `dqi` (see `dqi.quality.labels.read_labels`).
         config: the model's preprocessing settings.
         frame_ids: the frames to serve, in this order (a split); all frames when None.
+        target: the label column served as "target" (`dqi` by default; `dqi.quality.labels.target_values`).
 
     Items are dicts of tensors: the keys of `preprocess` ("pixels" (C, S, S), "sp_*"), plus
     "target" (float32 scalar DQI) and "index" (int64 position in this dataset).
     """
 
-    def __init__(self, labels: pd.DataFrame, config: PreprocessConfig, frame_ids=None) -> None:
+    def __init__(self, labels: pd.DataFrame, config: PreprocessConfig, frame_ids=None, target: str = "dqi") -> None:
         if frame_ids is not None:
             by_id = labels.set_index("frame_id", drop=False)
             frame_ids = [str(frame_id) for frame_id in frame_ids]
@@ -48,7 +50,8 @@ class DQIDataset(torch.utils.data.Dataset):
             labels = by_id.loc[frame_ids].reset_index(drop=True)
         self.frame_ids: list[str] = labels["frame_id"].astype(str).tolist()
         self.image_paths: list[str] = labels["image_path"].astype(str).tolist()
-        self.targets = labels["dqi"].to_numpy(np.float32)
+        self.target = target
+        self.targets = target_values(labels, target).astype(np.float32)
         self.config = config
 
     def __len__(self) -> int:

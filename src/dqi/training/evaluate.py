@@ -87,14 +87,15 @@ def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split
         frame_ids = parts[split]
     model, ckpt = load_model(run_dir / f"{checkpoint}.pt")
     table = read_labels(labels, required=dqi_data.REQUIRED_COLUMNS)
-    dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids)
+    target = (ckpt.get("train_config") or {}).get("target", "dqi")
+    dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids, target=target)
     pred = predict_dataset(model, dataset, batch_size=batch_size, workers=workers, device=resolve_device(device))
     if predictions is not None:
-        write_csv(predictions, pd.DataFrame({"frame_id": dataset.frame_ids, "dqi": dataset.targets, "pred": pred}))
+        write_csv(predictions, pd.DataFrame({"frame_id": dataset.frame_ids, target: dataset.targets, "pred": pred}))
     result = {"run": str(run_dir), "checkpoint": checkpoint, "epoch": int(ckpt.get("epoch", 0)),
               "model": ckpt["model_name"], "preset": getattr(model.config, "preset", None),
               "parameters": sum(p.numel() for p in model.parameters()), "split": split, "n": len(dataset),
-              "labels": str(labels), "metrics": evaluate(pred, dataset.targets)}
+              "labels": str(labels), "target": target, "metrics": evaluate(pred, dataset.targets)}
     if note:
         result["note"] = note
     return result
@@ -106,7 +107,17 @@ def write_eval(run_dir: str | os.PathLike, labels: str | os.PathLike, out: str |
 
     Written atomically and last: `dqi demo` takes eval.json for "done".
     """
-    result = evaluate_run(run_dir, labels, **options)
+    from dqi.inference.linear import LINEAR_FILE
+
+    if (Path(run_dir) / LINEAR_FILE).is_file():
+        from dqi.training.closed_form import evaluate_closed_form
+
+        keep = ("split", "predictions", "detections", "dataset")
+        result = evaluate_closed_form(run_dir, labels, **{k: v for k, v in options.items() if k in keep})
+    else:
+        options.pop("detections", None)
+        options.pop("dataset", None)
+        result = evaluate_run(run_dir, labels, **options)
     out = Path(out) if out else Path(run_dir) / "eval.json"
     write_atomic(out, json.dumps(result, indent=2))
     return result, out
@@ -122,6 +133,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", choices=["best", "last"], default="best", help="which checkpoint to score")
     add_out(parser, "FILE", "JSON output (default: RUN/eval.json)", required=False)
     parser.add_argument("--predictions", metavar="FILE", help="also write per-frame predictions (CSV)")
+    parser.add_argument("--detections", metavar="PATH",
+                        help="closed-form runs: the detector's output on these labels' frames (none: the run's)")
+    parser.add_argument("--dataset", metavar="SPEC", help="closed-form runs: the dataset --detections is keyed by")
     add_batch_size(parser, 16)
     add_loader_workers(parser, 0)
     add_device(parser)
@@ -132,7 +146,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     result, out = write_eval(args.run, args.labels, args.out, split=args.split, checkpoint=args.checkpoint,
                              batch_size=args.batch_size, workers=args.loader_workers, device=args.device,
-                             predictions=args.predictions)
+                             predictions=args.predictions, detections=args.detections, dataset=args.dataset)
     if "note" in result:
         print(f"note: {result['note']}", file=sys.stderr)
     label = result["model"] + (f" ({result['preset']})" if result["preset"] else "")

@@ -46,7 +46,16 @@ __all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "targe
 
 
 def train(config: TrainConfig) -> Path:
-    """Train one run (see `TrainConfig`); returns the run folder. Works alone and under torchrun."""
+    """Train one run (see `TrainConfig`); returns the run folder. Works alone and under torchrun.
+
+    A closed-form model (`dqi.training.closed_form`: saliency, online-dqi, confidence) is fitted instead.
+    """
+    from dqi.inference.linear import CLOSED_FORM
+
+    if config.model in CLOSED_FORM:
+        from dqi.training.closed_form import fit_closed_form
+
+        return fit_closed_form(config)
     with Trainer(config) as trainer:
         return trainer.run()
 
@@ -64,7 +73,13 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
         parser.add_argument(flag, dest=dest, action=GivenAction, default=getattr(defaults, dest, None), **kwargs)
 
     add_labels(parser)
-    add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres")
+    add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres; or a closed-form "
+                                        "model (no network): saliency, online-dqi, confidence")
+    add("--target", metavar="COLUMN",
+        help="label column to learn: dqi, or object_term, f1, recall, precision, ap50, ...")
+    add("--detections", metavar="PATH", help="the detector's output on the labelled frames (`dqi detect`): needed by "
+                                             "online-dqi and confidence")
+    add("--dataset", metavar="SPEC", help="the dataset the --detections file is keyed by (a COCO results file)")
     add("--preset", metavar="NAME", help="paper, official or small for spanet/vit (none: paper); baselines have none")
     add("--epochs", type=positive_int, metavar="N", help="epochs")
     add("--batch-size", type=positive_int, metavar="N", help="global batch (split over the ranks under torchrun)")
@@ -110,7 +125,8 @@ def config_from_args(args: argparse.Namespace, **fixed) -> TrainConfig:
 
 
 # what a run folder holds (docs/training.md): removed by --restart before a run starts over
-RUN_FILES = ("last.pt", "best.pt", "summary.json", "metrics.csv", "split.csv", "config.yaml", "eval.json")
+RUN_FILES = ("last.pt", "best.pt", "summary.json", "metrics.csv", "split.csv", "config.yaml", "eval.json",
+             "linear.json", "features.csv")
 
 
 def clear_run(out: str | os.PathLike) -> None:

@@ -25,7 +25,7 @@ from torch import nn
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES, evaluate
-from dqi.quality.labels import read_labels
+from dqi.quality.labels import read_labels, target_values
 from dqi.training import data as dqi_data
 from dqi.training.config import TrainConfig
 from dqi.training.distributed import Distributed, resolve_device
@@ -36,7 +36,7 @@ __all__ = ["Trainer"]
 # Keys of a train config that may change between a run and its resume without changing its result.
 _RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
 # What a run saved before a train config field existed did: its value when comparing a resume.
-_BEFORE_THE_FIELD = {"test_fraction": 0.0}
+_BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None}
 
 
 def _output_layer(model: nn.Module) -> nn.Linear | None:
@@ -149,7 +149,8 @@ class Trainer:
             raise ConfigError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
         self.labels = read_labels(config.labels, required=dqi_data.REQUIRED_COLUMNS)
         self.split = self._split()
-        train_targets = self.labels.set_index("frame_id").loc[self.split["train"], "dqi"].to_numpy(np.float64)
+        by_id = self.labels.set_index("frame_id", drop=False)
+        train_targets = target_values(by_id.loc[self.split["train"]], config.target, config.labels)
         overrides = config.model_overrides()
         if config.standardize_target:
             overrides = {**target_scale(train_targets), **overrides}  # explicit overrides win
@@ -163,8 +164,8 @@ class Trainer:
         # Under DDP: BatchNorm becomes SyncBatchNorm on NCCL, stays per rank on gloo (see dqi.training.distributed).
         self.model, self.network = self.dist.wrap(self.model.to(self.device), self.device)
         prep = self.model.config.preprocess
-        self.train_set = dqi_data.DQIDataset(self.labels, prep, self.split["train"])
-        self.val_set = dqi_data.DQIDataset(self.labels, prep, self.split["val"])
+        self.train_set = dqi_data.DQIDataset(self.labels, prep, self.split["train"], target=config.target)
+        self.val_set = dqi_data.DQIDataset(self.labels, prep, self.split["val"], target=config.target)
         self.weights = torch.from_numpy(lds_weights(self.train_set.targets, config.lds_kernel_size, config.lds_sigma)
                                         if config.lds else np.ones(len(self.train_set), np.float32))
         self.batch_per_rank = config.batch_size // self.dist.world_size

@@ -1,0 +1,103 @@
+"""Closed-form predictors end to end: dqi train -> eval -> export -> predict, with any target."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dqi.cli import main
+from dqi.datasets import open_dataset, read_detections, split_frames
+from dqi.inference.runtime import Predictor
+from dqi.quality.index import compute_dqi
+from dqi.quality.labeling import label_dataset
+from tests.helpers import write_dataset
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root, results, _ = write_dataset(tmp_path_factory.mktemp("kitti") / "kitti", n=30, size=(96, 64))
+    labels = root.parent / "labels.parquet"
+    label_dataset(f"kitti:{root}", results, labels, workers=1, progress=False)
+    return {"root": root, "results": results, "labels": labels}
+
+
+def test_saliency_line_is_least_squares_on_the_train_frames(world, tmp_path, capsys):
+    run = tmp_path / "saliency"
+    assert main(["train", "--model", "saliency", "--labels", str(world["labels"]), "--out", str(run)]) == 0
+    table = pd.read_parquet(world["labels"])
+    train, val, test = split_frames(table["frame_id"], val_fraction=0.2, test_fraction=0.2, seed=0)
+    part = table.set_index("frame_id").loc[list(train)]
+    slope, intercept = np.polyfit(part["saliency_term"], part["dqi"], 1)
+    model = json.loads((run / "linear.json").read_text())
+    assert model["coef"] == pytest.approx([slope], rel=1e-9) and model["intercept"] == pytest.approx(intercept)
+    assert model["features"] == ["saliency_term"] and "exact saliency term" in model["definitions"]["saliency_term"]
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["n_train"], summary["n_val"], summary["n_test"]) == (len(train), len(val), len(test))
+    # eval: the test frames by default, the same numbers as the line on them
+    assert main(["eval", "--run", str(run), "--labels", str(world["labels"])]) == 0
+    result = json.loads((run / "eval.json").read_text())
+    frames = table.set_index("frame_id").loc[list(test)]
+    expected = intercept + slope * frames["saliency_term"].to_numpy()
+    from dqi.metrics import evaluate
+
+    assert result["split"] == "test" and result["n"] == len(test)
+    assert result["metrics"]["rmse"] == pytest.approx(evaluate(expected, frames["dqi"].to_numpy())["rmse"])
+    # export: the runtime computes S itself from the pixels, as `dqi label` did
+    onnx = tmp_path / "saliency.onnx"
+    assert main(["export", "--run", str(run), "--out", str(onnx)]) == 0
+    import cv2
+
+    images = [cv2.imread(path) for path in frames["image_path"][:3]]
+    assert Predictor(onnx).predict(images) == pytest.approx(expected[:3], rel=1e-5)
+    assert not Predictor(onnx).needs_detections
+
+
+def test_online_dqi_from_the_detections_and_predict_runs_the_detector(world, tmp_path, capsys):
+    run = tmp_path / "online"
+    base = ["train", "--model", "online-dqi", "--labels", str(world["labels"]), "--out", str(run)]
+    assert main(base) == 2
+    assert "--detections" in capsys.readouterr().err
+    assert main([*base, "--detections", str(world["results"])]) == 0
+    features = pd.read_csv(run / "features.csv", dtype={"frame_id": str}).set_index("frame_id")
+    dataset = open_dataset(f"kitti:{world['root']}")
+    detections = read_detections(world["results"], dataset)
+    import cv2
+
+    frame = dataset.frames[4]
+    record = compute_dqi(cv2.imread(frame.image_path), detections[frame.frame_id], None, mode="all")
+    assert features.loc[frame.frame_id, "object_term_all"] == pytest.approx(record.object_term, rel=1e-7)
+    assert features.loc[frame.frame_id, "saliency_term"] == pytest.approx(record.saliency_term, rel=1e-7)
+    metrics = pd.read_csv(run / "metrics.csv").set_index("split")
+    assert metrics.loc["train", "r2"] > 0.9  # DQI = S + O: the plane of S and O_all explains it
+    onnx = tmp_path / "online.onnx"
+    assert main(["export", "--run", str(run), "--out", str(onnx)]) == 0
+    images = world["root"] / "image_2"
+    out = tmp_path / "preds.csv"
+    assert main(["predict", "--run", str(onnx), str(images), "--out", str(out)]) == 2
+    assert "--detector" in capsys.readouterr().err
+    assert main(["predict", "--run", str(onnx), str(images / "00000[0-2].png"), "--out", str(out),
+                 "--detector", "default"]) == 0
+    with open(out) as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 3 and list(rows[0]) == ["source", "frame", "timestamp", "dqi"]
+
+
+def test_any_label_column_is_a_target_and_names_the_outputs(world, tmp_path):
+    run = tmp_path / "confidence-f1"
+    assert main(["train", "--model", "confidence", "--target", "f1", "--labels", str(world["labels"]),
+                 "--detections", str(world["results"]), "--out", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["target"] == "f1" and summary["features"] == ["mean_score"]
+    onnx = tmp_path / "confidence.onnx"
+    assert main(["export", "--run", str(run), "--out", str(onnx)]) == 0
+    assert Predictor(onnx).target == "f1" and Predictor(run).target == "f1"
+    predictions = tmp_path / "f1.csv"
+    assert main(["eval", "--run", str(run), "--labels", str(world["labels"]), "--split", "all",
+                 "--predictions", str(predictions)]) == 0
+    assert list(pd.read_csv(predictions).columns) == ["frame_id", "f1", "pred"]
+    assert main(["train", "--model", "saliency", "--target", "nonsense", "--labels", str(world["labels"]),
+                 "--out", str(tmp_path / "bad")]) == 2
