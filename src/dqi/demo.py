@@ -41,7 +41,7 @@ class DemoConfig:
 
     Attributes:
         out: output folder.
-        scenes: synthetic scenes (split 60/40 into DQI-train and DQI-val).
+        scenes: synthetic scenes (split 60/20/20 into DQI-train, DQI-val and DQI-test).
         size: scene size WIDTHxHEIGHT; the default detector was trained at 621x188.
         epochs, batch_size, lr, lr_min: training of both models (a higher rate than the paper's
             2e-5, which needs far more than a few epochs from scratch).
@@ -75,8 +75,12 @@ OUTPUTS = ("world", "detections.json", "detections.json.journal.jsonl", "detecti
 # the settings that do not change a result, so may differ between a demo and its resume
 _RUNTIME = ("out", "workers", "loader_workers")
 
+# The first is the model of the artifact study. The closed-form ones (no network) are the yardsticks a
+# learned predictor must beat: S alone, and eq. 1 computed online with every detection (needs detections).
 MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
-          ("vit_small", {"model": "vit", "preset": "small"}))
+          ("vit_small", {"model": "vit", "preset": "small"}),
+          ("saliency", {"model": "saliency"}),
+          ("online_dqi", {"model": "online-dqi", "detections": True}))
 
 
 class _Steps:
@@ -235,6 +239,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                                  "workers": config.workers, "no_progress": True}, _label, labels.is_file)
     for name, model in MODELS:
         run_dir = runs / name
+        model = {**model, "detections": detections} if model.get("detections") else model
         train = {"labels": labels, **model, "epochs": config.epochs, "batch_size": config.batch_size,
                  "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed, "workers": config.loader_workers,
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}
@@ -285,14 +290,15 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
     """The one-screen summary: models' metrics, label statistics, DQI vs accuracy, artifact trends, timings."""
     import pandas as pd
 
-    lines = [f"\n== dqi demo: {out} ==", f"{'model':<14}{'R2':>8}{'SRCC':>8}{'PLCC':>8}{'RMSE':>8}  val frames"]
+    lines = [f"\n== dqi demo: {out} ==", f"{'model':<14}{'R2':>8}{'SRCC':>8}{'PLCC':>8}{'RMSE':>8}  frames (split)"]
     for name, _ in MODELS:
         path = out / "runs" / name / "eval.json"
         if path.is_file():
             result = json.loads(path.read_text())
             m = result.get("metrics", {})
             lines.append(f"{name:<14}{m.get('r2', float('nan')):>8.3f}{m.get('srcc', float('nan')):>8.3f}"
-                         f"{m.get('plcc', float('nan')):>8.3f}{m.get('rmse', float('nan')):>8.2f}  {result.get('n')}")
+                         f"{m.get('plcc', float('nan')):>8.3f}{m.get('rmse', float('nan')):>8.2f}  {result.get('n')}"
+                         f" ({result.get('split')})")
     stats = out / "studies" / "stats" / "summary.csv"
     if stats.is_file():
         row = pd.read_csv(stats).query("grouping == 'dataset'").iloc[0]
@@ -319,7 +325,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = DemoConfig()
     add_out(parser, "DIR", "output folder; a rerun skips the finished steps", default=defaults.out)
     parser.add_argument("--scenes", type=positive_int, metavar="N", default=defaults.scenes,
-                        help="synthetic scenes (60%% DQI-train, 40%% DQI-val)")
+                        help="synthetic scenes (60%% DQI-train, 20%% DQI-val, 20%% DQI-test)")
     parser.add_argument("--size", metavar="WxH", default=defaults.size, help="scene size")
     parser.add_argument("--seed", type=int, metavar="N", default=defaults.seed, help="world and training seed")
     parser.add_argument("--epochs", type=positive_int, metavar="N", default=defaults.epochs,
