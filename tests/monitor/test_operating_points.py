@@ -167,3 +167,25 @@ def test_cli_bad_input_is_one_clear_message(tmp_path, capsys):
     assert main(["operating-points", "--labels", str(tmp_path / "none.parquet"), "--predictions", str(preds),
                  "--bad", "f1<0.5", "--out", out]) == 2
     assert "label file not found" in capsys.readouterr().err
+
+
+def test_several_predictors_are_compared_on_the_frames_they_share(tmp_path):
+    labels, preds, f1, pred = _write_inputs(tmp_path)
+    rng = np.random.default_rng(5)
+    table = pd.read_parquet(labels)
+    other = tmp_path / "eval_preds.csv"  # `dqi eval --predictions` format, frame_id + pred, 10 frames fewer
+    noisy = f1 + rng.normal(0, 0.5, len(f1))
+    pd.DataFrame({"frame_id": table["frame_id"][10:], "f1": f1[10:], "pred": noisy[10:]}).to_csv(other, index=False)
+    out = tmp_path / "op"
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
+                 "--out", str(out), "--compare", f"noisy={other}"]) == 0
+    comparison = pd.read_csv(out / "comparison.csv").set_index("name")
+    assert list(comparison.index) == ["predictions", "noisy"] and (comparison["n"] == 50).all()
+    bad = f1[10:] < 0.4
+    assert comparison.loc["predictions", "auroc"] == pytest.approx(roc_auc_score(bad, -pred[10:]), abs=1e-6)
+    assert comparison.loc["noisy", "auroc"] == pytest.approx(roc_auc_score(bad, -noisy[10:]), abs=1e-6)
+    assert comparison.loc["predictions", "auroc"] > comparison.loc["noisy", "auroc"]  # less noise, better flags
+    assert cv2.imread(str(out / "roc_compare.png")) is not None
+    assert json.loads((out / "study.json").read_text())["study"] == "operating-points"  # `dqi report` shows it
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
+                 "--out", str(tmp_path / "x"), "--compare", "noequals"]) == 2

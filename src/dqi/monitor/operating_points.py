@@ -39,7 +39,7 @@ from dqi.errors import ConfigError, DataError
 from dqi.quality.labels import read_labels
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
-           "plot_operating_points", "add_arguments", "run"]
+           "plot_operating_points", "score_column", "compare_predictors", "add_arguments", "run"]
 
 _OPERATORS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq, "!=": operator.ne,
               "<": operator.lt, ">": operator.gt}
@@ -84,6 +84,20 @@ def _normal_path(path: str) -> str:
     return os.path.normcase(os.path.normpath(os.path.abspath(path)))
 
 
+def score_column(preds: pd.DataFrame, pred_path: str = "preds.csv") -> str:
+    """The column of predicted scores: `pred` (`dqi eval --predictions`), else the fourth of `dqi predict`'s
+    CSV (source, frame, timestamp, then the target the model learned: `dqi`, `f1`, ...), else `dqi`."""
+    columns = list(map(str, preds.columns))
+    if "pred" in columns:
+        return "pred"
+    if columns[:3] == ["source", "frame", "timestamp"] and len(columns) == 4:
+        return columns[3]
+    if "dqi" in columns:
+        return "dqi"
+    raise DataError(f"predictions have no score column (pred, dqi, or dqi predict's fourth; columns: "
+                    f"{', '.join(columns)})", pred_path)
+
+
 def join_predictions(labels: pd.DataFrame, preds: pd.DataFrame, *, pred_path: str = "preds.csv"
                      ) -> tuple[pd.DataFrame, str]:
     """Predicted DQI beside the label rows.
@@ -95,12 +109,11 @@ def join_predictions(labels: pd.DataFrame, preds: pd.DataFrame, *, pred_path: st
     Returns:
         (label rows that have a prediction, with the prediction in column `pred_dqi`; the key used).
     """
-    if "dqi" not in preds.columns:
-        raise DataError(f"predictions lack a 'dqi' column (columns: {', '.join(map(str, preds.columns))})", pred_path)
-    values = pd.to_numeric(preds["dqi"], errors="coerce").to_numpy(np.float64)
+    column = score_column(preds, pred_path)
+    values = pd.to_numeric(preds[column], errors="coerce").to_numpy(np.float64)
     bad = np.flatnonzero(~np.isfinite(values))
     if len(bad):
-        raise DataError(f"predicted dqi is not a finite number: {preds['dqi'].iloc[bad[0]]!r}", pred_path,
+        raise DataError(f"predicted {column} is not a finite number: {preds[column].iloc[bad[0]]!r}", pred_path,
                         int(bad[0]) + 2)  # +1 header, +1 one-based
     if "frame_id" in preds.columns:
         keys = preds["frame_id"].astype(str)
@@ -204,6 +217,60 @@ def plot_operating_points(table: pd.DataFrame, suggested: pd.Series, path: str |
     return _save(figure, path)
 
 
+def _named(specs: list[str]) -> dict[str, str]:
+    named: dict[str, str] = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"--compare takes NAME=FILE, got {spec!r}")
+        if name in named or name == "predictions":
+            raise ConfigError(f"--compare names {name!r} twice (or as the reserved 'predictions')")
+        named[name] = path
+    return named
+
+
+def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[str, str], out: Path) -> pd.DataFrame:
+    """ROC of several predictors on the frames they all scored: `comparison.csv` and `roc_compare.png`.
+
+    Returns:
+        one row per predictor: name, n, n_bad, auroc, auprc, fpr_at_95tpr, tpr_at_5fpr.
+    """
+    from dqi.monitor.flagging import flag_metrics
+    from dqi.report.plots import _figure, _save
+
+    joined = {}
+    for name, path in files.items():
+        table, _ = join_predictions(labels, _read_predictions(Path(path)), pred_path=path)
+        joined[name] = table.set_index("frame_id")
+    common = sorted(set.intersection(*(set(t.index) for t in joined.values())))
+    truth = labels.set_index("frame_id").loc[common, condition.column].to_numpy(np.float64)
+    known = np.isfinite(truth)
+    common = [frame for frame, ok in zip(common, known) if ok]
+    bad = condition.apply(truth[known])
+    if bad.all() or not bad.any():
+        raise DataError(f"the {len(common)} frames every predictions file has are all {'bad' if bad.all() else 'good'}"
+                        f" under {condition}: nothing to compare")
+    figure = _figure(4.6, 4.2)
+    axes = figure.subplots(1, 1)
+    rows = []
+    for name, table in joined.items():
+        score = table.loc[common, "pred_dqi"].to_numpy(np.float64)
+        metrics = flag_metrics(score, bad)
+        rows.append({"name": name, "n": len(common), "n_bad": int(bad.sum()), **metrics})
+        curve = roc_table(score, bad)
+        axes.plot(curve["false_alarm_rate"], curve["detection_rate"], "-", label=f"{name} ({metrics['auroc']:.3f})")
+    axes.plot([0, 1], [0, 1], ":", color="#999999", linewidth=1)
+    axes.set_xlabel("false alarm rate")
+    axes.set_ylabel("detection rate of bad frames")
+    axes.set_title(f"bad: {condition} ({int(bad.sum())} / {len(common)} frames)", fontsize=9)
+    axes.legend(fontsize=7, loc="lower right", title="AUROC", title_fontsize=7)
+    axes.grid(alpha=0.3)
+    _save(figure, out / "roc_compare.png")
+    table = pd.DataFrame(rows)
+    write_csv(out / "comparison.csv", table, float_format="%.6g")
+    return table
+
+
 def _read_labels(path: Path, condition: Condition) -> pd.DataFrame:
     labels = read_labels(path, required=("frame_id", "image_path"))
     if condition.column not in labels.columns:
@@ -235,6 +302,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_out(parser, "DIR", "output folder: operating_points.csv, roc.png, operating_point.json")
     parser.add_argument("--target-far", type=float, metavar="X", default=0.05,
                         help="false alarm rate the suggested threshold may reach")
+    parser.add_argument("--compare", metavar="NAME=FILE", action="append", default=[],
+                        help="another predictor's predictions, scored on the frames every file has; repeat it: "
+                             "comparison.csv (AUROC, AUPRC, false alarms at 95%% caught) and roc_compare.png")
     deprecated(parser, "--pred", "--predictions")
 
 
@@ -268,6 +338,13 @@ def run(args: argparse.Namespace) -> int:
                "n_bad": int(bad.sum()), "n_good": int((~bad).sum()), "n_labels": len(labels),
                "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": str(args.predictions),
                "dqi_definition_version": versions[0] if len(versions) == 1 else None}
+    if args.compare:
+        compare_predictors(labels, condition, {"predictions": args.predictions, **_named(args.compare)}, out)
+    from dqi.studies import write_study_json
+
+    write_study_json(out, "operating-points", {"bad": str(condition), "predictions": str(args.predictions),
+                                                "compare": list(args.compare), "target_far": args.target_far},
+                     f"AUROC {area:.3f} of {int(bad.sum())} bad / {len(bad)} frames ({condition})")
     write_atomic(out / "operating_point.json", json.dumps(summary, indent=2) + "\n")  # last: the run is done
     print(f"AUROC {area:.3f} ({summary['n_bad']} bad, {summary['n_good']} good frames; joined on {how}, "
           f"{len(labels) - len(joined)} label frames without a prediction)")
