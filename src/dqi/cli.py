@@ -145,6 +145,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"dqi {command}: interrupted; finished work is kept, run again to resume", file=sys.stderr)
         return 130
+    finally:
+        from dqi._util.files import release_outputs
+
+        release_outputs()  # the output locks the command took (`dqi._util.files.check_output`)
 
 
 if __name__ == "__main__":

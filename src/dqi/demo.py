@@ -213,6 +213,9 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     if config.scenes < 10:
         raise ConfigError(f"--scenes must be at least 10 for a train/val split, got {config.scenes}")
     parse_size(config.size)  # a bad size is refused before any step runs
+    from dqi.studies.artifact_study import parse_levels
+
+    parse_levels(config.levels)  # ... and levels, which only the last step reads
     check_detector(config.detector)
     if restart:
         for name in OUTPUTS:
@@ -344,6 +347,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     config = DemoConfig(**{item.name: getattr(args, item.name) for item in fields(DemoConfig)})
     report = run_demo(config, restart=args.restart)
     print(f"dqi demo: open {report}", file=sys.stderr)

@@ -29,3 +29,10 @@ class DataError(DQIError, ValueError):
 
 class ConfigError(DQIError, ValueError):
     """A bad flag, spec string or configuration value."""
+
+
+def yaml_problem(error: Exception) -> str:
+    """A PyYAML error in one line: what is wrong and where ("line 1, column 9"), without the quoted source."""
+    mark = getattr(error, "problem_mark", None)
+    problem = getattr(error, "problem", None) or (str(error).strip().splitlines() or [type(error).__name__])[0]
+    return problem + (f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else "")

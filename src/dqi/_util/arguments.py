@@ -16,7 +16,10 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from dqi.errors import ConfigError
+
 __all__ = ["GivenAction", "HelpFormatter", "Parser", "add_batch_size", "add_dataset", "add_device", "add_labels",
+           "check_device",
            "add_limit", "add_loader_workers", "add_out", "add_restart", "add_run", "add_workers", "deprecated", "given",
            "legacy_positional", "non_negative_int", "positive_int", "workers_count"]
 
@@ -229,6 +232,29 @@ def add_loader_workers(parser: argparse.ArgumentParser, default: int, *, dest: s
                        **kwargs) -> None:
     parser.add_argument("--loader-workers", type=non_negative_int, metavar="N", default=default, dest=dest,
                         help="DataLoader worker processes (0: load in this process)", **kwargs)
+
+
+def check_device(device: str, flag: str = "--device") -> None:
+    """ConfigError unless `device` is auto, cpu, or a CUDA device torch sees (cuda, cuda:N with N < its count).
+
+    Run before any work; imports torch only for a cuda device.
+    """
+    import re
+
+    text = str(device).strip()
+    if text in ("auto", "cpu"):
+        return
+    match = re.fullmatch(r"cuda(?::(\d+))?", text)
+    if match is None:
+        raise ConfigError(f"{flag} must be auto, cpu, cuda or cuda:N, got {device!r}")
+    import torch
+
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if count == 0:
+        raise ConfigError(f"{flag} {text}: CUDA is not available (torch sees no GPU); use --device cpu or auto")
+    if match.group(1) is not None and int(match.group(1)) >= count:
+        raise ConfigError(f"{flag} {text}: there is no such GPU; torch sees {count} "
+                          f"(cuda:0{f' to cuda:{count - 1}' if count > 1 else ''})")
 
 
 # -- value types: a bad value is argparse's error, with the command's usage --------------------------

@@ -4,23 +4,40 @@
         table.to_parquet(temp)          # out appears whole when the block ends, and not at all on an error
     write_atomic(out, text)             # the same for str or bytes
     write_csv(out, table)               # a pandas DataFrame as CSV, without its index
+    check_output(out, "file")           # before any work: writable, of the right kind, not in use (a lock)
 
 Every output file of every command is written this way (a live stream such as `dqi monitor`'s records
 aside); a command's "done" marker (`summary.json`, `eval.json`, `study.json`, ...) goes last, so a
 killed run never leaves a folder that looks finished.
+
+`check_output` is the one output check every command runs before it does any work: the folder the
+output goes in exists or can be made and is writable, the path is of the kind the command writes (a
+file, or a folder), and no other process writes it: each output is claimed with a lock file beside it,
+`.NAME.lock`, holding the writer's PID under an exclusive `flock`. The kernel drops the flock when its
+process dies, so a lock left by a killed run is taken over; a live one is refused as "output in use
+by PID N". `dqi.cli.main` releases the locks when the command ends (and `atexit` when a library
+caller's process does).
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import errno
 import os
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
-from dqi.errors import DataError
+from dqi.errors import ConfigError, DataError
 
-__all__ = ["atomic_path", "resolve_checkpoint", "write_atomic", "write_csv"]
+try:
+    import fcntl
+except ImportError:  # not POSIX: outputs are checked but not locked
+    fcntl = None
+
+__all__ = ["atomic_path", "check_output", "lock_path", "release_outputs", "resolve_checkpoint", "write_atomic",
+           "write_csv"]
 
 
 @contextlib.contextmanager
@@ -73,3 +90,112 @@ def resolve_checkpoint(path_or_run_dir: str | os.PathLike) -> Path:
     if not path.is_file():
         raise DataError("checkpoint not found (a run directory must hold best.pt)", path)
     return path
+
+
+# ------------------------------------------------------------------ the output check
+
+_HELD: dict[Path, int] = {}  # lock file -> its open descriptor, held while this process writes the output
+
+
+def lock_path(path: str | os.PathLike) -> Path:
+    """The lock file of an output: `.NAME.lock` beside it (beside a folder too, not in it)."""
+    path = Path(os.path.abspath(path))
+    return path.with_name(f".{path.name}.lock")
+
+
+def check_output(path: str | os.PathLike, kind: str = "file", *, flag: str = "--out", lock: bool = True) -> Path:
+    """Check an output path before any work, and claim it for this process; returns it as an absolute path.
+
+    Args:
+        path: the file or folder the command writes.
+        kind: "file" (refused when `path` is a folder) or "dir" (refused when it is a file).
+        flag: the flag that named it, for the message.
+        lock: claim it with the lock file `lock_path(path)` (`release_outputs` gives it up).
+
+    Raises:
+        ConfigError: the path is of the other kind; its folder cannot be made (a file is in the way) or
+            written; another live process holds its lock ("output in use by PID N").
+    """
+    assert kind in ("file", "dir"), kind
+    path = Path(os.path.abspath(path))
+    where = f"{flag} {path}"
+    if kind == "file" and path.is_dir():
+        raise ConfigError(f"{where} is a folder; this command writes a file there: name a file")
+    if kind == "dir" and path.exists() and not path.is_dir():
+        raise ConfigError(f"{where} is a file; this command writes a folder of files there: name a folder")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ConfigError(f"{where}: its folder {parent} cannot be made, a file is in the way") from None
+    except OSError as error:
+        raise ConfigError(f"{where}: cannot create its folder {parent} ({error.strerror or error})") from None
+    if lock:
+        _claim(path, where)
+    else:
+        _probe(parent, where)
+    if kind == "dir" and path.is_dir():
+        _probe(path, where)  # the command writes inside it, which the parent's permissions do not tell
+    return path
+
+
+def _probe(folder: Path, where: str) -> None:
+    # A real write, not os.access: access() says yes to root on a read-only mount, and to no one else's rules.
+    probe = folder / f".dqi-probe.{os.getpid()}.{secrets.token_hex(4)}"
+    try:
+        probe.touch(exist_ok=False)
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"{where}: cannot write in {folder} ({error.strerror or error})") from None
+
+
+def _claim(path: Path, where: str) -> None:
+    lock = lock_path(path)
+    if lock in _HELD:  # this process claimed it already
+        return
+    for _ in range(8):  # another process may replace the lock file between our open and our flock
+        try:
+            descriptor = os.open(lock, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+        except OSError as error:
+            raise ConfigError(f"{where}: cannot write in {lock.parent} ({error.strerror or error})") from None
+        if fcntl is None:
+            break
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as error:
+            os.close(descriptor)
+            if error.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise ConfigError(f"{where}: cannot lock {lock} ({error.strerror or error})") from None
+            owner = _owner(lock)
+            raise ConfigError(f"{where}: output in use by {f'PID {owner}' if owner else 'another process'} "
+                              f"(lock {lock}); wait for that run to end, or give another output") from None
+        try:
+            same = os.fstat(descriptor).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:  # its holder removed it as we locked it: take the new one
+            same = False
+        if same:
+            break
+        os.close(descriptor)
+    else:
+        raise ConfigError(f"{where}: cannot claim the lock {lock}: it keeps changing")
+    os.ftruncate(descriptor, 0)
+    os.write(descriptor, f"{os.getpid()}\n".encode())
+    if not _HELD:
+        atexit.register(release_outputs)
+    _HELD[lock] = descriptor
+
+
+def _owner(lock: Path) -> int | None:
+    try:
+        return int(lock.read_text(encoding="utf-8").split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def release_outputs() -> None:
+    """Give up every output this process claimed: remove its lock files (those still holding our PID)."""
+    for lock, descriptor in list(_HELD.items()):
+        if _owner(lock) == os.getpid():
+            lock.unlink(missing_ok=True)
+        os.close(descriptor)  # after the unlink: a waiting writer then locks a file no longer there, sees, retries
+        del _HELD[lock]

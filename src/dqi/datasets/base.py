@@ -169,6 +169,8 @@ def read_json(path: Path):
         raise DataError(f"not UTF-8 text: {error}", path) from None
     except json.JSONDecodeError as error:
         raise DataError(f"not valid JSON: {error.msg} (column {error.colno})", path, error.lineno) from None
+    except RecursionError:  # `[[[[...` deeper than Python's stack: no real file nests like that
+        raise DataError("not valid JSON: nested too deeply", path) from None
 
 
 def field(entry, key: str, path: Path, index: int, kinds: type | tuple[type, ...], what: str = "entry"):

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
-from dqi.errors import ConfigError
+from dqi.errors import ConfigError, yaml_problem
 
 VOCABULARY: tuple[str, ...] = (
     "car", "van", "truck", "bus", "train",
@@ -133,7 +133,7 @@ class ClassMap:
         except OSError as error:
             raise ConfigError(f"cannot read class map {path}: {error.strerror or error}") from error
         except yaml.YAMLError as error:
-            raise ConfigError(f"{path}: not valid YAML: {error}") from error
+            raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
         data = {} if data is None else data
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: a class map is a mapping of source -> {{name: vocabulary name}}")

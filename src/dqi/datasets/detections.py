@@ -102,10 +102,13 @@ def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_m
         (less the frames of `frame_errors`).
     """
     path = Path(path)
-    class_map = class_map or ClassMap.default()
+    class_map = _Counted(class_map or ClassMap.default())
     frames = _Frames(dataset, path, frame_errors)
     if path.is_dir():
-        return frames.result(_read_kitti_folder(path, frames, class_map))
+        if not any(path.glob("*.txt")):
+            raise DataError("no KITTI result files (*.txt) in this folder; `dqi detect --kitti-out` writes one "
+                            "per frame", path)
+        return class_map.check(frames.result(_read_kitti_folder(path, frames, class_map)), path)
     if not path.exists():
         raise DataError("detections not found (expected a folder of KITTI result files or a JSON file)", path)
     data = read_json(path)
@@ -125,7 +128,32 @@ def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_m
                         f"{json.dumps(first)[:120] if first else data[0]!r}", path)
     else:
         rows = {}
-    return frames.result(rows)
+    return class_map.check(frames.result(rows), path)
+
+
+class _Counted:
+    """A class map that counts what it keeps and drops, so a file of none but unknown classes is refused."""
+
+    def __init__(self, class_map: ClassMap) -> None:
+        self.class_map = class_map
+        self.kept = 0
+        self.dropped: dict[str, int] = {}
+
+    def map(self, source: str, name: str) -> str | None:
+        label = self.class_map.map(source, name)
+        if label is None:
+            self.dropped[name] = self.dropped.get(name, 0) + 1
+        else:
+            self.kept += 1
+        return label
+
+    def check(self, result: dict[str, Boxes], path: Path) -> dict[str, Boxes]:
+        if self.dropped and not self.kept:  # a detector of other classes, or names the map spells otherwise
+            names = sorted(self.dropped, key=lambda name: -self.dropped[name])
+            raise DataError(f"none of the {sum(self.dropped.values())} detections is of a class dqi knows "
+                            f"(found: {', '.join(map(repr, names[:5]))}{', ...' if len(names) > 5 else ''}); "
+                            "map them with --class-map (docs/datasets.md)", path)
+        return result
 
 
 def _score(value, path: Path, line: int | None, where: str) -> float:

@@ -222,14 +222,24 @@ def detect_dataset(dataset: str, out: str | Path | None = None, *, kitti_out: st
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.arguments import check_device
+    from dqi._util.files import check_output
     from dqi._util.parallel import check_backend_arguments
 
     check_backend_arguments(args)
+    if not str(args.detector).startswith(("onnx:", "file:")):  # torch runs these detectors
+        check_device(args.device)
     out, kitti_out = args.out, args.kitti_out
     if getattr(args, "format", "coco") == "kitti":  # the old `--format kitti --out DIR`
         if kitti_out is not None:
             raise ConfigError("--format kitti names the --out folder as the KITTI output: drop --kitti-out")
         out, kitti_out = None, args.out
+    if out is None and kitti_out is None:
+        raise ConfigError("give --out FILE (COCO results JSON) or --kitti-out DIR (KITTI result files)")
+    if out is not None:
+        check_output(out, "file")
+    if kitti_out is not None:
+        check_output(kitti_out, "dir", flag="--kitti-out")
     result = detect_dataset(args.dataset, out, kitti_out=kitti_out, detector=args.detector,
                             batch_size=args.batch_size, preset=args.preset, score_threshold=args.score_threshold,
                             nms_iou=args.nms_iou, device=args.device, limit=args.limit, restart=args.restart,

@@ -106,7 +106,9 @@ def load_checkpoint(path: str | Path):
     try:
         checkpoint = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a corrupt or foreign file
-        raise DataError(f"cannot read detector weights: {error}", path) from error
+        from dqi.models.checkpoint import refusal
+
+        raise DataError(f"cannot read detector weights: {refusal(error)}", path) from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != "dqi-default-detector":
         raise DataError("not a dqi default-detector checkpoint (expected key format='dqi-default-detector')", path)
     config = DefaultDetectorConfig.from_dict(checkpoint["config"])

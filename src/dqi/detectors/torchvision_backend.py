@@ -69,7 +69,9 @@ def _read_weights(path: Path) -> tuple[dict, list[str]]:
     try:
         checkpoint = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a corrupt or non-torch file
-        raise DataError(f"cannot read weights file: {error}", path) from error
+        from dqi.models.checkpoint import refusal
+
+        raise DataError(f"cannot read weights file: {refusal(error)}", path) from None
     if not isinstance(checkpoint, dict):
         raise DataError(f"weights file holds a {type(checkpoint).__name__}, expected a state dict", path)
     if "state_dict" in checkpoint or "categories" in checkpoint:

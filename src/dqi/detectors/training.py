@@ -273,6 +273,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     width, height = parse_size(args.size)
     if args.steps < 0 or args.minutes <= 0:
         raise ConfigError("--steps must be >= 0 and --minutes > 0")

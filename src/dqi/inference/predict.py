@@ -393,12 +393,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
     check_backend_arguments(args)
+    out = check_output(args.out, "file")
     predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
+    had_journal = journal_path(out).exists()
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
                                      ray_address=args.ray_address, restart=args.restart)
-    if written == 0:
+    if written == 0:  # nothing was computed: no header-only CSV, no journal of failures only, to look done
+        out.unlink(missing_ok=True)
+        if not had_journal or args.restart:
+            journal_path(out).unlink(missing_ok=True)
         raise DataError(f"no frame of {args.input} could be read ({len(failed)} tried)")
     print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped" if failed else ""))
     return 1 if failed else 0

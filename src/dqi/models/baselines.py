@@ -68,7 +68,9 @@ def load_backbone_weights(module: nn.Module, path: str | Path, *, prefix: str = 
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for corrupt files
-        raise ConfigError(f"cannot read backbone weights {path}: {error}") from error
+        from dqi.models.checkpoint import refusal
+
+        raise ConfigError(f"cannot read backbone weights {path}: {refusal(error)}") from None
     for key in ("state_dict", "model"):
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]

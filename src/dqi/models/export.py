@@ -33,6 +33,8 @@ from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 
 __all__ = ["export_onnx", "input_names", "sample_image", "add_arguments", "run", "METADATA_KEYS"]
 
+# the opsets of torch's TorchScript exporter (`dynamo=False`, below) that our models export with
+MIN_OPSET, MAX_OPSET = 13, 20
 METADATA_KEYS = ("dqi.preprocess", "dqi.model_name", "dqi.preset", "dqi.model_config", "dqi.definition_version",
                  "dqi.version", "dqi.inputs", "dqi.quantized", "dqi.target_mean", "dqi.target_std")
 
@@ -155,14 +157,18 @@ def add_arguments(parser) -> None:
     legacy_positional(parser, "--run")
     add_out(parser, "FILE", "output .onnx file")
     parser.add_argument("--quantize", action="store_true", help="dynamic int8 quantisation (smaller, faster on CPU)")
-    parser.add_argument("--opset", type=int, metavar="N", default=17, help="ONNX opset")
+    parser.add_argument("--opset", type=int, metavar="N", default=17, help=f"ONNX opset, {MIN_OPSET} to {MAX_OPSET}")
 
 
 def run(args) -> int:
+    from dqi._util.files import check_output
     from dqi.models.checkpoint import load_model
 
     if not str(args.out).endswith(".onnx"):
         raise ConfigError(f"--out must name a .onnx file, got {args.out}")
+    if not MIN_OPSET <= args.opset <= MAX_OPSET:
+        raise ConfigError(f"--opset {args.opset} is not supported: give {MIN_OPSET} to {MAX_OPSET}")
+    check_output(args.out, "file")
     model, checkpoint = load_model(args.run)
     if not hasattr(model, "config"):
         raise DataError("checkpoint model has no config", args.run)

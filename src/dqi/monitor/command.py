@@ -30,6 +30,8 @@ from dqi.monitor.core import Monitor, MonitorConfig
 
 __all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table"]
 
+# what `AnnotatedWriter` writes: OpenCV's mp4v in .mp4, MJPG in .avi
+VIDEO_SUFFIXES = (".mp4", ".avi")
 # Rows of the latency table, in the order a frame goes through them.
 _STAGE_ORDER = ("decode", "resize", "superpixels", "features", "network", "smoothing", "annotate", "frame_total")
 
@@ -172,11 +174,19 @@ def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
     from dqi.inference.runtime import Predictor
     from dqi.monitor.video import AnnotatedWriter, open_source, paced
 
     if args.lag < 1:
         raise ConfigError(f"--lag must be >= 1, got {args.lag}")
+    if args.video_out is not None:
+        if Path(args.video_out).suffix.lower() not in VIDEO_SUFFIXES:
+            raise ConfigError(f"--video-out {args.video_out}: write .mp4 or .avi (the containers the annotated "
+                              "video is written in)")
+        check_output(args.video_out, "file", flag="--video-out")
+    if args.out is not None:
+        check_output(args.out, "file")
     threshold = args.threshold
     operating_point = None
     if args.operating_point is not None:

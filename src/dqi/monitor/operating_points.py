@@ -239,6 +239,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     condition = parse_condition(args.bad)
     if not 0.0 <= args.target_far <= 1.0:
         raise ConfigError(f"--target-far must be in [0, 1], got {args.target_far}")

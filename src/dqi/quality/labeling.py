@@ -387,7 +387,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
     check_backend_arguments(args)
+    check_output(args.out, "file")
+    for flag, path in (("--json", args.json_path), ("--errors", args.errors_path)):
+        if path is not None:
+            check_output(path, "file", flag=flag)
     class_map = ClassMap.from_yaml(args.class_map) if args.class_map else None
     try:
         result = label_dataset(args.dataset, args.detections, args.out, mode=args.mode, iou=args.iou,

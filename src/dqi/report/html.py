@@ -322,6 +322,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "file")
     path = write_report(args.folders, args.out, title=args.title)
     print(f"report: {path} ({path.stat().st_size / 1e6:.2f} MB)")
     return 0

@@ -71,6 +71,9 @@ _PSEUDO = "pseudo_ground_truth.json"
 DEFAULT_PSEUDO_SCORE = 0.5
 
 
+MAX_LEVELS = 1000
+
+
 def parse_levels(text: str) -> list[float]:
     """`"0:1:0.1"` (start:stop:step, stop included) or `"0,0.5,1"` -> sorted levels in [0, 1]."""
     try:
@@ -79,12 +82,16 @@ def parse_levels(text: str) -> list[float]:
             if not step > 0:
                 raise ConfigError(f"--levels {text!r}: the step must be positive")
             count = int(math.floor((stop - start) / step + 1e-9)) + 1
-            levels = [start + i * step for i in range(max(0, count))]
+            levels = None if count > MAX_LEVELS else [start + i * step for i in range(max(0, count))]
         else:
             levels = [float(v) for v in split_names(text)]
     except ValueError:
         raise ConfigError(f"--levels {text!r}: write start:stop:step (e.g. 0:1:0.1) or a list (0,0.5,1)") from None
+    if levels is None:  # each level is a pass of the detector over every frame
+        raise ConfigError(f"--levels {text!r} makes {count} levels; at most {MAX_LEVELS}: take a larger step")
     levels = sorted({round(v, 6) for v in levels})
+    if len(levels) > MAX_LEVELS:
+        raise ConfigError(f"--levels {text!r} makes {len(levels)} levels; at most {MAX_LEVELS}")
     if not levels or any(not 0.0 <= v <= 1.0 for v in levels):
         raise ConfigError(f"--levels {text!r}: levels must lie in [0, 1], got {levels}")
     return levels
@@ -573,7 +580,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.arguments import check_device
+    from dqi._util.files import check_output
+
     check_backend_arguments(args)
+    if not str(args.detector).startswith(("onnx:", "file:")):  # torch runs these detectors
+        check_device(args.device)
+    check_output(args.out, "dir")
     path = artifact_study(args.dataset, args.out, detector=args.detector, preset=args.preset,
                           artifacts=args.artifacts, levels=args.levels, run=args.run, frames=args.frames,
                           split=args.split, limit=args.limit, seed=args.seed, batch_size=args.batch_size,

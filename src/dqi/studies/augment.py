@@ -254,8 +254,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
     from dqi.studies import split_names
 
+    check_output(args.out, "dir")
     settings = AugmentSettings(tuple(split_names(args.artifacts)), parse_levels(args.levels), args.fraction,
                                args.seed, args.copies)
     class_map = None

@@ -85,6 +85,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     path = run_show(args.labels, args.out, n=args.n, seed=args.seed, detections=args.detections,
                     dataset=args.dataset)
     print(f"show: {path.parent}")

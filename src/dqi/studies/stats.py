@@ -109,6 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     if args.bins < 1:
         raise ConfigError(f"--bins must be at least 1, got {args.bins}")
     path = run_stats(args.labels, args.out, by=split_names(args.by or ""), bins=args.bins)

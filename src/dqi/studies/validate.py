@@ -92,6 +92,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     path = run_validate(args.labels, args.out, against=split_names(args.against), min_gt=args.min_gt)
     import pandas as pd
 

@@ -28,9 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
     from dqi._util.parallel import default_workers
     from dqi.synth.writer import generate
 
+    check_output(args.out, "dir")
     size = parse_size(args.size)
     workers = args.workers or default_workers()
     weathers = None

@@ -8,6 +8,7 @@ and moved into place; the image goes last, so a frame whose image exists is comp
 from __future__ import annotations
 
 import csv
+import json
 import os
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from tqdm import tqdm
 
 from dqi._util.files import atomic_path, write_atomic
 from dqi._util.images import check_size
-from dqi._util.journal import check_manifest
+from dqi._util.journal import check_settings, read_manifest
 from dqi._util.parallel import limit_threads, map_blocks
 from dqi.errors import ConfigError, DataError
 from dqi.synth.render import ObjectLabel, render_scene
@@ -119,6 +120,10 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out} exists and is not a folder")
+    wanted = {"generator": "dqi.synth", "version": GENERATOR_VERSION, "seed": int(seed), "size": [width, height]}
+    if weathers is not None:
+        wanted["weather"] = list(weathers)
+    listed = _check_own_folder(out, wanted)  # before anything is made or removed there
     try:
         for folder in ("image_2", "label_2", "calib"):
             (out / folder).mkdir(parents=True, exist_ok=True)
@@ -126,10 +131,8 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
                 stale.unlink()
     except OSError as error:
         raise DataError(f"cannot create the output folders: {error}", str(out)) from None
-    wanted = {"generator": "dqi.synth", "version": GENERATOR_VERSION, "seed": int(seed), "size": [width, height]}
-    if weathers is not None:
-        wanted["weather"] = list(weathers)
-    check_manifest(out / "synth.json", wanted, "choose another folder or the same seed and size")
+    # the manifest lists the frames before they are written, so a killed run's frames stay ours
+    write_atomic(out / "synth.json", json.dumps({**wanted, "frames": max(n, listed)}, indent=2) + "\n")
     jobs = [(str(out), index, int(seed), (width, height), weathers) for index in range(n)]
     rows: list[dict[str, object]] = [{}] * n
     # frames come back in completion order; each is put in its place, so the output does not depend on workers
@@ -141,6 +144,45 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
             bar.update(len(done))
     _write_attributes(out / "attributes.csv", rows)
     return rows
+
+
+def _check_own_folder(out: Path, wanted: dict) -> int:
+    """The number of frames `out/synth.json` lists; ConfigError for a folder this generator did not make.
+
+    A folder with frames but no synth.json, or with more frames (or other names) than its synth.json
+    lists, holds someone else's images: writing there would keep them as if generated (and the
+    attributes would describe other scenes), so it is refused and nothing in it is touched.
+    """
+    fix = "choose another folder or the same seed and size"
+    manifest = read_manifest(out / "synth.json", fix)
+    present = {file.stem for folder in ("image_2", "label_2", "calib") if (out / folder).is_dir()
+               for file in (out / folder).iterdir() if not file.name.startswith(".")}
+    if manifest is None:
+        if present or (out / "attributes.csv").exists():
+            raise ConfigError(f"{out} holds {len(present)} frames but no synth.json: not a folder of `dqi synth` "
+                              "(or its synth.json was removed); nothing was changed there; give an empty or new "
+                              "folder")
+        return 0
+    listed = manifest.pop("frames", None)
+    check_settings(out / "synth.json", manifest, json.loads(json.dumps(wanted)), fix)
+    if listed is None:  # written before synth.json listed its frames: attributes.csv does
+        listed = _attribute_rows(out / "attributes.csv")
+    if isinstance(listed, bool) or not isinstance(listed, int) or listed < 0:
+        raise DataError(f"frames must be a non-negative integer, got {listed!r}; {fix}", out / "synth.json")
+    foreign = sorted(present - {frame_id(index) for index in range(listed)})
+    if foreign:
+        raise ConfigError(f"{out} holds {len(foreign)} frames its synth.json does not list ({', '.join(foreign[:3])}"
+                          f"{', ...' if len(foreign) > 3 else ''}): not all made by `dqi synth` here; nothing was "
+                          "changed there; give an empty or new folder")
+    return listed
+
+
+def _attribute_rows(path: Path) -> int:
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            return sum(1 for _ in csv.DictReader(handle))
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return 0
 
 
 def _write_attributes(path: Path, rows: list[dict[str, object]]) -> None:

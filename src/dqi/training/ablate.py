@@ -130,6 +130,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.files import check_output
+
+    check_output(args.out, "dir")
     superpixels = _parse_list(args.superpixels, "superpixels", int) if args.superpixels.strip() else []
     if any(k < 0 for k in superpixels):
         raise ConfigError(f"--superpixels must be >= 0, got {superpixels}")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import yaml
 
-from dqi.errors import ConfigError
+from dqi.errors import ConfigError, yaml_problem
 from dqi.inference.preprocess import check_keys
 
 __all__ = ["TrainConfig", "check_field_types", "read_config_file"]
@@ -137,7 +137,7 @@ def read_config_file(path: str | os.PathLike) -> dict:
     try:
         values = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {error}") from error
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
     if not isinstance(values, dict):
         raise ConfigError(f"{path}: expected a mapping of train config keys")
     check_keys(TrainConfig, values, str(path))

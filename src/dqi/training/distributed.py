@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from dqi._util.arguments import check_device
 from dqi.errors import ConfigError
 
 __all__ = ["Distributed", "resolve_device"]
@@ -46,8 +47,7 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"device {name!r} asked for, but CUDA is not available")
+        check_device(name)
         if name == "cuda":
             name = f"cuda:{local_rank}"
     elif name != "cpu":

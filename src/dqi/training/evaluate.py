@@ -130,7 +130,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    result, out = write_eval(args.run, args.labels, args.out, split=args.split, checkpoint=args.checkpoint,
+    from dqi._util.arguments import check_device
+    from dqi._util.files import check_output
+
+    check_device(args.device)
+    out = check_output(args.out or Path(args.run) / "eval.json", "file")  # before any work: nothing is lost
+    if args.predictions:
+        check_output(args.predictions, "file", flag="--predictions")
+    result, out = write_eval(args.run, args.labels, out, split=args.split, checkpoint=args.checkpoint,
                              batch_size=args.batch_size, workers=args.loader_workers, device=args.device,
                              predictions=args.predictions)
     if "note" in result:

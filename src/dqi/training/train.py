@@ -131,6 +131,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dqi._util.arguments import check_device
+    from dqi._util.files import check_output
+
+    check_device(args.device)
+    check_output(args.out, "dir")
     if args.restart:
         clear_run(args.out)
     train(config_from_args(args, resume=True))
