@@ -74,7 +74,7 @@ def test_resume_skips_complete_frames_and_redoes_missing_ones(world, tmp_path):
     assert (out / "image_2" / "000000.png").stat().st_mtime_ns == kept
     reference = _files(world)
     for name, data in _files(out).items():
-        if name != "attributes.csv":
+        if name not in ("attributes.csv", "synth.json"):  # these two list 4 frames, not the world's 6
             assert data == reference[name], name
     with pytest.raises(ConfigError, match="seed"):
         generate(out, 4, seed=9, size=SIZE, progress=False)
@@ -267,3 +267,17 @@ def test_every_label_agrees_with_its_object_drawn_alone():
                 assert box == whole and label.occlusion == 0
             checked += 1
     assert checked >= 10
+
+
+def test_a_folder_of_synth_before_frames_were_listed_resumes(tmp_path):
+    """synth.json without "frames" (older runs): attributes.csv says how many frames are ours."""
+    import json
+
+    from dqi.synth.writer import generate
+
+    generate(tmp_path / "s", 2, 0, size=(64, 32), progress=False)
+    manifest = json.loads((tmp_path / "s" / "synth.json").read_text())
+    assert manifest.pop("frames") == 2
+    (tmp_path / "s" / "synth.json").write_text(json.dumps(manifest))
+    assert len(generate(tmp_path / "s", 3, 0, size=(64, 32), progress=False)) == 3
+    assert json.loads((tmp_path / "s" / "synth.json").read_text())["frames"] == 3
