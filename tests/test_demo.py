@@ -59,7 +59,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
                  "Pipeline: demo", "dqi train --labels"):
         assert text in page
     commands = (out / "commands.txt").read_text().splitlines()
-    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", "train", "eval", "train", "eval",
+    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 4,
                                                 "stats", "validate", "show", "artifacts", "report"]
     # every line replays its step by hand: it parses under today's grammar, with no old spelling
     for line in commands:
@@ -71,7 +71,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert (train.model, train.preset, train.epochs, train.image_size) == ("spanet", "small", 1, 64)
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
-    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 11
+    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 15
     # Other settings in the same folder would mix stale steps with new ones: refused.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY, "--epochs", "2"]) == 2
     assert "demo.json was written with other settings (epochs: [1] now [2])" in capsys.readouterr().err

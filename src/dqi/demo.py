@@ -242,7 +242,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                                  "workers": config.workers, "no_progress": True}, _label, labels.is_file)
     for name, model in MODELS:
         run_dir = runs / name
-        model = {**model, "detections": detections} if model.get("detections") else model
+        model = {**model, "detections": detections, "dataset": dataset} if model.get("detections") else model
         train = {"labels": labels, **model, "epochs": config.epochs, "batch_size": config.batch_size,
                  "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed, "workers": config.loader_workers,
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}

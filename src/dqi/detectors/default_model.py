@@ -106,7 +106,7 @@ def load_checkpoint(path: str | Path):
     try:
         checkpoint = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a corrupt or foreign file
-        from dqi.models.checkpoint import refusal
+        from dqi.errors import checkpoint_refusal as refusal
 
         raise DataError(f"cannot read detector weights: {refusal(error)}", path) from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != "dqi-default-detector":

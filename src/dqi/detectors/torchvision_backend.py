@@ -69,7 +69,7 @@ def _read_weights(path: Path) -> tuple[dict, list[str]]:
     try:
         checkpoint = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a corrupt or non-torch file
-        from dqi.models.checkpoint import refusal
+        from dqi.errors import checkpoint_refusal as refusal
 
         raise DataError(f"cannot read weights file: {refusal(error)}", path) from None
     if not isinstance(checkpoint, dict):

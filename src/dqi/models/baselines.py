@@ -68,7 +68,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path, *, prefix: str = 
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for corrupt files
-        from dqi.models.checkpoint import refusal
+        from dqi.errors import checkpoint_refusal as refusal
 
         raise ConfigError(f"cannot read backbone weights {path}: {refusal(error)}") from None
     for key in ("state_dict", "model"):

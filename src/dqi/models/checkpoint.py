@@ -14,6 +14,7 @@ from torch import nn
 
 from dqi._util.files import atomic_path, resolve_checkpoint
 from dqi.errors import DataError, DQIError
+from dqi.errors import checkpoint_refusal as refusal
 
 __all__ = ["save_checkpoint", "load_checkpoint", "load_model", "refusal", "resolve_checkpoint"]
 
@@ -47,25 +48,6 @@ def load_checkpoint(path_or_run_dir: str | Path, map_location: str | torch.devic
     if missing:
         raise DataError(f"not a dqi checkpoint: missing {', '.join(missing)}", path)
     return checkpoint
-
-
-def refusal(error: Exception) -> str:
-    """The message for a file `torch.load(weights_only=True)` refused, without PyTorch's advice.
-
-    PyTorch's own message says that loading with `weights_only=False` "will likely succeed": for a file
-    from elsewhere that is the advice to run its code. We never pass it on.
-    """
-    text = str(error)
-    if "Unsupported global" in text or "GLOBAL" in text:
-        return ("not a plain-weights checkpoint: the file holds objects other than tensors, numbers and "
-                "strings, and loading it could run code it carries; it is refused. Use a checkpoint written "
-                "by `dqi train` (or export one from code you trust)")
-    if "Weights only load failed" in text:  # not a pickle the weights-only reader can follow: garbage
-        cause = text.split("WeightsUnpickler error:", 1)[1].strip() if "WeightsUnpickler error:" in text else ""
-        first = cause.splitlines()[0] if cause else "not a PyTorch file of plain weights"
-        return f"not a readable checkpoint ({first[:200]})"
-    first = text.strip().splitlines()[0] if text.strip() else type(error).__name__
-    return f"not a readable checkpoint ({first[:200]})"
 
 
 def load_model(path_or_run_dir: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict]:

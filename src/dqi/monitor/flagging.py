@@ -17,14 +17,50 @@ whose real accuracy is bad (e.g. per-frame F1 < 0.5), `flag_metrics(score, faili
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
 from dqi.errors import DataError
-from dqi.monitor.operating_points import auroc as _roc_area
-from dqi.monitor.operating_points import roc_table
 
-__all__ = ["FLAG_METRICS", "flag_metrics", "bootstrap"]
+__all__ = ["FLAG_METRICS", "roc_table", "auroc", "flag_metrics", "bootstrap"]
 
 FLAG_METRICS = ("auroc", "auprc", "fpr_at_95tpr", "threshold_at_5fpr", "tpr_at_5fpr")
+
+
+def roc_table(pred_dqi: np.ndarray, bad: np.ndarray) -> pd.DataFrame:
+    """The operating point of every distinct threshold (alarm when pred_dqi < threshold), ascending.
+
+    Args:
+        pred_dqi: (N,) predicted DQI.
+        bad: (N,) bool, True for frames of bad detection quality; both classes must occur.
+
+    Returns:
+        columns threshold, alarms, tp, fp, fn, tn, false_alarm_rate, detection_rate, missed_frame_rate.
+    """
+    pred = np.asarray(pred_dqi, np.float64)
+    bad = np.asarray(bad, bool)
+    n_bad, n_good = int(bad.sum()), int((~bad).sum())
+    if n_bad == 0 or n_good == 0:
+        raise DataError(f"ROC needs bad and good frames; got {n_bad} bad and {n_good} good")
+    values = np.unique(pred)  # sorted
+    spread = float(values[-1] - values[0])
+    # Below every value (no alarm), between neighbours, above every value (all alarmed).
+    thresholds = np.concatenate([values[:1], (values[:-1] + values[1:]) / 2,
+                                 values[-1:] + max(1e-6, 1e-3 * spread)])
+    order = np.argsort(pred, kind="stable")
+    sorted_pred, sorted_bad = pred[order], bad[order]
+    alarms = np.searchsorted(sorted_pred, thresholds, side="left")  # frames with pred < t
+    tp = np.concatenate([[0], np.cumsum(sorted_bad)])[alarms]
+    fp = alarms - tp
+    return pd.DataFrame({"threshold": thresholds, "alarms": alarms, "tp": tp, "fp": fp, "fn": n_bad - tp,
+                         "tn": n_good - fp, "false_alarm_rate": fp / n_good, "detection_rate": tp / n_bad,
+                         "missed_frame_rate": 1.0 - tp / n_bad})
+
+
+def auroc(table: pd.DataFrame) -> float:
+    """Area under the ROC of `roc_table` (trapezoids: ties between a bad and a good frame count half)."""
+    x = table["false_alarm_rate"].to_numpy(np.float64)
+    y = table["detection_rate"].to_numpy(np.float64)
+    return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2))
 
 
 def _checked(score, failing) -> tuple[np.ndarray, np.ndarray]:
@@ -58,7 +94,7 @@ def flag_metrics(score, failing, *, target_tpr: float = 0.95, target_fpr: float 
     tpr = table["detection_rate"].to_numpy()
     caught = np.flatnonzero(tpr >= target_tpr - 1e-12)
     within = np.flatnonzero(fpr <= target_fpr + 1e-12)[-1]  # the first row (no alarm) always qualifies
-    return {"auroc": _roc_area(table), "auprc": average_precision(score, failing),
+    return {"auroc": auroc(table), "auprc": average_precision(score, failing),
             "fpr_at_95tpr": float(fpr[caught[0]]), "threshold_at_5fpr": float(table["threshold"].iloc[within]),
             "tpr_at_5fpr": float(tpr[within])}
 

@@ -36,6 +36,7 @@ import pandas as pd
 from dqi._util.arguments import add_labels, add_out, deprecated, legacy_positional
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
+from dqi.monitor.flagging import auroc, roc_table
 from dqi.quality.labels import read_labels
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
@@ -140,43 +141,6 @@ def join_predictions(labels: pd.DataFrame, preds: pd.DataFrame, *, pred_path: st
         raise DataError(f"no prediction matches a label frame by {how} (e.g. prediction {keys.iloc[0]!r}, "
                         f"label {label_keys.iloc[0]!r})", pred_path)
     return joined, how
-
-
-def roc_table(pred_dqi: np.ndarray, bad: np.ndarray) -> pd.DataFrame:
-    """The operating point of every distinct threshold (alarm when pred_dqi < threshold), ascending.
-
-    Args:
-        pred_dqi: (N,) predicted DQI.
-        bad: (N,) bool, True for frames of bad detection quality; both classes must occur.
-
-    Returns:
-        columns threshold, alarms, tp, fp, fn, tn, false_alarm_rate, detection_rate, missed_frame_rate.
-    """
-    pred = np.asarray(pred_dqi, np.float64)
-    bad = np.asarray(bad, bool)
-    n_bad, n_good = int(bad.sum()), int((~bad).sum())
-    if n_bad == 0 or n_good == 0:
-        raise DataError(f"ROC needs bad and good frames; got {n_bad} bad and {n_good} good")
-    values = np.unique(pred)  # sorted
-    spread = float(values[-1] - values[0])
-    # Below every value (no alarm), between neighbours, above every value (all alarmed).
-    thresholds = np.concatenate([values[:1], (values[:-1] + values[1:]) / 2,
-                                 values[-1:] + max(1e-6, 1e-3 * spread)])
-    order = np.argsort(pred, kind="stable")
-    sorted_pred, sorted_bad = pred[order], bad[order]
-    alarms = np.searchsorted(sorted_pred, thresholds, side="left")  # frames with pred < t
-    tp = np.concatenate([[0], np.cumsum(sorted_bad)])[alarms]
-    fp = alarms - tp
-    return pd.DataFrame({"threshold": thresholds, "alarms": alarms, "tp": tp, "fp": fp, "fn": n_bad - tp,
-                         "tn": n_good - fp, "false_alarm_rate": fp / n_good, "detection_rate": tp / n_bad,
-                         "missed_frame_rate": 1.0 - tp / n_bad})
-
-
-def auroc(table: pd.DataFrame) -> float:
-    """Area under the ROC of `roc_table` (trapezoids: ties between a bad and a good frame count half)."""
-    x = table["false_alarm_rate"].to_numpy(np.float64)
-    y = table["detection_rate"].to_numpy(np.float64)
-    return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2))
 
 
 def suggest_threshold(table: pd.DataFrame, target_far: float) -> pd.Series:

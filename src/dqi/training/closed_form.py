@@ -35,6 +35,7 @@ from dqi.inference.features import needs_detections
 from dqi.inference.linear import CLOSED_FORM, LINEAR_FILE, LinearPredictor, fit
 from dqi.metrics import METRIC_NAMES, evaluate
 from dqi.quality.labels import read_labels, target_values
+from dqi.types import Boxes
 
 __all__ = ["CLOSED_FORM", "fit_closed_form", "frame_features", "evaluate_closed_form"]
 
@@ -62,13 +63,13 @@ def frame_features(labels: pd.DataFrame, names: tuple[str, ...], *, detections: 
                 raise ConfigError(f"features {', '.join(rest)} need the detector's output on the labelled frames: "
                                   "pass --detections FILE (and --dataset SPEC for a COCO results file)")
             boxes = _read_detections(detections, dataset)
+            if not set(values["frame_id"]) & set(boxes):
+                raise DataError(f"no frame id of the labels is in the detections (e.g. {values['frame_id'][0]!r}); "
+                                "a COCO results file is keyed by image ids: pass --dataset SPEC", detections)
         rows = []
         for frame_id, image_path in zip(values["frame_id"], labels["image_path"].astype(str)):
-            frame_boxes = None
-            if boxes is not None:
-                if frame_id not in boxes:
-                    raise DataError(f"no detections for frame {frame_id!r} (a frame of the labels)", detections)
-                frame_boxes = boxes[frame_id]
+            # a frame the detector found nothing in has no entry in a results file: no boxes
+            frame_boxes = None if boxes is None else boxes.get(frame_id, Boxes.empty())
             image = read_bgr(image_path) if not set(rest) <= {"mean_score"} else None
             rows.append(compute_features(rest, image, frame_boxes))
         for index, name in enumerate(rest):
