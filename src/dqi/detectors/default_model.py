@@ -8,7 +8,7 @@ backbone here is built with `BackboneWithFPN` directly: trainable `BatchNorm2d`,
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from dqi.errors import DataError
@@ -24,8 +24,11 @@ class DefaultDetectorConfig:
     Attributes:
         classes: class names in the project vocabulary; label i of the model is classes[i - 1]
             (FCOS keeps index 0 for the background).
-        width, height: input size in pixels the model was trained at; other images are resized
-            so that they fit it (torchvision's GeneralizedRCNNTransform, aspect ratio kept).
+        width, height: the scene size in pixels the model was trained on.
+        min_height, max_height: the network sees an image at its own size when its height lies in
+            [min_height, max_height] pixels, else scaled (aspect kept) to the nearer bound; the range
+            the multi-scale training covered. 0 and 0 (checkpoints from before multi-scale training):
+            every image is resized to fit width x height, torchvision's GeneralizedRCNNTransform.
         fpn_channels: channels of every pyramid level.
         head_convs: convolutions in each FCOS head branch.
         score_threshold, nms_iou: defaults applied at inference.
@@ -39,6 +42,8 @@ class DefaultDetectorConfig:
     score_threshold: float = 0.3
     nms_iou: float = 0.5
     anchor_sizes: tuple[int, ...] = field(default=(8, 16, 32, 64, 128))
+    min_height: int = 0
+    max_height: int = 0
 
     @classmethod
     def from_dict(cls, values: dict) -> DefaultDetectorConfig:
@@ -76,9 +81,47 @@ def build_model(config: DefaultDetectorConfig):
                               aspect_ratios=((1.0,),) * len(config.anchor_sizes))
     num_classes = len(config.classes) + 1
     head = FCOSHead(channels, num_anchors=1, num_classes=num_classes, num_convs=config.head_convs)
-    return FCOS(backbone, num_classes=num_classes, min_size=config.height, max_size=config.width,
-                anchor_generator=anchors, head=head, score_thresh=config.score_threshold,
-                nms_thresh=config.nms_iou, detections_per_img=100)
+    model = FCOS(backbone, num_classes=num_classes, min_size=config.height, max_size=config.width,
+                 anchor_generator=anchors, head=head, score_thresh=config.score_threshold,
+                 nms_thresh=config.nms_iou, detections_per_img=100)
+    if config.max_height:
+        model.transform = _height_range_transform(model.transform, config.min_height, config.max_height)
+    return model
+
+
+def input_height(height: int, min_height: int, max_height: int) -> int:
+    """The height in pixels the network sees an image of `height` at: its own, clamped to the trained range."""
+    return int(min(max(height, min_height), max_height))
+
+
+def _height_range_transform(transform, min_height: int, max_height: int):
+    """torchvision's transform (normalisation, batching, box mapping back) with our resize rule.
+
+    In training the image is left as it is (`dqi.detectors.augmentation` already scaled and cropped it);
+    at inference it keeps its size when its height is in [min_height, max_height], else it is scaled
+    (bilinear, aspect kept) to the nearer bound. Boxes come back in the input image's pixels through
+    torchvision's own postprocess.
+    """
+    import torch
+    from torchvision.models.detection.transform import GeneralizedRCNNTransform, resize_boxes
+
+    class HeightRangeTransform(GeneralizedRCNNTransform):
+        def resize(self, image, target=None):
+            height, width = image.shape[-2:]
+            if self.training:
+                return image, target
+            new_h = input_height(int(height), min_height, max_height)
+            if new_h == height:
+                return image, target
+            new_w = max(round(width * new_h / height), 1)
+            image = torch.nn.functional.interpolate(image[None], size=(new_h, new_w), mode="bilinear",
+                                                    align_corners=False)[0]
+            if target is not None:
+                target["boxes"] = resize_boxes(target["boxes"], (height, width), (new_h, new_w))
+            return image, target
+
+    return HeightRangeTransform(transform.min_size, transform.max_size, transform.image_mean, transform.image_std,
+                                size_divisible=transform.size_divisible)
 
 
 def save_checkpoint(path: str | Path, model, config: DefaultDetectorConfig, *, half: bool = True,
@@ -96,8 +139,12 @@ def save_checkpoint(path: str | Path, model, config: DefaultDetectorConfig, *, h
                     **(extra or {})}, str(temp))
 
 
-def load_checkpoint(path: str | Path):
-    """Rebuild the model from a checkpoint written by `save_checkpoint`: (model in eval mode, config)."""
+def read_checkpoint(path: str | Path) -> dict:
+    """The dict of a checkpoint written by `save_checkpoint` (weights, config, training record).
+
+    Raises:
+        DataError: the file is missing, unreadable, or not a default-detector checkpoint.
+    """
     import torch
 
     path = Path(path)
@@ -109,7 +156,16 @@ def load_checkpoint(path: str | Path):
         raise DataError(f"cannot read detector weights: {error}", path) from error
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != "dqi-default-detector":
         raise DataError("not a dqi default-detector checkpoint (expected key format='dqi-default-detector')", path)
-    config = DefaultDetectorConfig.from_dict(checkpoint["config"])
+    return checkpoint
+
+
+def load_checkpoint(path: str | Path, **overrides):
+    """Rebuild the model from a checkpoint written by `save_checkpoint`: (model in eval mode, config).
+
+    `overrides`: config fields to change that do not touch the weights (min_height, max_height, thresholds).
+    """
+    checkpoint = read_checkpoint(path)
+    config = replace(DefaultDetectorConfig.from_dict(checkpoint["config"]), **overrides)
     model = build_model(config)
     state = {key: value.float() if value.is_floating_point() else value
              for key, value in checkpoint["state_dict"].items()}

@@ -28,10 +28,9 @@ from dqi._util.arguments import add_batch_size, add_restart, deprecated, positiv
 from dqi._util.files import write_atomic
 from dqi._util.images import parse_size
 from dqi._util.journal import check_settings
+from dqi.detectors.augmentation import MIN_BOX_PX, ScaleCrop, augment, draw_scale, scale_and_crop
 from dqi.detectors.scenes import generate_scenes, load_scenes
 from dqi.errors import ConfigError, DataError
-
-MIN_BOX_PX = 2.0  # boxes thinner than this carry no learnable signal at the model's strides
 
 
 @dataclass(frozen=True)
@@ -41,11 +40,16 @@ class TrainDetectorConfig:
     The schedule is one of: `steps` > 0 (step-based, exactly reproducible); `steps` = 0 with a time
     budget of `minutes` (progress is elapsed / budget, so the run ends on time on a shared machine;
     the learning rate of every step is recorded so `--replay` can repeat it exactly).
+
+    Multi-scale: each step scales its batch by one factor drawn in [scale_min, scale_max] of the scene
+    size (width x height, the size the scenes are rendered at) and cuts a random crop_width x
+    crop_height window (`dqi.detectors.augmentation`); `init` names a default-detector checkpoint to
+    start from (its sha256 in `init_sha256`), empty to start from random weights.
     """
 
     scenes: int = 800
-    width: int = 621
-    height: int = 188
+    width: int = 1242
+    height: int = 375
     seed: int = 0
     batch: int = 4
     lr: float = 1e-3
@@ -53,6 +57,12 @@ class TrainDetectorConfig:
     warmup: float = 0.05  # fraction of the run with a linear warm-up
     steps: int = 0
     minutes: float = 45.0
+    scale_min: float = 0.5
+    scale_max: float = 1.25
+    crop_width: int = 800
+    crop_height: int = 288
+    init: str = ""
+    init_sha256: str = ""
 
 
 def _targets(truth, classes: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -63,24 +73,6 @@ def _targets(truth, classes: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     labels = np.array([index[truth.labels[i]] for i in keep], np.int64)
     size_ok = ((boxes[:, 2] - boxes[:, 0]) >= MIN_BOX_PX) & ((boxes[:, 3] - boxes[:, 1]) >= MIN_BOX_PX)
     return boxes[size_ok], labels[size_ok]
-
-
-def augment(image: np.ndarray, boxes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Horizontal flip and photometric jitter (brightness, contrast, saturation, gamma, noise); BGR uint8."""
-    out = image.astype(np.float32)
-    if rng.random() < 0.5:
-        out = out[:, ::-1]
-        width = image.shape[1]
-        boxes = boxes.copy()
-        boxes[:, [0, 2]] = width - boxes[:, [2, 0]]
-    gray = out.mean(axis=2, keepdims=True)
-    out = gray + (out - gray) * rng.uniform(0.6, 1.4)  # saturation
-    out = (out - out.mean()) * rng.uniform(0.7, 1.3) + out.mean()  # contrast
-    out = out * rng.uniform(0.7, 1.3) + rng.uniform(-20, 20)  # brightness
-    out = 255.0 * (np.clip(out, 0, 255) / 255.0) ** rng.uniform(0.7, 1.4)  # gamma
-    if rng.random() < 0.3:
-        out = out + rng.normal(0.0, rng.uniform(2, 8), out.shape)
-    return np.clip(out, 0, 255).astype(np.uint8), boxes
 
 
 def learning_rate(progress: float, config: TrainDetectorConfig) -> float:
@@ -133,20 +125,22 @@ def _save_atomic(obj, path: Path) -> None:
 
 
 def train(out: Path, config: TrainDetectorConfig, *, threads: int = 2, progress: bool = True,
-          replay: list[float] | None = None) -> Path:
+          replay: list[float] | None = None, command: str = "") -> Path:
     """Train (or resume) the default detector in `out`; returns the path of `model.pt`.
 
     Args:
         threads: torch's threads while training (restored afterwards).
         replay: the per-step learning rates of an earlier run (its `lr_schedule`): repeats it step by step.
+        command: the command line that made the run, recorded in `model.pt`.
     """
     from dqi._util.parallel import torch_threads
 
     with torch_threads(threads):
-        return _train(out, config, progress=progress, replay=replay)
+        return _train(out, config, progress=progress, replay=replay, command=command)
 
 
-def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: list[float] | None) -> Path:
+def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: list[float] | None,
+           command: str) -> Path:
     import torch
     from tqdm import tqdm
 
@@ -165,10 +159,14 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     if not classes:
         raise DataError("the training scenes hold no labelled objects", scenes)
     targets = [_targets(t, classes) for t in truths]
-    model_config = DefaultDetectorConfig(classes=classes, width=config.width, height=config.height)
+    model_config = DefaultDetectorConfig(classes=classes, width=config.width, height=config.height,
+                                         min_height=round(config.height * config.scale_min),
+                                         max_height=round(config.height * config.scale_max))
 
     torch.manual_seed(config.seed)
     model = build_model(model_config)
+    if config.init and state is None:
+        _load_init(model, model_config, Path(config.init), config.init_sha256)
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": config.weight_decay},
@@ -198,11 +196,14 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     while (step < config.steps) if config.steps else (elapsed < budget):
         started = time.monotonic()
         rng = np.random.default_rng([config.seed, 11, step])
+        geometry = ScaleCrop(draw_scale(rng, config.scale_min, config.scale_max), config.crop_width,
+                             config.crop_height)
         batch_images, batch_targets = [], []
         for i in batch_indices(step, len(images), config):
-            image, boxes = augment(images[i], targets[i][0], rng)
+            image, boxes, labels = scale_and_crop(images[i], *targets[i], geometry, rng)
+            image, boxes = augment(image, boxes, rng)
             batch_images.append(to_tensor(image))
-            batch_targets.append({"boxes": torch.from_numpy(boxes), "labels": torch.from_numpy(targets[i][1])})
+            batch_targets.append({"boxes": torch.from_numpy(boxes), "labels": torch.from_numpy(labels)})
         if replay is not None:
             lr = float(replay[step])
         else:
@@ -238,9 +239,42 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     model.eval()
     final = out / "model.pt"
     save_checkpoint(final, model, model_config,
-                    extra={"training": {**asdict(config), "steps_done": step, "train_seconds": round(elapsed, 1)},
+                    extra={"training": {**asdict(config), "steps_done": step, "train_seconds": round(elapsed, 1),
+                                        "generator_version": _generator_version(), "command": command},
                            "lr_schedule": lrs})
     return final
+
+
+def _generator_version() -> str:
+    from dqi.synth.writer import GENERATOR_VERSION
+
+    return GENERATOR_VERSION
+
+
+def file_sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _load_init(model, model_config, path: Path, sha256: str) -> None:
+    """Start from the weights of a default-detector checkpoint of the same architecture and classes."""
+    from dqi.detectors.default_model import DefaultDetectorConfig, read_checkpoint
+
+    if sha256 and file_sha256(path) != sha256:
+        raise DataError(f"--init file changed since the run began (sha256 {sha256[:12]}... expected)", path)
+    checkpoint = read_checkpoint(path)
+    found = DefaultDetectorConfig.from_dict(checkpoint["config"])
+    same = ("classes", "fpn_channels", "head_convs", "anchor_sizes")
+    if any(getattr(found, key) != getattr(model_config, key) for key in same):
+        raise DataError(f"--init checkpoint has another architecture or classes ({found.classes}); "
+                        f"this run trains {model_config.classes}", path)
+    model.load_state_dict({key: value.float() if value.is_floating_point() else value
+                           for key, value in checkpoint["state_dict"].items()})
 
 
 # what `train` and the evaluation write to a run folder: removed by --restart (the scenes are kept: they
@@ -252,7 +286,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR", required=True, type=Path,
                         help="run folder; a rerun resumes from its last.pt")
     parser.add_argument("--scenes", type=positive_int, metavar="N", default=800, help="number of training scenes")
-    parser.add_argument("--size", metavar="WxH", default="621x188", help="scene and model input size")
+    parser.add_argument("--size", metavar="WxH", default="1242x375",
+                        help="size the scenes are rendered at; the scales below are of it")
+    parser.add_argument("--min-scale", type=float, metavar="X", default=0.5,
+                        help="smallest random scale of a training batch (of --size)")
+    parser.add_argument("--max-scale", type=float, metavar="X", default=1.25,
+                        help="largest random scale of a training batch (of --size)")
+    parser.add_argument("--crop", metavar="WxH", default="800x288",
+                        help="largest window of a scaled training image (bounds the cost of a step)")
+    parser.add_argument("--init", metavar="FILE", type=Path, default=None,
+                        help="start from the weights of this default-detector checkpoint (same classes)")
     parser.add_argument("--minutes", type=float, metavar="X", default=45.0,
                         help="training time budget (the schedule follows elapsed time)")
     parser.add_argument("--steps", type=int, metavar="N", default=0,
@@ -272,10 +315,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     deprecated(parser, "--batch", "--batch-size")
 
 
+def command_line(args: argparse.Namespace) -> str:
+    """The `dqi train-detector` command of `args`, every setting spelled out (recorded in `model.pt`)."""
+    parts = ["dqi train-detector", f"--out {args.out}", f"--scenes {args.scenes}", f"--size {args.size}",
+             f"--min-scale {args.min_scale:g}", f"--max-scale {args.max_scale:g}", f"--crop {args.crop}",
+             f"--seed {args.seed}", f"--batch-size {args.batch_size}", f"--lr {args.lr:g}",
+             f"--threads {args.threads}", f"--steps {args.steps}" if args.steps else f"--minutes {args.minutes:g}"]
+    parts += [f"--init {args.init}"] if args.init is not None else []
+    parts += [f"--replay {args.replay}"] if args.replay is not None else []
+    parts += [f"--eval-scenes {args.eval_scenes}", f"--eval-seed {args.eval_seed}"]
+    return " ".join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
+    crop_width, crop_height = parse_size(args.crop, "--crop")
     if args.steps < 0 or args.minutes <= 0:
         raise ConfigError("--steps must be >= 0 and --minutes > 0")
+    if not 0 < args.min_scale <= args.max_scale <= 4:
+        raise ConfigError(f"need 0 < --min-scale <= --max-scale <= 4, got {args.min_scale} and {args.max_scale}")
+    if args.init is not None and not args.init.is_file():
+        raise DataError("--init checkpoint not found", args.init)
     if args.restart:
         for name in RUN_FILES:
             (args.out / name).unlink(missing_ok=True)
@@ -292,8 +352,11 @@ def run(args: argparse.Namespace) -> int:
             raise DataError(f"no per-step learning rates to replay ({error})", args.replay) from None
     config = TrainDetectorConfig(scenes=args.scenes, width=width, height=height, seed=args.seed,
                                  batch=args.batch_size, lr=args.lr, steps=args.steps,
-                                 minutes=0.0 if args.steps else args.minutes)
-    model_path = train(args.out, config, threads=args.threads, replay=replay)
+                                 minutes=0.0 if args.steps else args.minutes, scale_min=args.min_scale,
+                                 scale_max=args.max_scale, crop_width=crop_width, crop_height=crop_height,
+                                 init="" if args.init is None else str(args.init),
+                                 init_sha256="" if args.init is None else file_sha256(args.init))
+    model_path = train(args.out, config, threads=args.threads, replay=replay, command=command_line(args))
     print(f"weights: {model_path}")
     if args.eval_scenes:
         from dqi.detectors.evaluation import evaluate_conditions, format_table
