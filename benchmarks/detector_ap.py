@@ -33,8 +33,8 @@ def main() -> None:
     import torch
 
     from dqi.detectors import create_detector
-    from dqi.detectors.evaluation import mean_average_precision
-    from dqi.detectors.training import generate_scenes, load_scenes
+    from dqi.detectors.evaluation import voc_map as mean_average_precision
+    from dqi.detectors.scenes import generate_scenes, load_scenes
 
     torch.set_num_threads(args.threads)
     width, height = (int(v) for v in args.size.lower().split("x"))

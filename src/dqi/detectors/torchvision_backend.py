@@ -167,12 +167,16 @@ class DefaultDetector(Detector):
     """The project's default detector (`default` or `default:<checkpoint.pt>`): FCOS, ResNet-18 FPN."""
 
     def __init__(self, weights: str | Path | None = None, *, device: str = "cpu", score_threshold: float | None = None,
-                 nms_iou: float | None = None) -> None:
+                 nms_iou: float | None = None, input_heights: tuple[int, int] | None = None) -> None:
+        """`input_heights`: (min, max) network input height in pixels instead of the checkpoint's
+        (`DefaultDetectorConfig.min_height`, `max_height`); for studies of the inference scale."""
         import torch
 
         from dqi.detectors.default_model import DEFAULT_WEIGHTS, load_checkpoint
 
-        model, config = load_checkpoint(DEFAULT_WEIGHTS if weights is None else weights)
+        overrides = {} if input_heights is None else {"min_height": int(input_heights[0]),
+                                                      "max_height": int(input_heights[1])}
+        model, config = load_checkpoint(DEFAULT_WEIGHTS if weights is None else weights, **overrides)
         self.config = config
         self.labels = [None, *config.classes]
         self.score_threshold = config.score_threshold if score_threshold is None else float(score_threshold)

@@ -245,6 +245,45 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     return final
 
 
+def snapshot(out: Path, path: Path | None = None) -> Path:
+    """Write the weights of a run's `last.pt` as a float16 `model.pt`-style file (default OUT/snapshot.pt).
+
+    For judging (or shipping) a run that is still training. Its training record holds the steps done so
+    far and their learning rates, so `dqi train-detector ... --replay snapshot.pt` with the run's other
+    settings takes exactly those steps again; `command` in the record is that replay command.
+    """
+    import torch
+
+    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+
+    last = Path(out) / "last.pt"
+    if not last.is_file():
+        raise DataError("no last.pt in the run folder (has it saved its first checkpoint?)", last)
+    state = torch.load(str(last), map_location="cpu", weights_only=True)
+    config = TrainDetectorConfig(**state["train_config"])
+    model_config = DefaultDetectorConfig.from_dict(state["model_config"])
+    model = build_model(model_config)
+    model.load_state_dict(state["model"])
+    path = Path(out) / "snapshot.pt" if path is None else Path(path)
+    replay = replay_command(config, Path(out), path)
+    save_checkpoint(path, model.eval(), model_config,
+                    extra={"training": {**asdict(config), "steps_done": state["step"],
+                                        "train_seconds": round(state["elapsed"], 1),
+                                        "generator_version": _generator_version(), "command": replay},
+                           "lr_schedule": list(state["lr_schedule"])})
+    return path
+
+
+def replay_command(config: TrainDetectorConfig, out: Path, replay: Path) -> str:
+    """The command that retakes the steps recorded in `replay` with the settings of `config`."""
+    parts = ["dqi train-detector", f"--out {out}-replay", f"--scenes {config.scenes}",
+             f"--size {config.width}x{config.height}", f"--min-scale {config.scale_min:g}",
+             f"--max-scale {config.scale_max:g}", f"--crop {config.crop_width}x{config.crop_height}",
+             f"--seed {config.seed}", f"--batch-size {config.batch}", f"--lr {config.lr:g}"]
+    parts += [f"--init {config.init}"] if config.init else []
+    return " ".join([*parts, "--threads 1", f"--replay {replay}"])
+
+
 def _generator_version() -> str:
     from dqi.synth.writer import GENERATOR_VERSION
 

@@ -1,0 +1,128 @@
+"""The default detector's multi-scale training, its pycocotools scoring, and the shipped asset against today's world."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dqi.detectors.augmentation import ScaleCrop, scale_and_crop
+from dqi.detectors.coco_eval import coco_ap50
+from dqi.detectors.default_model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_model, input_height
+from dqi.types import Boxes, GroundTruth
+
+
+def _truth(boxes, labels, ignore=None) -> GroundTruth:
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+    ignore = np.zeros(len(boxes), bool) if ignore is None else np.asarray(ignore, bool)
+    return GroundTruth(boxes, list(labels), ignore)
+
+
+def _dets(boxes, scores, labels) -> Boxes:
+    return Boxes(np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(scores, np.float32), list(labels))
+
+
+def test_scale_and_crop_moves_boxes_with_the_pixels():
+    """A white rectangle's box follows it through the scale and the crop; a box mostly cut away is dropped."""
+    image = np.zeros((375, 1242, 3), np.uint8)
+    image[100:200, 300:500] = 255
+    boxes = np.float32([[300, 100, 500, 200], [1230, 300, 1242, 375]])
+    for scale in (0.5, 0.8, 1.25):
+        out, kept, labels = scale_and_crop(image, boxes, np.int64([1, 2]), ScaleCrop(scale, 800, 288),
+                                           np.random.default_rng(1))
+        assert out.shape[0] == min(288, round(375 * scale)) and out.shape[1] == min(800, round(1242 * scale))
+        ys, xs = np.nonzero(out[:, :, 0] > 127)
+        found = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+        assert labels[0] == 1 and np.abs(kept[0] - found).max() <= 1.5, (scale, kept, found)
+        assert (kept[:, [0, 2]] <= out.shape[1]).all() and (kept[:, [1, 3]] <= out.shape[0]).all()
+    _, kept, labels = scale_and_crop(image, boxes, np.int64([1, 2]), ScaleCrop(1.0, 800, 288),
+                                     np.random.default_rng(1))
+    assert list(labels) == [1]  # the crop (x0 < 442) leaves nothing of the box at x >= 1230
+
+
+def test_the_network_sees_images_at_their_own_size_within_the_trained_range():
+    """Inside [min_height, max_height] nothing is resized; outside, the image goes to the nearer bound."""
+    import torch
+
+    assert [input_height(h, 188, 469) for h in (100, 188, 375, 469, 900)] == [188, 188, 375, 469, 469]
+    config = DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1, min_height=48, max_height=96)
+    model = build_model(config).eval()
+    for height, width, expected in ((64, 192, (64, 192)), (32, 96, (48, 144)), (200, 600, (96, 288))):
+        images, _ = model.transform([torch.rand(3, height, width)])
+        assert tuple(images.image_sizes[0]) == expected
+    legacy = build_model(DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1)).eval()
+    images, _ = legacy.transform([torch.rand(3, 128, 384)])
+    assert tuple(images.image_sizes[0]) == (64, 192)  # old checkpoints: fit into width x height
+
+
+def test_coco_ap50_against_a_hand_computation():
+    """Two frames worked out by hand: DontCare, the 25 px cut and class-aware scoring as documented."""
+    truths = [_truth([[0, 0, 50, 50], [100, 0, 150, 50], [200, 0, 260, 20], [300, 0, 400, 100]],
+                     ["car", "pedestrian", "car", "DontCare"], [False, False, False, True]),
+              _truth([[0, 0, 40, 40]], ["car"])]
+    detections = [_dets([[0, 0, 50, 50], [310, 10, 390, 90], [500, 0, 540, 40], [200, 0, 260, 20]],
+                        [0.9, 0.8, 0.7, 0.6], ["car", "car", "car", "car"]),
+                  _dets([[0, 0, 40, 40]], [0.5], ["pedestrian"])]
+    # agnostic, every object: ranked 0.9 TP, (0.8 on DontCare: ignored), 0.7 FP, 0.6 TP, 0.5 TP; 4 objects
+    # (the pedestrian at 100-150 is missed). Precision envelope: 1.0 up to recall 0.25, 0.75 to 0.75.
+    expected = (26 * 1.0 + 50 * 0.75) / 101  # 101 recall points 0, 0.01, ..., 1; recall 0.75 is reached
+    assert coco_ap50(detections, truths)["AP"] == pytest.approx(expected, abs=1e-9)
+    # >= 25 px: the 20 px car and the 20 px detection on it leave; 3 objects: 0.9 TP, 0.7 FP, 0.5 TP
+    expected25 = (34 * 1.0 + 33 * (2 / 3)) / 101
+    assert coco_ap50(detections, truths, min_height=25.0)["AP"] == pytest.approx(expected25, abs=1e-9)
+    # class-aware: car 0.9 TP, 0.7 FP, 0.6 TP of 3 cars; pedestrian: 0.5 misses the car, 0 of 2 found
+    aware = coco_ap50(detections, truths, class_aware=True)
+    car = (34 * 1.0 + 33 * (2 / 3)) / 101
+    assert aware["car"] == pytest.approx(car, abs=1e-9) and aware["pedestrian"] == 0.0
+    assert aware["mAP"] == pytest.approx(car / 2, abs=1e-9)
+    assert np.isnan(coco_ap50([_dets([], [], [])], [_truth([], [])])["AP"])
+
+
+def test_snapshot_of_a_running_run_is_retaken_exactly_by_its_replay_command(tmp_path):
+    """snapshot.pt (from last.pt) records the steps so far; --replay of it gives the same weights."""
+    import shlex
+
+    import torch
+
+    from dqi.cli import main
+    from dqi.detectors.training import TrainDetectorConfig, snapshot, train
+
+    config = TrainDetectorConfig(scenes=3, width=128, height=48, seed=5, batch=2, steps=2, minutes=0.0,
+                                 crop_width=96, crop_height=32)
+    train(tmp_path / "run", config, threads=1, progress=False)
+    shot = snapshot(tmp_path / "run")
+    record = torch.load(shot, weights_only=True)
+    from dqi.synth.writer import GENERATOR_VERSION
+
+    assert record["training"]["generator_version"] == GENERATOR_VERSION and record["training"]["steps_done"] == 2
+    assert record["config"]["min_height"] == 24 and record["config"]["max_height"] == 60  # 0.5x, 1.25x of 48
+    argv = shlex.split(record["training"]["command"])[1:] + ["--eval-scenes", "0"]
+    assert argv[0] == "train-detector" and main(argv) == 0
+    replayed = torch.load(tmp_path / "run-replay" / "model.pt", weights_only=True)
+    for key, value in record["state_dict"].items():
+        assert torch.equal(value, replayed["state_dict"][key]), key
+    assert replayed["training"]["command"].startswith("dqi train-detector --out")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="default detector weights not trained yet")
+def test_the_shipped_detector_still_fits_the_world(tmp_path):
+    """Fresh scenes of today's generator, at 621x188 and 1242x375: AP@0.5 >= 0.8 on objects >= 25 px.
+
+    Fails when the world drifts away from the scenes the asset was trained on: retrain it
+    (docs/detectors.md gives the command the asset records).
+    """
+    import torch
+
+    from dqi.detectors.scenes import generate_scenes, load_scenes
+    from dqi.detectors.torchvision_backend import DefaultDetector
+    from dqi.synth.writer import GENERATOR_VERSION
+
+    training = torch.load(DEFAULT_WEIGHTS, weights_only=True).get("training", {})
+    assert training.get("command", "").startswith("dqi train-detector"), "the asset must record its command"
+    detector = DefaultDetector(score_threshold=0.05)
+    for size in ((621, 188), (1242, 375)):
+        images, truths = load_scenes(generate_scenes(tmp_path / f"{size}", 8, 4242, size))
+        detections = [detector.detect([image])[0] for image in images]
+        ap = coco_ap50(detections, truths, min_height=25.0)["AP"]
+        assert ap >= 0.8, (f"AP@0.5 (>= 25 px) {ap:.3f} at {size}; the asset was trained on generator version "
+                           f"{training.get('generator_version')}, today's is {GENERATOR_VERSION}")
