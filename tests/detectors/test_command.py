@@ -323,3 +323,21 @@ def test_detect_then_label_on_a_1x1_image(tiny, tmp_path):
                  "--workers", "1", "--no-progress"]) == 0
     table = pd.read_parquet(labels).set_index("frame_id")
     assert len(table) == 6 and table.loc["000005", "n_det"] == len(tiny_boxes)
+
+
+def test_replay_of_a_code_carrying_checkpoint_is_refused_without_torchs_advice(tmp_path, capsys):
+    import os
+
+    import torch
+
+    class Carrier:
+        def __reduce__(self):
+            return (os.getcwd, ())
+
+    path = tmp_path / "carrier.pt"
+    torch.save({"lr_schedule": [0.1], "payload": Carrier()}, path)
+    assert main(["train-detector", "--out", str(tmp_path / "run"), "--replay", str(path), "--scenes", "2",
+                 "--size", "64x32"]) == 2
+    err = capsys.readouterr().err
+    assert "not a plain-weights checkpoint" in err and "could run code" in err
+    assert "weights_only=False" not in err and "Traceback" not in err

@@ -385,12 +385,19 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--eval-seed must differ from --seed: evaluation scenes must be unseen")
     replay = None
     if args.replay is not None:
+        import pickle
+
         import torch
+
+        from dqi.errors import checkpoint_refusal
 
         try:
             stored = torch.load(str(args.replay), map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, pickle.UnpicklingError, EOFError) as error:
+            raise DataError(checkpoint_refusal(error), args.replay) from None  # never PyTorch's weights_only advice
+        try:
             replay = [float(x) for x in stored["lr_schedule"]]
-        except (OSError, KeyError, TypeError, RuntimeError) as error:
+        except (KeyError, TypeError, ValueError) as error:
             raise DataError(f"no per-step learning rates to replay ({error})", args.replay) from None
     config = TrainDetectorConfig(scenes=args.scenes, width=width, height=height, seed=args.seed,
                                  batch=args.batch_size, lr=args.lr, steps=args.steps,
