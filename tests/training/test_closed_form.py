@@ -101,3 +101,26 @@ def test_any_label_column_is_a_target_and_names_the_outputs(world, tmp_path):
     assert list(pd.read_csv(predictions).columns) == ["frame_id", "f1", "pred"]
     assert main(["train", "--model", "saliency", "--target", "nonsense", "--labels", str(world["labels"]),
                  "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_artifact_study_feeds_its_detections_to_a_closed_form_model(world, tmp_path):
+    """The study runs the detector on every altered frame anyway: an online-dqi model gets those boxes."""
+    import cv2
+
+    from dqi.detectors import create_detector
+    from dqi.studies.artifact_study import artifact_study
+
+    run = tmp_path / "online"
+    assert main(["train", "--model", "online-dqi", "--labels", str(world["labels"]), "--out", str(run),
+                 "--detections", str(world["results"])]) == 0
+    out = tmp_path / "study"
+    artifact_study(f"kitti:{world['root']}", out, detector="default", artifacts="fog", levels="0,1", run=str(run),
+                   limit=2, device="cpu")
+    records = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines() if line.strip()]
+    clean = [r for r in records if r.get("level") == 0.0]
+    assert clean and all(r["predicted_dqi"] is not None for r in records if "level" in r)
+    frame = open_dataset(f"kitti:{world['root']}").frame(clean[0]["frame_id"])
+    image = cv2.imread(frame.image_path)
+    boxes = create_detector("default").detect([image])
+    direct = Predictor(run).predict([image], detections=boxes)[0]
+    assert clean[0]["predicted_dqi"] == pytest.approx(float(direct), rel=1e-5)

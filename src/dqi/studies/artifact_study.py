@@ -203,7 +203,13 @@ def study_block(job: StudyJob, items: list) -> list[dict]:
     if not images:
         return results
     boxes = _model(job.detector).detect(images, [item[2] for item in kept])
-    predicted = [None] * len(images) if job.predictor is None else list(_model(job.predictor).predict(images))
+    predictor = None if job.predictor is None else _model(job.predictor)
+    if predictor is None:
+        predicted = [None] * len(images)
+    elif getattr(predictor, "needs_detections", False):  # a closed-form model of the detector's own output
+        predicted = list(predictor.predict(images, detections=boxes))
+    else:
+        predicted = list(predictor.predict(images))
     return results + [_frame_record(a, v, f, s, p, image, b, gt, None if y is None else float(y), job.rules)
                       for (a, v, f, s, p, gt), image, b, y in zip(kept, images, boxes, predicted)]
 
