@@ -124,3 +124,31 @@ def test_artifact_study_feeds_its_detections_to_a_closed_form_model(world, tmp_p
     boxes = create_detector("default").detect([image])
     direct = Predictor(run).predict([image], detections=boxes)[0]
     assert clean[0]["predicted_dqi"] == pytest.approx(float(direct), rel=1e-5)
+
+
+def test_monitor_runs_the_detector_for_a_model_of_detection_features(world, tmp_path, capsys):
+    import cv2
+
+    from dqi.detectors import create_detector
+    from dqi.inference.linear import LINEAR_FILE, LinearPredictor
+
+    run = tmp_path / "online"
+    run.mkdir()
+    model = LinearPredictor("online-dqi", ("saliency_term", "object_term_all"), (1.0, 1.0), 0.0)
+    (run / LINEAR_FILE).write_text(json.dumps(model.to_dict()))
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for name in ("000000.png", "000001.png"):
+        (frames / name).write_bytes((world["root"] / "image_2" / name).read_bytes())
+    out = tmp_path / "records.jsonl"
+    assert main(["monitor", "--run", str(run), str(frames), "--out", str(out)]) == 2
+    assert "--detector" in capsys.readouterr().err
+    assert main(["monitor", "--run", str(run), str(frames), "--out", str(out), "--detector", "default"]) == 0
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    frames_seen = [r for r in records if r.get("type") == "frame"]
+    summary = records[-1]
+    image = cv2.imread(str(frames / "000000.png"))
+    boxes = create_detector("default").detect([image])
+    assert frames_seen[0]["raw"] == pytest.approx(float(Predictor(run).predict([image], detections=boxes)[0]),
+                                                  rel=1e-5)
+    assert "detector" in summary["latency_ms"]

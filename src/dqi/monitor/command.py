@@ -33,7 +33,8 @@ __all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table
 # what `AnnotatedWriter` writes: OpenCV's mp4v in .mp4, MJPG in .avi
 VIDEO_SUFFIXES = (".mp4", ".avi")
 # Rows of the latency table, in the order a frame goes through them.
-_STAGE_ORDER = ("decode", "resize", "superpixels", "features", "network", "smoothing", "annotate", "frame_total")
+_STAGE_ORDER = ("decode", "detector", "resize", "superpixels", "features", "network", "smoothing", "annotate",
+                "frame_total")
 
 
 class _Sink:
@@ -133,6 +134,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     legacy_positional(parser, "--run")
     parser.add_argument("source", metavar="SOURCE",
                         help="video file, folder of frames in time order, images:DIR|GLOB, or camera index")
+    parser.add_argument("--detector", metavar="SPEC",
+                        help="run this detector on every frame: closed-form models whose features need its boxes "
+                             "(online-dqi, confidence); its time is the latency's detector stage")
     smoothing = parser.add_argument_group("smoothing and alarm")
     smoothing.add_argument("--ema", type=float, metavar="X", default=0.2, help="weight of the newest frame in the EMA")
     smoothing.add_argument("--window", type=int, metavar="N", default=15, help="sliding-window length, frames")
@@ -173,6 +177,29 @@ def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:
         raise ConfigError(f"bad monitor setting: {error}") from error
 
 
+class DetectingPredictor:
+    """A closed-form predictor of detection features with the detector in front of it.
+
+    `predict_timed(frames)` runs the detector (its time is the "detector" stage of the monitor's latency),
+    then the predictor on the frames and their boxes.
+    """
+
+    def __init__(self, predictor, detector) -> None:
+        self.predictor, self.detector = predictor, detector
+        self.metadata, self.model_name = predictor.metadata, predictor.model_name
+        self.target = predictor.target
+
+    def predict_timed(self, frames: list) -> tuple:
+        start = time.perf_counter()
+        boxes = self.detector.detect(frames)
+        seconds = time.perf_counter() - start
+        scores, stages = self.predictor.predict_timed(frames, detections=boxes)
+        return scores, {"detector": seconds, **stages}
+
+    def predict(self, frames: list):
+        return self.predict_timed(frames)[0]
+
+
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
     from dqi.inference.runtime import Predictor
@@ -199,6 +226,14 @@ def run(args: argparse.Namespace) -> int:
     # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
     threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
     predictor = Predictor(args.run, threads=threads)
+    if predictor.needs_detections:
+        if args.detector is None:
+            raise ConfigError(f"{predictor.model_name} needs the detector's boxes of every frame (features "
+                              f"{', '.join(predictor.features)}): pass --detector SPEC")
+        from dqi.detectors import create_detector, resolve_device
+
+        predictor = DetectingPredictor(predictor, create_detector(args.detector,
+                                                                  device=resolve_device(args.detector, "auto")))
     if operating_point is not None:
         _check_model_matches(predictor, operating_point, args.operating_point)
     monitor = Monitor(predictor, config)
