@@ -4,7 +4,9 @@
 Keys (N = config.n_superpixels, S = config.image_size, C = 6 when config.superpixel_image else 3):
 
 - "pixels": float32 (C, S, S), the resized image normalised by mean/std; with `superpixel_image`
-  channels 3-5 are the mean-colour image (each pixel its superpixel's mean), normalised the same way.
+  channels 3-5 are the mean-colour image (each pixel its superpixel's mean), normalised the same way;
+  with `contrast` the last channel is the centre-surround contrast map (`contrast_map`); C = 3 + 3
+  `superpixel_image` + `contrast`.
 - only when N > 0:
   - "sp_features": float32 (N, 6), per-segment RGB mean and std in [0, 1];
   - "sp_size": float32 (N,) segment size relative to the mean segment size (pixels / (h*w/N), h x w
@@ -35,13 +37,18 @@ from dqi._util.images import check_image
 from dqi.errors import ConfigError, DataError
 from dqi.inference import superpixels
 
-__all__ = ["PreprocessConfig", "preprocess", "stack", "SIZE_RANGE", "SUPERPIXELS_AT"]
+__all__ = ["PreprocessConfig", "preprocess", "contrast_map", "stack", "SIZE_RANGE", "SUPERPIXELS_AT",
+           "CONTRAST_NEIGHBOURHOODS"]
 
 # Relative segment sizes (pixels / mean segment size) map linearly onto size bins over [0, SIZE_RANGE);
 # larger segments fall into the last bin.
 SIZE_RANGE = 4.0
 
 SUPERPIXELS_AT = ("input", "native")  # where SLIC runs: the resized S x S input or the frame as given
+
+# Half-sides in native pixels of the surround boxes of the contrast channel: the saliency term's
+# (dqi.quality.saliency.NEIGHBOURHOODS, OpenCV's fine-grained saliency), written out to keep this module light.
+CONTRAST_NEIGHBOURHOODS = (12, 24, 28, 48, 56, 112)
 
 
 @dataclass(frozen=True)
@@ -63,6 +70,7 @@ class PreprocessConfig:
             as the released code does; its mean-colour image is then resized like the pixels).
         superpixel_max_side: with "native": a frame whose longer side exceeds this many pixels is
             shrunk to it (INTER_AREA, aspect kept) before SLIC, to bound its cost; 0 = never.
+        contrast: add the centre-surround contrast map as one more pixel channel (`contrast_map`).
         native_frame: (width, height) in pixels of the frame that indexes the released code's
             learned size, x and y tables (its `original_width`, `original_height`): "sp_size" is
             then the segment's pixel count and "sp_pos" its centroid's integer pixel column and row
@@ -81,6 +89,7 @@ class PreprocessConfig:
     superpixels_at: str = "input"
     superpixel_max_side: int = 1280
     native_frame: tuple[int, int] = (0, 0)
+    contrast: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mean", tuple(float(v) for v in self.mean))
@@ -126,8 +135,8 @@ class PreprocessConfig:
 
     @property
     def channels(self) -> int:
-        """Channels of "pixels": 6 with the mean-colour image, else 3."""
-        return 6 if self.superpixel_image else 3
+        """Channels of "pixels": 3, plus 3 with the mean-colour image, plus 1 with the contrast map."""
+        return 3 + 3 * self.superpixel_image + self.contrast
 
     def to_dict(self) -> dict:
         """Plain dict (lists for tuples) for YAML, JSON and checkpoints."""
@@ -214,12 +223,49 @@ def preprocess(image_rgb: np.ndarray, config: PreprocessConfig, timings: dict[st
             extra = ((mean_image - np.asarray(config.mean, np.float32)) /
                      np.asarray(config.std, np.float32)).transpose(2, 0, 1)
             out["pixels"] = np.concatenate([out["pixels"], extra.astype(np.float32)], axis=0)
+    if config.contrast:
+        gray = cv2.cvtColor(resized, cv2.COLOR_RGB2GRAY)
+        contrast = contrast_map(gray, image_rgb.shape[1], image_rgb.shape[0])
+        out["pixels"] = np.concatenate([out["pixels"], contrast[None]], axis=0)
     if timings is not None:
         end = time.perf_counter()
         timings["resize"] = timings.get("resize", 0.0) + (after_resize - start)
         timings["superpixels"] = timings.get("superpixels", 0.0) + (after_slic - after_resize)
         timings["features"] = timings.get("features", 0.0) + (end - after_slic)
     return out
+
+
+def contrast_map(gray: np.ndarray, native_width: int, native_height: int) -> np.ndarray:
+    """Multi-scale centre-surround contrast of a resized frame, at the saliency term's scales.
+
+    The fine-grained saliency of the DQI (`dqi.quality.saliency`) compares each native pixel with the
+    mean of boxes of half-side n in `CONTRAST_NEIGHBOURHOODS`; here the same boxes, scaled to the
+    resize (n * S / W across, n * S / H down, at least 1 pixel), are box filters (`cv2.blur`, edges
+    mirrored) of the twice 3x3-Gaussian-blurred gray image. Per scale the pixel minus its surround mean
+    is split into its positive (on) and negative (off) parts; on and off summed over the scales are each
+    divided by their maximum over the frame (as the saliency map is), added, and divided by the largest
+    value of the sum, so the map lies in [0, 1] and its mean follows the saliency term.
+
+    Args:
+        gray: uint8 (S, S') gray resized frame.
+        native_width, native_height: the frame's size before the resize (pixels).
+
+    Returns:
+        float32 (S, S') map in [0, 1]; all 0 on a flat frame.
+    """
+    import cv2
+
+    height, width = gray.shape
+    smooth = cv2.GaussianBlur(cv2.GaussianBlur(gray, (3, 3), 0), (3, 3), 0).astype(np.float32)
+    on = np.zeros_like(smooth)
+    off = np.zeros_like(smooth)
+    for n in CONTRAST_NEIGHBOURHOODS:
+        box = (max(1, round(2 * n * width / native_width)), max(1, round(2 * n * height / native_height)))
+        difference = smooth - cv2.blur(smooth, box, borderType=cv2.BORDER_REFLECT_101)
+        on += np.maximum(difference, 0.0)
+        off += np.maximum(-difference, 0.0)
+    total = on / max(float(on.max()), 1e-6) + off / max(float(off.max()), 1e-6)
+    return (total / max(float(total.max()), 1e-6)).astype(np.float32)
 
 
 def _image_to_segment(image: np.ndarray, resized_rgb: np.ndarray, config: PreprocessConfig, bgr: bool) -> np.ndarray:

@@ -40,7 +40,7 @@ from dqi.models.layers import FourierEncoding, Transformer
 __all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict",
            "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS", "SP_EMBEDDINGS"]
 
-PATCH_EMBEDDINGS = ("linear", "layernorm")
+PATCH_EMBEDDINGS = ("linear", "layernorm", "conv")
 SP_EMBEDDINGS = ("paper", "official")
 
 
@@ -108,7 +108,9 @@ class SPANetConfig:
         head_dropout: dropout in the head (the release: 0.2); None = `dropout`.
         patch_embedding: "linear" (the paper's ViT, Dosovitskiy et al.: a linear projection of the raw
             patch) or "layernorm" (LayerNorm, Linear, LayerNorm: what checkpoints made before this
-            field existed use; it removes each patch's brightness and contrast).
+            field existed use; it removes each patch's brightness and contrast) or "conv" (a strided
+            convolution stem, Xiao et al. 2021: log2(patch_size) 3x3 stride-2 convolutions with BatchNorm
+            and ReLU, then a 1x1 to dim; patch_size a power of 2).
         target_mean, target_std: the output is `network * target_std + target_mean` (DQI units).
         preprocess: the input settings.
     """
@@ -146,6 +148,8 @@ class SPANetConfig:
         if self.patch_embedding not in PATCH_EMBEDDINGS:
             raise ConfigError(f"patch_embedding must be one of {', '.join(PATCH_EMBEDDINGS)}, "
                               f"got {self.patch_embedding!r}")
+        if self.patch_embedding == "conv" and (self.patch_size < 2 or self.patch_size & (self.patch_size - 1)):
+            raise ConfigError(f"patch_embedding 'conv' needs a power-of-2 patch_size, got {self.patch_size}")
         if self.preprocess.image_size % self.patch_size:
             raise ConfigError(f"image_size {self.preprocess.image_size} is not a multiple of patch_size "
                               f"{self.patch_size}")
@@ -208,6 +212,18 @@ PRESETS: dict[str, SPANetConfig] = {
 }
 
 
+def conv_stem(channels: int, dim: int, patch_size: int) -> nn.Sequential:
+    """(B, channels, S, S) -> (B, dim, S / p, S / p): log2(p) 3x3 stride-2 convolutions, BatchNorm, ReLU,
+    then a 1x1 to dim. Widths double from min(32, dim / 2^(k-1)) to min(dim, 32 * 2^(k-1)); k = log2(p)."""
+    stages = patch_size.bit_length() - 1
+    layers, width_in = [], channels
+    for i in range(stages):
+        width = max(8, min(dim >> (stages - 1 - i), 32 << i))
+        layers += [nn.Conv2d(width_in, width, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(width), nn.ReLU()]
+        width_in = width
+    return nn.Sequential(*layers, nn.Conv2d(width_in, dim, 1))
+
+
 class PixelViT(nn.Module):
     """ViT over image patches: (B, C, S, S) -> (B, dim), the class token (normalised with `branch_norm`)."""
 
@@ -216,7 +232,10 @@ class PixelViT(nn.Module):
         p, channels = config.patch_size, config.preprocess.channels
         n_patches = (config.preprocess.image_size // p) ** 2
         self.patch_size = p
-        if config.patch_embedding == "linear":  # brightness and contrast of a patch reach the tokens
+        self.conv = config.patch_embedding == "conv"
+        if self.conv:  # a convolution finds centre-surround contrast directly (docs/spanet.md, ablation)
+            self.embed = conv_stem(channels, config.dim, p)
+        elif config.patch_embedding == "linear":  # brightness and contrast of a patch reach the tokens
             self.embed = nn.Linear(p * p * channels, config.dim)
         else:  # legacy: per-patch normalisation before and after the projection
             self.embed = nn.Sequential(nn.LayerNorm(p * p * channels), nn.Linear(p * p * channels, config.dim),
@@ -229,7 +248,10 @@ class PixelViT(nn.Module):
 
     def forward(self, pixels: Tensor) -> Tensor:
         p = self.patch_size
-        tokens = self.embed(rearrange(pixels, "b c (h p1) (w p2) -> b (h w) (p1 p2 c)", p1=p, p2=p))
+        if self.conv:
+            tokens = rearrange(self.embed(pixels), "b d h w -> b (h w) d")
+        else:
+            tokens = self.embed(rearrange(pixels, "b c (h p1) (w p2) -> b (h w) (p1 p2 c)", p1=p, p2=p))
         tokens = torch.cat([self.cls.expand(tokens.shape[0], -1, -1), tokens], dim=1) + self.pos
         return self.transformer(self.drop(tokens))[:, 0]
 

@@ -18,8 +18,13 @@ import yaml
 
 from dqi.errors import ConfigError, yaml_problem
 from dqi.inference.preprocess import check_keys
+from dqi.training.recipe import BEST_BY, OPTIMIZERS, get_recipe
 
-__all__ = ["TrainConfig", "check_field_types", "read_config_file"]
+__all__ = ["TrainConfig", "RECIPE_FIELDS", "check_field_types", "read_config_file"]
+
+# The fields a recipe sets when they are left None (`dqi.training.recipe.Recipe`).
+RECIPE_FIELDS = ("epochs", "batch_size", "lr", "lr_min", "grad_clip", "optimizer", "weight_decay", "warmup_epochs",
+                 "flip", "best_by")
 
 
 @dataclass
@@ -30,8 +35,15 @@ class TrainConfig:
         labels: label Parquet file (`dqi label`).
         out: run folder.
         model, preset: passed to `dqi.models.create_model` (preset None: SPA-NET's "paper"; baselines have none).
+        recipe: "paper", "authors" or "fast" (`dqi.training.recipe.RECIPES`): the defaults of the fields
+            below that are left None (epochs, batch_size, lr, lr_min, grad_clip, optimizer, weight_decay,
+            warmup_epochs, flip, best_by; dropout of SPA-NET). After construction they hold the values used.
         epochs, batch_size: epochs and the global batch (split over the ranks under torchrun).
-        lr, lr_min: cosine learning rate from `lr` (first step) to `lr_min` (last step).
+        lr, lr_min: cosine learning rate from `lr` (first step after the warm-up) to `lr_min` (last step).
+        optimizer, weight_decay: "adam" or "adamw" and its weight decay (`dqi.training.recipe.Recipe`).
+        warmup_epochs: linear warm-up of the learning rate, in epochs (rounded to optimizer steps).
+        flip: mirror each training frame left-right with probability 1/2 (before its superpixels).
+        best_by: "val_srcc" or "val_loss" (the validation mean absolute error): what picks best.pt.
         loss, huber_delta: "huber" (delta in DQI units) or "mse".
         lds, lds_kernel_size, lds_sigma: label-distribution smoothing weights of the loss (Yang et al. 2021,
             `dqi.training.recipe.lds_weights`).
@@ -63,17 +75,23 @@ class TrainConfig:
     out: str = ""
     model: str = "spanet"
     preset: str | None = None
-    epochs: int = 50
-    batch_size: int = 16
-    lr: float = 2e-5
-    lr_min: float = 1e-6
+    recipe: str = "paper"
+    epochs: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    lr_min: float | None = None
     loss: str = "huber"
     huber_delta: float = 20.0
     lds: bool = False
     lds_kernel_size: int = 5
     lds_sigma: float = 2.0
     seed: int = 0
-    grad_clip: float = 1.0
+    grad_clip: float | None = None
+    optimizer: str | None = None
+    weight_decay: float | None = None
+    warmup_epochs: float | None = None
+    flip: bool | None = None
+    best_by: str | None = None
     workers: int = 2
     val_fraction: float = 0.2
     test_fraction: float = 0.2
@@ -96,6 +114,14 @@ class TrainConfig:
         # Python callers and flags reach here without a file; YAML values were checked with theirs already.
         for key, value in check_field_types(type(self), dataclasses.asdict(self), "train config").items():
             setattr(self, key, value)
+        recipe = get_recipe(self.recipe)
+        for key in RECIPE_FIELDS:  # the recipe's defaults; values given win
+            if getattr(self, key) is None:
+                setattr(self, key, getattr(recipe, key))
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfigError(f"optimizer must be one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}")
+        if self.best_by not in BEST_BY:
+            raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got {self.best_by!r}")
         if self.loss not in ("huber", "mse"):
             raise ConfigError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
         checks = [(self.epochs >= 1, "epochs must be >= 1"), (self.batch_size >= 1, "batch_size must be >= 1"),
@@ -104,7 +130,8 @@ class TrainConfig:
                   (0 <= self.test_fraction < 1, "test_fraction must be in [0, 1)"),
                   (self.val_fraction + self.test_fraction < 1, "val_fraction + test_fraction must be < 1"),
                   (self.huber_delta > 0, "huber_delta must be > 0"), (self.grad_clip >= 0, "grad_clip must be >= 0"),
-                  (self.workers >= 0, "workers must be >= 0"),
+                  (self.workers >= 0, "workers must be >= 0"), (self.weight_decay >= 0, "weight_decay must be >= 0"),
+                  (self.warmup_epochs >= 0, "warmup_epochs must be >= 0"),
                   (self.lds_kernel_size >= 1 and self.lds_kernel_size % 2 == 1, "lds_kernel_size must be odd"),
                   (self.lds_sigma > 0, "lds_sigma must be > 0")]
         for ok, message in checks:
@@ -131,6 +158,8 @@ class TrainConfig:
     def model_overrides(self) -> dict:
         """Keyword arguments for `create_model` besides name and preset."""
         overrides = dict(self.overrides)
+        if self.model in ("spanet", "vit"):  # the recipe's SPA-NET defaults (dropout); explicit overrides win
+            overrides = {**get_recipe(self.recipe).model, **overrides}
         for key in ("n_superpixels", "image_size", "position_encoding", "backbone_weights"):
             if getattr(self, key) is not None:
                 overrides[key] = getattr(self, key)

@@ -21,7 +21,7 @@ from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess
 from dqi.quality.labels import target_values
 
-__all__ = ["REQUIRED_COLUMNS", "DQIDataset", "SPLITS", "read_split", "write_split"]
+__all__ = ["REQUIRED_COLUMNS", "DQIDataset", "FlipSampler", "SPLITS", "read_split", "write_split"]
 
 REQUIRED_COLUMNS = ("frame_id", "image_path", "dqi")
 
@@ -36,7 +36,9 @@ class DQIDataset(torch.utils.data.Dataset):
         target: the label column served as "target" (`dqi` by default; `dqi.quality.labels.target_values`).
 
     Items are dicts of tensors: the keys of `preprocess` ("pixels" (C, S, S), "sp_*"), plus
-    "target" (float32 scalar DQI) and "index" (int64 position in this dataset).
+    "target" (float32 scalar DQI) and "index" (int64 position in this dataset). An index may be a pair
+    (position, flip) (`FlipSampler`): with flip True the frame is mirrored left-right before `preprocess`,
+    so its pixels and its superpixels (computed on the mirrored frame) agree.
     """
 
     def __init__(self, labels: pd.DataFrame, config: PreprocessConfig, frame_ids=None, target: str = "dqi") -> None:
@@ -57,12 +59,37 @@ class DQIDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        inputs = preprocess(read_rgb(self.image_paths[index]), self.config)
+    def __getitem__(self, index: int | tuple[int, bool]) -> dict[str, torch.Tensor]:
+        index, flip = index if isinstance(index, tuple) else (index, False)
+        image = read_rgb(self.image_paths[index])
+        inputs = preprocess(np.ascontiguousarray(image[:, ::-1]) if flip else image, self.config)
         item = {key: torch.from_numpy(value) for key, value in inputs.items()}
         item["target"] = torch.tensor(self.targets[index])
         item["index"] = torch.tensor(index, dtype=torch.int64)
         return item
+
+
+class FlipSampler(torch.utils.data.Sampler):
+    """The indices of `sampler` as (index, flip) pairs: flip True for about half, drawn from (seed, epoch) alone.
+
+    The draws depend on the epoch (`set_epoch`, passed on to `sampler`) and the seed only, not on the
+    loader's workers or their RNG, so a resumed run flips the same frames as an uninterrupted one.
+    """
+
+    def __init__(self, sampler: torch.utils.data.Sampler, seed: int) -> None:
+        self.sampler, self.seed, self.epoch = sampler, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self.sampler.set_epoch(epoch)
+
+    def __iter__(self):
+        indices = list(self.sampler)
+        flips = np.random.default_rng([self.seed, self.epoch, 0x0F11]).random(len(indices)) < 0.5
+        return iter(zip(indices, flips.tolist()))
+
+    def __len__(self) -> int:
+        return len(self.sampler)
 
 
 SPLITS = ("train", "val", "test")

@@ -36,9 +36,9 @@ from dqi._util.arguments import (
     non_negative_int,
     positive_int,
 )
-from dqi.training.config import TrainConfig, read_config_file
+from dqi.training.config import RECIPE_FIELDS, TrainConfig, read_config_file
 from dqi.training.distributed import resolve_device
-from dqi.training.recipe import cosine_lr, lds_weights, target_scale
+from dqi.training.recipe import BEST_BY, OPTIMIZERS, RECIPES, cosine_lr, lds_weights, target_scale
 from dqi.training.trainer import Trainer
 
 __all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "target_scale", "resolve_device",
@@ -70,7 +70,8 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
         dest = dest or flag.lstrip("-").replace("-", "_")
         if switch is not None:
             kwargs.update(nargs=0, const=switch)
-        parser.add_argument(flag, dest=dest, action=GivenAction, default=getattr(defaults, dest, None), **kwargs)
+        default = None if dest in RECIPE_FIELDS else getattr(defaults, dest, None)  # the recipe's, unless given
+        parser.add_argument(flag, dest=dest, action=GivenAction, default=default, **kwargs)
 
     add_labels(parser)
     add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres; or a closed-form "
@@ -81,15 +82,25 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
                                              "online-dqi and confidence")
     add("--dataset", metavar="SPEC", help="the dataset the --detections file is keyed by (a COCO results file)")
     add("--preset", metavar="NAME", help="paper, official or small for spanet/vit (none: paper); baselines have none")
-    add("--epochs", type=positive_int, metavar="N", help="epochs")
-    add("--batch-size", type=positive_int, metavar="N", help="global batch (split over the ranks under torchrun)")
-    add("--lr", type=float, metavar="X", help="initial learning rate")
-    add("--lr-min", type=float, metavar="X", help="final learning rate of the cosine")
+    add("--recipe", choices=list(RECIPES), help="training recipe: the defaults of the flags marked 'recipe' "
+                                                 "(docs/spanet.md): paper, authors (the release) or fast")
+    add("--epochs", type=positive_int, metavar="N", help="epochs (none: the recipe's)")
+    add("--batch-size", type=positive_int, metavar="N",
+        help="global batch, split over the ranks under torchrun (none: the recipe's)")
+    add("--lr", type=float, metavar="X", help="peak learning rate (none: the recipe's)")
+    add("--lr-min", type=float, metavar="X", help="final learning rate of the cosine (none: the recipe's)")
+    add("--optimizer", choices=list(OPTIMIZERS), help="adam or adamw (none: the recipe's)")
+    add("--weight-decay", type=float, metavar="X", help="the optimizer's weight decay (none: the recipe's)")
+    add("--warmup-epochs", type=float, metavar="X", help="linear learning-rate warm-up (none: the recipe's)")
+    add("--flip", switch=True, help="mirror training frames left-right at random (none: the recipe's)")
+    add("--no-flip", dest="flip", switch=False, help="no flipping, whatever the recipe")
+    add("--best-by", choices=list(BEST_BY), help="what picks best.pt: highest val SRCC or lowest val loss (MAE) "
+                                                 "(none: the recipe's)")
     add("--loss", choices=["huber", "mse"], help="loss of the regression")
     add("--huber-delta", type=float, metavar="X", help="Huber delta in DQI units")
     add("--lds", switch=True, help="label-distribution smoothing weights (released BDD100K config)")
     add("--seed", type=int, metavar="N", help="model initialisation, dropout and per-epoch data order")
-    add("--grad-clip", type=float, metavar="X", help="max gradient norm, 0 = off")
+    add("--grad-clip", type=float, metavar="X", help="max gradient norm, 0 = off (none: the recipe's)")
     # TrainConfig keeps the field name `workers` (config YAMLs and checkpoints use it); the flag is the grammar's
     add("--loader-workers", dest="workers", type=non_negative_int, metavar="N",
         help="DataLoader worker processes per rank (superpixels are computed there)")

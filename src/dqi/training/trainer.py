@@ -36,7 +36,9 @@ __all__ = ["Trainer"]
 # Keys of a train config that may change between a run and its resume without changing its result.
 _RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
 # What a run saved before a train config field existed did: its value when comparing a resume.
-_BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None}
+_BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None, "recipe": "paper",
+                     "optimizer": "adam", "weight_decay": 0.0, "warmup_epochs": 0.0, "flip": False,
+                     "best_by": "val_srcc"}
 
 
 def _output_layer(model: nn.Module) -> nn.Linear | None:
@@ -171,23 +173,41 @@ class Trainer:
         self.batch_per_rank = config.batch_size // self.dist.world_size
         self.train_sampler = torch.utils.data.DistributedSampler(
             self.train_set, num_replicas=self.dist.world_size, rank=self.dist.rank, shuffle=True, seed=config.seed)
+        if config.flip:  # the frame is mirrored before preprocess: pixels and superpixels alike
+            self.train_sampler = dqi_data.FlipSampler(self.train_sampler, config.seed)
         self.train_loader = self._loader(self.train_set, self.train_sampler)
         self.val_loader = self._loader(self.val_set, torch.utils.data.DistributedSampler(
             self.val_set, num_replicas=self.dist.world_size, rank=self.dist.rank, shuffle=False))
         self.steps_per_epoch = len(self.train_loader)
         self.total_steps = self.steps_per_epoch * config.epochs
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr)
+        self.optimizer = self._optimizer()
+        self.warmup_steps = min(self.total_steps - 1, round(config.warmup_epochs * self.steps_per_epoch))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, functools.partial(
-            lr_factor, total_steps=self.total_steps, lr=config.lr, lr_min=config.lr_min))
+            lr_factor, total_steps=self.total_steps, lr=config.lr, lr_min=config.lr_min,
+            warmup_steps=self.warmup_steps))
         self.amp_dtype = None
         if config.amp:
             self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.start_epoch = 0
         self.best_srcc = -math.inf
+        self.best_val_loss = math.inf
         self.history: list[dict] = []
         if config.resume and last.is_file():
             self._load(last)
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        """Adam with weight decay on every parameter (the release's), or AdamW decaying the weight matrices and
+        convolution kernels alone (not biases, norms, class tokens, position or index embeddings, 1-d tables)."""
+        config = self.config
+        if config.optimizer == "adam":
+            return torch.optim.Adam(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        decayed, kept = [], []
+        for name, param in self.model.named_parameters():
+            matrix = param.ndim >= 2 and param.shape[-1] > 1 and name.rsplit(".", 1)[-1] not in ("cls", "pos", "index")
+            (decayed if matrix else kept).append(param)
+        groups = [{"params": decayed, "weight_decay": config.weight_decay}, {"params": kept, "weight_decay": 0.0}]
+        return torch.optim.AdamW([group for group in groups if group["params"]], lr=config.lr)
 
     def _split(self) -> dict[str, list[str]]:
         from dqi.datasets import split_frames
@@ -247,6 +267,7 @@ class Trainer:
         _set_rng_state(checkpoint["rng"])
         self.start_epoch = int(checkpoint["epoch"])
         self.best_srcc = float(checkpoint["best_srcc"])
+        self.best_val_loss = float(checkpoint.get("best_val_loss", math.inf))
         self.history = [dict(row) for row in checkpoint["history"]]
 
     def _save(self, name: str, epoch: int, val_metrics: dict) -> None:
@@ -254,7 +275,8 @@ class Trainer:
 
         save_checkpoint(self.out / name, self.model, epoch=epoch, optimizer=self.optimizer.state_dict(),
                         scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(), rng=_rng_state(),
-                        train_config=self.config.to_dict(), best_srcc=self.best_srcc, val_metrics=val_metrics,
+                        train_config=self.config.to_dict(), best_srcc=self.best_srcc,
+                        best_val_loss=self.best_val_loss, val_metrics=val_metrics,
                         history=self.history)
 
     # -- loops -------------------------------------------------------------------------------------
@@ -370,18 +392,21 @@ class Trainer:
                 train_loss = self._train_epoch(epoch, bar)
                 pred, target = self.predict(self.val_loader)
                 if self.dist.main:
-                    val = evaluate(pred, target)
-                    best = val["srcc"] > self.best_srcc
+                    val = {**evaluate(pred, target), "loss": float(np.mean(np.abs(pred - target)))}
+                    best = (val["srcc"] > self.best_srcc if config.best_by == "val_srcc"
+                            else val["loss"] < self.best_val_loss)
                     self.best_srcc = max(self.best_srcc, val["srcc"])
+                    self.best_val_loss = min(self.best_val_loss, val["loss"])
                     self.history.append({"epoch": epoch + 1, "lr": lr, "train_loss": train_loss,
                                          **{f"val_{name}": val[name] for name in METRIC_NAMES},
-                                         "seconds": time.perf_counter() - start})
+                                         "val_loss": val["loss"], "seconds": time.perf_counter() - start})
                     # last.pt goes last: a kill before it re-runs this epoch, which gives the same files.
                     write_csv(self.out / "metrics.csv", pd.DataFrame(self.history))
                     if best:
                         self._save("best.pt", epoch + 1, val)
                     self._save("last.pt", epoch + 1, val)
-                    bar.write(f"epoch {epoch + 1}/{config.epochs}: loss {train_loss:.4g}  val srcc {val['srcc']:.3f}"
+                    bar.write(f"epoch {epoch + 1}/{config.epochs}: loss {train_loss:.4g}  val loss (MAE) {val['loss']:.3g}"
+                              f"  srcc {val['srcc']:.3f}"
                               f"  plcc {val['plcc']:.3f}  r2 {val['r2']:.3f}" + ("  (best)" if best else ""))
                 self.dist.barrier()
         finally:
@@ -395,9 +420,12 @@ class Trainer:
 
     def _write_summary(self, seconds: float) -> None:
         history = pd.DataFrame(self.history)
-        best = history.loc[history["val_srcc"].idxmax()]
+        # the first epoch of the best score, as during the run (a tie never replaced best.pt)
+        best = history.loc[history["val_srcc"].idxmax() if self.config.best_by == "val_srcc"
+                           else history["val_loss"].idxmin()]
         summary = {"model": self.config.model, "preset": getattr(self.model.config, "preset", None),
                    "parameters": sum(p.numel() for p in self.model.parameters()),
+                   "recipe": self.config.recipe, "best_by": self.config.best_by,
                    "epochs": self.config.epochs, "best_epoch": int(best["epoch"]),
                    "best_val": {name: float(best[f"val_{name}"]) for name in METRIC_NAMES},
                    "n_train": len(self.train_set), "n_val": len(self.val_set),
