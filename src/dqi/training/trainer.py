@@ -405,9 +405,9 @@ class Trainer:
                     if best:
                         self._save("best.pt", epoch + 1, val)
                     self._save("last.pt", epoch + 1, val)
-                    bar.write(f"epoch {epoch + 1}/{config.epochs}: loss {train_loss:.4g}  val loss (MAE) {val['loss']:.3g}"
-                              f"  srcc {val['srcc']:.3f}"
-                              f"  plcc {val['plcc']:.3f}  r2 {val['r2']:.3f}" + ("  (best)" if best else ""))
+                    bar.write(f"epoch {epoch + 1}/{config.epochs}: loss {train_loss:.4g}  val loss (MAE) "
+                              f"{val['loss']:.3g}  srcc {val['srcc']:.3f}  plcc {val['plcc']:.3f}  r2 {val['r2']:.3f}"
+                              + ("  (best)" if best else ""))
                 self.dist.barrier()
         finally:
             if bar is not None:
