@@ -1,16 +1,18 @@
 """`dqi train`: fit SPA-NET or an IQA baseline to the DQI labels of a dataset (paper section "SPA-NET").
 
-The paper's recipe: Adam, 50 epochs, batch 16, the learning rate a cosine from 2e-5 down to 1e-6
-over the run. Here the cosine is stepped once per optimizer step, from `lr` at the first step to
-`lr_min` at the last; the authors' released code re-created its scheduler every epoch with
-`eta_min` equal to the base rate, so its rate never moved.
+The recipe (`--recipe`, `dqi.training.recipe.RECIPES`) gives the defaults of the training settings;
+the paper's, the default: Adam, 50 epochs, batch 16, the learning rate a cosine from 2e-5 down to
+1e-6 over the run; `authors` adds the released code's weight decay, flip, dropout, clipping at 100 and
+best-by-validation-loss; `fast` is for a CPU. The cosine is stepped once per optimizer step, from `lr`
+at the first step (after any warm-up) to `lr_min` at the last; the authors' released code re-created
+its scheduler every epoch with `eta_min` equal to the base rate, so its rate never moved.
 
 A run folder holds `config.yaml`, `split.csv` (train / val / test by frame), `metrics.csv` (one row
 per epoch), `last.pt` (weights, optimizer, scheduler, RNG states, epoch, model and train config) and
-`best.pt` (highest validation SRCC), and `summary.json` at the end; the test frames are left for
-`dqi eval`. A rerun continues from `last.pt` (`--restart` starts over); the data order of each epoch
-is drawn from `seed` and the epoch number alone, so a resumed run ends with the same weights as one
-that was never stopped.
+`best.pt` (highest validation SRCC, or lowest validation loss: `best_by`), and `summary.json` at the
+end; the test frames are left for `dqi eval`. A rerun continues from `last.pt` (`--restart` starts
+over); the data order of each epoch (and its flips) is drawn from `seed` and the epoch number alone,
+so a resumed run ends with the same weights as one that was never stopped.
 
 Under `torchrun` the same command trains with DistributedDataParallel (`dqi.training.distributed`; notes in
 docs/training.md): `batch_size` is the global batch, split evenly over the ranks.
