@@ -43,8 +43,8 @@ class DemoConfig:
         out: output folder.
         scenes: synthetic scenes (split 60/20/20 into DQI-train, DQI-val and DQI-test).
         size: scene size WIDTHxHEIGHT; the default detector was trained at 621x188.
-        epochs, batch_size, lr, lr_min: training of both models (a higher rate than the paper's
-            2e-5, which needs far more than a few epochs from scratch).
+        epochs, batch_size, lr, lr_min: training of both models, with the `fast` recipe (a higher rate
+            than the paper's 2e-5, which needs far more than a few epochs from scratch).
         artifact_frames: validation frames of the artifact study; levels: its coefficients.
         workers: processes for synthesis and labelling (None: every core).
         loader_workers: DataLoader workers of training.
@@ -57,7 +57,7 @@ class DemoConfig:
     seed: int = 0
     epochs: int = 6
     batch_size: int = 16
-    lr: float = 5e-4
+    lr: float = 1e-3
     lr_min: float = 1e-5
     artifact_frames: int = 12
     artifacts: str = "fog,darken,brighten,speed"
@@ -243,7 +243,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     for name, model in MODELS:
         run_dir = runs / name
         model = {**model, "detections": detections, "dataset": dataset} if model.get("detections") else model
-        train = {"labels": labels, **model, "epochs": config.epochs, "batch_size": config.batch_size,
+        train = {"labels": labels, **model, "recipe": "fast", "epochs": config.epochs, "batch_size": config.batch_size,
                  "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed, "workers": config.loader_workers,
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}
         steps.run(f"train {name}", "train", train, _train, lambda d=run_dir: (d / "summary.json").is_file())

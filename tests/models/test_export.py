@@ -101,7 +101,9 @@ def test_target_scale_is_in_the_graph_and_the_metadata(tmp_path, name, overrides
 
 def test_quantised_export_is_smaller_and_close(tmp_path):
     torch.manual_seed(0)
-    model = create_model("spanet", preset="small", **dict(TINY, dim=64, mlp_dim=128)).eval()
+    # the model this test was measured on: linear patch embedding (dynamic int8 quantises linear layers only), RGB
+    model = create_model("spanet", preset="small", **dict(TINY, dim=64, mlp_dim=128, patch_embedding="linear",
+                                                             contrast=False)).eval()
     fp32, int8 = tmp_path / "fp32.onnx", tmp_path / "int8.onnx"
     export_onnx(model, fp32)
     summary = export_onnx(model, int8, quantize=True)

@@ -292,7 +292,7 @@ def test_pixel_branch_sees_brightness_and_contrast(seed):
     for embedding in ("linear", "layernorm"):
         torch.manual_seed(seed)
         model = create_model("vit", preset="small", patch_embedding=embedding, image_size=64, patch_size=16, dim=32,
-                             heads=2, depth=1, mlp_dim=64).eval()
+                             heads=2, depth=1, mlp_dim=64, contrast=False).eval()  # the RGB patches alone
         features = _pixel_features(model, [image, brighter, darker, other])
         cosines[embedding] = torch.nn.functional.cosine_similarity(features[:1], features[1:]).numpy()
         # Token level, exactly: a gain and offset of the normalised pixels (within the uint8 range, no clipping)

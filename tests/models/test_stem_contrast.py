@@ -21,7 +21,8 @@ TINY = dict(image_size=32, n_superpixels=12, patch_size=16, dim=16, heads=2, dep
 
 
 def test_conv_stem_gives_one_token_per_patch():
-    model = create_model("spanet", preset="small", patch_embedding="conv", image_size=64, n_superpixels=0)
+    model = create_model("spanet", preset="small", image_size=64, n_superpixels=0, contrast=False)
+    assert model.config.patch_embedding == "conv"  # small's
     stem = model.pixel.embed
     strides = [layer.stride[0] for layer in stem if isinstance(layer, torch.nn.Conv2d)]
     assert strides == [2, 2, 2, 2, 1]  # log2(16) stride-2 3x3 convolutions, then the 1x1 to dim

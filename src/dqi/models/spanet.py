@@ -1,6 +1,6 @@
 """SPA-NET: a pixel ViT and a superpixel transformer, fused to regress the DQI of a frame.
 
-One configurable model, three presets (see `PRESETS` and docs/spanet.md):
+One configurable model, four presets (see `PRESETS` and docs/spanet.md):
 - `paper`: the paper's text: 512 px, 32-px patches, ViT of 8 heads and 2 layers with a 1024-d
   feature; 500 SLIC segments of 6 values (RGB mean, std) with a size + 2D-position encoding and a
   transformer over the segment tokens (padding masked); both features normalised and concatenated
@@ -14,7 +14,9 @@ One configurable model, three presets (see `PRESETS` and docs/spanet.md):
   the padding; no LayerNorm on either branch output; head 1024 -> 512 -> 18, concatenated with the
   superpixel token, 36 -> 36 -> 1; dropout 0.1 on the embeddings and 0.2 in the head. Superpixels
   are computed on the native frame.
-- `small`: a CPU-sized variant (192 px, 16-px patches, width 192, depth 3, 128 segments).
+- `small`: a CPU-sized variant (192 px, 16-px patches, width 192, depth 3, 128 segments) with a
+  strided-convolution stem and the centre-surround contrast channel (docs/spanet.md, the ablation).
+- `paper+`: `paper` with the convolution stem and the contrast channel.
 `n_superpixels=0` drops the superpixel branch (the paper's ViT baseline, model name "vit").
 
 Every model of `dqi.models` returns DQI units: its last layer's output is de-standardised with the
@@ -84,7 +86,7 @@ class SPANetConfig:
 
     Attributes:
         name: "spanet", or "vit" for the pixel branch alone.
-        preset: the preset it was made from ("paper", "official", "small").
+        preset: the preset it was made from ("paper", "official", "small", "paper+").
         patch_size: ViT patch side in pixels (image_size must be a multiple).
         dim, depth, heads, mlp_dim: pixel ViT width (= its output feature size), layers, heads, MLP width.
         sp_dim, sp_depth, sp_heads, sp_mlp_dim: the same for the superpixel transformer.
@@ -205,10 +207,13 @@ PRESETS: dict[str, SPANetConfig] = {
         sp_embedding="official", mask_padding=False, branch_norm=False,
         head="official", head_hidden=512, embedding_dropout=0.1, head_dropout=0.2,
         preprocess=PreprocessConfig(superpixel_image=True, superpixels_at="native", native_frame=(1280, 720))),
+    # The ablation of docs/spanet.md: a convolution stem and the contrast channel lift the demo's test SRCC.
     "small": SPANetConfig(
         preset="small", patch_size=16, dim=192, depth=3, heads=3, mlp_dim=384,
-        sp_dim=64, sp_depth=2, sp_heads=4, sp_mlp_dim=128,
-        preprocess=PreprocessConfig(image_size=192, n_superpixels=128)),
+        sp_dim=64, sp_depth=2, sp_heads=4, sp_mlp_dim=128, patch_embedding="conv",
+        preprocess=PreprocessConfig(image_size=192, n_superpixels=128, contrast=True)),
+    # `paper` with what the ablation adopted into `small`.
+    "paper+": SPANetConfig(preset="paper+", patch_embedding="conv", preprocess=PreprocessConfig(contrast=True)),
 }
 
 

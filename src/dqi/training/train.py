@@ -83,7 +83,8 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
     add("--detections", metavar="PATH", help="the detector's output on the labelled frames (`dqi detect`): needed by "
                                              "online-dqi and confidence")
     add("--dataset", metavar="SPEC", help="the dataset the --detections file is keyed by (a COCO results file)")
-    add("--preset", metavar="NAME", help="paper, official or small for spanet/vit (none: paper); baselines have none")
+    add("--preset", metavar="NAME",
+        help="paper, official, small or paper+ for spanet/vit (none: paper); baselines have none")
     add("--recipe", choices=list(RECIPES), help="training recipe: the defaults of the flags marked 'recipe' "
                                                  "(docs/spanet.md): paper, authors (the release) or fast")
     add("--epochs", type=positive_int, metavar="N", help="epochs (none: the recipe's)")
