@@ -9,15 +9,15 @@ from dqi.cli import main
 from dqi.errors import ConfigError
 from dqi.training.config import TrainConfig, read_config_file
 
-CASES = [  # (YAML line, fragment of the message after "FILE: ")
-    ('epochs: "three"', "epochs must be an integer, got the string 'three'"),
+CASES = [  # (YAML line, fragment of the message after "FILE: "); null: the recipe's value
+    ('epochs: "three"', "epochs must be an integer (or null), got the string 'three'"),
     ('seed: "0"', "seed must be an integer, got the string '0' (write it without quotes)"),
-    ("epochs: 2.5", "epochs must be an integer, got 2.5 (float)"),
-    ("epochs: true", "epochs must be an integer, got True (bool)"),
-    ('lr: "fast"', "lr must be a number, got the string 'fast'"),
-    ("lr: 2e-5", "lr must be a number, got the string '2e-5' (YAML reads 2e-5 as text; write 2.0e-05)"),
-    ('lr: "0.001"', "lr must be a number, got the string '0.001' (write it without quotes)"),
-    ("lr: false", "lr must be a number, got False (bool)"),
+    ("epochs: 2.5", "epochs must be an integer (or null), got 2.5 (float)"),
+    ("epochs: true", "epochs must be an integer (or null), got True (bool)"),
+    ('lr: "fast"', "lr must be a number (or null), got the string 'fast'"),
+    ("lr: 2e-5", "lr must be a number (or null), got the string '2e-5' (YAML reads 2e-5 as text; write 2.0e-05)"),
+    ('lr: "0.001"', "lr must be a number (or null), got the string '0.001' (write it without quotes)"),
+    ("lr: false", "lr must be a number (or null), got False (bool)"),
     ('lds: "false"', "lds must be true or false, got the string 'false' (write it without quotes)"),
     ("lds: 0", "lds must be true or false, got 0 (int)"),
     ("amp: null", "amp must be true or false, got None (NoneType)"),
@@ -51,6 +51,13 @@ def test_good_values_load_and_integers_become_floats(tmp_path):
         assert getattr(config, key) == value and type(getattr(config, key)) is float, key
     assert config.overrides == {"dim": 64}
     assert yaml.safe_load(yaml.safe_dump(config.to_dict()))["lr"] == 1.0  # what a run folder's config.yaml holds
+
+
+def test_null_takes_the_recipes_value(tmp_path):
+    path = tmp_path / "train.yaml"
+    path.write_text("recipe: fast\nepochs: null\nlr: null\n")
+    config = TrainConfig.from_yaml(path)
+    assert (config.epochs, config.lr) == (6, 1e-3)
 
 
 def test_python_callers_get_the_same_checks():
