@@ -126,9 +126,11 @@ def test_weight_decay_and_the_optimizer_reach_torch(toy_labels, tmp_path):
         decayed, kept = trainer.optimizer.param_groups
         assert (decayed["weight_decay"], kept["weight_decay"]) == (0.05, 0.0)
         names = {id(param): name for name, param in trainer.model.named_parameters()}
-        assert "pixel.embed.weight" in {names[id(p)] for p in decayed["params"]}
+        decayed_names = {names[id(p)] for p in decayed["params"]}
+        assert {"pixel.embed.0.weight", "head.0.weight", "superpixel.embed.weight"} <= decayed_names  # small's stem
         kept_names = {names[id(p)] for p in kept["params"]}
-        assert {"pixel.embed.bias", "pixel.cls", "pixel.pos", "pixel.transformer.norm.weight"} <= kept_names
+        assert {"pixel.embed.1.weight", "pixel.embed.12.bias", "pixel.cls", "pixel.pos",
+                "pixel.transformer.norm.weight"} <= kept_names  # BatchNorm, bias, tokens, LayerNorm
         assert len(decayed["params"]) + len(kept["params"]) == len(names)
 
 

@@ -41,15 +41,21 @@ def toy_labels(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained_run(toy_labels, tmp_path_factory) -> Path:
-    """6 epochs on the toy target, shared by the tests that inspect a finished run."""
+    """6 epochs on the toy target, shared by the tests that inspect a finished run.
+
+    The linear RGB embedding these figures were measured with: `small`'s conv stem, 2 x 2 tokens of a
+    32-px toy frame, learns it slower (training loss 11.6 -> 9.2 in the 30 steps).
+    """
     out = tmp_path_factory.mktemp("runs") / "toy"
-    return train(tiny_config(toy_labels, out, epochs=6))
+    return train(tiny_config(toy_labels, out, epochs=6,
+                             overrides={**TINY, "patch_embedding": "linear", "contrast": False}))
 
 
 def test_learns_brightness(trained_run):
     metrics = pd.read_csv(trained_run / "metrics.csv")
     assert list(metrics["epoch"]) == [1, 2, 3, 4, 5, 6]
-    assert list(metrics.columns) == ["epoch", "lr", "train_loss", *[f"val_{m}" for m in METRIC_NAMES], "seconds"]
+    assert list(metrics.columns) == ["epoch", "lr", "train_loss", *[f"val_{m}" for m in METRIC_NAMES], "val_loss",
+                                     "seconds"]
     # Measured on a 2-core CPU: loss 6.2 -> 1.5, best validation SRCC 0.95, R2 0.80 (11 frames; test SRCC 0.93).
     assert metrics["train_loss"].iloc[-1] < 0.7 * metrics["train_loss"].iloc[0]
     assert metrics["val_srcc"].max() > 0.75
