@@ -85,8 +85,8 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
     add("--dataset", metavar="SPEC", help="the dataset the --detections file is keyed by (a COCO results file)")
     add("--preset", metavar="NAME",
         help="paper, official, small or paper+ for spanet/vit (none: paper); baselines have none")
-    add("--recipe", choices=list(RECIPES), help="training recipe: the defaults of the flags marked 'recipe' "
-                                                 "(docs/spanet.md): paper, authors (the release) or fast")
+    add("--recipe", choices=list(RECIPES), help="training recipe, the defaults of the flags whose help says "
+                                                 "'the recipe's' (docs/spanet.md): paper, authors (release) or fast")
     add("--epochs", type=positive_int, metavar="N", help="epochs (none: the recipe's)")
     add("--batch-size", type=positive_int, metavar="N",
         help="global batch, split over the ranks under torchrun (none: the recipe's)")
