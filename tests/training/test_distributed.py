@@ -26,7 +26,7 @@ import pytest
 import torch
 
 from dqi.training.train import Trainer, train
-from tests.helpers import bn_config, tiny_config, write_toy_labels
+from tests.helpers import TINY_SPANET, bn_config, tiny_config, write_toy_labels
 
 SCRIPT = """
 import sys
@@ -36,7 +36,7 @@ import torch
 import torch.distributed as dist
 
 sys.path.insert(0, {tests!r})  # the repository root: `tests` is a package
-from tests.helpers import tiny_config
+from tests.helpers import TINY_SPANET, tiny_config
 from dqi.errors import DataError
 from dqi.training.train import Trainer
 
@@ -53,11 +53,13 @@ except DataError:
 dist.init_process_group = init_process_group
 assert joined == [("gloo",)] and not dist.is_initialized(), (joined, dist.is_initialized())
 # A group the caller started is the caller's: the three runs share it, and it outlives them.
+# The linear patch embedding: small's conv stem has BatchNorm, per rank on gloo (the DBCNN runs test that).
 dist.init_process_group("gloo")
-runs = {{"straight": Trainer(tiny_config(labels, out / "straight"))}}
+bn_free = dict(overrides=dict(TINY_SPANET, patch_embedding="linear"))
+runs = {{"straight": Trainer(tiny_config(labels, out / "straight", **bn_free))}}
 runs["straight"].run()
-Trainer(tiny_config(labels, out / "resumed")).run(stop_after_epochs=1)
-runs["resumed"] = Trainer(tiny_config(labels, out / "resumed", resume=True))
+Trainer(tiny_config(labels, out / "resumed", **bn_free)).run(stop_after_epochs=1)
+runs["resumed"] = Trainer(tiny_config(labels, out / "resumed", resume=True, **bn_free))
 runs["resumed"].run()
 assert dist.is_initialized()
 rank = dist.get_rank()
@@ -126,7 +128,7 @@ def distributed_runs(tmp_path_factory, ddp_labels):
     root = tmp_path_factory.mktemp("ddp")
     out, stdout = _torchrun(SCRIPT, root, ddp_labels)
     assert "rank 0 of 2 per-rank batch 2 done" in stdout
-    single = train(tiny_config(ddp_labels, root / "single"))
+    single = train(tiny_config(ddp_labels, root / "single", overrides=dict(TINY_SPANET, patch_embedding="linear")))
     return out, single
 
 
