@@ -115,7 +115,10 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             from onnxruntime.quantization import QuantType, quantize_dynamic
 
             final = Path(scratch) / "model.int8.onnx"
-            quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8, per_channel=True)
+            # 7-bit weights (reduce_range): on x86 CPUs without VNNI (AVX2 only, e.g. this project's AMD EPYC
+            # VM) onnxruntime's u8 x s8 kernel sums pairs of products in int16 and saturates with full 8-bit
+            # weights: the output there was 0.088 off where the model's own scale is 0.16.
+            quantize_dynamic(str(fp32), str(final), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True)
         proto = onnx.load(str(final))
         # The exporter drops inputs the network ignores (sp_size and sp_pos without position encoding, sp_mask
         # when the padding is attended to, as in `official`).
