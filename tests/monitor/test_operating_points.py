@@ -169,7 +169,7 @@ def test_cli_bad_input_is_one_clear_message(tmp_path, capsys):
     assert "label file not found" in capsys.readouterr().err
 
 
-def test_several_predictors_are_compared_on_the_frames_they_share(tmp_path):
+def test_several_predictors_are_compared_on_the_frames_they_share(tmp_path, capsys):
     labels, preds, f1, pred = _write_inputs(tmp_path)
     rng = np.random.default_rng(5)
     table = pd.read_parquet(labels)
@@ -177,15 +177,53 @@ def test_several_predictors_are_compared_on_the_frames_they_share(tmp_path):
     noisy = f1 + rng.normal(0, 0.5, len(f1))
     pd.DataFrame({"frame_id": table["frame_id"][10:], "f1": f1[10:], "pred": noisy[10:]}).to_csv(other, index=False)
     out = tmp_path / "op"
-    assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
-                 "--out", str(out), "--compare", f"noisy={other}"]) == 0
+    assert main(["operating-points", "--labels", str(labels), "--predictions", f"clean={preds}", "--bad", "f1<0.4",
+                 "--out", str(out), "--predictions", f"noisy={other}", "--resamples", "200"]) == 0
     comparison = pd.read_csv(out / "comparison.csv").set_index("name")
-    assert list(comparison.index) == ["predictions", "noisy"] and (comparison["n"] == 50).all()
+    assert list(comparison.index) == ["clean", "noisy"] and (comparison["n"] == 50).all()
     bad = f1[10:] < 0.4
-    assert comparison.loc["predictions", "auroc"] == pytest.approx(roc_auc_score(bad, -pred[10:]), abs=1e-6)
+    assert comparison.loc["clean", "auroc"] == pytest.approx(roc_auc_score(bad, -pred[10:]), abs=1e-6)
     assert comparison.loc["noisy", "auroc"] == pytest.approx(roc_auc_score(bad, -noisy[10:]), abs=1e-6)
-    assert comparison.loc["predictions", "auroc"] > comparison.loc["noisy", "auroc"]  # less noise, better flags
-    assert cv2.imread(str(out / "roc_compare.png")) is not None
-    assert json.loads((out / "study.json").read_text())["study"] == "operating-points"  # `dqi report` shows it
+    assert comparison.loc["clean", "auroc"] > comparison.loc["noisy", "auroc"]  # less noise, better flags
+    for name in comparison.index:  # a 95 % bootstrap interval around each estimate
+        assert comparison.loc[name, "auroc_lo"] <= comparison.loc[name, "auroc"] <= comparison.loc[name, "auroc_hi"]
+    assert comparison.loc["noisy", "auroc_hi"] - comparison.loc["noisy", "auroc_lo"] > 0.02
+    assert "clean AUROC" in capsys.readouterr().out
+    figure = cv2.imread(str(out / "roc_compare.png"))
+    assert figure is not None and figure.std() > 10
+    # the first file sets the monitor's threshold, scored on every frame it has
+    assert json.loads((out / "operating_point.json").read_text())["n_joined"] == 60
+    study = json.loads((out / "study.json").read_text())
+    assert study["study"] == "operating-points" and study["settings"]["predictions"]["noisy"] == str(other)
+
+    from dqi.report.html import write_report  # `dqi report` shows the comparison table and the ROC figure
+
+    page = write_report([out], tmp_path / "report.html").read_text()
+    assert "comparison.csv" in page and "roc_compare.png" in page and page.count("data:image/png;base64") >= 2
+    assert f"{comparison.loc['noisy', 'auroc']:.4g}" in page
+
+
+def test_predictions_are_named_by_their_stem_or_name(tmp_path):
+    from dqi.monitor.operating_points import named_predictions
+
+    odd = tmp_path / "a=b.csv"  # an existing file is a file, even with "=" in its name
+    odd.write_text("frame_id,pred\n")
+    assert named_predictions(["x/preds.csv", "spanet=s.csv", str(odd)]) == {
+        "preds": "x/preds.csv", "spanet": "s.csv", "a=b": str(odd)}
+    for specs in (["a.csv", "a.csv"], ["s=a.csv", "s=b.csv"], ["bad name=a.csv"], ["s="]):
+        with pytest.raises(ConfigError):
+            named_predictions(specs)
+
+
+def test_old_compare_and_pred_spellings_still_compare(tmp_path, capsys):
+    labels, preds, f1, _ = _write_inputs(tmp_path)
+    out = tmp_path / "op"
+    assert main(["operating-points", "--labels", str(labels), "--pred", str(preds), "--bad", "f1<0.4",
+                 "--out", str(out), "--compare", f"again={preds}", "--resamples", "0"]) == 0
+    assert capsys.readouterr().err.count("is deprecated") == 2
+    comparison = pd.read_csv(out / "comparison.csv").set_index("name")
+    assert list(comparison.index) == ["preds", "again"] and comparison["auroc_lo"].isna().all()
+    assert comparison.loc["preds", "auroc"] == comparison.loc["again", "auroc"]
     assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
-                 "--out", str(tmp_path / "x"), "--compare", "noequals"]) == 2
+                 "--out", str(tmp_path / "x"), "--predictions", "no equals sign=x"]) == 2
+    assert "NAME=FILE" in capsys.readouterr().err

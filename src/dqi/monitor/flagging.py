@@ -11,7 +11,8 @@ whose real accuracy is bad (e.g. per-frame F1 < 0.5), `flag_metrics(score, faili
 - `threshold_at_5fpr`, `tpr_at_5fpr`: the operating point of at most 5 % false alarms (the largest
   threshold within that budget) and the share of failing frames it catches.
 
-`bootstrap(score, failing, ...)` gives percentile intervals of each by resampling frames (seeded).
+`bootstrap(score, failing, ...)` gives percentile intervals of each by resampling frames (seeded);
+`flag_summary` both at once.
 """
 
 from __future__ import annotations
@@ -21,9 +22,32 @@ import pandas as pd
 
 from dqi.errors import DataError
 
-__all__ = ["FLAG_METRICS", "roc_table", "auroc", "flag_metrics", "bootstrap"]
+__all__ = ["FLAG_METRICS", "FLAG_INTERVALS", "roc_table", "auroc", "flag_metrics", "bootstrap", "flag_summary"]
 
 FLAG_METRICS = ("auroc", "auprc", "fpr_at_95tpr", "threshold_at_5fpr", "tpr_at_5fpr")
+#: the metrics `flag_summary` gives intervals of
+FLAG_INTERVALS = ("auroc", "auprc", "fpr_at_95tpr", "tpr_at_5fpr")
+
+
+def _curve(score: np.ndarray, failing: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(thresholds, alarms, tp) of every distinct threshold, ascending: numpy alone, for the bootstrap's loop."""
+    values = np.unique(score)  # sorted
+    spread = float(values[-1] - values[0])
+    # Below every value (no alarm), between neighbours, above every value (all alarmed).
+    thresholds = np.concatenate([values[:1], (values[:-1] + values[1:]) / 2,
+                                 values[-1:] + max(1e-6, 1e-3 * spread)])
+    order = np.argsort(score, kind="stable")
+    sorted_score, sorted_failing = score[order], failing[order]
+    alarms = np.searchsorted(sorted_score, thresholds, side="left")  # frames with score < t
+    tp = np.concatenate([[0], np.cumsum(sorted_failing)])[alarms]
+    return thresholds, alarms, tp
+
+
+def _counts(failing: np.ndarray) -> tuple[int, int]:
+    n_bad, n_good = int(failing.sum()), int((~failing).sum())
+    if n_bad == 0 or n_good == 0:
+        raise DataError(f"ROC needs bad and good frames; got {n_bad} bad and {n_good} good")
+    return n_bad, n_good
 
 
 def roc_table(pred_dqi: np.ndarray, bad: np.ndarray) -> pd.DataFrame:
@@ -38,18 +62,8 @@ def roc_table(pred_dqi: np.ndarray, bad: np.ndarray) -> pd.DataFrame:
     """
     pred = np.asarray(pred_dqi, np.float64)
     bad = np.asarray(bad, bool)
-    n_bad, n_good = int(bad.sum()), int((~bad).sum())
-    if n_bad == 0 or n_good == 0:
-        raise DataError(f"ROC needs bad and good frames; got {n_bad} bad and {n_good} good")
-    values = np.unique(pred)  # sorted
-    spread = float(values[-1] - values[0])
-    # Below every value (no alarm), between neighbours, above every value (all alarmed).
-    thresholds = np.concatenate([values[:1], (values[:-1] + values[1:]) / 2,
-                                 values[-1:] + max(1e-6, 1e-3 * spread)])
-    order = np.argsort(pred, kind="stable")
-    sorted_pred, sorted_bad = pred[order], bad[order]
-    alarms = np.searchsorted(sorted_pred, thresholds, side="left")  # frames with pred < t
-    tp = np.concatenate([[0], np.cumsum(sorted_bad)])[alarms]
+    n_bad, n_good = _counts(bad)
+    thresholds, alarms, tp = _curve(pred, bad)
     fp = alarms - tp
     return pd.DataFrame({"threshold": thresholds, "alarms": alarms, "tp": tp, "fp": fp, "fn": n_bad - tp,
                          "tn": n_good - fp, "false_alarm_rate": fp / n_good, "detection_rate": tp / n_bad,
@@ -58,8 +72,10 @@ def roc_table(pred_dqi: np.ndarray, bad: np.ndarray) -> pd.DataFrame:
 
 def auroc(table: pd.DataFrame) -> float:
     """Area under the ROC of `roc_table` (trapezoids: ties between a bad and a good frame count half)."""
-    x = table["false_alarm_rate"].to_numpy(np.float64)
-    y = table["detection_rate"].to_numpy(np.float64)
+    return _area(table["false_alarm_rate"].to_numpy(np.float64), table["detection_rate"].to_numpy(np.float64))
+
+
+def _area(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2))
 
 
@@ -89,13 +105,13 @@ def average_precision(score: np.ndarray, failing: np.ndarray) -> float:
 def flag_metrics(score, failing, *, target_tpr: float = 0.95, target_fpr: float = 0.05) -> dict[str, float]:
     """The `FLAG_METRICS` of a score (N,) against failing frames (N,) bool; both classes must occur."""
     score, failing = _checked(score, failing)
-    table = roc_table(score, failing)
-    fpr = table["false_alarm_rate"].to_numpy()
-    tpr = table["detection_rate"].to_numpy()
+    n_bad, n_good = _counts(failing)
+    thresholds, alarms, tp = _curve(score, failing)
+    fpr, tpr = (alarms - tp) / n_good, tp / n_bad
     caught = np.flatnonzero(tpr >= target_tpr - 1e-12)
     within = np.flatnonzero(fpr <= target_fpr + 1e-12)[-1]  # the first row (no alarm) always qualifies
-    return {"auroc": auroc(table), "auprc": average_precision(score, failing),
-            "fpr_at_95tpr": float(fpr[caught[0]]), "threshold_at_5fpr": float(table["threshold"].iloc[within]),
+    return {"auroc": _area(fpr, tpr), "auprc": average_precision(score, failing),
+            "fpr_at_95tpr": float(fpr[caught[0]]), "threshold_at_5fpr": float(thresholds[within]),
             "tpr_at_5fpr": float(tpr[within])}
 
 
@@ -120,3 +136,16 @@ def bootstrap(score, failing, *, resamples: int = 1000, seed: int = 0, level: fl
             values[name].append(metrics[name])
     tail = 100 * (1 - level) / 2
     return {name: (float(np.percentile(v, tail)), float(np.percentile(v, 100 - tail))) for name, v in values.items()}
+
+
+def flag_summary(score, failing, *, resamples: int = 1000, seed: int = 0, level: float = 0.95) -> dict[str, float]:
+    """`flag_metrics` with `bootstrap` intervals: each of `FLAG_INTERVALS` gets `<name>_lo`, `<name>_hi`.
+
+    `resamples` 0: no intervals (NaN). Both classes must occur among the frames.
+    """
+    metrics = flag_metrics(score, failing)
+    intervals = bootstrap(score, failing, resamples=resamples, seed=seed, level=level, names=FLAG_INTERVALS) \
+        if resamples > 0 else {name: (float("nan"), float("nan")) for name in FLAG_INTERVALS}
+    for name, (low, high) in intervals.items():
+        metrics[f"{name}_lo"], metrics[f"{name}_hi"] = low, high
+    return metrics

@@ -1,5 +1,9 @@
 """`dqi operating-points --labels FILE --predictions preds.csv --bad "f1<0.5" --out DIR`: thresholds for a monitor.
 
+`--predictions NAME=FILE`, repeated, compares several predictors on the frames every file has: their
+ROC curves in one figure (`roc_compare.png`) and AUROC, AUPRC, false alarms at 95 % caught, caught at
+5 % false alarms with bootstrap intervals (`comparison.csv`); the first file sets the threshold.
+
 Frames whose real detection quality is bad (the `--bad` condition on a per-frame column of the label
 file) are the positives; a predicted DQI under the threshold t is an alarm. For every threshold
 between the distinct predicted values:
@@ -14,7 +18,8 @@ alarm rate is at most `--target-far`: the most bad frames caught within that bud
 per-frame rates of the raw prediction; the monitor's smoothing delays alarms and removes blips.
 
 DIR gets `operating_points.csv` (one row per threshold), `roc.png` and `operating_point.json`
-(which `dqi monitor --operating-point` reads).
+(which `dqi monitor --operating-point` reads), with several predictors also `comparison.csv` and
+`roc_compare.png`; `study.json` makes `dqi report` show them all.
 """
 
 from __future__ import annotations
@@ -33,14 +38,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dqi._util.arguments import add_labels, add_out, deprecated, legacy_positional
+from dqi._util.arguments import add_labels, add_out, deprecated, legacy_positional, non_negative_int
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.flagging import auroc, roc_table
 from dqi.quality.labels import read_labels
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
-           "plot_operating_points", "score_column", "compare_predictors", "add_arguments", "run"]
+           "plot_operating_points", "score_column", "named_predictions", "compare_predictors", "add_arguments", "run"]
 
 _OPERATORS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq, "!=": operator.ne,
               "<": operator.lt, ">": operator.gt}
@@ -181,25 +186,40 @@ def plot_operating_points(table: pd.DataFrame, suggested: pd.Series, path: str |
     return _save(figure, path)
 
 
-def _named(specs: list[str]) -> dict[str, str]:
+_NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
+
+
+def named_predictions(specs: list[str]) -> dict[str, str]:
+    """Predictor name -> file of `--predictions FILE` / `NAME=FILE` values, in order.
+
+    A value that is an existing file, or has no `=`, is a file named by its stem; otherwise the text
+    before the first `=` is the name (letters, digits, `_.+-`).
+    """
     named: dict[str, str] = {}
     for spec in specs:
-        name, sep, path = spec.partition("=")
-        if not sep or not name or not path:
-            raise ConfigError(f"--compare takes NAME=FILE, got {spec!r}")
-        if name in named or name == "predictions":
-            raise ConfigError(f"--compare names {name!r} twice (or as the reserved 'predictions')")
+        name, sep, path = str(spec).partition("=")
+        if Path(spec).is_file() or not sep:
+            name, path = Path(spec).stem, str(spec)
+        elif not _NAME.match(name) or not path:
+            raise ConfigError(f"--predictions takes FILE or NAME=FILE (NAME of letters, digits, _.+-), got {spec!r}")
+        if name in named:
+            raise ConfigError(f"--predictions names {name!r} twice; give each file its own NAME=FILE")
         named[name] = path
     return named
 
 
-def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[str, str], out: Path) -> pd.DataFrame:
+def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[str, str], out: Path, *,
+                       resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """ROC of several predictors on the frames they all scored: `comparison.csv` and `roc_compare.png`.
 
+    Args:
+        files: predictor name -> predictions CSV (any format `join_predictions` reads).
+        resamples, seed: bootstrap of the 95 % intervals (`dqi.monitor.flagging.flag_summary`); 0: none.
+
     Returns:
-        one row per predictor: name, n, n_bad, auroc, auprc, fpr_at_95tpr, tpr_at_5fpr.
+        one row per predictor: name, n, n_bad, the `FLAG_METRICS` and `<metric>_lo`, `<metric>_hi`.
     """
-    from dqi.monitor.flagging import flag_metrics
+    from dqi.monitor.flagging import flag_summary
     from dqi.report.plots import _figure, _save
 
     joined = {}
@@ -219,7 +239,7 @@ def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[s
     rows = []
     for name, table in joined.items():
         score = table.loc[common, "pred_dqi"].to_numpy(np.float64)
-        metrics = flag_metrics(score, bad)
+        metrics = flag_summary(score, bad, resamples=resamples, seed=seed)
         rows.append({"name": name, "n": len(common), "n_bad": int(bad.sum()), **metrics})
         curve = roc_table(score, bad)
         axes.plot(curve["false_alarm_rate"], curve["detection_rate"], "-", label=f"{name} ({metrics['auroc']:.3f})")
@@ -259,17 +279,23 @@ def _read_predictions(path: Path) -> pd.DataFrame:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_labels(parser)
     legacy_positional(parser, "--labels")
-    parser.add_argument("--predictions", metavar="FILE", required=True,
-                        help="predictions CSV (`dqi predict`: source, frame, timestamp, dqi)")
+    parser.add_argument("--predictions", metavar="FILE", required=True, action="append",
+                        help="predictions CSV (`dqi predict`: source, frame, timestamp, dqi; `dqi eval --predictions`:"
+                             " frame_id, pred), or NAME=FILE; repeat it to compare predictors on the frames every file"
+                             " has (comparison.csv, roc_compare.png); the first sets the threshold")
     parser.add_argument("--bad", metavar="CONDITION", required=True,
                         help='bad frames, <column><op><number> on the labels, e.g. "f1<0.5"')
     add_out(parser, "DIR", "output folder: operating_points.csv, roc.png, operating_point.json")
     parser.add_argument("--target-far", type=float, metavar="X", default=0.05,
                         help="false alarm rate the suggested threshold may reach")
-    parser.add_argument("--compare", metavar="NAME=FILE", action="append", default=[],
-                        help="another predictor's predictions, scored on the frames every file has; repeat it: "
-                             "comparison.csv (AUROC, AUPRC, false alarms at 95%% caught) and roc_compare.png")
-    deprecated(parser, "--pred", "--predictions")
+    parser.add_argument("--resamples", type=non_negative_int, metavar="N", default=1000,
+                        help="bootstrap resamples of the intervals in comparison.csv (0: none)")
+    for old in ("--pred", "--compare"):  # both once took one file each; now --predictions, repeated
+        deprecated(parser, old, "--predictions", apply=_append_predictions, metavar="FILE")
+
+
+def _append_predictions(namespace: argparse.Namespace, value: str) -> None:
+    namespace.predictions = [*(getattr(namespace, "predictions", None) or []), value]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -279,8 +305,10 @@ def run(args: argparse.Namespace) -> int:
     condition = parse_condition(args.bad)
     if not 0.0 <= args.target_far <= 1.0:
         raise ConfigError(f"--target-far must be in [0, 1], got {args.target_far}")
+    files = named_predictions(args.predictions)
+    primary = next(iter(files.values()))
     labels = _read_labels(Path(args.labels), condition)
-    joined, how = join_predictions(labels, _read_predictions(Path(args.predictions)), pred_path=args.predictions)
+    joined, how = join_predictions(labels, _read_predictions(Path(primary)), pred_path=primary)
     known = joined[condition.column].notna().to_numpy()
     if not known.all():
         print(f"dqi operating-points: {int((~known).sum())} frames have no {condition.column}; left out",
@@ -303,19 +331,23 @@ def run(args: argparse.Namespace) -> int:
                "detection_rate": float(suggested["detection_rate"]),
                "missed_frame_rate": float(suggested["missed_frame_rate"]), "auroc": area, "bad": str(condition),
                "n_bad": int(bad.sum()), "n_good": int((~bad).sum()), "n_labels": len(labels),
-               "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": str(args.predictions),
+               "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": primary,
                "dqi_definition_version": versions[0] if len(versions) == 1 else None}
-    if args.compare:
-        compare_predictors(labels, condition, {"predictions": args.predictions, **_named(args.compare)}, out)
+    text = f"AUROC {area:.3f} of {int(bad.sum())} bad / {len(bad)} frames ({condition})"
+    if len(files) > 1:
+        compared = compare_predictors(labels, condition, files, out, resamples=args.resamples)
+        text = f"{condition}, {int(compared['n_bad'].iloc[0])} bad of {int(compared['n'].iloc[0])} shared frames: " + \
+            ", ".join(f"{row.name} AUROC {row.auroc:.3f}" for row in compared.itertuples())
+        print(text)
     from dqi.studies import write_study_json
 
-    write_study_json(out, "operating-points", {"bad": str(condition), "predictions": str(args.predictions),
-                                                "compare": list(args.compare), "target_far": args.target_far},
-                     f"AUROC {area:.3f} of {int(bad.sum())} bad / {len(bad)} frames ({condition})")
+    write_study_json(out, "operating-points", {"bad": str(condition), "predictions": files,
+                                                "target_far": args.target_far, "resamples": args.resamples}, text)
     write_atomic(out / "operating_point.json", json.dumps(summary, indent=2) + "\n")  # last: the run is done
     print(f"AUROC {area:.3f} ({summary['n_bad']} bad, {summary['n_good']} good frames; joined on {how}, "
           f"{len(labels) - len(joined)} label frames without a prediction)")
     print(f"suggested threshold {summary['threshold']:.3f}: false alarm rate {summary['false_alarm_rate']:.3f} "
           f"(target {args.target_far}), missed frame rate {summary['missed_frame_rate']:.3f}")
-    print(f"wrote {out / 'operating_points.csv'}, {out / 'roc.png'}, {out / 'operating_point.json'}")
+    print(f"wrote {out / 'operating_points.csv'}, {out / 'roc.png'}, {out / 'operating_point.json'}"
+          + (f", {out / 'comparison.csv'}, {out / 'roc_compare.png'}" if len(files) > 1 else ""))
     return 0

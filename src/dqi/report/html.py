@@ -32,7 +32,7 @@ from dqi.errors import DataError
 
 METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
 # Summary tables that studies write, in the order they are shown; other CSVs of a study are listed by name.
-STUDY_TABLES = ("levels.csv", "summary.csv", "correlations.csv", "groups.csv")
+STUDY_TABLES = ("levels.csv", "summary.csv", "correlations.csv", "groups.csv", "comparison.csv")
 _MAX_TABLE_ROWS = 60
 _MAX_OTHER_PLOTS = 40
 # Image folders of datasets (KITTI, BDD100K, nuScenes): their PNGs are data, not plots.
