@@ -7,7 +7,7 @@ import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score, roc_curve
 
 from dqi.errors import DataError
-from dqi.monitor.flagging import bootstrap, flag_metrics
+from dqi.monitor.flagging import assess, bootstrap, flag_metrics
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -47,3 +47,25 @@ def test_bootstrap_intervals_cover_the_estimate_and_are_seeded():
     assert low < estimate < high and high - low < 0.2
     assert bootstrap(score, failing, resamples=50, seed=1) == bootstrap(score, failing, resamples=50, seed=1)
     assert bootstrap(score, failing, resamples=50, seed=1) != bootstrap(score, failing, resamples=50, seed=2)
+
+
+def test_assess_on_a_table_worked_by_hand():
+    # failing frames score 1 and 3, passing ones 2, 4, 5, 6: of the 8 (failing, passing) pairs the failing
+    # frame scores lower in 7, so AUROC = 7/8; ranked by score, alarms hit at 1 (precision 1, recall 1/2)
+    # and 3 (precision 2/3, recall 1): AP = 1/2 + 2/3 * 1/2 = 5/6; catching both alarms 1, 2, 3: one false
+    # alarm of four (0.25); within 5 % false alarms only the frame at 1 is alarmed (half the failing ones).
+    score = np.array([1.0, 2, 3, 4, 5, 6])
+    f1 = np.array([0.1, 0.6, 0.3, 0.7, 0.8, 0.9])
+    recall = np.array([0.9, 0.9, 0.9, 0.9, 0.9, 0.2])
+    row = assess(score, score * 10, f1, {"f1": f1 < 0.5, "recall": recall < 0.5, "none": f1 < 0}, resamples=100)
+    assert row["n"] == 6 and row["n_failing"] == 2 and row["n_failing_recall"] == 1
+    assert row["auroc"] == pytest.approx(7 / 8) and row["auprc"] == pytest.approx(5 / 6)
+    assert row["fpr_at_95tpr"] == pytest.approx(0.25) and row["tpr_at_5fpr"] == pytest.approx(0.5)
+    assert row["srcc_target"] == pytest.approx(1.0) and row["plcc_target"] == pytest.approx(1.0)
+    # f1 ranks 1 3 2 4 5 6 against scores 1 2 3 4 5 6: rho = 1 - 6 * 2 / (6 * 35)
+    assert row["srcc_f1"] == pytest.approx(1 - 12 / 210)
+    assert row["srcc_f1_lo"] <= row["srcc_f1"] <= row["srcc_f1_hi"]
+    assert row["auroc_lo"] <= row["auroc"] <= row["auroc_hi"]
+    # the frame that fails by recall scores highest: every pair is wrong
+    assert row["auroc_recall"] == 0.0 and row["fpr_at_95tpr_recall"] == 1.0
+    assert np.isnan(row["auroc_none"]) and row["n_failing_none"] == 0  # no failing frame: no ROC, no error

@@ -22,7 +22,8 @@ import pandas as pd
 
 from dqi.errors import DataError
 
-__all__ = ["FLAG_METRICS", "FLAG_INTERVALS", "roc_table", "auroc", "flag_metrics", "bootstrap", "flag_summary"]
+__all__ = ["FLAG_METRICS", "FLAG_INTERVALS", "roc_table", "auroc", "flag_metrics", "bootstrap", "flag_summary",
+           "assess"]
 
 FLAG_METRICS = ("auroc", "auprc", "fpr_at_95tpr", "threshold_at_5fpr", "tpr_at_5fpr")
 #: the metrics `flag_summary` gives intervals of
@@ -149,3 +150,57 @@ def flag_summary(score, failing, *, resamples: int = 1000, seed: int = 0, level:
     for name, (low, high) in intervals.items():
         metrics[f"{name}_lo"], metrics[f"{name}_hi"] = low, high
     return metrics
+
+
+def assess(score, target, f1, failing: dict[str, np.ndarray], *, resamples: int = 1000, seed: int = 0
+           ) -> dict[str, float]:
+    """One predictor on one test set: how its score follows its own target and F1, and how it flags failures.
+
+    Args:
+        score: (N,) the predictor's output (higher = better frame).
+        target: (N,) the label it learned (DQI, F1, ...); f1: (N,) per-frame F1.
+        failing: kind -> (N,) bool, the frames counted as failing; the first kind's metrics have no
+            suffix (`auroc`), the others `_<kind>` (`auroc_recall`).
+        resamples, seed: the bootstrap of the 95 % intervals (0: none).
+
+    Returns:
+        n, srcc_target, plcc_target, srcc_f1 (with srcc_f1_lo, srcc_f1_hi), plcc_f1, and per kind
+        n_failing, the `FLAG_METRICS` and the `FLAG_INTERVALS` bounds; NaN where a kind has frames of
+        one class only (no ROC).
+    """
+    from dqi.metrics import evaluate
+
+    score = np.asarray(score, np.float64)
+    row: dict[str, float] = {"n": float(len(score))}
+    for name, truth in (("target", target), ("f1", f1)):
+        metrics = evaluate(score, np.asarray(truth, np.float64))
+        row[f"srcc_{name}"], row[f"plcc_{name}"] = metrics["srcc"], metrics["plcc"]
+    row["srcc_f1_lo"], row["srcc_f1_hi"] = _srcc_interval(score, np.asarray(f1, np.float64), resamples, seed)
+    for index, (kind, mask) in enumerate(failing.items()):
+        suffix = "" if index == 0 else f"_{kind}"
+        mask = np.asarray(mask, bool)
+        row[f"n_failing{suffix}"] = float(mask.sum())
+        both = mask.any() and not mask.all()
+        metrics = flag_summary(score, mask, resamples=resamples, seed=seed) if both else \
+            {name: float("nan") for name in (*FLAG_METRICS, *(f"{n}_{end}" for n in FLAG_INTERVALS
+                                                               for end in ("lo", "hi")))}
+        row.update({f"{name}{suffix}": value for name, value in metrics.items()})
+    return row
+
+
+def _srcc_interval(score: np.ndarray, truth: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
+    """Percentile 95 % interval of Spearman's rho over resampled frames (a constant resample counts 0, as
+    `dqi.metrics.evaluate` has it)."""
+    from scipy.stats import rankdata
+
+    if resamples <= 0 or len(score) < 3:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(resamples):
+        pick = rng.integers(0, len(score), len(score))
+        a, b = rankdata(score[pick]), rankdata(truth[pick])
+        a, b = a - a.mean(), b - b.mean()
+        norm = float(np.sqrt((a * a).sum() * (b * b).sum()))
+        values.append(float((a * b).sum()) / norm if norm > 0 else 0.0)
+    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))

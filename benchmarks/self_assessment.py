@@ -1,0 +1,435 @@
+"""Does a predictor flag the frames where the detector fails? The self-assessment benchmark (docs/self_assessment.md).
+
+    nice -n 15 .venv/bin/python benchmarks/self_assessment.py --out runs/selfassess          # the real run
+    nice -n 5 .venv/bin/python benchmarks/self_assessment.py --out /tmp/sa-quick --quick      # smoke test
+
+A *failing frame* is fixed before any result: per-frame F1 < 0.5 of the default detector at the
+`yolov4` preset's thresholds (score >= 0.4, NMS IoU 0.5); recall < 0.5 is reported beside it.
+
+Stages, each skipped when its output is complete (a killed run picks up where it was; the library's
+own journals resume inside a stage):
+
+1. world: `dqi synth` training frames (seed S) and test frames (seed S + 1000, never trained on);
+2. augment: half of the training frames through `dqi augment` (fog, darken, noise, brighten); the test
+   frames three ways: clean, every frame degraded the same way, every frame degraded with artifacts no
+   model saw (speed, rain, jpeg, low_light); the three test sets are the same scenes;
+3. detect and label each of the four datasets (`dqi detect --preset yolov4`, `dqi label`);
+4. train every predictor of `PREDICTORS` on the same training frames (80 % train / 20 % validation,
+   split seed 0; the validation frames choose the best epoch);
+5. predict every test set with every predictor (`dqi eval --split all --predictions`);
+6. score: OUT/results.csv, one row per predictor and test set, OUT/results.md, and one ROC figure per
+   test set (OUT/roc/SET/roc_compare.png, the `dqi operating-points` comparison: `dqi report OUT`
+   shows it).
+
+Not a `bench_*` script: `make bench` does not run it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+TRAIN_ARTIFACTS = ("fog", "darken", "noise", "brighten")
+UNSEEN_ARTIFACTS = ("speed", "rain", "jpeg", "low_light")
+FAILING, ALSO_FAILING = "f1<0.5", "recall<0.5"
+DETECTOR_PRESET = "yolov4"
+TEST_SETS = ("clean", "degraded", "unseen")
+TEST_SEED_OFFSET = 1000  # the test world's seed: S + 1000, a world no model trains on
+
+
+@dataclass(frozen=True)
+class Predictor:
+    """One row group of the results: a model `dqi train` fits, or a label column taken as it is.
+
+    Attributes:
+        name: the row's name (and its run folder).
+        target: the label column it learns (and is scored against as `srcc_target`).
+        train: TrainConfig fields beside the shared recipe (model, preset, ...).
+        neural: gets the recipe (epochs, batch, learning rate, image size); closed-form models do not.
+        detections: trained and evaluated with the detector's output on the frames.
+        oracle: no model: the test frames' own `target` label (it needs ground truth).
+    """
+
+    name: str
+    target: str
+    train: dict = field(default_factory=dict)
+    neural: bool = True
+    detections: bool = False
+    oracle: bool = False
+
+
+# One entry per predictor. Those this checkout cannot build (a model or a TrainConfig field of another
+# branch) are listed as skipped, and run once that branch is merged.
+PREDICTORS = (
+    Predictor("spanet_paper", "dqi", {"model": "spanet", "preset": "paper"}),
+    Predictor("spanet_small", "dqi", {"model": "spanet", "preset": "small"}),
+    Predictor("spanet_small_f1", "f1", {"model": "spanet", "preset": "small"}),
+    Predictor("hybrid", "dqi", {"model": "hybrid"}, detections=True),  # branch hybrid
+    Predictor("image_detections_f1", "f1", {"model": "spanet", "preset": "small", "inputs": "image+detections"},
+              detections=True),  # branch hybrid
+    Predictor("saliency", "dqi", {"model": "saliency"}, neural=False),
+    Predictor("online_dqi", "dqi", {"model": "online-dqi"}, neural=False, detections=True),
+    Predictor("online_dqi_f1", "f1", {"model": "online-dqi"}, neural=False, detections=True),
+    Predictor("confidence", "f1", {"model": "confidence"}, neural=False, detections=True),
+    Predictor("iqa_f1", "f1", {"model": "tres"}),  # the best IQA baseline of Table 2 (--iqa)
+    Predictor("oracle_dqi", "dqi", neural=False, oracle=True),
+)
+
+
+def unavailable(predictor: Predictor) -> str | None:
+    """Why this checkout cannot train `predictor` (None: it can)."""
+    if predictor.oracle:
+        return None
+    from dqi.inference.linear import CLOSED_FORM
+    from dqi.models import MODEL_NAMES
+    from dqi.training.config import TrainConfig
+
+    model = predictor.train.get("model", "spanet")
+    if model not in (*MODEL_NAMES, *CLOSED_FORM):
+        return f"model {model!r} is not in this checkout"
+    missing = sorted(set(predictor.train) - {item.name for item in dataclasses.fields(TrainConfig)})
+    return f"TrainConfig has no {', '.join(missing)}" if missing else None
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the benchmark runs; the world settings go to OUT/self_assessment.json (a rerun must match)."""
+
+    out: str
+    train_frames: int = 2000
+    test_frames: int = 500
+    size: str = "621x188"
+    seed: int = 0
+    detector: str = "default"
+    levels: str = "0.2:1"
+    epochs: int = 20
+    paper_epochs: int | None = None
+    batch_size: int = 16
+    lr: float = 5e-4
+    lr_min: float = 1e-5
+    image_size: int = 192
+    iqa: str = "tres"
+    recipe: str | None = None
+    predictors: str = ""
+    resamples: int = 1000
+    workers: int = 2
+    loader_workers: int = 1
+    device: str = "cpu"
+
+    def world(self) -> dict:
+        return {key: getattr(self, key) for key in ("train_frames", "test_frames", "size", "seed", "detector",
+                                                    "levels")} | {"failing": FAILING, "preset": DETECTOR_PRESET}
+
+
+QUICK = {"train_frames": 60, "test_frames": 48, "epochs": 1, "image_size": 64, "batch_size": 8, "resamples": 200}
+
+
+class Stages:
+    """Runs named stages, each skipped when its `done()` holds; prints progress and keeps the timings."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.timings: list[tuple[str, float]] = []
+
+    def run(self, name: str, done: Callable[[], bool], call: Callable[[], object]) -> None:
+        if done():
+            print(f"[self-assessment] {name}: done before, skipped", flush=True)
+            return
+        print(f"[self-assessment] {name} ...", flush=True)
+        start = time.perf_counter()
+        call()
+        seconds = time.perf_counter() - start
+        if not done():
+            raise SystemExit(f"[self-assessment] {name} did not finish its output; rerun to go on")
+        self.timings.append((name, seconds))
+        print(f"[self-assessment] {name}: {seconds:.1f} s", flush=True)
+
+
+# -- the data -----------------------------------------------------------------------------------------
+def _synth_done(world: Path, n: int) -> bool:
+    return (world / "attributes.csv").is_file() and len(list((world / "image_2").glob("*.png"))) >= n
+
+
+def datasets(out: Path) -> dict[str, Path]:
+    """The four datasets: the (half-augmented) training frames and the three test sets."""
+    world = out / "world"
+    return {"train": world / "train", "clean": world / "test_clean", "degraded": world / "test_degraded",
+            "unseen": world / "test_unseen"}
+
+
+def build_data(settings: Settings, stages: Stages) -> None:
+    from dqi._util.images import parse_size
+    from dqi.studies.augment import AugmentSettings, augment_dataset, parse_levels
+    from dqi.synth import generate
+
+    out = Path(settings.out)
+    size = parse_size(settings.size)
+    levels = parse_levels(settings.levels)
+    train_clean, sets = out / "world" / "train_clean", datasets(out)
+    for world, n, seed in ((train_clean, settings.train_frames, settings.seed),
+                           (sets["clean"], settings.test_frames, settings.seed + TEST_SEED_OFFSET)):
+        stages.run(f"synth {world.name} ({n} frames, seed {seed})", lambda w=world, n=n: _synth_done(w, n),
+                   lambda w=world, n=n, s=seed: generate(w, n, s, size=size, workers=settings.workers, progress=False))
+    augments = (("train", train_clean, TRAIN_ARTIFACTS, 0.5, settings.seed),
+                ("degraded", sets["clean"], TRAIN_ARTIFACTS, 1.0, settings.seed + 1),
+                ("unseen", sets["clean"], UNSEEN_ARTIFACTS, 1.0, settings.seed + 2))
+    for name, source, artifacts, fraction, seed in augments:
+        augmented = AugmentSettings(artifacts, levels, fraction, seed)
+        stages.run(f"augment {name} ({', '.join(artifacts)}, {fraction:.0%} of frames)",
+                   lambda d=sets[name]: (d / "augment.json").is_file(),
+                   lambda s=source, d=sets[name], a=augmented: augment_dataset(f"kitti:{s}", d, a, progress=False))
+    for name, folder in sets.items():
+        detections, labels = detection_path(out, name), label_path(out, name)
+        stages.run(f"detect {name}", detections.is_file, lambda f=folder, d=detections: _detect(settings, f, d))
+        stages.run(f"label {name}", labels.is_file, lambda f=folder, d=detections, p=labels: _label(settings, f, d, p))
+
+
+def detection_path(out: Path, name: str) -> Path:
+    return out / "data" / f"{name}.detections.json"
+
+
+def label_path(out: Path, name: str) -> Path:
+    return out / "data" / f"{name}.labels.parquet"
+
+
+def _detect(settings: Settings, folder: Path, detections: Path) -> None:
+    from dqi.detectors.command import detect_dataset
+
+    result = detect_dataset(f"kitti:{folder}", detections, detector=settings.detector, batch_size=8,
+                            preset=DETECTOR_PRESET, device=settings.device)
+    if result.failed:
+        raise SystemExit(f"[self-assessment] {result.failed} frames of {folder} could not be read")
+
+
+def _label(settings: Settings, folder: Path, detections: Path, labels: Path) -> None:
+    from dqi.quality.labeling import label_dataset
+
+    result = label_dataset(f"kitti:{folder}", detections, labels, workers=settings.workers, progress=False)
+    if result.errors:
+        raise SystemExit(f"[self-assessment] {len(result.errors)} frames of {folder} could not be labelled")
+
+
+# -- the predictors -----------------------------------------------------------------------------------
+def chosen(settings: Settings) -> list[Predictor]:
+    """The predictors of this run: `--predictors` (comma list) or every one, the IQA row set to `--iqa`."""
+    table = [dataclasses.replace(p, train={**p.train, "model": settings.iqa}) if p.name == "iqa_f1" else p
+             for p in PREDICTORS]
+    if not settings.predictors:
+        return table
+    wanted = [name.strip() for name in settings.predictors.split(",") if name.strip()]
+    unknown = sorted(set(wanted) - {p.name for p in table})
+    if unknown:
+        raise SystemExit(f"unknown --predictors {unknown}; known: {', '.join(p.name for p in table)}")
+    return [p for p in table if p.name in wanted]
+
+
+def train_config(settings: Settings, predictor: Predictor):
+    """The TrainConfig of `predictor` on the training frames (the same split and recipe for every model)."""
+    from dqi.training.config import TrainConfig
+
+    out = Path(settings.out)
+    values = {"labels": str(label_path(out, "train")), "out": str(out / "runs" / predictor.name),
+              "target": predictor.target, "seed": settings.seed, "val_fraction": 0.2, "test_fraction": 0.0,
+              "split_seed": 0, "workers": settings.loader_workers, "device": settings.device, "resume": True,
+              **predictor.train}
+    if predictor.neural:
+        epochs = settings.paper_epochs if predictor.train.get("preset") == "paper" and settings.paper_epochs \
+            else settings.epochs
+        values.update(epochs=epochs, batch_size=settings.batch_size, lr=settings.lr, lr_min=settings.lr_min,
+                      image_size=settings.image_size)
+        if settings.recipe is not None:
+            values["recipe"] = settings.recipe  # branch recipes: TrainConfig.recipe
+    if predictor.detections:
+        values.update(detections=str(detection_path(out, "train")), dataset=f"kitti:{datasets(out)['train']}")
+    return TrainConfig.from_dict(values)
+
+
+def _trained(config) -> bool:
+    """The run folder holds a finished run of these settings; a finished network of other settings is an error.
+
+    A closed-form run of other settings is simply fitted again (deterministic, seconds).
+    """
+    import yaml
+
+    run = Path(config.out)
+    if not (run / "summary.json").is_file():
+        return False
+    ignore = {"resume", "workers", "device", "out"}
+    if (run / "linear.json").is_file():
+        found = json.loads((run / "summary.json").read_text(encoding="utf-8")).get("train_config", {})
+        return {k: v for k, v in found.items() if k not in ignore} == \
+            {k: v for k, v in config.to_dict().items() if k not in ignore}
+    found = (yaml.safe_load((run / "config.yaml").read_text(encoding="utf-8")) or {}).get("train", {})
+    differ = sorted(key for key, value in config.to_dict().items()
+                    if key not in ignore and key in found and found[key] != value)
+    if differ:
+        raise SystemExit(f"[self-assessment] {run} finished with other settings ({', '.join(differ)}); delete the "
+                         "folder to train it again")
+    return True
+
+
+def _train(config) -> None:
+    from dqi.training.train import train
+
+    train(config)
+
+
+def prediction_path(out: Path, predictor: Predictor, test_set: str) -> Path:
+    return out / "runs" / predictor.name / f"pred_{test_set}.csv"
+
+
+def _predict(settings: Settings, predictor: Predictor, test_set: str) -> None:
+    """Predictions of every frame of a test set (frame_id, target, pred), then eval_SET.json (the done marker)."""
+    import pandas as pd
+
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.quality.labels import read_labels, target_values
+
+    out = Path(settings.out)
+    labels, predictions = label_path(out, test_set), prediction_path(out, predictor, test_set)
+    done = predictions.with_name(f"eval_{test_set}.json")
+    if predictor.oracle:
+        table = read_labels(labels)
+        values = target_values(table, predictor.target, labels)
+        write_csv(predictions, pd.DataFrame({"frame_id": table["frame_id"], predictor.target: values, "pred": values}))
+        write_atomic(done, json.dumps({"oracle": predictor.target, "n": len(table)}) + "\n")
+        return
+    from dqi.training.evaluate import write_eval
+
+    write_eval(out / "runs" / predictor.name, labels, done, split="all", predictions=predictions, batch_size=16,
+               workers=0, device=settings.device, detections=str(detection_path(out, test_set)),
+               dataset=f"kitti:{datasets(out)[test_set]}")
+
+
+def run_predictors(settings: Settings, stages: Stages) -> list[Predictor]:
+    """Train and predict every chosen predictor this checkout can build; returns those that ran."""
+    ran = []
+    for predictor in chosen(settings):
+        reason = unavailable(predictor)
+        if reason:
+            print(f"[self-assessment] {predictor.name}: skipped, {reason}", flush=True)
+            continue
+        if not predictor.oracle:
+            config = train_config(settings, predictor)
+            stages.run(f"train {predictor.name}", lambda c=config: _trained(c), lambda c=config: _train(c))
+        for test_set in TEST_SETS:
+            marker = prediction_path(Path(settings.out), predictor, test_set).with_name(f"eval_{test_set}.json")
+            stages.run(f"predict {predictor.name} on {test_set}", marker.is_file,
+                       lambda p=predictor, t=test_set: _predict(settings, p, t))
+        ran.append(predictor)
+    return ran
+
+
+# -- the scores -----------------------------------------------------------------------------------------
+RESULT_COLUMNS = ("predictor", "target", "test_set", "n", "n_failing", "srcc_target", "srcc_f1", "auroc", "auroc_lo",
+                  "auroc_hi", "auprc", "fpr_at_95tpr")
+
+
+def score(settings: Settings, predictors: list[Predictor]):
+    """OUT/results.csv (RESULT_COLUMNS first, then the rest of `dqi.monitor.flagging.assess`) and the ROC figures."""
+    import numpy as np
+    import pandas as pd
+
+    from dqi._util.files import write_csv
+    from dqi.monitor.flagging import assess
+    from dqi.monitor.operating_points import compare_predictors, parse_condition
+    from dqi.quality.labels import read_labels
+    from dqi.studies import write_study_json
+
+    out = Path(settings.out)
+    failing, also = parse_condition(FAILING), parse_condition(ALSO_FAILING)
+    rows = []
+    for test_set in TEST_SETS:
+        labels = read_labels(label_path(out, test_set), required=("frame_id", "image_path", "f1", "recall"))
+        by_id = labels.set_index("frame_id")
+        files = {}
+        for predictor in predictors:
+            path = prediction_path(out, predictor, test_set)
+            preds = pd.read_csv(path, dtype={"frame_id": str})
+            truth = by_id.loc[preds["frame_id"]]
+            f1 = truth["f1"].to_numpy(np.float64)
+            row = assess(preds["pred"].to_numpy(np.float64), truth[predictor.target].to_numpy(np.float64), f1,
+                         {"f1": failing.apply(f1), "recall": also.apply(truth["recall"].to_numpy(np.float64))},
+                         resamples=settings.resamples, seed=settings.seed)
+            rows.append({"predictor": predictor.name, "target": predictor.target, "test_set": test_set, **row})
+            files[predictor.name] = str(path)
+        bad = failing.apply(labels["f1"].to_numpy(np.float64))
+        if files and bad.any() and not bad.all():
+            folder = out / "roc" / test_set
+            compare_predictors(labels, failing, files, folder, resamples=0)
+            write_study_json(folder, "self-assessment", {"test_set": test_set, "failing": FAILING},
+                             f"test set {test_set}: {int(bad.sum())} failing of {len(bad)} frames ({FAILING})")
+    table = pd.DataFrame(rows)
+    if table.empty:
+        return table
+    for column in ("n", "n_failing", "n_failing_recall"):
+        table[column] = table[column].astype(int)
+    table = table[[*RESULT_COLUMNS, *(c for c in table.columns if c not in RESULT_COLUMNS)]]
+    write_csv(out / "results.csv", table, float_format="%.4f")
+    return table
+
+
+def markdown(table) -> str:
+    """The results as a markdown table: AUROC with its interval, AUPRC, false alarms at 95 % caught, SRCC."""
+    lines = ["| predictor | target | test set | n | failing | SRCC target | SRCC F1 | AUROC [95% CI] | AUPRC | "
+             "FPR@95%TPR | TPR@5%FPR | AUROC recall<0.5 |", "|---" * 12 + "|"]
+    for r in table.itertuples():
+        lines.append(f"| {r.predictor} | {r.target} | {r.test_set} | {r.n} | {r.n_failing} | {r.srcc_target:.3f} | "
+                     f"{r.srcc_f1:.3f} | {r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {r.auprc:.3f} | "
+                     f"{r.fpr_at_95tpr:.3f} | {r.tpr_at_5fpr:.3f} | {r.auroc_recall:.3f} |")
+    return "\n".join(lines)
+
+
+def run(settings: Settings) -> int:
+    from dqi._util.files import write_atomic
+    from dqi._util.journal import check_manifest
+
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    check_manifest(out / "self_assessment.json", settings.world(), "choose another --out or delete the folder")
+    stages = Stages(out)
+    start = time.perf_counter()
+    build_data(settings, stages)
+    predictors = run_predictors(settings, stages)
+    stages.run("score", lambda: False, lambda: None)  # always: cheap, and the predictors may have changed
+    table = score(settings, predictors)
+    text = markdown(table) if len(table) else "(no predictor finished)"
+    write_atomic(out / "results.md", text + "\n")
+    total = time.perf_counter() - start
+    lines = ["stage,seconds", *(f"{name},{seconds:.1f}" for name, seconds in stages.timings), f"total,{total:.1f}"]
+    write_atomic(out / "timings.csv", "\n".join(lines) + "\n")
+    print(text)
+    print(f"[self-assessment] {total / 60:.1f} min this session; wrote {out / 'results.csv'}", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    defaults = Settings(out="runs/selfassess")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=defaults.out, help="output folder; a rerun resumes")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a tiny world for a smoke test ({', '.join(f'{k} {v}' for k, v in QUICK.items())}); "
+                             "its figures mean nothing")
+    for name, value in dataclasses.asdict(defaults).items():
+        if name == "out":
+            continue
+        kind = {"paper_epochs": int, "recipe": str}.get(name, type(value))
+        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
+                            help=f"default {value!r}" + (" (quick: " + str(QUICK[name]) + ")" if name in QUICK else ""))
+    args = parser.parse_args(argv)
+    values = {name: getattr(args, name) for name in dataclasses.asdict(defaults) if name != "out"}
+    base = {**dataclasses.asdict(defaults), **(QUICK if args.quick else {})}
+    settings = Settings(**{**base, "out": args.out, **{k: v for k, v in values.items() if v is not None}})
+    print(f"[self-assessment] {platform.machine()}, python {sys.version.split()[0]}; {settings}", flush=True)
+    return run(settings)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""benchmarks/self_assessment.py in pieces: its stages' resume logic, its predictor table and its scoring.
+
+The benchmark itself (minutes even with --quick) is never run here; these are the parts that decide
+what it skips, what it trains and what it writes, on tiny files the tests write.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("self_assessment", ROOT / "benchmarks" / "self_assessment.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
+def test_a_stage_with_its_output_is_skipped_and_one_without_is_an_error(bench, tmp_path, capsys):
+    stages = bench.Stages(tmp_path)
+    marker = tmp_path / "done.txt"
+    calls = []
+    for _ in range(2):  # the second run finds the marker: a killed run picks up after it
+        stages.run("make", marker.is_file, lambda: (calls.append(1), marker.write_text("x")))
+    assert len(calls) == 1 and [name for name, _ in stages.timings] == ["make"]
+    assert "make: done before, skipped" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="did not finish"):
+        stages.run("broken", lambda: False, lambda: None)
+
+
+def test_predictors_of_other_branches_are_skipped_until_they_exist(bench):
+    table = {p.name: p for p in bench.PREDICTORS}
+    assert bench.unavailable(table["spanet_small"]) is None and bench.unavailable(table["oracle_dqi"]) is None
+    assert bench.unavailable(table["online_dqi"]) is None
+    assert "not in this checkout" in bench.unavailable(bench.Predictor("x", "dqi", {"model": "no-such-model"}))
+    assert "TrainConfig has no" in bench.unavailable(bench.Predictor("x", "f1", {"model": "spanet", "wings": 2}))
+    settings = bench.Settings(out="o", iqa="dbcnn", predictors="iqa_f1,saliency")
+    assert [(p.name, p.train["model"]) for p in bench.chosen(settings)] == [("saliency", "saliency"),
+                                                                            ("iqa_f1", "dbcnn")]
+    with pytest.raises(SystemExit, match="unknown --predictors"):
+        bench.chosen(bench.Settings(out="o", predictors="spanet_tiny"))
+
+
+def test_train_configs_share_the_frames_and_the_recipe(bench, tmp_path):
+    settings = bench.Settings(out=str(tmp_path), epochs=3, paper_epochs=7, image_size=96)
+    table = {p.name: p for p in bench.PREDICTORS}
+    small, paper = (bench.train_config(settings, table[n]) for n in ("spanet_small_f1", "spanet_paper"))
+    online = bench.train_config(settings, table["online_dqi"])
+    assert small.labels == paper.labels == online.labels == str(tmp_path / "data" / "train.labels.parquet")
+    assert (small.target, small.epochs, small.image_size, paper.epochs, small.test_fraction) == ("f1", 3, 96, 7, 0.0)
+    assert online.detections == str(tmp_path / "data" / "train.detections.json") and online.image_size is None
+    assert small.detections is None
+
+
+def test_a_finished_run_is_skipped_only_with_the_same_settings(bench, tmp_path):
+    settings = bench.Settings(out=str(tmp_path), epochs=3)
+    table = {p.name: p for p in bench.PREDICTORS}
+    config = bench.train_config(settings, table["spanet_small"])
+    run = Path(config.out)
+    assert not bench._trained(config)
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text(yaml.safe_dump({"train": {**config.to_dict(), "workers": 9}}))
+    (run / "summary.json").write_text("{}")
+    assert bench._trained(config)  # loader workers do not change a result
+    (run / "config.yaml").write_text(yaml.safe_dump({"train": {**config.to_dict(), "epochs": 20}}))
+    with pytest.raises(SystemExit, match="epochs"):
+        bench._trained(config)
+    closed = bench.train_config(settings, table["saliency"])
+    folder = Path(closed.out)
+    folder.mkdir(parents=True)
+    (folder / "linear.json").write_text("{}")
+    (folder / "summary.json").write_text(json.dumps({"train_config": closed.to_dict()}))
+    assert bench._trained(closed)
+    (folder / "summary.json").write_text(json.dumps({"train_config": {**closed.to_dict(), "target": "f1"}}))
+    assert not bench._trained(closed)  # fitted again: seconds, deterministic
+
+
+def _write_test_sets(bench, out: Path):
+    """Three label files of 8 frames and two predictors' prediction files, in the benchmark's layout."""
+    rng = np.random.default_rng(0)
+    f1 = np.array([0.1, 0.3, 0.9, 0.8, 0.7, 0.95, 0.6, 0.2])  # failing: frames 0, 1, 7
+    good = np.array([1.0, 2.0, 6.0, 5.0, 4.0, 8.0, 7.0, 3.0])  # ranks every failing frame below every other
+    mixed = np.array([1.0, 6.0, 2.0, 5.0, 4.0, 8.0, 7.0, 3.0])  # frame 1 (failing) above 3 of the 5 passing
+    (out / "data").mkdir(parents=True)
+    ids = [f"{i:06d}" for i in range(8)]
+    for test_set in bench.TEST_SETS:
+        pd.DataFrame({"frame_id": ids, "image_path": [f"/x/{i}.png" for i in ids], "dqi": good * 10, "f1": f1,
+                      "recall": f1[::-1]}).to_parquet(bench.label_path(out, test_set))
+    predictors = [bench.Predictor("good", "dqi"), bench.Predictor("mixed", "f1")]
+    for predictor, score in zip(predictors, (good, mixed)):
+        for test_set in bench.TEST_SETS:
+            path = bench.prediction_path(out, predictor, test_set)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            order = rng.permutation(8)  # scoring joins by frame id, not by row
+            pd.DataFrame({"frame_id": np.array(ids)[order], "pred": score[order]}).to_csv(path, index=False)
+    return predictors
+
+
+def test_results_csv_of_a_table_worked_by_hand(bench, tmp_path):
+    predictors = _write_test_sets(bench, tmp_path)
+    table = bench.score(bench.Settings(out=str(tmp_path), resamples=50), predictors)
+    written = pd.read_csv(tmp_path / "results.csv")
+    assert list(written.columns[:len(bench.RESULT_COLUMNS)]) == list(bench.RESULT_COLUMNS)
+    assert len(written) == 6 and set(written["test_set"]) == set(bench.TEST_SETS)
+    rows = written.set_index(["predictor", "test_set"])
+    # 3 failing x 5 passing = 15 pairs; "mixed" scores failing frame 1 (6.0) above passing 5.0, 4.0 and 2.0,
+    # and failing frame 7 (3.0) above passing 2.0: 11 of 15 pairs in order
+    assert (rows["n"] == 8).all() and (rows["n_failing"] == 3).all()
+    assert rows.loc[("good", "clean"), "auroc"] == pytest.approx(1.0)
+    assert rows.loc[("mixed", "unseen"), "auroc"] == pytest.approx(11 / 15, abs=1e-4)
+    assert rows.loc[("good", "clean"), "fpr_at_95tpr"] == 0.0
+    assert rows.loc[("good", "clean"), "srcc_target"] == pytest.approx(1.0)  # against its own target, DQI
+    assert rows.loc[("mixed", "clean"), "target"] == "f1"
+    assert rows.loc[("mixed", "clean"), "auroc_lo"] <= 11 / 15 <= rows.loc[("mixed", "clean"), "auroc_hi"]
+    assert "auroc_recall" in written.columns and len(table) == 6
+    for test_set in bench.TEST_SETS:  # one ROC figure per test set, for `dqi report`
+        assert (tmp_path / "roc" / test_set / "roc_compare.png").is_file()
+        assert json.loads((tmp_path / "roc" / test_set / "study.json").read_text())["study"] == "self-assessment"
+    assert "| good | dqi | clean | 8 | 3 |" in bench.markdown(table)
