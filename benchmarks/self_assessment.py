@@ -128,7 +128,7 @@ class Settings:
                                                     "levels")} | {"failing": FAILING, "preset": DETECTOR_PRESET}
 
 
-QUICK = {"train_frames": 60, "test_frames": 48, "epochs": 1, "image_size": 64, "batch_size": 8, "resamples": 200}
+QUICK = {"train_frames": 40, "test_frames": 32, "epochs": 1, "image_size": 64, "batch_size": 8, "resamples": 200}
 
 
 class Stages:
@@ -218,7 +218,8 @@ def _label(settings: Settings, folder: Path, detections: Path, labels: Path) -> 
 
 # -- the predictors -----------------------------------------------------------------------------------
 def chosen(settings: Settings) -> list[Predictor]:
-    """The predictors of this run: `--predictors` (comma list) or every one, the IQA row set to `--iqa`."""
+    """The predictors of this run: `--predictors` (comma list, in the order given: the order they run) or every
+    one, the IQA row set to `--iqa`."""
     table = [dataclasses.replace(p, train={**p.train, "model": settings.iqa}) if p.name == "iqa_f1" else p
              for p in PREDICTORS]
     if not settings.predictors:
@@ -227,7 +228,8 @@ def chosen(settings: Settings) -> list[Predictor]:
     unknown = sorted(set(wanted) - {p.name for p in table})
     if unknown:
         raise SystemExit(f"unknown --predictors {unknown}; known: {', '.join(p.name for p in table)}")
-    return [p for p in table if p.name in wanted]
+    by_name = {p.name: p for p in table}
+    return [by_name[name] for name in dict.fromkeys(wanted)]
 
 
 def train_config(settings: Settings, predictor: Predictor):
@@ -244,6 +246,8 @@ def train_config(settings: Settings, predictor: Predictor):
             else settings.epochs
         values.update(epochs=epochs, batch_size=settings.batch_size, lr=settings.lr, lr_min=settings.lr_min,
                       image_size=settings.image_size)
+        if predictor.train.get("preset") == "paper" and settings.image_size // 32 < 4:
+            values["overrides"] = {"patch_size": 16}  # at least 4x4 tokens at a small input (as table2.py)
         if settings.recipe is not None:
             values["recipe"] = settings.recipe  # branch recipes: TrainConfig.recipe
     if predictor.detections:
@@ -308,8 +312,8 @@ def _predict(settings: Settings, predictor: Predictor, test_set: str) -> None:
                dataset=f"kitti:{datasets(out)[test_set]}")
 
 
-def run_predictors(settings: Settings, stages: Stages) -> list[Predictor]:
-    """Train and predict every chosen predictor this checkout can build; returns those that ran."""
+def run_predictors(settings: Settings, stages: Stages, scored: Callable[[list[Predictor]], object]) -> list[Predictor]:
+    """Train and predict every chosen predictor this checkout can build, `scored(those done)` after each."""
     ran = []
     for predictor in chosen(settings):
         reason = unavailable(predictor)
@@ -324,6 +328,7 @@ def run_predictors(settings: Settings, stages: Stages) -> list[Predictor]:
             stages.run(f"predict {predictor.name} on {test_set}", marker.is_file,
                        lambda p=predictor, t=test_set: _predict(settings, p, t))
         ran.append(predictor)
+        scored(ran)  # the results so far: a run stopped later still leaves them
     return ran
 
 
@@ -332,8 +337,11 @@ RESULT_COLUMNS = ("predictor", "target", "test_set", "n", "n_failing", "srcc_tar
                   "auroc_hi", "auprc", "fpr_at_95tpr")
 
 
-def score(settings: Settings, predictors: list[Predictor]):
-    """OUT/results.csv (RESULT_COLUMNS first, then the rest of `dqi.monitor.flagging.assess`) and the ROC figures."""
+def score(settings: Settings, predictors: list[Predictor], cache: dict | None = None):
+    """OUT/results.csv (RESULT_COLUMNS first, then the rest of `dqi.monitor.flagging.assess`) and the ROC figures.
+
+    `cache`: rows scored before, by (predictor, test set, the prediction file's mtime); filled here.
+    """
     import numpy as np
     import pandas as pd
 
@@ -352,6 +360,11 @@ def score(settings: Settings, predictors: list[Predictor]):
         files = {}
         for predictor in predictors:
             path = prediction_path(out, predictor, test_set)
+            files[predictor.name] = str(path)
+            key = (predictor.name, predictor.target, test_set, path.stat().st_mtime_ns)
+            if cache is not None and key in cache:
+                rows.append(cache[key])
+                continue
             preds = pd.read_csv(path, dtype={"frame_id": str})
             truth = by_id.loc[preds["frame_id"]]
             f1 = truth["f1"].to_numpy(np.float64)
@@ -359,7 +372,8 @@ def score(settings: Settings, predictors: list[Predictor]):
                          {"f1": failing.apply(f1), "recall": also.apply(truth["recall"].to_numpy(np.float64))},
                          resamples=settings.resamples, seed=settings.seed)
             rows.append({"predictor": predictor.name, "target": predictor.target, "test_set": test_set, **row})
-            files[predictor.name] = str(path)
+            if cache is not None:
+                cache[key] = rows[-1]
         bad = failing.apply(labels["f1"].to_numpy(np.float64))
         if files and bad.any() and not bad.all():
             folder = out / "roc" / test_set
@@ -397,15 +411,20 @@ def run(settings: Settings) -> int:
     stages = Stages(out)
     start = time.perf_counter()
     build_data(settings, stages)
-    predictors = run_predictors(settings, stages)
-    stages.run("score", lambda: False, lambda: None)  # always: cheap, and the predictors may have changed
-    table = score(settings, predictors)
-    text = markdown(table) if len(table) else "(no predictor finished)"
-    write_atomic(out / "results.md", text + "\n")
+    texts, cache = ["(no predictor finished)"], {}
+
+    def scored(predictors: list[Predictor]) -> None:
+        table = score(settings, predictors, cache)
+        texts.append(markdown(table) if len(table) else texts[0])
+        write_atomic(out / "results.md", texts[-1] + "\n")
+        lines = ["stage,seconds", *(f"{name},{seconds:.1f}" for name, seconds in stages.timings),
+                 f"total this session,{time.perf_counter() - start:.1f}"]
+        write_atomic(out / "timings.csv", "\n".join(lines) + "\n")
+        print(f"[self-assessment] scored {len(predictors)} predictors: {out / 'results.csv'}", flush=True)
+
+    run_predictors(settings, stages, scored)
     total = time.perf_counter() - start
-    lines = ["stage,seconds", *(f"{name},{seconds:.1f}" for name, seconds in stages.timings), f"total,{total:.1f}"]
-    write_atomic(out / "timings.csv", "\n".join(lines) + "\n")
-    print(text)
+    print(texts[-1])
     print(f"[self-assessment] {total / 60:.1f} min this session; wrote {out / 'results.csv'}", flush=True)
     return 0
 

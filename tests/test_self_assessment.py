@@ -50,8 +50,9 @@ def test_predictors_of_other_branches_are_skipped_until_they_exist(bench):
     assert "not in this checkout" in bench.unavailable(bench.Predictor("x", "dqi", {"model": "no-such-model"}))
     assert "TrainConfig has no" in bench.unavailable(bench.Predictor("x", "f1", {"model": "spanet", "wings": 2}))
     settings = bench.Settings(out="o", iqa="dbcnn", predictors="iqa_f1,saliency")
-    assert [(p.name, p.train["model"]) for p in bench.chosen(settings)] == [("saliency", "saliency"),
-                                                                            ("iqa_f1", "dbcnn")]
+    # in the order given: the order they run
+    assert [(p.name, p.train["model"]) for p in bench.chosen(settings)] == [("iqa_f1", "dbcnn"),
+                                                                            ("saliency", "saliency")]
     with pytest.raises(SystemExit, match="unknown --predictors"):
         bench.chosen(bench.Settings(out="o", predictors="spanet_tiny"))
 
