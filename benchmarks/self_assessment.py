@@ -402,7 +402,9 @@ def markdown(table) -> str:
 
 
 def run(settings: Settings) -> int:
-    from dqi._util.files import write_atomic
+    import pandas as pd
+
+    from dqi._util.files import write_atomic, write_csv
     from dqi._util.journal import check_manifest
 
     out = Path(settings.out)
@@ -417,9 +419,8 @@ def run(settings: Settings) -> int:
         table = score(settings, predictors, cache)
         texts.append(markdown(table) if len(table) else texts[0])
         write_atomic(out / "results.md", texts[-1] + "\n")
-        lines = ["stage,seconds", *(f"{name},{seconds:.1f}" for name, seconds in stages.timings),
-                 f"total this session,{time.perf_counter() - start:.1f}"]
-        write_atomic(out / "timings.csv", "\n".join(lines) + "\n")
+        timings = [*stages.timings, ("total this session", time.perf_counter() - start)]
+        write_csv(out / "timings.csv", pd.DataFrame(timings, columns=["stage", "seconds"]), float_format="%.1f")
         print(f"[self-assessment] scored {len(predictors)} predictors: {out / 'results.csv'}", flush=True)
 
     run_predictors(settings, stages, scored)
