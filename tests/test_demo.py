@@ -43,14 +43,19 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
     printed = capsys.readouterr().out
     assert f"report: {out / 'report.html'}" in printed and "spanet_small" in printed and "vit_small" in printed
-    for name in ("spanet_small", "vit_small"):
+    for name in ("spanet_small", "vit_small", "hybrid_small", "spanet_small_aug"):
         result = json.loads((out / "runs" / name / "eval.json").read_text())
         assert set(result["metrics"]) >= {"r2", "srcc", "plcc"} and result["n"] >= 2
     levels = pd.read_csv(out / "studies" / "artifacts" / "levels.csv")
     assert set(levels.artifact) == {"fog", "darken"} and set(levels.level) == {0.0, 1.0}
     assert levels.pred_mean.notna().all()  # SPA-NET's prediction under each artifact
-    # The artifact study used held-out frames only.
+    # The artifact study's SPA-NET trained on the augmented world, on the same split; it used held-out frames only.
+    assert json.loads((out / "runs" / "spanet_small_aug" / "eval.json").read_text())["labels"] == \
+        str(out / "labels.parquet")  # scored on the clean frames
+    augmented = pd.read_csv(out / "augmented" / "attributes.csv", dtype={"frame_id": str})
+    assert set(augmented.artifact) <= {"none", "fog", "darken", "brighten"} and len(augmented) == 12
     split = pd.read_csv(out / "runs" / "spanet_small" / "split.csv", dtype=str)
+    assert split.equals(pd.read_csv(out / "runs" / "spanet_small_aug" / "split.csv", dtype=str))
     frames = pd.read_csv(out / "studies" / "artifacts" / "frames.csv", dtype={"frame_id": str})
     assert set(frames.frame_id) <= set(split[split.split == "val"].frame_id)
     page = (out / "report.html").read_text()
@@ -59,7 +64,8 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
                  "Pipeline: demo", "dqi train --labels"):
         assert text in page
     commands = (out / "commands.txt").read_text().splitlines()
-    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 4,
+    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 5,
+                                                "augment", "detect", "label", "train", "eval",
                                                 "stats", "validate", "show", "artifacts", "report"]
     # every line replays its step by hand: it parses under today's grammar, with no old spelling
     for line in commands:
@@ -71,7 +77,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert (train.model, train.preset, train.epochs, train.image_size) == ("spanet", "small", 1, 64)
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
-    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 15
+    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 22
     # Other settings in the same folder would mix stale steps with new ones: refused.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY, "--epochs", "2"]) == 2
     assert "demo.json was written with other settings (epochs: [1] now [2])" in capsys.readouterr().err

@@ -6,10 +6,15 @@ equivalent command line of each step to `OUT/commands.txt` so every step can be 
 1. `dqi synth`: the world (KITTI layout, scene attributes);
 2. `dqi detect`: the default detector over it;
 3. `dqi label`: per-frame DQI labels;
-4. `dqi train` + `dqi eval`: the `small` SPA-NET and the ViT baseline, on the same split;
-5. `dqi stats`, `dqi validate`, `dqi show`: the label studies;
-6. `dqi artifacts`: the artifact study on held-out (validation) frames, with SPA-NET's prediction;
-7. `dqi report`: one HTML file with all of it.
+4. `dqi train` + `dqi eval`: the `small` SPA-NET, the ViT baseline, the `small` hybrid (the exact
+   saliency line plus SPA-NET) and the closed-form `saliency` and `online-dqi`, on the same split;
+5. `dqi augment` + `dqi detect` + `dqi label`: a copy of the world in which half the frames carry fog,
+   darkening or brightening, labelled with the same detector; `dqi train` + `dqi eval`: the `small`
+   SPA-NET trained on it (same split, scored on the clean test frames);
+6. `dqi stats`, `dqi validate`, `dqi show`: the label studies;
+7. `dqi artifacts`: the artifact study on held-out (validation) frames, with the prediction of the
+   SPA-NET trained on augmented frames (one that never saw fog rises under it);
+8. `dqi report`: one HTML file with all of it.
 
 A step whose output is complete is skipped; the steps that can resume (detect, label, train,
 artifacts) pick up a killed run; `--restart` removes what an earlier demo wrote and starts over.
@@ -46,6 +51,8 @@ class DemoConfig:
         epochs, batch_size, lr, lr_min: training of both models (a higher rate than the paper's
             2e-5, which needs far more than a few epochs from scratch).
         artifact_frames: validation frames of the artifact study; levels: its coefficients.
+        augment_artifacts, augment_fraction: the artifacts of the augmented world and the share of its
+            frames that carry one (at a level drawn from 0 to 1).
         workers: processes for synthesis and labelling (None: every core).
         loader_workers: DataLoader workers of training.
         detector: detector spec.
@@ -62,6 +69,8 @@ class DemoConfig:
     artifact_frames: int = 12
     artifacts: str = "fog,darken,brighten,speed"
     levels: str = "0:1:0.25"
+    augment_artifacts: str = "fog,darken,brighten"
+    augment_fraction: float = 0.5
     workers: int | None = None
     loader_workers: int = 2
     detector: str = "default"
@@ -71,16 +80,21 @@ class DemoConfig:
 # what the demo writes into its folder; removed by --restart
 OUTPUTS = ("world", "detections.json", "detections.json.journal.jsonl", "detections.json.errors.csv",
            "labels.parquet", "labels.parquet.partial", "labels.errors.csv", "runs", "studies", "report.html",
-           "commands.txt", "timings.csv", "demo.json")
+           "commands.txt", "timings.csv", "demo.json", "augmented", "augmented_detections.json",
+           "augmented_detections.json.journal.jsonl", "augmented_detections.json.errors.csv",
+           "augmented_labels.parquet", "augmented_labels.parquet.partial", "augmented_labels.errors.csv")
 # the settings that do not change a result, so may differ between a demo and its resume
 _RUNTIME = ("out", "workers", "loader_workers")
 
-# The first is the model of the artifact study. The closed-form ones (no network) are the yardsticks a
-# learned predictor must beat: S alone, and eq. 1 computed online with every detection (needs detections).
+# The closed-form ones (no network) are the yardsticks a learned predictor must beat: S alone, and eq. 1
+# computed online with every detection (needs detections). The hybrid is the saliency line plus SPA-NET.
 MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
           ("vit_small", {"model": "vit", "preset": "small"}),
+          ("hybrid_small", {"model": "hybrid", "preset": "small"}),
           ("saliency", {"model": "saliency"}),
           ("online_dqi", {"model": "online-dqi", "detections": True}))
+# trained on the augmented world's labels, scored on the clean test frames: the model of the artifact study
+AUGMENTED = ("spanet_small_aug", {"model": "spanet", "preset": "small"})
 
 
 class _Steps:
@@ -197,6 +211,17 @@ def _study(name: str) -> Callable[[dict], object]:
     return call
 
 
+def _augment(options: dict) -> None:
+    from dqi.studies import split_names
+    from dqi.studies.augment import AugmentSettings, augment_dataset, parse_levels
+
+    settings = AugmentSettings(tuple(split_names(options["artifacts"])), parse_levels(options["levels"]),
+                               options["fraction"], options["seed"])
+    summary = augment_dataset(options["dataset"], options["out"], settings, progress=not options["no_progress"])
+    if summary["errors"]:
+        raise DQIError(f"{len(summary['errors'])} frames could not be augmented; see {options['out']}/augment.json")
+
+
 def _artifacts(options: dict) -> None:
     from dqi.studies.artifact_study import artifact_study
 
@@ -240,15 +265,31 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                                    "batch_size": 8, "device": "cpu"}, _detect, detections.is_file)
     steps.run("label", "label", {"dataset": dataset, "detections": detections, "out": labels,
                                  "workers": config.workers, "no_progress": True}, _label, labels.is_file)
-    for name, model in MODELS:
+    def train_and_eval(name: str, model: dict, train_labels: Path) -> None:
         run_dir = runs / name
         model = {**model, "detections": detections, "dataset": dataset} if model.get("detections") else model
-        train = {"labels": labels, **model, "epochs": config.epochs, "batch_size": config.batch_size,
+        train = {"labels": train_labels, **model, "epochs": config.epochs, "batch_size": config.batch_size,
                  "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed, "workers": config.loader_workers,
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}
         steps.run(f"train {name}", "train", train, _train, lambda d=run_dir: (d / "summary.json").is_file())
         steps.run(f"eval {name}", "eval", {"run": run_dir, "labels": labels, "loader_workers": 0, "device": "cpu"},
                   _eval, lambda d=run_dir: (d / "eval.json").is_file())
+
+    for name, model in MODELS:
+        train_and_eval(name, model, labels)
+    # the augmented world: the same frame ids (so the same split), half of them degraded, labelled alike
+    augmented = out / "augmented"
+    augmented_detections, augmented_labels = out / "augmented_detections.json", out / "augmented_labels.parquet"
+    steps.run("augment", "augment", {"dataset": dataset, "out": augmented, "artifacts": config.augment_artifacts,
+                                     "levels": "0:1", "fraction": config.augment_fraction, "seed": config.seed,
+                                     "no_progress": True}, _augment, (augmented / "augment.json").is_file)
+    steps.run("detect augmented", "detect", {"dataset": f"kitti:{augmented}", "detector": config.detector,
+                                             "out": augmented_detections, "batch_size": 8, "device": "cpu"},
+              _detect, augmented_detections.is_file)
+    steps.run("label augmented", "label", {"dataset": f"kitti:{augmented}", "detections": augmented_detections,
+                                           "out": augmented_labels, "workers": config.workers, "no_progress": True},
+              _label, augmented_labels.is_file)
+    train_and_eval(*AUGMENTED, augmented_labels)
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
                      ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
@@ -256,7 +297,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
         steps.run(study, study, {"labels": [labels], "out": folder, **extra}, _study(study),
                   lambda f=folder: (f / "study.json").is_file())
     folder = studies / "artifacts"
-    spanet = runs / MODELS[0][0]
+    spanet = runs / AUGMENTED[0]
     steps.run("artifacts", "artifacts", {"dataset": dataset, "detector": config.detector,
                                          "artifacts": config.artifacts, "levels": config.levels,
                                          "frames": spanet / "split.csv", "split": "val",
@@ -294,7 +335,7 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
     import pandas as pd
 
     lines = [f"\n== dqi demo: {out} ==", f"{'model':<14}{'R2':>8}{'SRCC':>8}{'PLCC':>8}{'RMSE':>8}  frames (split)"]
-    for name, _ in MODELS:
+    for name, _ in (*MODELS, AUGMENTED):
         path = out / "runs" / name / "eval.json"
         if path.is_file():
             result = json.loads(path.read_text())
@@ -313,11 +354,18 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
                                                               for r in table.itertuples()))
     trends = out / "studies" / "artifacts" / "summary.csv"
     if trends.is_file():
-        lines.append(f"{'artifact':<10}{'DQI from':>10}{'to':>8}{'change':>9}{'mAP from':>10}{'to':>7}  paper"
-                     "   (mAP@0.5: COCO 101-point)")
+        lines.append(f"artifacts study, predicted by {AUGMENTED[0]} (trained on augmented frames)")
+        levels_path = out / "studies" / "artifacts" / "levels.csv"
+        predicted = pd.read_csv(levels_path) if levels_path.is_file() else None
+        lines.append(f"{'artifact':<10}{'DQI from':>10}{'to':>8}{'change':>9}{'pred from':>11}{'to':>8}"
+                     f"{'same sign':>11}{'mAP from':>10}{'to':>7}  paper   (mAP@0.5: COCO 101-point)")
         for r in pd.read_csv(trends).itertuples():
-            lines.append(f"{r.artifact:<10}{r.dqi_from:>10.2f}{r.dqi_to:>8.2f}{r.change_pct:>8.1f}%"
-                         f"{r.map50_from:>10.3f}{r.map50_to:>7.3f}  {r.paper} ({r.measured})")
+            pred = predicted[predicted.artifact == r.artifact].sort_values("level") if predicted is not None else None
+            first, last = (pred.pred_mean.iloc[0], pred.pred_mean.iloc[-1]) if pred is not None and len(pred) else \
+                (float("nan"), float("nan"))
+            same = "yes" if (last - first) * (r.dqi_to - r.dqi_from) > 0 else "no"
+            lines.append(f"{r.artifact:<10}{r.dqi_from:>10.2f}{r.dqi_to:>8.2f}{r.change_pct:>8.1f}%{first:>11.2f}"
+                         f"{last:>8.2f}{same:>11}{r.map50_from:>10.3f}{r.map50_to:>7.3f}  {r.paper} ({r.measured})")
     lines.append("time: " + ", ".join(f"{name} {seconds:.0f}s" for name, seconds, status in timings
                                       if status == "ran") + f"; total {total / 60:.1f} min")
     lines.append(f"report: {out / 'report.html'}")
@@ -344,6 +392,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="artifacts of the study, comma separated")
     parser.add_argument("--levels", metavar="LEVELS", default=defaults.levels,
                         help="artifact levels, start:stop:step or a comma list")
+    parser.add_argument("--augment-artifacts", metavar="NAMES", default=defaults.augment_artifacts,
+                        help="artifacts of the augmented world the artifact study's SPA-NET trains on")
+    parser.add_argument("--augment-fraction", type=float, metavar="X", default=defaults.augment_fraction,
+                        help="share of the augmented world's frames that carry an artifact")
     add_workers(parser, "processes of synthesis and labelling; auto: every core")
     add_loader_workers(parser, defaults.loader_workers)
     parser.add_argument("--detector", metavar="SPEC", default=defaults.detector, help="detector spec")

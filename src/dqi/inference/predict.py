@@ -172,10 +172,11 @@ class _Task:
     image: np.ndarray | None = None
 
 
-def _score_block(model, block: list[list[_Task]], detector=None) -> list[dict]:
+def _score_block(model, block: list[list[_Task]], detector=None, boxes: dict | None = None) -> list[dict]:
     """Journal records of a block: each inner list is one network batch (its unreadable images left out).
 
-    `detector`: a `dqi.detectors.DetectorRecipe` whose boxes feed a closed-form model's detection features.
+    `detector`: a `dqi.detectors.DetectorRecipe` whose boxes feed a model's detection features; or `boxes`,
+    an image's detections by its file name's stem (a `--detections` file; a frame absent from it has none).
     """
     predictor = per_process(model) if isinstance(model, PredictorRecipe) else model
     detect = per_process(detector) if detector is not None else None
@@ -193,8 +194,12 @@ def _score_block(model, block: list[list[_Task]], detector=None) -> list[dict]:
             good.append(task)
             images.append(image)
         if good:
-            boxes = detect.detect(images) if detect is not None else None
-            scores = np.asarray(predictor.predict(images, detections=boxes) if boxes is not None
+            found = detect.detect(images) if detect is not None else None
+            if boxes is not None:
+                from dqi.types import Boxes
+
+                found = [boxes.get(Path(task.source).stem, Boxes.empty()) for task in good]
+            scores = np.asarray(predictor.predict(images, detections=found) if found is not None
                                 else predictor.predict(images), np.float64).reshape(-1)
             records.extend({"source": task.source, "frame": task.frame,
                             "timestamp": None if math.isnan(task.timestamp) else task.timestamp,
@@ -302,7 +307,8 @@ def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, 
 def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
                    progress: bool = True, backend: str = "local", workers: int | None = None,
                    block_size: int = 8, ray_address: str | None = None,
-                   restart: bool = False, detector: str | None = None) -> tuple[int, list[FrameItem]]:
+                   restart: bool = False, detector: str | None = None,
+                   detections: str | None = None) -> tuple[int, list[FrameItem]]:
     """Score every frame of `input_spec` into the CSV `out`, resuming from `<out>.journal.jsonl`.
 
     Args:
@@ -314,7 +320,10 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
             batches.
         restart: delete the journal of an earlier run first.
         detector: a detector spec run on every frame, for a model whose features need its boxes
-            (closed-form `online-dqi`, `confidence`); the CSV's score column is named by the model's target.
+            (closed-form `online-dqi`, `confidence`, a hybrid with detections); the CSV's score column is
+            named by the model's target.
+        detections: instead of `detector`, its output on the input's images (`dqi detect`: a KITTI result
+            folder or a results JSON keyed by frame id), each image's boxes found by its file name's stem.
 
     Returns:
         (rows in the CSV, the frames this run could not read).
@@ -327,16 +336,25 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         raise ConfigError(f"block_size must be >= 1, got {block_size}")
     if isinstance(predictor, str | os.PathLike):
         predictor = open_predictor(predictor)
-    detector_recipe = None
-    if getattr(predictor, "needs_detections", False):
+    detector_recipe = boxes = None
+    if detections is not None and detector is not None:
+        raise ConfigError("give --detector SPEC or --detections PATH, not both")
+    if getattr(predictor, "needs_detections", False) and detections is not None:
+        from dqi.datasets import read_detections
+
+        boxes = read_detections(detections)
+    elif getattr(predictor, "needs_detections", False):
         if detector is None:
             raise ConfigError(f"{getattr(predictor, 'model_name', 'the model')} needs the detector's boxes of every "
-                              f"frame (features {', '.join(predictor.features)}): pass --detector SPEC")
+                              "frame: pass --detector SPEC or --detections PATH")
         from dqi.detectors import DetectorRecipe, resolve_device
 
         detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"))
         per_process(detector_recipe)  # a bad spec fails here, before any work
     sources = _expand(input_spec)
+    if boxes is not None and any(kind == "video" for kind, _ in sources):
+        raise ConfigError("--detections keys images by their file names; run the detector on a video's frames "
+                          "with --detector SPEC")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     workers = model_workers(backend, workers)
@@ -359,6 +377,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
                   f"{type(predictor).__qualname__}", "model_file": None, "input": str(input_spec), "batch": batch}
     if detector_recipe is not None:  # only then: older journals stay valid
         header["detector"] = detector
+    if boxes is not None:
+        header["detections"] = str(Path(detections).resolve())
 
     journal_file = journal_path(out)
     if restart:
@@ -378,7 +398,7 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
             tqdm(total=_count_frames(sources), unit="frame", desc="predict", disable=not progress,
                  dynamic_ncols=True) as bar:
         groups = _batches(sources, batch, done, video_failures, bar.update)
-        fn = partial(_score_block, model, detector=detector_recipe)
+        fn = partial(_score_block, model, detector=detector_recipe, boxes=boxes)
         for results in map_blocks(fn, groups, backend=backend, workers=workers, block_size=-(-block_size // batch),
                                   ray_address=ray_address, initializer=limit_threads):
             records: list[dict] = []
@@ -412,8 +432,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_backend_arguments(parser, workers_help="processes; auto: 1 (this process, whose model uses every core), "
                                                "with --backend ray every CPU of the cluster")
     parser.add_argument("--detector", metavar="SPEC",
-                        help="run this detector on every frame: closed-form models whose features need its boxes "
-                             "(online-dqi, confidence)")
+                        help="run this detector on every frame: models whose features need its boxes "
+                             "(online-dqi, confidence, a hybrid with --inputs image+detections)")
+    parser.add_argument("--detections", metavar="PATH",
+                        help="instead of --detector: its output on the input's images (`dqi detect`), an image's "
+                             "boxes found by its file name's stem")
     add_restart(parser)
     deprecated(parser, "--batch", "--batch-size")
 
@@ -427,7 +450,8 @@ def run(args: argparse.Namespace) -> int:
     had_journal = journal_path(out).exists()
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
-                                     ray_address=args.ray_address, restart=args.restart, detector=args.detector)
+                                     ray_address=args.ray_address, restart=args.restart, detector=args.detector,
+                                     detections=args.detections)
     if written == 0:  # nothing was computed: no header-only CSV, no journal of failures only, to look done
         out.unlink(missing_ok=True)
         if not had_journal or args.restart:

@@ -12,12 +12,19 @@ Closed-form models (`dqi.inference.linear`: `saliency`, `online-dqi`, `confidenc
 features they are a function of (metadata `dqi.features`, or `linear.json` in their run folder); the
 predictor computes those itself (`dqi.inference.features`), from the frames and, where a feature needs
 it, the detector's boxes: `predictor.predict(frames, detections=[boxes, ...])`.
+
+The hybrid (`dqi.models.hybrid`) is a network beside the exact saliency term S: its export's metadata
+name the head features its graph takes as "features" (`dqi.head_features`, e.g. the detection summary)
+and, in the "residual" way, the line of S the runtime adds to the graph's output (`dqi.saliency_line`).
+`predict_timed` computes S in a thread beside the preprocessing and the network (its time is the
+"saliency" stage), so the frame costs about the longer of the two, not their sum.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,9 +35,10 @@ from dqi._util.images import check_image
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 
-__all__ = ["Predictor", "PredictorRecipe", "STAGES"]
+__all__ = ["Predictor", "PredictorRecipe", "SaliencyLine", "STAGES"]
 
-# Keys of `predict_timed`'s seconds: preprocessing stages (see dqi.inference.preprocess) and the network.
+# Keys of `predict_timed`'s seconds: preprocessing stages (see dqi.inference.preprocess) and the network;
+# a hybrid adds "saliency", the exact saliency term computed beside them.
 STAGES = ("resize", "superpixels", "features", "network")
 
 _REQUIRED = ("dqi.preprocess", "dqi.model_name", "dqi.definition_version", "dqi.inputs")
@@ -47,6 +55,22 @@ class PredictorRecipe:
 
     def __call__(self) -> Predictor:
         return Predictor(self.path, threads=self.threads)
+
+
+IMAGE_FEATURES = frozenset({"saliency_term", "object_term_all"})  # of `dqi.inference.features`: need the pixels
+
+
+@dataclass(frozen=True)
+class SaliencyLine:
+    """A "residual" hybrid's line: intercept + values @ coef, the values named by `features` (S first)."""
+
+    features: tuple[str, ...]
+    coef: tuple[float, ...]
+    intercept: float
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        """(B, L) values in `features` order -> (B,) float64."""
+        return np.asarray(values, np.float64) @ np.asarray(self.coef, np.float64) + self.intercept
 
 
 class Predictor:
@@ -75,6 +99,10 @@ class Predictor:
         self._linear = None
         self.metadata: dict[str, str] = {}
         self.features: tuple[str, ...] | None = None  # closed-form models: the online features they need
+        self.head_features: tuple[str, ...] = ()  # a hybrid's: the graph's "features" input
+        self.saliency_line: SaliencyLine | None = None  # a "residual" hybrid's line of S (and O_all)
+        self._output = "dqi"
+        self._pool: ThreadPoolExecutor | None = None
         self.target = "dqi"
         self._threads = threads
         from dqi.inference.linear import LINEAR_FILE
@@ -91,7 +119,13 @@ class Predictor:
         """Whether `predict` needs the detector's boxes of each frame."""
         from dqi.inference.features import needs_detections
 
-        return self.features is not None and needs_detections(self.features)
+        names = (*(self.features or ()), *self.head_features)
+        return bool(names) and needs_detections(names)
+
+    @property
+    def computes_saliency(self) -> bool:
+        """Whether the runtime computes the exact saliency term beside a network (a hybrid)."""
+        return self.saliency_line is not None or bool(set(self.head_features) & IMAGE_FEATURES)
 
     def _open_linear(self) -> None:
         from dqi.inference.linear import load_linear
@@ -111,7 +145,7 @@ class Predictor:
         except Exception as error:  # onnxruntime raises its own exception types for bad files
             raise DataError(f"not a readable ONNX model: {error}", self.path) from error
         meta = dict(self._session.get_modelmeta().custom_metadata_map)
-        if "dqi.features" in meta:
+        if "dqi.features" in meta and "dqi.preprocess" not in meta:
             return self._open_linear_onnx(meta)
         missing = [key for key in _REQUIRED if key not in meta]
         if missing:
@@ -121,14 +155,27 @@ class Predictor:
         try:
             self.preprocess_config = PreprocessConfig.from_dict(json.loads(meta["dqi.preprocess"]))
             names = json.loads(meta["dqi.inputs"])
-        except (ValueError, TypeError) as error:  # JSONDecodeError and ConfigError are ValueErrors
+            self._open_hybrid_metadata(meta)
+        except (ValueError, TypeError, KeyError) as error:  # JSONDecodeError and ConfigError are ValueErrors
             raise DataError(f"bad dqi metadata: {error}", self.path) from error
         self.metadata = meta
         self.model_name = meta["dqi.model_name"]
         self.preset = meta.get("dqi.preset", "")
         self.target = meta.get("dqi.target", "dqi")
         self._names = names
+        self._output = self._session.get_outputs()[0].name
         self._check_graph()
+
+    def _open_hybrid_metadata(self, meta: dict[str, str]) -> None:
+        from dqi.inference.features import check_names
+
+        if "dqi.head_features" in meta:
+            names = json.loads(meta["dqi.head_features"])
+            self.head_features = check_names(names) if names else ()
+        if "dqi.saliency_line" in meta:
+            line = json.loads(meta["dqi.saliency_line"])
+            self.saliency_line = SaliencyLine(check_names(line["features"]), tuple(map(float, line["coef"])),
+                                              float(line["intercept"]))
 
     def _check_version(self, meta: dict[str, str]) -> None:
         if meta["dqi.definition_version"] != dqi.DQI_DEFINITION_VERSION:
@@ -163,6 +210,8 @@ class Predictor:
         expected = {"pixels": [config.channels, size, size]}
         if n > 0:
             expected.update(sp_features=[n, 6], sp_size=[n], sp_pos=[n, 2], sp_mask=[n])
+        if self.head_features:
+            expected["features"] = [len(self.head_features)]
         graph = {item.name: item.shape[1:] for item in self._session.get_inputs()}
         # inputs the network ignores (positions without position encoding, the mask of `official`) are not in the graph
         if "pixels" not in graph or not set(graph) <= set(expected) or set(self._names) != set(graph):
@@ -184,6 +233,11 @@ class Predictor:
         self.preprocess_config = config.preprocess
         self.model_name = config.name
         self.preset = config.preset or ""
+        if config.name == "hybrid":
+            self.head_features = tuple(config.head_features)
+            if config.saliency == "residual":
+                self.saliency_line = SaliencyLine(tuple(config.line_features), tuple(config.coef),
+                                                  float(config.intercept))
 
     def prepare(self, images_bgr: list[np.ndarray], timings: dict[str, float] | None = None,
                 detections: list | None = None) -> dict[str, np.ndarray]:
@@ -195,11 +249,63 @@ class Predictor:
             raise DataError("no images to predict")
         if self.features is not None:
             return self._prepare_features(images_bgr, timings, detections)
+        self._check_detections(images_bgr, detections)
+        values = self._image_features(images_bgr, detections)[0] if self.computes_saliency else None
+        return self._prepare_network(images_bgr, timings, detections, values)
+
+    def _check_detections(self, images_bgr, detections) -> None:
+        if self.needs_detections and (detections is None or len(detections) != len(images_bgr)):
+            names = self.features or tuple(dict.fromkeys((*self.head_features, *self._line_names())))
+            raise DataError(f"{self.model_name} needs the detector's boxes of every frame (features "
+                            f"{', '.join(names)}): pass --detections FILE or --detector SPEC")
+
+    def _line_names(self) -> tuple[str, ...]:
+        return self.saliency_line.features if self.saliency_line is not None else ()
+
+    def _image_names(self) -> tuple[str, ...]:
+        """A hybrid's values computed from the pixels: S (and O_all, from the same saliency map)."""
+        return tuple(name for name in dict.fromkeys((*self._line_names(), *self.head_features))
+                     if name in IMAGE_FEATURES)
+
+    def _prepare_network(self, images_bgr, timings, detections, values) -> dict[str, np.ndarray]:
+        """The network's inputs; a hybrid's "features" and "line" from `values` (`_image_features`) and the boxes."""
         samples = []
         for index, image in enumerate(images_bgr):
             samples.append(preprocess(check_image(image, what=f"image {index}"), self.preprocess_config, timings,
                                       bgr=True))
-        return stack(samples)
+        batch = stack(samples)
+        if self.head_features:
+            batch["features"] = self._head_features(images_bgr, timings, detections, values)
+        if self.saliency_line is not None and values is not None:
+            batch["line"] = np.stack([values[name] for name in self.saliency_line.features], axis=1).astype(np.float32)
+        return batch
+
+    def _head_features(self, images_bgr, timings, detections, values) -> np.ndarray:
+        """(B, F) float32 head features: those of the pixels from `values`, the detection summary from the boxes."""
+        from dqi.inference.features import compute_features
+
+        start = time.perf_counter()
+        others = [name for name in self.head_features if name not in IMAGE_FEATURES]
+        rows = np.zeros((len(images_bgr), len(self.head_features)), np.float32)
+        for index, image in enumerate(images_bgr):
+            frame = dict(zip(others, compute_features(others, None, detections[index], height=image.shape[0]))) \
+                if others else {}
+            frame.update({name: float(column[index]) for name, column in (values or {}).items()})
+            rows[index] = [frame[name] for name in self.head_features]
+        if timings is not None:
+            timings["features"] = timings.get("features", 0.0) + time.perf_counter() - start
+        return rows
+
+    def _image_features(self, images_bgr, detections) -> tuple[dict[str, np.ndarray], float]:
+        """The exact S (and O_all) of every frame at native resolution, as `dqi label`: ({name: (B,)}, seconds)."""
+        from dqi.inference.features import compute_features
+
+        start = time.perf_counter()
+        names = self._image_names()
+        rows = np.array([compute_features(names, check_image(image, what=f"image {index}"),
+                                          None if detections is None else detections[index], threads=self._threads)
+                         for index, image in enumerate(images_bgr)]).reshape(len(images_bgr), len(names))
+        return {name: rows[:, i] for i, name in enumerate(names)}, time.perf_counter() - start
 
     def _prepare_features(self, images_bgr, timings, detections) -> dict[str, np.ndarray]:
         from dqi.inference.features import compute_features
@@ -215,15 +321,26 @@ class Predictor:
         return {"features": np.stack(rows).astype(np.float32)}
 
     def run_network(self, batch: dict[str, np.ndarray]) -> np.ndarray:
-        """The network on prepared inputs: dict of (B, ...) arrays -> (B,) float32."""
+        """The network on prepared inputs: dict of (B, ...) arrays -> (B,) float32 (a hybrid's line added)."""
         if self._linear is not None:
             return self._linear.predict(batch["features"].astype(np.float64)).astype(np.float32)
+        out = self._run_graph(batch)
+        if self.saliency_line is not None:  # a hybrid: the network's residual plus the line of the exact S
+            if "line" not in batch:
+                raise DataError(f"{self.model_name} adds the line of the exact saliency term: prepare() computes it")
+            out = self.saliency_line(batch["line"]) + out
+        return out.astype(np.float32)
+
+    def _run_graph(self, batch: dict[str, np.ndarray]) -> np.ndarray:
+        """The ONNX graph or torch network alone, (B,) float32: a "residual" hybrid's residual, else the prediction."""
         if self._session is not None:
-            return self._session.run(["dqi"], {name: batch[name] for name in self._names})[0].astype(np.float32)
+            return self._session.run([self._output], {name: batch[name] for name in self._names})[0].astype(np.float32)
         torch = self._torch
         with torch.inference_mode():
             tensors = {key: torch.from_numpy(value) for key, value in batch.items()}
-            return self._torch_model(tensors).float().numpy()
+            model = self._torch_model
+            out = model.residual(tensors) if self.saliency_line is not None else model(tensors)
+            return out.float().numpy()
 
     def predict(self, images_bgr: list[np.ndarray], detections: list | None = None) -> np.ndarray:
         """Predicted target (DQI by default) of each BGR uint8 (H, W, 3) frame, (B,) float32."""
@@ -233,8 +350,32 @@ class Predictor:
                       ) -> tuple[np.ndarray, dict[str, float]]:
         """Like `predict`, plus the seconds spent in each of `STAGES` for the whole batch."""
         timings = dict.fromkeys(STAGES, 0.0)
+        if self.features is None and self.computes_saliency:
+            return self._predict_hybrid(images_bgr, timings, detections)
         batch = self.prepare(images_bgr, timings, detections)
         start = time.perf_counter()
         out = self.run_network(batch)
         timings["network"] = time.perf_counter() - start
+        return out, timings
+
+    def _predict_hybrid(self, images_bgr, timings, detections) -> tuple[np.ndarray, dict[str, float]]:
+        """The exact S in a thread while the frames are prepared and (in the "residual" way) the network runs.
+
+        The saliency map is numpy and OpenCV work, which releases the GIL, as onnxruntime does.
+        """
+        self._check_detections(images_bgr, detections)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dqi-saliency")
+        pending = self._pool.submit(self._image_features, images_bgr, detections)
+        values = None
+        if set(self._image_names()) & set(self.head_features):  # the "input" way: S before the network
+            values, timings["saliency"] = pending.result()
+        batch = self._prepare_network(images_bgr, timings, detections, values)
+        start = time.perf_counter()
+        out = self._run_graph(batch)  # a "residual" hybrid's network alone; the line once S is there
+        timings["network"] = time.perf_counter() - start
+        if self.saliency_line is not None:
+            values, timings["saliency"] = pending.result()
+            line = np.stack([values[name] for name in self.saliency_line.features], axis=1)
+            out = (self.saliency_line(line) + out).astype(np.float32)
         return out, timings

@@ -4,6 +4,7 @@
     model = create_model("spanet", preset="paper", n_superpixels=200, position_encoding=False)
     model = create_model("vit")                               # SPA-NET's pixel branch alone
     model = create_model("hyperiqa", backbone_weights="resnet50-imagenet.pth")
+    model = create_model("hybrid", preset="small", base="spanet", slope=0.8, intercept=20.0, ...)  # models.hybrid
 
 Every model has `.config` (a frozen dataclass with `to_dict`/`from_dict` and a `.preprocess`
 PreprocessConfig) and `forward(batch) -> (B,)` on the arrays of `dqi.inference.preprocess` as tensors.
@@ -22,6 +23,7 @@ from torch import nn
 from dqi.errors import ConfigError
 from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.baselines import DBCNN, DBCNNConfig, HyperIQA, HyperIQAConfig, TReS, TReSConfig
+from dqi.models.hybrid import HYBRID_FIELDS, HybridConfig, HybridNet
 from dqi.models.spanet import PRESETS, SPANet, SPANetConfig
 
 __all__ = ["create_model", "build_model", "MODEL_NAMES", "PRESETS", "SPANet", "SPANetConfig"]
@@ -33,6 +35,7 @@ _MODELS = {
     "hyperiqa": (HyperIQAConfig, HyperIQA),
     "dbcnn": (DBCNNConfig, DBCNN),
     "tres": (TReSConfig, TReS),
+    "hybrid": (HybridConfig, HybridNet),
 }
 MODEL_NAMES = tuple(_MODELS)
 
@@ -89,19 +92,23 @@ def _apply_overrides(config, overrides: dict):
 
 def create_model(name: str, *, preset: str | None = None, backbone_weights: str | Path | None = None,
                  **overrides) -> nn.Module:
-    """Build a model by name ("spanet", "vit", "hyperiqa", "dbcnn", "tres") with fresh weights.
+    """Build a model by name ("spanet", "vit", "hyperiqa", "dbcnn", "tres", "hybrid") with fresh weights.
 
     Args:
         name: model name.
         preset: SPA-NET/ViT preset ("paper" (default), "official", "small"); baselines have none.
         backbone_weights: local torchvision ImageNet state dict for the ResNet-50 / VGG-16 backbone
             of the CNN baselines (loaded with weights_only=True); never downloaded.
-        **overrides: fields of the model config or its PreprocessConfig.
+        **overrides: fields of the model config or its PreprocessConfig; for "hybrid", the `HybridConfig`
+            fields (base, saliency, head_features, ..., and `residual_std`, the scale of its network's
+            output in the "residual" way) and the network's.
 
     Raises:
         ConfigError: unknown name, preset or option (with close matches), or an invalid value.
     """
     _check_name(name)
+    if name == "hybrid":
+        return _create_hybrid(preset, backbone_weights, overrides)
     config = _apply_overrides(_base_config(name, preset), overrides)
     if name == "vit" and config.preprocess.n_superpixels:
         raise ConfigError("the 'vit' baseline has no superpixel branch; use 'spanet' with n_superpixels")
@@ -111,6 +118,22 @@ def create_model(name: str, *, preset: str | None = None, backbone_weights: str 
             raise ConfigError(f"{name} has no pretrained backbone; backbone_weights is for hyperiqa, dbcnn, tres")
         return SPANet(config)
     return model_cls(config, backbone_weights=backbone_weights)
+
+
+def _create_hybrid(preset: str | None, backbone_weights, overrides: dict) -> nn.Module:
+    """The hybrid of `dqi.models.hybrid`: its own fields from `overrides`, the rest for its network (spanet, vit)."""
+    overrides = dict(overrides)
+    residual_std = overrides.pop("residual_std", 1.0)
+    own = {key: overrides.pop(key) for key in list(overrides) if key in HYBRID_FIELDS}
+    base, saliency = own.get("base", "spanet"), own.get("saliency", "residual")
+    if base not in ("spanet", "vit"):
+        raise ConfigError(f"the hybrid's base must be spanet or vit, got {base!r}")
+    # the network's output scale: the residual's (mean 0) or, in the "input" way, the target's
+    scale = {"target_mean": 0.0, "target_std": residual_std} if saliency == "residual" else \
+        {"target_mean": own.get("target_mean", 0.0), "target_std": own.get("target_std", 1.0)}
+    network = create_model(base, preset=preset, backbone_weights=backbone_weights,
+                           **{**scale, **overrides, "extra_inputs": len(own.get("head_features", ()))})
+    return HybridNet(HybridConfig(preset=network.config.preset, network=network.config, **own))
 
 
 def build_model(name: str, config: dict) -> nn.Module:

@@ -14,6 +14,13 @@ images the way the model was trained:
     dqi.quantized            "" or "int8-dynamic"
     dqi.target_mean          the training targets' mean and standard deviation (also in dqi.model_config);
     dqi.target_std           the graph already applies them: its output "dqi" is in DQI units
+
+A hybrid (`dqi.models.hybrid`) has more: its graph takes "features" (B, F), the raw head features
+(`dqi.head_features`: e.g. the detection summary), and in the "residual" way its output is "residual",
+the network's part, to which the runtime adds the saliency line (`dqi.saliency_line`: its features, the
+exact saliency term S and with detections O_all, their coefficients and intercept).
+`dqi.runtime_computes` names and defines what the runtime must compute from the frame (and the
+detector's boxes) itself: "exact saliency term S of eq. 1 ...".
 """
 
 from __future__ import annotations
@@ -59,9 +66,32 @@ def sample_image(height: int = 375, width: int = 1242, seed: int = 0) -> np.ndar
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
-def sample_batch(config: PreprocessConfig, batch: int = 2) -> dict[str, np.ndarray]:
-    """Inputs of `batch` different sample images, through the real preprocessing."""
-    return stack([preprocess(sample_image(seed=i), config) for i in range(batch)])
+def sample_batch(config: PreprocessConfig, batch: int = 2, model_config=None) -> dict[str, np.ndarray]:
+    """Inputs of `batch` different sample images, through the real preprocessing.
+
+    A hybrid's `model_config` adds "features" (its head features about their training mean) and "line".
+    """
+    sample = stack([preprocess(sample_image(seed=i), config) for i in range(batch)])
+    if getattr(model_config, "name", None) == "hybrid":
+        rng = np.random.default_rng(0)
+        if model_config.head_features:
+            mean, std = np.asarray(model_config.feature_mean), np.asarray(model_config.feature_std)
+            sample["features"] = (mean + std * rng.normal(size=(batch, len(mean)))).astype(np.float32)
+        sample["line"] = rng.uniform(20, 80, (batch, len(model_config.line_features))).astype(np.float32)
+    return sample
+
+
+def _hybrid_metadata(config) -> dict[str, str]:
+    """The hybrid's metadata (module docstring): its head features, saliency line and what the runtime computes."""
+    from dqi.inference.features import FEATURES
+
+    computes = dict.fromkeys((*config.head_features, *(config.line_features if config.saliency == "residual" else ())))
+    metadata = {"dqi.head_features": json.dumps(list(config.head_features)),
+                "dqi.runtime_computes": json.dumps({name: FEATURES[name] for name in computes})}
+    if config.saliency == "residual":
+        metadata["dqi.saliency_line"] = json.dumps({"features": list(config.line_features), "coef": list(config.coef),
+                                                    "intercept": config.intercept})
+    return metadata
 
 
 def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int = 17,
@@ -84,9 +114,16 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
 
     path = Path(path)
     config = model.config
-    names = input_names(config.preprocess)
-    sample = sample_batch(config.preprocess)
+    hybrid = config.name == "hybrid"
+    names = input_names(config.preprocess) + (["features"] if hybrid and config.head_features else [])
+    sample = sample_batch(config.preprocess, model_config=config)
     tensors = tuple(torch.from_numpy(sample[name]) for name in names)
+    # a hybrid's "residual" graph is its network alone: the runtime adds the line of S, computed beside it
+    residual = hybrid and config.saliency == "residual"
+    output = "residual" if residual else "dqi"
+
+    def reference(batch):
+        return model.residual(batch) if residual else model(batch)
 
     class _Positional(torch.nn.Module):  # ONNX wants positional inputs; the models take a dict
         def __init__(self, inner) -> None:
@@ -94,7 +131,8 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             self.inner = inner
 
         def forward(self, *args):
-            return self.inner(dict(zip(names, args)))
+            batch = dict(zip(names, args))
+            return self.inner.residual(batch) if residual else self.inner(batch)
 
     # eval() on the wrapper too: the exporter restores the wrapper's mode afterwards, recursively.
     model = model.eval()
@@ -107,8 +145,8 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
-            torch.onnx.export(wrapper, tensors, str(fp32), input_names=names, output_names=["dqi"],
-                              dynamic_axes={name: {0: "batch"} for name in [*names, "dqi"]},
+            torch.onnx.export(wrapper, tensors, str(fp32), input_names=names, output_names=[output],
+                              dynamic_axes={name: {0: "batch"} for name in [*names, output]},
                               opset_version=opset, dynamo=False)
         final = fp32
         if quantize:
@@ -134,6 +172,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             "dqi.target_mean": repr(float(getattr(config, "target_mean", 0.0))),
             "dqi.target_std": repr(float(getattr(config, "target_std", 1.0))),
             "dqi.target": target,
+            **(_hybrid_metadata(config) if hybrid else {}),
         }
         del proto.metadata_props[:]
         for key, value in metadata.items():
@@ -147,9 +186,9 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
         import onnxruntime as ort
 
         session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        onnx_out = session.run(["dqi"], {name: sample[name] for name in graph_names})[0]
+        onnx_out = session.run([output], {name: sample[name] for name in graph_names})[0]
         with torch.no_grad():
-            torch_out = model({name: torch.from_numpy(sample[name]) for name in names}).numpy()
+            torch_out = reference({name: torch.from_numpy(value) for name, value in sample.items()}).numpy()
         diff = float(np.max(np.abs(onnx_out - torch_out)))
     return {"path": str(path), "inputs": graph_names, "max_abs_diff": diff, "quantized": quantize}
 

@@ -106,6 +106,8 @@ class SPANetConfig:
         dropout: dropout in attention weights and MLPs.
         embedding_dropout: dropout on the token embeddings (the release: 0.1).
         head_dropout: dropout in the head (the release: 0.2); None = `dropout`.
+        extra_inputs: width of `batch["extras"]` (B, E), per-frame values concatenated into the fusion head
+            beside the branch features (the hybrid model's saliency term and detection summary; 0: none).
         patch_embedding: "linear" (the paper's ViT, Dosovitskiy et al.: a linear projection of the raw
             patch) or "layernorm" (LayerNorm, Linear, LayerNorm: what checkpoints made before this
             field existed use; it removes each patch's brightness and contrast).
@@ -140,6 +142,7 @@ class SPANetConfig:
     branch_norm: bool = True
     embedding_dropout: float = 0.0
     head_dropout: float | None = None
+    extra_inputs: int = 0
 
     def __post_init__(self) -> None:
         check_target_scale(self)
@@ -163,6 +166,8 @@ class SPANetConfig:
             value = getattr(self, key)
             if value is not None and not 0.0 <= value < 1.0:
                 raise ConfigError(f"{key} must be in [0, 1), got {value}")
+        if self.extra_inputs < 0 or self.extra_inputs and self.head == "official" and not self.preprocess.n_superpixels:
+            raise ConfigError("extra_inputs need a fusion head: the 'official' head without superpixels has none")
         prep = self.preprocess
         if prep.n_superpixels > 0 and self.position_encoding:
             native = prep.native_frame != (0, 0)
@@ -323,24 +328,26 @@ class SPANet(nn.Module):
         hidden, p = config.head_hidden, config.head_p
         if config.head == "paper":
             sp_dim = config.sp_dim if self.superpixel is not None else 0
-            self.head = nn.Sequential(nn.Linear(config.dim + sp_dim, hidden), nn.GELU(), nn.Dropout(p),
-                                      nn.Linear(hidden, 1))
+            self.head = nn.Sequential(nn.Linear(config.dim + sp_dim + config.extra_inputs, hidden), nn.GELU(),
+                                      nn.Dropout(p), nn.Linear(hidden, 1))
         else:  # the release's regressor: the pixel feature is brought to the superpixel token's width
             out = config.sp_dim if self.superpixel is not None else 1
             self.pixel_head = nn.Sequential(nn.Dropout(p), nn.Linear(config.dim, hidden), nn.Dropout(p), nn.GELU(),
                                             nn.Linear(hidden, out))
             fused = 2 * config.sp_dim
             self.head = nn.Identity() if self.superpixel is None else nn.Sequential(
-                nn.Linear(fused, fused), nn.Dropout(p), nn.GELU(), nn.Linear(fused, 1))
+                nn.Linear(fused + config.extra_inputs, fused), nn.Dropout(p), nn.GELU(), nn.Linear(fused, 1))
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """batch: "pixels" (B, C, S, S) and, with superpixels, "sp_features" (B, N, 6), "sp_size" (B,
-        N) and "sp_pos" (B, N, 2) (float, or int64 indices), "sp_mask" (B, N) bool. Returns the
-        predicted DQI, (B,), in DQI units."""
+        N) and "sp_pos" (B, N, 2) (float, or int64 indices), "sp_mask" (B, N) bool; with `extra_inputs`,
+        "extras" (B, E). Returns the predicted DQI, (B,), in DQI units."""
         features = [self.pixel(batch["pixels"])]
         if self.superpixel is not None:
             features.append(self.superpixel(batch["sp_features"], batch["sp_size"], batch["sp_pos"],
                                             batch["sp_mask"]))
         if self.config.head == "official":
             features[0] = self.pixel_head(features[0])  # (B, sp_dim), or (B, 1) without superpixels
+        if self.config.extra_inputs:
+            features.append(batch["extras"].to(features[0].dtype))
         return to_dqi(self.head(torch.cat(features, dim=-1)).squeeze(-1), self.config)

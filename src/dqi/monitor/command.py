@@ -33,8 +33,8 @@ __all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table
 # what `AnnotatedWriter` writes: OpenCV's mp4v in .mp4, MJPG in .avi
 VIDEO_SUFFIXES = (".mp4", ".avi")
 # Rows of the latency table, in the order a frame goes through them.
-_STAGE_ORDER = ("decode", "detector", "resize", "superpixels", "features", "network", "smoothing", "annotate",
-                "frame_total")
+_STAGE_ORDER = ("decode", "detector", "resize", "superpixels", "features", "saliency", "network", "smoothing",
+                "annotate", "frame_total")
 
 
 class _Sink:
@@ -135,8 +135,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", metavar="SOURCE",
                         help="video file, folder of frames in time order, images:DIR|GLOB, or camera index")
     parser.add_argument("--detector", metavar="SPEC",
-                        help="run this detector on every frame: closed-form models whose features need its boxes "
-                             "(online-dqi, confidence); its time is the latency's detector stage")
+                        help="run this detector on every frame: models whose features need its boxes (online-dqi, "
+                             "confidence, a hybrid with detections); its time is the latency's detector stage")
+    parser.add_argument("--detections", metavar="PATH",
+                        help="instead of --detector, for a folder SOURCE: its output on the frames (`dqi detect`), a "
+                             "frame's boxes found by its file name's stem")
     smoothing = parser.add_argument_group("smoothing and alarm")
     smoothing.add_argument("--ema", type=float, metavar="X", default=0.2, help="weight of the newest frame in the EMA")
     smoothing.add_argument("--window", type=int, metavar="N", default=15, help="sliding-window length, frames")
@@ -189,7 +192,7 @@ class DetectingPredictor:
         self.metadata, self.model_name = predictor.metadata, predictor.model_name
         self.target = predictor.target
 
-    def predict_timed(self, frames: list) -> tuple:
+    def predict_timed(self, frames: list, detections=None) -> tuple:
         start = time.perf_counter()
         boxes = self.detector.detect(frames)
         seconds = time.perf_counter() - start
@@ -203,7 +206,8 @@ class DetectingPredictor:
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
     from dqi.inference.runtime import Predictor
-    from dqi.monitor.video import AnnotatedWriter, open_source, paced
+    from dqi.monitor.video import AnnotatedWriter, FolderSource, open_source, paced
+    from dqi.types import Boxes
 
     if args.lag < 1:
         raise ConfigError(f"--lag must be >= 1, got {args.lag}")
@@ -226,10 +230,17 @@ def run(args: argparse.Namespace) -> int:
     # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
     threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
     predictor = Predictor(args.run, threads=threads)
-    if predictor.needs_detections:
+    boxes = None
+    if args.detector is not None and args.detections is not None:
+        raise ConfigError("give --detector SPEC or --detections PATH, not both")
+    if predictor.needs_detections and args.detections is not None:
+        from dqi.datasets import read_detections
+
+        boxes = read_detections(args.detections)
+    elif predictor.needs_detections:
         if args.detector is None:
-            raise ConfigError(f"{predictor.model_name} needs the detector's boxes of every frame (features "
-                              f"{', '.join(predictor.features)}): pass --detector SPEC")
+            raise ConfigError(f"{predictor.model_name} needs the detector's boxes of every frame: pass --detector "
+                              "SPEC or, for a folder of frames, --detections PATH")
         from dqi.detectors import create_detector, resolve_device
 
         predictor = DetectingPredictor(predictor, create_detector(args.detector,
@@ -238,6 +249,10 @@ def run(args: argparse.Namespace) -> int:
         _check_model_matches(predictor, operating_point, args.operating_point)
     monitor = Monitor(predictor, config)
     source = open_source(args.source, fps=args.fps)
+    if boxes is not None and not isinstance(source, FolderSource):
+        source.close()
+        raise ConfigError("--detections finds a frame's boxes by its file name: SOURCE must be a folder of frames "
+                          "(or images:DIR|GLOB); for a video or camera give --detector SPEC")
     sink = _Sink(args.out)
     writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold) if args.video_out else None
     status = _StatusLine(args.live)
@@ -250,7 +265,8 @@ def run(args: argparse.Namespace) -> int:
         for frame in paced(source, realtime=args.realtime, lag=args.lag, max_frames=args.limit,
                            dropped=dropped):
             began = time.perf_counter()
-            record = monitor.update(frame.image, frame.timestamp, frame.index)
+            found = None if boxes is None else boxes.get(frame.name, Boxes.empty())
+            record = monitor.update(frame.image, frame.timestamp, frame.index, detections=found)
             stages = {"decode": frame.decode_seconds}
             sink.write(record.to_dict())
             if record.ended is not None:

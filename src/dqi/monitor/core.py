@@ -138,20 +138,23 @@ class Monitor:
     def alarm(self) -> bool:
         return self._open is not None
 
-    def update(self, frame_bgr: np.ndarray, timestamp: float, frame_index: int | None = None) -> FrameRecord:
+    def update(self, frame_bgr: np.ndarray, timestamp: float, frame_index: int | None = None,
+               detections=None) -> FrameRecord:
         """Predict the DQI of one BGR uint8 (H, W, 3) frame and update the state.
 
+        `detections`: the detector's boxes of the frame (`dqi.types.Boxes`), for a model that takes them.
         The seconds spent per stage (the predictor's `predict_timed` stages, else "network", and
         "smoothing") are added to `self.latency` and kept in `self.last_stages`.
         """
         if self.predictor is None:
             raise ValueError("this Monitor has no predictor; use push_score")
+        given = {} if detections is None else {"detections": [detections]}
         if hasattr(self.predictor, "predict_timed"):
-            scores, stages = self.predictor.predict_timed([frame_bgr])
+            scores, stages = self.predictor.predict_timed([frame_bgr], **given)
             stages = dict(stages)
         else:
             start = time.perf_counter()
-            scores = self.predictor.predict([frame_bgr])
+            scores = self.predictor.predict([frame_bgr], **given)
             stages = {"network": time.perf_counter() - start}
         scores = np.asarray(scores)
         if scores.shape != (1,):

@@ -41,12 +41,14 @@ class SourceFrame:
         timestamp: seconds since the start of the stream (file: index / fps; camera: wall clock).
         image: BGR uint8 (H, W, 3).
         decode_seconds: time spent reading and decoding it.
+        name: a folder frame's file name without its suffix (its frame id in a `dqi detect` output); "" else.
     """
 
     index: int
     timestamp: float
     image: np.ndarray
     decode_seconds: float
+    name: str = ""
 
 
 class FrameSource:
@@ -192,7 +194,7 @@ class FolderSource(FrameSource):
         except DataError as error:
             raise DataError(f"frame {self.next_index}: {error.message}", path) from None
         seconds = time.perf_counter() - start
-        frame = SourceFrame(self.next_index, self.next_index / self.fps, image, seconds)
+        frame = SourceFrame(self.next_index, self.next_index / self.fps, image, seconds, Path(path).stem)
         self.next_index += 1
         return frame
 

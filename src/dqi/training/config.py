@@ -56,7 +56,11 @@ class TrainConfig:
             `precision`, `ap50`, ...); it travels in the checkpoint, the ONNX metadata and predict's CSV.
         detections, dataset: the detector's output on the labelled frames (a `dqi detect` file) and the
             dataset spec it is keyed by: the closed-form models `online-dqi` and `confidence` need them
-            (`dqi.training.closed_form`).
+            (`dqi.training.closed_form`), and the hybrid with `inputs: image+detections`.
+        base, saliency, inputs: the hybrid model (`dqi.models.hybrid`): its network ("spanet" or "vit"), how it
+            uses the exact saliency term ("residual": the network learns the rest of the saliency line;
+            "input": S goes into the fusion head) and its inputs ("image", or "image+detections": the
+            detection summary of `detections` into the fusion head too).
     """
 
     labels: str = ""
@@ -91,6 +95,9 @@ class TrainConfig:
     target: str = "dqi"
     detections: str | None = None
     dataset: str | None = None
+    base: str = "spanet"
+    saliency: str = "residual"
+    inputs: str = "image"
 
     def __post_init__(self) -> None:
         # Python callers and flags reach here without a file; YAML values were checked with theirs already.
@@ -98,7 +105,14 @@ class TrainConfig:
             setattr(self, key, value)
         if self.loss not in ("huber", "mse"):
             raise ConfigError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
-        checks = [(self.epochs >= 1, "epochs must be >= 1"), (self.batch_size >= 1, "batch_size must be >= 1"),
+        if self.inputs != "image" and self.model != "hybrid":
+            raise ConfigError(f"inputs {self.inputs!r} are for the hybrid model (--model hybrid), not {self.model!r}")
+        checks = [(self.base in ("spanet", "vit"), f"base must be spanet or vit, got {self.base!r}"),
+                  (self.saliency in ("residual", "input"),
+                   f"saliency must be residual or input, got {self.saliency!r}"),
+                  (self.inputs in ("image", "image+detections"),
+                   f"inputs must be image or image+detections, got {self.inputs!r}"),
+                  (self.epochs >= 1, "epochs must be >= 1"), (self.batch_size >= 1, "batch_size must be >= 1"),
                   (self.lr > 0 and 0 <= self.lr_min <= self.lr, "need 0 <= lr_min <= lr and lr > 0"),
                   (0 < self.val_fraction < 1, "val_fraction must be in (0, 1)"),
                   (0 <= self.test_fraction < 1, "test_fraction must be in [0, 1)"),

@@ -34,12 +34,18 @@ class DQIDataset(torch.utils.data.Dataset):
         config: the model's preprocessing settings.
         frame_ids: the frames to serve, in this order (a split); all frames when None.
         target: the label column served as "target" (`dqi` by default; `dqi.quality.labels.target_values`).
+        extras: more per-frame model inputs, name -> array whose first axis is row for row of `labels`
+            (the hybrid's "features" (N, F) and "saliency_term" (N,): `dqi.training.hybrid.hybrid_inputs`).
 
     Items are dicts of tensors: the keys of `preprocess` ("pixels" (C, S, S), "sp_*"), plus
-    "target" (float32 scalar DQI) and "index" (int64 position in this dataset).
+    "target" (float32 scalar DQI), "index" (int64 position in this dataset) and the `extras` of the frame.
     """
 
-    def __init__(self, labels: pd.DataFrame, config: PreprocessConfig, frame_ids=None, target: str = "dqi") -> None:
+    def __init__(self, labels: pd.DataFrame, config: PreprocessConfig, frame_ids=None, target: str = "dqi",
+                 extras: dict[str, np.ndarray] | None = None) -> None:
+        extras = {key: np.asarray(value) for key, value in (extras or {}).items()}
+        if any(len(value) != len(labels) for value in extras.values()):
+            raise DataError(f"extra inputs of {[len(v) for v in extras.values()]} rows for {len(labels)} labels")
         if frame_ids is not None:
             by_id = labels.set_index("frame_id", drop=False)
             frame_ids = [str(frame_id) for frame_id in frame_ids]
@@ -47,7 +53,10 @@ class DQIDataset(torch.utils.data.Dataset):
             if unknown:
                 raise DataError(f"{len(unknown)} frame ids of the split are not in the label file, e.g. "
                                 f"{unknown[0]!r}")
+            rows = pd.Index(labels["frame_id"].astype(str)).get_indexer(frame_ids)
+            extras = {key: value[rows] for key, value in extras.items()}
             labels = by_id.loc[frame_ids].reset_index(drop=True)
+        self.extras = extras
         self.frame_ids: list[str] = labels["frame_id"].astype(str).tolist()
         self.image_paths: list[str] = labels["image_path"].astype(str).tolist()
         self.target = target
@@ -62,6 +71,8 @@ class DQIDataset(torch.utils.data.Dataset):
         item = {key: torch.from_numpy(value) for key, value in inputs.items()}
         item["target"] = torch.tensor(self.targets[index])
         item["index"] = torch.tensor(index, dtype=torch.int64)
+        for key, value in self.extras.items():
+            item[key] = torch.from_numpy(np.array(value[index], np.float32))
         return item
 
 

@@ -56,11 +56,14 @@ def predict_dataset(model: torch.nn.Module, dataset: dqi_data.DQIDataset, *, bat
 
 def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split: str | None = None,
                  checkpoint: str = "best", batch_size: int = 16, workers: int = 0, device: str = "auto",
-                 predictions: str | os.PathLike | None = None) -> dict:
+                 predictions: str | os.PathLike | None = None, detections: str | None = None,
+                 dataset: str | None = None) -> dict:
     """Score the `checkpoint` ("best" or "last") of a run on the `split` frames of `labels`.
 
     Args:
         split: "test", "val" or "all"; None: "test", or "val" for a run whose split.csv has no test frames.
+        detections, dataset: a hybrid with detection inputs: the detector's output on these labels' frames
+            (None: the run's `--detections` and `--dataset`).
 
     Returns:
         dict with "run", "checkpoint", "epoch", "model", "preset", "parameters", "split" (the one scored),
@@ -87,8 +90,16 @@ def evaluate_run(run_dir: str | os.PathLike, labels: str | os.PathLike, *, split
         frame_ids = parts[split]
     model, ckpt = load_model(run_dir / f"{checkpoint}.pt")
     table = read_labels(labels, required=dqi_data.REQUIRED_COLUMNS)
-    target = (ckpt.get("train_config") or {}).get("target", "dqi")
-    dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids, target=target)
+    train_config = ckpt.get("train_config") or {}
+    target = train_config.get("target", "dqi")
+    extras = None
+    if model.config.name == "hybrid":  # S from the labels, the detection summary from the detections
+        from dqi.training.hybrid import hybrid_inputs
+
+        extras = hybrid_inputs(model.config, table,
+                               detections=detections or train_config.get("detections"),
+                               dataset=dataset if detections else train_config.get("dataset"), where=str(labels))
+    dataset = dqi_data.DQIDataset(table, model.config.preprocess, frame_ids, target=target, extras=extras)
     pred = predict_dataset(model, dataset, batch_size=batch_size, workers=workers, device=resolve_device(device))
     if predictions is not None:
         write_csv(predictions, pd.DataFrame({"frame_id": dataset.frame_ids, target: dataset.targets, "pred": pred}))
@@ -115,8 +126,6 @@ def write_eval(run_dir: str | os.PathLike, labels: str | os.PathLike, out: str |
         keep = ("split", "predictions", "detections", "dataset")
         result = evaluate_closed_form(run_dir, labels, **{k: v for k, v in options.items() if k in keep})
     else:
-        options.pop("detections", None)
-        options.pop("dataset", None)
         result = evaluate_run(run_dir, labels, **options)
     out = Path(out) if out else Path(run_dir) / "eval.json"
     write_atomic(out, json.dumps(result, indent=2))
@@ -134,8 +143,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_out(parser, "FILE", "JSON output (default: RUN/eval.json)", required=False)
     parser.add_argument("--predictions", metavar="FILE", help="also write per-frame predictions (CSV)")
     parser.add_argument("--detections", metavar="PATH",
-                        help="closed-form runs: the detector's output on these labels' frames (none: the run's)")
-    parser.add_argument("--dataset", metavar="SPEC", help="closed-form runs: the dataset --detections is keyed by")
+                        help="closed-form and hybrid runs: the detector's output on these labels' frames (none: "
+                             "the run's)")
+    parser.add_argument("--dataset", metavar="SPEC", help="closed-form and hybrid runs: the dataset --detections is "
+                                                          "keyed by")
     add_batch_size(parser, 16)
     add_loader_workers(parser, 0)
     add_device(parser)

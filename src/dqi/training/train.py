@@ -48,7 +48,9 @@ __all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "targe
 def train(config: TrainConfig) -> Path:
     """Train one run (see `TrainConfig`); returns the run folder. Works alone and under torchrun.
 
-    A closed-form model (`dqi.training.closed_form`: saliency, online-dqi, confidence) is fitted instead.
+    A closed-form model (`dqi.training.closed_form`: saliency, online-dqi, confidence) is fitted instead; the
+    hybrid (`dqi.models.hybrid`) is trained like any network, its saliency line fitted first
+    (`dqi.training.hybrid`).
     """
     from dqi.inference.linear import CLOSED_FORM
 
@@ -73,12 +75,18 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
         parser.add_argument(flag, dest=dest, action=GivenAction, default=getattr(defaults, dest, None), **kwargs)
 
     add_labels(parser)
-    add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres; or a closed-form "
-                                        "model (no network): saliency, online-dqi, confidence")
+    add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres; hybrid (the exact "
+                                        "saliency line plus a network, --base); or a closed-form model (no "
+                                        "network): saliency, online-dqi, confidence")
+    add("--base", metavar="NAME", choices=["spanet", "vit"], help="hybrid: the network beside the saliency line")
+    add("--saliency", metavar="WAY", choices=["residual", "input"],
+        help="hybrid: the network learns the residual of the saliency line, or takes S in its fusion head")
+    add("--inputs", metavar="NAME", choices=["image", "image+detections"],
+        help="hybrid: image+detections feeds the detection summary of --detections to the fusion head")
     add("--target", metavar="COLUMN",
         help="label column to learn: dqi, or object_term, f1, recall, precision, ap50, ...")
     add("--detections", metavar="PATH", help="the detector's output on the labelled frames (`dqi detect`): needed by "
-                                             "online-dqi and confidence")
+                                             "online-dqi, confidence and --inputs image+detections")
     add("--dataset", metavar="SPEC", help="the dataset the --detections file is keyed by (a COCO results file)")
     add("--preset", metavar="NAME", help="paper, official or small for spanet/vit (none: paper); baselines have none")
     add("--epochs", type=positive_int, metavar="N", help="epochs")

@@ -36,7 +36,8 @@ __all__ = ["Trainer"]
 # Keys of a train config that may change between a run and its resume without changing its result.
 _RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
 # What a run saved before a train config field existed did: its value when comparing a resume.
-_BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None}
+_BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None, "base": "spanet",
+                     "saliency": "residual", "inputs": "image"}
 
 
 def _output_layer(model: nn.Module) -> nn.Linear | None:
@@ -154,6 +155,12 @@ class Trainer:
         overrides = config.model_overrides()
         if config.standardize_target:
             overrides = {**target_scale(train_targets), **overrides}  # explicit overrides win
+        extras = None
+        if config.model == "hybrid":  # the saliency line and head features, fitted on the train frames
+            from dqi.training.hybrid import fit_hybrid
+
+            hybrid, extras = fit_hybrid(config, self.labels, self.split["train"], train_targets)
+            overrides = {**overrides, **hybrid}
         self.model = create_model(config.model, preset=config.preset, **overrides)
         self.target_mean = float(self.model.config.target_mean)
         self.target_std = float(self.model.config.target_std)
@@ -164,8 +171,9 @@ class Trainer:
         # Under DDP: BatchNorm becomes SyncBatchNorm on NCCL, stays per rank on gloo (see dqi.training.distributed).
         self.model, self.network = self.dist.wrap(self.model.to(self.device), self.device)
         prep = self.model.config.preprocess
-        self.train_set = dqi_data.DQIDataset(self.labels, prep, self.split["train"], target=config.target)
-        self.val_set = dqi_data.DQIDataset(self.labels, prep, self.split["val"], target=config.target)
+        self.train_set = dqi_data.DQIDataset(self.labels, prep, self.split["train"], target=config.target,
+                                             extras=extras)
+        self.val_set = dqi_data.DQIDataset(self.labels, prep, self.split["val"], target=config.target, extras=extras)
         self.weights = torch.from_numpy(lds_weights(self.train_set.targets, config.lds_kernel_size, config.lds_sigma)
                                         if config.lds else np.ones(len(self.train_set), np.float32))
         self.batch_per_rank = config.batch_size // self.dist.world_size
