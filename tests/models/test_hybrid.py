@@ -98,16 +98,19 @@ def test_export_says_the_runtime_computes_s_and_the_runtime_matches_torch(world,
     assert lines[-1]["latency_ms"]["saliency"]["frames"] == 3
 
 
-def test_s_in_the_head_with_detections_trains_exports_and_predicts_from_a_detections_file(world, tmp_path):
+@pytest.mark.parametrize("way", ["input", "residual"])
+def test_detection_inputs_train_export_and_predict_from_a_detections_file(world, tmp_path, way):
     run = tmp_path / "run"
-    _train(world, run, saliency="input", inputs="image+detections", detections=str(world["results"]))
+    _train(world, run, saliency=way, inputs="image+detections", detections=str(world["results"]))
     model, _ = load_model(run)
-    assert model.config.head_features == ("saliency_term", "object_term_all", *DETECTION_SUMMARY)
-    assert model.config.network.extra_inputs == 2 + len(DETECTION_SUMMARY)
+    every = ("saliency_term", "object_term_all", "mean_score", *DETECTION_SUMMARY)
+    assert model.config.line_features == every
+    assert model.config.head_features == (every if way == "input" else DETECTION_SUMMARY)
+    assert model.config.network.extra_inputs == len(model.config.head_features)
     onnx_path = tmp_path / "hybrid.onnx"
     assert main(["export", "--run", str(run), "--out", str(onnx_path)]) == 0
     predictor = Predictor(onnx_path)
-    assert predictor.needs_detections and predictor.saliency_line is None
+    assert predictor.needs_detections and (predictor.saliency_line is None) == (way == "input")
     with pytest.raises(Exception, match="detector's boxes"):
         predictor.predict([cv2.imread(world["table"]["image_path"][0])])
     out = tmp_path / "preds.csv"
@@ -136,7 +139,7 @@ def test_fit_hybrid_standardises_the_head_features_on_the_train_frames(world, tm
     train_ids = list(table["frame_id"][:12])
     targets = table["dqi"].to_numpy()[:12]
     overrides, inputs = fit_hybrid(config, table, train_ids, targets)
-    assert inputs["features"].shape == (len(table), 2 + len(DETECTION_SUMMARY)) and "line" not in inputs
+    assert inputs["features"].shape == (len(table), 3 + len(DETECTION_SUMMARY)) and "line" not in inputs
     assert inputs["features"][:, 0] == pytest.approx(table["saliency_term"].to_numpy(), rel=1e-6)
     assert overrides["feature_mean"][0] == pytest.approx(table["saliency_term"][:12].mean(), rel=1e-6)
     assert overrides["target_mean"] == pytest.approx(targets.mean())

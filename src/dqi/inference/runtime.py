@@ -275,26 +275,31 @@ class Predictor:
                                       bgr=True))
         batch = stack(samples)
         if self.head_features:
-            batch["features"] = self._head_features(images_bgr, timings, detections, values)
+            start = time.perf_counter()
+            frame = {**self._box_values(images_bgr, detections), **(values or {})}
+            batch["features"] = np.stack([frame[name] for name in self.head_features], axis=1).astype(np.float32)
+            if timings is not None:
+                timings["features"] = timings.get("features", 0.0) + time.perf_counter() - start
         if self.saliency_line is not None and values is not None:
-            batch["line"] = np.stack([values[name] for name in self.saliency_line.features], axis=1).astype(np.float32)
+            batch["line"] = self._line_values(images_bgr, detections, values)
         return batch
 
-    def _head_features(self, images_bgr, timings, detections, values) -> np.ndarray:
-        """(B, F) float32 head features: those of the pixels from `values`, the detection summary from the boxes."""
+    def _line_values(self, images_bgr, detections, values) -> np.ndarray:
+        """(B, L) float32 values of the line: S (and O_all) from `values`, the rest from the boxes."""
+        frame = {**self._box_values(images_bgr, detections), **values}
+        return np.stack([frame[name] for name in self.saliency_line.features], axis=1).astype(np.float32)
+
+    def _box_values(self, images_bgr, detections) -> dict[str, np.ndarray]:
+        """A hybrid's values of the boxes alone (the detection summary, the mean score): {name: (B,)}."""
         from dqi.inference.features import compute_features
 
-        start = time.perf_counter()
-        others = [name for name in self.head_features if name not in IMAGE_FEATURES]
-        rows = np.zeros((len(images_bgr), len(self.head_features)), np.float32)
-        for index, image in enumerate(images_bgr):
-            frame = dict(zip(others, compute_features(others, None, detections[index], height=image.shape[0]))) \
-                if others else {}
-            frame.update({name: float(column[index]) for name, column in (values or {}).items()})
-            rows[index] = [frame[name] for name in self.head_features]
-        if timings is not None:
-            timings["features"] = timings.get("features", 0.0) + time.perf_counter() - start
-        return rows
+        names = [name for name in dict.fromkeys((*self._line_names(), *self.head_features))
+                 if name not in IMAGE_FEATURES]
+        if not names:
+            return {}
+        rows = np.array([compute_features(names, None, detections[index], height=image.shape[0])
+                         for index, image in enumerate(images_bgr)])
+        return {name: rows[:, i] for i, name in enumerate(names)}
 
     def _image_features(self, images_bgr, detections) -> tuple[dict[str, np.ndarray], float]:
         """The exact S (and O_all) of every frame at native resolution, as `dqi label`: ({name: (B,)}, seconds)."""
@@ -376,6 +381,5 @@ class Predictor:
         timings["network"] = time.perf_counter() - start
         if self.saliency_line is not None:
             values, timings["saliency"] = pending.result()
-            line = np.stack([values[name] for name in self.saliency_line.features], axis=1)
-            out = (self.saliency_line(line) + out).astype(np.float32)
+            out = (self.saliency_line(self._line_values(images_bgr, detections, values)) + out).astype(np.float32)
         return out, timings

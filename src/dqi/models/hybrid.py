@@ -6,13 +6,14 @@ computes it online). A least-squares line of S alone already predicts DQI (the c
 model); the hybrid adds a network for what the line misses. Two ways (`saliency`):
 
     "residual"  prediction = coef . line + intercept + network(image [, extras])
-                the network learns the rest of a least-squares line of S (with the detector's output: a
-                plane of S and O_all, the closed-form `online-dqi`); the runtime computes them beside it
+                the network learns the rest of a least-squares line of S (with the detector's output: of
+                S, O_all and the detection summary); the runtime computes them beside it
     "input"     prediction = network(image, S [, O_all, extras])
                 S (standardised) is one more input of the fusion head, beside the branch features
 
-`line_features` name the line's values ("saliency_term", and "object_term_all" with detections: eq. 1's
-object term over every detection, from the boxes and the same saliency map). `head_features` are the
+`line_features` name the line's values ("saliency_term"; with detections also "object_term_all", eq. 1's
+object term over every detection from the boxes and the same saliency map, the mean score and the
+detection summary). `head_features` are the
 per-frame values fed into the fusion head (SPANetConfig.extra_inputs): the line's values in the "input"
 way, and with `--inputs image+detections` the detection summary of the detector's boxes (counts, scores,
 box heights, classes). They are standardised inside the model with the training frames' mean and

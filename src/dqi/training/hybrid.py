@@ -3,10 +3,12 @@
 The exact saliency term S of every frame is the label file's `saliency_term` column (`dqi label`
 computed it as the runtime does: the fine-grained map of the native frame). With
 `--inputs image+detections` the detector's output (`--detections FILE`, a `dqi detect` output read
-against `--dataset`) adds the object term over every detection, O_all (the closed-form `online-dqi`'s
-second value), to the line, and the detection summary (`dqi.inference.features.DETECTION_SUMMARY`) to
-the fusion head. The line is fitted by least squares on the train frames; the head features are
-standardised with their mean and standard deviation there.
+against `--dataset`) adds to the line the object term over every detection, O_all (the closed-form
+`online-dqi`'s second value), the mean score and the detection summary
+(`dqi.inference.features.DETECTION_SUMMARY`), and the summary to the fusion head. The line is fitted
+by least squares on the train frames (the minimum-norm solution where summary counts are collinear, or
+frames fewer than values);
+the head features are standardised with their mean and standard deviation there.
 
     overrides, inputs = fit_hybrid(config, labels, train_ids, train_targets)
     model = create_model("hybrid", preset=config.preset, **overrides)
@@ -29,16 +31,19 @@ INPUTS = ("image", "image+detections")
 
 
 def line_features(inputs: str) -> tuple[str, ...]:
-    """The values of the hybrid's line: S, and O_all when the detector's output is an input."""
+    """The values of the hybrid's line: S; with the detector's output O_all, the mean score and the summary too."""
     if inputs not in INPUTS:
         raise ConfigError(f"--inputs must be one of {', '.join(INPUTS)}, got {inputs!r}")
-    return ("saliency_term", "object_term_all") if inputs == "image+detections" else ("saliency_term",)
+    if inputs == "image":
+        return ("saliency_term",)
+    return ("saliency_term", "object_term_all", "mean_score", *DETECTION_SUMMARY)
 
 
 def head_features(inputs: str, saliency: str) -> tuple[str, ...]:
     """Names of the values the hybrid's fusion head takes, for `--inputs` and the saliency way."""
-    names = line_features(inputs) if saliency == "input" else ()
-    return names + (DETECTION_SUMMARY if inputs == "image+detections" else ())
+    if saliency == "input":
+        return line_features(inputs)
+    return DETECTION_SUMMARY if inputs == "image+detections" else ()
 
 
 def hybrid_inputs(model_config, labels: pd.DataFrame, *, detections: str | None = None, dataset: str | None = None,
@@ -90,8 +95,8 @@ def fit_hybrid(config, labels: pd.DataFrame, train_ids, train_targets: np.ndarra
     rows = pd.Index(labels["frame_id"].astype(str)).get_indexer([str(i) for i in train_ids])
     targets = np.asarray(train_targets, np.float64)
     values = inputs["line"][rows].astype(np.float64)
-    if len(rows) <= len(line):
-        raise DataError(f"{len(rows)} train frames cannot fit a line of {len(line)} values", config.labels)
+    if len(rows) < 2:
+        raise DataError(f"{len(rows)} train frame cannot fit a line", config.labels)
     solution, *_ = np.linalg.lstsq(np.hstack([values, np.ones((len(rows), 1))]), targets, rcond=None)
     residual = targets - np.hstack([values, np.ones((len(rows), 1))]) @ solution
     std = float(targets.std())
