@@ -154,3 +154,31 @@ def test_bad_settings_are_refused(world, tmp_path):
         tiny_config(world["labels"], tmp_path / "a", inputs="image+detections")
     with pytest.raises(ConfigError, match="--detections"):
         _train(world, tmp_path / "b", inputs="image+detections")
+
+
+def test_over_the_vit_baseline_the_config_round_trips_and_the_line_is_added(tmp_path):
+    from dqi.models import build_model
+    from dqi.models.export import sample_batch
+
+    model = create_model("hybrid", base="vit", preset="small", coef=(0.5,), intercept=10.0, residual_std=4.0,
+                         target_mean=60.0, target_std=8.0, image_size=32, patch_size=16, dim=32, depth=1, heads=2,
+                         mlp_dim=64).eval()
+    config = model.config
+    assert (config.base, config.network.name, config.preprocess.n_superpixels) == ("vit", "vit", 0)
+    assert (config.network.target_mean, config.network.target_std) == (0.0, 4.0)  # the residual's scale
+    rebuilt = build_model("hybrid", config.to_dict())
+    assert rebuilt.config == config
+    rebuilt.load_state_dict(model.state_dict())
+    batch = {key: torch.from_numpy(value) for key, value in sample_batch(config.preprocess, model_config=config).items()}
+    with torch.no_grad():
+        assert torch.allclose(rebuilt(batch), model.residual(batch) + 0.5 * batch["line"][:, 0] + 10.0)
+    with pytest.raises(Exception, match="spanet or vit"):
+        create_model("hybrid", base="dbcnn")
+
+
+def test_extra_inputs_must_be_row_for_row_of_the_labels(world):
+    from dqi.errors import DataError
+
+    table = world["table"]
+    with pytest.raises(DataError, match="rows"):
+        DQIDataset(table, create_model("spanet", preset="small").config.preprocess, extras={"line": np.zeros((3, 1))})
