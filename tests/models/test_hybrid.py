@@ -169,7 +169,8 @@ def test_over_the_vit_baseline_the_config_round_trips_and_the_line_is_added(tmp_
     rebuilt = build_model("hybrid", config.to_dict())
     assert rebuilt.config == config
     rebuilt.load_state_dict(model.state_dict())
-    batch = {key: torch.from_numpy(value) for key, value in sample_batch(config.preprocess, model_config=config).items()}
+    sample = sample_batch(config.preprocess, model_config=config)
+    batch = {key: torch.from_numpy(value) for key, value in sample.items()}
     with torch.no_grad():
         assert torch.allclose(rebuilt(batch), model.residual(batch) + 0.5 * batch["line"][:, 0] + 10.0)
     with pytest.raises(Exception, match="spanet or vit"):
