@@ -269,7 +269,8 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
         run_dir = runs / name
         model = {**model, "detections": detections, "dataset": dataset} if model.get("detections") else model
         train = {"labels": train_labels, **model, "recipe": "fast", "epochs": config.epochs,
-                 "batch_size": config.batch_size, "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed, "workers": config.loader_workers,
+                 "batch_size": config.batch_size, "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed,
+                 "workers": config.loader_workers,
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}
         steps.run(f"train {name}", "train", train, _train, lambda d=run_dir: (d / "summary.json").is_file())
         steps.run(f"eval {name}", "eval", {"run": run_dir, "labels": labels, "loader_workers": 0, "device": "cpu"},
