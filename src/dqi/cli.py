@@ -103,6 +103,8 @@ def command_line(name: str, options: dict) -> str:
             tail.extend(values)
         elif action.nargs == 0:
             words.append(action.option_strings[0])
+        elif isinstance(action, argparse._AppendAction):  # repeated: --predictions A --predictions B
+            words.extend(word for v in values for word in (action.option_strings[0], v))
         else:
             words.extend([action.option_strings[0], *values])
     return " ".join(shlex.quote(word) for word in [*words, *tail])

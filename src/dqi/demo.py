@@ -92,7 +92,11 @@ MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
           ("vit_small", {"model": "vit", "preset": "small"}),
           ("hybrid_small", {"model": "hybrid", "preset": "small"}),
           ("saliency", {"model": "saliency"}),
-          ("online_dqi", {"model": "online-dqi", "detections": True}))
+          ("online_dqi", {"model": "online-dqi", "detections": True}),
+          # the self-assessment benchmark's best flag of failing frames (docs/self_assessment.md)
+          ("confidence_f1", {"model": "confidence", "target": "f1", "detections": True}))
+# A failing frame, as the self-assessment benchmark defines it (fixed before any result): per-frame F1 < 0.5.
+FAILING = "f1<0.5"
 # trained on the augmented world's labels, scored on the clean test frames: the model of the artifact study
 AUGMENTED = ("spanet_small_aug", {"model": "spanet", "preset": "small"})
 
@@ -187,7 +191,18 @@ def _train(options: dict) -> None:
 def _eval(options: dict) -> None:
     from dqi.training.evaluate import write_eval
 
-    write_eval(options["run"], options["labels"], workers=options["loader_workers"], device=options["device"])
+    write_eval(options["run"], options["labels"], workers=options["loader_workers"], device=options["device"],
+               split="test", predictions=Path(options["run"]) / "predictions.csv")
+
+
+def _flagging(options: dict) -> None:
+    """How well each model's test predictions flag the failing frames: `compare_predictors` of the runs."""
+    from dqi.monitor.operating_points import compare_predictors, named_predictions, parse_condition
+    from dqi.quality.labels import read_labels
+
+    compare_predictors(read_labels(options["labels"]), parse_condition(options["bad"]),
+                       named_predictions(options["predictions"]), Path(options["out"]),
+                       resamples=options["resamples"])
 
 
 def _study(name: str) -> Callable[[dict], object]:
@@ -274,7 +289,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}
         steps.run(f"train {name}", "train", train, _train, lambda d=run_dir: (d / "summary.json").is_file())
         steps.run(f"eval {name}", "eval", {"run": run_dir, "labels": labels, "loader_workers": 0, "device": "cpu"},
-                  _eval, lambda d=run_dir: (d / "eval.json").is_file())
+                  _eval, lambda d=run_dir: (d / "eval.json").is_file() and (d / "predictions.csv").is_file())
 
     for name, model in MODELS:
         train_and_eval(name, model, labels)
@@ -291,6 +306,12 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                                            "out": augmented_labels, "workers": config.workers, "no_progress": True},
               _label, augmented_labels.is_file)
     train_and_eval(*AUGMENTED, augmented_labels)
+    # the monitor's question on the demo's own test frames: which prediction flags the failing frames?
+    flagging = studies / "flagging"
+    files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*MODELS, AUGMENTED)]
+    steps.run("flagging", "operating-points", {"labels": labels, "predictions": files, "bad": FAILING,
+                                               "resamples": 1000, "out": flagging},
+              _flagging, (flagging / "comparison.csv").is_file)
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
                      ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
@@ -367,6 +388,13 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
             same = "yes" if (last - first) * (r.dqi_to - r.dqi_from) > 0 else "no"
             lines.append(f"{r.artifact:<10}{r.dqi_from:>10.2f}{r.dqi_to:>8.2f}{r.change_pct:>8.1f}%{first:>11.2f}"
                          f"{last:>8.2f}{same:>11}{r.map50_from:>10.3f}{r.map50_to:>7.3f}  {r.paper} ({r.measured})")
+    flagging = out / "studies" / "flagging" / "comparison.csv"
+    if flagging.is_file():
+        table = pd.read_csv(flagging)
+        lines.append(f"flagging failing frames ({FAILING}) on the test frames, {int(table.n.iloc[0])} frames, "
+                     f"{int(table.n_bad.iloc[0])} failing: AUROC [95% CI]")
+        lines.extend(f"  {r.name:<18}{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}]"
+                     for r in table.sort_values("auroc", ascending=False).itertuples())
     lines.append("time: " + ", ".join(f"{name} {seconds:.0f}s" for name, seconds, status in timings
                                       if status == "ran") + f"; total {total / 60:.1f} min")
     lines.append(f"report: {out / 'report.html'}")
