@@ -169,6 +169,7 @@ def test_over_the_vit_baseline_the_config_round_trips_and_the_line_is_added(tmp_
     rebuilt = build_model("hybrid", config.to_dict())
     assert rebuilt.config == config
     rebuilt.load_state_dict(model.state_dict())
+    rebuilt.eval()  # small's conv stem has batch norm: compare both with their running statistics
     sample = sample_batch(config.preprocess, model_config=config)
     batch = {key: torch.from_numpy(value) for key, value in sample.items()}
     with torch.no_grad():

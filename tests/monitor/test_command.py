@@ -331,10 +331,12 @@ def test_ctrl_c_keeps_the_records_and_a_summary(world, tmp_path):
     out = tmp_path / "interrupted.jsonl"
     code = "import sys\nfrom dqi.cli import main\nsys.exit(main(sys.argv[1:]))"
     process = subprocess.Popen([sys.executable, "-c", code, "monitor", "--run", str(world["onnx"]),
-                                str(world["video"]), "--realtime", "--fps", "10", "--out", str(out)],
+                                str(world["video"]), "--realtime", "--fps", "3", "--out", str(out)],
                                stderr=subprocess.PIPE,
                                env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
-    deadline = time.monotonic() + 30
+    # paced at 3 frames/s the 90-frame video lasts 30 s: on a loaded machine (start-up alone can take
+    # seconds) it must still be running when the fifth record is in
+    deadline = time.monotonic() + 60
     while (not out.exists() or out.read_text().count("\n") < 5) and time.monotonic() < deadline:
         time.sleep(0.1)
     process.send_signal(signal.SIGINT)
