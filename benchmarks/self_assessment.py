@@ -71,9 +71,12 @@ PREDICTORS = (
     Predictor("spanet_paper", "dqi", {"model": "spanet", "preset": "paper"}),
     Predictor("spanet_small", "dqi", {"model": "spanet", "preset": "small"}),
     Predictor("spanet_small_f1", "f1", {"model": "spanet", "preset": "small"}),
-    Predictor("hybrid", "dqi", {"model": "hybrid"}, detections=True),  # branch hybrid
-    Predictor("image_detections_f1", "f1", {"model": "spanet", "preset": "small", "inputs": "image+detections"},
-              detections=True),  # branch hybrid
+    Predictor("hybrid", "dqi", {"model": "hybrid", "preset": "small"}),
+    Predictor("hybrid_detections", "dqi", {"model": "hybrid", "preset": "small", "inputs": "image+detections"},
+              detections=True),
+    # image+detections is a hybrid input: the line of the detection features plus SPA-NET small learning the rest
+    Predictor("image_detections_f1", "f1", {"model": "hybrid", "preset": "small", "inputs": "image+detections"},
+              detections=True),
     Predictor("saliency", "dqi", {"model": "saliency"}, neural=False),
     Predictor("online_dqi", "dqi", {"model": "online-dqi"}, neural=False, detections=True),
     Predictor("online_dqi_f1", "f1", {"model": "online-dqi"}, neural=False, detections=True),
