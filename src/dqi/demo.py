@@ -197,12 +197,16 @@ def _eval(options: dict) -> None:
 
 def _flagging(options: dict) -> None:
     """How well each model's test predictions flag the failing frames: `compare_predictors` of the runs."""
-    from dqi.monitor.operating_points import compare_predictors, named_predictions, parse_condition
+    from dqi.monitor.operating_points import NothingToCompare, compare_predictors, named_predictions, parse_condition
     from dqi.quality.labels import read_labels
 
-    compare_predictors(read_labels(options["labels"]), parse_condition(options["bad"]),
-                       named_predictions(options["predictions"]), Path(options["out"]),
-                       resamples=options["resamples"])
+    out = Path(options["out"])
+    try:
+        compare_predictors(read_labels(options["labels"]), parse_condition(options["bad"]),
+                           named_predictions(options["predictions"]), out, resamples=options["resamples"])
+    except NothingToCompare as error:  # e.g. a tiny world whose test frames all fail
+        write_atomic(out / "not_scored.txt", f"{error}\n")
+        print(f"[demo] flagging: not scored, {error}", flush=True)
 
 
 def _study(name: str) -> Callable[[dict], object]:
@@ -311,7 +315,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*MODELS, AUGMENTED)]
     steps.run("flagging", "operating-points", {"labels": labels, "predictions": files, "bad": FAILING,
                                                "resamples": 1000, "out": flagging},
-              _flagging, (flagging / "comparison.csv").is_file)
+              _flagging, lambda: (flagging / "comparison.csv").is_file() or (flagging / "not_scored.txt").is_file())
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
                      ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
@@ -395,6 +399,9 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
                      f"{int(table.n_bad.iloc[0])} failing: AUROC [95% CI]")
         lines.extend(f"  {r.name:<18}{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}]"
                      for r in table.sort_values("auroc", ascending=False).itertuples())
+    elif (out / "studies" / "flagging" / "not_scored.txt").is_file():
+        lines.append("flagging failing frames: not scored, "
+                     + (out / "studies" / "flagging" / "not_scored.txt").read_text().strip())
     lines.append("time: " + ", ".join(f"{name} {seconds:.0f}s" for name, seconds, status in timings
                                       if status == "ran") + f"; total {total / 60:.1f} min")
     lines.append(f"report: {out / 'report.html'}")

@@ -329,7 +329,9 @@ def test_ctrl_c_keeps_the_records_and_a_summary(world, tmp_path):
     import time
 
     out = tmp_path / "interrupted.jsonl"
-    code = "import sys\nfrom dqi.cli import main\nsys.exit(main(sys.argv[1:]))"
+    # A pytest-xdist worker ignores SIGINT and a child inherits that: give the child Python's own handler.
+    code = ("import signal, sys\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            "from dqi.cli import main\nsys.exit(main(sys.argv[1:]))")
     process = subprocess.Popen([sys.executable, "-c", code, "monitor", "--run", str(world["onnx"]),
                                 str(world["video"]), "--realtime", "--fps", "3", "--out", str(out)],
                                stderr=subprocess.PIPE,

@@ -45,7 +45,8 @@ from dqi.monitor.flagging import auroc, roc_table
 from dqi.quality.labels import read_labels
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
-           "plot_operating_points", "score_column", "named_predictions", "compare_predictors", "add_arguments", "run"]
+           "plot_operating_points", "score_column", "named_predictions", "compare_predictors", "NothingToCompare",
+           "add_arguments", "run"]
 
 _OPERATORS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq, "!=": operator.ne,
               "<": operator.lt, ">": operator.gt}
@@ -208,6 +209,10 @@ def named_predictions(specs: list[str]) -> dict[str, str]:
     return named
 
 
+class NothingToCompare(DataError):
+    """The frames every predictions file scored are all bad or all good: there is no ROC to draw."""
+
+
 def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[str, str], out: Path, *,
                        resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """ROC of several predictors on the frames they all scored: `comparison.csv` and `roc_compare.png`.
@@ -232,8 +237,9 @@ def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[s
     common = [frame for frame, ok in zip(common, known) if ok]
     bad = condition.apply(truth[known])
     if bad.all() or not bad.any():
-        raise DataError(f"the {len(common)} frames every predictions file has are all {'bad' if bad.all() else 'good'}"
-                        f" under {condition}: nothing to compare")
+        raise NothingToCompare(f"the {len(common)} frames every predictions file has are all "
+                               f"{'bad' if bad.all() else 'good'}"
+                               f" under {condition}: nothing to compare")
     figure = _figure(4.6, 4.2)
     axes = figure.subplots(1, 1)
     rows = []
