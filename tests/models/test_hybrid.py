@@ -87,7 +87,7 @@ def test_export_says_the_runtime_computes_s_and_the_runtime_matches_torch(world,
     s = np.array([compute_features(("saliency_term",), image)[0] for image in images])
     stored = world["table"]["saliency_term"].to_numpy()[:3]
     assert s == pytest.approx(stored, rel=1e-6)
-    residual = exported._run_graph(exported._prepare_network(images, None, None, {"saliency_term": s}))
+    residual = exported._run_graph(exported._prepare_network(images, None, None, {"saliency_term": s})[0])
     assert from_onnx == pytest.approx(residual + line["coef"][0] * s + line["intercept"], abs=1e-4)
     # the monitor's latency has the saliency stage, computed beside the network
     records = tmp_path / "monitor.jsonl"

@@ -35,7 +35,7 @@ from dqi._util.images import check_image
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
 
-__all__ = ["Predictor", "PredictorRecipe", "SaliencyLine", "STAGES"]
+__all__ = ["Predictor", "PredictorRecipe", "STAGES"]
 
 # Keys of `predict_timed`'s seconds: preprocessing stages (see dqi.inference.preprocess) and the network;
 # a hybrid adds "saliency", the exact saliency term computed beside them.
@@ -58,19 +58,6 @@ class PredictorRecipe:
 
 
 IMAGE_FEATURES = frozenset({"saliency_term", "object_term_all"})  # of `dqi.inference.features`: need the pixels
-
-
-@dataclass(frozen=True)
-class SaliencyLine:
-    """A "residual" hybrid's line: intercept + values @ coef, the values named by `features` (S first)."""
-
-    features: tuple[str, ...]
-    coef: tuple[float, ...]
-    intercept: float
-
-    def __call__(self, values: np.ndarray) -> np.ndarray:
-        """(B, L) values in `features` order -> (B,) float64."""
-        return np.asarray(values, np.float64) @ np.asarray(self.coef, np.float64) + self.intercept
 
 
 class Predictor:
@@ -100,7 +87,8 @@ class Predictor:
         self.metadata: dict[str, str] = {}
         self.features: tuple[str, ...] | None = None  # closed-form models: the online features they need
         self.head_features: tuple[str, ...] = ()  # a hybrid's: the graph's "features" input
-        self.saliency_line: SaliencyLine | None = None  # a "residual" hybrid's line of S (and O_all)
+        # a "residual" hybrid's line of S (and O_all, ...): a `dqi.inference.linear.LinearPredictor`
+        self.saliency_line = None
         self._output = "dqi"
         self._pool: ThreadPoolExecutor | None = None
         self.target = "dqi"
@@ -168,14 +156,15 @@ class Predictor:
 
     def _open_hybrid_metadata(self, meta: dict[str, str]) -> None:
         from dqi.inference.features import check_names
+        from dqi.inference.linear import LinearPredictor
 
         if "dqi.head_features" in meta:
             names = json.loads(meta["dqi.head_features"])
             self.head_features = check_names(names) if names else ()
         if "dqi.saliency_line" in meta:
             line = json.loads(meta["dqi.saliency_line"])
-            self.saliency_line = SaliencyLine(check_names(line["features"]), tuple(map(float, line["coef"])),
-                                              float(line["intercept"]))
+            self.saliency_line = LinearPredictor("hybrid line", tuple(map(str, line["features"])),
+                                                 tuple(map(float, line["coef"])), float(line["intercept"]))
 
     def _check_version(self, meta: dict[str, str]) -> None:
         if meta["dqi.definition_version"] != dqi.DQI_DEFINITION_VERSION:
@@ -236,8 +225,10 @@ class Predictor:
         if config.name == "hybrid":
             self.head_features = tuple(config.head_features)
             if config.saliency == "residual":
-                self.saliency_line = SaliencyLine(tuple(config.line_features), tuple(config.coef),
-                                                  float(config.intercept))
+                from dqi.inference.linear import LinearPredictor
+
+                self.saliency_line = LinearPredictor("hybrid line", tuple(config.line_features), tuple(config.coef),
+                                                     float(config.intercept))
 
     def prepare(self, images_bgr: list[np.ndarray], timings: dict[str, float] | None = None,
                 detections: list | None = None) -> dict[str, np.ndarray]:
@@ -251,7 +242,7 @@ class Predictor:
             return self._prepare_features(images_bgr, timings, detections)
         self._check_detections(images_bgr, detections)
         values = self._image_features(images_bgr, detections)[0] if self.computes_saliency else None
-        return self._prepare_network(images_bgr, timings, detections, values)
+        return self._prepare_network(images_bgr, timings, detections, values)[0]
 
     def _check_detections(self, images_bgr, detections) -> None:
         if self.needs_detections and (detections is None or len(detections) != len(images_bgr)):
@@ -267,26 +258,29 @@ class Predictor:
         return tuple(name for name in dict.fromkeys((*self._line_names(), *self.head_features))
                      if name in IMAGE_FEATURES)
 
-    def _prepare_network(self, images_bgr, timings, detections, values) -> dict[str, np.ndarray]:
-        """The network's inputs; a hybrid's "features" and "line" from `values` (`_image_features`) and the boxes."""
+    def _prepare_network(self, images_bgr, timings, detections, values
+                         ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The network's inputs, a hybrid's "features" and "line" from `values` (`_image_features`) and the boxes;
+        and the values of the boxes (`_box_values`, computed once for both)."""
         samples = []
         for index, image in enumerate(images_bgr):
             samples.append(preprocess(check_image(image, what=f"image {index}"), self.preprocess_config, timings,
                                       bgr=True))
         batch = stack(samples)
+        start = time.perf_counter()
+        boxes = self._box_values(images_bgr, detections)
         if self.head_features:
-            start = time.perf_counter()
-            frame = {**self._box_values(images_bgr, detections), **(values or {})}
+            frame = {**boxes, **(values or {})}
             batch["features"] = np.stack([frame[name] for name in self.head_features], axis=1).astype(np.float32)
             if timings is not None:
                 timings["features"] = timings.get("features", 0.0) + time.perf_counter() - start
         if self.saliency_line is not None and values is not None:
-            batch["line"] = self._line_values(images_bgr, detections, values)
-        return batch
+            batch["line"] = self._line_values(boxes, values)
+        return batch, boxes
 
-    def _line_values(self, images_bgr, detections, values) -> np.ndarray:
-        """(B, L) float32 values of the line: S (and O_all) from `values`, the rest from the boxes."""
-        frame = {**self._box_values(images_bgr, detections), **values}
+    def _line_values(self, boxes: dict[str, np.ndarray], values: dict[str, np.ndarray]) -> np.ndarray:
+        """(B, L) float32 values of the line: S (and O_all) from `values`, the rest from `boxes` (`_box_values`)."""
+        frame = {**boxes, **values}
         return np.stack([frame[name] for name in self.saliency_line.features], axis=1).astype(np.float32)
 
     def _box_values(self, images_bgr, detections) -> dict[str, np.ndarray]:
@@ -333,7 +327,7 @@ class Predictor:
         if self.saliency_line is not None:  # a hybrid: the network's residual plus the line of the exact S
             if "line" not in batch:
                 raise DataError(f"{self.model_name} adds the line of the exact saliency term: prepare() computes it")
-            out = self.saliency_line(batch["line"]) + out
+            out = self.saliency_line.predict(batch["line"]) + out
         return out.astype(np.float32)
 
     def _run_graph(self, batch: dict[str, np.ndarray]) -> np.ndarray:
@@ -375,11 +369,11 @@ class Predictor:
         values = None
         if set(self._image_names()) & set(self.head_features):  # the "input" way: S before the network
             values, timings["saliency"] = pending.result()
-        batch = self._prepare_network(images_bgr, timings, detections, values)
+        batch, boxes = self._prepare_network(images_bgr, timings, detections, values)
         start = time.perf_counter()
         out = self._run_graph(batch)  # a "residual" hybrid's network alone; the line once S is there
         timings["network"] = time.perf_counter() - start
         if self.saliency_line is not None:
             values, timings["saliency"] = pending.result()
-            out = (self.saliency_line(self._line_values(images_bgr, detections, values)) + out).astype(np.float32)
+            out = (self.saliency_line.predict(self._line_values(boxes, values)) + out).astype(np.float32)
         return out, timings
