@@ -29,7 +29,7 @@ import numpy as np
 from dqi.errors import ConfigError, DataError
 from dqi.inference.features import FEATURES, check_names
 
-__all__ = ["CLOSED_FORM", "LINEAR_FILE", "LinearPredictor", "fit", "to_onnx", "load_linear"]
+__all__ = ["CLOSED_FORM", "LINEAR_FILE", "LinearPredictor", "fit", "least_squares", "to_onnx", "load_linear"]
 
 CLOSED_FORM: dict[str, tuple[str, ...]] = {
     "saliency": ("saliency_term",),
@@ -98,10 +98,16 @@ def fit(name: str, features: np.ndarray, targets: np.ndarray, *, feature_names: 
         raise DataError(f"{len(targets)} frames cannot fit {len(feature_names) + 1} parameters")
     if not (np.isfinite(features).all() and np.isfinite(targets).all()):
         raise DataError("features or targets are not finite")
-    design = np.hstack([features, np.ones((len(features), 1))])
-    solution, *_ = np.linalg.lstsq(design, targets, rcond=None)
-    return LinearPredictor(name, tuple(feature_names), tuple(float(v) for v in solution[:-1]), float(solution[-1]),
-                           target)
+    coef, intercept = least_squares(features, targets)
+    return LinearPredictor(name, tuple(feature_names), coef, intercept, target)
+
+
+def least_squares(features: np.ndarray, targets: np.ndarray) -> tuple[tuple[float, ...], float]:
+    """(coef, intercept) of the least-squares plane of `targets` (N,) on `features` (N, F) with an intercept;
+    the minimum-norm solution where the features are collinear or fewer frames than parameters."""
+    design = np.hstack([np.asarray(features, np.float64), np.ones((len(features), 1))])
+    solution, *_ = np.linalg.lstsq(design, np.asarray(targets, np.float64), rcond=None)
+    return tuple(float(v) for v in solution[:-1]), float(solution[-1])
 
 
 def load_linear(path: str | Path) -> LinearPredictor:

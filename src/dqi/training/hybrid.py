@@ -24,6 +24,7 @@ import pandas as pd
 
 from dqi.errors import ConfigError, DataError
 from dqi.inference.features import DETECTION_SUMMARY
+from dqi.inference.linear import least_squares
 
 __all__ = ["INPUTS", "line_features", "head_features", "hybrid_inputs", "fit_hybrid"]
 
@@ -97,11 +98,11 @@ def fit_hybrid(config, labels: pd.DataFrame, train_ids, train_targets: np.ndarra
     values = inputs["line"][rows].astype(np.float64)
     if len(rows) < 2:
         raise DataError(f"{len(rows)} train frame cannot fit a line", config.labels)
-    solution, *_ = np.linalg.lstsq(np.hstack([values, np.ones((len(rows), 1))]), targets, rcond=None)
-    residual = targets - np.hstack([values, np.ones((len(rows), 1))]) @ solution
+    coef, intercept = least_squares(values, targets)
+    residual = targets - (values @ np.asarray(coef) + intercept)
     std = float(targets.std())
     overrides = {"base": config.base, "saliency": config.saliency, "line_features": line, "head_features": head,
-                 "coef": tuple(float(v) for v in solution[:-1]), "intercept": float(solution[-1]),
+                 "coef": coef, "intercept": intercept,
                  "target_mean": float(targets.mean()), "target_std": std if std > 1e-6 else 1.0,
                  "residual_std": max(float(residual.std()), 1e-3)}
     if head:
