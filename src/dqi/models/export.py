@@ -122,8 +122,8 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
     residual = hybrid and config.saliency == "residual"
     output = "residual" if residual else "dqi"
 
-    def reference(batch):
-        return model.residual(batch) if residual else model(batch)
+    def graph_output(module, batch):  # what the graph computes: a "residual" hybrid's network alone
+        return module.residual(batch) if residual else module(batch)
 
     class _Positional(torch.nn.Module):  # ONNX wants positional inputs; the models take a dict
         def __init__(self, inner) -> None:
@@ -131,8 +131,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             self.inner = inner
 
         def forward(self, *args):
-            batch = dict(zip(names, args))
-            return self.inner.residual(batch) if residual else self.inner(batch)
+            return graph_output(self.inner, dict(zip(names, args)))
 
     # eval() on the wrapper too: the exporter restores the wrapper's mode afterwards, recursively.
     model = model.eval()
@@ -191,7 +190,7 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
         session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         onnx_out = session.run([output], {name: sample[name] for name in graph_names})[0]
         with torch.no_grad():
-            torch_out = reference({name: torch.from_numpy(value) for name, value in sample.items()}).numpy()
+            torch_out = graph_output(model, {name: torch.from_numpy(value) for name, value in sample.items()}).numpy()
         diff = float(np.max(np.abs(onnx_out - torch_out)))
     return {"path": str(path), "inputs": graph_names, "max_abs_diff": diff, "quantized": quantize}
 
