@@ -156,10 +156,6 @@ class Stages:
 
 
 # -- the data -----------------------------------------------------------------------------------------
-def _synth_done(world: Path, n: int) -> bool:
-    return (world / "attributes.csv").is_file() and len(list((world / "image_2").glob("*.png"))) >= n
-
-
 def datasets(out: Path) -> dict[str, Path]:
     """The four datasets: the (half-augmented) training frames and the three test sets."""
     world = out / "world"
@@ -170,7 +166,7 @@ def datasets(out: Path) -> dict[str, Path]:
 def build_data(settings: Settings, stages: Stages) -> None:
     from dqi._util.images import parse_size
     from dqi.studies.augment import AugmentSettings, augment_dataset, parse_levels
-    from dqi.synth import generate
+    from dqi.synth import generate, is_generated
 
     out = Path(settings.out)
     size = parse_size(settings.size)
@@ -178,7 +174,7 @@ def build_data(settings: Settings, stages: Stages) -> None:
     train_clean, sets = out / "world" / "train_clean", datasets(out)
     for world, n, seed in ((train_clean, settings.train_frames, settings.seed),
                            (sets["clean"], settings.test_frames, settings.seed + TEST_SEED_OFFSET)):
-        stages.run(f"synth {world.name} ({n} frames, seed {seed})", lambda w=world, n=n: _synth_done(w, n),
+        stages.run(f"synth {world.name} ({n} frames, seed {seed})", lambda w=world, n=n: is_generated(w, n),
                    lambda w=world, n=n, s=seed: generate(w, n, s, size=size, workers=settings.workers, progress=False))
     augments = (("train", train_clean, TRAIN_ARTIFACTS, 0.5, settings.seed),
                 ("degraded", sets["clean"], TRAIN_ARTIFACTS, 1.0, settings.seed + 1),

@@ -275,9 +275,11 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     _check_manifest(out, config)
     steps = _Steps(out)
     started = time.perf_counter()
+    from dqi.synth import is_generated
+
     steps.run("synth", "synth", {"out": world, "n": config.scenes, "seed": config.seed, "size": config.size,
                                  "workers": config.workers, "no_progress": True},
-              _synth, lambda: _synth_done(world, config.scenes))
+              _synth, lambda: is_generated(world, config.scenes))
     dataset = f"kitti:{world}"
     # the CPU for detection, training and evaluation: the demo's tables are the same on any machine
     steps.run("detect", "detect", {"dataset": dataset, "detector": config.detector, "out": detections,
@@ -344,10 +346,6 @@ def _check_manifest(out: Path, config: DemoConfig) -> None:
 
     wanted = {k: v for k, v in dataclasses.asdict(config).items() if k not in _RUNTIME}
     check_manifest(out / "demo.json", wanted, "choose another --out or delete the folder")
-
-
-def _synth_done(world: Path, scenes: int) -> bool:
-    return (world / "attributes.csv").is_file() and len(list((world / "image_2").glob("*.png"))) >= scenes
 
 
 def _write_timings(out: Path, timings: list[tuple[str, float, str]], total: float) -> None:

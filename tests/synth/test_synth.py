@@ -13,7 +13,7 @@ import pytest
 
 from dqi.cli import main
 from dqi.errors import ConfigError
-from dqi.synth import Camera, SceneObject, generate, render_scene, sample_scene, synthesize
+from dqi.synth import Camera, SceneObject, generate, is_generated, render_scene, sample_scene, synthesize
 from dqi.synth.scene import CLASSES
 
 SIZE = (320, 96)
@@ -281,3 +281,12 @@ def test_a_folder_of_synth_before_frames_were_listed_resumes(tmp_path):
     (tmp_path / "s" / "synth.json").write_text(json.dumps(manifest))
     assert len(generate(tmp_path / "s", 3, 0, size=(64, 32), progress=False)) == 3
     assert json.loads((tmp_path / "s" / "synth.json").read_text())["frames"] == 3
+
+
+def test_is_generated_needs_the_attributes_and_enough_images(tmp_path):
+    world = tmp_path / "world"
+    assert not is_generated(world, 1)
+    generate(world, 3, 0, size=(96, 48), progress=False)
+    assert is_generated(world, 3) and not is_generated(world, 4)
+    (world / "attributes.csv").unlink()  # written last: without it the world is unfinished
+    assert not is_generated(world, 3)

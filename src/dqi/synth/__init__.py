@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import CLASSES, Camera, SceneObject, SceneParams, sample_scene
-from dqi.synth.writer import generate, synthesize
+from dqi.synth.writer import generate, is_generated, synthesize
 
-__all__ = ["CLASSES", "Camera", "ObjectLabel", "SceneObject", "SceneParams", "generate", "render_scene",
-           "sample_scene", "synthesize"]
+__all__ = ["CLASSES", "Camera", "ObjectLabel", "SceneObject", "SceneParams", "generate", "is_generated",
+           "render_scene", "sample_scene", "synthesize"]

@@ -92,6 +92,12 @@ def _make_frames(block: list[tuple[str, int, int, tuple[int, int], tuple[str, ..
     return [(job[1], _make_frame(job)) for job in block]
 
 
+def is_generated(out: str | os.PathLike, n: int) -> bool:
+    """Whether `out` holds a finished world of at least `n` scenes (`attributes.csv`, written last, and the images)."""
+    out = Path(out)
+    return (out / "attributes.csv").is_file() and len(list((out / "image_2").glob("*.png"))) >= n
+
+
 def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = KITTI_SIZE, workers: int = 1,
              progress: bool = True, weathers: tuple[str, ...] | None = None) -> list[dict[str, object]]:
     """Write `n` scenes to `out` in KITTI layout, skipping frames already complete.
