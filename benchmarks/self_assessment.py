@@ -65,8 +65,8 @@ class Predictor:
     oracle: bool = False
 
 
-# One entry per predictor. Those this checkout cannot build (a model or a TrainConfig field of another
-# branch) are listed as skipped, and run once that branch is merged.
+# One entry per predictor. One this checkout cannot build (a model or a TrainConfig field it lacks, e.g. a
+# user's entry for an older dqi) is listed as skipped with the reason, and the others run.
 PREDICTORS = (
     Predictor("spanet_paper", "dqi", {"model": "spanet", "preset": "paper"}),
     Predictor("spanet_small", "dqi", {"model": "spanet", "preset": "small"}),
@@ -248,7 +248,7 @@ def train_config(settings: Settings, predictor: Predictor):
         if predictor.train.get("preset") == "paper" and settings.image_size // 32 < 4:
             values["overrides"] = {"patch_size": 16}  # at least 4x4 tokens at a small input (as table2.py)
         if settings.recipe is not None:
-            values["recipe"] = settings.recipe  # branch recipes: TrainConfig.recipe
+            values["recipe"] = settings.recipe
     if predictor.detections:
         values.update(detections=str(detection_path(out, "train")), dataset=f"kitti:{datasets(out)['train']}")
     return TrainConfig.from_dict(values)
