@@ -48,6 +48,11 @@ def _is_constant(values: np.ndarray) -> bool:
     return bool(values.max() == values.min())
 
 
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rho of two (N,) float vectors: Pearson's r of their ranks (ties averaged); 0 when one is constant."""
+    return _pearson(stats.rankdata(a), stats.rankdata(b))
+
+
 def r2(pred: np.ndarray, target: np.ndarray) -> float:
     """Coefficient of determination `1 - RSS/TSS`, TSS around the mean of `target`."""
     rss = float(np.sum((target - pred) ** 2))
@@ -82,7 +87,7 @@ def evaluate(pred, target) -> dict[str, float]:
         srcc = plcc = krcc = 0.0
     else:
         plcc = _pearson(pred, target)
-        srcc = _pearson(stats.rankdata(pred), stats.rankdata(target))
+        srcc = spearman(pred, target)
         krcc = float(stats.kendalltau(pred, target, variant="b").statistic)
     return {
         "r2": r2(pred, target),

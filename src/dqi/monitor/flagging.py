@@ -191,7 +191,7 @@ def assess(score, target, f1, failing: dict[str, np.ndarray], *, resamples: int 
 def _srcc_interval(score: np.ndarray, truth: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
     """Percentile 95 % interval of Spearman's rho over resampled frames (a constant resample counts 0, as
     `dqi.metrics.evaluate` has it)."""
-    from scipy.stats import rankdata
+    from dqi.metrics import spearman
 
     if resamples <= 0 or len(score) < 3:
         return float("nan"), float("nan")
@@ -199,8 +199,5 @@ def _srcc_interval(score: np.ndarray, truth: np.ndarray, resamples: int, seed: i
     values = []
     for _ in range(resamples):
         pick = rng.integers(0, len(score), len(score))
-        a, b = rankdata(score[pick]), rankdata(truth[pick])
-        a, b = a - a.mean(), b - b.mean()
-        norm = float(np.sqrt((a * a).sum() * (b * b).sum()))
-        values.append(float((a * b).sum()) / norm if norm > 0 else 0.0)
+        values.append(spearman(score[pick], truth[pick]))
     return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
