@@ -304,6 +304,27 @@ def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, 
     return rows
 
 
+def detection_input(predictor, detector: str | None, detections: str | None) -> tuple[str | None, dict | None]:
+    """Where the boxes of a model's detection features come from: `(detector spec, None)` to run a detector on
+    every frame, `(None, boxes)` read from a `dqi detect` output, `(None, None)` for a model without them.
+
+    The one rule of `dqi predict` and `dqi monitor`: `--detector` or `--detections`, not both; a model that
+    needs boxes (`predictor.needs_detections`) without either is a ConfigError naming both flags.
+    """
+    if detections is not None and detector is not None:
+        raise ConfigError("give --detector SPEC or --detections PATH, not both")
+    if not getattr(predictor, "needs_detections", False):
+        return None, None
+    if detections is not None:
+        from dqi.datasets import read_detections
+
+        return None, read_detections(detections)
+    if detector is None:
+        raise ConfigError(f"{getattr(predictor, 'model_name', 'the model')} needs the detector's boxes of every "
+                          "frame: pass --detector SPEC or --detections PATH")
+    return detector, None
+
+
 def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
                    progress: bool = True, backend: str = "local", workers: int | None = None,
                    block_size: int = 8, ray_address: str | None = None,
@@ -336,17 +357,9 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         raise ConfigError(f"block_size must be >= 1, got {block_size}")
     if isinstance(predictor, str | os.PathLike):
         predictor = open_predictor(predictor)
-    detector_recipe = boxes = None
-    if detections is not None and detector is not None:
-        raise ConfigError("give --detector SPEC or --detections PATH, not both")
-    if getattr(predictor, "needs_detections", False) and detections is not None:
-        from dqi.datasets import read_detections
-
-        boxes = read_detections(detections)
-    elif getattr(predictor, "needs_detections", False):
-        if detector is None:
-            raise ConfigError(f"{getattr(predictor, 'model_name', 'the model')} needs the detector's boxes of every "
-                              "frame: pass --detector SPEC or --detections PATH")
+    detector_recipe = None
+    detector, boxes = detection_input(predictor, detector, detections)
+    if detector is not None:
         from dqi.detectors import DetectorRecipe, resolve_device
 
         detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"))

@@ -205,6 +205,7 @@ class DetectingPredictor:
 
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
+    from dqi.inference.predict import detection_input
     from dqi.inference.runtime import Predictor
     from dqi.monitor.video import AnnotatedWriter, FolderSource, open_source, paced
     from dqi.types import Boxes
@@ -230,21 +231,11 @@ def run(args: argparse.Namespace) -> int:
     # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
     threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
     predictor = Predictor(args.run, threads=threads)
-    boxes = None
-    if args.detector is not None and args.detections is not None:
-        raise ConfigError("give --detector SPEC or --detections PATH, not both")
-    if predictor.needs_detections and args.detections is not None:
-        from dqi.datasets import read_detections
-
-        boxes = read_detections(args.detections)
-    elif predictor.needs_detections:
-        if args.detector is None:
-            raise ConfigError(f"{predictor.model_name} needs the detector's boxes of every frame: pass --detector "
-                              "SPEC or, for a folder of frames, --detections PATH")
+    detector, boxes = detection_input(predictor, args.detector, args.detections)
+    if detector is not None:
         from dqi.detectors import create_detector, resolve_device
 
-        predictor = DetectingPredictor(predictor, create_detector(args.detector,
-                                                                  device=resolve_device(args.detector, "auto")))
+        predictor = DetectingPredictor(predictor, create_detector(detector, device=resolve_device(detector, "auto")))
     if operating_point is not None:
         _check_model_matches(predictor, operating_point, args.operating_point)
     monitor = Monitor(predictor, config)
