@@ -36,6 +36,7 @@ import numpy as np
 from dqi._util.images import check_image
 from dqi.errors import ConfigError, DataError
 from dqi.inference import superpixels
+from dqi.quality.saliency import NEIGHBOURHOODS
 
 __all__ = ["PreprocessConfig", "preprocess", "contrast_map", "stack", "SIZE_RANGE", "SUPERPIXELS_AT",
            "CONTRAST_NEIGHBOURHOODS"]
@@ -46,9 +47,9 @@ SIZE_RANGE = 4.0
 
 SUPERPIXELS_AT = ("input", "native")  # where SLIC runs: the resized S x S input or the frame as given
 
-# Half-sides in native pixels of the surround boxes of the contrast channel: the saliency term's
-# (dqi.quality.saliency.NEIGHBOURHOODS, OpenCV's fine-grained saliency), written out to keep this module light.
-CONTRAST_NEIGHBOURHOODS = (12, 24, 28, 48, 56, 112)
+# Half-sides in native pixels of the surround boxes of the contrast channel: the saliency term's (OpenCV's
+# fine-grained saliency), ascending: the order the channel sums its scales in.
+CONTRAST_NEIGHBOURHOODS = tuple(sorted(NEIGHBOURHOODS))
 
 
 @dataclass(frozen=True)
