@@ -257,21 +257,19 @@ def train_config(settings: Settings, predictor: Predictor):
 def _trained(config) -> bool:
     """The run folder holds a finished run of these settings; a finished network of other settings is an error.
 
-    A closed-form run of other settings is simply fitted again (deterministic, seconds).
+    The settings are compared as `dqi train --resume` compares them (`TrainConfig.changes_from`). A closed-form
+    run of other settings is simply fitted again (deterministic, seconds).
     """
     import yaml
 
     run = Path(config.out)
     if not (run / "summary.json").is_file():
         return False
-    ignore = {"resume", "workers", "device", "out"}
     if (run / "linear.json").is_file():
         found = json.loads((run / "summary.json").read_text(encoding="utf-8")).get("train_config", {})
-        return {k: v for k, v in found.items() if k not in ignore} == \
-            {k: v for k, v in config.to_dict().items() if k not in ignore}
+        return not config.changes_from(found)
     found = (yaml.safe_load((run / "config.yaml").read_text(encoding="utf-8")) or {}).get("train", {})
-    differ = sorted(key for key, value in config.to_dict().items()
-                    if key not in ignore and key in found and found[key] != value)
+    differ = sorted(config.changes_from(found))
     if differ:
         raise SystemExit(f"[self-assessment] {run} finished with other settings ({', '.join(differ)}); delete the "
                          "folder to train it again")

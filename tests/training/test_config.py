@@ -84,3 +84,15 @@ def test_the_command_prints_one_line_and_exits_2(tmp_path, capsys):
     error = capsys.readouterr().err
     assert f"{path}: lds must be true or false, got the string 'false'" in error
     assert "Traceback" not in error and len(error.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_changes_from_names_what_would_change_the_result():
+    config = TrainConfig(labels="a.parquet", epochs=3, lr=1e-3, device="cpu", flip=False)
+    saved = config.to_dict()
+    assert config.changes_from(saved) == {}
+    moved = {**saved, "labels": "elsewhere/a.parquet", "out": "other", "device": "cuda", "workers": 7}
+    assert config.changes_from(moved) == {}  # where things are and what runs them do not change the result
+    assert config.changes_from({**saved, "lr": 5e-4, "epochs": 4}) == {"lr": (5e-4, 1e-3), "epochs": (4, 3)}
+    older = {key: value for key, value in saved.items() if key not in ("flip", "optimizer")}
+    assert config.changes_from(older) == {}  # written before the fields existed: what that run did
+    assert TrainConfig(labels="a.parquet", epochs=3, lr=1e-3, flip=True).changes_from(older) == {"flip": (False, True)}

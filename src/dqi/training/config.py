@@ -20,7 +20,15 @@ from dqi.errors import ConfigError, yaml_problem
 from dqi.inference.preprocess import check_keys
 from dqi.training.recipe import BEST_BY, OPTIMIZERS, get_recipe
 
-__all__ = ["TrainConfig", "RECIPE_FIELDS", "check_field_types", "read_config_file"]
+__all__ = ["TrainConfig", "RECIPE_FIELDS", "check_field_types", "read_config_file", "BEFORE_THE_FIELD",
+           "RESUMABLE_CHANGES"]
+
+# Keys of a train config that may change between a run and its resume without changing its result.
+RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
+# What a run saved before a train config field existed did: its value when comparing a resume.
+BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None, "recipe": "paper",
+                    "optimizer": "adam", "weight_decay": 0.0, "warmup_epochs": 0.0, "flip": False,
+                    "best_by": "val_srcc", "base": "spanet", "saliency": "residual", "inputs": "image"}
 
 # The fields a recipe sets when they are left None (`dqi.training.recipe.Recipe`).
 RECIPE_FIELDS = ("epochs", "batch_size", "lr", "lr_min", "grad_clip", "optimizer", "weight_decay", "warmup_epochs",
@@ -158,6 +166,18 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def changes_from(self, saved: dict) -> dict[str, tuple]:
+        """The settings whose change would change a finished or resumed run's result: key -> (saved, now).
+
+        `saved`: another run's `to_dict()` (a checkpoint's `train_config`, `config.yaml`'s `train`). A field
+        it lacks (written before the field existed) counts as `BEFORE_THE_FIELD`'s value, which is what that
+        run did; the fields of `RESUMABLE_CHANGES` (where the labels and outputs are, the device, the loader
+        workers) may differ.
+        """
+        saved = {**BEFORE_THE_FIELD, **saved}
+        return {key: (saved.get(key), value) for key, value in self.to_dict().items()
+                if key not in RESUMABLE_CHANGES and saved.get(key) != value}
 
     @classmethod
     def from_dict(cls, values: dict, source: str = "train config") -> TrainConfig:

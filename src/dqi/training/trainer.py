@@ -33,13 +33,6 @@ from dqi.training.recipe import lds_weights, lr_factor, target_scale
 
 __all__ = ["Trainer"]
 
-# Keys of a train config that may change between a run and its resume without changing its result.
-_RESUMABLE_CHANGES = frozenset({"resume", "workers", "device", "out", "labels"})
-# What a run saved before a train config field existed did: its value when comparing a resume.
-_BEFORE_THE_FIELD = {"test_fraction": 0.0, "target": "dqi", "detections": None, "dataset": None, "recipe": "paper",
-                     "optimizer": "adam", "weight_decay": 0.0, "warmup_epochs": 0.0, "flip": False,
-                     "best_by": "val_srcc", "base": "spanet", "saliency": "residual", "inputs": "image"}
-
 
 def _output_layer(model: nn.Module) -> nn.Linear | None:
     """The last registered `nn.Linear` with one output: the regression output of every model here."""
@@ -257,13 +250,10 @@ class Trainer:
                                    "history") if key not in checkpoint]
         if missing:
             raise DataError(f"not a `dqi train` checkpoint, cannot resume: missing {', '.join(missing)}", path)
-        saved = {**_BEFORE_THE_FIELD, **checkpoint["train_config"]}
-        changed = sorted(key for key, value in self.config.to_dict().items()
-                         if key not in _RESUMABLE_CHANGES and saved.get(key) != value)
+        changed = self.config.changes_from(checkpoint["train_config"])
         if changed:
             raise ConfigError(f"cannot resume {self.out}: settings differ from the run's: "
-                              + ", ".join(f"{key} {saved.get(key)!r} -> {getattr(self.config, key)!r}"
-                                          for key in changed))
+                              + ", ".join(f"{key} {old!r} -> {now!r}" for key, (old, now) in sorted(changed.items())))
         if checkpoint["config"] != self.model.config.to_dict():
             raise DataError("the model these settings build differs from the checkpoint's (was dqi.models changed?)",
                             path)
