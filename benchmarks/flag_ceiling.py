@@ -1,0 +1,164 @@
+"""How far can the detector's own output take a failure flag? A ceiling study on a self-assessment folder.
+
+    .venv/bin/python benchmarks/flag_ceiling.py --run runs/selfassess          # after benchmarks/self_assessment.py
+
+`benchmarks/self_assessment.py` asks whether the project's predictors flag the frames where the detector
+fails (F1 < 0.5); the detector's mean confidence is the one to beat. This script asks how much better
+*any* predictor built on the same online inputs could do: it fits off-the-shelf classifiers (scikit-learn's
+logistic regression and gradient boosting) on the training frames of the benchmark's world, to the failing
+flag itself, from growing sets of per-frame features:
+
+- `mean_score`: the mean detection score (the `confidence` predictor, refitted as a classifier);
+- `detections`: every feature of `dqi.inference.features.DETECTION_SUMMARY` (counts above score thresholds,
+  score histogram, box-height histogram, counts per class), the mean and the sum of the scores;
+- `detections+image`: those plus the exact saliency term S and five image statistics (mean and standard
+  deviation of the gray frame, log variance of its Laplacian, the 5th percentile of its dark channel, the
+  mean saturation): what a frame's look says of fog, darkness, noise and blur;
+- `detections+true_count`: `detections` plus the frame's true object count from the ground truth: an
+  upper bound for a predictor that counted the objects of a scene perfectly. It needs ground truth.
+
+Each row is scored on the benchmark's three test sets with `dqi.monitor.flagging.assess` (AUROC with its
+95 % bootstrap interval, as results.csv). Features are cached in RUN/ceiling/features_SET.parquet; the
+results go to RUN/ceiling/results.csv and results.md. Not a `bench_*` script: `make bench` does not run it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+SETS = ("train", "clean", "degraded", "unseen")
+WORLDS = {"train": "train", "clean": "test_clean", "degraded": "test_degraded", "unseen": "test_unseen"}
+IMAGE_STATS = ("gray_mean", "gray_std", "log_laplacian_var", "dark_p5", "saturation_mean")
+FAILING = 0.5  # F1 below it: the benchmark's failing frame
+
+
+def image_stats(image: np.ndarray) -> dict[str, float]:
+    """The five `IMAGE_STATS` of a BGR uint8 frame."""
+    import cv2
+
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return {"gray_mean": float(gray.mean()), "gray_std": float(gray.std()),
+            "log_laplacian_var": float(np.log1p(cv2.Laplacian(gray, cv2.CV_32F).var())),
+            "dark_p5": float(np.percentile(image.min(axis=2), 5)),
+            "saturation_mean": float(cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[..., 1].mean())}
+
+
+def features(run: Path, name: str) -> pd.DataFrame:
+    """One row per labelled frame of a set: frame_id, f1, n_gt, saliency_term and every feature; cached."""
+    from dqi._util.files import write_atomic
+    from dqi._util.images import read_bgr
+    from dqi.datasets import open_dataset, read_detections
+    from dqi.inference.features import detection_summary
+    from dqi.quality.labels import read_labels
+    from dqi.types import Boxes
+
+    cache = run / "ceiling" / f"features_{name}.parquet"
+    if cache.is_file():
+        return pd.read_parquet(cache)
+    labels = read_labels(run / "data" / f"{name}.labels.parquet",
+                         required=("frame_id", "image_path", "f1", "n_gt", "saliency_term"))
+    dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
+    boxes = read_detections(run / "data" / f"{name}.detections.json", dataset)
+    empty = Boxes(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), ())
+    rows = []
+    for frame_id, path in zip(labels["frame_id"], labels["image_path"], strict=True):
+        image = read_bgr(path)
+        found = boxes.get(frame_id, empty)
+        scores = np.asarray(found.scores, np.float64)
+        rows.append({**detection_summary(found, image.shape[0]), "mean_score": float(scores.mean()) if len(scores)
+                     else 0.0, "sum_score": float(scores.sum()), **image_stats(image)})
+    table = pd.concat([labels[["frame_id", "f1", "n_gt", "saliency_term"]].reset_index(drop=True),
+                       pd.DataFrame(rows)], axis=1)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    table.to_parquet(buffer, index=False)
+    write_atomic(cache, buffer.getvalue())
+    return table
+
+
+def feature_sets(columns) -> dict[str, list[str]]:
+    """The growing feature sets of the study, by name."""
+    from dqi.inference.features import DETECTION_SUMMARY
+
+    detections = [*DETECTION_SUMMARY, "mean_score", "sum_score"]
+    missing = sorted(set(detections) - set(columns))
+    if missing:
+        raise SystemExit(f"[ceiling] features missing from the cache: {missing}; delete RUN/ceiling to rebuild it")
+    return {"mean_score": ["mean_score"], "detections": detections,
+            "detections+image": [*detections, "saliency_term", *IMAGE_STATS],
+            "detections+true_count": [*detections, "n_gt"]}
+
+
+def classifiers(seed: int) -> dict:
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    return {"logistic": lambda: make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=5000)),
+            "boosting": lambda: HistGradientBoostingClassifier(max_iter=200, learning_rate=0.05, max_leaf_nodes=15,
+                                                               random_state=seed)}
+
+
+def study(run: Path, *, resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
+    """RUN/ceiling/results.csv: one row per feature set, classifier and test set."""
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.monitor.flagging import assess
+
+    tables = {name: features(run, name) for name in SETS}
+    train = tables["train"]
+    failing = train["f1"].to_numpy() < FAILING
+    if failing.all() or not failing.any():
+        raise SystemExit(f"[ceiling] the training frames are all {'failing' if failing.all() else 'passing'}: "
+                         "no classifier to fit")
+    rows = []
+    for set_name, columns in feature_sets(train.columns).items():
+        for model_name, make in classifiers(seed).items():
+            model = make().fit(train[columns].to_numpy(np.float64), failing)
+            for test in SETS[1:]:
+                table = tables[test]
+                f1 = table["f1"].to_numpy(np.float64)
+                # higher = better frame, as every predictor of the benchmark: 1 - P(failing)
+                score = 1.0 - model.predict_proba(table[columns].to_numpy(np.float64))[:, 1]
+                row = assess(score, f1, f1, {"f1": f1 < FAILING}, resamples=resamples, seed=seed)
+                rows.append({"features": set_name, "classifier": model_name, "test_set": test,
+                             "needs_ground_truth": set_name.endswith("true_count"), **row})
+            print(f"[ceiling] {set_name} / {model_name}: " + ", ".join(
+                f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]), flush=True)
+    result = pd.DataFrame(rows)
+    out = run / "ceiling"
+    write_csv(out / "results.csv", result, float_format="%.4f")
+    lines = ["| features | classifier | test set | n | failing | AUROC [95% CI] | AUPRC | FPR@95%TPR | SRCC F1 |",
+             "|---" * 9 + "|"]
+    for r in result.itertuples():
+        lines.append(f"| {r.features} | {r.classifier} | {r.test_set} | {int(r.n)} | {int(r.n_failing)} | "
+                     f"{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {r.auprc:.3f} | {r.fpr_at_95tpr:.3f} | "
+                     f"{r.srcc_f1:.3f} |")
+    write_atomic(out / "results.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
+    parser.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples of the intervals")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    run = Path(args.run)
+    for name in SETS:
+        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
+            if not path.is_file():
+                raise SystemExit(f"[ceiling] {path} is missing: run benchmarks/self_assessment.py --out {run} first")
+    study(run, resamples=args.resamples, seed=args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

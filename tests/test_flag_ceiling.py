@@ -1,0 +1,80 @@
+"""benchmarks/flag_ceiling.py on a tiny self-assessment folder the test builds: real frames, labels and detections."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dqi.datasets import open_dataset
+from dqi.datasets.detections import write_coco_results
+from dqi.quality.labeling import label_dataset
+from dqi.synth import generate
+from dqi.types import Boxes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ceiling():
+    spec = importlib.util.spec_from_file_location("flag_ceiling", ROOT / "benchmarks" / "flag_ceiling.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _folder(root: Path) -> Path:
+    """A run folder as the benchmark leaves it: four datasets of the same 16 scenes, detected and labelled.
+
+    The detector is a rule the test controls: every object found at score 0.9 on even frames; on odd
+    frames one object at score 0.45 and the rest missed, so odd frames with several objects fail (F1 < 0.5).
+    """
+    world = root / "world"
+    generate(world / "train", 16, 3, size=(310, 94), workers=1, progress=False)
+    for name in ("test_clean", "test_degraded", "test_unseen"):
+        shutil.copytree(world / "train", world / name)
+    for name, folder in (("train", "train"), ("clean", "test_clean"), ("degraded", "test_degraded"),
+                         ("unseen", "test_unseen")):
+        dataset = open_dataset(f"kitti:{world / folder}")
+        found = {}
+        for index, frame in enumerate(dataset):
+            truth = dataset.ground_truth(frame)
+            keep = len(truth) if index % 2 == 0 else min(1, len(truth))
+            score = 0.9 if index % 2 == 0 else 0.45
+            found[frame.frame_id] = Boxes(truth.xyxy[:keep], np.full(keep, score, np.float32), truth.labels[:keep])
+        detections = root / "data" / f"{name}.detections.json"
+        detections.parent.mkdir(parents=True, exist_ok=True)
+        write_coco_results(detections, found, dataset)
+        label_dataset(f"kitti:{world / folder}", detections, root / "data" / f"{name}.labels.parquet", workers=1,
+                      progress=False)
+    return root
+
+
+def test_ceiling_fits_on_train_frames_and_scores_every_test_set(ceiling, tmp_path, capsys):
+    run = _folder(tmp_path / "run")
+    result = ceiling.study(run, resamples=50, seed=0)
+    assert len(result) == 4 * 2 * 3  # feature sets x classifiers x test sets
+    assert set(result["test_set"]) == {"clean", "degraded", "unseen"}
+    assert result.loc[result["features"] == "detections+true_count", "needs_ground_truth"].all()
+    assert not result.loc[result["features"] != "detections+true_count", "needs_ground_truth"].any()
+    failing = result["n_failing"].iloc[0]
+    assert 0 < failing < result["n"].iloc[0]
+    # the rule's failing frames are the low-score ones: the mean score separates them (the test sets are the
+    # training scenes, so this is a check of the plumbing and of the sign, not a result)
+    row = result[(result["features"] == "mean_score") & (result["classifier"] == "logistic")].iloc[0]
+    assert row["auroc"] > 0.9 and row["auroc_lo"] <= row["auroc"] <= row["auroc_hi"]
+    assert (run / "ceiling" / "results.csv").is_file() and "| mean_score | logistic |" in \
+        (run / "ceiling" / "results.md").read_text()
+    cache = run / "ceiling" / "features_train.parquet"
+    stamp = cache.stat().st_mtime_ns
+    again = ceiling.study(run, resamples=50, seed=0)  # the cached features are read, not rebuilt
+    assert cache.stat().st_mtime_ns == stamp
+    assert again["auroc"].to_numpy() == pytest.approx(result["auroc"].to_numpy())
+
+
+def test_a_folder_without_the_benchmarks_data_is_refused(ceiling, tmp_path):
+    with pytest.raises(SystemExit, match="train.labels.parquet is missing: run benchmarks/self_assessment.py"):
+        ceiling.main(["--run", str(tmp_path)])
