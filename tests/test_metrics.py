@@ -108,3 +108,32 @@ def test_format_table():
     table = format_table({"spanet": evaluate([1.0, 2.0, 3.5], [1.0, 2.0, 3.0])}, ("r2", "srcc"))
     assert table.splitlines()[0] == "| | R2 | SRCC |"
     assert table.splitlines()[2].startswith("| spanet | 0.875 | 1.000 |")
+
+
+def test_bootstrap_intervals_are_the_percentiles_of_resampled_metrics():
+    from dqi.metrics import intervals
+
+    rng = np.random.default_rng(1)
+    target = rng.normal(60, 12, 80)
+    pred = target + rng.normal(0, 8, 80)
+    bounds = intervals(pred, target, names=("srcc", "r2", "plcc", "krcc"), resamples=300, seed=7)
+    # the same resampling written out with scipy and scikit-learn
+    picks = np.random.default_rng(7)
+    draws = {"srcc": [], "r2": [], "plcc": [], "krcc": []}
+    for _ in range(300):
+        pick = picks.integers(0, 80, 80)
+        a, b = pred[pick], target[pick]
+        draws["srcc"].append(stats.spearmanr(a, b).statistic)
+        draws["r2"].append(r2_score(b, a))
+        draws["plcc"].append(stats.pearsonr(a, b).statistic)
+        draws["krcc"].append(stats.kendalltau(a, b).statistic)
+    for name, values in draws.items():
+        assert bounds[name] == pytest.approx((np.percentile(values, 2.5), np.percentile(values, 97.5)), abs=1e-9)
+    point = evaluate(pred, target)
+    assert all(bounds[name][0] < point[name] < bounds[name][1] for name in bounds)
+    assert intervals(pred, target, resamples=300, seed=7)["srcc"] == bounds["srcc"]  # seeded
+    wide = intervals(pred[:20], target[:20], names=("srcc",), resamples=300, seed=7)["srcc"]
+    assert wide[1] - wide[0] > bounds["srcc"][1] - bounds["srcc"][0]  # fewer frames, a wider interval
+    assert all(np.isnan(intervals(pred, target, resamples=0)["srcc"]))
+    with pytest.raises(ValueError, match="unknown metrics"):
+        intervals(pred, target, names=("auc",))

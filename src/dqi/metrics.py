@@ -1,6 +1,7 @@
 """Regression metrics of a DQI predictor: R2, SRCC, PLCC, KRCC and RMSE (paper section "SPA-NET").
 
-`evaluate(pred, target)` is the one entry point. R2 is `1 - RSS/TSS` with TSS taken around the mean
+`evaluate(pred, target)` is the one entry point; `intervals(pred, target)` gives percentile bootstrap
+intervals of its metrics over resampled frames. R2 is `1 - RSS/TSS` with TSS taken around the mean
 of the *targets*; the authors' released code called `r2_score(pred, target)`, which measures the
 targets against the predictions' spread instead, a different and wrong number.
 
@@ -105,3 +106,42 @@ def format_table(rows: dict[str, dict[str, float]], names: tuple[str, ...] = MET
     for label, metrics in rows.items():
         lines.append(f"| {label} | " + " | ".join(f"{metrics[name]:.3f}" for name in names) + " |")
     return "\n".join(lines)
+
+
+def intervals(pred, target, *, names: tuple[str, ...] = ("r2", "srcc", "plcc"), resamples: int = 1000,
+              seed: int = 0, level: float = 0.95) -> dict[str, tuple[float, float]]:
+    """Percentile bootstrap intervals of `evaluate`'s metrics: frames drawn with replacement, `resamples` times.
+
+    Args:
+        pred, target: as `evaluate` (N >= 3 for an interval).
+        names: metrics of `METRIC_NAMES` to bound.
+        resamples, seed: the resampling (seeded: the same call gives the same bounds); 0 resamples or
+            fewer than 3 frames give NaN bounds. A resample whose predictions or targets are constant
+            scores as `evaluate` defines it (0 correlation).
+        level: the interval's coverage.
+
+    Returns:
+        name -> (low, high).
+    """
+    pred = _as_vector(pred, "pred")
+    target = _as_vector(target, "target")
+    unknown = sorted(set(names) - set(METRIC_NAMES))
+    if unknown:
+        raise ValueError(f"unknown metrics {unknown}; known: {', '.join(METRIC_NAMES)}")
+    if len(pred) != len(target):
+        raise ValueError(f"pred and target differ in length: {len(pred)} vs {len(target)}")
+    if resamples <= 0 or len(pred) < 3:
+        return {name: (float("nan"), float("nan")) for name in names}
+    rng = np.random.default_rng(seed)
+    draws = {name: [] for name in names}
+    fast = {"srcc": spearman, "r2": r2, "plcc": lambda a, b: 0.0 if _is_constant(a) or _is_constant(b)
+            else _pearson(a, b), "rmse": lambda a, b: math.sqrt(float(np.mean((a - b) ** 2)))}
+    for _ in range(resamples):
+        pick = rng.integers(0, len(pred), len(pred))
+        a, b = pred[pick], target[pick]
+        scored = None if all(name in fast for name in names) else evaluate(a, b)
+        for name in names:
+            draws[name].append(fast[name](a, b) if scored is None else scored[name])
+    tail = 100.0 * (1.0 - level) / 2.0
+    return {name: (float(np.percentile(values, tail)), float(np.percentile(values, 100.0 - tail)))
+            for name, values in draws.items()}

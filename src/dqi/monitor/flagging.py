@@ -189,15 +189,7 @@ def assess(score, target, f1, failing: dict[str, np.ndarray], *, resamples: int 
 
 
 def _srcc_interval(score: np.ndarray, truth: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
-    """Percentile 95 % interval of Spearman's rho over resampled frames (a constant resample counts 0, as
-    `dqi.metrics.evaluate` has it)."""
-    from dqi.metrics import spearman
+    """Percentile 95 % interval of Spearman's rho over resampled frames (`dqi.metrics.intervals`)."""
+    from dqi.metrics import intervals
 
-    if resamples <= 0 or len(score) < 3:
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    values = []
-    for _ in range(resamples):
-        pick = rng.integers(0, len(score), len(score))
-        values.append(spearman(score[pick], truth[pick]))
-    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
+    return intervals(score, truth, names=("srcc",), resamples=resamples, seed=seed)["srcc"]
