@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dqi.cli import main
+from dqi.metrics import evaluate
 from tests.helpers import TINY_SPANET as TINY
 from tests.helpers import write_toy_labels
 
@@ -24,18 +25,25 @@ def test_ablation_tables_and_resume(tmp_path, capsys):
     assert main(argv) == 0
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["sp0_poson", "sp6_posoff", "sp6_poson"]
 
-    def best(run: str) -> dict:
-        return json.loads((out / run / "summary.json").read_text())["best_val"]
-
     table4 = pd.read_csv(out / "ablation_superpixels.csv")
     assert list(table4.columns[:4]) == ["Superpixel Size", "R2", "PLCC", "SRCC"]
     assert table4["Superpixel Size"].tolist() == [0, 6]
+    # each row is its best checkpoint scored on the run's test frames: the figures of predictions.csv
     for row, run in zip(table4.itertuples(), ["sp0_poson", "sp6_poson"]):
-        assert (row.R2, row.PLCC, row.SRCC) == pytest.approx((best(run)["r2"], best(run)["plcc"], best(run)["srcc"]))
+        predictions = pd.read_csv(out / run / "predictions.csv")
+        scored = evaluate(predictions["pred"], predictions["dqi"])
+        assert (row.R2, row.PLCC, row.SRCC) == pytest.approx((scored["r2"], scored["plcc"], scored["srcc"]))
+        assert row.split == "test" and row.n == len(predictions)
+        assert json.loads((out / run / "eval.json").read_text())["epoch"] == \
+            json.loads((out / run / "summary.json").read_text())["best_epoch"]
+        for column in ("R2", "PLCC", "SRCC"):
+            assert getattr(row, f"{column}_lo") <= getattr(row, f"{column}_hi")
+    sp6 = table4.iloc[1]
     markdown = (out / "ablation_superpixels.md").read_text().splitlines()
-    assert markdown[0] == "| Superpixel Size | R2 | PLCC | SRCC |"
-    assert markdown[3] == f"| 6 | {best('sp6_poson')['r2']:.3f} | {best('sp6_poson')['plcc']:.3f} | " \
-                          f"{best('sp6_poson')['srcc']:.3f} |"
+    assert markdown[0] == "| Superpixel Size | R2 | PLCC | SRCC | frames |"
+    assert markdown[3] == f"| 6 | {sp6.R2:.3f} [{sp6.R2_lo:.3f}, {sp6.R2_hi:.3f}] | " \
+                          f"{sp6.PLCC:.3f} [{sp6.PLCC_lo:.3f}, {sp6.PLCC_hi:.3f}] | " \
+                          f"{sp6.SRCC:.3f} [{sp6.SRCC_lo:.3f}, {sp6.SRCC_hi:.3f}] | {sp6.n} test |"
 
     table5 = pd.read_csv(out / "ablation_position_encoding.csv")
     assert table5["Position Encoding"].tolist() == ["No Pos-Encoding", "With Pos-Encoding"]

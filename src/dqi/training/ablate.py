@@ -5,10 +5,14 @@
   of segments of `--n-superpixels` (default: the preset's; the paper's 500). The "on" row is the
   same run as Table 4's row of that size, so it is trained once.
 
-Each row reports the validation metrics of its best epoch (highest SRCC), as `dqi train` picks it.
+Each row is the run's best checkpoint (its best validation epoch, as `dqi train` picks it) scored by
+`dqi eval` on the run's test frames, or on its validation frames when the split has none (`--test-fraction
+0`: then the frames that chose the epoch score it, and the row says `val`), with 95 % percentile bootstrap
+intervals over those frames (`dqi.metrics.intervals`, `--resamples`, seeded by `--seed`).
 Runs are resumable: a finished run is skipped, a killed one continues from its last checkpoint.
 Outputs: DIR/ablation_superpixels.{md,csv} and DIR/ablation_position_encoding.{md,csv}, in the
-paper's layout ("Superpixel Size | R2 | PLCC | SRCC").
+paper's layout ("Superpixel Size | R2 | PLCC | SRCC"), the interval after each value; each run's
+RUN/eval.json and RUN/predictions.csv.
 """
 
 from __future__ import annotations
@@ -51,38 +55,61 @@ def _run_name(n_superpixels: int, position_encoding: bool) -> str:
 
 
 def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encoding: bool,
-               cleared: set[str] | None) -> dict:
+               cleared: set[str] | None, resamples: int) -> dict:
     """One table row; `cleared`: with --restart, the runs already started over (a run shared by both tables
     is trained once)."""
+    from dqi.metrics import intervals
+    from dqi.training.evaluate import write_eval
+
     run_dir = out / _run_name(n_superpixels, position_encoding)
-    summary_path = run_dir / "summary.json"
+    summary_path, eval_path, predictions = run_dir / "summary.json", run_dir / "eval.json", run_dir / "predictions.csv"
     if cleared is not None and run_dir.name not in cleared:
         clear_run(run_dir)
+        eval_path.unlink(missing_ok=True)
+        predictions.unlink(missing_ok=True)
         cleared.add(run_dir.name)
     if summary_path.is_file():
         print(f"{run_dir}: finished, skipped")
     else:
+        eval_path.unlink(missing_ok=True)  # a retrained run is scored again
         # n_superpixels = 0 has no superpixel branch, so no encoding to switch off.
         config = dataclasses.replace(base, out=str(run_dir), resume=True, n_superpixels=n_superpixels,
                                      position_encoding=position_encoding if n_superpixels else None)
         train(config)
+    if eval_path.is_file() and predictions.is_file():
+        scored = json.loads(eval_path.read_text(encoding="utf-8"))
+    else:
+        scored, _ = write_eval(run_dir, base.labels, eval_path, batch_size=base.batch_size, workers=base.workers,
+                               device=base.device, predictions=predictions)
+    table = pd.read_csv(predictions, dtype={"frame_id": str})
+    bounds = intervals(table["pred"], table[table.columns[1]], names=("r2", "plcc", "srcc"), resamples=resamples,
+                       seed=base.seed)
+    metrics = scored["metrics"]
+    row = {"R2": metrics["r2"], "PLCC": metrics["plcc"], "SRCC": metrics["srcc"]}
+    for column in _COLUMNS:
+        row[f"{column}_lo"], row[f"{column}_hi"] = bounds[column.lower()]
     summary = json.loads(summary_path.read_text(encoding="utf-8"))
-    best = summary["best_val"]
-    return {"R2": best["r2"], "PLCC": best["plcc"], "SRCC": best["srcc"], "run": run_dir.name,
-            "best_epoch": summary["best_epoch"]}
+    return {**row, "split": scored["split"], "n": scored["n"], "run": run_dir.name, "best_epoch": summary["best_epoch"]}
 
 
 def _write_table(rows: list[dict], first: str, path_stem: Path) -> None:
     table = pd.DataFrame(rows)
     write_csv(path_stem.with_suffix(".csv"), table)
-    lines = [f"| {first} | " + " | ".join(_COLUMNS) + " |", "|---" * (len(_COLUMNS) + 1) + "|"]
-    lines += [f"| {row[first]} | " + " | ".join(f"{row[c]:.3f}" for c in _COLUMNS) + " |" for row in rows]
+
+    def cell(row: dict, column: str) -> str:
+        low, high = row[f"{column}_lo"], row[f"{column}_hi"]
+        return f"{row[column]:.3f}" + ("" if pd.isna(low) else f" [{low:.3f}, {high:.3f}]")
+
+    lines = [f"| {first} | " + " | ".join(_COLUMNS) + " | frames |", "|---" * (len(_COLUMNS) + 2) + "|"]
+    lines += [f"| {row[first]} | " + " | ".join(cell(row, c) for c in _COLUMNS) + f" | {row['n']} {row['split']} |"
+              for row in rows]
     write_atomic(path_stem.with_suffix(".md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
 def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (0, 100, 200, 300, 400, 500),
-           position_encoding: list[bool] | None = (True, False), *, restart: bool = False) -> dict[str, Path]:
+           position_encoding: list[bool] | None = (True, False), *, restart: bool = False,
+           resamples: int = 1000) -> dict[str, Path]:
     """Run both ablations with the training settings of `base` (its `out` is ignored).
 
     Args:
@@ -90,6 +117,7 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
         position_encoding: Table 5's settings; None or empty skips it. Its segment count is
             `base.n_superpixels`, else the model preset's.
         restart: train every run again from scratch instead of resuming or skipping it.
+        resamples: bootstrap resamples of each row's intervals (0: none).
 
     Returns:
         {"superpixels": csv path, "position_encoding": csv path} of the tables written.
@@ -101,7 +129,7 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
     written = {}
     cleared = set() if restart else None
     if superpixels:
-        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared)} for k in superpixels]
+        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared, resamples)} for k in superpixels]
         _write_table(rows, "Superpixel Size", out / "ablation_superpixels")
         written["superpixels"] = out / "ablation_superpixels.csv"
     if position_encoding:
@@ -111,7 +139,7 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
         if k == 0:
             raise ConfigError("the position-encoding ablation needs superpixels; pass --n-superpixels N > 0")
         rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding",
-                 **_train_row(base, out, k, on, cleared)}
+                 **_train_row(base, out, k, on, cleared, resamples)}
                 for on in sorted(position_encoding)]  # off first, as in the paper
         _write_table(rows, "Position Encoding", out / "ablation_position_encoding")
         written["position_encoding"] = out / "ablation_position_encoding.csv"
@@ -126,6 +154,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Table 4 segment counts, comma-separated; empty skips it")
     parser.add_argument("--position-encoding", metavar="on,off", dest="encodings", default="on,off",
                         help="Table 5 settings, comma-separated on/off; empty skips it")
+    parser.add_argument("--resamples", type=int, default=1000, metavar="N",
+                        help="bootstrap resamples of each row's 95 %% intervals (0: none)")
     add_restart(parser, "train every run in --out again")
 
 
@@ -137,5 +167,7 @@ def run(args: argparse.Namespace) -> int:
     if any(k < 0 for k in superpixels):
         raise ConfigError(f"--superpixels must be >= 0, got {superpixels}")
     encodings = _parse_list(args.encodings, "position-encoding", _on_off) if args.encodings.strip() else []
-    ablate(config_from_args(args), args.out, superpixels, encodings, restart=args.restart)
+    if args.resamples < 0:
+        raise ConfigError(f"--resamples must be >= 0, got {args.resamples}")
+    ablate(config_from_args(args), args.out, superpixels, encodings, restart=args.restart, resamples=args.resamples)
     return 0
