@@ -19,7 +19,8 @@ own journals resume inside a stage):
 5. predict every test set with every predictor (`dqi eval --split all --predictions`);
 6. score: OUT/results.csv, one row per predictor and test set, OUT/results.md, and one ROC figure per
    test set (OUT/roc/SET/roc_compare.png, the `dqi operating-points` comparison: `dqi report OUT`
-   shows it).
+   shows it); OUT/target_fit.csv, how each predictor follows its own target (R2, SRCC, PLCC with
+   bootstrap intervals: the paper's Table 2 view).
 
 Not a `bench_*` script: `make bench` does not run it.
 """
@@ -387,6 +388,52 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
     return table
 
 
+FIT_COLUMNS = ("predictor", "target", "test_set", "n", "r2", "r2_lo", "r2_hi", "srcc", "srcc_lo", "srcc_hi", "plcc",
+               "plcc_lo", "plcc_hi")
+
+
+def target_fit(settings: Settings, predictors: list[Predictor], cache: dict | None = None):
+    """OUT/target_fit.csv: how each predictor follows its own target (the paper's Table 2 view), with intervals.
+
+    Per predictor and test set: R2, SRCC and PLCC of its output against its target label (`dqi.metrics`),
+    each with a 95 % percentile bootstrap interval over the test frames (`--resamples`, seeded). `cache` as
+    `score`'s.
+    """
+    import numpy as np
+    import pandas as pd
+
+    from dqi._util.files import write_csv
+    from dqi.metrics import evaluate, intervals
+    from dqi.quality.labels import read_labels
+
+    out = Path(settings.out)
+    rows = []
+    for test_set in TEST_SETS:
+        by_id = read_labels(label_path(out, test_set), required=("frame_id",)).set_index("frame_id")
+        for predictor in predictors:
+            path = prediction_path(out, predictor, test_set)
+            key = ("fit", predictor.name, predictor.target, test_set, path.stat().st_mtime_ns)
+            if cache is not None and key in cache:
+                rows.append(cache[key])
+                continue
+            preds = pd.read_csv(path, dtype={"frame_id": str})
+            pred = preds["pred"].to_numpy(np.float64)
+            truth = by_id.loc[preds["frame_id"], predictor.target].to_numpy(np.float64)
+            metrics = evaluate(pred, truth)
+            bounds = intervals(pred, truth, names=("r2", "srcc", "plcc"), resamples=settings.resamples,
+                               seed=settings.seed)
+            row = {"predictor": predictor.name, "target": predictor.target, "test_set": test_set, "n": len(pred)}
+            for name in ("r2", "srcc", "plcc"):
+                row[name], (row[f"{name}_lo"], row[f"{name}_hi"]) = metrics[name], bounds[name]
+            rows.append(row)
+            if cache is not None:
+                cache[key] = row
+    table = pd.DataFrame(rows, columns=list(FIT_COLUMNS))
+    if len(table):
+        write_csv(out / "target_fit.csv", table, float_format="%.4f")
+    return table
+
+
 def markdown(table) -> str:
     """The results as a markdown table: AUROC with its interval, AUPRC, false alarms at 95 % caught, SRCC."""
     lines = ["| predictor | target | test set | n | failing | SRCC target | SRCC F1 | AUROC [95% CI] | AUPRC | "
@@ -414,6 +461,7 @@ def run(settings: Settings) -> int:
 
     def scored(predictors: list[Predictor]) -> None:
         table = score(settings, predictors, cache)
+        target_fit(settings, predictors, cache)
         texts.append(markdown(table) if len(table) else texts[0])
         write_atomic(out / "results.md", texts[-1] + "\n")
         timings = [*stages.timings, ("total this session", time.perf_counter() - start)]

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from scipy import stats
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,3 +134,13 @@ def test_results_csv_of_a_table_worked_by_hand(bench, tmp_path):
         assert (tmp_path / "roc" / test_set / "roc_compare.png").is_file()
         assert json.loads((tmp_path / "roc" / test_set / "study.json").read_text())["study"] == "self-assessment"
     assert "| good | dqi | clean | 8 | 3 |" in bench.markdown(table)
+    fit = bench.target_fit(bench.Settings(out=str(tmp_path), resamples=50), predictors)
+    assert list(fit.columns) == list(bench.FIT_COLUMNS) and len(fit) == 6
+    fit = fit.set_index(["predictor", "test_set"])
+    assert fit.loc[("good", "clean"), "srcc"] == pytest.approx(1.0)  # "good" is DQI / 10: perfectly ranked,
+    assert fit.loc[("good", "clean"), "r2"] < 0  # ... on the wrong scale
+    mixed = fit.loc[("mixed", "degraded")]
+    truth = pd.read_parquet(bench.label_path(tmp_path, "degraded")).set_index("frame_id")["f1"]
+    preds = pd.read_csv(bench.prediction_path(tmp_path, predictors[1], "degraded"), dtype={"frame_id": str})
+    assert mixed["srcc"] == pytest.approx(stats.spearmanr(preds["pred"], truth.loc[preds["frame_id"]]).statistic)
+    assert mixed["srcc_lo"] <= mixed["srcc"] <= mixed["srcc_hi"]
