@@ -43,7 +43,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
     printed = capsys.readouterr().out
     assert f"report: {out / 'report.html'}" in printed and "spanet_small" in printed and "vit_small" in printed
-    for name in ("spanet_small", "vit_small", "hybrid_small", "spanet_small_aug"):
+    for name in ("spanet_small", "vit_small", "hybrid_small", "detections_f1", "spanet_small_aug"):
         result = json.loads((out / "runs" / name / "eval.json").read_text())
         assert set(result["metrics"]) >= {"r2", "srcc", "plcc"} and result["n"] >= 2
     levels = pd.read_csv(out / "studies" / "artifacts" / "levels.csv")
@@ -64,7 +64,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
                  "Pipeline: demo", "dqi train --labels"):
         assert text in page
     commands = (out / "commands.txt").read_text().splitlines()
-    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 6,
+    assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 7,
                                                 "augment", "detect", "label", "train", "eval", "operating-points",
                                                 "stats", "validate", "show", "artifacts", "report"]
     # every line replays its step by hand: it parses under today's grammar, with no old spelling
@@ -77,15 +77,29 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert (train.model, train.preset, train.epochs, train.image_size) == ("spanet", "small", 1, 64)
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
-    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 25
+    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 27
     # the flagging step: a ROC of every model's test predictions, or (12 frames) why there is none
     flagging = out / "studies" / "flagging"
     if (flagging / "comparison.csv").is_file():
         table = pd.read_csv(flagging / "comparison.csv")
         assert set(table.name) == {"spanet_small", "vit_small", "hybrid_small", "saliency", "online_dqi",
-                                   "confidence_f1", "spanet_small_aug"}
+                                   "confidence_f1", "detections_f1", "spanet_small_aug"}
     else:
         assert "nothing to compare" in (flagging / "not_scored.txt").read_text()
     # Other settings in the same folder would mix stale steps with new ones: refused.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY, "--epochs", "2"]) == 2
     assert "demo.json was written with other settings (epochs: [1] now [2])" in capsys.readouterr().err
+
+
+def test_flagging_is_redone_when_the_demo_gains_a_model(tmp_path):
+    from dqi.demo import _flagged
+
+    names = ["spanet_small", "confidence_f1", "detections_f1"]
+    assert not _flagged(tmp_path, names)
+    pd.DataFrame({"name": names[:2], "auroc": [0.5, 0.8]}).to_csv(tmp_path / "comparison.csv", index=False)
+    assert not _flagged(tmp_path, names)  # a demo of an older dqi compared fewer models
+    pd.DataFrame({"name": names[::-1], "auroc": [0.6, 0.8, 0.5]}).to_csv(tmp_path / "comparison.csv", index=False)
+    assert _flagged(tmp_path, names)
+    (tmp_path / "comparison.csv").unlink()
+    (tmp_path / "not_scored.txt").write_text("nothing to compare: every frame is failing\n")
+    assert _flagged(tmp_path, names)

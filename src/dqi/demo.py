@@ -93,8 +93,11 @@ MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
           ("hybrid_small", {"model": "hybrid", "preset": "small"}),
           ("saliency", {"model": "saliency"}),
           ("online_dqi", {"model": "online-dqi", "detections": True}),
-          # the self-assessment benchmark's best flag of failing frames (docs/self_assessment.md)
-          ("confidence_f1", {"model": "confidence", "target": "f1", "detections": True}))
+          # the self-assessment benchmark's two best flags of failing frames (docs/self_assessment.md): the
+          # detector's mean score as a line to F1, and the hybrid of the detection summary and SPA-NET on F1
+          ("confidence_f1", {"model": "confidence", "target": "f1", "detections": True}),
+          ("detections_f1", {"model": "hybrid", "preset": "small", "inputs": "image+detections", "target": "f1",
+                             "detections": True}))
 # A failing frame, as the self-assessment benchmark defines it (fixed before any result): per-frame F1 < 0.5.
 FAILING = "f1<0.5"
 # trained on the augmented world's labels, scored on the clean test frames: the model of the artifact study
@@ -209,6 +212,19 @@ def _flagging(options: dict) -> None:
         print(f"[demo] flagging: not scored, {error}", flush=True)
 
 
+def _flagged(folder: Path, names: list[str]) -> bool:
+    """The flagging step is done: its comparison covers exactly these models (a demo of an older dqi, with
+    fewer models, is compared again), or it wrote why nothing could be compared."""
+    if (folder / "not_scored.txt").is_file():
+        return True
+    table = folder / "comparison.csv"
+    if not table.is_file():
+        return False
+    import pandas as pd
+
+    return sorted(pd.read_csv(table)["name"].astype(str)) == sorted(names)
+
+
 def _study(name: str) -> Callable[[dict], object]:
     def call(options: dict) -> None:
         from dqi.studies import split_names
@@ -317,7 +333,7 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*MODELS, AUGMENTED)]
     steps.run("flagging", "operating-points", {"labels": labels, "predictions": files, "bad": FAILING,
                                                "resamples": 1000, "out": flagging},
-              _flagging, lambda: (flagging / "comparison.csv").is_file() or (flagging / "not_scored.txt").is_file())
+              _flagging, lambda: _flagged(flagging, [name for name, _ in (*MODELS, AUGMENTED)]))
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
                      ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
