@@ -25,7 +25,6 @@ results go to RUN/ceiling/results.csv and results.md. Not a `bench_*` script: `m
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from pathlib import Path
 
@@ -51,7 +50,7 @@ def image_stats(image: np.ndarray) -> dict[str, float]:
 
 def features(run: Path, name: str) -> pd.DataFrame:
     """One row per labelled frame of a set: frame_id, f1, n_gt, saliency_term and every feature; cached."""
-    from dqi._util.files import write_atomic
+    from dqi._util.files import atomic_path
     from dqi._util.images import read_bgr
     from dqi.datasets import open_dataset, read_detections
     from dqi.inference.features import detection_summary
@@ -65,7 +64,7 @@ def features(run: Path, name: str) -> pd.DataFrame:
                          required=("frame_id", "image_path", "f1", "n_gt", "saliency_term"))
     dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
     boxes = read_detections(run / "data" / f"{name}.detections.json", dataset)
-    empty = Boxes(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), ())
+    empty = Boxes.empty()
     rows = []
     for frame_id, path in zip(labels["frame_id"], labels["image_path"], strict=True):
         image = read_bgr(path)
@@ -75,10 +74,8 @@ def features(run: Path, name: str) -> pd.DataFrame:
                      else 0.0, "sum_score": float(scores.sum()), **image_stats(image)})
     table = pd.concat([labels[["frame_id", "f1", "n_gt", "saliency_term"]].reset_index(drop=True),
                        pd.DataFrame(rows)], axis=1)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    table.to_parquet(buffer, index=False)
-    write_atomic(cache, buffer.getvalue())
+    with atomic_path(cache) as temp:
+        table.to_parquet(temp, index=False)
     return table
 
 

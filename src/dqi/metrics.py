@@ -136,10 +136,11 @@ def intervals(pred, target, *, names: tuple[str, ...] = ("r2", "srcc", "plcc"), 
     draws = {name: [] for name in names}
     fast = {"srcc": spearman, "r2": r2, "plcc": lambda a, b: 0.0 if _is_constant(a) or _is_constant(b)
             else _pearson(a, b), "rmse": lambda a, b: math.sqrt(float(np.mean((a - b) ** 2)))}
+    every = not all(name in fast for name in names)  # a metric only `evaluate` computes (KRCC)
     for _ in range(resamples):
         pick = rng.integers(0, len(pred), len(pred))
         a, b = pred[pick], target[pick]
-        scored = None if all(name in fast for name in names) else evaluate(a, b)
+        scored = evaluate(a, b) if every else None
         for name in names:
             draws[name].append(fast[name](a, b) if scored is None else scored[name])
     tail = 100.0 * (1.0 - level) / 2.0

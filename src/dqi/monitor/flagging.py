@@ -168,14 +168,15 @@ def assess(score, target, f1, failing: dict[str, np.ndarray], *, resamples: int 
         n_failing, the `FLAG_METRICS` and the `FLAG_INTERVALS` bounds; NaN where a kind has frames of
         one class only (no ROC).
     """
-    from dqi.metrics import evaluate
+    from dqi.metrics import evaluate, intervals
 
     score = np.asarray(score, np.float64)
     row: dict[str, float] = {"n": float(len(score))}
     for name, truth in (("target", target), ("f1", f1)):
         metrics = evaluate(score, np.asarray(truth, np.float64))
         row[f"srcc_{name}"], row[f"plcc_{name}"] = metrics["srcc"], metrics["plcc"]
-    row["srcc_f1_lo"], row["srcc_f1_hi"] = _srcc_interval(score, np.asarray(f1, np.float64), resamples, seed)
+    row["srcc_f1_lo"], row["srcc_f1_hi"] = intervals(score, np.asarray(f1, np.float64), names=("srcc",),
+                                                     resamples=resamples, seed=seed)["srcc"]
     for index, (kind, mask) in enumerate(failing.items()):
         suffix = "" if index == 0 else f"_{kind}"
         mask = np.asarray(mask, bool)
@@ -186,10 +187,3 @@ def assess(score, target, f1, failing: dict[str, np.ndarray], *, resamples: int 
                                                                for end in ("lo", "hi")))}
         row.update({f"{name}{suffix}": value for name, value in metrics.items()})
     return row
-
-
-def _srcc_interval(score: np.ndarray, truth: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
-    """Percentile 95 % interval of Spearman's rho over resampled frames (`dqi.metrics.intervals`)."""
-    from dqi.metrics import intervals
-
-    return intervals(score, truth, names=("srcc",), resamples=resamples, seed=seed)["srcc"]

@@ -82,7 +82,7 @@ def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encodi
         scored, _ = write_eval(run_dir, base.labels, eval_path, batch_size=base.batch_size, workers=base.workers,
                                device=base.device, predictions=predictions)
     table = pd.read_csv(predictions, dtype={"frame_id": str})
-    bounds = intervals(table["pred"], table[table.columns[1]], names=("r2", "plcc", "srcc"), resamples=resamples,
+    bounds = intervals(table["pred"], table[base.target], names=("r2", "plcc", "srcc"), resamples=resamples,
                        seed=base.seed)
     metrics = scored["metrics"]
     row = {"R2": metrics["r2"], "PLCC": metrics["plcc"], "SRCC": metrics["srcc"]}
