@@ -335,23 +335,33 @@ RESULT_COLUMNS = ("predictor", "target", "test_set", "n", "n_failing", "srcc_tar
                   "auroc_hi", "auprc", "fpr_at_95tpr")
 
 
-def score(settings: Settings, predictors: list[Predictor], cache: dict | None = None):
-    """OUT/results.csv (RESULT_COLUMNS first, then the rest of `dqi.monitor.flagging.assess`) and the ROC figures.
+FIT_COLUMNS = ("predictor", "target", "test_set", "n", "r2", "r2_lo", "r2_hi", "srcc", "srcc_lo", "srcc_hi", "plcc",
+               "plcc_lo", "plcc_hi")
 
+
+def score(settings: Settings, predictors: list[Predictor], cache: dict | None = None):
+    """Scores every prediction file; returns (results, fit) and writes them with the ROC figures.
+
+    OUT/results.csv: RESULT_COLUMNS first, then the rest of `dqi.monitor.flagging.assess`: how well each
+    predictor flags the failing frames. OUT/target_fit.csv (FIT_COLUMNS): how each predictor follows its own
+    target label (the paper's Table 2 view), R2, SRCC and PLCC (`dqi.metrics`) each with a 95 % percentile
+    bootstrap interval over the test frames (`--resamples`, seeded).
     `cache`: rows scored before, by (predictor, test set, the prediction file's mtime); filled here.
     """
     import numpy as np
     import pandas as pd
 
     from dqi._util.files import write_csv
+    from dqi.metrics import evaluate, intervals
     from dqi.monitor.flagging import assess
     from dqi.monitor.operating_points import compare_predictors, parse_condition
     from dqi.quality.labels import read_labels
     from dqi.studies import write_study_json
 
     out = Path(settings.out)
+    cache = {} if cache is None else cache
     failing, also = parse_condition(FAILING), parse_condition(ALSO_FAILING)
-    rows = []
+    rows, fits = [], []
     for test_set in TEST_SETS:
         labels = read_labels(label_path(out, test_set), required=("frame_id", "image_path", "f1", "recall"))
         by_id = labels.set_index("frame_id")
@@ -360,78 +370,40 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
             path = prediction_path(out, predictor, test_set)
             files[predictor.name] = str(path)
             key = (predictor.name, predictor.target, test_set, path.stat().st_mtime_ns)
-            if cache is not None and key in cache:
-                rows.append(cache[key])
-                continue
-            preds = pd.read_csv(path, dtype={"frame_id": str})
-            truth = by_id.loc[preds["frame_id"]]
-            f1 = truth["f1"].to_numpy(np.float64)
-            row = assess(preds["pred"].to_numpy(np.float64), truth[predictor.target].to_numpy(np.float64), f1,
-                         {"f1": failing.apply(f1), "recall": also.apply(truth["recall"].to_numpy(np.float64))},
-                         resamples=settings.resamples, seed=settings.seed)
-            rows.append({"predictor": predictor.name, "target": predictor.target, "test_set": test_set, **row})
-            if cache is not None:
-                cache[key] = rows[-1]
+            if key not in cache:
+                preds = pd.read_csv(path, dtype={"frame_id": str})
+                truth = by_id.loc[preds["frame_id"]]
+                pred, f1 = preds["pred"].to_numpy(np.float64), truth["f1"].to_numpy(np.float64)
+                target = truth[predictor.target].to_numpy(np.float64)
+                row = assess(pred, target, f1,
+                             {"f1": failing.apply(f1), "recall": also.apply(truth["recall"].to_numpy(np.float64))},
+                             resamples=settings.resamples, seed=settings.seed)
+                fit = {"predictor": predictor.name, "target": predictor.target, "test_set": test_set, "n": len(pred)}
+                metrics = evaluate(pred, target)
+                bounds = intervals(pred, target, names=("r2", "srcc", "plcc"), resamples=settings.resamples,
+                                   seed=settings.seed)
+                for name in ("r2", "srcc", "plcc"):
+                    fit[name], (fit[f"{name}_lo"], fit[f"{name}_hi"]) = metrics[name], bounds[name]
+                cache[key] = ({"predictor": predictor.name, "target": predictor.target, "test_set": test_set, **row},
+                              fit)
+            row, fit = cache[key]
+            rows.append(row)
+            fits.append(fit)
         bad = failing.apply(labels["f1"].to_numpy(np.float64))
         if files and bad.any() and not bad.all():
             folder = out / "roc" / test_set
             compare_predictors(labels, failing, files, folder, resamples=0)
             write_study_json(folder, "self-assessment", {"test_set": test_set, "failing": FAILING},
                              f"test set {test_set}: {int(bad.sum())} failing of {len(bad)} frames ({FAILING})")
-    table = pd.DataFrame(rows)
+    table, fit = pd.DataFrame(rows), pd.DataFrame(fits, columns=list(FIT_COLUMNS))
     if table.empty:
-        return table
+        return table, fit
     for column in ("n", "n_failing", "n_failing_recall"):
         table[column] = table[column].astype(int)
     table = table[[*RESULT_COLUMNS, *(c for c in table.columns if c not in RESULT_COLUMNS)]]
     write_csv(out / "results.csv", table, float_format="%.4f")
-    return table
-
-
-FIT_COLUMNS = ("predictor", "target", "test_set", "n", "r2", "r2_lo", "r2_hi", "srcc", "srcc_lo", "srcc_hi", "plcc",
-               "plcc_lo", "plcc_hi")
-
-
-def target_fit(settings: Settings, predictors: list[Predictor], cache: dict | None = None):
-    """OUT/target_fit.csv: how each predictor follows its own target (the paper's Table 2 view), with intervals.
-
-    Per predictor and test set: R2, SRCC and PLCC of its output against its target label (`dqi.metrics`),
-    each with a 95 % percentile bootstrap interval over the test frames (`--resamples`, seeded). `cache` as
-    `score`'s.
-    """
-    import numpy as np
-    import pandas as pd
-
-    from dqi._util.files import write_csv
-    from dqi.metrics import evaluate, intervals
-    from dqi.quality.labels import read_labels
-
-    out = Path(settings.out)
-    rows = []
-    for test_set in TEST_SETS:
-        by_id = read_labels(label_path(out, test_set), required=("frame_id",)).set_index("frame_id")
-        for predictor in predictors:
-            path = prediction_path(out, predictor, test_set)
-            key = ("fit", predictor.name, predictor.target, test_set, path.stat().st_mtime_ns)
-            if cache is not None and key in cache:
-                rows.append(cache[key])
-                continue
-            preds = pd.read_csv(path, dtype={"frame_id": str})
-            pred = preds["pred"].to_numpy(np.float64)
-            truth = by_id.loc[preds["frame_id"], predictor.target].to_numpy(np.float64)
-            metrics = evaluate(pred, truth)
-            bounds = intervals(pred, truth, names=("r2", "srcc", "plcc"), resamples=settings.resamples,
-                               seed=settings.seed)
-            row = {"predictor": predictor.name, "target": predictor.target, "test_set": test_set, "n": len(pred)}
-            for name in ("r2", "srcc", "plcc"):
-                row[name], (row[f"{name}_lo"], row[f"{name}_hi"]) = metrics[name], bounds[name]
-            rows.append(row)
-            if cache is not None:
-                cache[key] = row
-    table = pd.DataFrame(rows, columns=list(FIT_COLUMNS))
-    if len(table):
-        write_csv(out / "target_fit.csv", table, float_format="%.4f")
-    return table
+    write_csv(out / "target_fit.csv", fit, float_format="%.4f")
+    return table, fit
 
 
 def markdown(table) -> str:
@@ -460,8 +432,7 @@ def run(settings: Settings) -> int:
     texts, cache = ["(no predictor finished)"], {}
 
     def scored(predictors: list[Predictor]) -> None:
-        table = score(settings, predictors, cache)
-        target_fit(settings, predictors, cache)
+        table, _ = score(settings, predictors, cache)
         texts.append(markdown(table) if len(table) else texts[0])
         write_atomic(out / "results.md", texts[-1] + "\n")
         timings = [*stages.timings, ("total this session", time.perf_counter() - start)]

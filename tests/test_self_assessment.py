@@ -115,7 +115,7 @@ def _write_test_sets(bench, out: Path):
 
 def test_results_csv_of_a_table_worked_by_hand(bench, tmp_path):
     predictors = _write_test_sets(bench, tmp_path)
-    table = bench.score(bench.Settings(out=str(tmp_path), resamples=50), predictors)
+    table, fit = bench.score(bench.Settings(out=str(tmp_path), resamples=50), predictors)
     written = pd.read_csv(tmp_path / "results.csv")
     assert list(written.columns[:len(bench.RESULT_COLUMNS)]) == list(bench.RESULT_COLUMNS)
     assert len(written) == 6 and set(written["test_set"]) == set(bench.TEST_SETS)
@@ -134,8 +134,10 @@ def test_results_csv_of_a_table_worked_by_hand(bench, tmp_path):
         assert (tmp_path / "roc" / test_set / "roc_compare.png").is_file()
         assert json.loads((tmp_path / "roc" / test_set / "study.json").read_text())["study"] == "self-assessment"
     assert "| good | dqi | clean | 8 | 3 |" in bench.markdown(table)
-    fit = bench.target_fit(bench.Settings(out=str(tmp_path), resamples=50), predictors)
     assert list(fit.columns) == list(bench.FIT_COLUMNS) and len(fit) == 6
+    written_fit = pd.read_csv(tmp_path / "target_fit.csv")
+    assert list(written_fit.columns) == list(bench.FIT_COLUMNS)
+    np.testing.assert_allclose(written_fit["srcc"], fit["srcc"], atol=1e-4)  # the file is the table returned
     fit = fit.set_index(["predictor", "test_set"])
     assert fit.loc[("good", "clean"), "srcc"] == pytest.approx(1.0)  # "good" is DQI / 10: perfectly ranked,
     assert fit.loc[("good", "clean"), "r2"] < 0  # ... on the wrong scale
