@@ -135,6 +135,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4, metavar="N", help="images per call for the AP runs")
     parser.add_argument("--input-heights", default=None, metavar="MIN,MAX",
                         help="network input height range instead of the checkpoint's")
+    parser.add_argument("--class-agnostic-nms", choices=("on", "off"), default=None,
+                        help="suppress overlapping boxes across classes (default: the checkpoint's setting)")
     parser.add_argument("--scenes-dir", type=Path, default=None, metavar="DIR", help="keep the scenes here")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers here")
     args = parser.parse_args()
@@ -149,7 +151,8 @@ def main() -> None:
         parser.error("--detector must be default or default:FILE")
     weights = DEFAULT_WEIGHTS if args.detector == "default" else Path(args.detector.split(":", 1)[1])
     heights = None if args.input_heights is None else tuple(int(v) for v in args.input_heights.split(","))
-    detector = DefaultDetector(weights, score_threshold=0.05, input_heights=heights)
+    agnostic = None if args.class_agnostic_nms is None else args.class_agnostic_nms == "on"
+    detector = DefaultDetector(weights, score_threshold=0.05, input_heights=heights, class_agnostic_nms=agnostic)
     torch.set_num_threads(args.threads)
     root = args.scenes_dir or Path(tempfile.mkdtemp())
     result = {"detector": args.detector, "weights": str(weights), "config": detector.config.to_dict(),
@@ -164,12 +167,14 @@ def main() -> None:
         result["sizes"][size] = score_size(detector, images, truths, seed=args.seed, batch=args.batch_size)
     speed_images = loaded.get("621x188") or load_scenes(generate_scenes(root / f"{args.seed}_621x188", 12,
                                                                         args.seed, (621, 188)))[0]
-    nms_detector = DefaultDetector(weights, input_heights=heights)  # the checkpoint's own score threshold
+    nms_detector = DefaultDetector(weights, input_heights=heights,  # the checkpoint's own score threshold
+                                   class_agnostic_nms=agnostic)
     for threads in args.speed_threads.split(","):
         result["fps"][threads] = frames_per_second(nms_detector, speed_images, int(threads))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.1f}; {args.detector} ({weights.name}, input heights "
-          f"{detector.config.min_height}-{detector.config.max_height} px); {args.scenes} scenes of seed {args.seed} "
+          f"{detector.config.min_height}-{detector.config.max_height} px, class-agnostic NMS "
+          f"{'on' if detector.config.class_agnostic_nms else 'off'}); {args.scenes} scenes of seed {args.seed} "
           f"per size; pycocotools AP@0.5 (101-point), DontCare as crowd")
     print(format_report(result))
     if args.json:

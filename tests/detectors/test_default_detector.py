@@ -54,6 +54,54 @@ def test_the_network_sees_images_at_their_own_size_within_the_trained_range():
     assert tuple(images.image_sizes[0]) == (64, 192)  # old checkpoints: fit into width x height
 
 
+def test_class_agnostic_nms_keeps_one_label_per_object():
+    """Boxes of other classes over IoU 0.5 go (highest score stays), lesser overlaps stay, order is kept."""
+    from dqi.detectors.base import suppress_across_classes
+
+    boxes = _dets([[0, 0, 10, 10], [1, 0, 11, 10], [20, 0, 30, 10], [0, 0, 10, 4], [21, 0, 31, 10]],
+                  [0.8, 0.9, 0.7, 0.6, 0.75], ["car", "van", "car", "pedestrian", "truck"])
+    kept = suppress_across_classes(boxes, 0.5)
+    # van 0.9 overlaps car 0.8 by IoU 9/11; truck 0.75 overlaps car 0.7 by 9/11; pedestrian: IoU 0.4
+    assert kept.labels == ("van", "pedestrian", "truck")
+    np.testing.assert_array_equal(kept.scores, np.float32([0.9, 0.6, 0.75]))
+    assert suppress_across_classes(boxes, 0.85).labels == boxes.labels  # no overlap above 0.85
+
+
+def test_the_default_detector_applies_its_checkpoints_class_agnostic_nms(tmp_path):
+    """`class_agnostic_nms` in the checkpoint (or the constructor) removes cross-class overlaps only."""
+    import torch
+
+    from dqi.detectors.default_model import save_checkpoint
+    from dqi.detectors.metrics import box_iou
+    from dqi.detectors.torchvision_backend import DefaultDetector
+
+    config = DefaultDetectorConfig(classes=("car", "van", "truck"), width=192, height=64, head_convs=1,
+                                   score_threshold=0.001, class_agnostic_nms=True)
+    model = build_model(config)
+    with torch.no_grad():  # every location: the same score for each class, and one anchor-sized box
+        head = model.head
+        for layer in (head.classification_head.cls_logits, head.regression_head.bbox_reg,
+                      head.regression_head.bbox_ctrness):
+            layer.weight.zero_()
+        head.classification_head.cls_logits.bias.fill_(0.0)
+        head.regression_head.bbox_reg.bias.fill_(0.5)
+        head.regression_head.bbox_ctrness.bias.fill_(0.0)
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, model, config)
+    image = np.random.default_rng(0).integers(0, 255, (64, 192, 3), dtype=np.uint8)
+    agnostic = DefaultDetector(path).detect([image])[0]
+    plain = DefaultDetector(path, class_agnostic_nms=False).detect([image])[0]
+    assert DefaultDetector(path).config.class_agnostic_nms
+    overlaps = box_iou(plain.xyxy, plain.xyxy)
+    np.fill_diagonal(overlaps, 0)
+    assert (overlaps > 0.99).any() and len(set(plain.labels)) == 3  # each box three times, once per class
+    overlaps = box_iou(agnostic.xyxy, agnostic.xyxy)
+    np.fill_diagonal(overlaps, 0)
+    assert 0 < len(agnostic) < len(plain) and not (overlaps > 0.5).any()
+    kept = {(tuple(b), s) for b, s in zip(agnostic.xyxy.tolist(), agnostic.scores.tolist())}
+    assert kept <= {(tuple(b), s) for b, s in zip(plain.xyxy.tolist(), plain.scores.tolist())}
+
+
 def test_coco_ap50_against_a_hand_computation():
     """Two frames worked out by hand: DontCare, the 25 px cut and class-aware scoring as documented."""
     truths = [_truth([[0, 0, 50, 50], [100, 0, 150, 50], [200, 0, 260, 20], [300, 0, 400, 100]],

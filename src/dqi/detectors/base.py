@@ -82,6 +82,15 @@ def batched_nms(xyxy: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou: 
     return nms(xyxy + offset, scores, iou)
 
 
+def suppress_across_classes(boxes: Boxes, iou: float) -> Boxes:
+    """Class-agnostic NMS on one image's boxes: of boxes overlapping by IoU > `iou`, whatever their classes,
+    only the highest-scoring stays (one label per object). Kept boxes stay in their original order."""
+    if len(boxes) < 2:
+        return boxes
+    keep = np.sort(nms(boxes.xyxy, boxes.scores, iou))
+    return Boxes(boxes.xyxy[keep], boxes.scores[keep], tuple(boxes.labels[i] for i in keep))
+
+
 def make_boxes(xyxy: np.ndarray, scores: np.ndarray, names: Sequence[str | None], *,
                score_threshold: float, image_shape: tuple[int, ...] | None = None) -> Boxes:
     """The boxes a detector returns: every backend's output passes through here.

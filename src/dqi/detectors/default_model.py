@@ -32,6 +32,8 @@ class DefaultDetectorConfig:
         fpn_channels: channels of every pyramid level.
         head_convs: convolutions in each FCOS head branch.
         score_threshold, nms_iou: defaults applied at inference.
+        class_agnostic_nms: after the class-wise NMS, boxes of different classes overlapping by IoU > nms_iou
+            suppress each other too, so an object gets one label (False in checkpoints from before it).
     """
 
     classes: tuple[str, ...] = ("car", "pedestrian", "cyclist")
@@ -44,6 +46,7 @@ class DefaultDetectorConfig:
     anchor_sizes: tuple[int, ...] = field(default=(8, 16, 32, 64, 128))
     min_height: int = 0
     max_height: int = 0
+    class_agnostic_nms: bool = False
 
     @classmethod
     def from_dict(cls, values: dict) -> DefaultDetectorConfig:
@@ -164,7 +167,8 @@ def read_checkpoint(path: str | Path) -> dict:
 def load_checkpoint(path: str | Path, **overrides):
     """Rebuild the model from a checkpoint written by `save_checkpoint`: (model in eval mode, config).
 
-    `overrides`: config fields to change that do not touch the weights (min_height, max_height, thresholds).
+    `overrides`: config fields to change that do not touch the weights (min_height, max_height, thresholds,
+    class_agnostic_nms).
     """
     checkpoint = read_checkpoint(path)
     config = replace(DefaultDetectorConfig.from_dict(checkpoint["config"]), **overrides)

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from dqi.datasets.classmap import ClassMap
-from dqi.detectors.base import DEFAULT_NMS_IOU, DEFAULT_SCORE_THRESHOLD, Detector, check_images, make_boxes
+from dqi.detectors.base import (DEFAULT_NMS_IOU, DEFAULT_SCORE_THRESHOLD, Detector, check_images, make_boxes,
+                               suppress_across_classes)
 from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame
 
@@ -169,15 +170,19 @@ class DefaultDetector(Detector):
     """The project's default detector (`default` or `default:<checkpoint.pt>`): FCOS, ResNet-18 FPN."""
 
     def __init__(self, weights: str | Path | None = None, *, device: str = "cpu", score_threshold: float | None = None,
-                 nms_iou: float | None = None, input_heights: tuple[int, int] | None = None) -> None:
+                 nms_iou: float | None = None, input_heights: tuple[int, int] | None = None,
+                 class_agnostic_nms: bool | None = None) -> None:
         """`input_heights`: (min, max) network input height in pixels instead of the checkpoint's
-        (`DefaultDetectorConfig.min_height`, `max_height`); for studies of the inference scale."""
+        (`DefaultDetectorConfig.min_height`, `max_height`); for studies of the inference scale.
+        `class_agnostic_nms`: instead of the checkpoint's (`DefaultDetectorConfig.class_agnostic_nms`)."""
         import torch
 
         from dqi.detectors.default_model import DEFAULT_WEIGHTS, load_checkpoint
 
         overrides = {} if input_heights is None else {"min_height": int(input_heights[0]),
                                                       "max_height": int(input_heights[1])}
+        if class_agnostic_nms is not None:
+            overrides["class_agnostic_nms"] = bool(class_agnostic_nms)
         model, config = load_checkpoint(DEFAULT_WEIGHTS if weights is None else weights, **overrides)
         self.config = config
         self.labels = [None, *config.classes]
@@ -190,4 +195,7 @@ class DefaultDetector(Detector):
         self.spec = "default" if weights is None else f"default:{weights}"
 
     def detect(self, images: Sequence[np.ndarray], frames: Sequence[Frame] | None = None) -> list[Boxes]:
-        return _run_torch_model(self.model, self.device, check_images(images), self.labels, self.score_threshold)
+        results = _run_torch_model(self.model, self.device, check_images(images), self.labels, self.score_threshold)
+        if self.config.class_agnostic_nms:
+            results = [suppress_across_classes(boxes, self.nms_iou) for boxes in results]
+        return results
