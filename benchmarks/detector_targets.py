@@ -101,7 +101,8 @@ def format_report(result: dict) -> str:
 
     def line(name, goal, values, ok):
         cells = [v if isinstance(v, str) else f"{v:.3f}" for v in values]
-        lines.append(f"| {name} | {goal} | " + " | ".join(cells) + f" | {'yes' if ok else 'no'} |")
+        met = "-" if ok is None else "yes" if ok else "no"
+        lines.append(f"| {name} | {goal} | " + " | ".join(cells) + f" | {met} |")
 
     rows = result["sizes"]
     for key, name in (("ap25", "agnostic AP@0.5, objects >= 25 px"), ("ap_all", "agnostic AP@0.5, all objects"),
@@ -110,7 +111,7 @@ def format_report(result: dict) -> str:
                       ("recall", "mean per-frame recall, yolov4 preset")):
         values = [rows[s][key] for s in sizes]
         line(name, f">= {TARGETS[key]:g}", values, all(v >= TARGETS[key] for v in values))
-    line("class-aware mAP@0.5, objects >= 25 px (not a target)", "-", [rows[s]["map25"] for s in sizes], True)
+    line("class-aware mAP@0.5, objects >= 25 px (not a target)", "-", [rows[s]["map25"] for s in sizes], None)
     for condition in rows[sizes[0]]["conditions"]:
         values = [rows[s]["conditions"][condition] for s in sizes]
         line(f"AP >= 25 px under {condition}", "< clean", values,

@@ -263,3 +263,32 @@ def test_per_frame_ap_equals_pycocotools(class_agnostic):
     # the frames exercise the crowd rule and APs strictly between 0 and 1, not only the easy ends
     assert len(references) >= 120 and with_crowd >= 20 and sum(0 < r < 1 for r in references) >= 50
     assert max(differences) <= 1e-6, max(differences)
+
+
+def test_error_kinds_of_a_frame_worked_by_hand():
+    """One false positive of each kind, one ignored detection and one missed object."""
+    from dqi.datasets.classmap import DONTCARE
+    from dqi.detectors.metrics import ERROR_KINDS, error_kinds
+
+    truth = GroundTruth(np.float32([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10], [60, 0, 70, 10],
+                                    [100, 0, 140, 40]]),
+                        ["car", "car", "pedestrian", "car", DONTCARE], np.array([0, 0, 0, 0, 1], bool))
+    dets = Boxes(np.float32([[0, 0, 10, 10],      # TP on object 0
+                             [0, 0, 10, 9],       # same class, IoU 0.9 with the taken object 0: duplicate
+                             [20, 0, 30, 10],     # van on the car 1: class
+                             [40, 0, 46, 10],     # pedestrian, IoU 0.6: TP on object 2
+                             [40, 0, 44, 10],     # pedestrian, IoU 0.4 with object 2 (taken): localisation
+                             [26, 0, 36, 10],     # pedestrian, IoU 0.25 with car 1, 0 with object 2: both
+                             [80, 0, 90, 10],     # nothing near: background
+                             [105, 5, 115, 15]]), # inside the DontCare region: ignored
+                 np.float32([0.9, 0.8, 0.85, 0.7, 0.6, 0.5, 0.4, 0.3]),
+                 ["car", "car", "van", "pedestrian", "pedestrian", "pedestrian", "car", "car"])
+    matching = match_detections(dets, truth)
+    assert list(matching.outcome) == [1, 0, 0, 1, 0, 0, 0, 2]
+    kinds = error_kinds(dets, truth, matching)
+    assert list(kinds) == list(ERROR_KINDS)
+    # object 1 (car) and object 3 (car) are missed: the van does not find the car
+    assert kinds == {"duplicate": 1, "class": 1, "localisation": 1, "both": 1, "background": 1, "missed": 2}
+    assert sum(v for k, v in kinds.items() if k != "missed") == int(matching.fp.sum())
+    none = match_detections(Boxes.empty(), truth)
+    assert error_kinds(Boxes.empty(), truth, none) == {**dict.fromkeys(ERROR_KINDS, 0), "missed": 4}

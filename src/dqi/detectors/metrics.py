@@ -376,3 +376,42 @@ def counted_per_class(ground_truth: GroundTruth, matching: Matching) -> dict[str
         if counts_here:
             counts[label] = counts.get(label, 0) + 1
     return counts
+
+
+# ------------------------------------------------------------------------------------------- error kinds
+
+ERROR_KINDS = ("duplicate", "class", "localisation", "both", "background", "missed")
+
+
+def error_kinds(detections: Boxes, ground_truth: GroundTruth, matching: Matching, *, iou: float = 0.5,
+                background_iou: float = 0.1) -> dict[str, int]:
+    """Why a frame's false positives are false, and how many objects were missed: counts of ERROR_KINDS.
+
+    The error types of TIDE (Bolya et al., ECCV 2020), counted rather than weighted by their AP cost. Each
+    false positive of `matching` (class-aware, as `match_detections` gives it) takes the first kind that
+    fits, against the counted objects (ignore regions and neutral objects take no part):
+        duplicate     IoU >= `iou` with an object of its class (taken by a higher-scoring detection)
+        class         IoU >= `iou` with an object of another class
+        localisation  `background_iou` <= IoU < `iou` with an object of its class
+        both          `background_iou` <= IoU < `iou` with an object of another class only
+        background    IoU < `background_iou` with every object
+    missed: counted objects no detection took.
+    """
+    iou, background_iou = check_iou(iou), check_iou(background_iou)
+    counts = dict.fromkeys(ERROR_KINDS, 0)
+    counted = matching.counted
+    counts["missed"] = int(counted.sum()) - int(matching.tp.sum())
+    false = np.flatnonzero(matching.outcome == FALSE_POSITIVE)
+    if not len(false):
+        return counts
+    overlaps = box_iou(detections.xyxy[false], ground_truth.xyxy[counted])  # (fp, counted objects)
+    det_labels = np.array(detections.labels, dtype=object)[false].reshape(-1, 1)
+    gt_labels = np.array(ground_truth.labels, dtype=object)[counted].reshape(1, -1)
+    same = det_labels == gt_labels
+    best_same = np.where(same, overlaps, 0.0).max(axis=1, initial=0.0)
+    best_other = np.where(~same, overlaps, 0.0).max(axis=1, initial=0.0)
+    for own, other in zip(best_same, best_other):
+        kind = ("duplicate" if own >= iou else "class" if other >= iou else "localisation" if own >= background_iou
+                else "both" if other >= background_iou else "background")
+        counts[kind] += 1
+    return counts
