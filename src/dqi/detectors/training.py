@@ -159,9 +159,11 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     if not classes:
         raise DataError("the training scenes hold no labelled objects", scenes)
     targets = [_targets(t, classes) for t in truths]
+    # one label per object at inference (class-agnostic NMS): docs/detectors.md measures why
     model_config = DefaultDetectorConfig(classes=classes, width=config.width, height=config.height,
                                          min_height=round(config.height * config.scale_min),
-                                         max_height=round(config.height * config.scale_max))
+                                         max_height=round(config.height * config.scale_max),
+                                         class_agnostic_nms=True)
 
     torch.manual_seed(config.seed)
     model = build_model(model_config)
