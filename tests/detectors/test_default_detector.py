@@ -102,6 +102,32 @@ def test_the_default_detector_applies_its_checkpoints_class_agnostic_nms(tmp_pat
     assert kept <= {(tuple(b), s) for b, s in zip(plain.xyxy.tolist(), plain.scores.tolist())}
 
 
+def test_retune_changes_inference_settings_and_records_them(tmp_path):
+    """A copy with other input heights and NMS: same weights, the new config, the change in the record."""
+    import torch
+
+    from dqi.detectors.default_model import load_checkpoint, retune_checkpoint, save_checkpoint
+    from dqi.errors import ConfigError
+
+    config = DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1, min_height=32,
+                                   max_height=80)
+    save_checkpoint(tmp_path / "a.pt", build_model(config), config, extra={"training": {"command": "dqi x"}})
+    retune_checkpoint(tmp_path / "a.pt", tmp_path / "b.pt", min_height=48, class_agnostic_nms=True)
+    retune_checkpoint(tmp_path / "b.pt", tmp_path / "c.pt", min_height=56)
+    model, tuned = load_checkpoint(tmp_path / "c.pt")
+    assert (tuned.min_height, tuned.max_height, tuned.class_agnostic_nms) == (56, 80, True)
+    before, after = (torch.load(tmp_path / name, weights_only=True) for name in ("a.pt", "c.pt"))
+    for key, value in before["state_dict"].items():
+        assert torch.equal(value, after["state_dict"][key]), key
+    assert after["training"]["command"] == "dqi x"
+    assert after["training"]["inference_changes"] == {"min_height": [32, 56], "class_agnostic_nms": [False, True]}
+    with pytest.raises(ConfigError, match="not an inference setting of the default detector: classes"):
+        retune_checkpoint(tmp_path / "a.pt", tmp_path / "d.pt", classes=("van",))
+    with pytest.raises(ConfigError, match="min_height <= max_height"):
+        retune_checkpoint(tmp_path / "a.pt", tmp_path / "d.pt", min_height=100)
+    assert not (tmp_path / "d.pt").exists()
+
+
 def test_coco_ap50_against_a_hand_computation():
     """Two frames worked out by hand: DontCare, the 25 px cut and class-aware scoring as documented."""
     truths = [_truth([[0, 0, 50, 50], [100, 0, 150, 50], [200, 0, 260, 20], [300, 0, 400, 100]],

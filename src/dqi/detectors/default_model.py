@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from dqi.errors import DataError
+from dqi.errors import ConfigError, DataError
 from dqi.inference.preprocess import check_keys
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "default_detector.pt"
@@ -181,3 +181,40 @@ def load_checkpoint(path: str | Path, **overrides):
         raise DataError(f"weights do not match the default-detector config: {error}", path) from error
     model.eval()
     return model, config
+
+
+# Config fields that change what the detector does at inference but not its weights.
+INFERENCE_FIELDS = ("score_threshold", "nms_iou", "min_height", "max_height", "class_agnostic_nms")
+
+
+def retune_checkpoint(source: str | Path, target: str | Path, **changes) -> dict:
+    """Copy a default-detector checkpoint with inference settings (INFERENCE_FIELDS) changed, weights untouched.
+
+    The training record gains `inference_changes` (field -> [before, after], added to any earlier ones), so
+    the file says what its training command alone would not give. Returns the new config as a dict.
+
+    Raises:
+        ConfigError: a field that is not an inference setting, or a value the config refuses.
+    """
+    from dqi._util.files import atomic_path
+
+    unknown = sorted(set(changes) - set(INFERENCE_FIELDS))
+    if unknown:
+        raise ConfigError(f"not an inference setting of the default detector: {', '.join(unknown)} "
+                          f"(these are: {', '.join(INFERENCE_FIELDS)})")
+    import torch
+
+    checkpoint = read_checkpoint(source)
+    before = DefaultDetectorConfig.from_dict(checkpoint["config"])
+    after = replace(before, **changes)
+    if not 0 < after.min_height <= after.max_height and (after.min_height or after.max_height):
+        raise ConfigError(f"need 0 < min_height <= max_height, got {after.min_height} and {after.max_height}")
+    training = dict(checkpoint.get("training", {}))
+    record = dict(training.get("inference_changes", {}))
+    for name, value in changes.items():
+        old = record.get(name, [getattr(before, name), None])[0]
+        record[name] = [old, value]
+    training["inference_changes"] = record
+    with atomic_path(target, durable=True) as temp:
+        torch.save({**checkpoint, "config": after.to_dict(), "training": training}, str(temp))
+    return after.to_dict()
