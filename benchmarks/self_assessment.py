@@ -128,8 +128,23 @@ class Settings:
     device: str = "cpu"
 
     def world(self) -> dict:
-        return {key: getattr(self, key) for key in ("train_frames", "test_frames", "size", "seed", "detector",
-                                                    "levels")} | {"failing": FAILING, "preset": DETECTOR_PRESET}
+        """The settings every label depends on. The default detector is named by its weights' sha256
+        (`default` and `default:FILE` of the same file are the same world; a new asset is another)."""
+        digest = detector_digest(self.detector)
+        return {key: getattr(self, key) for key in ("train_frames", "test_frames", "size", "seed", "levels")} | {
+            "detector": "default" if digest else self.detector, "detector_sha256": digest, "failing": FAILING,
+            "preset": DETECTOR_PRESET}
+
+
+def detector_digest(spec: str) -> str:
+    """sha256 of the default detector's weights for `default` and `default:FILE`; "" for other specs."""
+    if spec != "default" and not spec.startswith("default:"):
+        return ""
+    from dqi.detectors.default_model import DEFAULT_WEIGHTS
+    from dqi.detectors.training import file_sha256
+
+    path = DEFAULT_WEIGHTS if spec == "default" else Path(spec.split(":", 1)[1])
+    return file_sha256(path) if path.is_file() else ""
 
 
 QUICK = {"train_frames": 40, "test_frames": 32, "epochs": 1, "image_size": 64, "batch_size": 8, "resamples": 200}

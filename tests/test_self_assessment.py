@@ -146,3 +146,23 @@ def test_results_csv_of_a_table_worked_by_hand(bench, tmp_path):
     preds = pd.read_csv(bench.prediction_path(tmp_path, predictors[1], "degraded"), dtype={"frame_id": str})
     assert mixed["srcc"] == pytest.approx(stats.spearmanr(preds["pred"], truth.loc[preds["frame_id"]]).statistic)
     assert mixed["srcc_lo"] <= mixed["srcc"] <= mixed["srcc_hi"]
+
+
+def test_the_world_names_the_default_detector_by_its_weights(bench, tmp_path):
+    """Two checkpoints are two worlds; `default` and `default:FILE` of the same file are one."""
+    from dqi._util.journal import check_manifest
+    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+    from dqi.detectors.training import file_sha256
+    from dqi.errors import ConfigError
+
+    for name, convs in (("a.pt", 1), ("b.pt", 2)):
+        config = DefaultDetectorConfig(classes=("car",), width=96, height=32, head_convs=convs)
+        save_checkpoint(tmp_path / name, build_model(config), config)
+    a, b = (bench.Settings(out=str(tmp_path), detector=f"default:{tmp_path / n}").world() for n in ("a.pt", "b.pt"))
+    assert a["detector"] == b["detector"] == "default"
+    assert a["detector_sha256"] == file_sha256(tmp_path / "a.pt") != b["detector_sha256"]
+    other = bench.Settings(out=str(tmp_path), detector="torchvision:fcos_resnet50_fpn").world()
+    assert (other["detector"], other["detector_sha256"]) == ("torchvision:fcos_resnet50_fpn", "")
+    check_manifest(tmp_path / "self_assessment.json", a)
+    with pytest.raises(ConfigError, match="detector_sha256"):
+        check_manifest(tmp_path / "self_assessment.json", b)
