@@ -109,7 +109,8 @@ def study(run: Path, *, nms_iou: float = 0.5) -> pd.DataFrame:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
-    parser.add_argument("--nms-iou", type=float, default=0.5, help="IoU of the class-agnostic NMS (the yolov4 preset's)")
+    parser.add_argument("--nms-iou", type=float, default=0.5,
+                        help="IoU of the class-agnostic NMS (the yolov4 preset's)")
     args = parser.parse_args(argv)
     run = Path(args.run)
     for name in TEST_SETS:

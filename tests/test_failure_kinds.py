@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,16 +15,14 @@ from dqi.datasets.detections import write_coco_results
 from dqi.quality.labeling import label_dataset
 from dqi.synth import generate
 from dqi.types import Boxes
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def kinds():
-    spec = importlib.util.spec_from_file_location("failure_kinds", ROOT / "benchmarks" / "failure_kinds.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    module = load_benchmark("failure_kinds")
+    yield module
+    sys.modules.pop("failure_kinds", None)
 
 
 def _folder(root: Path) -> tuple[Path, dict]:
@@ -46,8 +44,8 @@ def _folder(root: Path) -> tuple[Path, dict]:
             xyxy, labels = truth.xyxy[counted], [label for label, c in zip(truth.labels, counted) if c]
             if index % 2 == 0 and len(labels):
                 other = "truck" if labels[0] != "truck" else "car"
-                boxes = Boxes(np.concatenate([xyxy, xyxy[:1]]), np.r_[np.full(len(labels), 0.9), 0.8].astype(np.float32),
-                              [*labels, other])
+                scores = np.r_[np.full(len(labels), 0.9), 0.8].astype(np.float32)
+                boxes = Boxes(np.concatenate([xyxy, xyxy[:1]]), scores, [*labels, other])
                 expected[frame.frame_id] = (1, 0)
             else:
                 keep = min(1, len(labels))

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,16 +14,14 @@ from dqi.datasets.detections import write_coco_results
 from dqi.quality.labeling import label_dataset
 from dqi.synth import generate
 from dqi.types import Boxes
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def ceiling():
-    spec = importlib.util.spec_from_file_location("flag_ceiling", ROOT / "benchmarks" / "flag_ceiling.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    module = load_benchmark("flag_ceiling")
+    yield module
+    sys.modules.pop("flag_ceiling", None)
 
 
 def _folder(root: Path) -> Path:

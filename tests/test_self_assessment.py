@@ -6,7 +6,6 @@ what it skips, what it trains and what it writes, on tiny files the tests write.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -17,19 +16,14 @@ import pytest
 import yaml
 from scipy import stats
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("self_assessment", ROOT / "benchmarks" / "self_assessment.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    try:
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.modules.pop(spec.name, None)
+    module = load_benchmark("self_assessment")
+    yield module
+    sys.modules.pop("self_assessment", None)
 
 
 def test_a_stage_with_its_output_is_skipped_and_one_without_is_an_error(bench, tmp_path, capsys):

@@ -15,8 +15,14 @@ from pathlib import Path
 import numpy as np
 
 from dqi.datasets.classmap import ClassMap
-from dqi.detectors.base import (DEFAULT_NMS_IOU, DEFAULT_SCORE_THRESHOLD, Detector, check_images, make_boxes,
-                               suppress_across_classes)
+from dqi.detectors.base import (
+    DEFAULT_NMS_IOU,
+    DEFAULT_SCORE_THRESHOLD,
+    Detector,
+    check_images,
+    make_boxes,
+    suppress_across_classes,
+)
 from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame
 
