@@ -23,9 +23,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dqi.detectors.metrics import ERROR_KINDS
+
 TEST_SETS = {"clean": "test_clean", "degraded": "test_degraded", "unseen": "test_unseen"}
 FAILING = 0.5  # F1 below it: the benchmark's failing frame
-FP_KINDS = ("duplicate", "class", "localisation", "both", "background")
+FP_KINDS = tuple(kind for kind in ERROR_KINDS if kind != "missed")  # the kinds of false positive
 
 
 def frame_rows(run: Path, name: str, nms_iou: float) -> pd.DataFrame:
