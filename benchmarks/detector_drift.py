@@ -14,46 +14,39 @@ import argparse
 import tempfile
 from pathlib import Path
 
-TEST_SCENES = 8  # what the drift test uses
-SEED = 4242
+from dqi.detectors.coco_eval import DRIFT_BAR, DRIFT_SCENES, DRIFT_SEED, DRIFT_SIZES, drift_ap
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("weights", nargs="+", type=Path, metavar="FILE", help="default-detector checkpoints")
     parser.add_argument("--scenes", type=int, default=40, metavar="N",
-                        help=f"scenes per size (>= {TEST_SCENES}; the first {TEST_SCENES} are the test's)")
+                        help=f"scenes per size (>= {DRIFT_SCENES}; the first {DRIFT_SCENES} are the test's)")
     parser.add_argument("--scenes-dir", type=Path, default=None, metavar="DIR", help="keep the scenes here")
     parser.add_argument("--threads", type=int, default=1, metavar="N", help="torch threads")
     args = parser.parse_args()
-    if args.scenes < TEST_SCENES:
-        parser.error(f"--scenes must be >= {TEST_SCENES}")
+    if args.scenes < DRIFT_SCENES:
+        parser.error(f"--scenes must be >= {DRIFT_SCENES}")
     for path in args.weights:
         if not path.is_file():
             parser.error(f"{path}: no such file")
 
     import torch
 
-    from dqi.detectors.coco_eval import coco_ap50
-    from dqi.detectors.scenes import generate_scenes, load_scenes
     from dqi.detectors.torchvision_backend import DefaultDetector
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as temp:
         root = args.scenes_dir or Path(temp)
-        data = {size: load_scenes(generate_scenes(root / f"{size[0]}x{size[1]}_{args.scenes}", args.scenes, SEED,
-                                                  size))
-                for size in ((621, 188), (1242, 375))}
-        print(f"| file | size | AP >= 25 px, {TEST_SCENES} scenes (the test's) | {args.scenes} scenes | "
-              "test passes (>= 0.8) |\n|---|---|---|---|---|")
+        print(f"| file | size | AP >= 25 px, {DRIFT_SCENES} scenes of seed {DRIFT_SEED} (the test's) | "
+              f"{args.scenes} scenes | test passes (>= {DRIFT_BAR}) |\n|---|---|---|---|---|")
         for path in args.weights:
             detector = DefaultDetector(path, score_threshold=0.05)
-            for (width, height), (images, truths) in data.items():
-                detections = [detector.detect([image])[0] for image in images]
-                first = coco_ap50(detections[:TEST_SCENES], truths[:TEST_SCENES], min_height=25.0)["AP"]
-                every = coco_ap50(detections, truths, min_height=25.0)["AP"]
-                print(f"| {path} | {width}x{height} | {first:.3f} | {every:.3f} | {'yes' if first >= 0.8 else 'no'} |",
-                      flush=True)
+            for width, height in DRIFT_SIZES:
+                first, every = drift_ap(detector, root / f"{width}x{height}_{args.scenes}", (width, height),
+                                        args.scenes)
+                print(f"| {path} | {width}x{height} | {first:.3f} | {every:.3f} | "
+                      f"{'yes' if first >= DRIFT_BAR else 'no'} |", flush=True)
 
 
 if __name__ == "__main__":

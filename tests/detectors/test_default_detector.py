@@ -187,18 +187,17 @@ def test_the_shipped_detector_still_fits_the_world(tmp_path):
     """
     import torch
 
-    from dqi.detectors.scenes import generate_scenes, load_scenes
+    from dqi.detectors.coco_eval import DRIFT_BAR, DRIFT_SIZES, drift_ap
     from dqi.detectors.torchvision_backend import DefaultDetector
     from dqi.synth.writer import GENERATOR_VERSION
 
+    assert DRIFT_BAR == 0.8
     training = torch.load(DEFAULT_WEIGHTS, weights_only=True).get("training", {})
     detector = DefaultDetector(score_threshold=0.05)
     failures = []
-    for size in ((621, 188), (1242, 375)):
-        images, truths = load_scenes(generate_scenes(tmp_path / f"{size}", 8, 4242, size))
-        detections = [detector.detect([image])[0] for image in images]
-        ap = coco_ap50(detections, truths, min_height=25.0)["AP"]
-        if not ap >= 0.8:
+    for size in DRIFT_SIZES:
+        ap, _ = drift_ap(detector, tmp_path / f"{size}", size)
+        if not ap >= DRIFT_BAR:
             failures.append(f"AP@0.5 (>= 25 px) {ap:.3f} at {size[0]}x{size[1]}")
     if failures and "generator_version" not in training:
         # The asset of before issue 12 (one size, generator version 2) records neither its generator nor its

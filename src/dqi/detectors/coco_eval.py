@@ -109,3 +109,28 @@ def coco_ap50(detections: list[Boxes], truths: list[GroundTruth], *, class_aware
     if not class_aware:
         return {"AP": per_class.get(AGNOSTIC, float("nan"))}
     return {"mAP": float(np.mean(list(per_class.values()))) if per_class else float("nan"), **per_class}
+
+
+# The drift test of the default detector (tests/detectors/test_default_detector.py) and its benchmark
+# (benchmarks/detector_drift.py): AP@0.5 on objects >= 25 px of the first DRIFT_SCENES scenes of DRIFT_SEED
+# at each of DRIFT_SIZES must reach DRIFT_BAR.
+DRIFT_SEED = 4242
+DRIFT_SCENES = 8
+DRIFT_SIZES = ((621, 188), (1242, 375))
+DRIFT_BAR = 0.8
+
+
+def drift_ap(detector, folder, size: tuple[int, int], n: int = DRIFT_SCENES) -> tuple[float, float]:
+    """Class-agnostic AP@0.5 on objects >= 25 px of `detector` on scenes of seed DRIFT_SEED at `size`.
+
+    The `n` (>= DRIFT_SCENES) scenes are rendered into `folder` (kept there for a rerun); each image is
+    detected alone. Returns (AP on the first DRIFT_SCENES, the drift test's number; AP on all `n`).
+    """
+    from dqi.detectors.scenes import generate_scenes, load_scenes
+
+    if n < DRIFT_SCENES:
+        raise ValueError(f"n must be >= {DRIFT_SCENES}, got {n}")
+    images, truths = load_scenes(generate_scenes(folder, n, DRIFT_SEED, size))
+    detections = [detector.detect([image])[0] for image in images]
+    first = coco_ap50(detections[:DRIFT_SCENES], truths[:DRIFT_SCENES], min_height=25.0)["AP"]
+    return first, coco_ap50(detections, truths, min_height=25.0)["AP"]
