@@ -13,7 +13,9 @@ own journals resume inside a stage):
 2. augment: half of the training frames through `dqi augment` (fog, darken, noise, brighten); the test
    frames three ways: clean, every frame degraded the same way, every frame degraded with artifacts no
    model saw (speed, rain, jpeg, low_light); the three test sets are the same scenes;
-3. detect and label each of the four datasets (`dqi detect --preset yolov4`, `dqi label`);
+3. detect each of the four datasets once, keeping boxes down to score 0.05 (`dqi detect --preset yolov4
+   --score-threshold 0.05`: the preset's NMS), keep the preset's boxes (score >= 0.4) and label those
+   (`dqi label`);
 4. train every predictor of `PREDICTORS` on the same training frames (80 % train / 20 % validation,
    split seed 0; the validation frames choose the best epoch);
 5. predict every test set with every predictor (`dqi eval --split all --predictions`);
@@ -41,6 +43,7 @@ TRAIN_ARTIFACTS = ("fog", "darken", "noise", "brighten")
 UNSEEN_ARTIFACTS = ("speed", "rain", "jpeg", "low_light")
 FAILING, ALSO_FAILING = "f1<0.5", "recall<0.5"
 DETECTOR_PRESET = "yolov4"
+RAW_SCORE = 0.05  # the detector's output is kept down to this score (OUT/data/SET.raw.detections.json)
 TEST_SETS = ("clean", "degraded", "unseen")
 TEST_SEED_OFFSET = 1000  # the test world's seed: S + 1000, a world no model trains on
 
@@ -133,7 +136,7 @@ class Settings:
         digest = detector_digest(self.detector)
         return {key: getattr(self, key) for key in ("train_frames", "test_frames", "size", "seed", "levels")} | {
             "detector": "default" if digest else self.detector, "detector_sha256": digest, "failing": FAILING,
-            "preset": DETECTOR_PRESET}
+            "preset": DETECTOR_PRESET, "raw_score": RAW_SCORE}
 
 
 def detector_digest(spec: str) -> str:
@@ -201,13 +204,21 @@ def build_data(settings: Settings, stages: Stages) -> None:
                    lambda d=sets[name]: (d / "augment.json").is_file(),
                    lambda s=source, d=sets[name], a=augmented: augment_dataset(f"kitti:{s}", d, a, progress=False))
     for name, folder in sets.items():
-        detections, labels = detection_path(out, name), label_path(out, name)
-        stages.run(f"detect {name}", detections.is_file, lambda f=folder, d=detections: _detect(settings, f, d))
+        raw, detections, labels = raw_detection_path(out, name), detection_path(out, name), label_path(out, name)
+        stages.run(f"detect {name} (score > {RAW_SCORE})", raw.is_file,
+                   lambda f=folder, r=raw: _detect(settings, f, r))
+        stages.run(f"threshold {name} at the {DETECTOR_PRESET} preset", detections.is_file,
+                   lambda f=folder, r=raw, d=detections: _threshold(f, r, d))
         stages.run(f"label {name}", labels.is_file, lambda f=folder, d=detections, p=labels: _label(settings, f, d, p))
 
 
 def detection_path(out: Path, name: str) -> Path:
     return out / "data" / f"{name}.detections.json"
+
+
+def raw_detection_path(out: Path, name: str) -> Path:
+    """The detector's output down to `RAW_SCORE`, at the preset's NMS: what an online predictor may read."""
+    return out / "data" / f"{name}.raw.detections.json"
 
 
 def label_path(out: Path, name: str) -> Path:
@@ -218,9 +229,36 @@ def _detect(settings: Settings, folder: Path, detections: Path) -> None:
     from dqi.detectors.command import detect_dataset
 
     result = detect_dataset(f"kitti:{folder}", detections, detector=settings.detector, batch_size=8,
-                            preset=DETECTOR_PRESET, device=settings.device)
+                            preset=DETECTOR_PRESET, score_threshold=RAW_SCORE, device=settings.device)
     if result.failed:
         raise SystemExit(f"[self-assessment] {result.failed} frames of {folder} could not be read")
+
+
+def at_preset(raw: dict, score: float) -> dict:
+    """The preset's detections from the raw ones: the boxes scoring at least `score`.
+
+    The same boxes as detecting at the preset's threshold: NMS (class-wise, then across classes) only lets
+    a box suppress lower-scored ones, so dropping the boxes under `score` first or after gives the same
+    survivors (`tests/test_self_assessment.py` checks it on the default detector); the detector keeps its
+    100 best boxes a frame either way.
+    """
+    from dqi.types import Boxes
+
+    kept = {}
+    for frame_id, boxes in raw.items():
+        keep = boxes.scores >= score
+        kept[frame_id] = Boxes(boxes.xyxy[keep], boxes.scores[keep],
+                               tuple(label for label, k in zip(boxes.labels, keep, strict=True) if k))
+    return kept
+
+
+def _threshold(folder: Path, raw: Path, detections: Path) -> None:
+    from dqi.datasets import open_dataset, read_detections, write_coco_results
+    from dqi.detectors import get_preset
+
+    dataset = open_dataset(f"kitti:{folder}")
+    write_coco_results(detections, at_preset(read_detections(raw, dataset), get_preset(DETECTOR_PRESET).score_threshold),
+                       dataset)
 
 
 def _label(settings: Settings, folder: Path, detections: Path, labels: Path) -> None:

@@ -160,3 +160,32 @@ def test_the_world_names_the_default_detector_by_its_weights(bench, tmp_path):
     check_manifest(tmp_path / "self_assessment.json", a)
     with pytest.raises(ConfigError, match="detector_sha256"):
         check_manifest(tmp_path / "self_assessment.json", b)
+
+
+def test_the_preset_boxes_cut_from_the_raw_output_are_those_detected_at_the_preset(bench, tmp_path):
+    """The benchmark detects once down to RAW_SCORE and keeps score >= 0.4 for the labels: on the default
+    detector that must give the boxes that detecting at the yolov4 preset gives (NMS commutes with the cut)."""
+    from dqi.datasets import open_dataset, read_detections
+    from dqi.detectors.command import detect_dataset
+    from dqi.synth import generate
+
+    world = tmp_path / "world"
+    generate(world, 6, 7, size=(621, 188), workers=1, progress=False)
+    spec = f"kitti:{world}"
+    detect_dataset(spec, tmp_path / "preset.json", preset="yolov4", batch_size=3, device="cpu")
+    bench._detect(bench.Settings(out=str(tmp_path)), world, tmp_path / "raw.json")
+    bench._threshold(world, tmp_path / "raw.json", tmp_path / "cut.json")
+    dataset = open_dataset(spec)
+    direct, raw, cut = (read_detections(tmp_path / f"{n}.json", dataset) for n in ("preset", "raw", "cut"))
+    assert sum(map(len, direct.values())) > 10
+    assert sum(map(len, raw.values())) > sum(map(len, direct.values()))  # the raw file keeps the low scores
+    for frame in dataset.frames:
+        a, b = direct.get(frame.frame_id), cut.get(frame.frame_id)
+        if a is None or b is None:
+            assert len(a or b or ()) == 0, frame.frame_id
+            continue
+        order_a, order_b = np.argsort(-a.scores, kind="stable"), np.argsort(-b.scores, kind="stable")
+        np.testing.assert_allclose(a.scores[order_a], b.scores[order_b], atol=1e-6)
+        np.testing.assert_allclose(a.xyxy[order_a], b.xyxy[order_b], atol=1e-3)
+        assert [a.labels[i] for i in order_a] == [b.labels[i] for i in order_b]
+        assert b.scores.min(initial=1.0) >= 0.4
