@@ -58,6 +58,8 @@ class Predictor:
         train: TrainConfig fields beside the shared recipe (model, preset, ...).
         neural: gets the recipe (epochs, batch, learning rate, image size); closed-form models do not.
         detections: trained and evaluated with the detector's output on the frames.
+        raw: that output down to score `RAW_SCORE` (OUT/data/SET.raw.detections.json) instead of the preset's
+            boxes: the uncertain boxes the preset drops, which a vehicle's detector computes anyway.
         oracle: no model: the test frames' own `target` label (it needs ground truth).
     """
 
@@ -66,6 +68,7 @@ class Predictor:
     train: dict = field(default_factory=dict)
     neural: bool = True
     detections: bool = False
+    raw: bool = False
     oracle: bool = False
 
 
@@ -85,6 +88,12 @@ PREDICTORS = (
     Predictor("online_dqi", "dqi", {"model": "online-dqi"}, neural=False, detections=True),
     Predictor("online_dqi_f1", "f1", {"model": "online-dqi"}, neural=False, detections=True),
     Predictor("confidence", "f1", {"model": "confidence"}, neural=False, detections=True),
+    Predictor("confidence_raw", "f1", {"model": "confidence"}, neural=False, detections=True, raw=True),
+    Predictor("detection_summary_f1", "f1", {"model": "detection-summary"}, neural=False, detections=True),
+    Predictor("detection_summary_raw_f1", "f1", {"model": "detection-summary"}, neural=False, detections=True,
+              raw=True),
+    Predictor("image_detections_raw_f1", "f1", {"model": "hybrid", "preset": "small", "inputs": "image+detections"},
+              detections=True, raw=True),
     Predictor("iqa_f1", "f1", {"model": "tres"}),  # the best IQA baseline of Table 2 (--iqa)
     Predictor("oracle_dqi", "dqi", neural=False, oracle=True),
 )
@@ -221,6 +230,11 @@ def raw_detection_path(out: Path, name: str) -> Path:
     return out / "data" / f"{name}.raw.detections.json"
 
 
+def predictor_detections(out: Path, predictor: Predictor, name: str) -> Path:
+    """The detections file a predictor reads on a dataset: the raw output or the preset's boxes."""
+    return raw_detection_path(out, name) if predictor.raw else detection_path(out, name)
+
+
 def label_path(out: Path, name: str) -> Path:
     return out / "data" / f"{name}.labels.parquet"
 
@@ -257,8 +271,8 @@ def _threshold(folder: Path, raw: Path, detections: Path) -> None:
     from dqi.detectors import get_preset
 
     dataset = open_dataset(f"kitti:{folder}")
-    write_coco_results(detections, at_preset(read_detections(raw, dataset), get_preset(DETECTOR_PRESET).score_threshold),
-                       dataset)
+    kept = at_preset(read_detections(raw, dataset), get_preset(DETECTOR_PRESET).score_threshold)
+    write_coco_results(detections, kept, dataset)
 
 
 def _label(settings: Settings, folder: Path, detections: Path, labels: Path) -> None:
@@ -304,7 +318,8 @@ def train_config(settings: Settings, predictor: Predictor):
         if settings.recipe is not None:
             values["recipe"] = settings.recipe
     if predictor.detections:
-        values.update(detections=str(detection_path(out, "train")), dataset=f"kitti:{datasets(out)['train']}")
+        values.update(detections=str(predictor_detections(out, predictor, "train")),
+                      dataset=f"kitti:{datasets(out)['train']}")
     return TrainConfig.from_dict(values)
 
 
@@ -359,7 +374,7 @@ def _predict(settings: Settings, predictor: Predictor, test_set: str) -> None:
     from dqi.training.evaluate import write_eval
 
     write_eval(out / "runs" / predictor.name, labels, done, split="all", predictions=predictions, batch_size=16,
-               workers=0, device=settings.device, detections=str(detection_path(out, test_set)),
+               workers=0, device=settings.device, detections=str(predictor_detections(out, predictor, test_set)),
                dataset=f"kitti:{datasets(out)[test_set]}")
 
 

@@ -189,3 +189,15 @@ def test_the_preset_boxes_cut_from_the_raw_output_are_those_detected_at_the_pres
         np.testing.assert_allclose(a.xyxy[order_a], b.xyxy[order_b], atol=1e-3)
         assert [a.labels[i] for i in order_a] == [b.labels[i] for i in order_b]
         assert b.scores.min(initial=1.0) >= 0.4
+
+
+def test_raw_predictors_read_the_raw_output_and_the_others_the_preset_boxes(bench, tmp_path):
+    settings = bench.Settings(out=str(tmp_path))
+    table = {p.name: p for p in bench.PREDICTORS}
+    data = tmp_path / "data"
+    assert bench.train_config(settings, table["detection_summary_raw_f1"]).detections == \
+        str(data / "train.raw.detections.json")
+    assert bench.train_config(settings, table["detection_summary_f1"]).detections == str(data / "train.detections.json")
+    assert bench.predictor_detections(tmp_path, table["image_detections_raw_f1"], "unseen") == \
+        data / "unseen.raw.detections.json"
+    assert bench.predictor_detections(tmp_path, table["confidence"], "unseen") == data / "unseen.detections.json"

@@ -152,3 +152,44 @@ def test_monitor_runs_the_detector_for_a_model_of_detection_features(world, tmp_
     assert frames_seen[0]["raw"] == pytest.approx(float(Predictor(run).predict([image], detections=boxes)[0]),
                                                   rel=1e-5)
     assert "detector" in summary["latency_ms"]
+
+
+def test_detection_summary_is_the_least_squares_plane_of_its_features(tmp_path):
+    """`--model detection-summary`: the mean score and every DETECTION_SUMMARY feature of each frame's boxes,
+    fitted by least squares on the train frames; the exported graph computes the same predictions."""
+    from dqi.inference.features import DETECTION_SUMMARY, detection_summary
+    from dqi.inference.linear import least_squares
+
+    root, results, _ = write_dataset(tmp_path / "kitti", n=60, size=(96, 64))  # 36 train frames: 23 parameters
+    world = {"root": root, "results": results, "labels": tmp_path / "labels.parquet"}
+    label_dataset(f"kitti:{root}", results, world["labels"], workers=1, progress=False)
+    run = tmp_path / "summary-f1"
+    assert main(["train", "--model", "detection-summary", "--target", "f1", "--labels", str(world["labels"]),
+                 "--detections", str(world["results"]), "--out", str(run)]) == 0
+    model = json.loads((run / "linear.json").read_text())
+    assert model["features"] == ["mean_score", *DETECTION_SUMMARY]
+    table = pd.read_parquet(world["labels"]).set_index("frame_id")
+    dataset = open_dataset(f"kitti:{world['root']}")
+    detections = read_detections(world["results"], dataset)
+    train, _, test = split_frames(table.index, val_fraction=0.2, test_fraction=0.2, seed=0)
+
+    def rows(ids):
+        out = []
+        for frame_id in ids:
+            boxes = detections[frame_id]
+            summary = detection_summary(boxes, 64)
+            out.append([float(np.mean(boxes.scores)) if len(boxes) else 0.0, *(summary[n] for n in DETECTION_SUMMARY)])
+        return np.asarray(out)
+
+    coef, intercept = least_squares(rows(train), table.loc[list(train), "f1"].to_numpy())
+    fitted = rows(train) @ np.asarray(model["coef"]) + model["intercept"]
+    np.testing.assert_allclose(fitted, rows(train) @ np.asarray(coef) + intercept, atol=1e-9)
+    onnx = tmp_path / "summary.onnx"
+    assert main(["export", "--run", str(run), "--out", str(onnx)]) == 0
+    import cv2
+
+    frames = [frame for frame in dataset.frames if frame.frame_id in set(test)][:3]
+    predicted = Predictor(onnx).predict([cv2.imread(f.image_path) for f in frames],
+                                        detections=[detections[f.frame_id] for f in frames])
+    expected = rows([f.frame_id for f in frames]) @ np.asarray(coef) + intercept
+    assert predicted == pytest.approx(expected, rel=1e-4, abs=1e-4)

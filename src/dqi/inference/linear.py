@@ -4,12 +4,16 @@
     model.predict(features)                              # (N,)
     onnx_bytes = to_onnx(model)                          # input "features" (B, F) -> output "dqi" (B,)
 
-Three models (`CLOSED_FORM`), none with torch at training or run time:
+Four models (`CLOSED_FORM`), none with torch at training or run time:
 
 - `saliency`: the target as a line of the exact saliency term S (eq. 1), computed from the image;
 - `online-dqi`: a plane of S and the object term O_all over every detection (mode "all"), the DQI
   of eq. 1 computed online with the detector's output in place of the ground truth;
-- `confidence`: a line of the mean detection score, the detector's own opinion of the frame.
+- `confidence`: a line of the mean detection score, the detector's own opinion of the frame;
+- `detection-summary`: a plane of the mean score and every feature of the detection summary
+  (`dqi.inference.features.DETECTION_SUMMARY`: counts above score thresholds, score histogram,
+  box-height histogram, counts per class). Fed the detector's output down to a low score (`dqi detect
+  --score-threshold 0.05`), it sees the uncertain boxes a thresholded output drops.
 
 The run folder of such a model holds `linear.json` (`LinearPredictor.to_dict`); `dqi export` writes an
 ONNX graph whose metadata name the features (`dqi.features`), so `dqi.inference.runtime.Predictor`
@@ -27,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi.errors import ConfigError, DataError
-from dqi.inference.features import FEATURES, check_names
+from dqi.inference.features import DETECTION_SUMMARY, FEATURES, check_names
 
 __all__ = ["CLOSED_FORM", "LINEAR_FILE", "LinearPredictor", "fit", "least_squares", "to_onnx", "load_linear"]
 
@@ -35,6 +39,7 @@ CLOSED_FORM: dict[str, tuple[str, ...]] = {
     "saliency": ("saliency_term",),
     "online-dqi": ("saliency_term", "object_term_all"),
     "confidence": ("mean_score",),
+    "detection-summary": ("mean_score", *DETECTION_SUMMARY),
 }
 LINEAR_FILE = "linear.json"
 

@@ -8,10 +8,10 @@ The ONNX file's metadata (written by `dqi export`) gives the preprocessing setti
 prepared exactly as in training. A run directory or .pt checkpoint is accepted too; then (and only
 then) torch is imported.
 
-Closed-form models (`dqi.inference.linear`: `saliency`, `online-dqi`, `confidence`) name the online
-features they are a function of (metadata `dqi.features`, or `linear.json` in their run folder); the
-predictor computes those itself (`dqi.inference.features`), from the frames and, where a feature needs
-it, the detector's boxes: `predictor.predict(frames, detections=[boxes, ...])`.
+Closed-form models (`dqi.inference.linear`: `saliency`, `online-dqi`, `confidence`,
+`detection-summary`) name the online features they are a function of (metadata `dqi.features`, or
+`linear.json` in their run folder); the predictor computes those itself (`dqi.inference.features`), from
+the frames and, where a feature needs it, the detector's boxes: `predictor.predict(frames, detections=[boxes, ...])`.
 
 The hybrid (`dqi.models.hybrid`) is a network beside the exact saliency term S: its export's metadata
 name the head features its graph takes as "features" (`dqi.head_features`, e.g. the detection summary)

@@ -1,4 +1,4 @@
-"""`dqi train --model saliency|online-dqi|confidence`: closed-form predictors, fitted by least squares.
+"""`dqi train --model saliency|online-dqi|confidence|detection-summary`: closed-form predictors (least squares).
 
 No network and no torch: the model is a line (or plane) of features a vehicle computes online
 (`dqi.inference.features`), fitted on the train frames of the same three-way split as every other

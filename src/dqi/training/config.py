@@ -75,8 +75,9 @@ class TrainConfig:
         target: the label column to learn (`dqi`; or any numeric column: `object_term`, `f1`, `recall`,
             `precision`, `ap50`, ...); it travels in the checkpoint, the ONNX metadata and predict's CSV.
         detections, dataset: the detector's output on the labelled frames (a `dqi detect` file) and the
-            dataset spec it is keyed by: the closed-form models `online-dqi` and `confidence` need them
-            (`dqi.training.closed_form`), and the hybrid with `inputs: image+detections`.
+            dataset spec it is keyed by: the closed-form models `online-dqi`, `confidence` and
+            `detection-summary` need them (`dqi.training.closed_form`), and the hybrid with
+            `inputs: image+detections`.
         base, saliency, inputs: the hybrid model (`dqi.models.hybrid`): its network ("spanet" or "vit"), how it
             uses the exact saliency term ("residual": the network learns the rest of the saliency line;
             "input": S goes into the fusion head) and its inputs ("image", or "image+detections": the

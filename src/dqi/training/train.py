@@ -50,9 +50,9 @@ __all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "targe
 def train(config: TrainConfig) -> Path:
     """Train one run (see `TrainConfig`); returns the run folder. Works alone and under torchrun.
 
-    A closed-form model (`dqi.training.closed_form`: saliency, online-dqi, confidence) is fitted instead; the
-    hybrid (`dqi.models.hybrid`) is trained like any network, its saliency line fitted first
-    (`dqi.training.hybrid`).
+    A closed-form model (`dqi.training.closed_form`: saliency, online-dqi, confidence,
+    detection-summary) is fitted instead; the hybrid (`dqi.models.hybrid`) is trained like any network,
+    its saliency line fitted first (`dqi.training.hybrid`).
     """
     from dqi.inference.linear import CLOSED_FORM
 
@@ -80,7 +80,7 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
     add_labels(parser)
     add("--model", metavar="NAME", help="architecture: spanet, vit, hyperiqa, dbcnn or tres; hybrid (the exact "
                                         "saliency line plus a network, --base); or a closed-form model (no "
-                                        "network): saliency, online-dqi, confidence")
+                                        "network): saliency, online-dqi, confidence, detection-summary")
     add("--base", metavar="NAME", choices=["spanet", "vit"], help="hybrid: the network beside the saliency line")
     add("--saliency", metavar="WAY", choices=["residual", "input"],
         help="hybrid: the network learns the residual of the saliency line, or takes S in its fusion head")
@@ -89,7 +89,8 @@ def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding
     add("--target", metavar="COLUMN",
         help="label column to learn: dqi, or object_term, f1, recall, precision, ap50, ...")
     add("--detections", metavar="PATH", help="the detector's output on the labelled frames (`dqi detect`): needed by "
-                                             "online-dqi, confidence and --inputs image+detections")
+                                             "online-dqi, confidence, detection-summary and --inputs "
+                                             "image+detections")
     add("--dataset", metavar="SPEC", help="the dataset the --detections file is keyed by (a COCO results file)")
     add("--preset", metavar="NAME",
         help="paper, official, small or paper+ for spanet/vit (none: paper); baselines have none")
