@@ -15,7 +15,10 @@ flag itself, from growing sets of per-frame features:
   deviation of the gray frame, log variance of its Laplacian, the 5th percentile of its dark channel, the
   mean saturation): what a frame's look says of fog, darkness, noise and blur;
 - `detections+true_count`: `detections` plus the frame's true object count from the ground truth: an
-  upper bound for a predictor that counted the objects of a scene perfectly. It needs ground truth.
+  upper bound for a predictor that counted the objects of a scene perfectly. It needs ground truth;
+- `raw_*`: the same three sets with the detection features computed on the detector's output down to
+  score 0.05 (RUN/data/SET.raw.detections.json, which the benchmark writes): the uncertain boxes the
+  preset's threshold 0.4 drops, which may say where objects were missed. Only when the run has the files.
 
 Each row is scored on the benchmark's three test sets with `dqi.monitor.flagging.assess` (AUROC with its
 95 % bootstrap interval, as results.csv). Features are cached in RUN/ceiling/features_SET.parquet; the
@@ -48,30 +51,42 @@ def image_stats(image: np.ndarray) -> dict[str, float]:
             "saturation_mean": float(cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[..., 1].mean())}
 
 
+def summary(found, height: int) -> dict[str, float]:
+    """`DETECTION_SUMMARY` of one frame's boxes, with the mean and the sum of their scores."""
+    from dqi.inference.features import detection_summary
+
+    scores = np.asarray(found.scores, np.float64)
+    return {**detection_summary(found, height), "mean_score": float(scores.mean()) if len(scores) else 0.0,
+            "sum_score": float(scores.sum())}
+
+
 def features(run: Path, name: str) -> pd.DataFrame:
     """One row per labelled frame of a set: frame_id, f1, n_gt, saliency_term and every feature; cached."""
     from dqi._util.files import atomic_path
     from dqi._util.images import read_bgr
     from dqi.datasets import open_dataset, read_detections
-    from dqi.inference.features import detection_summary
     from dqi.quality.labels import read_labels
     from dqi.types import Boxes
 
     cache = run / "ceiling" / f"features_{name}.parquet"
+    raw_file = run / "data" / f"{name}.raw.detections.json"
     if cache.is_file():
-        return pd.read_parquet(cache)
+        table = pd.read_parquet(cache)
+        if "raw_mean_score" in table.columns or not raw_file.is_file():
+            return table  # else a cache of before the raw files: built again with them
     labels = read_labels(run / "data" / f"{name}.labels.parquet",
                          required=("frame_id", "image_path", "f1", "n_gt", "saliency_term"))
     dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
     boxes = read_detections(run / "data" / f"{name}.detections.json", dataset)
+    raw = read_detections(raw_file, dataset) if raw_file.is_file() else None
     empty = Boxes.empty()
     rows = []
     for frame_id, path in zip(labels["frame_id"], labels["image_path"], strict=True):
         image = read_bgr(path)
-        found = boxes.get(frame_id, empty)
-        scores = np.asarray(found.scores, np.float64)
-        rows.append({**detection_summary(found, image.shape[0]), "mean_score": float(scores.mean()) if len(scores)
-                     else 0.0, "sum_score": float(scores.sum()), **image_stats(image)})
+        row = {**summary(boxes.get(frame_id, empty), image.shape[0]), **image_stats(image)}
+        if raw is not None:
+            row |= {f"raw_{key}": value for key, value in summary(raw.get(frame_id, empty), image.shape[0]).items()}
+        rows.append(row)
     table = pd.concat([labels[["frame_id", "f1", "n_gt", "saliency_term"]].reset_index(drop=True),
                        pd.DataFrame(rows)], axis=1)
     with atomic_path(cache) as temp:
@@ -87,9 +102,15 @@ def feature_sets(columns) -> dict[str, list[str]]:
     missing = sorted(set(detections) - set(columns))
     if missing:
         raise SystemExit(f"[ceiling] features missing from the cache: {missing}; delete RUN/ceiling to rebuild it")
-    return {"mean_score": ["mean_score"], "detections": detections,
+    sets = {"mean_score": ["mean_score"], "detections": detections,
             "detections+image": [*detections, "saliency_term", *IMAGE_STATS],
             "detections+true_count": [*detections, "n_gt"]}
+    raw = [f"raw_{name}" for name in detections]
+    if set(raw) <= set(columns):
+        sets |= {"raw_mean_score": ["raw_mean_score"], "raw_detections": raw,
+                 "raw_detections+image": [*raw, "saliency_term", *IMAGE_STATS],
+                 "raw_detections+true_count": [*raw, "n_gt"]}
+    return sets
 
 
 def classifiers(seed: int) -> dict:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dqi.datasets import open_dataset
+from dqi.datasets import open_dataset, read_detections
 from dqi.datasets.detections import write_coco_results
 from dqi.quality.labeling import label_dataset
 from dqi.synth import generate
@@ -24,11 +24,12 @@ def ceiling():
     sys.modules.pop("flag_ceiling", None)
 
 
-def _folder(root: Path) -> Path:
+def _folder(root: Path, raw: bool = False) -> Path:
     """A run folder as the benchmark leaves it: four datasets of the same 16 scenes, detected and labelled.
 
     The detector is a rule the test controls: every object found at score 0.9 on even frames; on odd
     frames one object at score 0.45 and the rest missed, so odd frames with several objects fail (F1 < 0.5).
+    With `raw`, the raw output (SET.raw.detections.json) also holds each missed object at score 0.3.
     """
     world = root / "world"
     generate(world / "train", 16, 3, size=(310, 94), workers=1, progress=False)
@@ -46,6 +47,13 @@ def _folder(root: Path) -> Path:
         detections = root / "data" / f"{name}.detections.json"
         detections.parent.mkdir(parents=True, exist_ok=True)
         write_coco_results(detections, found, dataset)
+        if raw:
+            everything = {}
+            for frame in dataset:
+                truth, kept = dataset.ground_truth(frame), found[frame.frame_id]
+                scores = np.concatenate([kept.scores, np.full(len(truth) - len(kept), 0.3, np.float32)])
+                everything[frame.frame_id] = Boxes(truth.xyxy, scores, truth.labels)
+            write_coco_results(root / "data" / f"{name}.raw.detections.json", everything, dataset)
         label_dataset(f"kitti:{world / folder}", detections, root / "data" / f"{name}.labels.parquet", workers=1,
                       progress=False)
     return root
@@ -76,3 +84,19 @@ def test_ceiling_fits_on_train_frames_and_scores_every_test_set(ceiling, tmp_pat
 def test_a_folder_without_the_benchmarks_data_is_refused(ceiling, tmp_path):
     with pytest.raises(SystemExit, match="train.labels.parquet is missing: run benchmarks/self_assessment.py"):
         ceiling.main(["--run", str(tmp_path)])
+
+
+def test_the_raw_output_adds_its_feature_sets(ceiling, tmp_path):
+    run = _folder(tmp_path / "run", raw=True)
+    train = ceiling.features(run, "train")
+    dataset = open_dataset(f"kitti:{run / 'world' / 'train'}")
+    raw = read_detections(run / "data" / "train.raw.detections.json", dataset)
+    low = [int(((raw[f].scores >= 0.2) & (raw[f].scores < 0.4)).sum()) if f in raw else 0 for f in train["frame_id"]]
+    # the 0.2-0.4 bin of the raw output counts the boxes the preset's 0.4 dropped: here the missed objects
+    assert train["raw_score_hist_1"].tolist() == pytest.approx(low) and sum(low) > 20
+    assert train["score_hist_1"].sum() == 0
+    result = ceiling.study(run, resamples=50, seed=0)
+    assert len(result) == 8 * 2 * 3
+    assert {"raw_mean_score", "raw_detections", "raw_detections+image", "raw_detections+true_count"} <= \
+        set(result["features"])
+    assert result.loc[result["features"] == "raw_detections+true_count", "needs_ground_truth"].all()
