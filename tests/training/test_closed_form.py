@@ -193,3 +193,44 @@ def test_detection_summary_is_the_least_squares_plane_of_its_features(tmp_path):
                                         detections=[detections[f.frame_id] for f in frames])
     expected = rows([f.frame_id for f in frames]) @ np.asarray(coef) + intercept
     assert predicted == pytest.approx(expected, rel=1e-4, abs=1e-4)
+
+
+def test_predict_and_monitor_run_the_detector_at_the_thresholds_given(tmp_path, capsys):
+    """A model of the raw output needs the detector run at the cut it was trained on: --detector-score sets it."""
+    import cv2
+
+    from dqi.detectors import create_detector
+    from dqi.inference.linear import LINEAR_FILE, LinearPredictor
+    from dqi.synth import generate
+
+    run = tmp_path / "count"
+    run.mkdir()
+    model = LinearPredictor("detection-summary", ("n_detections",), (1.0,), 0.0, target="f1")
+    (run / LINEAR_FILE).write_text(json.dumps(model.to_dict()))
+    onnx = tmp_path / "count.onnx"
+    assert main(["export", "--run", str(run), "--out", str(onnx)]) == 0
+    generate(tmp_path / "world", 2, 5, size=(621, 188), workers=1, progress=False)
+    images = tmp_path / "world" / "image_2"
+    counts = {}
+    for score in (None, 0.05):
+        out = tmp_path / f"preds_{score}.csv"
+        extra = [] if score is None else ["--detector-score", str(score)]
+        assert main(["predict", "--run", str(onnx), str(images), "--out", str(out), "--detector", "default",
+                     *extra]) == 0
+        counts[score] = pd.read_csv(out)["f1"].to_numpy()
+    frame = cv2.imread(str(sorted(images.iterdir())[0]))
+    assert counts[None][0] == len(create_detector("default").detect([frame])[0])
+    assert counts[0.05][0] == len(create_detector("default", score_threshold=0.05).detect([frame])[0])
+    assert (counts[0.05] > counts[None]).all()
+    records = tmp_path / "records.jsonl"
+    assert main(["monitor", "--run", str(run), str(images), "--out", str(records), "--detector", "default",
+                 "--detector-preset", "yolov4", "--detector-score", "0.05"]) == 0
+    seen = [json.loads(line) for line in records.read_text().splitlines()]
+    assert [r["raw"] for r in seen if r.get("type") == "frame"] == pytest.approx(counts[0.05].tolist())
+    capsys.readouterr()
+    assert main(["predict", "--run", str(onnx), str(images), "--out", str(tmp_path / "x.csv"), "--detections",
+                 str(tmp_path / "none.json"), "--detector-score", "0.05"]) == 2
+    assert "--detector-score" in capsys.readouterr().err
+    assert main(["predict", "--run", str(onnx), str(images), "--out", str(tmp_path / "x.csv"), "--detector", "default",
+                 "--detector-score", "1.5"]) == 2
+    assert "[0, 1]" in capsys.readouterr().err

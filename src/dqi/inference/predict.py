@@ -325,11 +325,35 @@ def detection_input(predictor, detector: str | None, detections: str | None) -> 
     return detector, None
 
 
+def add_detector_thresholds(parser: argparse.ArgumentParser) -> None:
+    """`--detector-preset` and `--detector-score`: the thresholds of the detector `--detector` runs, which should be
+    those of the detections the model was trained on (`dqi predict` and `dqi monitor`)."""
+    parser.add_argument("--detector-preset", metavar="NAME",
+                        help="thresholds of the --detector: yolov4 (score >= 0.4, NMS 0.5) or dino; none: its own")
+    parser.add_argument("--detector-score", type=float, metavar="X",
+                        help="the --detector's score threshold, over the preset's (0.05 keeps the uncertain boxes "
+                             "a model of the raw output, e.g. detection-summary on `dqi detect --score-threshold "
+                             "0.05`, was trained on)")
+
+
+def detector_thresholds(args: argparse.Namespace, detector: str | None) -> dict:
+    """{"preset", "score_threshold"} of `add_detector_thresholds`' flags; ConfigError when they are given and no
+    detector runs (a model without detection features, or --detections)."""
+    given = {"preset": args.detector_preset, "score_threshold": args.detector_score}
+    if detector is None and any(value is not None for value in given.values()):
+        raise ConfigError("--detector-preset and --detector-score set the thresholds of --detector, and no detector "
+                          "runs here")
+    if given["score_threshold"] is not None and not 0.0 <= given["score_threshold"] <= 1.0:
+        raise ConfigError(f"--detector-score must be in [0, 1], got {given['score_threshold']}")
+    return given
+
+
 def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
                    progress: bool = True, backend: str = "local", workers: int | None = None,
                    block_size: int = 8, ray_address: str | None = None,
                    restart: bool = False, detector: str | None = None,
-                   detections: str | None = None) -> tuple[int, list[FrameItem]]:
+                   detections: str | None = None, detector_preset: str | None = None,
+                   detector_score: float | None = None) -> tuple[int, list[FrameItem]]:
     """Score every frame of `input_spec` into the CSV `out`, resuming from `<out>.journal.jsonl`.
 
     Args:
@@ -342,7 +366,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         restart: delete the journal of an earlier run first.
         detector: a detector spec run on every frame, for a model whose features need its boxes
             (closed-form `online-dqi`, `confidence`, a hybrid with detections); the CSV's score column is
-            named by the model's target.
+            named by the model's target. `detector_preset` and `detector_score` set its thresholds (None: the
+            detector's own), which should be those of the detections the model was trained on.
         detections: instead of `detector`, its output on the input's images (`dqi detect`: a KITTI result
             folder or a results JSON keyed by frame id), each image's boxes found by its file name's stem.
 
@@ -362,7 +387,8 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
     if detector is not None:
         from dqi.detectors import DetectorRecipe, resolve_device
 
-        detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"))
+        detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"), preset=detector_preset,
+                                         score_threshold=detector_score)
         per_process(detector_recipe)  # a bad spec fails here, before any work
     sources = _expand(input_spec)
     if boxes is not None and any(kind == "video" for kind, _ in sources):
@@ -450,6 +476,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detections", metavar="PATH",
                         help="instead of --detector: its output on the input's images (`dqi detect`), an image's "
                              "boxes found by its file name's stem")
+    add_detector_thresholds(parser)
     add_restart(parser)
     deprecated(parser, "--batch", "--batch-size")
 
@@ -460,11 +487,15 @@ def run(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
     out = check_output(args.out, "file")
     predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
+    runs_detector = args.detections is None and args.detector is not None and getattr(predictor, "needs_detections",
+                                                                                       False)
+    thresholds = detector_thresholds(args, args.detector if runs_detector else None)
     had_journal = journal_path(out).exists()
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
                                      ray_address=args.ray_address, restart=args.restart, detector=args.detector,
-                                     detections=args.detections)
+                                     detections=args.detections, detector_preset=thresholds["preset"],
+                                     detector_score=thresholds["score_threshold"])
     if written == 0:  # nothing was computed: no header-only CSV, no journal of failures only, to look done
         out.unlink(missing_ok=True)
         if not had_journal or args.restart:

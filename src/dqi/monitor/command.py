@@ -140,6 +140,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detections", metavar="PATH",
                         help="instead of --detector, for a folder SOURCE: its output on the frames (`dqi detect`), a "
                              "frame's boxes found by its file name's stem")
+    from dqi.inference.predict import add_detector_thresholds
+
+    add_detector_thresholds(parser)
     smoothing = parser.add_argument_group("smoothing and alarm")
     smoothing.add_argument("--ema", type=float, metavar="X", default=0.2, help="weight of the newest frame in the EMA")
     smoothing.add_argument("--window", type=int, metavar="N", default=15, help="sliding-window length, frames")
@@ -205,7 +208,7 @@ class DetectingPredictor:
 
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
-    from dqi.inference.predict import detection_input
+    from dqi.inference.predict import detection_input, detector_thresholds
     from dqi.inference.runtime import Predictor
     from dqi.monitor.video import AnnotatedWriter, FolderSource, open_source, paced
     from dqi.types import Boxes
@@ -232,10 +235,12 @@ def run(args: argparse.Namespace) -> int:
     threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
     predictor = Predictor(args.run, threads=threads)
     detector, boxes = detection_input(predictor, args.detector, args.detections)
+    thresholds = detector_thresholds(args, detector)
     if detector is not None:
         from dqi.detectors import create_detector, resolve_device
 
-        predictor = DetectingPredictor(predictor, create_detector(detector, device=resolve_device(detector, "auto")))
+        predictor = DetectingPredictor(predictor, create_detector(detector, device=resolve_device(detector, "auto"),
+                                                                  **thresholds))
     if operating_point is not None:
         _check_model_matches(predictor, operating_point, args.operating_point)
     monitor = Monitor(predictor, config)
