@@ -183,6 +183,19 @@ class Stages:
         print(f"[self-assessment] {name}: {seconds:.1f} s", flush=True)
 
 
+def merged_timings(path: Path, timings: list[tuple[str, float]], total: float):
+    """OUT/timings.csv after this invocation: the stages of earlier ones it did not run again, then its own,
+    then its total ("total this session"); a killed and resumed run keeps every stage's seconds."""
+    import pandas as pd
+
+    new = pd.DataFrame([*timings, ("total this session", total)], columns=["stage", "seconds"])
+    if not path.is_file():
+        return new
+    old = pd.read_csv(path)
+    old = old[~old["stage"].isin(set(new["stage"]) | {"total this session"})]
+    return pd.concat([old, new], ignore_index=True)
+
+
 # -- the data -----------------------------------------------------------------------------------------
 def datasets(out: Path) -> dict[str, Path]:
     """The four datasets: the (half-augmented) training frames and the three test sets."""
@@ -486,7 +499,6 @@ def markdown(table) -> str:
 
 
 def run(settings: Settings) -> int:
-    import pandas as pd
 
     from dqi._util.files import write_atomic, write_csv
     from dqi._util.journal import check_manifest
@@ -503,8 +515,8 @@ def run(settings: Settings) -> int:
         table, _ = score(settings, predictors, cache)
         texts.append(markdown(table) if len(table) else texts[0])
         write_atomic(out / "results.md", texts[-1] + "\n")
-        timings = [*stages.timings, ("total this session", time.perf_counter() - start)]
-        write_csv(out / "timings.csv", pd.DataFrame(timings, columns=["stage", "seconds"]), float_format="%.1f")
+        write_csv(out / "timings.csv", merged_timings(out / "timings.csv", stages.timings,
+                                                      time.perf_counter() - start), float_format="%.1f")
         print(f"[self-assessment] scored {len(predictors)} predictors: {out / 'results.csv'}", flush=True)
 
     run_predictors(settings, stages, scored)

@@ -201,3 +201,13 @@ def test_raw_predictors_read_the_raw_output_and_the_others_the_preset_boxes(benc
     assert bench.predictor_detections(tmp_path, table["image_detections_raw_f1"], "unseen") == \
         data / "unseen.raw.detections.json"
     assert bench.predictor_detections(tmp_path, table["confidence"], "unseen") == data / "unseen.detections.json"
+
+
+def test_timings_of_earlier_invocations_are_kept(bench, tmp_path):
+    path = tmp_path / "timings.csv"
+    pd.DataFrame({"stage": ["detect train", "train a", "total this session"], "seconds": [400.0, 9.0, 409.0]}) \
+        .to_csv(path, index=False)
+    merged = bench.merged_timings(path, [("train a", 12.0), ("train b", 30.0)], 45.0)
+    assert merged.values.tolist() == [["detect train", 400.0], ["train a", 12.0], ["train b", 30.0],
+                                      ["total this session", 45.0]]
+    assert bench.merged_timings(tmp_path / "none.csv", [], 1.0).values.tolist() == [["total this session", 1.0]]
