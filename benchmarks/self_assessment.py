@@ -446,7 +446,7 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
     for test_set in TEST_SETS:
         labels = read_labels(label_path(out, test_set), required=("frame_id", "image_path", "f1", "recall"))
         by_id = labels.set_index("frame_id")
-        files = {}
+        files, scores = {}, {}
         for predictor in predictors:
             path = prediction_path(out, predictor, test_set)
             files[predictor.name] = str(path)
@@ -470,6 +470,9 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
             row, fit = cache[key]
             rows.append(row)
             fits.append(fit)
+            scores[predictor.name] = (key, path)
+        rows[len(rows) - len(scores):] = _with_gains(rows[len(rows) - len(scores):], scores, by_id, failing,
+                                                     settings, cache)
         bad = failing.apply(labels["f1"].to_numpy(np.float64))
         if files and bad.any() and not bad.all():
             folder = out / "roc" / test_set
@@ -487,14 +490,49 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
     return table, fit
 
 
+BASELINE = "confidence"  # the flag to beat: `auroc_gain` of every other predictor is measured against it
+
+
+def _with_gains(rows: list[dict], scores: dict, by_id, failing, settings: Settings, cache: dict) -> list[dict]:
+    """The rows of one test set with `auroc_gain` (`_lo`, `_hi`): AUROC minus the baseline's on the same frames,
+    a paired bootstrap (`dqi.monitor.flagging.auroc_gain`); NaN without the baseline or a ROC."""
+    import numpy as np
+    import pandas as pd
+
+    from dqi.monitor.flagging import auroc_gain
+
+    def read(path):
+        preds = pd.read_csv(path, dtype={"frame_id": str})
+        return pd.Series(preds["pred"].to_numpy(np.float64), index=preds["frame_id"])
+
+    out = []
+    for row in rows:
+        gain = {"auroc_gain": float("nan"), "auroc_gain_lo": float("nan"), "auroc_gain_hi": float("nan")}
+        if BASELINE in scores and row["predictor"] != BASELINE:
+            key = ("gain", scores[row["predictor"]][0], scores[BASELINE][0])
+            if key not in cache:
+                mine, base = read(scores[row["predictor"]][1]), read(scores[BASELINE][1])
+                common = mine.index.intersection(base.index)
+                bad = failing.apply(by_id.loc[common, "f1"].to_numpy(np.float64))
+                cache[key] = auroc_gain(mine[common].to_numpy(), base[common].to_numpy(), bad,
+                                        resamples=settings.resamples, seed=settings.seed) \
+                    if bad.any() and not bad.all() else gain
+            gain = cache[key]
+        out.append({**row, **gain})
+    return out
+
+
 def markdown(table) -> str:
     """The results as a markdown table: AUROC with its interval, AUPRC, false alarms at 95 % caught, SRCC."""
-    lines = ["| predictor | target | test set | n | failing | SRCC target | SRCC F1 | AUROC [95% CI] | AUPRC | "
-             "FPR@95%TPR | TPR@5%FPR | AUROC recall<0.5 |", "|---" * 12 + "|"]
+    lines = ["| predictor | target | test set | n | failing | SRCC target | SRCC F1 | AUROC [95% CI] | "
+             f"AUROC - {BASELINE} [paired 95% CI] | AUPRC | FPR@95%TPR | TPR@5%FPR | AUROC recall<0.5 |",
+             "|---" * 13 + "|"]
     for r in table.itertuples():
+        gain = "" if r.auroc_gain != r.auroc_gain else \
+            f"{r.auroc_gain:+.3f} [{r.auroc_gain_lo:+.3f}, {r.auroc_gain_hi:+.3f}]"  # NaN: the baseline itself
         lines.append(f"| {r.predictor} | {r.target} | {r.test_set} | {r.n} | {r.n_failing} | {r.srcc_target:.3f} | "
-                     f"{r.srcc_f1:.3f} | {r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {r.auprc:.3f} | "
-                     f"{r.fpr_at_95tpr:.3f} | {r.tpr_at_5fpr:.3f} | {r.auroc_recall:.3f} |")
+                     f"{r.srcc_f1:.3f} | {r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {gain} | "
+                     f"{r.auprc:.3f} | {r.fpr_at_95tpr:.3f} | {r.tpr_at_5fpr:.3f} | {r.auroc_recall:.3f} |")
     return "\n".join(lines)
 
 

@@ -211,3 +211,20 @@ def test_timings_of_earlier_invocations_are_kept(bench, tmp_path):
     assert merged.values.tolist() == [["detect train", 400.0], ["train a", 12.0], ["train b", 30.0],
                                       ["total this session", 45.0]]
     assert bench.merged_timings(tmp_path / "none.csv", [], 1.0).values.tolist() == [["total this session", 1.0]]
+
+
+def test_every_predictor_is_compared_with_the_confidence_baseline_on_the_same_frames(bench, tmp_path):
+    predictors = _write_test_sets(bench, tmp_path)
+    baseline = bench.Predictor("confidence", "f1")
+    mixed = pd.read_csv(bench.prediction_path(tmp_path, predictors[1], "clean"), dtype={"frame_id": str})
+    for test_set in bench.TEST_SETS:  # the baseline predicts what "mixed" predicts: no gain for it
+        path = bench.prediction_path(tmp_path, baseline, test_set)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        mixed.iloc[::-1].to_csv(path, index=False)
+    table, _ = bench.score(bench.Settings(out=str(tmp_path), resamples=50), [*predictors, baseline])
+    rows = table.set_index(["predictor", "test_set"])
+    for test_set in bench.TEST_SETS:
+        assert rows.loc[("good", test_set), "auroc_gain"] == pytest.approx(1 - 11 / 15, abs=1e-9)
+        assert rows.loc[("mixed", test_set), ["auroc_gain", "auroc_gain_lo", "auroc_gain_hi"]].tolist() == [0, 0, 0]
+        assert np.isnan(rows.loc[("confidence", test_set), "auroc_gain"])
+    assert "| +0.267 [" in bench.markdown(table)

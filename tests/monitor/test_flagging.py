@@ -7,7 +7,7 @@ import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score, roc_curve
 
 from dqi.errors import DataError
-from dqi.monitor.flagging import assess, bootstrap, flag_metrics
+from dqi.monitor.flagging import assess, auroc_gain, bootstrap, flag_metrics
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -69,3 +69,28 @@ def test_assess_on_a_table_worked_by_hand():
     # the frame that fails by recall scores highest: every pair is wrong
     assert row["auroc_recall"] == 0.0 and row["fpr_at_95tpr_recall"] == 1.0
     assert np.isnan(row["auroc_none"]) and row["n_failing_none"] == 0  # no failing frame: no ROC, no error
+
+
+def test_auroc_gain_is_the_paired_difference_of_two_aurocs():
+    rng = np.random.default_rng(3)
+    failing = rng.random(300) < 0.3
+    quality = np.where(failing, 0.3, 0.7) + rng.normal(0, 0.25, 300)
+    baseline = quality + rng.normal(0, 0.3, 300)  # the same signal, noisier
+    better = quality + rng.normal(0, 0.05, 300)
+    gain = auroc_gain(better, baseline, failing, resamples=300, seed=0)
+    expected = roc_auc_score(failing, -better) - roc_auc_score(failing, -baseline)
+    assert gain["auroc_gain"] == pytest.approx(expected, abs=1e-12) and expected > 0.05
+    assert gain["auroc_gain_lo"] < gain["auroc_gain"] < gain["auroc_gain_hi"]
+    # paired: the shared part of the two scores cancels, so the interval of the difference is narrower than
+    # the two unpaired intervals suggest
+    (lo_a, hi_a), (lo_b, hi_b) = (bootstrap(s, failing, resamples=300, seed=0, names=("auroc",))["auroc"]
+                                  for s in (better, baseline))
+    assert gain["auroc_gain_hi"] - gain["auroc_gain_lo"] < (hi_a - lo_a) + (hi_b - lo_b)
+    same = auroc_gain(baseline, baseline, failing, resamples=50, seed=0)
+    assert same == {"auroc_gain": 0.0, "auroc_gain_lo": 0.0, "auroc_gain_hi": 0.0}
+    assert auroc_gain(better, baseline, failing, resamples=50, seed=1) == \
+        auroc_gain(better, baseline, failing, resamples=50, seed=1)
+    with pytest.raises(DataError, match="failing and passing"):
+        auroc_gain(better, baseline, np.zeros(300, bool))
+    with pytest.raises(DataError, match="one length"):
+        auroc_gain(better[:10], baseline, failing)

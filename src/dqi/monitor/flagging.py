@@ -12,7 +12,9 @@ whose real accuracy is bad (e.g. per-frame F1 < 0.5), `flag_metrics(score, faili
   threshold within that budget) and the share of failing frames it catches.
 
 `bootstrap(score, failing, ...)` gives percentile intervals of each by resampling frames (seeded);
-`flag_summary` both at once.
+`flag_summary` both at once. `auroc_gain(score, baseline, failing)` is the paired comparison of two scores
+of the same frames: AUROC(score) - AUROC(baseline) with a percentile interval over resamplings that draw
+the same frames for both (narrower than comparing two unpaired intervals, which overlap far more often).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import pandas as pd
 from dqi.errors import DataError
 
 __all__ = ["FLAG_METRICS", "FLAG_INTERVALS", "roc_table", "auroc", "flag_metrics", "bootstrap", "flag_summary",
-           "assess"]
+           "auroc_gain", "assess"]
 
 FLAG_METRICS = ("auroc", "auprc", "fpr_at_95tpr", "threshold_at_5fpr", "tpr_at_5fpr")
 #: the metrics `flag_summary` gives intervals of
@@ -137,6 +139,38 @@ def bootstrap(score, failing, *, resamples: int = 1000, seed: int = 0, level: fl
             values[name].append(metrics[name])
     tail = 100 * (1 - level) / 2
     return {name: (float(np.percentile(v, tail)), float(np.percentile(v, 100 - tail))) for name, v in values.items()}
+
+
+def _auroc(score: np.ndarray, failing: np.ndarray) -> float:
+    n_bad, n_good = _counts(failing)
+    _, alarms, tp = _curve(score, failing)
+    return _area((alarms - tp) / n_good, tp / n_bad)
+
+
+def auroc_gain(score, baseline, failing, *, resamples: int = 1000, seed: int = 0, level: float = 0.95
+               ) -> dict[str, float]:
+    """How much better `score` flags the failing frames than `baseline` on the same frames (both (N,),
+    higher = better frame): {"auroc_gain", "auroc_gain_lo", "auroc_gain_hi"}, the difference of the two AUROCs
+    and its paired percentile interval (each resample draws the same frames for both; one with a single class
+    is drawn again). `resamples` 0: no interval (NaN)."""
+    score, failing = _checked(score, failing)
+    baseline, _ = _checked(baseline, failing)
+    if failing.all() or not failing.any():
+        raise DataError("an AUROC needs failing and passing frames")
+    gain = _auroc(score, failing) - _auroc(baseline, failing)
+    if resamples <= 0:
+        return {"auroc_gain": gain, "auroc_gain_lo": float("nan"), "auroc_gain_hi": float("nan")}
+    rng = np.random.default_rng(seed)
+    values: list[float] = []
+    n = len(score)
+    while len(values) < resamples:
+        pick = rng.integers(0, n, n)
+        if failing[pick].all() or not failing[pick].any():
+            continue
+        values.append(_auroc(score[pick], failing[pick]) - _auroc(baseline[pick], failing[pick]))
+    tail = 100 * (1 - level) / 2
+    return {"auroc_gain": gain, "auroc_gain_lo": float(np.percentile(values, tail)),
+            "auroc_gain_hi": float(np.percentile(values, 100 - tail))}
 
 
 def flag_summary(score, failing, *, resamples: int = 1000, seed: int = 0, level: float = 0.95) -> dict[str, float]:
