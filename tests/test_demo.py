@@ -43,6 +43,8 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
     printed = capsys.readouterr().out
     assert f"report: {out / 'report.html'}" in printed and "spanet_small" in printed and "vit_small" in printed
+    # 12 scenes give 7 train frames: too few for the detection summary's 24 parameters, said and skipped
+    assert "detection_summary_f1: not fitted, 7 train frames cannot fit its 24 parameters" in printed
     for name in ("spanet_small", "vit_small", "hybrid_small", "detections_f1", "spanet_small_aug"):
         result = json.loads((out / "runs" / name / "eval.json").read_text())
         assert set(result["metrics"]) >= {"r2", "srcc", "plcc"} and result["n"] >= 2
@@ -73,6 +75,8 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
         args = build_parser(words[1]).parse_args(words[1:])
         assert words[0] == "dqi" and args._run is not None
     assert "deprecated" not in capsys.readouterr().err
+    detect = [build_parser("detect").parse_args(shlex.split(c)[1:]) for c in commands if c.split()[1] == "detect"]
+    assert [args.preset for args in detect] == ["yolov4", "yolov4"]  # the thresholds failing frames are defined at
     train = build_parser("train").parse_args(shlex.split(commands[3])[1:])
     assert (train.model, train.preset, train.epochs, train.image_size) == ("spanet", "small", 1, 64)
     # A second run finds every step done and only rewrites the report.
@@ -89,6 +93,28 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     # Other settings in the same folder would mix stale steps with new ones: refused.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY, "--epochs", "2"]) == 2
     assert "demo.json was written with other settings (epochs: [1] now [2])" in capsys.readouterr().err
+
+
+def test_the_demo_fits_the_detection_summary_only_with_more_train_frames_than_parameters(tmp_path):
+    from dqi.demo import MODELS, fitting_models
+
+    for n, fitted in ((12, False), (60, True)):
+        labels = tmp_path / f"labels{n}.parquet"
+        pd.DataFrame({"frame_id": [f"{i:06d}" for i in range(n)], "dqi": 50.0}).to_parquet(labels)
+        models, not_fitted = fitting_models(labels)
+        names = [name for name, _ in models]
+        assert ("detection_summary_f1" in names) == fitted and ("detection_summary_f1" in not_fitted) != fitted
+        assert len(names) + len(not_fitted) == len(MODELS) and "spanet_small" in names  # networks always train
+    assert not_fitted == {}
+    assert fitting_models(tmp_path / "labels12.parquet")[1] == {
+        "detection_summary_f1": "7 train frames cannot fit its 24 parameters"}
+
+
+def test_the_demo_refuses_an_unknown_detector_preset_before_any_step(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--detector-preset", "yolo4", *TINY]) == 2
+    assert "unknown detector preset 'yolo4'" in capsys.readouterr().err
+    assert not (out / "world").exists()
 
 
 def test_flagging_is_redone_when_the_demo_gains_a_model(tmp_path):

@@ -4,10 +4,13 @@ It calls, in this process, the Python functions behind the project's commands, a
 equivalent command line of each step to `OUT/commands.txt` so every step can be rerun by hand:
 
 1. `dqi synth`: the world (KITTI layout, scene attributes);
-2. `dqi detect`: the default detector over it;
+2. `dqi detect`: the default detector over it, at the `yolov4` preset's thresholds (`--detector-preset`),
+   those that define the self-assessment benchmark's failing frames;
 3. `dqi label`: per-frame DQI labels;
 4. `dqi train` + `dqi eval`: the `small` SPA-NET, the ViT baseline, the `small` hybrid (the exact
    saliency line plus SPA-NET) and the closed-form `saliency` and `online-dqi`, on the same split;
+   and the flags of failing frames: the mean detection score, the detection summary (both lines to F1)
+   and the hybrid of the detection summary and SPA-NET, trained on F1;
 5. `dqi augment` + `dqi detect` + `dqi label`: a copy of the world in which half the frames carry fog,
    darkening or brightening, labelled with the same detector; `dqi train` + `dqi eval`: the `small`
    SPA-NET trained on it (same split, scored on the clean test frames);
@@ -55,7 +58,8 @@ class DemoConfig:
             frames that carry one (at a level drawn from 0 to 1).
         workers: processes for synthesis and labelling (None: every core).
         loader_workers: DataLoader workers of training.
-        detector: detector spec.
+        detector: detector spec; detector_preset: its thresholds (`dqi.detectors.presets`), `yolov4` as
+            the self-assessment benchmark's failing frames are defined; None: the detector's own.
     """
 
     out: str = "runs/demo"
@@ -75,6 +79,7 @@ class DemoConfig:
     loader_workers: int = 2
     detector: str = "default"
     image_size: int | None = None
+    detector_preset: str | None = "yolov4"
 
 
 # what the demo writes into its folder; removed by --restart
@@ -93,9 +98,11 @@ MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
           ("hybrid_small", {"model": "hybrid", "preset": "small"}),
           ("saliency", {"model": "saliency"}),
           ("online_dqi", {"model": "online-dqi", "detections": True}),
-          # the self-assessment benchmark's two best flags of failing frames (docs/self_assessment.md): the
-          # detector's mean score as a line to F1, and the hybrid of the detection summary and SPA-NET on F1
+          # the self-assessment benchmark's flags of failing frames (docs/self_assessment.md): the baseline
+          # (the detector's mean score as a line to F1) and its two best, the detection summary as a plane
+          # to F1 and the hybrid of the detection summary and SPA-NET on F1
           ("confidence_f1", {"model": "confidence", "target": "f1", "detections": True}),
+          ("detection_summary_f1", {"model": "detection-summary", "target": "f1", "detections": True}),
           ("detections_f1", {"model": "hybrid", "preset": "small", "inputs": "image+detections", "target": "f1",
                              "detections": True}))
 # A failing frame, as the self-assessment benchmark defines it (fixed before any result): per-frame F1 < 0.5.
@@ -281,6 +288,10 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
 
     parse_levels(config.levels)  # ... and levels, which only the last step reads
     check_detector(config.detector)
+    if config.detector_preset is not None:
+        from dqi.detectors.presets import get_preset
+
+        get_preset(config.detector_preset)  # an unknown preset is refused before any step runs
     if restart:
         for name in OUTPUTS:
             path = out / name
@@ -298,8 +309,8 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
               _synth, lambda: is_generated(world, config.scenes))
     dataset = f"kitti:{world}"
     # the CPU for detection, training and evaluation: the demo's tables are the same on any machine
-    steps.run("detect", "detect", {"dataset": dataset, "detector": config.detector, "out": detections,
-                                   "batch_size": 8, "device": "cpu"}, _detect, detections.is_file)
+    steps.run("detect", "detect", {"dataset": dataset, "detector": config.detector, "preset": config.detector_preset,
+                                   "out": detections, "batch_size": 8, "device": "cpu"}, _detect, detections.is_file)
     steps.run("label", "label", {"dataset": dataset, "detections": detections, "out": labels,
                                  "workers": config.workers, "no_progress": True}, _label, labels.is_file)
     def train_and_eval(name: str, model: dict, train_labels: Path) -> None:
@@ -313,7 +324,10 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
         steps.run(f"eval {name}", "eval", {"run": run_dir, "labels": labels, "loader_workers": 0, "device": "cpu"},
                   _eval, lambda d=run_dir: (d / "eval.json").is_file() and (d / "predictions.csv").is_file())
 
-    for name, model in MODELS:
+    models, not_fitted = fitting_models(labels)
+    for name, why in not_fitted.items():
+        print(f"[demo] {name}: not fitted, {why}", flush=True)
+    for name, model in models:
         train_and_eval(name, model, labels)
     # the augmented world: the same frame ids (so the same split), half of them degraded, labelled alike
     augmented = out / "augmented"
@@ -322,7 +336,8 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                                      "levels": "0:1", "fraction": config.augment_fraction, "seed": config.seed,
                                      "no_progress": True}, _augment, (augmented / "augment.json").is_file)
     steps.run("detect augmented", "detect", {"dataset": f"kitti:{augmented}", "detector": config.detector,
-                                             "out": augmented_detections, "batch_size": 8, "device": "cpu"},
+                                             "preset": config.detector_preset, "out": augmented_detections,
+                                             "batch_size": 8, "device": "cpu"},
               _detect, augmented_detections.is_file)
     steps.run("label augmented", "label", {"dataset": f"kitti:{augmented}", "detections": augmented_detections,
                                            "out": augmented_labels, "workers": config.workers, "no_progress": True},
@@ -330,10 +345,10 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     train_and_eval(*AUGMENTED, augmented_labels)
     # the monitor's question on the demo's own test frames: which prediction flags the failing frames?
     flagging = studies / "flagging"
-    files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*MODELS, AUGMENTED)]
+    files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*models, AUGMENTED)]
     steps.run("flagging", "operating-points", {"labels": labels, "predictions": files, "bad": FAILING,
                                                "resamples": 1000, "out": flagging},
-              _flagging, lambda: _flagged(flagging, [name for name, _ in (*MODELS, AUGMENTED)]))
+              _flagging, lambda: _flagged(flagging, [name for name, _ in (*models, AUGMENTED)]))
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
                      ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
@@ -354,6 +369,31 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
               _report, report.is_file, always=True)
     print(summary_table(out, steps.timings, time.perf_counter() - started))
     return report
+
+
+def fitting_models(labels: Path) -> tuple[list[tuple[str, dict]], dict[str, str]]:
+    """The `MODELS` the demo's train frames can fit, and why each other one cannot.
+
+    A closed-form model of P parameters needs at least P train frames (`dqi.training.closed_form`): the
+    detection summary's plane has 24, more than a tiny world's split gives (`--scenes 12`: about 7).
+    """
+    from dqi.datasets import split_frames
+    from dqi.inference.linear import CLOSED_FORM
+    from dqi.quality.labels import read_labels
+    from dqi.training.config import TrainConfig
+
+    defaults = TrainConfig(labels=str(labels))
+    frame_ids = read_labels(labels, required=("frame_id",))["frame_id"].astype(str).tolist()
+    train = len(split_frames(frame_ids, val_fraction=defaults.val_fraction, test_fraction=defaults.test_fraction,
+                             seed=defaults.split_seed).train)
+    models, not_fitted = [], {}
+    for name, model in MODELS:
+        parameters = len(CLOSED_FORM[model["model"]]) + 1 if model["model"] in CLOSED_FORM else 0
+        if train < parameters:
+            not_fitted[name] = f"{train} train frames cannot fit its {parameters} parameters"
+        else:
+            models.append((name, model))
+    return models, not_fitted
 
 
 def _check_manifest(out: Path, config: DemoConfig) -> None:
@@ -449,6 +489,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_workers(parser, "processes of synthesis and labelling; auto: every core")
     add_loader_workers(parser, defaults.loader_workers)
     parser.add_argument("--detector", metavar="SPEC", default=defaults.detector, help="detector spec")
+    parser.add_argument("--detector-preset", metavar="NAME", default=defaults.detector_preset,
+                        type=lambda name: None if name == "none" else name,
+                        help="the detector's thresholds: yolov4 (default, as the failing frames are defined), "
+                             "dino, or none (the detector's own)")
     parser.add_argument("--image-size", type=positive_int, metavar="N", default=None,
                         help="model input side (default: the preset's)")
     add_restart(parser, "remove the outputs of an earlier demo in --out")
