@@ -414,13 +414,15 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
     """The one-screen summary: models' metrics, label statistics, DQI vs accuracy, artifact trends, timings."""
     import pandas as pd
 
-    lines = [f"\n== dqi demo: {out} ==", f"{'model':<14}{'R2':>8}{'SRCC':>8}{'PLCC':>8}{'RMSE':>8}  frames (split)"]
+    width = max(len(name) for name, _ in (*MODELS, AUGMENTED)) + 2  # the names' column
+    lines = [f"\n== dqi demo: {out} ==",
+             f"{'model':<{width}}{'R2':>8}{'SRCC':>8}{'PLCC':>8}{'RMSE':>8}  frames (split)"]
     for name, _ in (*MODELS, AUGMENTED):
         path = out / "runs" / name / "eval.json"
         if path.is_file():
             result = json.loads(path.read_text())
             m = result.get("metrics", {})
-            lines.append(f"{name:<14}{m.get('r2', float('nan')):>8.3f}{m.get('srcc', float('nan')):>8.3f}"
+            lines.append(f"{name:<{width}}{m.get('r2', float('nan')):>8.3f}{m.get('srcc', float('nan')):>8.3f}"
                          f"{m.get('plcc', float('nan')):>8.3f}{m.get('rmse', float('nan')):>8.2f}  {result.get('n')}"
                          f" ({result.get('split')})")
     stats = out / "studies" / "stats" / "summary.csv"
@@ -451,7 +453,7 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
         table = pd.read_csv(flagging)
         lines.append(f"flagging failing frames ({FAILING}) on the test frames, {int(table.n.iloc[0])} frames, "
                      f"{int(table.n_bad.iloc[0])} failing: AUROC [95% CI]")
-        lines.extend(f"  {r.name:<18}{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}]"
+        lines.extend(f"  {r.name:<{width}}{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}]"
                      for r in table.sort_values("auroc", ascending=False).itertuples())
     elif (out / "studies" / "flagging" / "not_scored.txt").is_file():
         lines.append("flagging failing frames: not scored, "
