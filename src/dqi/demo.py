@@ -493,7 +493,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", metavar="SPEC", default=defaults.detector, help="detector spec")
     parser.add_argument("--detector-preset", metavar="NAME", default=defaults.detector_preset,
                         type=lambda name: None if name == "none" else name,
-                        help="the detector's thresholds: yolov4 (default, as the failing frames are defined), "
+                        help="the detector's thresholds: yolov4 (those the failing frames are defined at), "
                              "dino, or none (the detector's own)")
     parser.add_argument("--image-size", type=positive_int, metavar="N", default=None,
                         help="model input side (default: the preset's)")
