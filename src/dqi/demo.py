@@ -374,12 +374,12 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
 def fitting_models(labels: Path) -> tuple[list[tuple[str, dict]], dict[str, str]]:
     """The `MODELS` the demo's train frames can fit, and why each other one cannot.
 
-    A closed-form model of P parameters needs at least P train frames (`dqi.training.closed_form`): the
+    A closed-form model of P parameters needs at least P train frames (`closed_form.parameter_count`): the
     detection summary's plane has 24, more than a tiny world's split gives (`--scenes 12`: about 7).
     """
     from dqi.datasets import split_frames
-    from dqi.inference.linear import CLOSED_FORM
     from dqi.quality.labels import read_labels
+    from dqi.training.closed_form import CLOSED_FORM, parameter_count
     from dqi.training.config import TrainConfig
 
     defaults = TrainConfig(labels=str(labels))
@@ -388,7 +388,7 @@ def fitting_models(labels: Path) -> tuple[list[tuple[str, dict]], dict[str, str]
                              seed=defaults.split_seed).train)
     models, not_fitted = [], {}
     for name, model in MODELS:
-        parameters = len(CLOSED_FORM[model["model"]]) + 1 if model["model"] in CLOSED_FORM else 0
+        parameters = parameter_count(model["model"]) if model["model"] in CLOSED_FORM else 0
         if train < parameters:
             not_fitted[name] = f"{train} train frames cannot fit its {parameters} parameters"
         else:

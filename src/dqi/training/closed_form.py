@@ -37,7 +37,13 @@ from dqi.metrics import METRIC_NAMES, evaluate
 from dqi.quality.labels import read_labels, target_values
 from dqi.types import Boxes
 
-__all__ = ["CLOSED_FORM", "fit_closed_form", "frame_features", "evaluate_closed_form"]
+__all__ = ["CLOSED_FORM", "parameter_count", "fit_closed_form", "frame_features", "evaluate_closed_form"]
+
+
+def parameter_count(model: str) -> int:
+    """The parameters of closed-form `model`'s least squares (a weight per feature and the intercept): the
+    fewest train frames that fit it."""
+    return len(CLOSED_FORM[model]) + 1
 
 
 def frame_features(labels: pd.DataFrame, names: tuple[str, ...], *, detections: str | None = None,
@@ -115,8 +121,9 @@ def fit_closed_form(config) -> Path:
                               where=config.labels)
     by_id = dict(zip(labels["frame_id"].astype(str), range(len(labels))))
     rows = {part: [by_id[frame_id] for frame_id in ids] for part, ids in zip(("train", "val", "test"), parts)}
-    if len(rows["train"]) < len(names) + 1:
-        raise DataError(f"{len(rows['train'])} train frames cannot fit {len(names) + 1} parameters", config.labels)
+    if len(rows["train"]) < parameter_count(config.model):
+        raise DataError(f"{len(rows['train'])} train frames cannot fit {parameter_count(config.model)} parameters",
+                        config.labels)
     model = fit(config.model, features.iloc[rows["train"]][list(names)].to_numpy(np.float64),
                 targets[rows["train"]], target=config.target)
     table = []
