@@ -95,6 +95,11 @@ PREDICTORS = (
     Predictor("image_detections_raw_f1", "f1", {"model": "hybrid", "preset": "small", "inputs": "image+detections"},
               detections=True, raw=True),
     Predictor("iqa_f1", "f1", {"model": "tres"}),  # the best IQA baseline of Table 2 (--iqa)
+    # the rest of the paper's Table 2 against DQI (target_fit.csv): same frames, split, recipe and budget
+    Predictor("vit_small", "dqi", {"model": "vit", "preset": "small"}),
+    Predictor("hyperiqa", "dqi", {"model": "hyperiqa"}),
+    Predictor("dbcnn", "dqi", {"model": "dbcnn"}),
+    Predictor("tres", "dqi", {"model": "tres"}),
     Predictor("oracle_dqi", "dqi", neural=False, oracle=True),
 )
 

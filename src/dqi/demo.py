@@ -377,15 +377,12 @@ def fitting_models(labels: Path) -> tuple[list[tuple[str, dict]], dict[str, str]
     A closed-form model of P parameters needs at least P train frames (`closed_form.parameter_count`): the
     detection summary's plane has 24, more than a tiny world's split gives (`--scenes 12`: about 7).
     """
-    from dqi.datasets import split_frames
     from dqi.quality.labels import read_labels
     from dqi.training.closed_form import CLOSED_FORM, parameter_count
     from dqi.training.config import TrainConfig
 
-    defaults = TrainConfig(labels=str(labels))
     frame_ids = read_labels(labels, required=("frame_id",))["frame_id"].astype(str).tolist()
-    train = len(split_frames(frame_ids, val_fraction=defaults.val_fraction, test_fraction=defaults.test_fraction,
-                             seed=defaults.split_seed).train)
+    train = len(TrainConfig(labels=str(labels)).split(frame_ids).train)
     models, not_fitted = [], {}
     for name, model in MODELS:
         parameters = parameter_count(model["model"]) if model["model"] in CLOSED_FORM else 0

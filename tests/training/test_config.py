@@ -76,6 +76,14 @@ def test_split_fractions_are_checked():
     assert (TrainConfig().val_fraction, TrainConfig().test_fraction) == (0.2, 0.2)
 
 
+def test_the_split_follows_the_settings():
+    ids = [f"{i:04d}" for i in range(400)]
+    default, two_way = TrainConfig().split(ids), TrainConfig(test_fraction=0.0, split_seed=3).split(ids)
+    assert sorted(default.train + default.val + default.test) == ids and not two_way.test
+    assert 200 < len(default.train) < 280 and 280 < len(two_way.train) < 360
+    assert TrainConfig(split_seed=3).split(ids).train != default.train  # the seed moves frames between parts
+
+
 def test_the_command_prints_one_line_and_exits_2(tmp_path, capsys):
     path = tmp_path / "train.yaml"
     path.write_text('epochs: 1\nlds: "false"\n')

@@ -99,7 +99,6 @@ def fit_closed_form(config) -> Path:
 
     A folder whose summary.json says the same settings is left as it is (the fit is deterministic).
     """
-    from dqi.datasets import split_frames
     from dqi.training.data import write_split
 
     if config.model not in CLOSED_FORM:
@@ -114,8 +113,7 @@ def fit_closed_form(config) -> Path:
             return out
     labels = read_labels(config.labels, required=("frame_id", "image_path"))
     targets = target_values(labels, config.target, config.labels)
-    parts = split_frames(labels["frame_id"].tolist(), val_fraction=config.val_fraction,
-                         test_fraction=config.test_fraction, seed=config.split_seed)
+    parts = config.split(labels["frame_id"].tolist())
     names = CLOSED_FORM[config.model]
     features = frame_features(labels, names, detections=config.detections, dataset=config.dataset,
                               where=config.labels)

@@ -180,6 +180,14 @@ class TrainConfig:
         return {key: (saved.get(key), value) for key, value in self.to_dict().items()
                 if key not in RESUMABLE_CHANGES and saved.get(key) != value}
 
+    def split(self, frame_ids):
+        """The train / validation / test frame ids of these settings' split (`dqi.datasets.split_frames`): the
+        trainer, the closed-form fit and the demo's model gate all divide the labels by it."""
+        from dqi.datasets import split_frames
+
+        return split_frames(frame_ids, val_fraction=self.val_fraction, test_fraction=self.test_fraction,
+                            seed=self.split_seed)
+
     @classmethod
     def from_dict(cls, values: dict, source: str = "train config") -> TrainConfig:
         """From a mapping of field values; `source` (a file name) is named in errors."""

@@ -210,13 +210,10 @@ class Trainer:
         return torch.optim.AdamW([group for group in groups if group["params"]], lr=config.lr)
 
     def _split(self) -> dict[str, list[str]]:
-        from dqi.datasets import split_frames
-
         path = self.out / "split.csv"
         if self.config.resume and path.is_file():
             return dqi_data.read_split(path)  # a run from before the three-way split has no test frames
-        parts = split_frames(self.labels["frame_id"].tolist(), val_fraction=self.config.val_fraction,
-                             test_fraction=self.config.test_fraction, seed=self.config.split_seed)
+        parts = self.config.split(self.labels["frame_id"].tolist())
         split = {name: list(getattr(parts, name)) for name in ("train", "val", "test")}
         if len(split["train"]) < 1 or len(split["val"]) < 2:
             raise DataError(f"split of {len(self.labels)} frames gives {len(split['train'])} train, "
