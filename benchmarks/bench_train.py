@@ -1,15 +1,18 @@
-"""Training throughput of SPA-NET per preset on this machine: images per second.
+"""Training throughput of SPA-NET per preset, and of the Table 2 baselines, on this machine: images per second.
 
-For each preset (small, paper, official) it times, on synthetic 320x96 frames:
+For each model (by default the presets small, paper, official; `--models` adds `vit`, `hyperiqa`, `dbcnn`,
+`tres`, the paper's Table 2 baselines) it times, on synthetic 320x96 frames:
 - preprocess: `dqi.inference.preprocess.preprocess` per image (resize, SLIC, segment features), one process;
   this is what each DataLoader worker does;
 - step: one optimizer step (forward, Huber loss, backward, gradient clipping, Adam) on a batch
   already prepared;
 - sequential: both one after the other in one process (workers=0); with W workers the data side
   runs in parallel and the rate approaches min(step, W x preprocess) when cores allow.
-Ratios are against `small`. A few steps per preset keep the script under ~2 minutes on 2 cores.
+Ratios are against the first model. A few steps per preset keep the script under ~2 minutes on 2 cores.
+`--image-size N` sets every model's network input (the self-assessment benchmark trains all at 192 px).
 
     python benchmarks/bench_train.py [--batch-size 4] [--steps 2]
+    python benchmarks/bench_train.py --models small,vit,hyperiqa,dbcnn,tres --image-size 192 --batch-size 16
 """
 
 from __future__ import annotations
@@ -28,9 +31,20 @@ from dqi.models import create_model
 from dqi.models.export import sample_image
 
 
-def bench(preset: str, batch: int, steps: int) -> dict:
+PRESETS = ("small", "paper", "official")  # SPA-NET's; any other name is a model of `dqi.models` (its one preset)
+
+
+def build(name: str, image_size: int | None):
+    """SPA-NET at preset `name`, or the model `name` (`vit` at its small preset), at `image_size` if given."""
+    sized = {} if image_size is None else {"image_size": image_size}
+    if name in PRESETS:
+        return create_model("spanet", preset=name, **sized)
+    return create_model(name, **({"preset": "small"} if name == "vit" else {}), **sized)
+
+
+def bench(name: str, batch: int, steps: int, image_size: int | None = None) -> dict:
     torch.manual_seed(0)
-    model = create_model("spanet", preset=preset)
+    model = build(name, image_size)
     model.train()
     config = model.config.preprocess
     images = [sample_image(96, 320, seed=i) for i in range(batch)]
@@ -54,7 +68,7 @@ def bench(preset: str, batch: int, steps: int) -> dict:
         step()
     seconds = (time.perf_counter() - start) / steps
     step_rate = batch / seconds
-    return {"preset": preset, "params": sum(p.numel() for p in model.parameters()), "image": config.image_size,
+    return {"preset": name, "params": sum(p.numel() for p in model.parameters()), "image": config.image_size,
             "segments": config.n_superpixels, "step_s": seconds, "step": step_rate, "preprocess": preprocess_rate,
             "sequential": 1.0 / (1.0 / step_rate + 1.0 / preprocess_rate)}
 
@@ -63,18 +77,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--models", default=",".join(PRESETS),
+                        help="comma list: SPA-NET presets (small, paper, official) and models (vit, hyperiqa, dbcnn, "
+                             "tres)")
+    parser.add_argument("--image-size", type=int, help="every model's network input in pixels; each its own if unset")
     args = parser.parse_args()
+    names = [name.strip() for name in args.models.split(",") if name.strip()]
+    known = (*PRESETS, "vit", "hyperiqa", "dbcnn", "tres")
+    if not names or set(names) - set(known):
+        parser.error(f"--models takes a comma list of {', '.join(known)}; got {args.models!r}")
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), SLIC: {backend()}; batch {args.batch_size}, {args.steps} timed steps")
-    rows = [bench(preset, args.batch_size, args.steps) for preset in ("small", "paper", "official")]
+    rows = [bench(name, args.batch_size, args.steps, args.image_size) for name in names]
     base = rows[0]
-    print("| preset | params | input | segments | s/step | step img/s | preprocess img/s | sequential img/s "
-          "| step vs small |")
+    print(f"| model | params | input | segments | s/step | step img/s | preprocess img/s | sequential img/s "
+          f"| step vs {base['preset']} |")
     print("|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['preset']} | {row['params'] / 1e6:.1f} M | {row['image']} | {row['segments']} "
               f"| {row['step_s']:.2f} | {row['step']:.1f} | {row['preprocess']:.1f} | {row['sequential']:.1f} "
-              f"| {row['step'] / base['step']:.2f}x |")
+              f"| {row['step'] / base['step']:.3f}x |")
     assert np.isfinite([row["step"] for row in rows]).all()
 
 
