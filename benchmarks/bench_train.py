@@ -30,7 +30,6 @@ from dqi.inference.superpixels import backend
 from dqi.models import create_model
 from dqi.models.export import sample_image
 
-
 PRESETS = ("small", "paper", "official")  # SPA-NET's; any other name is a model of `dqi.models` (its one preset)
 
 
