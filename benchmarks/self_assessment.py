@@ -100,6 +100,9 @@ PREDICTORS = (
     Predictor("hyperiqa", "dqi", {"model": "hyperiqa"}),
     Predictor("dbcnn", "dqi", {"model": "dbcnn"}),
     Predictor("tres", "dqi", {"model": "tres"}),
+    # the paper's Table 5 at this budget and split: `spanet_small` without the superpixels' position encoding
+    # (Table 4's "no superpixels" is `vit_small`, the same pixel branch alone)
+    Predictor("spanet_small_no_pe", "dqi", {"model": "spanet", "preset": "small", "position_encoding": False}),
     Predictor("oracle_dqi", "dqi", neural=False, oracle=True),
 )
 

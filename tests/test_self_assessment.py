@@ -42,7 +42,7 @@ def test_predictors_of_other_branches_are_skipped_until_they_exist(bench):
     table = {p.name: p for p in bench.PREDICTORS}
     assert bench.unavailable(table["spanet_small"]) is None and bench.unavailable(table["oracle_dqi"]) is None
     assert bench.unavailable(table["online_dqi"]) is None
-    table2 = ("vit_small", "hyperiqa", "dbcnn", "tres")  # the paper's Table 2 rows, against DQI
+    table2 = ("vit_small", "hyperiqa", "dbcnn", "tres", "spanet_small_no_pe")  # Table 2's rows, an ablation
     assert all(bench.unavailable(table[n]) is None and table[n].target == "dqi" for n in table2)
     assert "not in this checkout" in bench.unavailable(bench.Predictor("x", "dqi", {"model": "no-such-model"}))
     assert "TrainConfig has no" in bench.unavailable(bench.Predictor("x", "f1", {"model": "spanet", "wings": 2}))
