@@ -137,3 +137,32 @@ def test_bootstrap_intervals_are_the_percentiles_of_resampled_metrics():
     assert all(np.isnan(intervals(pred, target, resamples=0)["srcc"]))
     with pytest.raises(ValueError, match="unknown metrics"):
         intervals(pred, target, names=("auc",))
+
+
+def test_a_paired_difference_resamples_both_predictions_on_the_same_frames():
+    from dqi.metrics import intervals, paired_difference
+
+    rng = np.random.default_rng(2)
+    target = rng.normal(60, 12, 120)
+    shared = rng.normal(0, 4, 120)  # an error both predictors make: the paired interval cancels it
+    better, worse = target + shared + rng.normal(0, 1, 120), target + shared + rng.normal(0, 8, 120)
+    gap = paired_difference(better, worse, target, names=("srcc", "r2"), resamples=400, seed=3)
+    # written out: both scored on each draw of frames, the percentiles of the differences
+    picks, diffs = np.random.default_rng(3), []
+    for _ in range(400):
+        pick = picks.integers(0, 120, 120)
+        diffs.append(stats.spearmanr(better[pick], target[pick]).statistic
+                     - stats.spearmanr(worse[pick], target[pick]).statistic)
+    assert gap["srcc"][1:] == pytest.approx((np.percentile(diffs, 2.5), np.percentile(diffs, 97.5)), abs=1e-9)
+    assert gap["srcc"][0] == pytest.approx(evaluate(better, target)["srcc"] - evaluate(worse, target)["srcc"])
+    assert 0 < gap["srcc"][1] < gap["srcc"][0] < gap["srcc"][2] and gap["r2"][1] > 0  # better, beyond the noise
+    # two close predictors that share most of their error: the paired interval is far narrower than either's own
+    close_a, close_b = target + 3 * shared + rng.normal(0, 1, 120), target + 3 * shared + rng.normal(0, 1, 120)
+    paired = paired_difference(close_a, close_b, target, names=("srcc",), resamples=400, seed=3)["srcc"]
+    apart = intervals(close_b, target, names=("srcc",), resamples=400, seed=3)["srcc"]
+    assert paired[2] - paired[1] < 0.5 * (apart[1] - apart[0])
+    same = paired_difference(worse, worse, target, names=("srcc",), resamples=50)["srcc"]
+    assert same == (0.0, 0.0, 0.0)
+    assert all(np.isnan(paired_difference(better, worse, target, resamples=0)["srcc"][1:]))
+    with pytest.raises(ValueError, match="differ in length"):
+        paired_difference(better, worse[:-1], target)

@@ -1,7 +1,8 @@
 """Regression metrics of a DQI predictor: R2, SRCC, PLCC, KRCC and RMSE (paper section "SPA-NET").
 
 `evaluate(pred, target)` is the one entry point; `intervals(pred, target)` gives percentile bootstrap
-intervals of its metrics over resampled frames. R2 is `1 - RSS/TSS` with TSS taken around the mean
+intervals of its metrics over resampled frames, `paired_difference(a, b, target)` the interval of how much
+better one prediction does than another on the same resampled frames. R2 is `1 - RSS/TSS` with TSS taken around the mean
 of the *targets*; the authors' released code called `r2_score(pred, target)`, which measures the
 targets against the predictions' spread instead, a different and wrong number.
 
@@ -108,6 +109,31 @@ def format_table(rows: dict[str, dict[str, float]], names: tuple[str, ...] = MET
     return "\n".join(lines)
 
 
+def _check_names(names: tuple[str, ...]) -> None:
+    unknown = sorted(set(names) - set(METRIC_NAMES))
+    if unknown:
+        raise ValueError(f"unknown metrics {unknown}; known: {', '.join(METRIC_NAMES)}")
+
+
+def _resampled(preds: list[np.ndarray], target: np.ndarray, names: tuple[str, ...], resamples: int,
+               seed: int) -> list[dict[str, list[float]]]:
+    """Each prediction's metrics on the same `resamples` draws of frames (with replacement, seeded)."""
+    rng = np.random.default_rng(seed)
+    draws = [{name: [] for name in names} for _ in preds]
+    fast = {"srcc": spearman, "r2": r2, "plcc": lambda a, b: 0.0 if _is_constant(a) or _is_constant(b)
+            else _pearson(a, b), "rmse": lambda a, b: math.sqrt(float(np.mean((a - b) ** 2)))}
+    every = not all(name in fast for name in names)  # a metric only `evaluate` computes (KRCC)
+    for _ in range(resamples):
+        pick = rng.integers(0, len(target), len(target))
+        b = target[pick]
+        for pred, draw in zip(preds, draws):
+            a = pred[pick]
+            scored = evaluate(a, b) if every else None
+            for name in names:
+                draw[name].append(fast[name](a, b) if scored is None else scored[name])
+    return draws
+
+
 def intervals(pred, target, *, names: tuple[str, ...] = ("r2", "srcc", "plcc"), resamples: int = 1000,
               seed: int = 0, level: float = 0.95) -> dict[str, tuple[float, float]]:
     """Percentile bootstrap intervals of `evaluate`'s metrics: frames drawn with replacement, `resamples` times.
@@ -125,24 +151,45 @@ def intervals(pred, target, *, names: tuple[str, ...] = ("r2", "srcc", "plcc"), 
     """
     pred = _as_vector(pred, "pred")
     target = _as_vector(target, "target")
-    unknown = sorted(set(names) - set(METRIC_NAMES))
-    if unknown:
-        raise ValueError(f"unknown metrics {unknown}; known: {', '.join(METRIC_NAMES)}")
+    _check_names(names)
     if len(pred) != len(target):
         raise ValueError(f"pred and target differ in length: {len(pred)} vs {len(target)}")
     if resamples <= 0 or len(pred) < 3:
         return {name: (float("nan"), float("nan")) for name in names}
-    rng = np.random.default_rng(seed)
-    draws = {name: [] for name in names}
-    fast = {"srcc": spearman, "r2": r2, "plcc": lambda a, b: 0.0 if _is_constant(a) or _is_constant(b)
-            else _pearson(a, b), "rmse": lambda a, b: math.sqrt(float(np.mean((a - b) ** 2)))}
-    every = not all(name in fast for name in names)  # a metric only `evaluate` computes (KRCC)
-    for _ in range(resamples):
-        pick = rng.integers(0, len(pred), len(pred))
-        a, b = pred[pick], target[pick]
-        scored = evaluate(a, b) if every else None
-        for name in names:
-            draws[name].append(fast[name](a, b) if scored is None else scored[name])
+    (draws,) = _resampled([pred], target, names, resamples, seed)
     tail = 100.0 * (1.0 - level) / 2.0
     return {name: (float(np.percentile(values, tail)), float(np.percentile(values, 100.0 - tail)))
             for name, values in draws.items()}
+
+
+def paired_difference(pred_a, pred_b, target, *, names: tuple[str, ...] = ("r2", "srcc", "plcc"),
+                      resamples: int = 1000, seed: int = 0, level: float = 0.95) -> dict[str, tuple[float, ...]]:
+    """How much better `pred_a` follows `target` than `pred_b` on the same frames, with a paired interval.
+
+    Both predictions are scored on the same resampled frames in every draw, so what the two share (the
+    frames' difficulty) cancels: the interval of the difference is far narrower than the two `intervals`
+    side by side, and an ablation row can be called better or worse from it.
+
+    Args:
+        pred_a, pred_b: (N,) two predictions of the same frames, in the order of `target`.
+        target, names, resamples, seed, level: as `intervals`.
+
+    Returns:
+        name -> (metric(a) - metric(b), low, high); NaN bounds under 3 frames or 0 resamples.
+    """
+    pred_a, pred_b = _as_vector(pred_a, "pred_a"), _as_vector(pred_b, "pred_b")
+    target = _as_vector(target, "target")
+    _check_names(names)
+    if not len(pred_a) == len(pred_b) == len(target):
+        raise ValueError(f"pred_a, pred_b and target differ in length: {len(pred_a)}, {len(pred_b)}, {len(target)}")
+    first, second = evaluate(pred_a, target), evaluate(pred_b, target)
+    if resamples <= 0 or len(target) < 3:
+        return {name: (first[name] - second[name], float("nan"), float("nan")) for name in names}
+    draws_a, draws_b = _resampled([pred_a, pred_b], target, names, resamples, seed)
+    tail = 100.0 * (1.0 - level) / 2.0
+    result = {}
+    for name in names:
+        gaps = np.asarray(draws_a[name]) - np.asarray(draws_b[name])
+        result[name] = (first[name] - second[name], float(np.percentile(gaps, tail)),
+                        float(np.percentile(gaps, 100.0 - tail)))
+    return result

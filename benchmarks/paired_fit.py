@@ -1,0 +1,121 @@
+"""Which of two predictors follows DQI better on the same frames? Paired differences of a self-assessment run.
+
+    .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4                 # the pairs of PAIRS
+    .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4 --pair hybrid:saliency
+
+The benchmark's `target_fit.csv` bounds each predictor alone; two rows' intervals overlap long before the
+two differ by chance, because most of each interval is the test frames' own difficulty, which both share.
+Here both predictions of a pair are scored on the same resampled frames in every draw
+(`dqi.metrics.paired_difference`, 1000 resamples, seeded), so that part cancels: an interval of the
+difference that excludes 0 says one predictor is better on these frames. The paper's ablations (Tables 4-5)
+and the Table 2 comparisons are such pairs.
+
+Reads RUN/runs/NAME/pred_SET.csv (the benchmark's predictions) and RUN/data/SET.labels.parquet; writes
+RUN/paired_fit.csv (one row per pair and test set: the differences a - b of R2, SRCC and PLCC with their
+intervals) and RUN/paired_fit.md. A pair with a predictor the run lacks is listed as skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+TEST_SETS = ("clean", "degraded", "unseen")
+METRICS = ("r2", "srcc", "plcc")
+# (a, b, what a - b measures): a is the fuller model
+PAIRS = (
+    ("spanet_small", "vit_small", "Table 4: the superpixel branch (ViT small = SPA-NET small's pixel branch alone)"),
+    ("spanet_small", "spanet_small_no_pe", "Table 5: the superpixels' position encoding"),
+    ("hybrid", "spanet_small", "the exact saliency line under SPA-NET (hybrid learns only the residual)"),
+    ("spanet_small", "saliency", "SPA-NET against the exact saliency line it could learn"),
+    ("hybrid", "saliency", "what the network adds to the saliency line"),
+)
+
+
+def predictions(run: Path, name: str, test_set: str) -> pd.Series | None:
+    """A predictor's predictions on a test set by frame id; None when the run has none."""
+    path = run / "runs" / name / f"pred_{test_set}.csv"
+    if not path.is_file():
+        return None
+    table = pd.read_csv(path, dtype={"frame_id": str})
+    if not {"frame_id", "pred"} <= set(table.columns):
+        raise SystemExit(f"[paired] {path}: needs the columns frame_id and pred, has {list(table.columns)}")
+    return table.set_index("frame_id")["pred"]
+
+
+def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
+    """One row per pair and test set the run has both predictions of; writes RUN/paired_fit.{csv,md}."""
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.metrics import paired_difference
+    from dqi.quality.labels import read_labels, target_values
+
+    rows = []
+    for a, b, what in pairs:
+        for test_set in TEST_SETS:
+            first, second = predictions(run, a, test_set), predictions(run, b, test_set)
+            if first is None or second is None:
+                missing = a if first is None else b
+                print(f"[paired] {a} - {b} on {test_set}: skipped, no {run / 'runs' / missing}/pred_{test_set}.csv",
+                      flush=True)
+                continue
+            path = run / "data" / f"{test_set}.labels.parquet"
+            labels = read_labels(path, required=("frame_id", target))
+            truth = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
+            frames = first.index.intersection(second.index).intersection(truth.index).sort_values()
+            if len(frames) < 3:
+                raise SystemExit(f"[paired] {a} and {b} share {len(frames)} frames of {test_set}; need >= 3")
+            gaps = paired_difference(first.loc[frames].to_numpy(np.float64), second.loc[frames].to_numpy(np.float64),
+                                     truth.loc[frames].to_numpy(np.float64), names=METRICS, resamples=resamples,
+                                     seed=seed)
+            row = {"a": a, "b": b, "test_set": test_set, "n": len(frames), "what": what}
+            for name, (value, low, high) in gaps.items():
+                row |= {f"d_{name}": value, f"d_{name}_lo": low, f"d_{name}_hi": high}
+            rows.append(row)
+    table = pd.DataFrame(rows)
+    if table.empty:
+        print("[paired] no pair has both predictions in this run", flush=True)
+        return table
+    write_csv(run / "paired_fit.csv", table, float_format="%.4f")
+    write_atomic(run / "paired_fit.md", markdown(table) + "\n")
+    return table
+
+
+def markdown(table: pd.DataFrame) -> str:
+    def cell(row: dict, name: str) -> str:
+        return f"{row[f'd_{name}']:+.3f} [{row[f'd_{name}_lo']:+.3f}, {row[f'd_{name}_hi']:+.3f}]"
+
+    lines = ["| a - b | test set | n | R2 | SRCC | PLCC |", "|---|---|---|---|---|---|"]
+    lines += [f"| {row['a']} - {row['b']} | {row['test_set']} | {row['n']} | "
+              + " | ".join(cell(row, name) for name in METRICS) + " |" for row in table.to_dict("records")]
+    return "\n".join(lines)
+
+
+def parse_pair(text: str) -> tuple[str, str, str]:
+    a, sep, b = text.partition(":")
+    if not sep or not a.strip() or not b.strip():
+        raise argparse.ArgumentTypeError(f"a pair is A:B (two predictor names), got {text!r}")
+    return a.strip(), b.strip(), "--pair"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, type=Path, help="a self-assessment output folder (its --out)")
+    parser.add_argument("--pair", action="append", type=parse_pair, help="A:B, repeated; PAIRS if none")
+    parser.add_argument("--target", default="dqi", help="the label column both follow")
+    parser.add_argument("--resamples", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if not (args.run / "data").is_dir():
+        parser.error(f"--run {args.run}: no data/ folder; is it a self-assessment output folder?")
+    table = compare(args.run, args.pair or PAIRS, target=args.target, resamples=args.resamples, seed=args.seed)
+    if len(table):
+        print(markdown(table))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

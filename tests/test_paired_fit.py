@@ -1,0 +1,63 @@
+"""benchmarks/paired_fit.py on a tiny self-assessment folder the test writes: two predictors on the same frames."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dqi.metrics import evaluate
+from tests.helpers import load_benchmark
+
+
+@pytest.fixture(scope="module")
+def paired():
+    module = load_benchmark("paired_fit")
+    yield module
+    sys.modules.pop("paired_fit", None)
+
+
+def _run(root, rng):
+    """Labels of 60 frames a test set; `close` follows DQI with error 2, `far` with error 10 (in shuffled rows)."""
+    (root / "data").mkdir(parents=True)
+    ids = [f"{i:06d}" for i in range(60)]
+    for test_set in ("clean", "degraded", "unseen"):
+        dqi = rng.normal(60, 12, 60)
+        pd.DataFrame({"frame_id": ids, "image_path": [f"/x/{i}.png" for i in ids], "dqi": dqi}).to_parquet(
+            root / "data" / f"{test_set}.labels.parquet")
+        for name, noise in (("close", 2.0), ("far", 10.0)):
+            folder = root / "runs" / name
+            folder.mkdir(parents=True, exist_ok=True)
+            order = rng.permutation(60)  # joined by frame id, not by row
+            pd.DataFrame({"frame_id": np.array(ids)[order], "dqi": dqi[order],
+                          "pred": (dqi + rng.normal(0, noise, 60))[order]}).to_csv(
+                folder / f"pred_{test_set}.csv", index=False)
+    return root
+
+
+def test_a_pair_is_scored_on_the_same_frames_and_a_missing_one_skipped(paired, tmp_path, capsys):
+    run = _run(tmp_path / "run", np.random.default_rng(0))
+    table = paired.compare(run, [("close", "far", "x"), ("close", "absent", "y")], resamples=200)
+    assert "close - absent on clean: skipped" in capsys.readouterr().out
+    assert len(table) == 3 and set(table["test_set"]) == {"clean", "degraded", "unseen"} and (table["n"] == 60).all()
+    row = table.set_index("test_set").loc["degraded"]
+    truth = pd.read_parquet(run / "data" / "degraded.labels.parquet").set_index("frame_id")["dqi"]
+    preds = {name: pd.read_csv(run / "runs" / name / "pred_degraded.csv", dtype={"frame_id": str})
+             .set_index("frame_id")["pred"].loc[truth.index] for name in ("close", "far")}
+    expected = evaluate(preds["close"], truth)["srcc"] - evaluate(preds["far"], truth)["srcc"]
+    assert row["d_srcc"] == pytest.approx(expected)
+    assert (table["d_srcc_lo"] > 0).all() and (table["d_r2_lo"] > 0).all()  # error 2 beats error 10, every set
+    written = pd.read_csv(run / "paired_fit.csv")
+    assert list(written.columns[:5]) == ["a", "b", "test_set", "n", "what"] and len(written) == 3
+    assert "| close - far | clean | 60 |" in (run / "paired_fit.md").read_text()
+
+
+def test_bad_arguments_are_refused(paired, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        paired.main(["--run", str(tmp_path), "--pair", "only_one"])
+    assert "a pair is A:B" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        paired.main(["--run", str(tmp_path)])
+    assert "no data/ folder" in capsys.readouterr().err
