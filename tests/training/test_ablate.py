@@ -39,16 +39,24 @@ def test_ablation_tables_and_resume(tmp_path, capsys):
         for column in ("R2", "PLCC", "SRCC"):
             assert getattr(row, f"{column}_lo") <= getattr(row, f"{column}_hi")
     sp6 = table4.iloc[1]
+    # the paired difference from the reference row (no superpixels) on the same test frames
+    assert pd.isna(table4["d_SRCC"][0]) and (table4["reference"] == 0).all()
+    assert sp6.d_SRCC == pytest.approx(sp6.SRCC - table4["SRCC"][0])
+    assert sp6.d_R2 == pytest.approx(sp6.R2 - table4["R2"][0])
+    assert sp6.d_SRCC_lo <= sp6.d_SRCC_hi
     markdown = (out / "ablation_superpixels.md").read_text().splitlines()
-    assert markdown[0] == "| Superpixel Size | R2 | PLCC | SRCC | frames |"
+    assert markdown[0] == "| Superpixel Size | R2 | PLCC | SRCC | SRCC vs 0 (paired) | frames |"
+    assert markdown[2].split(" | ")[4] == "(reference)"
     assert markdown[3] == f"| 6 | {sp6.R2:.3f} [{sp6.R2_lo:.3f}, {sp6.R2_hi:.3f}] | " \
                           f"{sp6.PLCC:.3f} [{sp6.PLCC_lo:.3f}, {sp6.PLCC_hi:.3f}] | " \
-                          f"{sp6.SRCC:.3f} [{sp6.SRCC_lo:.3f}, {sp6.SRCC_hi:.3f}] | {sp6.n} test |"
+                          f"{sp6.SRCC:.3f} [{sp6.SRCC_lo:.3f}, {sp6.SRCC_hi:.3f}] | " \
+                          f"{sp6.d_SRCC:+.3f} [{sp6.d_SRCC_lo:+.3f}, {sp6.d_SRCC_hi:+.3f}] | {sp6.n} test |"
 
     table5 = pd.read_csv(out / "ablation_position_encoding.csv")
     assert table5["Position Encoding"].tolist() == ["No Pos-Encoding", "With Pos-Encoding"]
     assert table5["run"].tolist() == ["sp6_posoff", "sp6_poson"]  # the "on" row is Table 4's run
     assert table5["SRCC"][1] == table4["SRCC"][1]
+    assert table5["d_SRCC"][1] == pytest.approx(table5["SRCC"][1] - table5["SRCC"][0])  # on minus off
 
     configs = {run: torch.load(out / run / "best.pt", weights_only=True)["config"]
                for run in ("sp0_poson", "sp6_poson", "sp6_posoff")}

@@ -8,7 +8,11 @@
 Each row is the run's best checkpoint (its best validation epoch, as `dqi train` picks it) scored by
 `dqi eval` on the run's test frames, or on its validation frames when the split has none (`--test-fraction
 0`: then the frames that chose the epoch score it, and the row says `val`), with 95 % percentile bootstrap
-intervals over those frames (`dqi.metrics.intervals`, `--resamples`, seeded by `--seed`).
+intervals over those frames (`dqi.metrics.intervals`, `--resamples`, seeded by `--seed`). Every row also
+gets its difference from the table's reference row (Table 4: no superpixels, the 0 row, else the first;
+Table 5: encoding off) on the same frames, `d_R2` and `d_SRCC` with a paired interval
+(`dqi.metrics.paired_difference`): the rows' own intervals overlap long before two rows differ by chance,
+because they share the test frames' difficulty, and the paired one cancels it.
 Runs are resumable: a finished run is skipped, a killed one continues from its last checkpoint.
 Outputs: DIR/ablation_superpixels.{md,csv} and DIR/ablation_position_encoding.{md,csv}, in the
 paper's layout ("Superpixel Size | R2 | PLCC | SRCC"), the interval after each value; each run's
@@ -92,6 +96,35 @@ def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encodi
     return {**row, "split": scored["split"], "n": scored["n"], "run": run_dir.name, "best_epoch": summary["best_epoch"]}
 
 
+def _with_differences(rows: list[dict], first: str, reference: int, out: Path, target: str, resamples: int,
+                      seed: int) -> list[dict]:
+    """`rows` with d_R2 / d_SRCC (and _lo, _hi): each row minus the reference row on the frames both scored."""
+    from dqi.metrics import paired_difference
+
+    def predictions(row: dict) -> pd.Series:
+        table = pd.read_csv(out / row["run"] / "predictions.csv", dtype={"frame_id": str})
+        return table.set_index("frame_id")
+
+    base = predictions(rows[reference])
+    done = []
+    for index, row in enumerate(rows):
+        row = {**row, "reference": rows[reference][first]}
+        if index == reference:
+            done.append(row | {f"d_{c}{end}": float("nan") for c in ("R2", "SRCC") for end in ("", "_lo", "_hi")})
+            continue
+        mine = predictions(row)
+        frames = mine.index.intersection(base.index).sort_values()
+        if len(frames) < 2:
+            raise ConfigError(f"{out / row['run']} and {out / rows[reference]['run']} share {len(frames)} scored "
+                              "frames; the rows were scored on different splits (delete their eval.json to rescore)")
+        gaps = paired_difference(mine.loc[frames, "pred"], base.loc[frames, "pred"], mine.loc[frames, target],
+                                 names=("r2", "srcc"), resamples=resamples, seed=seed)
+        for column in ("R2", "SRCC"):
+            row[f"d_{column}"], row[f"d_{column}_lo"], row[f"d_{column}_hi"] = gaps[column.lower()]
+        done.append(row)
+    return done
+
+
 def _write_table(rows: list[dict], first: str, path_stem: Path) -> None:
     table = pd.DataFrame(rows)
     write_csv(path_stem.with_suffix(".csv"), table)
@@ -100,9 +133,17 @@ def _write_table(rows: list[dict], first: str, path_stem: Path) -> None:
         low, high = row[f"{column}_lo"], row[f"{column}_hi"]
         return f"{row[column]:.3f}" + ("" if pd.isna(low) else f" [{low:.3f}, {high:.3f}]")
 
-    lines = [f"| {first} | " + " | ".join(_COLUMNS) + " | frames |", "|---" * (len(_COLUMNS) + 2) + "|"]
-    lines += [f"| {row[first]} | " + " | ".join(cell(row, c) for c in _COLUMNS) + f" | {row['n']} {row['split']} |"
-              for row in rows]
+    def gap(row: dict) -> str:
+        if pd.isna(row["d_SRCC"]):
+            return "(reference)"
+        low, high = row["d_SRCC_lo"], row["d_SRCC_hi"]
+        return f"{row['d_SRCC']:+.3f}" + ("" if pd.isna(low) else f" [{low:+.3f}, {high:+.3f}]")
+
+    reference = rows[0]["reference"]
+    lines = [f"| {first} | " + " | ".join(_COLUMNS) + f" | SRCC vs {reference} (paired) | frames |",
+             "|---" * (len(_COLUMNS) + 3) + "|"]
+    lines += [f"| {row[first]} | " + " | ".join(cell(row, c) for c in _COLUMNS) + f" | {gap(row)} "
+              f"| {row['n']} {row['split']} |" for row in rows]
     write_atomic(path_stem.with_suffix(".md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
 
@@ -130,6 +171,8 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
     cleared = set() if restart else None
     if superpixels:
         rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared, resamples)} for k in superpixels]
+        reference = superpixels.index(0) if 0 in superpixels else 0
+        rows = _with_differences(rows, "Superpixel Size", reference, out, base.target, resamples, base.seed)
         _write_table(rows, "Superpixel Size", out / "ablation_superpixels")
         written["superpixels"] = out / "ablation_superpixels.csv"
     if position_encoding:
@@ -141,6 +184,7 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
         rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding",
                  **_train_row(base, out, k, on, cleared, resamples)}
                 for on in sorted(position_encoding)]  # off first, as in the paper
+        rows = _with_differences(rows, "Position Encoding", 0, out, base.target, resamples, base.seed)
         _write_table(rows, "Position Encoding", out / "ablation_position_encoding")
         written["position_encoding"] = out / "ablation_position_encoding.csv"
     return written
