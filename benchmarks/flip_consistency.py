@@ -1,0 +1,212 @@
+"""Does the detector disagree with itself on the frames where it fails? Flip consistency on a self-assessment run.
+
+    nice -n 10 .venv/bin/python benchmarks/flip_consistency.py --run runs/selfassess4   # after self_assessment.py
+
+`benchmarks/flag_ceiling.py` showed that the detector's output on a frame says little more about failure
+than its mean score. This study adds a second look at the same frame, the test-time augmentation a vehicle
+can afford once: the frame mirrored left to right, detected again at the same `yolov4` preset, its boxes
+mirrored back and matched one to one with the frame's own (greedy by IoU, class-agnostic, IoU >= 0.5).
+A detector that is sure of a scene finds the same objects both ways; one that guesses does not.
+Per frame (`FLIP_FEATURES`):
+
+- `flip_agreement`: 2 x matched / (boxes of the frame + boxes of the mirror); 1 when both find nothing;
+- `flip_iou`: the mean IoU of the matched pairs (0 without one);
+- `flip_score_gap`: the mean |score difference| of the matched pairs;
+- `flip_unmatched`: the boxes found one way only, per box found either way;
+- `flip_count_gap`: |boxes of the frame - boxes of the mirror|;
+- `tta_mean_score`: the mean score over both looks' boxes (the `confidence` baseline with the mirror's
+  boxes pooled in).
+
+The classifiers and feature sets are `flag_ceiling.py`'s (logistic regression fitted to the failing flag,
+F1 < 0.5, on the training frames; scored on the three test sets with `dqi.monitor.flagging.assess`), with
+the paired AUROC gain over the mean detection score (= the `confidence` predictor) on the same frames.
+
+The mirrored detection is the expensive part (one more detector pass over every frame: about 20 minutes for
+the default world on the 2-core VM); it is kept in RUN/flip/SET.jsonl one line per frame as it goes, so a
+killed run picks up where it was. Results: RUN/flip/results.csv and results.md.
+Not a `bench_*` script: `make bench` does not run it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+SETS = ("train", "clean", "degraded", "unseen")
+WORLDS = {"train": "train", "clean": "test_clean", "degraded": "test_degraded", "unseen": "test_unseen"}
+FLIP_FEATURES = ("flip_agreement", "flip_iou", "flip_score_gap", "flip_unmatched", "flip_count_gap", "tta_mean_score")
+MATCH_IOU = 0.5
+FAILING = 0.5
+PRESET = "yolov4"
+
+
+def mirrored(boxes, width: int):
+    """`boxes` of a frame mirrored left to right (x -> width - x), back in the frame's coordinates."""
+    from dqi.types import Boxes
+
+    xyxy = np.asarray(boxes.xyxy, np.float32).reshape(-1, 4)
+    back = np.stack([width - xyxy[:, 2], xyxy[:, 1], width - xyxy[:, 0], xyxy[:, 3]], axis=1)
+    return Boxes(back, boxes.scores, boxes.labels)
+
+
+def agreement(first, second) -> dict[str, float]:
+    """`FLIP_FEATURES` of two looks at one frame (both in the frame's coordinates)."""
+    from dqi.detectors.metrics import box_iou
+
+    n_a, n_b = len(first), len(second)
+    scores_a, scores_b = np.asarray(first.scores, np.float64), np.asarray(second.scores, np.float64)
+    pooled = np.concatenate([scores_a, scores_b])
+    pairs: list[tuple[int, int, float]] = []
+    if n_a and n_b:
+        iou = box_iou(first.xyxy, second.xyxy)
+        order = np.dstack(np.unravel_index(np.argsort(-iou, axis=None), iou.shape))[0]
+        used_a, used_b = set(), set()
+        for i, j in order:
+            if iou[i, j] < MATCH_IOU:
+                break
+            if i in used_a or j in used_b:
+                continue
+            used_a.add(i), used_b.add(j)
+            pairs.append((int(i), int(j), float(iou[i, j])))
+    total, matched = n_a + n_b, len(pairs)
+    return {"flip_agreement": 2.0 * matched / total if total else 1.0,
+            "flip_iou": float(np.mean([p[2] for p in pairs])) if pairs else 0.0,
+            "flip_score_gap": float(np.mean([abs(scores_a[i] - scores_b[j]) for i, j, _ in pairs])) if pairs else 0.0,
+            "flip_unmatched": (total - 2 * matched) / total if total else 0.0,
+            "flip_count_gap": float(abs(n_a - n_b)),
+            "tta_mean_score": float(pooled.mean()) if total else 0.0}
+
+
+def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int | None = None) -> pd.DataFrame:
+    """One row per labelled frame of a set (the first `limit` by frame id): frame_id and `FLIP_FEATURES`.
+
+    The frame's own boxes are the benchmark's (RUN/data/SET.detections.json, cut at the preset); the mirror's
+    are detected here, journalled to RUN/flip/SET.jsonl as they come (a rerun detects only the rest).
+    """
+    from dqi._util.images import read_bgr
+    from dqi.datasets import open_dataset, read_detections
+    from dqi.quality.labels import read_labels
+    from dqi.types import Boxes
+
+    labels = read_labels(run / "data" / f"{name}.labels.parquet", required=("frame_id", "image_path"))
+    labels = labels.sort_values("frame_id").head(limit) if limit else labels
+    dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
+    own = read_detections(run / "data" / f"{name}.detections.json", dataset)
+    journal = run / "flip" / f"{name}.jsonl"
+    journal.parent.mkdir(parents=True, exist_ok=True)
+    done = {}
+    if journal.is_file():
+        for line in journal.read_text(encoding="utf-8").splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill: that frame is detected again
+            done[row["frame_id"]] = row
+    todo = [(f, p) for f, p in zip(labels["frame_id"].astype(str), labels["image_path"], strict=True) if f not in done]
+    empty = Boxes.empty()
+    with journal.open("a", encoding="utf-8") as sink:
+        if journal.stat().st_size and not journal.read_bytes().endswith(b"\n"):
+            sink.write("\n")  # after a line cut by a kill: the next frame starts a line of its own
+        for start in range(0, len(todo), batch):
+            chunk = todo[start:start + batch]
+            images = [read_bgr(path) for _, path in chunk]
+            found = detector.detect([np.ascontiguousarray(image[:, ::-1]) for image in images])
+            for (frame_id, _), image, boxes in zip(chunk, images, found, strict=True):
+                row = {"frame_id": frame_id,
+                       **agreement(own.get(frame_id, empty), mirrored(boxes, image.shape[1]))}
+                sink.write(json.dumps(row) + "\n")
+                done[frame_id] = row
+            sink.flush()
+            if (start // batch) % 25 == 0:
+                print(f"[flip] {name}: {len(labels) - len(todo) + start + len(chunk)} / {len(labels)} frames",
+                      flush=True)
+    return pd.DataFrame([done[f] for f in labels["frame_id"].astype(str)])
+
+
+def feature_sets(ceiling_columns: list[str]) -> dict[str, list[str]]:
+    return {"mean_score": ["mean_score"], "tta_mean_score": ["tta_mean_score"],
+            "flip": list(FLIP_FEATURES), "mean_score+flip": ["mean_score", *FLIP_FEATURES],
+            "detections": ceiling_columns, "detections+flip": [*ceiling_columns, *FLIP_FEATURES]}
+
+
+def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: int | None = None) -> pd.DataFrame:
+    """RUN/flip/results.csv: one row per feature set and test set, with the paired gain over `mean_score`."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.monitor.flagging import assess, auroc_gain
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import flag_ceiling  # the detection features of the ceiling study, cached in RUN/ceiling/
+
+    tables = {}
+    for name in SETS:
+        base = flag_ceiling.features(run, name)
+        flips = flip_features(run, name, detector, limit=limit if name == "train" else None)
+        tables[name] = base.merge(flips, on="frame_id", how="inner", validate="one_to_one")
+    detections = flag_ceiling.feature_sets(tables["train"].columns)["detections"]
+    train = tables["train"]
+    failing = train["f1"].to_numpy() < FAILING
+    if failing.all() or not failing.any():
+        raise SystemExit("[flip] the training frames are all one class: no classifier to fit")
+    scores: dict[tuple[str, str], np.ndarray] = {}
+    rows = []
+    for set_name, columns in feature_sets(detections).items():
+        model = make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=5000))
+        model.fit(train[columns].to_numpy(np.float64), failing)
+        for test in SETS[1:]:
+            table = tables[test]
+            f1 = table["f1"].to_numpy(np.float64)
+            score = 1.0 - model.predict_proba(table[columns].to_numpy(np.float64))[:, 1]  # higher = better frame
+            scores[set_name, test] = score
+            row = assess(score, f1, f1, {"f1": f1 < FAILING}, resamples=resamples, seed=seed)
+            gain = auroc_gain(score, scores["mean_score", test], f1 < FAILING, resamples=resamples, seed=seed)
+            rows.append({"features": set_name, "test_set": test, **row, **gain})
+        print(f"[flip] {set_name}: " + ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]), flush=True)
+    result = pd.DataFrame(rows)
+    out = run / "flip"
+    write_csv(out / "results.csv", result, float_format="%.4f")
+    lines = ["| features | test set | n | failing | AUROC [95% CI] | gain over mean_score [95% CI] | FPR@95%TPR |",
+             "|---" * 7 + "|"]
+    for r in result.itertuples():
+        gain = "" if r.features == "mean_score" else \
+            f"{r.auroc_gain:+.3f} [{r.auroc_gain_lo:+.3f}, {r.auroc_gain_hi:+.3f}]"
+        lines.append(f"| {r.features} | {r.test_set} | {int(r.n)} | {int(r.n_failing)} | "
+                     f"{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {gain} | {r.fpr_at_95tpr:.3f} |")
+    write_atomic(out / "results.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
+    parser.add_argument("--detector", default="default", help="the detector spec the run was labelled with")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--train-limit", type=int, help="fit on the first N training frames by id (all if unset)")
+    parser.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples of the intervals")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    run = Path(args.run)
+    for name in SETS:
+        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
+            if not path.is_file():
+                parser.error(f"{path} is missing: run benchmarks/self_assessment.py --out {run} first")
+    if args.train_limit is not None and args.train_limit < 10:
+        parser.error(f"--train-limit must be >= 10, got {args.train_limit}")
+    from dqi.detectors import create_detector
+
+    detector = create_detector(args.detector, device=args.device, preset=PRESET)
+    study(run, detector, resamples=args.resamples, seed=args.seed, limit=args.train_limit)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
