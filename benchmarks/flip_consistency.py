@@ -171,6 +171,7 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
             rows.append({"features": set_name, "test_set": test, **row, **gain})
         print(f"[flip] {set_name}: " + ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]), flush=True)
     result = pd.DataFrame(rows)
+    result[["n", "n_failing"]] = result[["n", "n_failing"]].astype(int)
     out = run / "flip"
     write_csv(out / "results.csv", result, float_format="%.4f")
     lines = ["| features | test set | n | failing | AUROC [95% CI] | gain over mean_score [95% CI] | FPR@95%TPR |",
