@@ -163,6 +163,15 @@ def study(run: Path, *, resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     return result
 
 
+def missing_inputs(run: Path) -> str | None:
+    """What a self-assessment folder lacks for these studies (labels and preset detections of every set)."""
+    for name in SETS:
+        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
+            if not path.is_file():
+                return f"{path} is missing: run benchmarks/self_assessment.py --out {run} first"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
@@ -170,10 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     run = Path(args.run)
-    for name in SETS:
-        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
-            if not path.is_file():
-                raise SystemExit(f"[ceiling] {path} is missing: run benchmarks/self_assessment.py --out {run} first")
+    missing = missing_inputs(run)
+    if missing:
+        raise SystemExit(f"[ceiling] {missing}")
     study(run, resamples=args.resamples, seed=args.seed)
     return 0
 

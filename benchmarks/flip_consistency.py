@@ -37,11 +37,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-SETS = ("train", "clean", "degraded", "unseen")
-WORLDS = {"train": "train", "clean": "test_clean", "degraded": "test_degraded", "unseen": "test_unseen"}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import flag_ceiling  # noqa: E402  (a sibling script: the ceiling study's features, classifiers and sets)
+
+SETS, WORLDS, FAILING = flag_ceiling.SETS, flag_ceiling.WORLDS, flag_ceiling.FAILING
 FLIP_FEATURES = ("flip_agreement", "flip_iou", "flip_score_gap", "flip_unmatched", "flip_count_gap", "tta_mean_score")
 MATCH_IOU = 0.5
-FAILING = 0.5
 PRESET = "yolov4"
 
 
@@ -136,15 +137,8 @@ def feature_sets(ceiling_columns: list[str]) -> dict[str, list[str]]:
 
 def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: int | None = None) -> pd.DataFrame:
     """RUN/flip/results.csv: one row per feature set and test set, with the paired gain over `mean_score`."""
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-
     from dqi._util.files import write_atomic, write_csv
     from dqi.monitor.flagging import assess, auroc_gain
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import flag_ceiling  # the detection features of the ceiling study, cached in RUN/ceiling/
 
     tables = {}
     for name in SETS:
@@ -159,7 +153,7 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
     scores: dict[tuple[str, str], np.ndarray] = {}
     rows = []
     for set_name, columns in feature_sets(detections).items():
-        model = make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=5000))
+        model = flag_ceiling.classifiers(seed)["logistic"]()
         model.fit(train[columns].to_numpy(np.float64), failing)
         for test in SETS[1:]:
             table = tables[test]
@@ -196,10 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     run = Path(args.run)
-    for name in SETS:
-        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
-            if not path.is_file():
-                parser.error(f"{path} is missing: run benchmarks/self_assessment.py --out {run} first")
+    missing = flag_ceiling.missing_inputs(run)
+    if missing:
+        parser.error(missing)
     if args.train_limit is not None and args.train_limit < 10:
         parser.error(f"--train-limit must be >= 10, got {args.train_limit}")
     from dqi.detectors import create_detector
