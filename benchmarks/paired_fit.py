@@ -24,7 +24,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-TEST_SETS = ("clean", "degraded", "unseen")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import self_assessment  # noqa: E402  (a sibling script: where a run keeps its labels and predictions)
+
+TEST_SETS = self_assessment.TEST_SETS
 METRICS = ("r2", "srcc", "plcc")
 # (a, b, what a - b measures): a is the fuller model
 PAIRS = (
@@ -38,7 +41,7 @@ PAIRS = (
 
 def predictions(run: Path, name: str, test_set: str) -> pd.Series | None:
     """A predictor's predictions on a test set by frame id; None when the run has none."""
-    path = run / "runs" / name / f"pred_{test_set}.csv"
+    path = self_assessment.prediction_path(run, self_assessment.Predictor(name, "dqi"), test_set)
     if not path.is_file():
         return None
     table = pd.read_csv(path, dtype={"frame_id": str})
@@ -53,6 +56,11 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
     from dqi.metrics import paired_difference
     from dqi.quality.labels import read_labels, target_values
 
+    truths = {}
+    for test_set in TEST_SETS:  # read once, shared by every pair
+        path = self_assessment.label_path(run, test_set)
+        labels = read_labels(path, required=("frame_id", target))
+        truths[test_set] = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
     rows = []
     for a, b, what in pairs:
         for test_set in TEST_SETS:
@@ -62,9 +70,7 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
                 print(f"[paired] {a} - {b} on {test_set}: skipped, no {run / 'runs' / missing}/pred_{test_set}.csv",
                       flush=True)
                 continue
-            path = run / "data" / f"{test_set}.labels.parquet"
-            labels = read_labels(path, required=("frame_id", target))
-            truth = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
+            truth = truths[test_set]
             frames = first.index.intersection(second.index).intersection(truth.index).sort_values()
             if len(frames) < 3:
                 raise SystemExit(f"[paired] {a} and {b} share {len(frames)} frames of {test_set}; need >= 3")
