@@ -23,14 +23,14 @@ the paired AUROC gain over the mean detection score (= the `confidence` predicto
 
 The mirrored detection is the expensive part (one more detector pass over every frame: about 20 minutes for
 the default world on the 2-core VM); it is kept in RUN/flip/SET.jsonl one line per frame as it goes, so a
-killed run picks up where it was. Results: RUN/flip/results.csv and results.md.
+killed run picks up where it was (a journal of another detector or preset is refused).
+Results: RUN/flip/results.csv and results.md.
 Not a `bench_*` script: `make bench` does not run it.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -72,7 +72,8 @@ def agreement(first, second) -> dict[str, float]:
                 break
             if i in used_a or j in used_b:
                 continue
-            used_a.add(i), used_b.add(j)
+            used_a.add(i)
+            used_b.add(j)
             pairs.append((int(i), int(j), float(iou[i, j])))
     total, matched = n_a + n_b, len(pairs)
     return {"flip_agreement": 2.0 * matched / total if total else 1.0,
@@ -89,6 +90,7 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
     The frame's own boxes are the benchmark's (RUN/data/SET.detections.json, cut at the preset); the mirror's
     are detected here, journalled to RUN/flip/SET.jsonl as they come (a rerun detects only the rest).
     """
+    from dqi._util import journal
     from dqi._util.images import read_bgr
     from dqi.datasets import open_dataset, read_detections
     from dqi.quality.labels import read_labels
@@ -98,31 +100,23 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
     labels = labels.sort_values("frame_id").head(limit) if limit else labels
     dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
     own = read_detections(run / "data" / f"{name}.detections.json", dataset)
-    journal = run / "flip" / f"{name}.jsonl"
-    journal.parent.mkdir(parents=True, exist_ok=True)
-    done = {}
-    if journal.is_file():
-        for line in journal.read_text(encoding="utf-8").splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill: that frame is detected again
-            done[row["frame_id"]] = row
+    path = run / "flip" / f"{name}.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # the project's JSON Lines journal: a header of the settings, a cut last line dropped and cut off
+    header = {"dqi_flip_journal": 1, "detector": detector.spec, "preset": PRESET, "match_iou": MATCH_IOU}
+    done = {record["frame_id"]: record for _, record in journal.read(path, header, "dqi_flip_journal")} \
+        if path.is_file() else {}
     todo = [(f, p) for f, p in zip(labels["frame_id"].astype(str), labels["image_path"], strict=True) if f not in done]
     empty = Boxes.empty()
-    with journal.open("a", encoding="utf-8") as sink:
-        if journal.stat().st_size and not journal.read_bytes().endswith(b"\n"):
-            sink.write("\n")  # after a line cut by a kill: the next frame starts a line of its own
+    with journal.open_append(path, header) as sink:
         for start in range(0, len(todo), batch):
             chunk = todo[start:start + batch]
-            images = [read_bgr(path) for _, path in chunk]
+            images = [read_bgr(image_path) for _, image_path in chunk]
             found = detector.detect([np.ascontiguousarray(image[:, ::-1]) for image in images])
-            for (frame_id, _), image, boxes in zip(chunk, images, found, strict=True):
-                row = {"frame_id": frame_id,
-                       **agreement(own.get(frame_id, empty), mirrored(boxes, image.shape[1]))}
-                sink.write(json.dumps(row) + "\n")
-                done[frame_id] = row
-            sink.flush()
+            rows = [{"frame_id": frame_id, **agreement(own.get(frame_id, empty), mirrored(boxes, image.shape[1]))}
+                    for (frame_id, _), image, boxes in zip(chunk, images, found, strict=True)]
+            journal.append(sink, rows)
+            done.update((row["frame_id"], row) for row in rows)
             if (start // batch) % 25 == 0:
                 print(f"[flip] {name}: {len(labels) - len(todo) + start + len(chunk)} / {len(labels)} frames",
                       flush=True)

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from dqi.errors import ConfigError
 from dqi.types import Boxes
 from tests.helpers import load_benchmark
 from tests.test_flag_ceiling import _folder
@@ -67,12 +68,19 @@ def test_the_study_journals_the_mirror_and_scores_every_test_set(flip, tmp_path)
     baseline = result[result["features"] == "mean_score"]
     assert (baseline["auroc_gain"] == 0).all()  # the baseline against itself
     lines = (run / "flip" / "clean.jsonl").read_text().splitlines()
-    rows = [json.loads(line) for line in lines]
+    header, rows = json.loads(lines[0]), [json.loads(line) for line in lines[1:]]
+    assert header == {"dqi_flip_journal": 1, "detector": "default", "preset": "yolov4", "match_iou": 0.5}
     assert len(rows) == 16 and all(0 <= r["flip_agreement"] <= 1 for r in rows)
     assert "| mean_score+flip | clean | 16 |" in (run / "flip" / "results.md").read_text()
     # a killed run: a cut last line and missing frames are detected again, the others read back
     (run / "flip" / "clean.jsonl").write_text("\n".join(lines[:5]) + "\n" + lines[5][:10])
     table = flip.flip_features(run, "clean", detector)
     assert len(table) == 16 and table.set_index("frame_id").loc[rows[0]["frame_id"], "flip_iou"] == rows[0]["flip_iou"]
-    again = [line for line in (run / "flip" / "clean.jsonl").read_text().splitlines() if line.startswith("{")]
+    again = [line for line in (run / "flip" / "clean.jsonl").read_text().splitlines() if '"frame_id"' in line]
     assert sum(1 for line in again if line.endswith("}")) == 16  # every frame on a whole line of its own
+    # a journal of other settings is refused, not mixed in
+    from dqi.detectors.default_model import DEFAULT_WEIGHTS
+
+    other = create_detector(f"default:{DEFAULT_WEIGHTS}", preset=flip.PRESET)  # the same file, named otherwise
+    with pytest.raises(ConfigError, match="other settings"):
+        flip.flip_features(run, "clean", other)
