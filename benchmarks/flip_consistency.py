@@ -1,6 +1,8 @@
 """Does the detector disagree with itself on the frames where it fails? Flip consistency on a self-assessment run.
 
     nice -n 10 .venv/bin/python benchmarks/flip_consistency.py --run runs/selfassess4   # after self_assessment.py
+    # the same study with a second detector on the frame itself instead of the mirror:
+    nice -n 10 .venv/bin/python benchmarks/flip_consistency.py --run runs/selfassess4 --second default:OTHER.pt
 
 `benchmarks/flag_ceiling.py` showed that the detector's output on a frame says little more about failure
 than its mean score. This study adds a second look at the same frame, the test-time augmentation a vehicle
@@ -25,6 +27,12 @@ The mirrored detection is the expensive part (one more detector pass over every 
 the default world on the 2-core VM); it is kept in RUN/flip/SET.jsonl one line per frame as it goes, so a
 killed run picks up where it was (a journal of another detector or preset is refused).
 Results: RUN/flip/results.csv and results.md.
+
+`--second SPEC` asks the same of two detectors instead of two looks: the frame itself (not mirrored) through
+another detector at the same preset, matched to the run's boxes the same way. The features are named
+`second_*` (`second_pooled_score` for the pooled mean score), journalled to RUN/second/SET.jsonl, results
+in RUN/second/. Two detectors that were trained apart disagree where one of them guesses: the ensemble
+disagreement of the failure-prediction literature, for the cost of running both on the vehicle.
 Not a `bench_*` script: `make bench` does not run it.
 """
 
@@ -41,7 +49,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import flag_ceiling  # noqa: E402  (a sibling script: the ceiling study's features, classifiers and sets)
 
 SETS, WORLDS, FAILING = flag_ceiling.SETS, flag_ceiling.WORLDS, flag_ceiling.FAILING
-FLIP_FEATURES = ("flip_agreement", "flip_iou", "flip_score_gap", "flip_unmatched", "flip_count_gap", "tta_mean_score")
+
+
+def look_features(prefix: str) -> tuple[str, ...]:
+    """The agreement features of a look named `prefix` ("flip": the mirror; "second": a second detector)."""
+    pooled = "tta_mean_score" if prefix == "flip" else f"{prefix}_pooled_score"
+    return tuple(f"{prefix}_{name}" for name in ("agreement", "iou", "score_gap", "unmatched", "count_gap")) + (pooled,)
+
+
+FLIP_FEATURES = look_features("flip")
 MATCH_IOU = 0.5
 PRESET = "yolov4"
 
@@ -55,8 +71,8 @@ def mirrored(boxes, width: int):
     return Boxes(back, boxes.scores, boxes.labels)
 
 
-def agreement(first, second) -> dict[str, float]:
-    """`FLIP_FEATURES` of two looks at one frame (both in the frame's coordinates)."""
+def agreement(first, second, prefix: str = "flip") -> dict[str, float]:
+    """`look_features(prefix)` of two looks at one frame (both in the frame's coordinates)."""
     from dqi.detectors.metrics import box_iou
 
     n_a, n_b = len(first), len(second)
@@ -76,19 +92,22 @@ def agreement(first, second) -> dict[str, float]:
             used_b.add(j)
             pairs.append((int(i), int(j), float(iou[i, j])))
     total, matched = n_a + n_b, len(pairs)
-    return {"flip_agreement": 2.0 * matched / total if total else 1.0,
-            "flip_iou": float(np.mean([p[2] for p in pairs])) if pairs else 0.0,
-            "flip_score_gap": float(np.mean([abs(scores_a[i] - scores_b[j]) for i, j, _ in pairs])) if pairs else 0.0,
-            "flip_unmatched": (total - 2 * matched) / total if total else 0.0,
-            "flip_count_gap": float(abs(n_a - n_b)),
-            "tta_mean_score": float(pooled.mean()) if total else 0.0}
+    values = (2.0 * matched / total if total else 1.0,
+              float(np.mean([p[2] for p in pairs])) if pairs else 0.0,
+              float(np.mean([abs(scores_a[i] - scores_b[j]) for i, j, _ in pairs])) if pairs else 0.0,
+              (total - 2 * matched) / total if total else 0.0,
+              float(abs(n_a - n_b)),
+              float(pooled.mean()) if total else 0.0)
+    return dict(zip(look_features(prefix), values, strict=True))
 
 
-def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int | None = None) -> pd.DataFrame:
-    """One row per labelled frame of a set (the first `limit` by frame id): frame_id and `FLIP_FEATURES`.
+def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int | None = None,
+                  mirror: bool = True) -> pd.DataFrame:
+    """One row per labelled frame of a set (the first `limit` by frame id): frame_id and the look's features.
 
-    The frame's own boxes are the benchmark's (RUN/data/SET.detections.json, cut at the preset); the mirror's
-    are detected here, journalled to RUN/flip/SET.jsonl as they come (a rerun detects only the rest).
+    The frame's own boxes are the benchmark's (RUN/data/SET.detections.json, cut at the preset); the second
+    look's are detected here by `detector` (on the mirrored frame, or with `mirror` False on the frame itself:
+    `--second`), journalled to RUN/flip/SET.jsonl (RUN/second/) as they come (a rerun detects only the rest).
     """
     from dqi._util import journal
     from dqi._util.images import read_bgr
@@ -100,44 +119,52 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
     labels = labels.sort_values("frame_id").head(limit) if limit else labels
     dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
     own = read_detections(run / "data" / f"{name}.detections.json", dataset)
-    path = run / "flip" / f"{name}.jsonl"
+    prefix = "flip" if mirror else "second"
+    path = run / prefix / f"{name}.jsonl"
     path.parent.mkdir(parents=True, exist_ok=True)
     # the project's JSON Lines journal: a header of the settings, a cut last line dropped and cut off
-    header = {"dqi_flip_journal": 1, "detector": detector.spec, "preset": PRESET, "match_iou": MATCH_IOU}
-    done = {record["frame_id"]: record for _, record in journal.read(path, header, "dqi_flip_journal")} \
-        if path.is_file() else {}
+    kind = "dqi_flip_journal" if mirror else "dqi_second_look_journal"
+    header = {kind: 1, "detector": detector.spec, "preset": PRESET, "match_iou": MATCH_IOU}
+    done = {record["frame_id"]: record for _, record in journal.read(path, header, kind)} if path.is_file() else {}
     todo = [(f, p) for f, p in zip(labels["frame_id"].astype(str), labels["image_path"], strict=True) if f not in done]
     empty = Boxes.empty()
     with journal.open_append(path, header) as sink:
         for start in range(0, len(todo), batch):
             chunk = todo[start:start + batch]
             images = [read_bgr(image_path) for _, image_path in chunk]
-            found = detector.detect([np.ascontiguousarray(image[:, ::-1]) for image in images])
-            rows = [{"frame_id": frame_id, **agreement(own.get(frame_id, empty), mirrored(boxes, image.shape[1]))}
-                    for (frame_id, _), image, boxes in zip(chunk, images, found, strict=True)]
+            if mirror:
+                found = detector.detect([np.ascontiguousarray(image[:, ::-1]) for image in images])
+                found = [mirrored(boxes, image.shape[1]) for boxes, image in zip(found, images, strict=True)]
+            else:
+                found = detector.detect(images)
+            rows = [{"frame_id": frame_id, **agreement(own.get(frame_id, empty), boxes, prefix)}
+                    for (frame_id, _), boxes in zip(chunk, found, strict=True)]
             journal.append(sink, rows)
             done.update((row["frame_id"], row) for row in rows)
             if (start // batch) % 25 == 0:
-                print(f"[flip] {name}: {len(labels) - len(todo) + start + len(chunk)} / {len(labels)} frames",
+                print(f"[{prefix}] {name}: {len(labels) - len(todo) + start + len(chunk)} / {len(labels)} frames",
                       flush=True)
     return pd.DataFrame([done[f] for f in labels["frame_id"].astype(str)])
 
 
-def feature_sets(ceiling_columns: list[str]) -> dict[str, list[str]]:
-    return {"mean_score": ["mean_score"], "tta_mean_score": ["tta_mean_score"],
-            "flip": list(FLIP_FEATURES), "mean_score+flip": ["mean_score", *FLIP_FEATURES],
-            "detections": ceiling_columns, "detections+flip": [*ceiling_columns, *FLIP_FEATURES]}
+def feature_sets(ceiling_columns: list[str], prefix: str = "flip") -> dict[str, list[str]]:
+    look = list(look_features(prefix))
+    return {"mean_score": ["mean_score"], look[-1]: [look[-1]],
+            prefix: look, f"mean_score+{prefix}": ["mean_score", *look],
+            "detections": ceiling_columns, f"detections+{prefix}": [*ceiling_columns, *look]}
 
 
-def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: int | None = None) -> pd.DataFrame:
-    """RUN/flip/results.csv: one row per feature set and test set, with the paired gain over `mean_score`."""
+def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: int | None = None,
+          mirror: bool = True) -> pd.DataFrame:
+    """RUN/flip/results.csv (RUN/second/ with `mirror` False): one row per feature set and test set, with the
+    paired gain over `mean_score`."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.monitor.flagging import assess, auroc_gain
 
     tables = {}
     for name in SETS:
         base = flag_ceiling.features(run, name)
-        flips = flip_features(run, name, detector, limit=limit if name == "train" else None)
+        flips = flip_features(run, name, detector, limit=limit if name == "train" else None, mirror=mirror)
         tables[name] = base.merge(flips, on="frame_id", how="inner", validate="one_to_one")
     detections = flag_ceiling.feature_sets(tables["train"].columns)["detections"]
     train = tables["train"]
@@ -146,7 +173,8 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
         raise SystemExit("[flip] the training frames are all one class: no classifier to fit")
     scores: dict[tuple[str, str], np.ndarray] = {}
     rows = []
-    for set_name, columns in feature_sets(detections).items():
+    prefix = "flip" if mirror else "second"
+    for set_name, columns in feature_sets(detections, prefix).items():
         model = flag_ceiling.classifiers(seed)["logistic"]()
         model.fit(train[columns].to_numpy(np.float64), failing)
         for test in SETS[1:]:
@@ -157,10 +185,11 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
             row = assess(score, f1, f1, {"f1": f1 < FAILING}, resamples=resamples, seed=seed)
             gain = auroc_gain(score, scores["mean_score", test], f1 < FAILING, resamples=resamples, seed=seed)
             rows.append({"features": set_name, "test_set": test, **row, **gain})
-        print(f"[flip] {set_name}: " + ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]), flush=True)
+        figures = ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:])
+        print(f"[{prefix}] {set_name}: {figures}", flush=True)
     result = pd.DataFrame(rows)
     result[["n", "n_failing"]] = result[["n", "n_failing"]].astype(int)
-    out = run / "flip"
+    out = run / prefix
     write_csv(out / "results.csv", result, float_format="%.4f")
     lines = ["| features | test set | n | failing | AUROC [95% CI] | gain over mean_score [95% CI] | FPR@95%TPR |",
              "|---" * 7 + "|"]
@@ -178,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
     parser.add_argument("--detector", default="default", help="the detector spec the run was labelled with")
+    parser.add_argument("--second", metavar="SPEC",
+                        help="compare with this detector on the frame itself instead of the mirror (RUN/second/)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--train-limit", type=int, help="fit on the first N training frames by id (all if unset)")
     parser.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples of the intervals")
@@ -191,8 +222,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--train-limit must be >= 10, got {args.train_limit}")
     from dqi.detectors import create_detector
 
-    detector = create_detector(args.detector, device=args.device, preset=PRESET)
-    study(run, detector, resamples=args.resamples, seed=args.seed, limit=args.train_limit)
+    detector = create_detector(args.second or args.detector, device=args.device, preset=PRESET)
+    study(run, detector, resamples=args.resamples, seed=args.seed, limit=args.train_limit, mirror=args.second is None)
     return 0
 
 

@@ -84,3 +84,36 @@ def test_the_study_journals_the_mirror_and_scores_every_test_set(flip, tmp_path)
     other = create_detector(f"default:{DEFAULT_WEIGHTS}", preset=flip.PRESET)  # the same file, named otherwise
     with pytest.raises(ConfigError, match="other settings"):
         flip.flip_features(run, "clean", other)
+
+
+def test_a_second_detector_is_the_second_look(flip, tmp_path):
+    from dqi.detectors import create_detector
+    from dqi.detectors.default_model import DEFAULT_WEIGHTS
+
+    a = _boxes((10, 10, 50, 50, 0.9), (60, 10, 100, 50, 0.6))
+    named = flip.agreement(a, _boxes((12, 10, 52, 50, 0.7)), "second")
+    assert tuple(named) == flip.look_features("second") == (
+        "second_agreement", "second_iou", "second_score_gap", "second_unmatched", "second_count_gap",
+        "second_pooled_score")
+    assert named["second_agreement"] == pytest.approx(2 / 3) and named["second_pooled_score"] == pytest.approx(2.2 / 3)
+    run = _folder(tmp_path / "run")
+    detector = create_detector(f"default:{DEFAULT_WEIGHTS}", preset=flip.PRESET)
+    table = flip.flip_features(run, "clean", detector, mirror=False).set_index("frame_id")
+    assert len(table) == 16 and not (run / "flip").exists()
+    # each row: the run's own boxes against the second detector's on the frame itself, not mirrored
+    from dqi._util.images import read_bgr
+    from dqi.datasets import open_dataset, read_detections
+    from dqi.quality.labels import read_labels
+
+    labels = read_labels(run / "data" / "clean.labels.parquet", required=("frame_id", "image_path"))
+    own = read_detections(run / "data" / "clean.detections.json", open_dataset(f"kitti:{run / 'world' / 'test_clean'}"))
+    for frame_id, image_path in list(zip(labels["frame_id"].astype(str), labels["image_path"], strict=True))[:3]:
+        boxes = detector.detect([read_bgr(image_path)])[0]
+        expected = flip.agreement(own.get(frame_id, Boxes.empty()), boxes, "second")
+        assert table.loc[frame_id].to_dict() == pytest.approx(expected)
+    header = json.loads((run / "second" / "clean.jsonl").read_text().splitlines()[0])
+    assert header == {"dqi_second_look_journal": 1, "detector": f"default:{DEFAULT_WEIGHTS}", "preset": "yolov4",
+                      "match_iou": 0.5}
+    result = flip.study(run, detector, resamples=50, seed=0, mirror=False)
+    assert set(result["features"]) == set(flip.feature_sets([], "second"))
+    assert "| mean_score+second | unseen | 16 |" in (run / "second" / "results.md").read_text()
