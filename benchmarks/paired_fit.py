@@ -37,7 +37,8 @@ PAIRS = (
     ("spanet_small", "saliency", "SPA-NET against the exact saliency line it could learn"),
     ("hybrid", "saliency", "what the network adds to the saliency line"),
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
-    *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none") for n in (50, 100, 200, 300, 500)),
+    *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
+      for n in (50, 100, 200, 300, 400, 500)),
 )
 
 

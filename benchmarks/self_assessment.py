@@ -103,9 +103,9 @@ PREDICTORS = (
     # the paper's Table 5 at this budget and split: `spanet_small` without the superpixels' position encoding
     # (Table 4's "no superpixels" is `vit_small`, the same pixel branch alone)
     Predictor("spanet_small_no_pe", "dqi", {"model": "spanet", "preset": "small", "position_encoding": False}),
-    # Table 4 at this budget and split: `small` (128 segments) with the paper's other superpixel counts
+    # Table 4 at this budget and split: `small` (128 segments) at the paper's other counts (and the issue's 50)
     *(Predictor(f"spanet_small_sp{n}", "dqi", {"model": "spanet", "preset": "small", "n_superpixels": n})
-      for n in (50, 100, 200, 300, 500)),
+      for n in (50, 100, 200, 300, 400, 500)),
     Predictor("oracle_dqi", "dqi", neural=False, oracle=True),
 )
 
