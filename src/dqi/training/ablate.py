@@ -59,9 +59,9 @@ def _run_name(n_superpixels: int, position_encoding: bool) -> str:
 
 
 def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encoding: bool,
-               cleared: set[str] | None, resamples: int) -> dict:
+               cleared: set[str] | None, resamples: int, tables: dict[str, pd.DataFrame]) -> dict:
     """One table row; `cleared`: with --restart, the runs already started over (a run shared by both tables
-    is trained once)."""
+    is trained once); `tables` gets the run's test predictions by run name (for the paired differences)."""
     from dqi.metrics import intervals
     from dqi.training.evaluate import write_eval
 
@@ -85,7 +85,7 @@ def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encodi
     else:
         scored, _ = write_eval(run_dir, base.labels, eval_path, batch_size=base.batch_size, workers=base.workers,
                                device=base.device, predictions=predictions)
-    table = pd.read_csv(predictions, dtype={"frame_id": str})
+    table = tables[run_dir.name] = pd.read_csv(predictions, dtype={"frame_id": str}).set_index("frame_id")
     bounds = intervals(table["pred"], table[base.target], names=("r2", "plcc", "srcc"), resamples=resamples,
                        seed=base.seed)
     metrics = scored["metrics"]
@@ -97,22 +97,19 @@ def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encodi
 
 
 def _with_differences(rows: list[dict], first: str, reference: int, out: Path, target: str, resamples: int,
-                      seed: int) -> list[dict]:
-    """`rows` with d_R2 / d_SRCC (and _lo, _hi): each row minus the reference row on the frames both scored."""
+                      seed: int, tables: dict[str, pd.DataFrame]) -> list[dict]:
+    """`rows` with d_R2 / d_SRCC (and _lo, _hi): each row minus the reference row on the frames both scored
+    (`tables`: each run's test predictions by frame id, as `_train_row` read them)."""
     from dqi.metrics import paired_difference
 
-    def predictions(row: dict) -> pd.Series:
-        table = pd.read_csv(out / row["run"] / "predictions.csv", dtype={"frame_id": str})
-        return table.set_index("frame_id")
-
-    base = predictions(rows[reference])
+    base = tables[rows[reference]["run"]]
     done = []
     for index, row in enumerate(rows):
         row = {**row, "reference": rows[reference][first]}
         if index == reference:
             done.append(row | {f"d_{c}{end}": float("nan") for c in ("R2", "SRCC") for end in ("", "_lo", "_hi")})
             continue
-        mine = predictions(row)
+        mine = tables[row["run"]]
         frames = mine.index.intersection(base.index).sort_values()
         if len(frames) < 2:
             raise ConfigError(f"{out / row['run']} and {out / rows[reference]['run']} share {len(frames)} scored "
@@ -169,10 +166,12 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
     out.mkdir(parents=True, exist_ok=True)
     written = {}
     cleared = set() if restart else None
+    tables: dict[str, pd.DataFrame] = {}
     if superpixels:
-        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared, resamples)} for k in superpixels]
+        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared, resamples, tables)}
+                for k in superpixels]
         reference = superpixels.index(0) if 0 in superpixels else 0
-        rows = _with_differences(rows, "Superpixel Size", reference, out, base.target, resamples, base.seed)
+        rows = _with_differences(rows, "Superpixel Size", reference, out, base.target, resamples, base.seed, tables)
         _write_table(rows, "Superpixel Size", out / "ablation_superpixels")
         written["superpixels"] = out / "ablation_superpixels.csv"
     if position_encoding:
@@ -182,9 +181,9 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
         if k == 0:
             raise ConfigError("the position-encoding ablation needs superpixels; pass --n-superpixels N > 0")
         rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding",
-                 **_train_row(base, out, k, on, cleared, resamples)}
+                 **_train_row(base, out, k, on, cleared, resamples, tables)}
                 for on in sorted(position_encoding)]  # off first, as in the paper
-        rows = _with_differences(rows, "Position Encoding", 0, out, base.target, resamples, base.seed)
+        rows = _with_differences(rows, "Position Encoding", 0, out, base.target, resamples, base.seed, tables)
         _write_table(rows, "Position Encoding", out / "ablation_position_encoding")
         written["position_encoding"] = out / "ablation_position_encoding.csv"
     return written
