@@ -155,12 +155,16 @@ def feature_sets(ceiling_columns: list[str], prefix: str = "flip") -> dict[str, 
 
 
 def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: int | None = None,
-          mirror: bool = True) -> pd.DataFrame:
+          mirror: bool = True, restart: bool = False) -> pd.DataFrame:
     """RUN/flip/results.csv (RUN/second/ with `mirror` False): one row per feature set and test set, with the
-    paired gain over `mean_score`."""
+    paired gain over `mean_score`. `restart`: the look's journals are deleted first (everything detected again)."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.monitor.flagging import assess, auroc_gain
 
+    prefix = "flip" if mirror else "second"
+    if restart:
+        for name in SETS:
+            (run / prefix / f"{name}.jsonl").unlink(missing_ok=True)
     tables = {}
     for name in SETS:
         base = flag_ceiling.features(run, name)
@@ -173,7 +177,6 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
         raise SystemExit("[flip] the training frames are all one class: no classifier to fit")
     scores: dict[tuple[str, str], np.ndarray] = {}
     rows = []
-    prefix = "flip" if mirror else "second"
     for set_name, columns in feature_sets(detections, prefix).items():
         model = flag_ceiling.classifiers(seed)["logistic"]()
         model.fit(train[columns].to_numpy(np.float64), failing)
@@ -213,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-limit", type=int, help="fit on the first N training frames by id (all if unset)")
     parser.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples of the intervals")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--restart", action="store_true",
+                        help="delete the look's journals and detect every frame again")
     args = parser.parse_args(argv)
     run = Path(args.run)
     missing = flag_ceiling.missing_inputs(run)
@@ -223,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     from dqi.detectors import create_detector
 
     detector = create_detector(args.second or args.detector, device=args.device, preset=PRESET)
-    study(run, detector, resamples=args.resamples, seed=args.seed, limit=args.train_limit, mirror=args.second is None)
+    study(run, detector, resamples=args.resamples, seed=args.seed, limit=args.train_limit, mirror=args.second is None,
+          restart=args.restart)
     return 0
 
 

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from dqi.errors import ConfigError
+from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes
 from tests.helpers import load_benchmark
 from tests.test_flag_ceiling import _folder
@@ -114,6 +114,10 @@ def test_a_second_detector_is_the_second_look(flip, tmp_path):
     header = json.loads((run / "second" / "clean.jsonl").read_text().splitlines()[0])
     assert header == {"dqi_second_look_journal": 1, "detector": f"default:{DEFAULT_WEIGHTS}", "preset": "yolov4",
                       "match_iou": 0.5}
-    result = flip.study(run, detector, resamples=50, seed=0, mirror=False)
+    # a journal the study cannot read (the old header-less kind) is refused, and dropped with restart
+    (run / "second" / "train.jsonl").write_text('{"frame_id": "000000", "second_iou": 1.0}\n')
+    with pytest.raises(DataError, match="not a dqi second look journal"):
+        flip.study(run, detector, resamples=50, seed=0, mirror=False)
+    result = flip.study(run, detector, resamples=50, seed=0, mirror=False, restart=True)
     assert set(result["features"]) == set(flip.feature_sets([], "second"))
     assert "| mean_score+second | unseen | 16 |" in (run / "second" / "results.md").read_text()
