@@ -58,6 +58,15 @@ def look_features(prefix: str) -> tuple[str, ...]:
 
 
 FLIP_FEATURES = look_features("flip")
+
+
+def look_name(mirror: bool) -> str:
+    """A look's folder in RUN and its features' prefix: "flip" (the mirror) or "second" (`--second`)."""
+    return "flip" if mirror else "second"
+
+
+def journal_path(run: Path, name: str, mirror: bool) -> Path:
+    return run / look_name(mirror) / f"{name}.jsonl"
 MATCH_IOU = 0.5
 PRESET = "yolov4"
 
@@ -119,8 +128,8 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
     labels = labels.sort_values("frame_id").head(limit) if limit else labels
     dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
     own = read_detections(run / "data" / f"{name}.detections.json", dataset)
-    prefix = "flip" if mirror else "second"
-    path = run / prefix / f"{name}.jsonl"
+    prefix = look_name(mirror)
+    path = journal_path(run, name, mirror)
     path.parent.mkdir(parents=True, exist_ok=True)
     # the project's JSON Lines journal: a header of the settings, a cut last line dropped and cut off
     kind = "dqi_flip_journal" if mirror else "dqi_second_look_journal"
@@ -161,10 +170,10 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
     from dqi._util.files import write_atomic, write_csv
     from dqi.monitor.flagging import assess, auroc_gain
 
-    prefix = "flip" if mirror else "second"
+    prefix = look_name(mirror)
     if restart:
         for name in SETS:
-            (run / prefix / f"{name}.jsonl").unlink(missing_ok=True)
+            journal_path(run, name, mirror).unlink(missing_ok=True)
     tables = {}
     for name in SETS:
         base = flag_ceiling.features(run, name)

@@ -38,13 +38,17 @@ PAIRS = (
     ("hybrid", "saliency", "what the network adds to the saliency line"),
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
-      for n in (50, 100, 200, 300, 400, 500)),
+      for n in self_assessment.TABLE4_COUNTS),
 )
+
+
+def prediction_path(run: Path, name: str, test_set: str) -> Path:
+    return self_assessment.prediction_path(run, self_assessment.Predictor(name, "dqi"), test_set)
 
 
 def predictions(run: Path, name: str, test_set: str) -> pd.Series | None:
     """A predictor's predictions on a test set by frame id; None when the run has none."""
-    path = self_assessment.prediction_path(run, self_assessment.Predictor(name, "dqi"), test_set)
+    path = prediction_path(run, name, test_set)
     if not path.is_file():
         return None
     table = pd.read_csv(path, dtype={"frame_id": str})
@@ -70,7 +74,7 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
             first, second = predictions(run, a, test_set), predictions(run, b, test_set)
             if first is None or second is None:
                 missing = a if first is None else b
-                print(f"[paired] {a} - {b} on {test_set}: skipped, no {run / 'runs' / missing}/pred_{test_set}.csv",
+                print(f"[paired] {a} - {b} on {test_set}: skipped, no {prediction_path(run, missing, test_set)}",
                       flush=True)
                 continue
             truth = truths[test_set]

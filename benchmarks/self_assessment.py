@@ -46,6 +46,8 @@ DETECTOR_PRESET = "yolov4"
 RAW_SCORE = 0.05  # the detector's output is kept down to this score (OUT/data/SET.raw.detections.json)
 TEST_SETS = ("clean", "degraded", "unseen")
 TEST_SEED_OFFSET = 1000  # the test world's seed: S + 1000, a world no model trains on
+# Table 4's superpixel counts beside `small`'s own 128: the paper's 100-500 by 100 and the issue's 50
+TABLE4_COUNTS = (50, 100, 200, 300, 400, 500)
 
 
 @dataclass(frozen=True)
@@ -103,9 +105,9 @@ PREDICTORS = (
     # the paper's Table 5 at this budget and split: `spanet_small` without the superpixels' position encoding
     # (Table 4's "no superpixels" is `vit_small`, the same pixel branch alone)
     Predictor("spanet_small_no_pe", "dqi", {"model": "spanet", "preset": "small", "position_encoding": False}),
-    # Table 4 at this budget and split: `small` (128 segments) at the paper's other counts (and the issue's 50)
+    # Table 4 at this budget and split: `small` (128 segments) at the other counts
     *(Predictor(f"spanet_small_sp{n}", "dqi", {"model": "spanet", "preset": "small", "n_superpixels": n})
-      for n in (50, 100, 200, 300, 400, 500)),
+      for n in TABLE4_COUNTS),
     Predictor("oracle_dqi", "dqi", neural=False, oracle=True),
 )
 
