@@ -39,7 +39,14 @@ PAIRS = (
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
       for n in self_assessment.TABLE4_COUNTS),
+    # the same two comparisons at the other training seeds (self_assessment.SEED_SWEEP)
+    *((f"{a}_seed{s}", f"vit_small_seed{s}", f"{what}, training seed {s}")
+      for a, what in (("spanet_small", "Table 4: 128 superpixels against none"),
+                      ("spanet_small_sp300", "Table 4: 300 superpixels against none"))
+      for s in self_assessment.SWEEP_SEEDS),
 )
+# seed_sweep.csv: each swept predictor over its training seeds, and these differences seed by seed
+SWEEP_DIFFERENCES = (("spanet_small", "vit_small"), ("spanet_small_sp300", "vit_small"))
 
 
 def prediction_path(run: Path, name: str, test_set: str) -> Path:
@@ -97,6 +104,64 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
     return table
 
 
+def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
+    """How much a row moves with the training seed alone: one row per swept predictor (and per difference of
+    SWEEP_DIFFERENCES, seed by seed) and test set, with the mean, standard deviation (n - 1), minimum and
+    maximum of R2 and SRCC over the seeds the run has (the run's own seed and self_assessment.SWEEP_SEEDS).
+    A paired interval of paired_fit.csv is over test frames for one training run; this spread is the part
+    it leaves out. Writes RUN/seed_sweep.{csv,md} when some predictor has two seeds or more."""
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.metrics import evaluate
+    from dqi.quality.labels import read_labels, target_values
+
+    def scores(name: str, test_set: str, truth: pd.Series) -> dict | None:
+        pred = predictions(run, name, test_set)
+        if pred is None:
+            return None
+        frames = pred.index.intersection(truth.index)
+        return evaluate(pred.loc[frames].to_numpy(np.float64), truth.loc[frames].to_numpy(np.float64))
+
+    def summary(row: str, test_set: str, values: list[dict]) -> dict:
+        out = {"row": row, "test_set": test_set, "seeds": len(values)}
+        for metric in ("r2", "srcc"):
+            series = np.array([value[metric] for value in values])
+            out |= {f"{metric}_mean": series.mean(), f"{metric}_sd": series.std(ddof=1),
+                    f"{metric}_min": series.min(), f"{metric}_max": series.max()}
+        return out
+
+    def names(base: str) -> list[str]:
+        return [base, *(f"{base}_seed{s}" for s in self_assessment.SWEEP_SEEDS)]
+
+    rows = []
+    for test_set in TEST_SETS:
+        path = self_assessment.label_path(run, test_set)
+        if not path.is_file():
+            continue
+        labels = read_labels(path, required=("frame_id", target))
+        truth = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
+        per_seed = {name: scores(name, test_set, truth) for base in self_assessment.SEED_SWEEP for name in names(base)}
+        for base in self_assessment.SEED_SWEEP:
+            values = [per_seed[name] for name in names(base) if per_seed[name] is not None]
+            if len(values) >= 2:
+                rows.append(summary(base, test_set, values))
+        for a, b in SWEEP_DIFFERENCES:
+            gaps = [{metric: per_seed[x][metric] - per_seed[y][metric] for metric in ("r2", "srcc")}
+                    for x, y in zip(names(a), names(b)) if per_seed[x] is not None and per_seed[y] is not None]
+            if len(gaps) >= 2:
+                rows.append(summary(f"{a} - {b}", test_set, gaps))
+    table = pd.DataFrame(rows)
+    if table.empty:
+        return table
+    write_csv(run / "seed_sweep.csv", table, float_format="%.4f")
+    lines = ["| row | test set | seeds | R2 mean (sd) [min, max] | SRCC mean (sd) [min, max] |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {r['row']} | {r['test_set']} | {r['seeds']} | "
+              + " | ".join(f"{r[f'{m}_mean']:+.3f} ({r[f'{m}_sd']:.3f}) [{r[f'{m}_min']:+.3f}, {r[f'{m}_max']:+.3f}]"
+                           for m in ("r2", "srcc")) + " |" for r in table.to_dict("records")]
+    write_atomic(run / "seed_sweep.md", "\n".join(lines) + "\n")
+    return table
+
+
 def markdown(table: pd.DataFrame) -> str:
     def cell(row: dict, name: str) -> str:
         return f"{row[f'd_{name}']:+.3f} [{row[f'd_{name}_lo']:+.3f}, {row[f'd_{name}_hi']:+.3f}]"
@@ -127,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     table = compare(args.run, args.pair or PAIRS, target=args.target, resamples=args.resamples, seed=args.seed)
     if len(table):
         print(markdown(table))
+    if not args.pair and len(seed_sweep(args.run, target=args.target)):
+        print(f"[paired] over training seeds: {args.run / 'seed_sweep.md'}")
+        print((args.run / "seed_sweep.md").read_text(), end="")
     return 0
 
 

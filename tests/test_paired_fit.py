@@ -19,7 +19,7 @@ def paired():
     sys.modules.pop("paired_fit", None)
 
 
-def _run(root, rng):
+def _run(root, rng, noises=(("close", 2.0), ("far", 10.0))):
     """Labels of 60 frames a test set; `close` follows DQI with error 2, `far` with error 10 (in shuffled rows)."""
     (root / "data").mkdir(parents=True)
     ids = [f"{i:06d}" for i in range(60)]
@@ -27,7 +27,7 @@ def _run(root, rng):
         dqi = rng.normal(60, 12, 60)
         pd.DataFrame({"frame_id": ids, "image_path": [f"/x/{i}.png" for i in ids], "dqi": dqi}).to_parquet(
             root / "data" / f"{test_set}.labels.parquet")
-        for name, noise in (("close", 2.0), ("far", 10.0)):
+        for name, noise in noises:
             folder = root / "runs" / name
             folder.mkdir(parents=True, exist_ok=True)
             order = rng.permutation(60)  # joined by frame id, not by row
@@ -52,6 +52,27 @@ def test_a_pair_is_scored_on_the_same_frames_and_a_missing_one_skipped(paired, t
     written = pd.read_csv(run / "paired_fit.csv")
     assert list(written.columns[:5]) == ["a", "b", "test_set", "n", "what"] and len(written) == 3
     assert "| close - far | clean | 60 |" in (run / "paired_fit.md").read_text()
+
+
+def test_the_seed_sweep_summarises_each_swept_row_and_difference_over_its_seeds(paired, tmp_path, capsys):
+    seeds = ["", "_seed1", "_seed2"]
+    noises = [(f"spanet_small_sp300{s}", 2.0) for s in seeds] + [(f"vit_small{s}", 10.0) for s in seeds]
+    noises.append(("spanet_small", 2.0))  # one seed only: no row of its own, no difference
+    run = _run(tmp_path / "run", np.random.default_rng(1), noises)
+    table = paired.seed_sweep(run)
+    assert set(table["row"]) == {"spanet_small_sp300", "vit_small", "spanet_small_sp300 - vit_small"}
+    assert (table["seeds"] == 3).all() and len(table) == 9
+    truth = pd.read_parquet(run / "data" / "unseen.labels.parquet").set_index("frame_id")["dqi"]
+    srcc = [evaluate(pd.read_csv(run / "runs" / f"vit_small{s}" / "pred_unseen.csv", dtype={"frame_id": str})
+                     .set_index("frame_id")["pred"].loc[truth.index], truth)["srcc"] for s in seeds]
+    row = table.set_index(["row", "test_set"]).loc[("vit_small", "unseen")]
+    assert row["srcc_mean"] == pytest.approx(np.mean(srcc)) and row["srcc_sd"] == pytest.approx(np.std(srcc, ddof=1))
+    assert row["srcc_min"] == pytest.approx(min(srcc)) and row["srcc_sd"] > 0
+    gaps = table[table["row"] == "spanet_small_sp300 - vit_small"]
+    assert (gaps["srcc_min"] > 0).all()  # error 2 beats error 10 at every seed
+    assert "| spanet_small_sp300 - vit_small | clean | 3 |" in (run / "seed_sweep.md").read_text()
+    paired.main(["--run", str(run), "--resamples", "50"])
+    assert "over training seeds" in capsys.readouterr().out
 
 
 def test_bad_arguments_are_refused(paired, tmp_path, capsys):

@@ -6,6 +6,7 @@ what it skips, what it trains and what it writes, on tiny files the tests write.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -63,6 +64,10 @@ def test_train_configs_share_the_frames_and_the_recipe(bench, tmp_path):
     assert (small.target, small.epochs, small.image_size, paper.epochs, small.test_fraction) == ("f1", 3, 96, 7, 0.0)
     assert online.detections == str(tmp_path / "data" / "train.detections.json") and online.image_size is None
     assert small.detections is None
+    # a seed-sweep row is its base row at another training seed: the same frames, split and recipe
+    base, swept = (bench.train_config(settings, table[n]) for n in ("spanet_small_sp300", "spanet_small_sp300_seed2"))
+    assert (base.seed, swept.seed, swept.out) == (0, 2, str(tmp_path / "runs" / "spanet_small_sp300_seed2"))
+    assert dataclasses.replace(swept, seed=base.seed, out=base.out) == base
 
 
 def test_a_finished_run_is_skipped_only_with_the_same_settings(bench, tmp_path):
