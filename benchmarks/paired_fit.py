@@ -107,30 +107,27 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
 def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
     """How much a row moves with the training seed alone: one row per swept predictor (and per difference of
     SWEEP_DIFFERENCES, seed by seed) and test set, with the mean, standard deviation (n - 1), minimum and
-    maximum of R2 and SRCC over the seeds the run has (the run's own seed and self_assessment.SWEEP_SEEDS).
-    A paired interval of paired_fit.csv is over test frames for one training run; this spread is the part
-    it leaves out. Writes RUN/seed_sweep.{csv,md} when some predictor has two seeds or more."""
+    maximum of R2 and SRCC over the seeds the run has (the run's own seed and self_assessment.SWEEP_SEEDS),
+    and `ensemble_r2` / `ensemble_srcc`: the score of the seeds' mean prediction (for a difference, the
+    difference of the two ensembles over the seeds both have). A paired interval of paired_fit.csv is over
+    test frames for one training run; this spread is the part it leaves out. Writes RUN/seed_sweep.{csv,md}
+    when some predictor has two seeds or more."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import evaluate
     from dqi.quality.labels import read_labels, target_values
 
-    def scores(name: str, test_set: str, truth: pd.Series) -> dict | None:
-        pred = predictions(run, name, test_set)
-        if pred is None:
-            return None
-        frames = pred.index.intersection(truth.index)
-        return evaluate(pred.loc[frames].to_numpy(np.float64), truth.loc[frames].to_numpy(np.float64))
-
-    def summary(row: str, test_set: str, values: list[dict]) -> dict:
-        out = {"row": row, "test_set": test_set, "seeds": len(values)}
-        for metric in ("r2", "srcc"):
-            series = np.array([value[metric] for value in values])
-            out |= {f"{metric}_mean": series.mean(), f"{metric}_sd": series.std(ddof=1),
-                    f"{metric}_min": series.min(), f"{metric}_max": series.max()}
-        return out
+    metrics = ("r2", "srcc")
 
     def names(base: str) -> list[str]:
         return [base, *(f"{base}_seed{s}" for s in self_assessment.SWEEP_SEEDS)]
+
+    def summary(row: str, test_set: str, values: list[dict], ensemble: dict) -> dict:
+        out = {"row": row, "test_set": test_set, "seeds": len(values)}
+        for metric in metrics:
+            series = np.array([value[metric] for value in values])
+            out |= {f"{metric}_mean": series.mean(), f"{metric}_sd": series.std(ddof=1),
+                    f"{metric}_min": series.min(), f"{metric}_max": series.max()}
+        return out | {f"ensemble_{metric}": ensemble[metric] for metric in metrics}
 
     rows = []
     for test_set in TEST_SETS:
@@ -139,25 +136,37 @@ def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
             continue
         labels = read_labels(path, required=("frame_id", target))
         truth = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
-        per_seed = {name: scores(name, test_set, truth) for base in self_assessment.SEED_SWEEP for name in names(base)}
+        preds = {name: pred for base in self_assessment.SEED_SWEEP for name in names(base)
+                 if (pred := predictions(run, name, test_set)) is not None}
+
+        def score(members: list[str], preds=preds, truth=truth) -> dict:
+            """The mean prediction of `members` (one name: its own) on the frames they and the labels share."""
+            frames = truth.index
+            for name in members:
+                frames = frames.intersection(preds[name].index)
+            mean = np.mean([preds[name].loc[frames].to_numpy(np.float64) for name in members], axis=0)
+            return evaluate(mean, truth.loc[frames].to_numpy(np.float64))
+
         for base in self_assessment.SEED_SWEEP:
-            values = [per_seed[name] for name in names(base) if per_seed[name] is not None]
-            if len(values) >= 2:
-                rows.append(summary(base, test_set, values))
+            present = [name for name in names(base) if name in preds]
+            if len(present) >= 2:
+                rows.append(summary(base, test_set, [score([name]) for name in present], score(present)))
         for a, b in SWEEP_DIFFERENCES:
-            gaps = [{metric: per_seed[x][metric] - per_seed[y][metric] for metric in ("r2", "srcc")}
-                    for x, y in zip(names(a), names(b)) if per_seed[x] is not None and per_seed[y] is not None]
-            if len(gaps) >= 2:
-                rows.append(summary(f"{a} - {b}", test_set, gaps))
+            both = [(x, y) for x, y in zip(names(a), names(b)) if x in preds and y in preds]
+            if len(both) >= 2:
+                gaps = [{m: score([x])[m] - score([y])[m] for m in metrics} for x, y in both]
+                first, second = score([x for x, _ in both]), score([y for _, y in both])
+                rows.append(summary(f"{a} - {b}", test_set, gaps, {m: first[m] - second[m] for m in metrics}))
     table = pd.DataFrame(rows)
     if table.empty:
         return table
     write_csv(run / "seed_sweep.csv", table, float_format="%.4f")
-    lines = ["| row | test set | seeds | R2 mean (sd) [min, max] | SRCC mean (sd) [min, max] |",
-             "|---|---|---|---|---|"]
+    lines = ["| row | test set | seeds | R2 mean (sd) [min, max] | SRCC mean (sd) [min, max] | ensemble R2 / SRCC |",
+             "|---|---|---|---|---|---|"]
     lines += [f"| {r['row']} | {r['test_set']} | {r['seeds']} | "
               + " | ".join(f"{r[f'{m}_mean']:+.3f} ({r[f'{m}_sd']:.3f}) [{r[f'{m}_min']:+.3f}, {r[f'{m}_max']:+.3f}]"
-                           for m in ("r2", "srcc")) + " |" for r in table.to_dict("records")]
+                           for m in metrics) + f" | {r['ensemble_r2']:+.3f} / {r['ensemble_srcc']:+.3f} |"
+              for r in table.to_dict("records")]
     write_atomic(run / "seed_sweep.md", "\n".join(lines) + "\n")
     return table
 

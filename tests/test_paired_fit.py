@@ -68,6 +68,10 @@ def test_the_seed_sweep_summarises_each_swept_row_and_difference_over_its_seeds(
     row = table.set_index(["row", "test_set"]).loc[("vit_small", "unseen")]
     assert row["srcc_mean"] == pytest.approx(np.mean(srcc)) and row["srcc_sd"] == pytest.approx(np.std(srcc, ddof=1))
     assert row["srcc_min"] == pytest.approx(min(srcc)) and row["srcc_sd"] > 0
+    mean = np.mean([pd.read_csv(run / "runs" / f"vit_small{s}" / "pred_unseen.csv", dtype={"frame_id": str})
+                    .set_index("frame_id")["pred"].loc[truth.index] for s in seeds], axis=0)
+    assert row["ensemble_srcc"] == pytest.approx(evaluate(mean, truth)["srcc"])
+    assert row["ensemble_srcc"] > row["srcc_mean"]  # three independent errors averaged: closer to the truth
     gaps = table[table["row"] == "spanet_small_sp300 - vit_small"]
     assert (gaps["srcc_min"] > 0).all()  # error 2 beats error 10 at every seed
     assert "| spanet_small_sp300 - vit_small | clean | 3 |" in (run / "seed_sweep.md").read_text()
