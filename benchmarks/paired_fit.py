@@ -29,6 +29,10 @@ import self_assessment  # noqa: E402  (a sibling script: where a run keeps its l
 
 TEST_SETS = self_assessment.TEST_SETS
 METRICS = ("r2", "srcc", "plcc")
+# seed_sweep.csv: each swept predictor over its training seeds, and these differences (a, b, what a - b
+# measures) seed by seed; paired_fit.csv pairs them at every seed of self_assessment.SWEEP_SEEDS
+SWEEP_DIFFERENCES = (("spanet_small", "vit_small", "Table 4: 128 superpixels against none"),
+                     ("spanet_small_sp300", "vit_small", "Table 4: 300 superpixels against none"))
 # (a, b, what a - b measures): a is the fuller model
 PAIRS = (
     ("spanet_small", "vit_small", "Table 4: the superpixel branch (ViT small = SPA-NET small's pixel branch alone)"),
@@ -39,14 +43,10 @@ PAIRS = (
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
       for n in self_assessment.TABLE4_COUNTS),
-    # the same two comparisons at the other training seeds (self_assessment.SEED_SWEEP)
-    *((f"{a}_seed{s}", f"vit_small_seed{s}", f"{what}, training seed {s}")
-      for a, what in (("spanet_small", "Table 4: 128 superpixels against none"),
-                      ("spanet_small_sp300", "Table 4: 300 superpixels against none"))
-      for s in self_assessment.SWEEP_SEEDS),
+    # the seed sweep's differences at the other training seeds (self_assessment.SEED_SWEEP)
+    *((f"{a}_seed{s}", f"{b}_seed{s}", f"{what}, training seed {s}")
+      for a, b, what in SWEEP_DIFFERENCES for s in self_assessment.SWEEP_SEEDS),
 )
-# seed_sweep.csv: each swept predictor over its training seeds, and these differences seed by seed
-SWEEP_DIFFERENCES = (("spanet_small", "vit_small"), ("spanet_small_sp300", "vit_small"))
 
 
 def prediction_path(run: Path, name: str, test_set: str) -> Path:
@@ -64,17 +64,21 @@ def predictions(run: Path, name: str, test_set: str) -> pd.Series | None:
     return table.set_index("frame_id")["pred"]
 
 
+def truth(run: Path, test_set: str, target: str) -> pd.Series:
+    """A test set's `target` label by frame id (RUN/data/SET.labels.parquet)."""
+    from dqi.quality.labels import read_labels, target_values
+
+    path = self_assessment.label_path(run, test_set)
+    labels = read_labels(path, required=("frame_id", target))
+    return pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
+
+
 def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     """One row per pair and test set the run has both predictions of; writes RUN/paired_fit.{csv,md}."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import paired_difference
-    from dqi.quality.labels import read_labels, target_values
 
-    truths = {}
-    for test_set in TEST_SETS:  # read once, shared by every pair
-        path = self_assessment.label_path(run, test_set)
-        labels = read_labels(path, required=("frame_id", target))
-        truths[test_set] = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
+    truths = {test_set: truth(run, test_set, target) for test_set in TEST_SETS}  # read once, shared by every pair
     rows = []
     for a, b, what in pairs:
         for test_set in TEST_SETS:
@@ -84,12 +88,12 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
                 print(f"[paired] {a} - {b} on {test_set}: skipped, no {prediction_path(run, missing, test_set)}",
                       flush=True)
                 continue
-            truth = truths[test_set]
-            frames = first.index.intersection(second.index).intersection(truth.index).sort_values()
+            labels = truths[test_set]
+            frames = first.index.intersection(second.index).intersection(labels.index).sort_values()
             if len(frames) < 3:
                 raise SystemExit(f"[paired] {a} and {b} share {len(frames)} frames of {test_set}; need >= 3")
             gaps = paired_difference(first.loc[frames].to_numpy(np.float64), second.loc[frames].to_numpy(np.float64),
-                                     truth.loc[frames].to_numpy(np.float64), names=METRICS, resamples=resamples,
+                                     labels.loc[frames].to_numpy(np.float64), names=METRICS, resamples=resamples,
                                      seed=seed)
             row = {"a": a, "b": b, "test_set": test_set, "n": len(frames), "what": what}
             for name, (value, low, high) in gaps.items():
@@ -114,7 +118,6 @@ def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
     when some predictor has two seeds or more."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import evaluate
-    from dqi.quality.labels import read_labels, target_values
 
     metrics = ("r2", "srcc")
 
@@ -131,30 +134,29 @@ def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
 
     rows = []
     for test_set in TEST_SETS:
-        path = self_assessment.label_path(run, test_set)
-        if not path.is_file():
+        if not self_assessment.label_path(run, test_set).is_file():
             continue
-        labels = read_labels(path, required=("frame_id", target))
-        truth = pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
+        labels = truth(run, test_set, target)
         preds = {name: pred for base in self_assessment.SEED_SWEEP for name in names(base)
                  if (pred := predictions(run, name, test_set)) is not None}
 
-        def score(members: list[str], preds=preds, truth=truth) -> dict:
+        def score(members: list[str], preds=preds, labels=labels) -> dict:
             """The mean prediction of `members` (one name: its own) on the frames they and the labels share."""
-            frames = truth.index
+            frames = labels.index
             for name in members:
                 frames = frames.intersection(preds[name].index)
             mean = np.mean([preds[name].loc[frames].to_numpy(np.float64) for name in members], axis=0)
-            return evaluate(mean, truth.loc[frames].to_numpy(np.float64))
+            return evaluate(mean, labels.loc[frames].to_numpy(np.float64))
 
+        alone = {name: score([name]) for name in preds}  # each run scored once, for its row and its differences
         for base in self_assessment.SEED_SWEEP:
             present = [name for name in names(base) if name in preds]
             if len(present) >= 2:
-                rows.append(summary(base, test_set, [score([name]) for name in present], score(present)))
-        for a, b in SWEEP_DIFFERENCES:
+                rows.append(summary(base, test_set, [alone[name] for name in present], score(present)))
+        for a, b, _ in SWEEP_DIFFERENCES:
             both = [(x, y) for x, y in zip(names(a), names(b)) if x in preds and y in preds]
             if len(both) >= 2:
-                gaps = [{m: score([x])[m] - score([y])[m] for m in metrics} for x, y in both]
+                gaps = [{m: alone[x][m] - alone[y][m] for m in metrics} for x, y in both]
                 first, second = score([x for x, _ in both]), score([y for _, y in both])
                 rows.append(summary(f"{a} - {b}", test_set, gaps, {m: first[m] - second[m] for m in metrics}))
     table = pd.DataFrame(rows)
