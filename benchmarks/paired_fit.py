@@ -32,7 +32,9 @@ METRICS = ("r2", "srcc", "plcc")
 # seed_sweep.csv: each swept predictor over its training seeds, and these differences (a, b, what a - b
 # measures) seed by seed; paired_fit.csv pairs them at every seed of self_assessment.SWEEP_SEEDS
 SWEEP_DIFFERENCES = (("spanet_small", "vit_small", "Table 4: 128 superpixels against none"),
-                     ("spanet_small_sp300", "vit_small", "Table 4: 300 superpixels against none"))
+                     ("spanet_small_sp300", "vit_small", "Table 4: 300 superpixels against none"),
+                     ("spanet_small", "spanet_small_no_pe", "Table 5: the superpixels' position encoding"),
+                     ("hybrid", "spanet_small", "the exact saliency line under SPA-NET"))
 # (a, b, what a - b measures): a is the fuller model
 PAIRS = (
     ("spanet_small", "vit_small", "Table 4: the superpixel branch (ViT small = SPA-NET small's pixel branch alone)"),

@@ -49,10 +49,11 @@ TEST_SEED_OFFSET = 1000  # the test world's seed: S + 1000, a world no model tra
 # Table 4's superpixel counts beside `small`'s own 128: the paper's 100-500 by 100 and the issue's 50
 TABLE4_COUNTS = (50, 100, 200, 300, 400, 500)
 # Training seeds beyond the run's own (--seed): the rows that decide the ablations' reading (the pixel branch alone,
-# `small` at its 128 superpixels and at 300, Table 4's best row), retrained with another initialisation, dropout
-# and data order on the same frames and split, so that a count's gain over the pixel branch can be told from
-# one run's luck (benchmarks/paired_fit.py's seed_sweep.csv). The rows are NAME_seedS (training seed S).
-SEED_SWEEP = ("vit_small", "spanet_small", "spanet_small_sp300")
+# `small` at its 128 superpixels and at 300, Table 4's best row; `small` without position encoding, Table 5;
+# `hybrid`, Table 2's best image-only row), retrained with another initialisation, dropout and data order on the
+# same frames and split, so that a difference between two rows can be told from one run's luck
+# (benchmarks/paired_fit.py's seed_sweep.csv). The rows are NAME_seedS (training seed S).
+SEED_SWEEP = ("vit_small", "spanet_small", "spanet_small_sp300", "spanet_small_no_pe", "hybrid")
 SWEEP_SEEDS = (1, 2)
 
 
