@@ -42,6 +42,9 @@ PAIRS = (
     ("hybrid", "spanet_small", "the exact saliency line under SPA-NET (hybrid learns only the residual)"),
     ("spanet_small", "saliency", "SPA-NET against the exact saliency line it could learn"),
     ("hybrid", "saliency", "what the network adds to the saliency line"),
+    # the paper's Table 2 claim: SPA-NET ahead of the IQA networks (trained from scratch on the same frames)
+    *(("spanet_small", iqa, f"Table 2: SPA-NET against {label}")
+      for iqa, label in (("tres", "TReS"), ("hyperiqa", "HyperIQA"), ("dbcnn", "DBCNN"))),
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
       for n in self_assessment.TABLE4_COUNTS),
