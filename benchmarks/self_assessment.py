@@ -2,6 +2,7 @@
 
     nice -n 15 .venv/bin/python benchmarks/self_assessment.py --out runs/selfassess          # the real run
     nice -n 5 .venv/bin/python benchmarks/self_assessment.py --out /tmp/sa-quick --quick      # smoke test
+    .venv/bin/python benchmarks/self_assessment.py --out runs/selfassess --keep benchmarks/results/NAME
 
 A *failing frame* is fixed before any result: per-frame F1 < 0.5 of the default detector at the
 `yolov4` preset's thresholds (score >= 0.4, NMS IoU 0.5); recall < 0.5 is reported beside it.
@@ -23,6 +24,9 @@ own journals resume inside a stage):
    test set (OUT/roc/SET/roc_compare.png, the `dqi operating-points` comparison: `dqi report OUT`
    shows it); OUT/target_fit.csv, how each predictor follows its own target (R2, SRCC, PLCC with
    bootstrap intervals: the paper's Table 2 view).
+
+`--keep DEST` copies what a repository keeps of a finished run (results, test labels, every predictor's test
+predictions; no model) so that `benchmarks/paired_fit.py --run DEST` compares predictors after the run is gone.
 
 Not a `bench_*` script: `make bench` does not run it.
 """
@@ -558,6 +562,42 @@ def markdown(table) -> str:
     return "\n".join(lines)
 
 
+# What the repository keeps of a run (--keep): everything paired_fit.py and the scores read, no model.
+KEPT_FILES = ("self_assessment.json", "results.csv", "results.md", "target_fit.csv", "timings.csv", "paired_fit.csv",
+              "paired_fit.md", "seed_sweep.csv", "seed_sweep.md")
+KEPT_RUN_FILES = ("summary.json", "metrics.csv", *(f"{kind}_{s}.{ext}" for s in TEST_SETS
+                                                   for kind, ext in (("pred", "csv"), ("eval", "json"))))
+
+
+def keep(run: Path, dest: Path) -> list[Path]:
+    """Copy a run's results, its test sets' labels and every predictor's test predictions into `dest`.
+
+    `dest` is then a run folder for `benchmarks/paired_fit.py --run` and for `score()`: a pair of predictors
+    can be compared on the same frames after the run's models (hundreds of megabytes, never committed) are
+    gone. The training world, detections and checkpoints stay behind. Returns the files written.
+    """
+    import shutil
+
+    run, dest = Path(run), Path(dest)
+    if not (run / "self_assessment.json").is_file():
+        raise SystemExit(f"[self-assessment] --keep: {run} is not a self-assessment folder (no self_assessment.json)")
+    if dest.resolve() == run.resolve() or run.resolve() in dest.resolve().parents:
+        raise SystemExit(f"[self-assessment] --keep: {dest} is inside the run {run}; choose a folder outside it")
+    sources = [run / name for name in KEPT_FILES if (run / name).is_file()]
+    sources += [label_path(run, s) for s in TEST_SETS if label_path(run, s).is_file()]
+    for folder in sorted(p for p in (run / "runs").glob("*") if p.is_dir()):
+        if any((folder / f"pred_{s}.csv").is_file() for s in TEST_SETS):  # a predictor that reached its tests
+            sources += [folder / name for name in KEPT_RUN_FILES if (folder / name).is_file()]
+    written = []
+    for source in sources:
+        target = dest / source.relative_to(run)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, target)
+        written.append(target)
+    print(f"[self-assessment] kept {len(written)} files of {run} in {dest}", flush=True)
+    return written
+
+
 def run(settings: Settings) -> int:
 
     from dqi._util.files import write_atomic, write_csv
@@ -590,6 +630,9 @@ def main(argv: list[str] | None = None) -> int:
     defaults = Settings(out="runs/selfassess")
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=defaults.out, help="output folder; a rerun resumes")
+    parser.add_argument("--keep", type=Path, metavar="DEST",
+                        help="copy the results, test labels and test predictions of --out into DEST (no model; "
+                             "paired_fit.py --run DEST reads it) and stop")
     parser.add_argument("--quick", action="store_true",
                         help=f"a tiny world for a smoke test ({', '.join(f'{k} {v}' for k, v in QUICK.items())}); "
                              "its figures mean nothing")
@@ -600,6 +643,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
                             help=f"default {value!r}" + (" (quick: " + str(QUICK[name]) + ")" if name in QUICK else ""))
     args = parser.parse_args(argv)
+    if args.keep is not None:
+        keep(Path(args.out), args.keep)
+        return 0
     values = {name: getattr(args, name) for name in dataclasses.asdict(defaults) if name != "out"}
     base = {**dataclasses.asdict(defaults), **(QUICK if args.quick else {})}
     settings = Settings(**{**base, "out": args.out, **{k: v for k, v in values.items() if v is not None}})

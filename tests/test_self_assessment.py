@@ -235,3 +235,45 @@ def test_every_predictor_is_compared_with_the_confidence_baseline_on_the_same_fr
         assert rows.loc[("mixed", test_set), ["auroc_gain", "auroc_gain_lo", "auroc_gain_hi"]].tolist() == [0, 0, 0]
         assert np.isnan(rows.loc[("confidence", test_set), "auroc_gain"])
     assert "| +0.267 [" in bench.markdown(table)
+
+
+def test_keep_copies_what_paired_fit_reads_and_no_model(bench, tmp_path):
+    run, dest, rng = tmp_path / "run", tmp_path / "kept", np.random.default_rng(3)
+    (run / "data").mkdir(parents=True)
+    (run / "self_assessment.json").write_text("{}\n")
+    (run / "results.csv").write_text("predictor\nclose\n")
+    ids = [f"{i:06d}" for i in range(40)]
+    for test_set in ("train", *bench.TEST_SETS):
+        dqi = rng.normal(60, 12, 40)
+        pd.DataFrame({"frame_id": ids, "image_path": [f"/x/{i}.png" for i in ids], "dqi": dqi}).to_parquet(
+            bench.label_path(run, test_set))
+        if test_set == "train":
+            continue
+        for name, noise in (("close", 2.0), ("far", 10.0)):
+            folder = run / "runs" / name
+            folder.mkdir(parents=True, exist_ok=True)
+            pd.DataFrame({"frame_id": ids, "dqi": dqi, "pred": dqi + rng.normal(0, noise, 40)}).to_csv(
+                folder / f"pred_{test_set}.csv", index=False)
+            (folder / f"eval_{test_set}.json").write_text("{}\n")
+    for name in ("close", "far"):
+        (run / "runs" / name / "best.pt").write_bytes(b"model")
+    (run / "runs" / "untested").mkdir()
+    (run / "runs" / "untested" / "summary.json").write_text("{}\n")
+    written = bench.keep(run, dest)
+    kept = sorted(str(p.relative_to(dest)) for p in dest.rglob("*") if p.is_file())
+    assert kept == sorted(str(p.relative_to(dest)) for p in written)
+    assert "self_assessment.json" in kept and "results.csv" in kept
+    assert {f"data/{s}.labels.parquet" for s in bench.TEST_SETS} <= set(kept)
+    assert "data/train.labels.parquet" not in kept and not any(k.endswith(".pt") for k in kept)
+    assert not (dest / "runs" / "untested").exists()  # no test predictions: nothing to pair
+    paired = load_benchmark("paired_fit")
+    try:
+        before = paired.compare(run, [("close", "far", "x")], resamples=100)
+        after = paired.compare(dest, [("close", "far", "x")], resamples=100)
+    finally:
+        sys.modules.pop("paired_fit", None)
+    pd.testing.assert_frame_equal(before, after)
+    with pytest.raises(SystemExit, match="inside the run"):
+        bench.keep(run, run / "copy")
+    with pytest.raises(SystemExit, match="not a self-assessment folder"):
+        bench.keep(tmp_path / "absent", tmp_path / "elsewhere")
