@@ -565,8 +565,8 @@ def markdown(table) -> str:
 # What the repository keeps of a run (--keep): everything paired_fit.py and the scores read, no model.
 KEPT_FILES = ("self_assessment.json", "results.csv", "results.md", "target_fit.csv", "timings.csv", "paired_fit.csv",
               "paired_fit.md", "seed_sweep.csv", "seed_sweep.md")
-KEPT_RUN_FILES = ("summary.json", "metrics.csv", *(f"{kind}_{s}.{ext}" for s in TEST_SETS
-                                                   for kind, ext in (("pred", "csv"), ("eval", "json"))))
+KEPT_RUN_FILES = ("config.yaml", "summary.json", "metrics.csv", "linear.json",
+                  *(f"{kind}_{s}.{ext}" for s in TEST_SETS for kind, ext in (("pred", "csv"), ("eval", "json"))))
 
 
 def keep(run: Path, dest: Path) -> list[Path]:
