@@ -394,6 +394,11 @@ def prediction_path(out: Path, predictor: Predictor, test_set: str) -> Path:
     return out / "runs" / predictor.name / f"pred_{test_set}.csv"
 
 
+def eval_path(out: Path, predictor: Predictor, test_set: str) -> Path:
+    """The predictions' metrics, written last: the marker that predicting `test_set` finished."""
+    return prediction_path(out, predictor, test_set).with_name(f"eval_{test_set}.json")
+
+
 def _predict(settings: Settings, predictor: Predictor, test_set: str) -> None:
     """Predictions of every frame of a test set (frame_id, target, pred), then eval_SET.json (the done marker)."""
     import pandas as pd
@@ -403,7 +408,7 @@ def _predict(settings: Settings, predictor: Predictor, test_set: str) -> None:
 
     out = Path(settings.out)
     labels, predictions = label_path(out, test_set), prediction_path(out, predictor, test_set)
-    done = predictions.with_name(f"eval_{test_set}.json")
+    done = eval_path(out, predictor, test_set)
     if predictor.oracle:
         table = read_labels(labels)
         values = target_values(table, predictor.target, labels)
@@ -429,7 +434,7 @@ def run_predictors(settings: Settings, stages: Stages, scored: Callable[[list[Pr
             config = train_config(settings, predictor)
             stages.run(f"train {predictor.name}", lambda c=config: _trained(c), lambda c=config: _train(c))
         for test_set in TEST_SETS:
-            marker = prediction_path(Path(settings.out), predictor, test_set).with_name(f"eval_{test_set}.json")
+            marker = eval_path(Path(settings.out), predictor, test_set)
             stages.run(f"predict {predictor.name} on {test_set}", marker.is_file,
                        lambda p=predictor, t=test_set: _predict(settings, p, t))
         ran.append(predictor)
@@ -565,8 +570,7 @@ def markdown(table) -> str:
 # What the repository keeps of a run (--keep): everything paired_fit.py and the scores read, no model.
 KEPT_FILES = ("self_assessment.json", "results.csv", "results.md", "target_fit.csv", "timings.csv", "paired_fit.csv",
               "paired_fit.md", "seed_sweep.csv", "seed_sweep.md")
-KEPT_RUN_FILES = ("config.yaml", "summary.json", "metrics.csv", "linear.json",
-                  *(f"{kind}_{s}.{ext}" for s in TEST_SETS for kind, ext in (("pred", "csv"), ("eval", "json"))))
+KEPT_RUN_FILES = ("config.yaml", "summary.json", "metrics.csv", "linear.json")  # beside each test set's pred and eval
 
 
 def keep(run: Path, dest: Path) -> list[Path]:
@@ -586,8 +590,12 @@ def keep(run: Path, dest: Path) -> list[Path]:
     sources = [run / name for name in KEPT_FILES if (run / name).is_file()]
     sources += [label_path(run, s) for s in TEST_SETS if label_path(run, s).is_file()]
     for folder in sorted(p for p in (run / "runs").glob("*") if p.is_dir()):
-        if any((folder / f"pred_{s}.csv").is_file() for s in TEST_SETS):  # a predictor that reached its tests
-            sources += [folder / name for name in KEPT_RUN_FILES if (folder / name).is_file()]
+        predictor = Predictor(folder.name, "dqi")  # only its name names its files
+        if not any(prediction_path(run, predictor, s).is_file() for s in TEST_SETS):
+            continue  # it never reached its test sets: nothing to pair
+        files = [*(folder / name for name in KEPT_RUN_FILES),
+                 *(path(run, predictor, s) for s in TEST_SETS for path in (prediction_path, eval_path))]
+        sources += [path for path in files if path.is_file()]
     written = []
     for source in sources:
         target = dest / source.relative_to(run)
