@@ -1,7 +1,7 @@
 """Which of two predictors follows DQI better on the same frames? Paired differences of a self-assessment run.
 
     .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4                 # the pairs of PAIRS
-    .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4 --pair hybrid:saliency
+    .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4 --pair hybrid:saliency --out /tmp/pair
 
 The benchmark's `target_fit.csv` bounds each predictor alone; two rows' intervals overlap long before the
 two differ by chance, because most of each interval is the test frames' own difficulty, which both share.
@@ -12,7 +12,8 @@ and the Table 2 comparisons are such pairs.
 
 Reads RUN/runs/NAME/pred_SET.csv (the benchmark's predictions) and RUN/data/SET.labels.parquet; writes
 RUN/paired_fit.csv (one row per pair and test set: the differences a - b of R2, SRCC and PLCC with their
-intervals) and RUN/paired_fit.md. A pair with a predictor the run lacks is listed as skipped.
+intervals) and RUN/paired_fit.md (into --out DIR instead when given: a kept run stays as it was kept). A pair
+with a predictor the run lacks is listed as skipped.
 """
 
 from __future__ import annotations
@@ -78,8 +79,10 @@ def truth(run: Path, test_set: str, target: str) -> pd.Series:
     return pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
 
 
-def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
-    """One row per pair and test set the run has both predictions of; writes RUN/paired_fit.{csv,md}."""
+def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, seed: int = 0,
+            out: Path | None = None) -> pd.DataFrame:
+    """One row per pair and test set the run has both predictions of; writes OUT/paired_fit.{csv,md} (OUT
+    is the run unless given)."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import paired_difference
 
@@ -108,19 +111,21 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
     if table.empty:
         print("[paired] no pair has both predictions in this run", flush=True)
         return table
-    write_csv(run / "paired_fit.csv", table, float_format="%.4f")
-    write_atomic(run / "paired_fit.md", markdown(table) + "\n")
+    out = run if out is None else out
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "paired_fit.csv", table, float_format="%.4f")
+    write_atomic(out / "paired_fit.md", markdown(table) + "\n")
     return table
 
 
-def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
+def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd.DataFrame:
     """How much a row moves with the training seed alone: one row per swept predictor (and per difference of
     SWEEP_DIFFERENCES, seed by seed) and test set, with the mean, standard deviation (n - 1), minimum and
     maximum of R2 and SRCC over the seeds the run has (the run's own seed and self_assessment.SWEEP_SEEDS),
     and `ensemble_r2` / `ensemble_srcc`: the score of the seeds' mean prediction (for a difference, the
     difference of the two ensembles over the seeds both have). A paired interval of paired_fit.csv is over
-    test frames for one training run; this spread is the part it leaves out. Writes RUN/seed_sweep.{csv,md}
-    when some predictor has two seeds or more."""
+    test frames for one training run; this spread is the part it leaves out. Writes OUT/seed_sweep.{csv,md}
+    (OUT is the run unless given) when some predictor has two seeds or more."""
     from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import evaluate
 
@@ -167,14 +172,16 @@ def seed_sweep(run: Path, *, target: str = "dqi") -> pd.DataFrame:
     table = pd.DataFrame(rows)
     if table.empty:
         return table
-    write_csv(run / "seed_sweep.csv", table, float_format="%.4f")
+    out = run if out is None else out
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "seed_sweep.csv", table, float_format="%.4f")
     lines = ["| row | test set | seeds | R2 mean (sd) [min, max] | SRCC mean (sd) [min, max] | ensemble R2 / SRCC |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['row']} | {r['test_set']} | {r['seeds']} | "
               + " | ".join(f"{r[f'{m}_mean']:+.3f} ({r[f'{m}_sd']:.3f}) [{r[f'{m}_min']:+.3f}, {r[f'{m}_max']:+.3f}]"
                            for m in metrics) + f" | {r['ensemble_r2']:+.3f} / {r['ensemble_srcc']:+.3f} |"
               for r in table.to_dict("records")]
-    write_atomic(run / "seed_sweep.md", "\n".join(lines) + "\n")
+    write_atomic(out / "seed_sweep.md", "\n".join(lines) + "\n")
     return table
 
 
@@ -202,15 +209,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--target", default="dqi", help="the label column both follow")
     parser.add_argument("--resamples", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, help="where paired_fit.* and seed_sweep.* go (default: --run)")
     args = parser.parse_args(argv)
     if not (args.run / "data").is_dir():
         parser.error(f"--run {args.run}: no data/ folder; is it a self-assessment output folder?")
-    table = compare(args.run, args.pair or PAIRS, target=args.target, resamples=args.resamples, seed=args.seed)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out}: exists and is not a folder")
+    out = args.run if args.out is None else args.out
+    table = compare(args.run, args.pair or PAIRS, target=args.target, resamples=args.resamples, seed=args.seed,
+                    out=out)
     if len(table):
         print(markdown(table))
-    if not args.pair and len(seed_sweep(args.run, target=args.target)):
-        print(f"[paired] over training seeds: {args.run / 'seed_sweep.md'}")
-        print((args.run / "seed_sweep.md").read_text(), end="")
+    if not args.pair and len(seed_sweep(args.run, target=args.target, out=out)):
+        print(f"[paired] over training seeds: {out / 'seed_sweep.md'}")
+        print((out / "seed_sweep.md").read_text(), end="")
     return 0
 
 

@@ -86,3 +86,21 @@ def test_bad_arguments_are_refused(paired, tmp_path, capsys):
     with pytest.raises(SystemExit):
         paired.main(["--run", str(tmp_path)])
     assert "no data/ folder" in capsys.readouterr().err
+
+
+def test_out_writes_the_tables_there_and_leaves_the_run_as_it_was(paired, tmp_path, capsys):
+    seeds = ["", "_seed1"]
+    noises = [(f"spanet_small{s}", 2.0) for s in seeds] + [(f"spanet_small_no_pe{s}", 10.0) for s in seeds]
+    run = _run(tmp_path / "run", np.random.default_rng(2), noises)
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    out = tmp_path / "elsewhere" / "pairs"
+    paired.main(["--run", str(run), "--resamples", "50", "--out", str(out)])
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before  # nothing written into the run
+    assert {p.name for p in out.iterdir()} == {"paired_fit.csv", "paired_fit.md", "seed_sweep.csv", "seed_sweep.md"}
+    table = pd.read_csv(out / "paired_fit.csv")
+    assert set(table["b"]) == {"spanet_small_no_pe", "spanet_small_no_pe_seed1"} and (table["d_srcc_lo"] > 0).all()
+    assert str(out / "seed_sweep.md") in capsys.readouterr().out
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SystemExit):
+        paired.main(["--run", str(run), "--out", str(tmp_path / "a_file")])
+    assert "is not a folder" in capsys.readouterr().err
