@@ -83,7 +83,6 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
             out: Path | None = None) -> pd.DataFrame:
     """One row per pair and test set the run has both predictions of; writes OUT/paired_fit.{csv,md} (OUT
     is the run unless given)."""
-    from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import paired_difference
 
     truths = {test_set: truth(run, test_set, target) for test_set in TEST_SETS}  # read once, shared by every pair
@@ -111,10 +110,7 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
     if table.empty:
         print("[paired] no pair has both predictions in this run", flush=True)
         return table
-    out = run if out is None else out
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "paired_fit.csv", table, float_format="%.4f")
-    write_atomic(out / "paired_fit.md", markdown(table) + "\n")
+    _write_tables(run if out is None else out, "paired_fit", table, markdown(table))
     return table
 
 
@@ -126,7 +122,6 @@ def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd
     difference of the two ensembles over the seeds both have). A paired interval of paired_fit.csv is over
     test frames for one training run; this spread is the part it leaves out. Writes OUT/seed_sweep.{csv,md}
     (OUT is the run unless given) when some predictor has two seeds or more."""
-    from dqi._util.files import write_atomic, write_csv
     from dqi.metrics import evaluate
 
     metrics = ("r2", "srcc")
@@ -172,17 +167,23 @@ def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd
     table = pd.DataFrame(rows)
     if table.empty:
         return table
-    out = run if out is None else out
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "seed_sweep.csv", table, float_format="%.4f")
     lines = ["| row | test set | seeds | R2 mean (sd) [min, max] | SRCC mean (sd) [min, max] | ensemble R2 / SRCC |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['row']} | {r['test_set']} | {r['seeds']} | "
               + " | ".join(f"{r[f'{m}_mean']:+.3f} ({r[f'{m}_sd']:.3f}) [{r[f'{m}_min']:+.3f}, {r[f'{m}_max']:+.3f}]"
                            for m in metrics) + f" | {r['ensemble_r2']:+.3f} / {r['ensemble_srcc']:+.3f} |"
               for r in table.to_dict("records")]
-    write_atomic(out / "seed_sweep.md", "\n".join(lines) + "\n")
+    _write_tables(run if out is None else out, "seed_sweep", table, "\n".join(lines))
     return table
+
+
+def _write_tables(folder: Path, stem: str, table: pd.DataFrame, text: str) -> None:
+    """FOLDER/STEM.csv (4 decimals) and FOLDER/STEM.md, each written whole or not at all."""
+    from dqi._util.files import write_atomic, write_csv
+
+    folder.mkdir(parents=True, exist_ok=True)
+    write_csv(folder / f"{stem}.csv", table, float_format="%.4f")
+    write_atomic(folder / f"{stem}.md", text + "\n")
 
 
 def markdown(table: pd.DataFrame) -> str:
