@@ -27,6 +27,7 @@ own journals resume inside a stage):
 
 `--keep DEST` copies what a repository keeps of a finished run (results, test labels, every predictor's test
 predictions; no model) so that `benchmarks/paired_fit.py --run DEST` compares predictors after the run is gone.
+Into a DEST that already holds a kept run of the same world it adds the run's predictors and scores DEST again.
 
 Not a `bench_*` script: `make bench` does not run it.
 """
@@ -451,7 +452,7 @@ FIT_COLUMNS = ("predictor", "target", "test_set", "n", "r2", "r2_lo", "r2_hi", "
                "plcc_lo", "plcc_hi")
 
 
-def score(settings: Settings, predictors: list[Predictor], cache: dict | None = None):
+def score(settings: Settings, predictors: list[Predictor], cache: dict | None = None, *, figures: bool = True):
     """Scores every prediction file; returns (results, fit) and writes them with the ROC figures.
 
     OUT/results.csv: RESULT_COLUMNS first, then the rest of `dqi.monitor.flagging.assess`: how well each
@@ -459,6 +460,7 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
     target label (the paper's Table 2 view), R2, SRCC and PLCC (`dqi.metrics`) each with a 95 % percentile
     bootstrap interval over the test frames (`--resamples`, seeded).
     `cache`: rows scored before, by (predictor, test set, the prediction file's mtime); filled here.
+    `figures=False` writes no ROC figure (a kept folder holds none).
     """
     import numpy as np
     import pandas as pd
@@ -505,7 +507,7 @@ def score(settings: Settings, predictors: list[Predictor], cache: dict | None = 
         rows[len(rows) - len(scores):] = _with_gains(rows[len(rows) - len(scores):], scores, by_id, failing,
                                                      settings, cache)
         bad = failing.apply(labels["f1"].to_numpy(np.float64))
-        if files and bad.any() and not bad.all():
+        if figures and files and bad.any() and not bad.all():
             folder = out / "roc" / test_set
             compare_predictors(labels, failing, files, folder, resamples=0)
             write_study_json(folder, "self-assessment", {"test_set": test_set, "failing": FAILING},
@@ -573,12 +575,19 @@ KEPT_FILES = ("self_assessment.json", "results.csv", "results.md", "target_fit.c
 KEPT_RUN_FILES = ("config.yaml", "summary.json", "metrics.csv", "linear.json")  # beside each test set's pred and eval
 
 
-def keep(run: Path, dest: Path) -> list[Path]:
+def keep(run: Path, dest: Path, settings: Settings | None = None) -> list[Path]:
     """Copy a run's results, its test sets' labels and every predictor's test predictions into `dest`.
 
     `dest` is then a run folder for `benchmarks/paired_fit.py --run` and for `score()`: a pair of predictors
     can be compared on the same frames after the run's models (hundreds of megabytes, never committed) are
     gone. The training world, detections and checkpoints stay behind. Returns the files written.
+
+    A `dest` that already holds a kept run gains the run's predictors instead (a later session's run of the
+    same world, e.g. one predictor trained after the first run's folder was lost): its world settings and
+    test labels must equal the run's, the run's predictors are copied in (one of the same name is replaced),
+    the stages new to `dest` are appended to its timings.csv, and its results.csv, results.md and
+    target_fit.csv are scored again over every predictor it then holds (`settings`' resamples and seed).
+    paired_fit.* and seed_sweep.* are left to `benchmarks/paired_fit.py --run DEST`.
     """
     import shutil
 
@@ -587,8 +596,11 @@ def keep(run: Path, dest: Path) -> list[Path]:
         raise SystemExit(f"[self-assessment] --keep: {run} is not a self-assessment folder (no self_assessment.json)")
     if dest.resolve() == run.resolve() or run.resolve() in dest.resolve().parents:
         raise SystemExit(f"[self-assessment] --keep: {dest} is inside the run {run}; choose a folder outside it")
-    sources = [run / name for name in KEPT_FILES if (run / name).is_file()]
-    sources += [label_path(run, s) for s in TEST_SETS if label_path(run, s).is_file()]
+    merging = (dest / "self_assessment.json").is_file()
+    if merging:
+        _check_same_world(run, dest)
+    sources = [] if merging else [run / name for name in KEPT_FILES if (run / name).is_file()]
+    sources += [] if merging else [label_path(run, s) for s in TEST_SETS if label_path(run, s).is_file()]
     for folder in sorted(p for p in (run / "runs").glob("*") if p.is_dir()):
         predictor = Predictor(folder.name, "dqi")  # only its name names its files
         if not any(prediction_path(run, predictor, s).is_file() for s in TEST_SETS):
@@ -602,8 +614,56 @@ def keep(run: Path, dest: Path) -> list[Path]:
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(source, target)
         written.append(target)
-    print(f"[self-assessment] kept {len(written)} files of {run} in {dest}", flush=True)
+    if merging:
+        written += _rescore_kept(run, dest, settings or Settings(out=str(dest)))
+    print(f"[self-assessment] kept {len(written)} files of {run} in {dest}"
+          + (" (merged into the kept run there)" if merging else ""), flush=True)
     return written
+
+
+def _check_same_world(run: Path, dest: Path) -> None:
+    """SystemExit unless `dest` (a kept run) is of the same world as `run`: settings and test labels equal."""
+    import pandas as pd
+
+    mine, theirs = (json.loads((folder / "self_assessment.json").read_text()) for folder in (run, dest))
+    if mine != theirs:
+        differ = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
+        raise SystemExit(f"[self-assessment] --keep: {dest} holds another world ({', '.join(differ)} differ "
+                         f"from {run / 'self_assessment.json'}); keep into a new folder")
+    for test_set in TEST_SETS:
+        a, b = label_path(run, test_set), label_path(dest, test_set)
+        if not a.is_file() or not b.is_file():
+            raise SystemExit(f"[self-assessment] --keep: {a if not a.is_file() else b} is missing")
+        columns = ("frame_id", "dqi", "f1", "recall")
+        left, right = (pd.read_parquet(path).reindex(columns=columns) for path in (a, b))
+        if not left.equals(right):
+            raise SystemExit(f"[self-assessment] --keep: the labels of {b} differ from {a}: the same settings "
+                             "made another world; keep into a new folder")
+
+
+def _rescore_kept(run: Path, dest: Path, settings: Settings) -> list[Path]:
+    """After a merge: timings appended, results scored again over every predictor `dest` holds."""
+    import pandas as pd
+
+    from dqi._util.files import write_atomic, write_csv
+
+    targets: dict[str, str] = {}
+    for folder in (dest, run):  # dest's order first, then the predictors new to it
+        if (folder / "results.csv").is_file():
+            for name, target in pd.read_csv(folder / "results.csv")[["predictor", "target"]].itertuples(index=False):
+                targets.setdefault(name, target)
+    held = [p for p in targets if all(prediction_path(dest, Predictor(p, "dqi"), s).is_file() for s in TEST_SETS)]
+    table, _ = score(dataclasses.replace(settings, out=str(dest)), [Predictor(p, targets[p]) for p in held],
+                     figures=False)
+    write_atomic(dest / "results.md", markdown(table) + "\n")
+    old, new = (pd.read_csv(folder / "timings.csv") if (folder / "timings.csv").is_file()
+                else pd.DataFrame(columns=["stage", "seconds"]) for folder in (dest, run))
+    new = new[~new["stage"].isin(set(old["stage"]) | {"total this session"})]
+    if len(new):
+        total = old["stage"] == "total this session"
+        timings = pd.concat([old[~total], new, old[total]], ignore_index=True)
+        write_csv(dest / "timings.csv", timings, float_format="%.1f")
+    return [dest / name for name in ("results.csv", "results.md", "target_fit.csv", "timings.csv")]
 
 
 def run(settings: Settings) -> int:
@@ -640,7 +700,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=defaults.out, help="output folder; a rerun resumes")
     parser.add_argument("--keep", type=Path, metavar="DEST",
                         help="copy the results, test labels and test predictions of --out into DEST (no model; "
-                             "paired_fit.py --run DEST reads it) and stop")
+                             "paired_fit.py --run DEST reads it) and stop; a DEST holding a kept run of the same "
+                             "world gains --out's predictors and is scored again")
     parser.add_argument("--quick", action="store_true",
                         help=f"a tiny world for a smoke test ({', '.join(f'{k} {v}' for k, v in QUICK.items())}); "
                              "its figures mean nothing")
@@ -651,12 +712,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
                             help=f"default {value!r}" + (" (quick: " + str(QUICK[name]) + ")" if name in QUICK else ""))
     args = parser.parse_args(argv)
-    if args.keep is not None:
-        keep(Path(args.out), args.keep)
-        return 0
     values = {name: getattr(args, name) for name in dataclasses.asdict(defaults) if name != "out"}
     base = {**dataclasses.asdict(defaults), **(QUICK if args.quick else {})}
     settings = Settings(**{**base, "out": args.out, **{k: v for k, v in values.items() if v is not None}})
+    if args.keep is not None:
+        keep(Path(args.out), args.keep, settings)
+        return 0
     print(f"[self-assessment] {platform.machine()}, python {sys.version.split()[0]}; {settings}", flush=True)
     return run(settings)
 

@@ -277,3 +277,52 @@ def test_keep_copies_what_paired_fit_reads_and_no_model(bench, tmp_path):
         bench.keep(run, run / "copy")
     with pytest.raises(SystemExit, match="not a self-assessment folder"):
         bench.keep(tmp_path / "absent", tmp_path / "elsewhere")
+
+
+def test_keep_into_a_kept_run_of_the_same_world_adds_the_predictors_and_scores_them_all(bench, tmp_path):
+    first, later, dest = tmp_path / "first", tmp_path / "later", tmp_path / "kept"
+    settings = bench.Settings(out=str(first), resamples=50)
+    predictors = _write_test_sets(bench, first)  # "good" (dqi) and "mixed" (f1)
+    for folder in (first, later):
+        folder.mkdir(exist_ok=True)
+        (folder / "self_assessment.json").write_text('{"seed": 0}\n')
+    bench.score(settings, predictors)
+    pd.DataFrame({"stage": ["detect train", "train good", "total this session"], "seconds": [400.0, 9.0, 409.0]}) \
+        .to_csv(first / "timings.csv", index=False)
+    bench.keep(first, dest, settings)
+    alone = pd.read_csv(dest / "results.csv")
+    # a later session made the same world again and trained one predictor more, a copy of "mixed" under a new name
+    (later / "data").mkdir()
+    for test_set in bench.TEST_SETS:
+        (later / "data" / f"{test_set}.labels.parquet").write_bytes(bench.label_path(first, test_set).read_bytes())
+        source = bench.prediction_path(first, predictors[1], test_set)
+        path = bench.prediction_path(later, bench.Predictor("late", "f1"), test_set)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(source.read_bytes())
+    bench.score(dataclasses.replace(settings, out=str(later)), [bench.Predictor("late", "f1")])
+    pd.DataFrame({"stage": ["detect train", "train late", "total this session"], "seconds": [420.0, 30.0, 450.0]}) \
+        .to_csv(later / "timings.csv", index=False)
+    bench.keep(later, dest, settings)
+    merged = pd.read_csv(dest / "results.csv")
+    assert merged["predictor"].drop_duplicates().tolist() == ["good", "mixed", "late"]  # the kept order, then new
+    pd.testing.assert_frame_equal(merged[merged["predictor"] != "late"].reset_index(drop=True), alone)
+    late = merged[merged["predictor"] == "late"].drop(columns="predictor").reset_index(drop=True)
+    same = merged[merged["predictor"] == "mixed"].drop(columns="predictor").reset_index(drop=True)
+    pd.testing.assert_frame_equal(late, same)  # the same predictions score the same on the same frames
+    assert set(pd.read_csv(dest / "target_fit.csv")["predictor"]) == {"good", "mixed", "late"}
+    assert "| late | f1 | clean |" in (dest / "results.md").read_text()
+    assert pd.read_csv(dest / "timings.csv").values.tolist() == [
+        ["detect train", 400.0], ["train good", 9.0], ["train late", 30.0], ["total this session", 409.0]]
+    assert not (dest / "roc").exists()  # a kept folder holds no figure
+    # another world is refused, and nothing of the kept one changes
+    before = (dest / "results.csv").read_bytes()
+    (later / "self_assessment.json").write_text('{"seed": 1}\n')
+    with pytest.raises(SystemExit, match="another world.*seed"):
+        bench.keep(later, dest, settings)
+    (later / "self_assessment.json").write_text('{"seed": 0}\n')
+    labels = pd.read_parquet(bench.label_path(later, "unseen"))
+    labels.loc[0, "f1"] = 0.99
+    labels.to_parquet(bench.label_path(later, "unseen"))
+    with pytest.raises(SystemExit, match="labels of .*unseen.labels.parquet differ"):
+        bench.keep(later, dest, settings)
+    assert (dest / "results.csv").read_bytes() == before
