@@ -13,6 +13,7 @@ Ratios are against the first model. A few steps per preset keep the script under
 
     python benchmarks/bench_train.py [--batch-size 4] [--steps 2]
     python benchmarks/bench_train.py --models small,vit,hyperiqa,dbcnn,tres --image-size 192 --batch-size 16
+    python benchmarks/bench_train.py --models vit,dbcnn --image-size 192 --batch-size 16 --device cuda
 """
 
 from __future__ import annotations
@@ -41,17 +42,17 @@ def build(name: str, image_size: int | None):
     return create_model(name, **({"preset": "small"} if name == "vit" else {}), **sized)
 
 
-def bench(name: str, batch: int, steps: int, image_size: int | None = None) -> dict:
+def bench(name: str, batch: int, steps: int, image_size: int | None = None, device: str = "cpu") -> dict:
     torch.manual_seed(0)
-    model = build(name, image_size)
+    model = build(name, image_size).to(device)
     model.train()
     config = model.config.preprocess
     images = [sample_image(96, 320, seed=i) for i in range(batch)]
     start = time.perf_counter()
     samples = [preprocess(image, config) for image in images]
     preprocess_rate = batch / (time.perf_counter() - start)
-    inputs = {key: torch.from_numpy(value) for key, value in stack(samples).items()}
-    target = torch.full((batch,), 60.0)
+    inputs = {key: torch.from_numpy(value).to(device) for key, value in stack(samples).items()}
+    target = torch.full((batch,), 60.0, device=device)
     optimizer = torch.optim.Adam(model.parameters(), lr=2e-5)
 
     def step() -> None:
@@ -61,10 +62,16 @@ def bench(name: str, batch: int, steps: int, image_size: int | None = None) -> d
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
 
+    def synchronize() -> None:  # a GPU runs the steps asynchronously: time them done
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize(device)
+
     step()  # warm-up: allocations, Adam state
+    synchronize()
     start = time.perf_counter()
     for _ in range(steps):
         step()
+    synchronize()
     seconds = (time.perf_counter() - start) / steps
     step_rate = batch / seconds
     return {"preset": name, "params": sum(p.numel() for p in model.parameters()), "image": config.image_size,
@@ -80,6 +87,8 @@ def main() -> None:
                         help="comma list: SPA-NET presets (small, paper, official) and models (vit, hyperiqa, dbcnn, "
                              "tres)")
     parser.add_argument("--image-size", type=int, help="every model's network input in pixels; each its own if unset")
+    parser.add_argument("--device", default="cpu",
+                        help="where the steps run: cpu, cuda, cuda:N or auto (preprocessing stays on the CPU)")
     args = parser.parse_args()
     names = [name.strip() for name in args.models.split(",") if name.strip()]
     known = (*PRESETS, "vit", "hyperiqa", "dbcnn", "tres")
@@ -87,7 +96,17 @@ def main() -> None:
         parser.error(f"--models takes a comma list of {', '.join(known)}; got {args.models!r}")
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), SLIC: {backend()}; batch {args.batch_size}, {args.steps} timed steps")
-    rows = [bench(name, args.batch_size, args.steps, args.image_size) for name in names]
+    from dqi._util.arguments import check_device
+    from dqi.errors import ConfigError
+
+    try:
+        check_device(args.device)
+    except ConfigError as error:
+        parser.error(str(error))
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    if device.startswith("cuda"):
+        print(f"device: {torch.cuda.get_device_name(device)}")
+    rows = [bench(name, args.batch_size, args.steps, args.image_size, device) for name in names]
     base = rows[0]
     print(f"| model | params | input | segments | s/step | step img/s | preprocess img/s | sequential img/s "
           f"| step vs {base['preset']} |")
