@@ -586,7 +586,8 @@ def keep(run: Path, dest: Path, settings: Settings | None = None) -> list[Path]:
     same world, e.g. one predictor trained after the first run's folder was lost): its world settings and
     test labels must equal the run's, the run's predictors are copied in (one of the same name is replaced),
     the stages new to `dest` are appended to its timings.csv, and its results.csv, results.md and
-    target_fit.csv are scored again over every predictor it then holds (`settings`' resamples and seed).
+    target_fit.csv are scored again over every predictor it then holds that either results.csv names (its
+    target comes from there; `settings`' resamples and seed).
     paired_fit.* and seed_sweep.* are left to `benchmarks/paired_fit.py --run DEST`.
     """
     import shutil
