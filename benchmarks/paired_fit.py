@@ -43,6 +43,7 @@ PAIRS = (
     ("hybrid", "spanet_small", "the exact saliency line under SPA-NET (hybrid learns only the residual)"),
     ("spanet_small", "saliency", "SPA-NET against the exact saliency line it could learn"),
     ("hybrid", "saliency", "what the network adds to the saliency line"),
+    ("spanet_paper", "spanet_small", "the paper preset (20.3 M parameters) against small (1.25 M)"),
     # the paper's Table 2 claim: SPA-NET ahead of the IQA networks (trained from scratch on the same frames)
     *(("spanet_small", iqa, f"Table 2: SPA-NET against {label}")
       for iqa, label in (("tres", "TReS"), ("hyperiqa", "HyperIQA"), ("dbcnn", "DBCNN"))),
