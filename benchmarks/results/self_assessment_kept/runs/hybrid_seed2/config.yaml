@@ -1,0 +1,107 @@
+model_name: hybrid
+model:
+  name: hybrid
+  base: spanet
+  preset: small
+  saliency: residual
+  line_features:
+  - saliency_term
+  head_features: []
+  feature_mean: []
+  feature_std: []
+  coef:
+  - 1.1279140827246683
+  intercept: 4.431135193215661
+  target_mean: 59.6681260689633
+  target_std: 13.664264487714782
+  network:
+    name: spanet
+    preset: small
+    patch_size: 16
+    dim: 192
+    depth: 3
+    heads: 3
+    mlp_dim: 384
+    sp_dim: 64
+    sp_depth: 2
+    sp_heads: 4
+    sp_mlp_dim: 128
+    position_encoding: true
+    head: paper
+    head_hidden: 18
+    dropout: 0.0
+    patch_embedding: conv
+    target_mean: 0.0
+    target_std: 6.477833118985419
+    preprocess:
+      image_size: 192
+      n_superpixels: 128
+      superpixel_size: 0
+      superpixel_image: false
+      compactness: 10.0
+      size_bins: 0
+      position_bins: 0
+      mean:
+      - 0.485
+      - 0.456
+      - 0.406
+      std:
+      - 0.229
+      - 0.224
+      - 0.225
+      superpixels_at: input
+      superpixel_max_side: 1280
+      native_frame:
+      - 0
+      - 0
+      contrast: true
+    attention_dim: 0
+    sp_attention_dim: 0
+    sp_embedding: paper
+    mask_padding: true
+    branch_norm: true
+    embedding_dropout: 0.0
+    head_dropout: null
+    extra_inputs: 0
+train:
+  labels: runs/selfassess4/data/train.labels.parquet
+  out: runs/selfassess4/runs/hybrid_seed2
+  model: hybrid
+  preset: small
+  recipe: fast
+  epochs: 20
+  batch_size: 16
+  lr: 0.001
+  lr_min: 1.0e-05
+  loss: huber
+  huber_delta: 20.0
+  lds: false
+  lds_kernel_size: 5
+  lds_sigma: 2.0
+  seed: 2
+  grad_clip: 1.0
+  optimizer: adamw
+  weight_decay: 0.05
+  warmup_epochs: 1.0
+  flip: true
+  best_by: val_srcc
+  workers: 1
+  val_fraction: 0.2
+  test_fraction: 0.0
+  split_seed: 0
+  device: cpu
+  amp: false
+  resume: true
+  backbone_weights: null
+  n_superpixels: null
+  position_encoding: null
+  image_size: 192
+  overrides: {}
+  init_output_bias: true
+  standardize_target: true
+  target: dqi
+  detections: null
+  dataset: null
+  base: spanet
+  saliency: residual
+  inputs: image
