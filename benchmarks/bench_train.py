@@ -7,7 +7,11 @@ For each model (by default the presets small, paper, official; `--models` adds `
 - step: one optimizer step (forward, Huber loss, backward, gradient clipping, Adam) on a batch
   already prepared;
 - sequential: both one after the other in one process (workers=0); with W workers the data side
-  runs in parallel and the rate approaches min(step, W x preprocess) when cores allow.
+  runs in parallel and the rate approaches min(step, W x preprocess) when cores allow;
+- GFLOP/frame: the forward pass's floating-point operations for one frame (`torch.utils.flop_counter`, a
+  multiply-add counted as 2; matrix products and convolutions, not element-wise work). Unlike seconds it
+  does not depend on what else the machine runs, so it checks an estimate of hours made from a loaded run:
+  on a CPU the convolutional baselines are compute-bound and their steps scale with it.
 Ratios are against the first model. A few steps per preset keep the script under ~2 minutes on 2 cores.
 `--image-size N` sets every model's network input (the self-assessment benchmark trains all at 192 px).
 
@@ -25,6 +29,7 @@ import time
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from dqi.inference.preprocess import preprocess, stack
 from dqi.inference.superpixels import backend
@@ -42,6 +47,19 @@ def build(name: str, image_size: int | None):
     return create_model(name, **({"preset": "small"} if name == "vit" else {}), **sized)
 
 
+def forward_gflops(model: torch.nn.Module, inputs: dict[str, torch.Tensor]) -> float:
+    """GFLOP of `model`'s forward pass on the first frame of `inputs`, in eval mode, without gradients."""
+    one = {key: value[:1] for key, value in inputs.items()}
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model(one)
+    finally:
+        model.train(was_training)
+    return counter.get_total_flops() / 1e9
+
+
 def bench(name: str, batch: int, steps: int, image_size: int | None = None, device: str = "cpu") -> dict:
     torch.manual_seed(0)
     model = build(name, image_size).to(device)
@@ -52,6 +70,7 @@ def bench(name: str, batch: int, steps: int, image_size: int | None = None, devi
     samples = [preprocess(image, config) for image in images]
     preprocess_rate = batch / (time.perf_counter() - start)
     inputs = {key: torch.from_numpy(value).to(device) for key, value in stack(samples).items()}
+    gflops = forward_gflops(model, inputs)
     target = torch.full((batch,), 60.0, device=device)
     optimizer = torch.optim.Adam(model.parameters(), lr=2e-5)
 
@@ -76,7 +95,7 @@ def bench(name: str, batch: int, steps: int, image_size: int | None = None, devi
     step_rate = batch / seconds
     return {"preset": name, "params": sum(p.numel() for p in model.parameters()), "image": config.image_size,
             "segments": config.n_superpixels, "step_s": seconds, "step": step_rate, "preprocess": preprocess_rate,
-            "sequential": 1.0 / (1.0 / step_rate + 1.0 / preprocess_rate)}
+            "sequential": 1.0 / (1.0 / step_rate + 1.0 / preprocess_rate), "gflops": gflops}
 
 
 def main() -> None:
@@ -109,12 +128,12 @@ def main() -> None:
     rows = [bench(name, args.batch_size, args.steps, args.image_size, device) for name in names]
     base = rows[0]
     print(f"| model | params | input | segments | s/step | step img/s | preprocess img/s | sequential img/s "
-          f"| step vs {base['preset']} |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          f"| step vs {base['preset']} | GFLOP/frame | GFLOP vs {base['preset']} |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['preset']} | {row['params'] / 1e6:.1f} M | {row['image']} | {row['segments']} "
               f"| {row['step_s']:.2f} | {row['step']:.1f} | {row['preprocess']:.1f} | {row['sequential']:.1f} "
-              f"| {row['step'] / base['step']:.3f}x |")
+              f"| {row['step'] / base['step']:.3f}x | {row['gflops']:.2f} | {row['gflops'] / base['gflops']:.1f}x |")
     assert np.isfinite([row["step"] for row in rows]).all()
 
 
