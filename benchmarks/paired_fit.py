@@ -47,6 +47,10 @@ PAIRS = (
     # the paper's Table 2 claim: SPA-NET ahead of the IQA networks (trained from scratch on the same frames)
     *(("spanet_small", iqa, f"Table 2: SPA-NET against {label}")
       for iqa, label in (("tres", "TReS"), ("hyperiqa", "HyperIQA"), ("dbcnn", "DBCNN"))),
+    # the IQA networks among themselves (the paper's Table 2 puts DBCNN, its BiLinear row, last in R2)
+    ("tres", "dbcnn", "Table 2: TReS against DBCNN"),
+    ("hyperiqa", "dbcnn", "Table 2: HyperIQA against DBCNN"),
+    ("tres", "hyperiqa", "Table 2: TReS against HyperIQA"),
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
       for n in self_assessment.TABLE4_COUNTS),
