@@ -19,6 +19,7 @@ with a predictor the run lacks is listed as skipped.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 
@@ -37,6 +38,9 @@ SWEEP_DIFFERENCES = (("spanet_small", "vit_small", "Table 4: 128 superpixels aga
                      ("spanet_small", "spanet_small_no_pe", "Table 5: the superpixels' position encoding"),
                      ("hybrid", "spanet_small", "the exact saliency line under SPA-NET"))
 # (a, b, what a - b measures): a is the fuller model
+# the IQA networks of the paper's Table 2, trained from scratch on the same frames
+IQA_NETWORKS = (("tres", "TReS"), ("hyperiqa", "HyperIQA"), ("dbcnn", "DBCNN"))
+
 PAIRS = (
     ("spanet_small", "vit_small", "Table 4: the superpixel branch (ViT small = SPA-NET small's pixel branch alone)"),
     ("spanet_small", "spanet_small_no_pe", "Table 5: the superpixels' position encoding"),
@@ -45,12 +49,10 @@ PAIRS = (
     ("hybrid", "saliency", "what the network adds to the saliency line"),
     ("spanet_paper", "spanet_small", "the paper preset (20.3 M parameters) against small (1.25 M)"),
     # the paper's Table 2 claim: SPA-NET ahead of the IQA networks (trained from scratch on the same frames)
-    *(("spanet_small", iqa, f"Table 2: SPA-NET against {label}")
-      for iqa, label in (("tres", "TReS"), ("hyperiqa", "HyperIQA"), ("dbcnn", "DBCNN"))),
+    *(("spanet_small", iqa, f"Table 2: SPA-NET against {label}") for iqa, label in IQA_NETWORKS),
     # the IQA networks among themselves (the paper's Table 2 puts DBCNN, its BiLinear row, last in R2)
-    ("tres", "dbcnn", "Table 2: TReS against DBCNN"),
-    ("hyperiqa", "dbcnn", "Table 2: HyperIQA against DBCNN"),
-    ("tres", "hyperiqa", "Table 2: TReS against HyperIQA"),
+    *((a, b, f"Table 2: {label_a} against {label_b}")
+      for (a, label_a), (b, label_b) in itertools.combinations(IQA_NETWORKS, 2)),
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
       for n in self_assessment.TABLE4_COUNTS),
