@@ -86,10 +86,15 @@ class Predictor:
     oracle: bool = False
 
 
+# the SPA-NET presets of the paper's size (width 1024, patches of 32, about 20 M parameters): `--paper-epochs` is theirs
+PAPER_SCALE_PRESETS = ("paper", "paper+")
+
 # One entry per predictor. One this checkout cannot build (a model or a TrainConfig field it lacks, e.g. a
 # user's entry for an older dqi) is listed as skipped with the reason, and the others run.
 PREDICTORS = (
     Predictor("spanet_paper", "dqi", {"model": "spanet", "preset": "paper"}),
+    # `paper` with the convolution stem and contrast channel that `small` adopted (docs/spanet.md)
+    Predictor("spanet_paper_plus", "dqi", {"model": "spanet", "preset": "paper+"}),
     Predictor("spanet_small", "dqi", {"model": "spanet", "preset": "small"}),
     Predictor("spanet_small_f1", "f1", {"model": "spanet", "preset": "small"}),
     Predictor("hybrid", "dqi", {"model": "hybrid", "preset": "small"}),
@@ -349,11 +354,11 @@ def train_config(settings: Settings, predictor: Predictor):
               "split_seed": 0, "workers": settings.loader_workers, "device": settings.device, "resume": True,
               **predictor.train}
     if predictor.neural:
-        epochs = settings.paper_epochs if predictor.train.get("preset") == "paper" and settings.paper_epochs \
-            else settings.epochs
+        paper_scale = predictor.train.get("preset") in PAPER_SCALE_PRESETS
+        epochs = settings.paper_epochs if paper_scale and settings.paper_epochs else settings.epochs
         values.update(epochs=epochs, batch_size=settings.batch_size, lr=settings.lr, lr_min=settings.lr_min,
                       image_size=settings.image_size)
-        if predictor.train.get("preset") == "paper" and settings.image_size // 32 < 4:
+        if paper_scale and settings.image_size // 32 < 4:
             values["overrides"] = {"patch_size": 16}  # at least 4x4 tokens at a small input (as table2.py)
         if settings.recipe is not None:
             values["recipe"] = settings.recipe

@@ -64,6 +64,9 @@ def test_train_configs_share_the_frames_and_the_recipe(bench, tmp_path):
     assert (small.target, small.epochs, small.image_size, paper.epochs, small.test_fraction) == ("f1", 3, 96, 7, 0.0)
     assert online.detections == str(tmp_path / "data" / "train.detections.json") and online.image_size is None
     assert small.detections is None
+    # `--paper-epochs` is for both presets of the paper's size, not for `small`
+    plus = bench.train_config(settings, table["spanet_paper_plus"])
+    assert (plus.preset, plus.epochs, plus.labels) == ("paper+", 7, small.labels)
     # a seed-sweep row is its base row at another training seed: the same frames, split and recipe
     base, swept = (bench.train_config(settings, table[n]) for n in ("spanet_small_sp300", "spanet_small_sp300_seed2"))
     assert (base.seed, swept.seed, swept.out) == (0, 2, str(tmp_path / "runs" / "spanet_small_sp300_seed2"))
