@@ -49,7 +49,7 @@ PAIRS = (
     ("hybrid", "saliency", "what the network adds to the saliency line"),
     ("spanet_paper", "spanet_small", "the paper preset (20.3 M parameters) against small (1.25 M)"),
     ("spanet_paper_plus", "spanet_paper", "the convolution stem and contrast channel at the paper's size"),
-    ("spanet_paper_plus", "spanet_small", "paper+ (19.4 M parameters) against small (1.25 M)"),
+    ("spanet_paper_plus", "spanet_small", "paper+ (19.2 M parameters) against small (1.25 M)"),
     # the paper's Table 2 claim: SPA-NET ahead of the IQA networks (trained from scratch on the same frames)
     *(("spanet_small", iqa, f"Table 2: SPA-NET against {label}") for iqa, label in IQA_NETWORKS),
     # the IQA networks among themselves (the paper's Table 2 puts DBCNN, its BiLinear row, last in R2)
