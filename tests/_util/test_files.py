@@ -66,6 +66,26 @@ def test_an_output_is_claimed_once_and_released(tmp_path):
     lock.unlink()
 
 
+def test_a_symlinked_alias_of_an_output_has_the_same_lock(tmp_path):
+    """Two runs through `out` and a link to it write one folder: the second is refused (issue 40, row 8)."""
+    import fcntl
+
+    from dqi._util.files import check_output, lock_path
+    from dqi.errors import ConfigError
+
+    (tmp_path / "xa").mkdir()
+    (tmp_path / "xb").symlink_to(tmp_path / "xa")
+    assert lock_path(tmp_path / "xb") == lock_path(tmp_path / "xa") == tmp_path / ".xa.lock"
+    held = os.open(lock_path(tmp_path / "xa"), os.O_RDWR | os.O_CREAT)  # as another process's run on xa
+    fcntl.flock(held, fcntl.LOCK_EX)
+    os.write(held, b"4243\n")
+    try:
+        with pytest.raises(ConfigError, match="output in use by PID 4243"):
+            check_output(tmp_path / "xb", "dir")
+    finally:
+        os.close(held)
+
+
 def test_the_kind_and_the_folder_of_an_output_are_checked(tmp_path):
     from dqi._util.files import check_output
     from dqi.errors import ConfigError

@@ -102,7 +102,7 @@ def test_detect_label_and_artifacts_run_on_unlabelled_photos(photos, tmp_path, c
     assert table["n_det"].tolist() == [len(detections[f]) for f in table["frame_id"]]
 
     out = tmp_path / "study"
-    assert main(["artifacts", "--dataset", spec, "--detector", "default", "--artifact", "fog", "--levels", "0,1",
+    assert main(["artifacts", "--dataset", spec, "--detector", "default", "--artifacts", "fog", "--levels", "0,1",
                  "--out", str(out)]) == 0
     assert "has no labels" in capsys.readouterr().err
     pseudo = json.loads((out / "pseudo_ground_truth.json").read_text())
@@ -121,7 +121,7 @@ def test_detect_label_and_artifacts_run_on_unlabelled_photos(photos, tmp_path, c
     # a labelled dataset can be scored against the detector's clean view too
     kitti = tmp_path / "study_kitti"
     assert main(["artifacts", "--dataset", f"kitti:{photos.parent / 'synth'}", "--detector", "default",
-                 "--artifact", "fog", "--levels", "0", "--out", str(kitti), "--pseudo-ground-truth", "0.7"]) == 0
+                 "--artifacts", "fog", "--levels", "0", "--out", str(kitti), "--pseudo-ground-truth", "0.7"]) == 0
     assert set(pd.read_csv(kitti / "levels.csv")["ground_truth"]) == {"pseudo>=0.7"}
 
 
@@ -139,3 +139,21 @@ def test_yolov4_tiny_detects_people_in_a_folder_of_photos(tmp_path):
     entries = json.loads(out.read_text())
     names = [entry["category_name"] for entry in entries]
     assert names.count("pedestrian") == 3 and "bus" in names and {e["image_id"] for e in entries} == {"bus"}
+
+
+def test_an_image_linked_from_outside_the_folder_is_one_error(tmp_path, capsys):
+    """Issue 40, row 4: `images:DIR` (and a glob) with a link out is refused, naming the link, not a traceback."""
+    folder, outside = tmp_path / "photos", tmp_path / "elsewhere"
+    folder.mkdir()
+    outside.mkdir()
+    write_image(folder / "a.png", 16, 8)
+    write_image(outside / "x.png", 16, 8)
+    (folder / "b.png").symlink_to(outside / "x.png")
+    for spec in (f"images:{folder}", f"images:{folder}/*.png"):
+        with pytest.raises(DataError, match="b.png.*|link to .*x.png, outside the dataset root"):
+            open_dataset(spec)
+    (tmp_path / "none.json").write_text("[]")
+    assert main(["detect", "--dataset", f"images:{folder}", "--detector", f"file:{tmp_path / 'none.json'}",
+                 "--out", str(tmp_path / "d.json")]) == 2
+    error = capsys.readouterr().err
+    assert "b.png" in error and "outside the dataset root" in error and "Traceback" not in error

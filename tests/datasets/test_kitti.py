@@ -126,3 +126,24 @@ def test_dataset_goes_to_a_worker_process(tmp_path):
     dataset = open_dataset(f"kitti:{root}")
     labels, attributes, _ = in_worker_process(dataset, "000001")
     assert labels == dataset.ground_truth("000001").labels and attributes == {"fog": "0.5"}
+
+
+def test_a_link_out_of_the_dataset_is_one_error_not_a_read(tmp_path):
+    """Issue 40, row 4: an image or label file linked to a file outside the root is refused, naming the link."""
+    root = make_kitti(tmp_path / "kitti")
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    image = next((root / "image_2").glob("*.png"))
+    (outside / "x.png").write_bytes(image.read_bytes())
+    (root / "image_2" / "000009.png").symlink_to(outside / "x.png")
+    with pytest.raises(DataError, match=r"000009.png.*outside the dataset root|link to .*x.png, outside"):
+        open_dataset(f"kitti:{root}")
+    (root / "image_2" / "000009.png").unlink()
+    (root / "image_2" / "000009.png").symlink_to(image)  # a link inside the root is read as usual
+    label = root / "label_2" / f"{image.stem}.txt"
+    (outside / "secret.txt").write_text(label.read_text())
+    label.unlink()
+    label.symlink_to(outside / "secret.txt")
+    dataset = open_dataset(f"kitti:{root}")
+    with pytest.raises(DataError, match="label file is a link to .*secret.txt, outside the dataset root"):
+        dataset.ground_truth(dataset.frame(image.stem))

@@ -98,8 +98,11 @@ _HELD: dict[Path, int] = {}  # lock file -> its open descriptor, held while this
 
 
 def lock_path(path: str | os.PathLike) -> Path:
-    """The lock file of an output: `.NAME.lock` beside it (beside a folder too, not in it)."""
-    path = Path(os.path.abspath(path))
+    """The lock file of an output: `.NAME.lock` beside it (beside a folder too, not in it).
+
+    Keyed on the resolved path: a symlinked alias of an output (`ln -s out alias`) has the same lock.
+    """
+    path = Path(os.path.realpath(path))
     return path.with_name(f".{path.name}.lock")
 
 

@@ -97,6 +97,19 @@ def image_inside(root: Path, name: str, path: Path | str, where: str) -> Path:
     return target
 
 
+def file_inside(root: Path, path: Path, what: str = "file") -> Path:
+    """`path` resolved; DataError naming `path` when it, or a link on its way, leads out of `root`.
+
+    The one rule for files found by listing a folder the user named (an image folder, label files): a
+    symlink out of the dataset is refused, never read, so no command copies or embeds what lies elsewhere.
+    """
+    base, target = Path(root).resolve(), Path(path).resolve()
+    if not target.is_relative_to(base):
+        raise DataError(f"{what} is a link to {target}, outside the dataset root {base}: copy the file in, or "
+                        "name a root that holds it", path)
+    return target
+
+
 def image_dimension(entry, key: str, path: Path, index: int, what: str = "entry") -> int:
     """A positive `width`/`height` of an annotation file's image entry (0 would turn off box checks)."""
     value = field(entry, key, path, index, int, what)

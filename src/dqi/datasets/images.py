@@ -19,7 +19,7 @@ import os
 import re
 from pathlib import Path
 
-from dqi.datasets.base import Dataset, image_size
+from dqi.datasets.base import Dataset, file_inside, image_size
 from dqi.datasets.classmap import ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame
@@ -46,7 +46,7 @@ def image_files(spec: str | Path) -> tuple[Path, list[Path]]:
         files = [p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
         if not files:
             raise DataError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in the folder", path)
-        return path.resolve(), sorted((p.resolve() for p in files), key=natural_key)
+        return path.resolve(), sorted((file_inside(path, p, "image") for p in files), key=natural_key)
     if not glob.has_magic(text):
         raise ConfigError(f"images:{text}: no such folder (expected {SYNTAX})")
     pattern = os.path.expanduser(text)
@@ -55,7 +55,8 @@ def image_files(spec: str | Path) -> tuple[Path, list[Path]]:
     if not matches:
         raise ConfigError(f"images:{text}: the pattern matches no image files ({', '.join(sorted(IMAGE_EXTENSIONS))})")
     root = _fixed_prefix(pattern)
-    return root, sorted((p.resolve() for p in matches), key=lambda p: natural_key(p.relative_to(root)))
+    inside = (file_inside(root, p, "image") for p in matches)
+    return root, sorted(inside, key=lambda p: natural_key(p.relative_to(root)))
 
 
 def _fixed_prefix(pattern: str) -> Path:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from dqi.datasets.base import Dataset, check_box, image_size, make_ground_truth, number
+from dqi.datasets.base import Dataset, check_box, file_inside, image_size, make_ground_truth, number
 from dqi.datasets.classmap import DONTCARE, ClassMap
 from dqi.errors import ConfigError, DataError
 from dqi.types import Frame, GroundTruth
@@ -77,6 +77,7 @@ def open_kitti(spec: str | Path, class_map: ClassMap) -> Dataset:
     paths = sorted(p for p in images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     stems = {}
     for image_path in paths:
+        file_inside(root, image_path, "image")
         if image_path.stem in stems:
             raise DataError(f"two images share the frame id {image_path.stem!r}: {stems[image_path.stem].name} "
                             f"and {image_path.name}", images)
@@ -88,12 +89,15 @@ def open_kitti(spec: str | Path, class_map: ClassMap) -> Dataset:
         frames.append(Frame(frame_id=stem, image_path=str(image_path.resolve()), width=width, height=height,
                             relative_path=str(image_path.relative_to(images)),
                             attributes=attributes.get(stem, {})))
-    load = partial(_load, root / "label_2", class_map)
+    load = partial(_load, root, class_map)
     return Dataset("kitti", images.resolve(), frames, load, attribute_names=attribute_names)
 
 
-def _load(labels: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
-    return read_label_file(labels / f"{frame.frame_id}.txt", frame, class_map)
+def _load(root: Path, class_map: ClassMap, frame: Frame) -> GroundTruth:
+    path = root / "label_2" / f"{frame.frame_id}.txt"
+    if path.exists():
+        file_inside(root, path, "label file")
+    return read_label_file(path, frame, class_map)
 
 
 def read_label_file(path: Path, frame: Frame, class_map: ClassMap) -> GroundTruth:
