@@ -266,6 +266,38 @@ def test_a_malformed_cfg_names_the_file_and_line(tmp_path, edit, line, words):
     assert f"{cfg}:{line}:" in str(error.value) and words in str(error.value)
 
 
+@pytest.mark.parametrize("edit, words", [
+    (("filters=4\nsize=3", "filters=2000000000\nsize=3"), "filters=2000000000 is above this reader's limit 16384"),
+    (("filters=4\nsize=3", "filters=4\nsize=100000"), "size=100000 is above this reader's limit 63"),
+    (("width = 8", "width = 6400000"), "width=6400000 is above this reader's limit 8192"),
+    # every option under its limit, the layers together far above the parameter limit (1.1e12)
+    (("filters=4\nsize=3", "filters=16384\nsize=63"), "filters=4 \nsize=3"),
+    (("width = 8\nheight=8", "width = 8192\nheight=8192"), "values a frame, above this reader's limit"),
+])
+def test_a_memory_bomb_in_a_cfg_is_one_error_before_any_allocation(tmp_path, edit, words):
+    """Issue 40, row 5: sizes read from the cfg are checked against stated limits before memory is allocated."""
+    cfg = tmp_path / "bomb.cfg"
+    old, new = edit
+    assert old in SYNTHETIC_CFG
+    text = SYNTHETIC_CFG.replace(old, new)
+    if words == "filters=4 \nsize=3":  # the parameter case: widen the second layer too
+        text = text.replace("filters=4\nsize=1", "filters=16384\nsize=63", 1).replace("groups=2", "groups=1", 1)
+        words = "parameters, above this reader's limit"
+    cfg.write_text(text)
+    with pytest.raises(DataError) as error:  # before the checks: MemoryError or a RuntimeError of torch's allocator
+        DarknetModel(parse_cfg(cfg))
+    assert str(cfg) in str(error.value) and words in str(error.value)
+
+
+def test_weights_that_are_not_finite_are_refused(synthetic, tmp_path):
+    """Issue 40, row 11: all-NaN weights of the right length were "0 detections", exit 0."""
+    cfg, _, values = synthetic
+    bad = tmp_path / "nan.weights"
+    write_weights(bad, np.full_like(values, np.nan))
+    with pytest.raises(DataError, match=f"{values.size:,} values that are NaN or infinite"):
+        load_weights(DarknetModel(parse_cfg(cfg)), bad)
+
+
 def test_letterbox_and_plain_resize_map_boxes_back(synthetic):
     image = np.zeros((50, 100, 3), np.uint8)
     image[:, :, 2] = 255  # red in BGR

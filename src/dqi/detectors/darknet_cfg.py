@@ -142,6 +142,12 @@ def read_sections(path: str | Path) -> list[Section]:
     return sections
 
 
+# Sizes read from a cfg are checked against these before anything is allocated (docs/reliability.md). The
+# largest published YOLOv3/v4 cfgs use 2048 filters, 7x7 kernels, 1024-pixel inputs and 80 classes.
+LIMITS = {"width": 8192, "height": 8192, "channels": 64, "filters": 16384, "size": 63, "stride": 64,
+          "groups": 16384, "padding": 63, "classes": 100_000, "num": 1000}
+
+
 class _Reader:
     """Typed access to one section's options, errors naming the option's line."""
 
@@ -164,6 +170,9 @@ class _Reader:
             raise self.error(f"{key} is not an integer: {text!r}", key) from None
         if minimum is not None and value < minimum:
             raise self.error(f"{key} must be at least {minimum}, got {value}", key)
+        if key in LIMITS and value > LIMITS[key]:
+            raise self.error(f"{key}={value} is above this reader's limit {LIMITS[key]} (a corrupt or hostile cfg?)",
+                             key)
         return value
 
     def float(self, key: str, default: float) -> float:

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from dqi.detectors.darknet_cfg import (
+    LIMITS,
     ConvSpec,
     MaxPoolSpec,
     Network,
@@ -36,6 +37,10 @@ from dqi.detectors.darknet_cfg import (
 from dqi.errors import DataError
 
 BATCH_NORM_EPS = 1e-5
+# Checked on the cfg before any allocation (docs/reliability.md): YOLOv4 holds 64 M parameters and its largest
+# activation at 608x608 is 64 x 608 x 608 = 23.7 M values a frame.
+MAX_PARAMETERS = 500_000_000  # 2 GB of float32
+MAX_ACTIVATION = 256 * 1024 * 1024  # values of one layer's output for one frame: 1 GiB of float32
 
 
 def activation_module(name: str) -> nn.Module:
@@ -104,6 +109,11 @@ class DarknetModel(nn.Module):
         self.width = network.net.width if width is None else int(width)
         self.height = network.net.height if height is None else int(height)
         self.layers = nn.ModuleList()
+        if not (1 <= self.width <= LIMITS["width"] and 1 <= self.height <= LIMITS["height"]):
+            raise DataError(f"input size {self.width}x{self.height} is outside 1..{LIMITS['width']} pixels a side",
+                            network.path)
+        # A dry pass first: shapes and parameter counts from the specs alone, checked before any allocation.
+        self._plan(network)
         shapes: list[tuple[int, int, int]] = []  # (channels, height, width) of each layer's output
         shape = (network.net.channels, self.height, self.width)
         for index, spec in enumerate(network.layers):
@@ -117,12 +127,30 @@ class DarknetModel(nn.Module):
                               (spec.source,) if isinstance(spec, ShortcutSpec) else ())
         self._keep = frozenset(referenced)
 
+    def _plan(self, network: Network) -> None:
+        """DataError naming the cfg line where the parameters or one frame's activations pass their limit."""
+        shapes: list[tuple[int, int, int]] = []
+        shape, parameters = (network.net.channels, self.height, self.width), 0
+        for index, spec in enumerate(network.layers):
+            if isinstance(spec, ConvSpec):
+                parameters += spec.filters * (shape[0] // max(spec.groups, 1)) * spec.size ** 2 + 2 * spec.filters
+                if parameters > MAX_PARAMETERS:
+                    raise self._error(spec, index, f"the cfg's layers up to here hold {parameters:,} parameters, "
+                                                   f"above this reader's limit {MAX_PARAMETERS:,} (a corrupt or "
+                                                   "hostile cfg?)")
+            _, shape = self._build(spec, index, shape, shapes, allocate=False)
+            if shape[0] * shape[1] * shape[2] > MAX_ACTIVATION:
+                raise self._error(spec, index, f"its output {shape} (channels, height, width) holds "
+                                               f"{shape[0] * shape[1] * shape[2]:,} values a frame, above this "
+                                               f"reader's limit {MAX_ACTIVATION:,} (a smaller --input-size?)")
+            shapes.append(shape)
+
     def _error(self, spec, index: int, message: str) -> DataError:
         return DataError(f"layer {index} ({type(spec).__name__.removesuffix('Spec').lower()}): {message}",
                          self.network.path, spec.line)
 
-    def _build(self, spec, index: int, shape: tuple[int, int, int],
-               shapes: list[tuple[int, int, int]]) -> tuple[nn.Module, tuple[int, int, int]]:
+    def _build(self, spec, index: int, shape: tuple[int, int, int], shapes: list[tuple[int, int, int]],
+               allocate: bool = True) -> tuple[nn.Module | None, tuple[int, int, int]]:
         channels, height, width = shape
         if isinstance(spec, ConvSpec):
             if channels % spec.groups or spec.filters % spec.groups:
@@ -133,6 +161,8 @@ class DarknetModel(nn.Module):
             if out_h < 1 or out_w < 1:
                 raise self._error(spec, index, f"a {spec.size}x{spec.size} kernel does not fit the {width}x{height} "
                                                "input (use a larger --input-size)")
+            if not allocate:
+                return None, (spec.filters, out_h, out_w)
             parts: list[nn.Module] = [nn.Conv2d(channels, spec.filters, spec.size, spec.stride, spec.padding,
                                                 groups=spec.groups, bias=not spec.batch_normalize)]
             if spec.batch_normalize:
@@ -169,7 +199,7 @@ class DarknetModel(nn.Module):
         if channels != expected:
             raise self._error(spec, index, f"gets {channels} channels, but {len(spec.mask)} anchors x (5 + "
                                            f"{spec.classes} classes) need {expected}: filters= of the layer before")
-        return YoloHead(spec, self.width, self.height), shape
+        return (YoloHead(spec, self.width, self.height) if allocate else None), shape
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) RGB in [0, 1] -> (B, N, 5 + C) rows of all [yolo] layers (`YoloHead`), in cfg order."""
@@ -225,6 +255,10 @@ def load_weights(model: DarknetModel, path: str | Path) -> tuple[int, int, int, 
     """
     path = Path(path)
     header, values = read_weights_file(path)
+    finite = np.isfinite(values)
+    if not finite.all():
+        raise DataError(f"weights file holds {int((~finite).sum()):,} values that are NaN or infinite (of "
+                        f"{values.size:,}): a corrupt file", path)
     needed = sum(_conv_size(module) for spec, module in zip(model.network.layers, model.layers)
                  if isinstance(spec, ConvSpec))
     if values.size != needed:
