@@ -142,6 +142,8 @@ ROW_CASES = [
     Case("synth-negative-n", "synth --n -1 --out {case}/s", 2, "n must be a non-negative integer"),
     Case("synth-bad-size", "synth --n 1 --size 0x9 --out {case}/s", 2, "size"),
     Case("synth-bad-weather", "synth --n 1 --size 64x32 --weather snowstorm --out {case}/s", 2, "weather must be"),
+    # issue 40, row 6: a count past the format's limit is refused before anything is written
+    Case("synth-a-billion-frames", "synth --n 1000000000 --size 64x32 --out {case}/s", 2, "n must be at most 1,000,000"),
     Case("synth-fresh", f"{SYNTH} --out {{case}}/s", 0, "", may=("s/*", "s/*/*"), must=("s/synth.json",)),
     # detect
     Case("detect-no-output", DETECT, 2, "give --out FILE"),

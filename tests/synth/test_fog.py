@@ -119,3 +119,10 @@ def test_synth_command_writes_foggy_scenes_and_records_the_choice(tmp_path, caps
         generate(out, 3, 0, (160, 64), progress=False, weathers=("foggy",))
     with pytest.raises(ConfigError, match="weather must be"):
         generate(tmp_path / "x", 1, 0, (160, 64), progress=False, weathers=("snowy",))
+
+
+def test_an_empty_weather_list_is_an_error_not_the_default(tmp_path, capsys):
+    """Issue 40, row 12: `--weather ''` meant the world's own weather, silently."""
+    assert main(["synth", "--out", str(tmp_path / "s"), "--n", "1", "--size", "64x32", "--weather", "",
+                 "--no-progress"]) == 2
+    assert "weather must be" in capsys.readouterr().err and not (tmp_path / "s" / "synth.json").exists()

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import argparse
 
-from dqi._util.arguments import add_out, add_workers, legacy_positional
+from dqi._util.arguments import add_out, add_workers
 from dqi._util.images import parse_size
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_out(parser, "DIR", "output folder (KITTI layout: image_2/, label_2/, calib/, attributes.csv); a rerun "
                            "resumes")
-    legacy_positional(parser, "--out")
     parser.add_argument("--n", type=int, metavar="N", required=True, help="number of scenes")
     parser.add_argument("--seed", type=int, metavar="N", default=0,
                         help="world seed; frame i depends only on (seed, i)")
@@ -36,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     size = parse_size(args.size)
     workers = args.workers or default_workers()
     weathers = None
-    if args.weather:
+    if args.weather is not None:  # an empty --weather '' is an error of generate(), not the default
         aliases = {"rainy": "rain"}  # BDD100K's word, as attributes.csv writes it
         weathers = tuple(aliases.get(name.strip(), name.strip()) for name in args.weather.split(",") if name.strip())
     rows = generate(args.out, args.n, args.seed, size=size, workers=workers, progress=not args.no_progress,

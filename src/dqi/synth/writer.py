@@ -31,6 +31,9 @@ _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PN
         cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_AVG]
 
 
+MAX_FRAMES = 1_000_000  # KITTI's frame ids have six digits (000000-999999)
+
+
 def frame_id(index: int) -> str:
     return f"{index:06d}"
 
@@ -113,6 +116,8 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
     """
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
         raise ConfigError(f"n must be a non-negative integer, got {n!r}")
+    if n > MAX_FRAMES:
+        raise ConfigError(f"n must be at most {MAX_FRAMES:,} (KITTI's six-digit frame ids), got {n:,}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     width, height = check_size(*(int(v) for v in size))
@@ -139,7 +144,7 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
         raise DataError(f"cannot create the output folders: {error}", str(out)) from None
     # the manifest lists the frames before they are written, so a killed run's frames stay ours
     write_atomic(out / "synth.json", json.dumps({**wanted, "frames": max(n, listed)}, indent=2) + "\n")
-    jobs = [(str(out), index, int(seed), (width, height), weathers) for index in range(n)]
+    jobs = ((str(out), index, int(seed), (width, height), weathers) for index in range(n))  # consumed lazily
     rows: list[dict[str, object]] = [{}] * n
     # frames come back in completion order; each is put in its place, so the output does not depend on workers
     with tqdm(total=n, desc="dqi synth", unit="scene", disable=not progress) as bar:
