@@ -1,4 +1,4 @@
-"""Speed of `dqi.studies.artifacts` beside Automold's way of doing the same thing, side by side in one run.
+"""Speed of `dqi.synth.artifacts` beside Automold's way of doing the same thing, side by side in one run.
 
 Automold (the paper's artifact library) is not on PyPI; its schemes are written out plainly below
 (whole-image blending per fog disc, 8-bit HLS round trip) so both run here on the same inputs.
@@ -14,7 +14,7 @@ import time
 import cv2
 import numpy as np
 
-from dqi.studies import artifacts
+from dqi.synth import artifacts
 
 
 def automold_lightness(image: np.ndarray, factor: float) -> np.ndarray:

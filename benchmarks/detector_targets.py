@@ -5,7 +5,7 @@ crowd boxes; ">= 25 px" leaves out objects and detections under 25 px tall, KITT
 class-agnostic AP on objects >= 25 px and on all objects, class-aware mAP on all objects; mean per-frame
 precision and recall at the `yolov4` preset (score >= 0.4, NMS 0.5; `dqi.detectors.metrics.detection_stats`,
 class-aware, every object counts: the matching DQI uses); AP >= 25 px under fog, darkness and motion blur
-(`dqi.studies.artifacts`), which must fall; the weights' size; frames/s at 621x188, batch 1.
+(`dqi.synth.artifacts`), which must fall; the weights' size; frames/s at 621x188, batch 1.
 Scenes at each size are rendered at that size (`dqi synth --size`).
 
 Usage: python benchmarks/detector_targets.py [--detector default] [--scenes 40] [--seed 1000]

@@ -10,8 +10,35 @@ from pathlib import Path
 import dqi
 
 TORCH_FREE = ("dqi.quality", "dqi.inference", "dqi.monitor", "dqi.datasets", "dqi.synth", "dqi.studies", "dqi._util")
-TORCH_FREE_MODULES = ("dqi", "dqi.types", "dqi.errors", "dqi.metrics", "dqi.cli", "dqi.detectors",
-                      "dqi.detectors.metrics")
+TORCH_FREE_MODULES = ("dqi", "dqi.types", "dqi.errors", "dqi.metrics", "dqi.version", "dqi.registry", "dqi.cli",
+                      "dqi.detectors", "dqi.detectors.metrics")
+
+# The layer order, lowest first (test_no_module_imports_a_higher_layer). The bottom is what every layer may read:
+# plain records, errors, the versions, the metrics, the registry of predictors, the helpers. Then the flowchart:
+# readers give frames (datasets); the built-in world renders them and its artifacts degrade them (synth);
+# detectors give boxes (the default detector trains on synth scenes); quality gives a frame's DQI from its
+# boxes (the matching is detectors'); inference runs an exported predictor, torch-free (preprocessing,
+# superpixels, the online features of quality); models are the torch networks, which take inference's
+# preprocessed arrays; training fits them. report draws (its plots serve studies and the operating points);
+# studies run the paper's studies on a predictor's output; monitor runs one online and picks its threshold
+# (written as a study). On top: the experiments, the demo, the command table and the package's face
+# (`dqi/__init__.py` re-exports `compute_dqi` from quality). A module may import its own layer and those
+# below it, never one above; the one exception is by name, not by import: the torch runner of a .pt run,
+# which the inference runtime looks up through `dqi.registry.CHECKPOINT_RUNNER` only when given one.
+LAYERS = (
+    ("dqi.types", "dqi.errors", "dqi.version", "dqi.metrics", "dqi.registry", "dqi._util"),
+    ("dqi.datasets",),
+    ("dqi.synth",),
+    ("dqi.detectors",),
+    ("dqi.quality",),
+    ("dqi.inference",),
+    ("dqi.models",),
+    ("dqi.training",),
+    ("dqi.report",),
+    ("dqi.studies",),
+    ("dqi.monitor",),
+    ("dqi.experiments", "dqi.demo", "dqi.cli", "dqi"),
+)
 
 
 def modules_of(package: str) -> list[str]:
@@ -106,3 +133,25 @@ def test_no_import_cycles():
     assert "dqi.quality.index" in graph["dqi.quality.labeling"]  # the graph sees imports
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # and finds cycles
     assert cycles(graph) == []
+
+
+def layer_of(module: str) -> int | None:
+    """The index in `LAYERS` of a dqi module (its package's), None for a module of no layer."""
+    for index, layer in enumerate(LAYERS):
+        if any(module == name or (name != "dqi" and module.startswith(name + ".")) for name in layer):
+            return index
+    return None
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """"module -> imported" for every import of a higher layer than the module's own."""
+    return sorted(f"{module} -> {imported}" for module, imports in graph.items() for imported in imports
+                  if layer_of(imported) > layer_of(module))
+
+
+def test_no_module_imports_a_higher_layer():
+    graph = import_graph()
+    assert [module for module in graph if layer_of(module) is None] == []  # a new package: give it a layer
+    assert upward_imports({"dqi.inference.runtime": {"dqi.models.checkpoint"}, "dqi.models": {"dqi.inference"}}) \
+        == ["dqi.inference.runtime -> dqi.models.checkpoint"]  # the check sees one
+    assert upward_imports(graph) == []

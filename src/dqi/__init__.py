@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
-# Version of the DQI definition (saliency port, matching rule, crop saliency); stored in every
-# label file and exported model so results made under another definition are never mixed.
-DQI_DEFINITION_VERSION = "1"
+# The versions live in `dqi.version` so that modules low in the layer order read them without importing this
+# module, the package's face (which re-exports `compute_dqi` from `dqi.quality`).
+from dqi.version import DQI_DEFINITION_VERSION, __version__
 
 __all__ = ["compute_dqi", "__version__", "DQI_DEFINITION_VERSION"]
 

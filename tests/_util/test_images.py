@@ -66,7 +66,7 @@ def test_every_site_raises_the_same_data_error():
     from dqi.inference.preprocess import PreprocessConfig, preprocess
     from dqi.quality.index import compute_dqi
     from dqi.quality.saliency import fine_grained
-    from dqi.studies.artifacts import apply_artifact
+    from dqi.synth.artifacts import apply_artifact
     from dqi.types import Boxes
 
     bad = np.zeros((8, 8, 3), np.float32)

@@ -57,6 +57,15 @@ def test_predictions_equal_torch(exported):
     np.testing.assert_allclose(Predictor(run).predict(frames), reference, atol=1e-6, rtol=0)  # via torch
 
 
+def test_the_target_the_model_learned_is_read_from_a_checkpoint_and_an_export(exported, tmp_path):
+    # a run trained on F1 says so wherever its scores are shown (`dqi.registry.score_label(predictor.target)`)
+    model, path, run = exported
+    assert Predictor(run).target == "dqi" and Predictor(path).target == "dqi"  # a checkpoint without a train config
+    save_checkpoint(tmp_path / "best.pt", model, train_config={"target": "f1"})
+    export_onnx(model, tmp_path / "f1.onnx", check=False, target="f1")
+    assert Predictor(tmp_path / "best.pt").target == "f1" and Predictor(tmp_path / "f1.onnx").target == "f1"
+
+
 def test_predict_timed_reports_every_stage(exported):
     _, path, _ = exported
     predictor = Predictor(path, threads=1)

@@ -31,8 +31,7 @@ import pytest
 
 from dqi.cli import main
 from dqi.quality.index import compute_dqi
-from dqi.studies import artifacts
-from dqi.synth import synthesize
+from dqi.synth import artifacts, synthesize
 from dqi.types import Boxes, GroundTruth
 
 SIZE = (372, 112)

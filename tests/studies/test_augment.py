@@ -12,8 +12,8 @@ import pytest
 from dqi.cli import main
 from dqi.datasets import open_dataset
 from dqi.errors import ConfigError
-from dqi.studies.artifacts import apply
 from dqi.studies.augment import AugmentSettings, augment_dataset, draw, ground_truth_lines, parse_levels
+from dqi.synth.artifacts import apply
 from dqi.types import GroundTruth
 from tests.helpers import write_dataset
 

@@ -13,12 +13,11 @@ from dqi.datasets import open_dataset
 from dqi.detectors import create_detector
 from dqi.errors import ConfigError, DataError
 from dqi.quality.index import compute_dqi
-from dqi.studies import artifacts
 from dqi.studies.artifact_study import parse_levels, run_artifact_study
 from dqi.studies.show import run_show
 from dqi.studies.stats import run_stats
 from dqi.studies.validate import run_validate
-from dqi.synth import generate
+from dqi.synth import artifacts, generate
 from dqi.types import Boxes, GroundTruth
 
 N_FRAMES = 16

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from dqi._util.config import check_keys
 from dqi.errors import ConfigError, DataError
-from dqi.inference.preprocess import check_keys
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "default_detector.pt"
 

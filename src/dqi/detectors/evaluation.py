@@ -83,46 +83,25 @@ def voc_map(detections: list[Boxes], truths: list[GroundTruth], *, iou: float = 
 
 # --- the default detector under bad conditions (README results table) ---------------------------
 
-def _local_fog(rgb: np.ndarray, c: float, rng: np.random.Generator) -> np.ndarray:
-    import cv2
-
-    haze = cv2.GaussianBlur(rgb, (0, 0), 1.0 + 2.0 * c).astype(np.float32)
-    alpha = 0.75 * c
-    return np.clip(haze * (1 - alpha) + 235.0 * alpha, 0, 255).astype(np.uint8)
-
-
-def _local_darken(rgb: np.ndarray, c: float, rng: np.random.Generator) -> np.ndarray:
-    import cv2
-
-    hls = cv2.cvtColor(rgb, cv2.COLOR_RGB2HLS).astype(np.float32)
-    hls[:, :, 1] *= 1.0 - c
-    return cv2.cvtColor(np.clip(hls, 0, 255).astype(np.uint8), cv2.COLOR_HLS2RGB)
-
-
 def _gaussian_blur(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     import cv2
 
     return cv2.GaussianBlur(rgb, (0, 0), sigma)
 
 
+def _artifact(name: str):
+    """`dqi.synth.artifacts`' `name` as function(rgb, level, rng) -> rgb, its seed drawn from `rng`."""
+    from dqi.synth.artifacts import apply_artifact
+
+    return lambda rgb, c, rng: apply_artifact(name, rgb, c, seed=int(rng.integers(2**31)))
+
+
 def conditions() -> tuple[list[tuple[str, float, object]], str]:
     """(name, level, function(rgb, level, rng) -> rgb) of every evaluated condition, and their source."""
-    try:
-        from dqi.studies import artifacts
-    except ImportError:
-        artifacts = None
-    if artifacts is not None and all(hasattr(artifacts, n) for n in ("fog", "darken", "speed")):
-        fog = lambda rgb, c, rng: artifacts.fog(rgb, c, seed=int(rng.integers(2**31)))  # noqa: E731
-        dark = lambda rgb, c, rng: artifacts.darken(rgb, c, seed=int(rng.integers(2**31)))  # noqa: E731
-        speed = lambda rgb, c, rng: artifacts.speed(rgb, c, seed=int(rng.integers(2**31)))  # noqa: E731
-        source = "dqi.studies.artifacts"
-    else:
-        fog, dark, speed, source = _local_fog, _local_darken, None, "local"
+    fog, dark, speed = _artifact("fog"), _artifact("darken"), _artifact("speed")
     table = [("clean", 0.0, None), ("fog", 0.3, fog), ("fog", 0.6, fog), ("dark", 0.5, dark), ("dark", 0.8, dark),
-             ("gaussian-blur", 2.0, _gaussian_blur), ("gaussian-blur", 4.0, _gaussian_blur)]
-    if speed is not None:
-        table.append(("speed", 1.0, speed))
-    return table, source
+             ("gaussian-blur", 2.0, _gaussian_blur), ("gaussian-blur", 4.0, _gaussian_blur), ("speed", 1.0, speed)]
+    return table, "dqi.synth.artifacts"
 
 
 def evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[int, int],

@@ -26,13 +26,13 @@ whose longer side exceeds `superpixel_max_side` are shrunk first, aspect kept).
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from dqi._util.config import check_keys
 from dqi._util.images import check_image
 from dqi.errors import ConfigError, DataError
 from dqi.inference import superpixels
@@ -151,18 +151,6 @@ class PreprocessConfig:
         """Inverse of `to_dict`; unknown keys raise ConfigError naming the close matches."""
         check_keys(cls, data, "preprocess config")
         return cls(**data)
-
-
-def check_keys(cls, data: dict, what: str) -> None:
-    """Raise ConfigError unless `data` is a dict whose keys are all fields of dataclass `cls`."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{what} must be a mapping, got {type(data).__name__}")
-    names = [field.name for field in dataclasses.fields(cls)]
-    for key in data:
-        if key not in names:
-            close = difflib.get_close_matches(str(key), names, n=3)
-            hint = f" (did you mean {', '.join(close)}?)" if close else f" (known: {', '.join(names)})"
-            raise ConfigError(f"unknown key {key!r} in {what}{hint}")
 
 
 @functools.lru_cache(maxsize=16)

@@ -6,7 +6,8 @@
 
 The ONNX file's metadata (written by `dqi export`) gives the preprocessing settings, so images are
 prepared exactly as in training. A run directory or .pt checkpoint is accepted too; then (and only
-then) torch is imported.
+then) torch is imported: its network runs in `dqi.models.checkpoint.CheckpointNetwork`, found by name through
+`dqi.registry.checkpoint_runner`, for this package runs exported files and never imports `dqi.models`.
 
 Closed-form models (`dqi.inference.linear`: `saliency`, `online-dqi`, `confidence`,
 `detection-summary`) name the online features they are a function of (metadata `dqi.features`, or
@@ -30,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-import dqi
 from dqi._util.images import check_image
 from dqi.errors import DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
+from dqi.version import DQI_DEFINITION_VERSION
 
 __all__ = ["Predictor", "PredictorRecipe", "STAGES"]
 
@@ -61,7 +62,7 @@ IMAGE_FEATURES = frozenset({"saliency_term", "object_term_all"})  # of `dqi.infe
 
 
 class Predictor:
-    """Predicts the DQI of BGR frames with an exported ONNX model (or, via torch, a checkpoint).
+    """Predicts the target (DQI by default) of BGR frames with an exported ONNX model (or, via torch, a checkpoint).
 
     Args:
         path: a .onnx file from `dqi export`, or a run directory / .pt checkpoint (needs torch).
@@ -71,6 +72,8 @@ class Predictor:
         preprocess_config: PreprocessConfig read from the file.
         model_name, preset: as exported ("" preset for baselines).
         metadata: all metadata strings of the ONNX file (empty for checkpoints).
+        target: the label column the model learned ("dqi", "f1", ...; metadata `dqi.target`, linear.json's
+            or the checkpoint's train config): `dqi.registry.score_label(target)` names its scores.
 
     Raises:
         DataError naming the file: missing, not ONNX, dqi metadata missing or not matching the
@@ -81,7 +84,7 @@ class Predictor:
         self.path = Path(path)
         if not self.path.exists():
             raise DataError("model file not found", self.path)
-        self._torch_model = None
+        self._network = None  # a run folder's torch network (`dqi.models.checkpoint.CheckpointNetwork`)
         self._session = None
         self._linear = None
         self.metadata: dict[str, str] = {}
@@ -167,9 +170,9 @@ class Predictor:
                                                  tuple(map(float, line["coef"])), float(line["intercept"]))
 
     def _check_version(self, meta: dict[str, str]) -> None:
-        if meta["dqi.definition_version"] != dqi.DQI_DEFINITION_VERSION:
+        if meta["dqi.definition_version"] != DQI_DEFINITION_VERSION:
             raise DataError(f"model learned DQI definition version {meta['dqi.definition_version']}, this dqi "
-                            f"computes version {dqi.DQI_DEFINITION_VERSION}: re-train or use a matching dqi",
+                            f"computes version {DQI_DEFINITION_VERSION}: re-train or use a matching dqi",
                             self.path)
 
     def _open_linear_onnx(self, meta: dict[str, str]) -> None:
@@ -212,16 +215,15 @@ class Predictor:
                                 self.path)
 
     def _open_checkpoint(self) -> None:
-        import torch
+        from dqi.registry import checkpoint_runner
 
-        from dqi.models.checkpoint import load_model
-
-        self._torch = torch
-        self._torch_model, _ = load_model(self.path)
-        config = self._torch_model.config
+        # the torch network of a run folder, found by name: this layer runs exported files and imports no model
+        self._network = checkpoint_runner()(self.path)
+        config = self._network.config
         self.preprocess_config = config.preprocess
         self.model_name = config.name
         self.preset = config.preset or ""
+        self.target = self._network.target
         if config.name == "hybrid":
             self.head_features = tuple(config.head_features)
             if config.saliency == "residual":
@@ -334,12 +336,7 @@ class Predictor:
         """The ONNX graph or torch network alone, (B,) float32: a "residual" hybrid's residual, else the prediction."""
         if self._session is not None:
             return self._session.run([self._output], {name: batch[name] for name in self._names})[0].astype(np.float32)
-        torch = self._torch
-        with torch.inference_mode():
-            tensors = {key: torch.from_numpy(value) for key, value in batch.items()}
-            model = self._torch_model
-            out = model.residual(tensors) if self.saliency_line is not None else model(tensors)
-            return out.float().numpy()
+        return self._network(batch, residual=self.saliency_line is not None)
 
     def predict(self, images_bgr: list[np.ndarray], detections: list | None = None) -> np.ndarray:
         """Predicted target (DQI by default) of each BGR uint8 (H, W, 3) frame, (B,) float32."""

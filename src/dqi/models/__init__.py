@@ -25,10 +25,11 @@ from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.baselines import DBCNN, DBCNNConfig, HyperIQA, HyperIQAConfig, TReS, TReSConfig
 from dqi.models.hybrid import HYBRID_FIELDS, HybridConfig, HybridNet
 from dqi.models.spanet import PRESETS, SPANet, SPANetConfig
+from dqi.registry import get_predictor
 
 __all__ = ["create_model", "build_model", "MODEL_NAMES", "PRESETS", "SPANet", "SPANetConfig"]
 
-# name -> (config class, model class)
+# name -> (config class, model class): the networks of `dqi.registry` (tests/test_registry.py keeps them equal)
 _MODELS = {
     "spanet": (SPANetConfig, SPANet),
     "vit": (SPANetConfig, SPANet),
@@ -41,10 +42,11 @@ MODEL_NAMES = tuple(_MODELS)
 
 
 def _check_name(name: str) -> None:
+    """ConfigError unless `name` is a network: an unknown name lists every predictor (`dqi.registry`)."""
     if name not in _MODELS:
-        close = difflib.get_close_matches(str(name), MODEL_NAMES, n=3)
-        hint = f"did you mean {', '.join(close)}?" if close else f"known: {', '.join(MODEL_NAMES)}"
-        raise ConfigError(f"unknown model {name!r} ({hint})")
+        info = get_predictor(name)  # raises for a name no predictor has, with the close matches
+        raise ConfigError(f"{name!r} is not a network but a {info.family} predictor ({info.help}), without a "
+                          f"torch model; networks: {', '.join(MODEL_NAMES)}")
 
 
 def _base_config(name: str, preset: str | None):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -16,7 +17,7 @@ from dqi._util.files import atomic_path, resolve_checkpoint
 from dqi.errors import DataError, DQIError
 from dqi.errors import checkpoint_refusal as refusal
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_model", "refusal", "resolve_checkpoint"]
+__all__ = ["save_checkpoint", "load_checkpoint", "load_model", "refusal", "resolve_checkpoint", "CheckpointNetwork"]
 
 
 def save_checkpoint(path: str | Path, model: nn.Module, **extra) -> Path:
@@ -67,3 +68,27 @@ def load_model(path_or_run_dir: str | Path, map_location: str | torch.device = "
         raise DataError(f"checkpoint does not rebuild its model: {error}", path) from error
     model.to(map_location).eval()
     return model, checkpoint
+
+
+class CheckpointNetwork:
+    """A checkpoint's network on numpy batches: what `dqi.inference.runtime.Predictor` runs for a run folder or .pt.
+
+    The runtime finds it by name (`dqi.registry.CHECKPOINT_RUNNER`), so `dqi.inference` never imports this layer.
+
+    Attributes:
+        config: the model's config (its `.preprocess`, `.name`, `.preset`; a hybrid's line and head features).
+        target: the label column it learned (the checkpoint's train config; "dqi" without one).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.model, checkpoint = load_model(path)
+        self.config = self.model.config
+        self.target = str((checkpoint.get("train_config") or {}).get("target", "dqi"))
+
+    def __call__(self, batch: dict[str, np.ndarray], *, residual: bool = False) -> np.ndarray:
+        """(B,) float32 of the network on a batch of `dqi.inference.preprocess` arrays; `residual`: a hybrid's
+        network part alone (`HybridNet.residual`), without its saliency line."""
+        with torch.inference_mode():
+            tensors = {key: torch.from_numpy(value) for key, value in batch.items()}
+            out = self.model.residual(tensors) if residual else self.model(tensors)
+        return out.float().numpy()

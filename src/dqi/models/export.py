@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-import dqi
 from dqi._util.arguments import add_out, add_run, legacy_positional
 from dqi._util.files import atomic_path
 from dqi.errors import ConfigError, DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
+from dqi.version import DQI_DEFINITION_VERSION, __version__
 
 __all__ = ["export_onnx", "input_names", "sample_image", "add_arguments", "run", "METADATA_KEYS"]
 
@@ -166,8 +166,8 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
             "dqi.model_name": config.name,
             "dqi.preset": config.preset or "",
             "dqi.model_config": json.dumps(config.to_dict()),
-            "dqi.definition_version": dqi.DQI_DEFINITION_VERSION,
-            "dqi.version": dqi.__version__,
+            "dqi.definition_version": DQI_DEFINITION_VERSION,
+            "dqi.version": __version__,
             "dqi.inputs": json.dumps(graph_names),
             "dqi.quantized": "int8-dynamic" if quantize else "",
             # repr: the shortest string that reads back as the same float
@@ -216,7 +216,7 @@ def export_linear(run_dir: str | Path, path: str | Path, *, opset: int = 17) -> 
 
     model = load_linear(run_dir)
     metadata = {"dqi.features": json.dumps(list(model.features)), "dqi.model_name": model.name, "dqi.preset": "",
-                "dqi.definition_version": dqi.DQI_DEFINITION_VERSION, "dqi.version": dqi.__version__,
+                "dqi.definition_version": DQI_DEFINITION_VERSION, "dqi.version": __version__,
                 "dqi.inputs": json.dumps(["features"]), "dqi.target": model.target,
                 "dqi.feature_definitions": json.dumps({name: FEATURES[name] for name in model.features})}
     data = to_onnx(model, metadata, opset=opset)

@@ -34,9 +34,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from dqi._util.config import check_keys
 from dqi.errors import ConfigError
 from dqi.inference.features import check_names
-from dqi.inference.preprocess import PreprocessConfig, check_keys
+from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.spanet import SPANet, SPANetConfig, check_target_scale
 
 __all__ = ["HybridConfig", "HybridNet", "SALIENCY_WAYS", "HYBRID_FIELDS"]

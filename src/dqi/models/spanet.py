@@ -35,8 +35,9 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
+from dqi._util.config import check_keys
 from dqi.errors import ConfigError
-from dqi.inference.preprocess import PreprocessConfig, check_keys
+from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.layers import FourierEncoding, Transformer
 
 __all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict",

@@ -106,10 +106,10 @@ def load_operating_point(path: str | Path) -> dict:
 
 def _check_model_matches(predictor, operating_point: dict, op_path: str) -> None:
     """The model must predict the DQI definition the operating point was chosen on."""
-    import dqi
+    from dqi.version import DQI_DEFINITION_VERSION
 
     wanted = operating_point.get("dqi_definition_version")
-    have = predictor.metadata.get("dqi.definition_version", dqi.DQI_DEFINITION_VERSION)
+    have = predictor.metadata.get("dqi.definition_version", DQI_DEFINITION_VERSION)
     if wanted not in (None, "") and str(wanted) != str(have):
         raise DataError(f"the model predicts DQI definition version {have}, but the operating point {op_path} was "
                         f"chosen on labels of version {wanted}: choose the threshold again on matching labels",

@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi import DQI_DEFINITION_VERSION
 from dqi._util.arguments import add_dataset, add_limit, add_out, add_restart, deprecated
 from dqi._util.files import atomic_path, write_atomic
 from dqi._util.images import read_bgr
@@ -42,6 +41,7 @@ from dqi.detectors.metrics import STATS_VERSION, MatchRules, add_kitti_difficult
 from dqi.errors import ConfigError, DataError, DQIError
 from dqi.quality.index import MODES, compute_dqi
 from dqi.types import Boxes, Frame, GroundTruth
+from dqi.version import DQI_DEFINITION_VERSION
 
 STAT_COLUMNS = ("n_gt", "n_det", "tp", "fp", "fn", "precision", "recall", "f1", "ap50")
 COLUMNS = ("frame_id", "image_path", "relative_path", "dataset", "dqi", "saliency_term", "object_term",

@@ -234,10 +234,10 @@ def _study_section(folder: Path, shown: set[Path]) -> Section:
 
 def versions() -> dict[str, str]:
     """Versions of Python, the main libraries and the DQI definition (no heavy import needed)."""
-    import dqi
+    from dqi.version import DQI_DEFINITION_VERSION, __version__
 
-    found = {"python": sys.version.split()[0], "platform": platform.platform(), "dqi": dqi.__version__,
-             "DQI definition": dqi.DQI_DEFINITION_VERSION}
+    found = {"python": sys.version.split()[0], "platform": platform.platform(), "dqi": __version__,
+             "DQI definition": DQI_DEFINITION_VERSION}
     for package in ("numpy", "torch", "torchvision", "opencv-contrib-python-headless", "onnxruntime", "scipy",
                     "pandas", "matplotlib"):
         try:

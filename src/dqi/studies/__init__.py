@@ -25,10 +25,10 @@ def write_study_json(out: Path, study: str, settings: dict, summary: str = "") -
 
     A study's "done" marker (`dqi demo` skips a study that has it): written last, and whole.
     """
-    import dqi
+    from dqi.version import DQI_DEFINITION_VERSION, __version__
 
-    data = {"study": study, "summary": summary, "dqi": dqi.__version__,
-            "dqi_definition": dqi.DQI_DEFINITION_VERSION, "settings": settings}
+    data = {"study": study, "summary": summary, "dqi": __version__,
+            "dqi_definition": DQI_DEFINITION_VERSION, "settings": settings}
     path = out / "study.json"
     write_atomic(path, json.dumps(data, indent=2, default=str))
     return path

@@ -1,6 +1,6 @@
 """`dqi artifacts`: the trend of DQI under synthetic artifacts (paper Fig. 15-17).
 
-For each artifact and level every frame is altered (`dqi.studies.artifacts`, on RGB), the detector runs on
+For each artifact and level every frame is altered (`dqi.synth.artifacts`, on RGB), the detector runs on
 the result, and the frame's DQI (and, with a model, the predicted DQI) is computed against the
 unchanged ground truth. The per-frame records go to a journal, `frames.jsonl` (one JSON line per
 frame, level and artifact, with the artifact's parameters so it can be replayed; `dqi._util.journal`,
@@ -60,8 +60,8 @@ from dqi._util.parallel import (
 )
 from dqi.detectors.metrics import STATS_VERSION, MatchRules, add_kitti_difficulty_argument, kitti_rules
 from dqi.errors import ConfigError, DataError
-from dqi.studies import artifacts as artifact_registry
 from dqi.studies import split_names, write_study_json
+from dqi.synth import artifacts as artifact_registry
 
 # What the paper reports (section "Synthetic Artifact Effects Evaluation").
 PAPER_TREND = {"darken": "falls", "fog": "falls", "speed": "falls slightly", "brighten": "rises"}
@@ -277,7 +277,7 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     Args:
         dataset: a `dqi.datasets.Dataset`.
         detector: a `dqi.detectors.Detector`, or a `DetectorRecipe` (needed for workers other than this process).
-        artifacts: names in `dqi.studies.artifacts.ARTIFACTS`.
+        artifacts: names in `dqi.synth.artifacts.ARTIFACTS`.
         levels: coefficients in [0, 1].
         frame_ids: the frames to use (default: all); `limit` keeps the first N of them.
         predictor: optional object with `predict(list of BGR images) -> sequence of floats` (predicted DQI),
@@ -406,7 +406,7 @@ def _direction(change_pct: float) -> str:
 
 
 def _dqi_version() -> str:
-    from dqi import DQI_DEFINITION_VERSION
+    from dqi.version import DQI_DEFINITION_VERSION
 
     return DQI_DEFINITION_VERSION
 

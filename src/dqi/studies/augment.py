@@ -4,7 +4,7 @@ A predictor trained only on clean frames never sees fog or darkness, and then ri
 detector fails (issue "Online predictors that earn their place"). This writes training data that
 has seen them: for every source frame (and every extra copy) a random draw decides whether it is
 degraded; a degraded frame gets one artifact of `artifacts` at a level drawn uniformly from
-`levels`, its random parameters drawn apart from applying them (`dqi.studies.artifacts`), and
+`levels`, its random parameters drawn apart from applying them (`dqi.synth.artifacts`), and
 recorded, so every output image can be replayed exactly.
 
 Output, KITTI layout whatever the input format: `image_2/<id>.png`, `label_2/<id>.txt` (the source
@@ -45,7 +45,7 @@ class AugmentSettings:
     """What `dqi augment` does; the journal's header, so a resume continues the same run.
 
     Attributes:
-        artifacts: names from `dqi.studies.artifacts.ARTIFACTS`.
+        artifacts: names from `dqi.synth.artifacts.ARTIFACTS`.
         levels: (low, high) coefficient range in [0, 1]; each degraded frame draws uniformly from it.
         fraction: probability that a frame (copy) is degraded.
         seed: the draws depend on (seed, frame id, copy) only.
@@ -59,7 +59,7 @@ class AugmentSettings:
     copies: int = 1
 
     def __post_init__(self) -> None:
-        from dqi.studies.artifacts import get_artifact
+        from dqi.synth.artifacts import get_artifact
 
         if not self.artifacts:
             raise ConfigError("--artifacts names no artifact")
@@ -103,7 +103,7 @@ def _rng(seed: int, frame_id: str, copy: int) -> np.random.Generator:
 
 def draw(settings: AugmentSettings, frame_id: str, copy: int, image_shape: tuple[int, ...]) -> dict:
     """The artifact parameters of one output frame: `{"name": "none", "c": 0.0}` for a clean one."""
-    from dqi.studies.artifacts import sample_params
+    from dqi.synth.artifacts import sample_params
 
     rng = _rng(settings.seed, frame_id, copy)
     if rng.random() >= settings.fraction:
@@ -161,7 +161,7 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
     from dqi._util.files import write_atomic
     from dqi._util.images import read_bgr
     from dqi.datasets import open_dataset
-    from dqi.studies.artifacts import apply
+    from dqi.synth.artifacts import apply
 
     dataset = open_dataset(spec, class_map=class_map)
     out = Path(out)

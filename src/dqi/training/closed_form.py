@@ -35,6 +35,7 @@ from dqi.inference.features import needs_detections
 from dqi.inference.linear import CLOSED_FORM, LINEAR_FILE, LinearPredictor, fit
 from dqi.metrics import METRIC_NAMES, evaluate
 from dqi.quality.labels import read_labels, target_values
+from dqi.registry import get_predictor, list_predictors
 from dqi.types import Boxes
 
 __all__ = ["CLOSED_FORM", "parameter_count", "fit_closed_form", "frame_features", "evaluate_closed_form"]
@@ -101,8 +102,8 @@ def fit_closed_form(config) -> Path:
     """
     from dqi.training.data import write_split
 
-    if config.model not in CLOSED_FORM:
-        raise ConfigError(f"{config.model!r} is not a closed-form model ({', '.join(CLOSED_FORM)})")
+    if get_predictor(config.model).family != "closed-form":
+        raise ConfigError(f"{config.model!r} is not a closed-form model ({', '.join(list_predictors('closed-form'))})")
     out = Path(config.out)
     summary_path = out / "summary.json"
     settings = config.to_dict()

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import yaml
 
+from dqi._util.config import check_keys
 from dqi.errors import ConfigError, yaml_problem
-from dqi.inference.preprocess import check_keys
+from dqi.registry import get_predictor, trainable_predictors
 from dqi.training.recipe import BEST_BY, OPTIMIZERS, get_recipe
 
 __all__ = ["TrainConfig", "RECIPE_FIELDS", "check_field_types", "read_config_file", "BEFORE_THE_FIELD",
@@ -140,6 +141,9 @@ class TrainConfig:
             raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got {self.best_by!r}")
         if self.loss not in ("huber", "mse"):
             raise ConfigError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
+        if not get_predictor(self.model).trainable:  # an unknown name raises, with the close matches
+            raise ConfigError(f"{self.model!r} is the frames' own label, no model to train; `dqi train` fits "
+                              f"{', '.join(trainable_predictors())}")
         if self.inputs != "image" and self.model != "hybrid":
             raise ConfigError(f"inputs {self.inputs!r} are for the hybrid model (--model hybrid), not {self.model!r}")
         checks = [(self.base in ("spanet", "vit"), f"base must be spanet or vit, got {self.base!r}"),

@@ -54,9 +54,9 @@ def train(config: TrainConfig) -> Path:
     detection-summary) is fitted instead; the hybrid (`dqi.models.hybrid`) is trained like any network,
     its saliency line fitted first (`dqi.training.hybrid`).
     """
-    from dqi.inference.linear import CLOSED_FORM
+    from dqi.registry import get_predictor
 
-    if config.model in CLOSED_FORM:
+    if get_predictor(config.model).family == "closed-form":
         from dqi.training.closed_form import fit_closed_form
 
         return fit_closed_form(config)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dqi.errors import ConfigError
-from dqi.studies import artifacts
+from dqi.synth import artifacts
 
 NAMES = list(artifacts.ARTIFACTS)
 
