@@ -361,3 +361,22 @@ def test_bad_operating_point_file(world, tmp_path, capsys, content, message):
 def test_bad_settings_are_one_line(world, capsys):
     assert main(["monitor", "--run", str(world["onnx"]), str(world["video"]), "--ema", "1.5"]) == 2
     assert "bad monitor setting: ema must be in (0, 1]" in capsys.readouterr().err
+
+
+def test_the_live_line_and_the_operating_point_name_the_target(tmp_path):
+    from types import SimpleNamespace
+
+    from dqi.errors import DataError
+    from dqi.monitor.command import _check_model_matches, status_text
+    from dqi.monitor.core import Monitor
+
+    record = Monitor(threshold=0.5, k=1).push_score(0.41234, 0.1)
+    line = status_text(record, "f1", fps=30.0, dropped=0)
+    assert "predicted F1  0.412  ema  0.412" in line and "DQI" not in line and "ALARM" in line
+    assert "predicted DQI   51.2  ema   51.2" in status_text(Monitor().push_score(51.24, 0.1), "dqi", 30.0, 0)
+    f1_model = SimpleNamespace(target="f1", metadata={}, path=tmp_path / "f1.onnx")
+    _check_model_matches(f1_model, {"threshold": 0.5, "target": "f1"}, "op.json")
+    _check_model_matches(f1_model, {"threshold": 0.5}, "op.json")  # chosen before operating points said
+    with pytest.raises(DataError, match="the model predicts f1, but the operating point op.json is a threshold of "
+                                        "predicted dqi"):
+        _check_model_matches(f1_model, {"threshold": 40.0, "target": "dqi"}, "op.json")

@@ -227,3 +227,23 @@ def test_old_compare_and_pred_spellings_still_compare(tmp_path, capsys):
     assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
                  "--out", str(tmp_path / "x"), "--predictions", "no equals sign=x"]) == 2
     assert "NAME=FILE" in capsys.readouterr().err
+
+
+def test_scores_of_an_f1_model_are_called_predicted_f1(tmp_path, capsys, monkeypatch):
+    from dqi.monitor.operating_points import score_target
+    from dqi.report import plots
+
+    labels, preds, f1, pred = _write_inputs(tmp_path)
+    table = pd.read_csv(preds).rename(columns={"dqi": "f1"})  # `dqi predict` names the column by the target
+    table["f1"] = (table["f1"] - 40) / 30
+    table.to_csv(tmp_path / "f1.csv", index=False)
+    figures = []
+    save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda figure, path: figures.append(figure) or save(figure, path))
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(tmp_path / "f1.csv"),
+                 "--bad", "f1<0.4", "--out", str(tmp_path / "op")]) == 0
+    assert json.loads((tmp_path / "op" / "operating_point.json").read_text())["target"] == "f1"
+    assert figures[0].axes[1].get_xlabel() == "threshold (alarm when predicted F1 < t)"
+    assert "of predicted F1" in capsys.readouterr().out
+    assert score_target(pd.DataFrame(columns=["frame_id", "f1", "pred"])) == "f1"  # `dqi eval --predictions`
+    assert score_target(pd.read_csv(preds)) == "dqi"

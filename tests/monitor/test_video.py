@@ -181,3 +181,16 @@ def test_writer_to_an_unwritable_place_names_it(tmp_path):
     writer = AnnotatedWriter(tmp_path / "file" / "out.mp4", 10.0)
     with pytest.raises(DataError, match="out.mp4"):
         writer.write(_frames(1)[0], 1.0, 1.0, False)
+
+
+def test_the_panel_names_the_target_the_model_predicts(tmp_path):
+    # a model trained on F1 is not shown as "DQI": its panel says what it predicts, with F1's decimals and scale
+    writer = AnnotatedWriter(tmp_path / "f1.avi", 10.0, threshold=0.5, target="f1")
+    assert writer.alarm_text == "ALARM: low predicted F1"
+    assert writer.caption(0.41234, 0.43) == "predicted F1 0.412  ema 0.430"
+    for i, frame in enumerate(_frames(3, size=(320, 96))):
+        writer.write(frame, raw=0.6 - 0.1 * i, ema=0.6, alarm=i == 2)
+    writer.close()
+    assert (writer._low, writer._high) == pytest.approx((0.38, 0.62))  # padded by F1's step, not 2 DQI units
+    dqi = AnnotatedWriter(tmp_path / "dqi.avi", 10.0)
+    assert dqi.alarm_text == "ALARM: low predicted DQI" and dqi.caption(51.24, 52.0) == "predicted DQI 51.2  ema 52.0"

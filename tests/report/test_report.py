@@ -89,3 +89,18 @@ def test_report_renders_in_headless_chromium(tmp_path):
     assert (gray < 100).mean() > 0.005
     colourful = (image.max(axis=2).astype(int) - image.min(axis=2)) > 60
     assert colourful.mean() > 0.002
+
+
+def test_a_run_says_what_its_model_predicts(tmp_path):
+    # a network's config.yaml holds its TrainConfig under "train"; a closed form's is the TrainConfig itself
+    for name, config in (("spanet_f1", "model_name: spanet\ntrain:\n  model: spanet\n  target: f1\n"),
+                         ("confidence", "model: confidence\ntarget: recall\n"), ("old", "model: spanet\n")):
+        run = tmp_path / "runs" / name
+        run.mkdir(parents=True)
+        (run / "config.yaml").write_text(config)
+        (run / "metrics.csv").write_text("epoch,val_srcc\n1,0.5\n")
+    page = write_report([tmp_path / "runs"], tmp_path / "report.html").read_text()
+    rows = {name: row for row in re.findall(r"<tr>(.*?)</tr>", page) for name in ("spanet_f1", "confidence", "old")
+            if f">{name}" in row}
+    assert "predicted F1" in rows["spanet_f1"] and "predicted recall" in rows["confidence"]
+    assert "predicted DQI" in rows["old"] and "<th>predicts</th>" in page

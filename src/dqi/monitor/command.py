@@ -27,8 +27,9 @@ from pathlib import Path
 from dqi._util.arguments import add_limit, add_run, deprecated, legacy_positional
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.core import Monitor, MonitorConfig
+from dqi.registry import score_label, target_info
 
-__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table"]
+__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table", "status_text"]
 
 # what `AnnotatedWriter` writes: OpenCV's mp4v in .mp4, MJPG in .avi
 VIDEO_SUFFIXES = (".mp4", ".avi")
@@ -105,9 +106,13 @@ def load_operating_point(path: str | Path) -> dict:
 
 
 def _check_model_matches(predictor, operating_point: dict, op_path: str) -> None:
-    """The model must predict the DQI definition the operating point was chosen on."""
+    """The model must predict the target and DQI definition the operating point was chosen on."""
     from dqi.version import DQI_DEFINITION_VERSION
 
+    chosen_on = operating_point.get("target")
+    if chosen_on not in (None, "") and str(chosen_on) != predictor.target:
+        raise DataError(f"the model predicts {predictor.target}, but the operating point {op_path} is a threshold "
+                        f"of predicted {chosen_on}: choose one on this model's predictions", predictor.path)
     wanted = operating_point.get("dqi_definition_version")
     have = predictor.metadata.get("dqi.definition_version", DQI_DEFINITION_VERSION)
     if wanted not in (None, "") and str(wanted) != str(have):
@@ -147,20 +152,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     smoothing.add_argument("--ema", type=float, metavar="X", default=0.2, help="weight of the newest frame in the EMA")
     smoothing.add_argument("--window", type=int, metavar="N", default=15, help="sliding-window length, frames")
     smoothing.add_argument("--smoothing", choices=("ema", "window"), default="ema",
-                           help="which smoothed DQI drives the alarm")
+                           help="which smoothed score drives the alarm")
     smoothing.add_argument("--threshold", type=float, metavar="X", default=None,
-                           help="alarm when the smoothed DQI stays under this (default: no alarms)")
+                           help="alarm when the smoothed score (the model's target: predicted DQI, F1, ...) stays "
+                                "under this (default: no alarms)")
     smoothing.add_argument("--operating-point", default=None, metavar="FILE",
                            help="take the threshold from `dqi operating-points` (its operating_point.json)")
     smoothing.add_argument("--k", type=int, metavar="N", default=10, help="consecutive low frames that raise an alarm")
     smoothing.add_argument("--release-k", type=int, metavar="N", default=10,
                            help="consecutive frames at or above threshold + margin that release it")
     smoothing.add_argument("--margin", type=float, metavar="X", default=0.0,
-                           help="hysteresis band above the threshold, DQI units")
+                           help="hysteresis band above the threshold, in the units of the model's target (DQI, "
+                                "F1, ...)")
     output = parser.add_argument_group("output")
     output.add_argument("--out", metavar="FILE", default=None, help="JSON Lines file (default: stdout)")
     output.add_argument("--video-out", metavar="FILE", default=None,
-                        help="annotated video (.mp4 or .avi) with the DQI curve and alarm")
+                        help="annotated video (.mp4 or .avi) with the curve of the predicted score and the alarm")
     output.add_argument("--live", action="store_true", help="a live status line on stderr")
     stream = parser.add_argument_group("stream")
     stream.add_argument("--realtime", action="store_true",
@@ -250,7 +257,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--detections finds a frame's boxes by its file name: SOURCE must be a folder of frames "
                           "(or images:DIR|GLOB); for a video or camera give --detector SPEC")
     sink = _Sink(args.out)
-    writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold) if args.video_out else None
+    writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold, target=predictor.target) \
+        if args.video_out else None
     status = _StatusLine(args.live)
     dropped: list[int] = []
     processed = 0
@@ -275,9 +283,7 @@ def run(args: argparse.Namespace) -> int:
             monitor.latency.add(stages)
             processed += 1
             elapsed = time.perf_counter() - start
-            status.show(f"frame {record.frame}  t={record.timestamp:.2f}s  DQI {record.raw:6.2f}  ema {record.ema:6.2f}"
-                        f"  window {record.window_mean:6.2f}  {'ALARM' if record.alarm else 'ok   '}"
-                        f"  {processed / max(elapsed, 1e-9):5.1f} frames/s  dropped {len(dropped)}")
+            status.show(status_text(record, predictor.target, processed / max(elapsed, 1e-9), len(dropped)))
     except DataError as error:
         state, failure = "error", error
     except KeyboardInterrupt as error:
@@ -301,6 +307,16 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def status_text(record, target: str, fps: float, dropped: int) -> str:
+    """The live line of a frame record (`--live`): its scores named by the model's target ("predicted F1")."""
+    info = target_info(target)
+    digits = info.digits
+    width = len(f"{255.0 if info.high is None else info.high:.{digits}f}") + 1  # aligned over the target's range
+    return (f"frame {record.frame}  t={record.timestamp:.2f}s  {score_label(target)} {record.raw:{width}.{digits}f}  "
+            f"ema {record.ema:{width}.{digits}f}  window {record.window_mean:{width}.{digits}f}  "
+            f"{'ALARM' if record.alarm else 'ok   '}  {fps:5.1f} frames/s  dropped {dropped}")
+
+
 def _finish(monitor, source, sink, writer, args, state, failure, processed, dropped, wall) -> dict:
     """Close the open alarm, write the summary record and release the source and outputs."""
     summary = {}
@@ -312,6 +328,7 @@ def _finish(monitor, source, sink, writer, args, state, failure, processed, drop
                    "frames_read": processed + len(dropped), "frames_processed": processed,
                    "frames_dropped": len(dropped), "wall_s": wall, "fps": processed / wall if wall > 0 else 0.0,
                    "alarm_events": len(monitor.events), "threshold": monitor.config.threshold,
+                   "target": monitor.predictor.target,
                    "latency_ms": monitor.latency.summary()}
         if state != "closed":
             if event is not None:

@@ -5,7 +5,9 @@ ROC curves in one figure (`roc_compare.png`) and AUROC, AUPRC, false alarms at 9
 5 % false alarms with bootstrap intervals (`comparison.csv`); the first file sets the threshold.
 
 Frames whose real detection quality is bad (the `--bad` condition on a per-frame column of the label
-file) are the positives; a predicted DQI under the threshold t is an alarm. For every threshold
+file) are the positives; a predicted score under the threshold t is an alarm (a score of the target the
+predictor learned, `score_target`: predicted DQI, predicted F1, ...; the figures and `operating_point.json`'s
+"target" say which, and `dqi monitor` refuses a model of another). For every threshold
 between the distinct predicted values:
 
     false_alarm_rate  = good frames with an alarm / good frames      (the ROC's x)
@@ -43,10 +45,11 @@ from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.flagging import auroc, roc_table
 from dqi.quality.labels import read_labels
+from dqi.registry import score_label
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
-           "plot_operating_points", "score_column", "named_predictions", "compare_predictors", "NothingToCompare",
-           "add_arguments", "run"]
+           "plot_operating_points", "score_column", "score_target", "threshold_label", "named_predictions",
+           "compare_predictors", "NothingToCompare", "add_arguments", "run"]
 
 _OPERATORS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq, "!=": operator.ne,
               "<": operator.lt, ">": operator.gt}
@@ -105,6 +108,16 @@ def score_column(preds: pd.DataFrame, pred_path: str = "preds.csv") -> str:
                     f"{', '.join(columns)})", pred_path)
 
 
+def score_target(preds: pd.DataFrame, pred_path: str = "preds.csv") -> str:
+    """The label column the scores predict: `dqi predict` names its score column by it, `dqi eval --predictions`
+    writes it beside `pred` (frame_id, TARGET, pred); "dqi" where the file does not say."""
+    column = score_column(preds, pred_path)
+    if column != "pred":
+        return column
+    others = [str(c) for c in preds.columns if str(c) not in ("frame_id", "pred")]
+    return others[0] if len(others) == 1 else "dqi"
+
+
 def join_predictions(labels: pd.DataFrame, preds: pd.DataFrame, *, pred_path: str = "preds.csv"
                      ) -> tuple[pd.DataFrame, str]:
     """Predicted DQI beside the label rows.
@@ -158,8 +171,11 @@ def suggest_threshold(table: pd.DataFrame, target_far: float) -> pd.Series:
 
 
 def plot_operating_points(table: pd.DataFrame, suggested: pd.Series, path: str | Path, *, area: float,
-                          title: str) -> Path:
-    """ROC (left) and the false-alarm and missed-frame rates against the threshold (right), as a PNG."""
+                          title: str, target: str = "dqi") -> Path:
+    """ROC (left) and the false-alarm and missed-frame rates against the threshold (right), as a PNG.
+
+    `target`: the label column the scores predict; the threshold's axis names it ("predicted F1 < t").
+    """
     from dqi.report.plots import _figure, _save  # the project's Figure/Agg helpers, no pyplot
 
     figure = _figure(8.0, 3.4)
@@ -178,13 +194,18 @@ def plot_operating_points(table: pd.DataFrame, suggested: pd.Series, path: str |
     rates.plot(inner["threshold"], inner["false_alarm_rate"], "-", color="#e6a100", label="false alarm rate")
     rates.plot(inner["threshold"], inner["missed_frame_rate"], "-", color="#3b3b98", label="missed frame rate")
     rates.axvline(float(suggested["threshold"]), color="#c0392b", linestyle="--", linewidth=1)
-    rates.set_xlabel("threshold (alarm when predicted DQI < t)")
+    rates.set_xlabel(threshold_label(target))
     rates.set_ylabel("rate")
     rates.set_ylim(0, 1.02)
     rates.legend(fontsize=8)
     rates.grid(alpha=0.3)
     figure.suptitle(title)
     return _save(figure, path)
+
+
+def threshold_label(target: str) -> str:
+    """The threshold axis of a ROC figure: "threshold (alarm when predicted F1 < t)"."""
+    return f"threshold (alarm when {score_label(target)} < t)"
 
 
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
@@ -314,7 +335,9 @@ def run(args: argparse.Namespace) -> int:
     files = named_predictions(args.predictions)
     primary = next(iter(files.values()))
     labels = _read_labels(Path(args.labels), condition)
-    joined, how = join_predictions(labels, _read_predictions(Path(primary)), pred_path=primary)
+    preds = _read_predictions(Path(primary))
+    target = score_target(preds, primary)
+    joined, how = join_predictions(labels, preds, pred_path=primary)
     known = joined[condition.column].notna().to_numpy()
     if not known.all():
         print(f"dqi operating-points: {int((~known).sum())} frames have no {condition.column}; left out",
@@ -330,9 +353,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     write_csv(out / "operating_points.csv", table, float_format="%.6g")
     plot_operating_points(table, suggested, out / "roc.png", area=area,
-                          title=f"bad: {condition}  ({int(bad.sum())} bad / {len(bad)} frames)")
+                          title=f"bad: {condition}  ({int(bad.sum())} bad / {len(bad)} frames)", target=target)
     versions = sorted(set(joined["dqi_version"].astype(str))) if "dqi_version" in joined.columns else []
-    summary = {"threshold": float(suggested["threshold"]), "target_far": args.target_far,
+    summary = {"threshold": float(suggested["threshold"]), "target": target, "target_far": args.target_far,
                "false_alarm_rate": float(suggested["false_alarm_rate"]),
                "detection_rate": float(suggested["detection_rate"]),
                "missed_frame_rate": float(suggested["missed_frame_rate"]), "auroc": area, "bad": str(condition),
@@ -352,7 +375,8 @@ def run(args: argparse.Namespace) -> int:
     write_atomic(out / "operating_point.json", json.dumps(summary, indent=2) + "\n")  # last: the run is done
     print(f"AUROC {area:.3f} ({summary['n_bad']} bad, {summary['n_good']} good frames; joined on {how}, "
           f"{len(labels) - len(joined)} label frames without a prediction)")
-    print(f"suggested threshold {summary['threshold']:.3f}: false alarm rate {summary['false_alarm_rate']:.3f} "
+    print(f"suggested threshold {summary['threshold']:.3f} of {score_label(target)}: false alarm rate "
+          f"{summary['false_alarm_rate']:.3f} "
           f"(target {args.target_far}), missed frame rate {summary['missed_frame_rate']:.3f}")
     print(f"wrote {out / 'operating_points.csv'}, {out / 'roc.png'}, {out / 'operating_point.json'}"
           + (f", {out / 'comparison.csv'}, {out / 'roc_compare.png'}" if len(files) > 1 else ""))

@@ -28,6 +28,7 @@ from dqi._util.files import atomic_path
 from dqi._util.images import read_bgr
 from dqi.errors import DataError
 from dqi.inference.predict import IMAGE_EXTENSIONS
+from dqi.registry import score_label, target_info
 
 __all__ = ["SourceFrame", "FrameSource", "VideoSource", "FolderSource", "CameraSource", "open_source",
            "paced", "AnnotatedWriter", "IMAGE_EXTENSIONS"]
@@ -317,7 +318,7 @@ def paced(source: FrameSource, *, realtime: bool, lag: int = 2, max_frames: int 
 
 
 class AnnotatedWriter:
-    """Writes frames with the DQI curve and the alarm state drawn over them (cv2.VideoWriter, mp4v/MJPG).
+    """Writes frames with the curve of the predicted score and the alarm state drawn over them (cv2.VideoWriter).
 
     The video is written under a temporary name and appears under `path` at `close()`, once its
     container is complete: a killed monitor leaves no unplayable file there.
@@ -327,12 +328,17 @@ class AnnotatedWriter:
         fps: frame rate of the output.
         threshold: alarm threshold drawn as a line (None: none).
         history: frames of the curve drawn in the panel.
-        scale: (low, high) DQI range of the panel's y axis; None: the range of the drawn curve.
+        scale: (low, high) range of the panel's y axis, in the target's units; None: the range of the drawn curve.
+        target: the label column the model predicts (`Predictor.target`): the panel says "predicted F1" of a
+            model of F1, "predicted DQI" of one of DQI (`dqi.registry.score_label`).
     """
 
     def __init__(self, path: str | Path, fps: float, *, threshold: float | None = None, history: int = 150,
-                 scale: tuple[float, float] | None = None) -> None:
+                 scale: tuple[float, float] | None = None, target: str = "dqi") -> None:
         self.path = Path(path)
+        self.target = target_info(target)
+        self.label = score_label(target)
+        self.alarm_text = f"ALARM: low {self.label}"
         self.fps = float(fps)
         self.threshold = threshold
         self._raw: deque[float] = deque(maxlen=history)
@@ -380,7 +386,7 @@ class AnnotatedWriter:
         height, width = canvas.shape[:2]
         if self._scale is None:
             values = [*self._raw, *self._ema] + ([self.threshold] if self.threshold is not None else [])
-            self._low, self._high = min(values) - 2.0, max(values) + 2.0
+            self._low, self._high = min(values) - self.target.step, max(values) + self.target.step
         panel_h = max(24, height // 4)
         top, bottom = height - panel_h, height - 1
         region = canvas[top:bottom + 1]
@@ -394,12 +400,17 @@ class AnnotatedWriter:
             if len(points) > 1:
                 cv2.polylines(canvas, [points.reshape(-1, 1, 2)], False, colour, thickness, cv2.LINE_AA)
         scale = max(0.35, min(1.0, height / 600))
-        text = f"DQI {self._raw[-1]:.1f}  ema {self._ema[-1]:.1f}" + (f"  {label}" if label else "")
-        cv2.putText(canvas, text, (6, top - 6), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(canvas, self.caption(self._raw[-1], self._ema[-1], label), (6, top - 6), cv2.FONT_HERSHEY_SIMPLEX,
+                    scale, (255, 255, 255), 1, cv2.LINE_AA)
         if alarm:
             cv2.rectangle(canvas, (0, 0), (width - 1, height - 1), (0, 0, 255), max(2, height // 80))
-            cv2.putText(canvas, "ALARM: low DQI", (6, int(24 * scale) + 6), cv2.FONT_HERSHEY_SIMPLEX, scale,
+            cv2.putText(canvas, self.alarm_text, (6, int(24 * scale) + 6), cv2.FONT_HERSHEY_SIMPLEX, scale,
                         (0, 0, 255), 2, cv2.LINE_AA)
+
+    def caption(self, raw: float, ema: float, label: str = "") -> str:
+        """The panel's line: "predicted F1 0.412  ema 0.430" (the target's name and decimals)."""
+        digits = self.target.digits
+        return f"{self.label} {raw:.{digits}f}  ema {ema:.{digits}f}" + (f"  {label}" if label else "")
 
     def close(self) -> None:
         """Finish the video and move it onto `path` (also after an error or Ctrl-C: the frames so far)."""

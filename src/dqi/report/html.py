@@ -164,6 +164,18 @@ def _run_name(run: Path, config: dict) -> str:
     return f"{run.name} ({' '.join(parts)})" if parts else run.name
 
 
+def _target_label(run: Path, config: dict) -> str:
+    """What the run's model predicts, "predicted F1": its train config's target (a network's config.yaml holds
+    it under "train", a closed form's at the top; else eval.json's; else "dqi")."""
+    from dqi.registry import score_label
+
+    train = config.get("train")
+    target = (train.get("target") if isinstance(train, dict) else None) or config.get("target")
+    if not target and (run / "eval.json").is_file():
+        target = _read_json(run / "eval.json").get("target")
+    return score_label(str(target or "dqi"))
+
+
 def _best_epoch_metrics(header: list[str], rows: list[list]) -> dict[str, float]:
     """Metrics of the epoch with the highest validation SRCC in metrics.csv."""
     columns = {h.lower(): i for i, h in enumerate(header)}
@@ -194,8 +206,8 @@ def _training_section(runs: list[Path], workdir: Path) -> Section | None:
         metrics = _flat_metrics(_read_json(run / "eval.json")) if (run / "eval.json").is_file() else {}
         if not metrics:
             metrics, source = _best_epoch_metrics(header, epochs), "best epoch (validation)"
-        rows.append([_run_name(run, config), *[metrics.get(m, float("nan")) for m in METRIC_COLUMNS], len(epochs),
-                     source])
+        rows.append([_run_name(run, config), _target_label(run, config),
+                     *[metrics.get(m, float("nan")) for m in METRIC_COLUMNS], len(epochs), source])
         numeric = [i for i, h in enumerate(header) if h.lower() != "epoch"
                    and epochs and all(isinstance(r[i], (int, float)) for r in epochs)]
         if epochs and numeric:
@@ -209,7 +221,9 @@ def _training_section(runs: list[Path], workdir: Path) -> Section | None:
 
             details.append(f"<details><summary>config of {_escape(run)}</summary><pre>"
                            f"{_escape(yaml.safe_dump(config, sort_keys=False))}</pre></details>")
-    section.html.append(table_html(["run", "R2", "SRCC", "PLCC", "KRCC", "RMSE", "epochs", "from"], rows))
+    section.html.append("<p class='note'>Each run's metrics are against the target it predicts (its "
+                        "<code>--target</code>).</p>")
+    section.html.append(table_html(["run", "predicts", "R2", "SRCC", "PLCC", "KRCC", "RMSE", "epochs", "from"], rows))
     section.html.extend(details)
     return section
 
