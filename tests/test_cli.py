@@ -15,8 +15,13 @@ from dqi._util.arguments import HelpFormatter, workers_count
 from dqi.cli import COMMANDS, build_parser, command_line, command_parser, main
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
-# spellings of the old dialects: they may live on as hidden aliases, never as visible flags
-BANNED = {"--batch", "--overwrite", "--resume", "--pred", "--artifact", "--max-frames", "--format"}
+# spellings of the old dialects, removed (CHANGELOG.md): never a flag again
+BANNED = {"--batch", "--overwrite", "--resume", "--pred", "--compare", "--artifact", "--max-frames", "--format"}
+# visible flags per command (-h/--help and positionals not counted): a flag added or removed changes this table
+# on purpose, in the same commit as docs/cli.md
+FLAG_COUNTS = {"label": 19, "detect": 16, "synth": 7, "train-detector": 17, "train": 39, "eval": 11, "ablate": 41,
+               "predict": 12, "export": 4, "augment": 10, "artifacts": 21, "stats": 4, "show": 6, "validate": 4,
+               "report": 2, "demo": 19, "monitor": 21, "operating-points": 6}
 METAVARS = {"--dataset": {"SPEC"}, "--labels": {"FILE"}, "--detections": {"PATH"}, "--predictions": {"FILE"},
             "--run": {"PATH", "DIR"}, "--out": {"FILE", "DIR"}, "--model": {"NAME"}, "--detector": {"SPEC"},
             "--batch-size": {"N"}, "--workers": {"N"}, "--loader-workers": {"N"}, "--limit": {"N"},
@@ -49,9 +54,6 @@ def test_every_command_follows_the_grammar(name):
         if isinstance(action, argparse._HelpAction):
             continue
         where = f"dqi {name} {'/'.join(action.option_strings) or action.dest}"
-        if action.help is argparse.SUPPRESS:  # an old spelling: warns and works (dqi._util.arguments)
-            assert type(action).__name__ in ("_Deprecated", "_LegacyPositional"), where
-            continue
         assert isinstance(action.help, str) and action.help.strip(), f"{where} has no help"
         if not action.option_strings:
             assert action.dest in POSITIONALS and action.metavar and action.metavar.isupper(), where
@@ -120,52 +122,48 @@ def test_an_unknown_flag_prints_the_sub_commands_usage(capsys):
         assert err.startswith("dqi detect") and "dqi detect: error: unrecognized arguments: --bogus" in err
 
 
-@pytest.mark.parametrize("name, argv, expected, warnings", [
-    ("eval", ["runs/x", "--labels", "l.parquet", "--batch", "4", "--workers", "1"],
-     {"run": "runs/x", "batch_size": 4, "loader_workers": 1}, 3),
-    ("stats", ["a.parquet", "b.parquet", "--out", "o"], {"labels": ["a.parquet", "b.parquet"]}, 1),
-    ("synth", ["world", "--n", "3"], {"out": "world", "n": 3}, 1),
-    ("predict", ["runs/x", "images", "--out", "p.csv", "--batch", "2"], {"run": "runs/x", "input": "images",
-                                                                        "batch_size": 2}, 2),
-    ("monitor", ["m.onnx", "drive.avi", "--max-frames", "5"], {"run": "m.onnx", "source": "drive.avi", "limit": 5}, 2),
-    ("operating-points", ["l.parquet", "--pred", "p.csv", "--bad", "f1<0.5", "--out", "o", "--compare", "b=b.csv"],
-     {"labels": "l.parquet", "predictions": ["p.csv", "b=b.csv"]}, 3),
-    ("label", ["--dataset", "kitti:d", "--detections", "d.json", "--out", "l.parquet", "--overwrite"],
-     {"restart": True}, 1),
-    ("train", ["--labels", "l.parquet", "--out", "r", "--resume", "--workers", "0"],
-     {"workers": 0, "restart": False}, 2),
-    ("artifacts", ["--dataset", "kitti:d", "--out", "o", "--artifact", "fog", "--model", "r"],
-     {"artifacts": "fog", "run": "r"}, 2),
-    ("detect", ["--dataset", "kitti:d", "--out", "dets", "--format", "kitti"], {"format": "kitti", "out": "dets"}, 1),
+def test_flags_are_counted_and_none_is_hidden():
+    counts = {}
+    for name, parser in PARSERS.items():
+        hidden = [a.option_strings or a.dest for a in parser._actions if a.help is argparse.SUPPRESS]
+        assert not hidden, f"dqi {name}: hidden flags {hidden}; an old spelling goes, it is not kept (CHANGELOG.md)"
+        counts[name] = sum(1 for a in _visible(parser) if a.option_strings)
+        assert not parser.allow_abbrev, f"dqi {name}: a prefix of a flag must not work as the flag"
+    changed = {name: (FLAG_COUNTS.get(name), counts.get(name)) for name in {*counts, *FLAG_COUNTS}
+               if FLAG_COUNTS.get(name) != counts.get(name)}
+    assert not changed, f"visible flags (FLAG_COUNTS, now): {changed}; a flag was added or removed: update " \
+                        "FLAG_COUNTS here (and docs/cli.md)"
+
+
+@pytest.mark.parametrize("name, argv", [
+    ("eval", ["runs/x", "--labels", "l.parquet"]),  # a positional RUN
+    ("eval", ["--run", "runs/x", "--labels", "l.parquet", "--batch", "4"]),  # also no prefix of --batch-size
+    ("eval", ["--run", "runs/x", "--labels", "l.parquet", "--workers", "1"]),
+    ("stats", ["a.parquet", "--out", "o"]),
+    ("synth", ["world", "--n", "3"]),
+    ("predict", ["runs/x", "images", "--out", "p.csv"]),
+    ("monitor", ["--run", "m.onnx", "drive.avi", "--max-frames", "5"]),
+    ("operating-points", ["--labels", "l.parquet", "--pred", "p.csv", "--bad", "f1<0.5", "--out", "o"]),
+    ("label", ["--dataset", "kitti:d", "--detections", "d.json", "--out", "l.parquet", "--overwrite"]),
+    ("train", ["--labels", "l.parquet", "--out", "r", "--resume"]),
+    ("artifacts", ["--dataset", "kitti:d", "--out", "o", "--artifact", "fog"]),
+    ("artifacts", ["--dataset", "kitti:d", "--out", "o", "--model", "r"]),
+    ("detect", ["--dataset", "kitti:d", "--out", "dets", "--format", "kitti"]),
 ])
-def test_old_spellings_still_work_and_say_so_once(name, argv, expected, warnings, capsys):
-    args = command_parser(name).parse_args(argv)
-    for dest, value in expected.items():
-        assert getattr(args, dest) == value, dest
-    err = capsys.readouterr().err.splitlines()
-    assert len(err) == warnings and all("is deprecated and goes in the next release" in line for line in err), err
-
-
-def test_a_required_flag_is_required_also_where_an_old_positional_may_stand_for_it(capsys):
-    with pytest.raises(SystemExit):
-        command_parser("eval").parse_args(["--labels", "l.parquet"])
+def test_removed_spellings_are_errors(name, argv, capsys):
+    assert main([name, *argv]) == 2
     err = capsys.readouterr().err
-    assert "the following arguments are required: --run" in err and "usage: dqi eval [-h] --run DIR" in err
-    with pytest.raises(SystemExit):
-        command_parser("eval").parse_args(["runs/a", "--run", "runs/b", "--labels", "l.parquet"])
-    assert "give --run once" in capsys.readouterr().err
+    assert f"usage: dqi {name}" in err and ("unrecognized arguments" in err or "required" in err), err
 
 
-def test_detect_format_kitti_still_writes_the_kitti_folder(tmp_path, capsys):
-    """The old `--format kitti --out DIR` is `--kitti-out DIR`, end to end (a file: detector, no model)."""
-    from tests.helpers import write_dataset
+def test_version_is_the_package_metadata(capsys):
+    from importlib.metadata import version
 
-    root, results, _ = write_dataset(tmp_path / "kitti", n=2)
-    out = tmp_path / "dets"
-    assert main(["detect", "--dataset", f"kitti:{root}", "--detector", f"file:{results}", "--out", str(out),
-                 "--format", "kitti"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["000000.txt", "000001.txt"]
-    assert "--format is deprecated" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"dqi {version('dqi')}"
+    assert main(["--version"]) == 0 and capsys.readouterr().out.strip() == f"dqi {version('dqi')}"
 
 
 def test_command_line_parses_back_to_its_options():

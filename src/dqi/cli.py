@@ -51,9 +51,23 @@ class _Parser(Parser):
         super().error(message)
 
 
+def version() -> str:
+    """dqi's version: the installed distribution's (package metadata), else `dqi.__version__` (a source tree)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("dqi")
+    except PackageNotFoundError:
+        import dqi
+
+        return getattr(dqi, "__version__", "unknown")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """Build the parser; with `only`, import just that command's module (`dqi ONLY ...` then parses)."""
     parser = _Parser(prog="dqi", description="Detection Quality Index toolkit", formatter_class=HelpFormatter)
+    parser.add_argument("--version", action="version", version=f"dqi {version()}", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module_name, help_text) in COMMANDS.items():
         # strict: an unknown flag is an error of the sub-command, shown with its usage

@@ -174,7 +174,7 @@ def test_one_size_policy_for_every_size_flag_and_for_synth(tmp_path, capsys):
     assert check_size(MIN_SIDE, MAX_SIDE) == (MIN_SIDE, MAX_SIDE)
     with pytest.raises(ConfigError, match="size must be between 32x32"):
         generate(tmp_path / "lib", 1, seed=0, size=(64, 16), progress=False)
-    for argv in (["synth", str(tmp_path / "s"), "--n", "1", "--size", "64x16"],
+    for argv in (["synth", "--out", str(tmp_path / "s"), "--n", "1", "--size", "64x16"],
                  ["train-detector", "--out", str(tmp_path / "d"), "--size", "64x16"],
                  ["demo", "--out", str(tmp_path / "demo"), "--size", "64x16"]):
         assert main(argv) == 2, argv

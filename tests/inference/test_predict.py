@@ -325,8 +325,8 @@ def test_images_dataset_spec_is_the_same_input(setup, tmp_path):
     root, run = setup
     pattern = str(root / "images" / "frame_00*.png")
     plain, spec = tmp_path / "plain.csv", tmp_path / "spec.csv"
-    assert main(["predict", str(run), pattern, "--out", str(plain)]) == 0
-    assert main(["predict", str(run), f"images:{pattern}", "--out", str(spec)]) == 0
-    assert main(["predict", str(run), f"images:{root / 'images'}", "--out", str(tmp_path / "folder.csv")]) == 0
+    assert main(["predict", "--run", str(run), pattern, "--out", str(plain)]) == 0
+    assert main(["predict", "--run", str(run), f"images:{pattern}", "--out", str(spec)]) == 0
+    assert main(["predict", "--run", str(run), f"images:{root / 'images'}", "--out", str(tmp_path / "folder.csv")]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(plain), pd.read_csv(spec))
     assert len(pd.read_csv(tmp_path / "folder.csv")) >= 10

@@ -317,8 +317,8 @@ def test_images_dataset_spec_plays_the_folder_in_natural_order(world, tmp_path):
         assert ok
         cv2.imwrite(str(folder / f"f{i * 5}.png"), image)  # f5 before f10 and f15
     plain, spec = tmp_path / "plain.jsonl", tmp_path / "spec.jsonl"
-    assert main(["monitor", str(world["onnx"]), str(folder), "--out", str(plain)]) == 0
-    assert main(["monitor", str(world["onnx"]), f"images:{folder}/*.png", "--out", str(spec)]) == 0
+    assert main(["monitor", "--run", str(world["onnx"]), str(folder), "--out", str(plain)]) == 0
+    assert main(["monitor", "--run", str(world["onnx"]), f"images:{folder}/*.png", "--out", str(spec)]) == 0
     raws = [[r["raw"] for r in _records(path) if r["type"] == "frame"] for path in (plain, spec)]
     assert len(raws[0]) == 4 and raws[0] == raws[1]
 

@@ -215,12 +215,11 @@ def test_predictions_are_named_by_their_stem_or_name(tmp_path):
             named_predictions(specs)
 
 
-def test_old_compare_and_pred_spellings_still_compare(tmp_path, capsys):
+def test_one_file_named_twice_compares_with_itself(tmp_path, capsys):
     labels, preds, f1, _ = _write_inputs(tmp_path)
     out = tmp_path / "op"
-    assert main(["operating-points", "--labels", str(labels), "--pred", str(preds), "--bad", "f1<0.4",
-                 "--out", str(out), "--compare", f"again={preds}", "--resamples", "0"]) == 0
-    assert capsys.readouterr().err.count("is deprecated") == 2
+    assert main(["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4",
+                 "--out", str(out), "--predictions", f"again={preds}", "--resamples", "0"]) == 0
     comparison = pd.read_csv(out / "comparison.csv").set_index("name")
     assert list(comparison.index) == ["preds", "again"] and comparison["auroc_lo"].isna().all()
     assert comparison.loc["preds", "auroc"] == comparison.loc["again", "auroc"]

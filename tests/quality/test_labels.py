@@ -69,10 +69,10 @@ def test_missing_unreadable_and_required_columns(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [
-    ["stats", "{labels}", "--out", "{out}"],
-    ["validate", "{labels}", "--out", "{out}"],
-    ["show", "{labels}", "--out", "{out}"],
-    ["operating-points", "{labels}", "--pred", "{labels}", "--bad", "f1<0.5", "--out", "{out}"],
+    ["stats", "--labels", "{labels}", "--out", "{out}"],
+    ["validate", "--labels", "{labels}", "--out", "{out}"],
+    ["show", "--labels", "{labels}", "--out", "{out}"],
+    ["operating-points", "--labels", "{labels}", "--predictions", "{labels}", "--bad", "f1<0.5", "--out", "{out}"],
     ["train", "--labels", "{labels}", "--out", "{out}"],
 ])
 def test_commands_refuse_a_label_file_of_no_rows_before_any_output(tmp_path, capsys, argv):

@@ -106,12 +106,12 @@ def test_a_study_cut_short_while_writing_leaves_no_done_marker(label_file, tmp_p
     out = tmp_path / "stats"
     cut_writes_short(monkeypatch, "study.json")
     with pytest.raises(OSError, match="No space left"):
-        main(["stats", str(label_file), "--out", str(out)])
+        main(["stats", "--labels", str(label_file), "--out", str(out)])
     assert not (out / "study.json").exists()
     assert (out / "summary.csv").is_file()  # the tables before it are whole
     assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [], "no temporary file left behind"
     monkeypatch.undo()
-    assert main(["stats", str(label_file), "--out", str(out)]) == 0
+    assert main(["stats", "--labels", str(label_file), "--out", str(out)]) == 0
     assert json.loads((out / "study.json").read_text())["study"] == "stats"
 
 
@@ -351,7 +351,7 @@ def test_artifacts_kitti_difficulty_reaches_the_matching(world, tmp_path):
     root, dataset = world
     out = tmp_path / "hard"
     assert main(["artifacts", "--dataset", f"kitti:{root / 'kitti'}", "--detector", f"file:{root / 'dets'}",
-                 "--artifact", "fog", "--levels", "0", "--out", str(out), "--limit", "4",
+                 "--artifacts", "fog", "--levels", "0", "--out", str(out), "--limit", "4",
                  "--kitti-difficulty", "hard"]) == 0
     assert json.loads((out / "settings.json").read_text())["kitti_difficulty"] == "hard"
     frames = pd.read_csv(out / "frames.csv", dtype={"frame_id": str}).set_index("frame_id")

@@ -3,25 +3,27 @@
 A command's `add_arguments` takes its common flags from here (`add_dataset`, `add_labels`, `add_run`,
 `add_out`, `add_restart`, `add_limit`, `add_device`, `add_batch_size`, `add_workers`,
 `add_loader_workers`), so one spelling, metavar and meaning holds across commands; `Parser` and
-`HelpFormatter` are what `dqi.cli` builds every parser with. Old spellings stay one release through
-`deprecated` (a hidden flag) and `legacy_positional` (a hidden positional); both print one line to
-stderr and then work as the new spelling. tests/test_cli.py walks every command's parser against
-these rules.
+`HelpFormatter` are what `dqi.cli` builds every parser with. A command whose settings are a dataclass
+declares each option once, on its field (`option`), and gets its flags from `add_config_arguments`.
+tests/test_cli.py walks every command's parser against these rules.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
-from collections.abc import Callable
+import dataclasses
+import types
+import typing
+from collections.abc import Callable, Collection, Mapping
+from pathlib import Path
 from typing import Any
 
 from dqi.errors import ConfigError
 
-__all__ = ["GivenAction", "HelpFormatter", "Parser", "add_batch_size", "add_dataset", "add_device", "add_labels",
-           "check_device",
-           "add_limit", "add_loader_workers", "add_out", "add_restart", "add_run", "add_workers", "deprecated", "given",
-           "legacy_positional", "non_negative_int", "positive_int", "workers_count"]
+__all__ = ["GivenAction", "HelpFormatter", "Parser", "add_batch_size", "add_config_arguments", "add_dataset",
+           "add_device", "add_labels", "add_limit", "add_loader_workers", "add_out", "add_restart", "add_run",
+           "add_workers", "check_device", "config_values", "given", "non_negative_int", "option", "positive_int",
+           "workers_count"]
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -34,60 +36,24 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 class Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors name the sub-command and whose legacy positionals may stand in for a flag.
+    """An ArgumentParser whose errors name the sub-command; a flag is spelled whole (no abbreviations).
 
     `strict`: unknown arguments are an error of this parser (with its usage), not of the top-level one.
+    `allow_abbrev` is off: a prefix such as `--batch` for `--batch-size` would be a spelling nobody
+    documented, and one that a new flag sharing the prefix would break.
     """
 
     def __init__(self, *args, strict: bool = False, **kwargs) -> None:
         kwargs.setdefault("formatter_class", HelpFormatter)
+        kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
         self.strict = strict
 
     def parse_known_args(self, args=None, namespace=None):
-        # A required flag that an old spelling may fill is checked here, after both had their chance.
-        relaxed = self._relaxed = [action for action in self._actions
-                                   if getattr(action, "has_old_spelling", False) and action.required]
-        for action in relaxed:
-            action.required = False
-        try:
-            namespace, extras = super().parse_known_args(args, namespace)
-        finally:
-            for action in relaxed:
-                action.required = True
-            self._relaxed = []
-        positional = vars(namespace).pop("_from_positional", {})
-        twice = [dest for dest, value in positional.items() if getattr(namespace, dest) != value]
-        if twice:
-            flag = next(a for a in self._actions if a.dest == twice[0] and a.option_strings).option_strings[0]
-            self.error(f"give {flag} once, not also as a positional argument")
-        missing = [action for action in relaxed if getattr(namespace, action.dest, None) in (None, [])]
-        if missing:
-            self.error("the following arguments are required: " + ", ".join(a.option_strings[0] for a in missing))
+        namespace, extras = super().parse_known_args(args, namespace)
         if self.strict and extras:
             self.error(f"unrecognized arguments: {' '.join(extras)}")
         return namespace, extras
-
-    def _formatted(self, method, *args):
-        # the usage and help printed while parsing (--help, an error) show the relaxed flags as required
-        relaxed = getattr(self, "_relaxed", [])
-        for action in relaxed:
-            action.required = True
-        try:
-            return method(*args)
-        finally:
-            for action in relaxed:
-                action.required = False
-
-    def format_usage(self) -> str:
-        return self._formatted(super().format_usage)
-
-    def format_help(self) -> str:
-        return self._formatted(super().format_help)
-
-
-def _warn(parser: argparse.ArgumentParser, old: str, advice: str) -> None:
-    print(f"{parser.prog}: warning: {old} is deprecated and goes in the next release; {advice}", file=sys.stderr)
 
 
 def _record_given(namespace: argparse.Namespace, dest: str) -> None:
@@ -107,73 +73,114 @@ class GivenAction(argparse.Action):
 
 
 def given(namespace: argparse.Namespace) -> set[str]:
-    """The dests of the `GivenAction` flags (and their deprecated aliases) given on the command line."""
+    """The dests of the `GivenAction` flags given on the command line."""
     return set(getattr(namespace, "_given", ()))
 
 
-class _Deprecated(argparse.Action):
-    """A hidden old spelling: one warning line, then the new flag's effect (or `apply`'s)."""
+# -- flags from a settings dataclass: each option declared, typed and documented once ----------------------
+def option(default: Any = dataclasses.MISSING, help: str = "", *, flag: str | tuple[str, ...] | None = None,
+           type: Callable[[str], Any] | None = None, metavar: str | None = None,
+           choices: Collection[str] | None = None, no_help: str | None = None,
+           default_factory: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field that is also a command-line flag (`add_config_arguments`); `help` is its help line.
 
-    def __init__(self, option_strings, dest, *, advice: str,
-                 apply: Callable[[argparse.Namespace, Any], None] | None = None, **kwargs) -> None:
-        kwargs.update(help=argparse.SUPPRESS, default=argparse.SUPPRESS)
-        super().__init__(option_strings, dest, **kwargs)
-        self.advice, self.apply = advice, apply
+    Args:
+        flag: the flag's spelling, when not `--field-name` (`"--loader-workers"` for `workers`); for a
+            boolean, the switches: one starting `--no-` stores False, any other True.
+        type: argparse's `type` (e.g. `positive_int`), when not the annotation's own int, float, str or Path.
+        metavar: when not the type's (`N` for integers, `X` for numbers, `VALUE` for strings).
+        choices: the values allowed (checked by argparse, listed in the usage).
+        no_help: the help of a tri-state boolean's `--no-NAME` switch (`bool | None`: both switches).
+    """
+    metadata = {"help": help, "flag": flag, "type": type, "metavar": metavar, "choices": choices,
+                "no_help": no_help}
+    metadata = {key: value for key, value in metadata.items() if value is not None}
+    return dataclasses.field(default=default, default_factory=default_factory, metadata=metadata)
 
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        _warn(parser, option_string, self.advice)
-        value = self.const if self.nargs == 0 else values
-        if self.apply is not None:
-            self.apply(namespace, value)
+
+_METAVARS = {int: "N", float: "X", str: "VALUE", Path: "PATH"}
+
+
+def _annotated(annotation) -> tuple[type, bool]:
+    """(the one type, None allowed) of `int`, `float | None`, `str`, ...; TypeError for anything else."""
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        members = set(typing.get_args(annotation))
+    else:
+        members = {annotation}
+    kinds = members - {type(None)}
+    if len(kinds) != 1 or next(iter(kinds)) not in (bool, *_METAVARS):
+        raise TypeError(f"no flag for a field of type {annotation}: give it option(type=...) or skip it")
+    return next(iter(kinds)), type(None) in members
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, config: type, *, skip: Collection[str] = (),
+                         help: Mapping[str, str] | None = None) -> list[str]:
+    """Add a flag for each field of dataclass `config` that has a help line; returns the fields added (the dests).
+
+    A field's help is its `option(help=...)` (or `field(metadata={"help": ...})`), or `help[name]`, which
+    wins; a field without one, or named in `skip`, gets no flag. The flag is `--name-with-dashes` (or
+    `option(flag=...)`), its dest the field name, its default the field's (none: a required flag) and its
+    type the annotation's: int, float, str, Path, their `| None` forms, and bool, which is a switch:
+    `--name` when the default is False, `--no-name` when it is True, both for `bool | None`. Every flag
+    records that it was given (`given`), so a config file can be laid under the command line.
+
+    Example (the settings of a command, its flags, and the settings back from the parsed namespace):
+
+    >>> @dataclasses.dataclass
+    ... class Settings:
+    ...     runs: int = option(3, "repetitions of each run", type=positive_int)
+    ...     device: str = option("auto", "cpu, cuda or auto", metavar="DEVICE")
+    ...     plots: bool = option(True, "draw no figures")
+    ...     note: str = ""  # no help: not a flag
+    >>> parser = Parser(prog="dqi example")
+    >>> add_config_arguments(parser, Settings)
+    ['runs', 'device', 'plots']
+    >>> args = parser.parse_args(["--runs", "5", "--no-plots"])
+    >>> Settings(**config_values(args, Settings)), sorted(given(args))
+    (Settings(runs=5, device='auto', plots=False, note=''), ['plots', 'runs'])
+    """
+    hints = typing.get_type_hints(config)
+    helps = dict(help or {})
+    added = []
+    for item in dataclasses.fields(config):
+        meta = item.metadata
+        text = helps.get(item.name, meta.get("help"))
+        if not text or item.name in skip:
+            continue
+        kind, optional = _annotated(hints[item.name])
+        if item.default is not dataclasses.MISSING:
+            default, required = item.default, False
+        elif item.default_factory is not dataclasses.MISSING:
+            default, required = item.default_factory(), False
         else:
-            setattr(namespace, self.dest, value)
-            _record_given(namespace, self.dest)
+            default, required = None, True
+        flags = meta.get("flag") or "--" + item.name.replace("_", "-")
+        flags = (flags,) if isinstance(flags, str) else tuple(flags)
+        if kind is bool:
+            if "flag" not in meta:
+                off = "--no-" + item.name.replace("_", "-")
+                flags = (off,) if default is True else (flags[0], off) if optional else flags
+            for flag in flags:
+                value = not flag.startswith("--no-")
+                line = meta.get("no_help", f"the opposite of {flags[0]}") if len(flags) > 1 and not value else text
+                parser.add_argument(flag, dest=item.name, action=GivenAction, nargs=0, const=value,
+                                    default=default, help=line)
+        else:
+            choices = meta.get("choices")
+            metavar = meta.get("metavar", None if choices else _METAVARS[kind])
+            parser.add_argument(*flags, dest=item.name, action=GivenAction,
+                                type=meta.get("type", None if kind is str else kind),  # str: argparse's own
+                                choices=None if choices is None else list(choices), metavar=metavar,
+                                default=default, required=required, help=text)
+        added.append(item.name)
+    return added
 
 
-def deprecated(parser: argparse.ArgumentParser, old: str, new: str, *, advice: str | None = None,
-               apply: Callable[[argparse.Namespace, Any], None] | None = None, **kwargs) -> None:
-    """Keep `old` for one release as a hidden alias of the flag `new` (already added to `parser`).
-
-    Without `apply` the alias stores into `new`'s dest, with its type, nargs and choices; `apply(namespace,
-    value)` gives an alias whose meaning moved (e.g. `--resume`, now the default). `kwargs` override what is
-    copied from `new` (nargs=0 for a switch); `advice` replaces the warning's "use NEW".
-    """
-    target = parser._option_string_actions.get(new)
-    if target is not None:
-        target.has_old_spelling = True  # `Parser` checks `required` after the alias had its chance
-    copied = {} if target is None else {"dest": target.dest, "type": target.type, "nargs": target.nargs,
-                                        "const": target.const, "choices": target.choices, "metavar": target.metavar}
-    copied.update(kwargs)
-    copied.setdefault("dest", old.lstrip("-").replace("-", "_"))
-    parser.add_argument(old, action=_Deprecated, advice=advice or f"use {new}", apply=apply, **copied)
-
-
-class _LegacyPositional(argparse.Action):
-    def __init__(self, option_strings, dest, *, flag: argparse.Action, **kwargs) -> None:
-        kwargs.update(help=argparse.SUPPRESS, default=argparse.SUPPRESS)
-        super().__init__(option_strings, dest, **kwargs)
-        self.flag = flag
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        if values in (None, []):
-            return
-        if getattr(namespace, self.flag.dest, None) not in (None, []):
-            parser.error(f"give {self.flag.option_strings[0]} once, not also as a positional argument")
-        _warn(parser, f"a positional {self.flag.metavar}", f"use {self.flag.option_strings[0]} {self.flag.metavar}")
-        setattr(namespace, self.flag.dest, values)
-        # the flag given after the positional would overwrite it: `Parser` compares the two at the end
-        namespace._from_positional = {**getattr(namespace, "_from_positional", {}), self.flag.dest: values}
-
-
-def legacy_positional(parser: argparse.ArgumentParser, flag: str, *, nargs: str = "?") -> None:
-    """Accept, for one release, the value of the flag `flag` (already added) as a positional, as it was given before.
-
-    Add it before the command's own positionals: argparse fills an optional positional only when there
-    are more positional values than the required ones take.
-    """
-    action = parser._option_string_actions[flag]
-    action.has_old_spelling = True  # `Parser` checks `required` after the positional had its chance
-    parser.add_argument(f"legacy_{action.dest}", nargs=nargs, action=_LegacyPositional, flag=action)
+def config_values(namespace: argparse.Namespace, config: type) -> dict[str, Any]:
+    """The values in `namespace` of the fields of dataclass `config`: those `add_config_arguments` added, and any
+    other attribute of a field's name (a command lays what it derives from its other flags over them)."""
+    return {item.name: getattr(namespace, item.name) for item in dataclasses.fields(config)
+            if hasattr(namespace, item.name)}
 
 
 # -- the shared flags -------------------------------------------------------------------------------

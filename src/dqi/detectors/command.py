@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi._util import journal
-from dqi._util.arguments import add_batch_size, add_dataset, add_device, add_limit, add_out, add_restart, deprecated
+from dqi._util.arguments import add_batch_size, add_dataset, add_device, add_limit, add_out, add_restart
 from dqi._util.files import atomic_path
 from dqi._util.parallel import add_backend_arguments
 from dqi.errors import ConfigError, DataError
@@ -58,8 +58,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           workers_help="detector processes; auto: 1 (this process, whose detector uses every "
                                        "core), with --backend ray every CPU; with ray and a cuda --device each "
                                        "task asks Ray for one GPU")
-    deprecated(parser, "--batch", "--batch-size")
-    deprecated(parser, "--format", "--kitti-out DIR", dest="format", choices=("coco", "kitti"))
 
 
 def journal_path(out: Path) -> Path:
@@ -230,10 +228,6 @@ def run(args: argparse.Namespace) -> int:
     if not str(args.detector).startswith(("onnx:", "file:")):  # torch runs these detectors
         check_device(args.device)
     out, kitti_out = args.out, args.kitti_out
-    if getattr(args, "format", "coco") == "kitti":  # the old `--format kitti --out DIR`
-        if kitti_out is not None:
-            raise ConfigError("--format kitti names the --out folder as the KITTI output: drop --kitti-out")
-        out, kitti_out = None, args.out
     if out is None and kitti_out is None:
         raise ConfigError("give --out FILE (COCO results JSON) or --kitti-out DIR (KITTI result files)")
     if out is not None:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi._util.arguments import add_batch_size, add_restart, deprecated, positive_int
+from dqi._util.arguments import add_config_arguments, add_restart, config_values, option, positive_int
 from dqi._util.files import write_atomic
 from dqi._util.images import parse_size
 from dqi._util.journal import check_settings
@@ -45,20 +45,23 @@ class TrainDetectorConfig:
     size (width x height, the size the scenes are rendered at) and cuts a random crop_width x
     crop_height window (`dqi.detectors.augmentation`); `init` names a default-detector checkpoint to
     start from (its sha256 in `init_sha256`), empty to start from random weights.
+
+    A field with a help line is a flag of `dqi train-detector` (`add_config_arguments`); the sizes are
+    its `--size` and `--crop`, `init` its `--init`.
     """
 
-    scenes: int = 800
+    scenes: int = option(800, "number of training scenes", type=positive_int)
     width: int = 1242
     height: int = 375
-    seed: int = 0
-    batch: int = 4
-    lr: float = 1e-3
+    seed: int = option(0, "seed of the scenes, batch order and augmentation")
+    batch: int = option(4, "images per optimizer step", flag="--batch-size", type=positive_int)
+    lr: float = option(1e-3, "peak learning rate (AdamW)")
     weight_decay: float = 1e-4
     warmup: float = 0.05  # fraction of the run with a linear warm-up
-    steps: int = 0
-    minutes: float = 45.0
-    scale_min: float = 0.5
-    scale_max: float = 1.25
+    steps: int = option(0, "a step-based schedule of this many steps instead (0: use --minutes)")
+    minutes: float = option(45.0, "training time budget (the schedule follows elapsed time)")
+    scale_min: float = option(0.5, "smallest random scale of a training batch (of --size)", flag="--min-scale")
+    scale_max: float = option(1.25, "largest random scale of a training batch (of --size)", flag="--max-scale")
     crop_width: int = 800
     crop_height: int = 288
     init: str = ""
@@ -326,41 +329,28 @@ RUN_FILES = ("last.pt", "model.pt", "metrics.csv", "eval.json")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR", required=True, type=Path,
                         help="run folder; a rerun resumes from its last.pt")
-    parser.add_argument("--scenes", type=positive_int, metavar="N", default=800, help="number of training scenes")
+    add_config_arguments(parser, TrainDetectorConfig)
     parser.add_argument("--size", metavar="WxH", default="1242x375",
-                        help="size the scenes are rendered at; the scales below are of it")
-    parser.add_argument("--min-scale", type=float, metavar="X", default=0.5,
-                        help="smallest random scale of a training batch (of --size)")
-    parser.add_argument("--max-scale", type=float, metavar="X", default=1.25,
-                        help="largest random scale of a training batch (of --size)")
+                        help="size the scenes are rendered at; --min-scale and --max-scale are of it")
     parser.add_argument("--crop", metavar="WxH", default="800x288",
                         help="largest window of a scaled training image (bounds the cost of a step)")
     parser.add_argument("--init", metavar="FILE", type=Path, default=None,
                         help="start from the weights of this default-detector checkpoint (same classes)")
-    parser.add_argument("--minutes", type=float, metavar="X", default=45.0,
-                        help="training time budget (the schedule follows elapsed time)")
-    parser.add_argument("--steps", type=int, metavar="N", default=0,
-                        help="a step-based schedule of this many steps instead (0: use --minutes)")
     parser.add_argument("--replay", metavar="FILE", type=Path, default=None,
                         help="repeat the per-step learning rates stored in a model.pt (exact reproduction)")
-    parser.add_argument("--seed", type=int, metavar="N", default=0,
-                        help="seed of the scenes, batch order and augmentation")
-    add_batch_size(parser, 4, "images per optimizer step")
-    parser.add_argument("--lr", type=float, metavar="X", default=1e-3, help="peak learning rate (AdamW)")
     parser.add_argument("--threads", type=positive_int, metavar="N", default=2, help="torch CPU threads")
     parser.add_argument("--eval-scenes", type=int, metavar="N", default=200,
                         help="held-out scenes to evaluate on at the end (0: skip)")
     parser.add_argument("--eval-seed", type=int, metavar="N", default=1000,
                         help="seed of the held-out scenes (not --seed)")
     add_restart(parser, "remove the checkpoints and tables in --out (the scenes are kept)")
-    deprecated(parser, "--batch", "--batch-size")
 
 
 def command_line(args: argparse.Namespace) -> str:
     """The `dqi train-detector` command of `args`, every setting spelled out (recorded in `model.pt`)."""
     parts = ["dqi train-detector", f"--out {args.out}", f"--scenes {args.scenes}", f"--size {args.size}",
-             f"--min-scale {args.min_scale:g}", f"--max-scale {args.max_scale:g}", f"--crop {args.crop}",
-             f"--seed {args.seed}", f"--batch-size {args.batch_size}", f"--lr {args.lr:g}",
+             f"--min-scale {args.scale_min:g}", f"--max-scale {args.scale_max:g}", f"--crop {args.crop}",
+             f"--seed {args.seed}", f"--batch-size {args.batch}", f"--lr {args.lr:g}",
              f"--threads {args.threads}", f"--steps {args.steps}" if args.steps else f"--minutes {args.minutes:g}"]
     parts += [f"--init {args.init}"] if args.init is not None else []
     parts += [f"--replay {args.replay}"] if args.replay is not None else []
@@ -376,8 +366,8 @@ def run(args: argparse.Namespace) -> int:
     crop_width, crop_height = parse_size(args.crop, "--crop")
     if args.steps < 0 or args.minutes <= 0:
         raise ConfigError("--steps must be >= 0 and --minutes > 0")
-    if not 0 < args.min_scale <= args.max_scale <= 4:
-        raise ConfigError(f"need 0 < --min-scale <= --max-scale <= 4, got {args.min_scale} and {args.max_scale}")
+    if not 0 < args.scale_min <= args.scale_max <= 4:
+        raise ConfigError(f"need 0 < --min-scale <= --max-scale <= 4, got {args.scale_min} and {args.scale_max}")
     if args.init is not None and not args.init.is_file():
         raise DataError("--init checkpoint not found", args.init)
     if args.restart:
@@ -401,12 +391,12 @@ def run(args: argparse.Namespace) -> int:
             replay = [float(x) for x in stored["lr_schedule"]]
         except (KeyError, TypeError, ValueError) as error:
             raise DataError(f"no per-step learning rates to replay ({error})", args.replay) from None
-    config = TrainDetectorConfig(scenes=args.scenes, width=width, height=height, seed=args.seed,
-                                 batch=args.batch_size, lr=args.lr, steps=args.steps,
-                                 minutes=0.0 if args.steps else args.minutes, scale_min=args.min_scale,
-                                 scale_max=args.max_scale, crop_width=crop_width, crop_height=crop_height,
-                                 init="" if args.init is None else str(args.init),
-                                 init_sha256="" if args.init is None else file_sha256(args.init))
+    # the flags of the fields (scenes, seed, batch, lr, steps, the scales), then what --size, --crop, --init say
+    config = TrainDetectorConfig(**{**config_values(args, TrainDetectorConfig),
+                                    "minutes": 0.0 if args.steps else args.minutes, "width": width, "height": height,
+                                    "crop_width": crop_width, "crop_height": crop_height,
+                                    "init": "" if args.init is None else str(args.init),
+                                    "init_sha256": "" if args.init is None else file_sha256(args.init)})
     model_path = train(args.out, config, threads=args.threads, replay=replay, command=command_line(args))
     print(f"weights: {model_path}")
     if args.eval_scenes:

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi._util import journal
-from dqi._util.arguments import add_batch_size, add_out, add_restart, add_run, deprecated, legacy_positional
+from dqi._util.arguments import add_batch_size, add_out, add_restart, add_run
 from dqi._util.files import atomic_path, resolve_checkpoint
 from dqi._util.images import read_bgr
 from dqi._util.parallel import (
@@ -463,7 +463,6 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run(parser)
-    legacy_positional(parser, "--run")
     parser.add_argument("input", metavar="INPUT",
                         help="image, folder, glob pattern (quote it), video file, or images:DIR|GLOB")
     add_out(parser, "FILE", "CSV output: source, frame, timestamp, dqi; a rerun resumes (journal)")
@@ -478,7 +477,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "boxes found by its file name's stem")
     add_detector_thresholds(parser)
     add_restart(parser)
-    deprecated(parser, "--batch", "--batch-size")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi._util.arguments import add_out, add_run, legacy_positional
+from dqi._util.arguments import add_out, add_run
 from dqi._util.files import atomic_path
 from dqi.errors import ConfigError, DataError
 from dqi.inference.preprocess import PreprocessConfig, preprocess, stack
@@ -197,7 +197,6 @@ def export_onnx(model, path: str | Path, *, quantize: bool = False, opset: int =
 
 def add_arguments(parser) -> None:
     add_run(parser, help="trained model: a `dqi train` run folder (its best.pt) or a .pt checkpoint")
-    legacy_positional(parser, "--run")
     add_out(parser, "FILE", "output .onnx file")
     parser.add_argument("--quantize", action="store_true", help="dynamic int8 quantisation (smaller, faster on CPU)")
     parser.add_argument("--opset", type=int, metavar="N", default=17, help=f"ONNX opset, {MIN_OPSET} to {MAX_OPSET}")

@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from dqi._util.arguments import add_limit, add_run, deprecated, legacy_positional
+from dqi._util.arguments import add_limit, add_run
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.core import Monitor, MonitorConfig
 from dqi.registry import score_label, target_info
@@ -136,7 +136,6 @@ def format_latency_table(latency: dict[str, dict[str, float]]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run(parser, help="trained model: an .onnx export (no torch needed), a run folder or a .pt checkpoint")
-    legacy_positional(parser, "--run")
     parser.add_argument("source", metavar="SOURCE",
                         help="video file, folder of frames in time order, images:DIR|GLOB, or camera index")
     parser.add_argument("--detector", metavar="SPEC",
@@ -179,7 +178,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame rate to assume (folders: default 10; files and cameras: what they report)")
     stream.add_argument("--threads", type=int, metavar="N", default=None,
                         help="onnxruntime threads (default: all cores but one, which decodes the video)")
-    deprecated(parser, "--max-frames", "--limit")
 
 
 def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:

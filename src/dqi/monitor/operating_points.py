@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dqi._util.arguments import add_labels, add_out, deprecated, legacy_positional, non_negative_int
+from dqi._util.arguments import add_labels, add_out, non_negative_int
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.flagging import auroc, roc_table
@@ -305,7 +305,6 @@ def _read_predictions(path: Path) -> pd.DataFrame:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_labels(parser)
-    legacy_positional(parser, "--labels")
     parser.add_argument("--predictions", metavar="FILE", required=True, action="append",
                         help="predictions CSV (`dqi predict`: source, frame, timestamp, dqi; `dqi eval --predictions`:"
                              " frame_id, pred), or NAME=FILE; repeat it to compare predictors on the frames every file"
@@ -317,12 +316,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="false alarm rate the suggested threshold may reach")
     parser.add_argument("--resamples", type=non_negative_int, metavar="N", default=1000,
                         help="bootstrap resamples of the intervals in comparison.csv (0: none)")
-    for old in ("--pred", "--compare"):  # both once took one file each; now --predictions, repeated
-        deprecated(parser, old, "--predictions", apply=_append_predictions, metavar="FILE")
-
-
-def _append_predictions(namespace: argparse.Namespace, value: str) -> None:
-    namespace.predictions = [*(getattr(namespace, "predictions", None) or []), value]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi._util.arguments import add_dataset, add_limit, add_out, add_restart, deprecated
+from dqi._util.arguments import add_dataset, add_limit, add_out, add_restart
 from dqi._util.files import atomic_path, write_atomic
 from dqi._util.images import read_bgr
 from dqi._util.journal import ChunkJournal, check_settings
@@ -383,7 +383,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--journal-every", type=int, metavar="N", default=64,
                         help="rows per journal chunk: at most this much work is lost when killed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    deprecated(parser, "--overwrite", "--restart")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -46,7 +46,6 @@ from dqi._util.arguments import (
     add_out,
     add_restart,
     add_run,
-    deprecated,
 )
 from dqi._util.files import write_atomic, write_csv
 from dqi._util.parallel import (
@@ -581,8 +580,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_backend_arguments(parser, block_size=False,
                           workers_help="processes; auto: 1 (this process, whose detector uses every core), with "
                                        "--backend ray every CPU of the cluster")
-    deprecated(parser, "--artifact", "--artifacts")
-    deprecated(parser, "--model", "--run")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi._util.arguments import add_dataset, add_labels, add_out, legacy_positional
+from dqi._util.arguments import add_dataset, add_labels, add_out
 from dqi._util.files import write_csv
 from dqi._util.images import read_bgr
 from dqi.errors import ConfigError, DataError
@@ -75,7 +75,6 @@ def run_show(paths: list[str | Path], out: str | Path, *, n: int = 6, seed: int 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_labels(parser, many=True)
-    legacy_positional(parser, "--labels", nargs="*")
     add_out(parser, "DIR", "folder for the grids")
     parser.add_argument("--n", type=int, metavar="N", default=6, help="frames per grid")
     parser.add_argument("--seed", type=int, metavar="N", default=0, help="seed of the random sample")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi._util.arguments import add_labels, add_out, legacy_positional
+from dqi._util.arguments import add_labels, add_out
 from dqi._util.files import write_csv
 from dqi.errors import ConfigError
 from dqi.studies import read_labels, split_names, write_study_json
@@ -101,7 +101,6 @@ def run_stats(paths: list[str | Path], out: str | Path, *, by: list[str] | None 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_labels(parser, many=True)
-    legacy_positional(parser, "--labels", nargs="*")
     add_out(parser, "DIR", "folder for summary.csv and the plots")
     parser.add_argument("--by", metavar="COLUMNS", default=None,
                         help="attribute columns to group by, comma separated (default: every attr_* column)")

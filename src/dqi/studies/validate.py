@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqi._util.arguments import add_labels, add_out, legacy_positional
+from dqi._util.arguments import add_labels, add_out
 from dqi._util.files import write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.studies import read_labels, split_names, write_study_json
@@ -83,7 +83,6 @@ def run_validate(paths: list[str | Path], out: str | Path, *, against: list[str]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_labels(parser, many=True)
-    legacy_positional(parser, "--labels", nargs="*")
     add_out(parser, "DIR", "folder for correlations.csv and the scatter plots")
     parser.add_argument("--against", metavar="COLUMNS", default=",".join(ACCURACY),
                         help="per-frame accuracy columns, comma separated")

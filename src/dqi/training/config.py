@@ -16,10 +16,11 @@ from pathlib import Path
 
 import yaml
 
+from dqi._util.arguments import non_negative_int, option, positive_int
 from dqi._util.config import check_keys
 from dqi.errors import ConfigError, yaml_problem
 from dqi.registry import get_predictor, trainable_predictors
-from dqi.training.recipe import BEST_BY, OPTIMIZERS, get_recipe
+from dqi.training.recipe import BEST_BY, OPTIMIZERS, RECIPES, get_recipe
 
 __all__ = ["TrainConfig", "RECIPE_FIELDS", "check_field_types", "read_config_file", "BEFORE_THE_FIELD",
            "RESUMABLE_CHANGES"]
@@ -85,47 +86,66 @@ class TrainConfig:
             detection summary of `detections` into the fusion head too).
     """
 
+    # `option(default, help, ...)`: the field's `dqi train` / `dqi ablate` flag (`add_config_arguments`); a field
+    # without a help line has none. `model`'s help is `dqi.training.train.MODEL_HELP`.
     labels: str = ""
     out: str = ""
-    model: str = "spanet"
-    preset: str | None = None
-    recipe: str = "paper"
-    epochs: int | None = None
-    batch_size: int | None = None
-    lr: float | None = None
-    lr_min: float | None = None
-    loss: str = "huber"
-    huber_delta: float = 20.0
-    lds: bool = False
+    model: str = option("spanet", metavar="NAME")
+    preset: str | None = option(None, "paper, official, small or paper+ for spanet/vit (none: paper); baselines "
+                                      "have none", metavar="NAME")
+    recipe: str = option("paper", "training recipe, the defaults of the flags whose help says 'the recipe's' "
+                                  "(docs/spanet.md): paper, authors (release) or fast", choices=RECIPES)
+    epochs: int | None = option(None, "epochs (none: the recipe's)", type=positive_int)
+    batch_size: int | None = option(None, "global batch, split over the ranks under torchrun (none: the recipe's)",
+                                    type=positive_int)
+    lr: float | None = option(None, "peak learning rate (none: the recipe's)")
+    lr_min: float | None = option(None, "final learning rate of the cosine (none: the recipe's)")
+    loss: str = option("huber", "loss of the regression", choices=("huber", "mse"))
+    huber_delta: float = option(20.0, "Huber delta in DQI units")
+    lds: bool = option(False, "label-distribution smoothing weights (released BDD100K config)")
     lds_kernel_size: int = 5
     lds_sigma: float = 2.0
-    seed: int = 0
-    grad_clip: float | None = None
-    optimizer: str | None = None
-    weight_decay: float | None = None
-    warmup_epochs: float | None = None
-    flip: bool | None = None
-    best_by: str | None = None
-    workers: int = 2
-    val_fraction: float = 0.2
-    test_fraction: float = 0.2
-    split_seed: int = 0
-    device: str = "auto"
-    amp: bool = False
+    seed: int = option(0, "model initialisation, dropout and per-epoch data order")
+    grad_clip: float | None = option(None, "max gradient norm, 0 = off (none: the recipe's)")
+    optimizer: str | None = option(None, "adam or adamw (none: the recipe's)", choices=OPTIMIZERS)
+    weight_decay: float | None = option(None, "the optimizer's weight decay (none: the recipe's)")
+    warmup_epochs: float | None = option(None, "linear learning-rate warm-up (none: the recipe's)")
+    flip: bool | None = option(None, "mirror training frames left-right at random (none: the recipe's)",
+                               no_help="no flipping, whatever the recipe")
+    best_by: str | None = option(None, "what picks best.pt: highest val SRCC or lowest val loss (MAE) (none: the "
+                                       "recipe's)", choices=BEST_BY)
+    # the field keeps the name `workers` (config YAMLs and checkpoints use it); the flag is the grammar's
+    workers: int = option(2, "DataLoader worker processes per rank (superpixels are computed there)",
+                          flag="--loader-workers", type=non_negative_int)
+    val_fraction: float = option(0.2, "share of the frames held out for validation (best epoch)")
+    test_fraction: float = option(0.2, "share of the frames held out for testing (`dqi eval`)")
+    split_seed: int = option(0, "seed of the train/val/test split")
+    device: str = option("auto", "auto (CUDA when there is a GPU, else cpu), cpu, cuda or cuda:N", metavar="DEVICE")
+    amp: bool = option(False, "mixed precision (CUDA only)")
     resume: bool = False
-    backbone_weights: str | None = None
-    n_superpixels: int | None = None
-    position_encoding: bool | None = None
-    image_size: int | None = None
+    backbone_weights: str | None = option(None, "local ImageNet weights for a baseline's backbone", metavar="FILE")
+    n_superpixels: int | None = option(None, "SLIC segments; 0 = no superpixel branch (none: the preset's)",
+                                       type=non_negative_int)
+    position_encoding: bool | None = option(None, "turn off the superpixel size/position encoding",
+                                            flag="--no-position-encoding")
+    image_size: int | None = option(None, "side of the resized square input (none: the preset's)", type=positive_int)
     overrides: dict = field(default_factory=dict)
     init_output_bias: bool = True
-    standardize_target: bool = True
-    target: str = "dqi"
-    detections: str | None = None
-    dataset: str | None = None
-    base: str = "spanet"
-    saliency: str = "residual"
-    inputs: str = "image"
+    standardize_target: bool = option(True, "train on raw DQI values (target mean 0, std 1 in the model config) "
+                                            "instead of standardised ones")
+    target: str = option("dqi", "label column to learn: dqi, or object_term, f1, recall, precision, ap50, ...",
+                         metavar="COLUMN")
+    detections: str | None = option(None, "the detector's output on the labelled frames (`dqi detect`): needed by "
+                                          "online-dqi, confidence, detection-summary and --inputs image+detections",
+                                    metavar="PATH")
+    dataset: str | None = option(None, "the dataset the --detections file is keyed by (a COCO results file)",
+                                 metavar="SPEC")
+    base: str = option("spanet", "hybrid: the network beside the saliency line", metavar="NAME",
+                       choices=("spanet", "vit"))
+    saliency: str = option("residual", "hybrid: the network learns the residual of the saliency line, or takes S in "
+                                       "its fusion head", metavar="WAY", choices=("residual", "input"))
+    inputs: str = option("image", "hybrid: image+detections feeds the detection summary of --detections to the "
+                                  "fusion head", metavar="NAME", choices=("image", "image+detections"))
 
     def __post_init__(self) -> None:
         # Python callers and flags reach here without a file; YAML values were checked with theirs already.

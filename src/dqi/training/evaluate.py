@@ -26,8 +26,6 @@ from dqi._util.arguments import (
     add_labels,
     add_loader_workers,
     add_out,
-    deprecated,
-    legacy_positional,
 )
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import DataError
@@ -134,7 +132,6 @@ def write_eval(run_dir: str | os.PathLike, labels: str | os.PathLike, out: str |
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", metavar="DIR", required=True, help="run folder of `dqi train`")
-    legacy_positional(parser, "--run")
     add_labels(parser)
     parser.add_argument("--split", choices=["test", "val", "all"], default=None,
                         help="the run's test frames (none: test, or val for a run with a two-way split.csv), its "
@@ -150,8 +147,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_batch_size(parser, 16)
     add_loader_workers(parser, 0)
     add_device(parser)
-    deprecated(parser, "--batch", "--batch-size")
-    deprecated(parser, "--workers", "--loader-workers")
 
 
 def run(args: argparse.Namespace) -> int:
