@@ -14,6 +14,7 @@ from dqi.registry import (
     checkpoint_runner,
     get_predictor,
     list_predictors,
+    predictor_help,
     score_label,
     target_info,
     trainable_predictors,
@@ -101,6 +102,17 @@ def test_train_config_takes_what_train_fits():
         TrainConfig(model="tress")
     with pytest.raises(ConfigError, match="no model to train"):
         TrainConfig(model="oracle")
+
+
+def test_train_help_lists_every_predictor_it_fits():
+    from dqi.cli import command_parser
+
+    text = command_parser("train").format_help()
+    for name in trainable_predictors():
+        assert f"\n  {name} " in text and name in predictor_help()
+    assert "oracle" not in predictor_help()
+    action = next(a for a in command_parser("train")._actions if a.dest == "model")
+    assert tuple(action.choices) == trainable_predictors()
 
 
 def test_targets_name_the_score():

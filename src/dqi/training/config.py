@@ -90,9 +90,9 @@ class TrainConfig:
     # without a help line has none. `model`'s help is `dqi.training.train.MODEL_HELP`.
     labels: str = ""
     out: str = ""
-    model: str = option("spanet", metavar="NAME")
-    preset: str | None = option(None, "paper, official, small or paper+ for spanet/vit (none: paper); baselines "
-                                      "have none", metavar="NAME")
+    model: str = option("spanet", metavar="NAME", choices=trainable_predictors())
+    preset: str | None = option(None, f"{', '.join(get_predictor('spanet').presets)} for spanet, vit and the hybrid "
+                                      "(none: paper); the IQA baselines and closed forms have none", metavar="NAME")
     recipe: str = option("paper", "training recipe, the defaults of the flags whose help says 'the recipe's' "
                                   "(docs/spanet.md): paper, authors (release) or fast", choices=RECIPES)
     epochs: int | None = option(None, "epochs (none: the recipe's)", type=positive_int)

@@ -29,7 +29,8 @@ import dataclasses
 import os
 from pathlib import Path
 
-from dqi._util.arguments import add_config_arguments, add_labels, add_restart, given
+from dqi._util.arguments import HelpFormatter, add_config_arguments, add_labels, add_restart, given
+from dqi.registry import model_help, predictor_help
 from dqi.training.config import TrainConfig, read_config_file
 from dqi.training.distributed import resolve_device
 from dqi.training.recipe import cosine_lr, lds_weights, target_scale
@@ -57,9 +58,8 @@ def train(config: TrainConfig) -> Path:
 
 
 # -- command line -------------------------------------------------------------------------------------
-# `--model`'s help line: the names `create_model` and the closed-form fits know
-MODEL_HELP = ("architecture: spanet, vit, hyperiqa, dbcnn or tres; hybrid (the exact saliency line plus a network, "
-              "--base); or a closed-form model (no network): saliency, online-dqi, confidence, detection-summary")
+# `--model`'s help line: the predictors of `dqi.registry` that `dqi train` fits
+MODEL_HELP = model_help()
 
 
 def add_training_arguments(parser: argparse.ArgumentParser, *, position_encoding_flag: bool = True) -> None:
@@ -102,7 +102,12 @@ def clear_run(out: str | os.PathLike) -> None:
         (Path(out) / name).unlink(missing_ok=True)
 
 
+class _ListedHelp(argparse.RawDescriptionHelpFormatter, HelpFormatter):
+    """The project's help, with the epilog's lines (the predictors, one a line) kept as they are."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog, parser.formatter_class = predictor_help(), _ListedHelp
     add_training_arguments(parser)
     parser.add_argument("--out", metavar="DIR", required=True, help="run folder, e.g. runs/NAME; a rerun resumes it")
     add_restart(parser, "remove the checkpoints and tables of the run in --out")
