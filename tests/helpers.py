@@ -175,18 +175,3 @@ def bn_config(labels: Path, out: Path, **changes):
     values = {"labels": str(labels), "out": str(out), "model": "dbcnn", "epochs": 3, "batch_size": 10, "lr": 1e-3,
               "lr_min": 1e-5, "workers": 0, "image_size": 32, "overrides": {"scnn_widths": [8, 8]}}
     return TrainConfig(**{**values, **changes})
-
-
-
-def load_benchmark(name: str):
-    """The script benchmarks/NAME.py as a module (benchmarks/ is not a package), registered in sys.modules
-    while the caller holds it (dataclasses look their module up there); the caller pops it when done."""
-    import importlib.util
-    import sys
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module

@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-detector": ("dqi.detectors.training", "train the default detector on synthetic scenes"),
     "train": ("dqi.training.train", "train SPA-NET or an IQA baseline on DQI labels"),
     "eval": ("dqi.training.evaluate", "evaluate a trained run on DQI labels"),
-    "ablate": ("dqi.training.ablate", "run the paper's ablations (superpixels, position encoding)"),
+    "ablate": ("dqi.experiments.ablate", "run the paper's ablations (superpixels, position encoding)"),
     "predict": ("dqi.inference.predict", "predict DQI for images, folders, globs or videos"),
     "export": ("dqi.models.export", "export a trained run to ONNX"),
     "augment": ("dqi.studies.augment", "write a copy of a dataset with a fraction of frames degraded by artifacts"),
@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate": ("dqi.studies.validate", "how well DQI tracks per-frame detection accuracy"),
     "report": ("dqi.report.html", "write a self-contained HTML report of runs and studies"),
     "demo": ("dqi.demo", "run the whole pipeline on the built-in synthetic world"),
+    "assess": ("dqi.experiments.command", "the self-assessment benchmark: do predictors flag the detector's failures?"),
     "monitor": ("dqi.monitor.command", "score a live video stream and raise alarms"),
     "operating-points": ("dqi.monitor.operating_points", "ROC and thresholds for a DQI monitor"),
 }

@@ -41,6 +41,8 @@ from dqi._util.files import write_atomic
 from dqi._util.images import parse_size
 from dqi._util.journal import check_manifest
 from dqi.errors import ConfigError, DQIError
+from dqi.experiments import steps
+from dqi.experiments.stages import Stages
 
 
 @dataclass(frozen=True)
@@ -111,48 +113,6 @@ FAILING = "f1<0.5"
 AUGMENTED = ("spanet_small_aug", {"model": "spanet", "preset": "small"})
 
 
-class _Steps:
-    """Runs the demo's steps, logs their command lines and wall time, and skips those already done."""
-
-    def __init__(self, out: Path) -> None:
-        self.out = out
-        self.timings: list[tuple[str, float, str]] = []
-        out.mkdir(parents=True, exist_ok=True)
-        self.log = out / "commands.txt"
-
-    def run(self, name: str, command: str, options: dict, call: Callable[[dict], object], done: Callable[[], bool],
-            *, always: bool = False) -> None:
-        """Run step `name`: `call(options)`, logged as the `dqi COMMAND` line that does the same.
-
-        `options` maps the command's argparse dests to values (`dqi.cli.command_line`); `call` gets the
-        same mapping, so the line written and the work done come from one place.
-        """
-        from dqi.cli import command_line
-
-        # paths as the strings a shell line gives, so the call sees what `dqi COMMAND` would parse
-        options = {key: [str(v) for v in value] if isinstance(value, list) else
-                   str(value) if isinstance(value, Path) else value for key, value in options.items()}
-        line = command_line(command, options)
-        if not always and done():
-            self.timings.append((name, 0.0, "done before"))
-            print(f"[demo] {name}: done before, skipped", flush=True)
-            return
-        print(f"[demo] {name}: {line}", flush=True)
-        before = self.log.read_text(encoding="utf-8") if self.log.is_file() else ""
-        write_atomic(self.log, before + line + "\n")  # rewritten whole: a kill never leaves half a line
-        start = time.perf_counter()
-        try:
-            call(options)
-        except DQIError as error:
-            raise DQIError(f"step {name!r} failed: {error}\n  {line}\nFinished steps are kept; fix the cause and "
-                           "run the demo again to go on.") from error
-        seconds = time.perf_counter() - start
-        if not done():
-            raise DQIError(f"step {name!r} did not finish its output: {line}\nFinished steps are kept; fix the "
-                           "cause and run the demo again to go on.")
-        self.timings.append((name, seconds, "ran"))
-
-
 def check_detector(spec: str) -> None:
     """Fail now, with the fix, when the detector cannot be built (e.g. the default weights are missing)."""
     from dqi.detectors import create_detector
@@ -165,31 +125,6 @@ def check_detector(spec: str) -> None:
                else "give another detector with --detector SPEC")
         raise ConfigError(f"dqi demo needs the detector {spec!r}, which cannot be loaded: {error}. Fix: {fix}") \
             from None
-
-
-def _synth(options: dict) -> None:
-    from dqi._util.parallel import default_workers
-    from dqi.synth import generate
-
-    generate(options["out"], options["n"], options["seed"], size=parse_size(options["size"]),
-             workers=options["workers"] or default_workers(), progress=False)
-
-
-def _detect(options: dict) -> None:
-    from dqi.detectors.command import detect_dataset
-
-    result = detect_dataset(**options)
-    if result.failed:
-        raise DQIError(f"{result.failed} frames could not be read; see {result.errors_path}")
-
-
-def _label(options: dict) -> None:
-    from dqi.quality.labeling import label_dataset
-
-    result = label_dataset(options["dataset"], options["detections"], options["out"], workers=options["workers"],
-                           progress=not options["no_progress"])
-    if result.errors:
-        raise DQIError(f"{len(result.errors)} frames could not be labelled; see {result.errors_path}")
 
 
 def _train(options: dict) -> None:
@@ -253,17 +188,6 @@ def _study(name: str) -> Callable[[dict], object]:
     return call
 
 
-def _augment(options: dict) -> None:
-    from dqi.studies import split_names
-    from dqi.studies.augment import AugmentSettings, augment_dataset, parse_levels
-
-    settings = AugmentSettings(tuple(split_names(options["artifacts"])), parse_levels(options["levels"]),
-                               options["fraction"], options["seed"])
-    summary = augment_dataset(options["dataset"], options["out"], settings, progress=not options["no_progress"])
-    if summary["errors"]:
-        raise DQIError(f"{len(summary['errors'])} frames could not be augmented; see {options['out']}/augment.json")
-
-
 def _artifacts(options: dict) -> None:
     from dqi.studies.artifact_study import artifact_study
 
@@ -300,19 +224,22 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
             else:
                 path.unlink(missing_ok=True)
     _check_manifest(out, config)
-    steps = _Steps(out)
+    stages = Stages(out, "demo", "the demo")
     started = time.perf_counter()
     from dqi.synth import is_generated
 
-    steps.run("synth", "synth", {"out": world, "n": config.scenes, "seed": config.seed, "size": config.size,
-                                 "workers": config.workers, "no_progress": True},
-              _synth, lambda: is_generated(world, config.scenes))
+    stages.run("synth", lambda: is_generated(world, config.scenes), steps.synth, command="synth",
+               options={"out": world, "n": config.scenes, "seed": config.seed, "size": config.size,
+                        "workers": config.workers, "no_progress": True})
     dataset = f"kitti:{world}"
     # the CPU for detection, training and evaluation: the demo's tables are the same on any machine
-    steps.run("detect", "detect", {"dataset": dataset, "detector": config.detector, "preset": config.detector_preset,
-                                   "out": detections, "batch_size": 8, "device": "cpu"}, _detect, detections.is_file)
-    steps.run("label", "label", {"dataset": dataset, "detections": detections, "out": labels,
-                                 "workers": config.workers, "no_progress": True}, _label, labels.is_file)
+    stages.run("detect", detections.is_file, steps.detect, command="detect",
+               options={"dataset": dataset, "detector": config.detector, "preset": config.detector_preset,
+                        "out": detections, "batch_size": 8, "device": "cpu"})
+    stages.run("label", labels.is_file, steps.label, command="label",
+               options={"dataset": dataset, "detections": detections, "out": labels, "workers": config.workers,
+                        "no_progress": True})
+
     def train_and_eval(name: str, model: dict, train_labels: Path) -> None:
         run_dir = runs / name
         model = {**model, "detections": detections, "dataset": dataset} if model.get("detections") else model
@@ -320,9 +247,11 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                  "batch_size": config.batch_size, "lr": config.lr, "lr_min": config.lr_min, "seed": config.seed,
                  "workers": config.loader_workers,
                  "device": "cpu", "image_size": config.image_size, "out": run_dir}
-        steps.run(f"train {name}", "train", train, _train, lambda d=run_dir: (d / "summary.json").is_file())
-        steps.run(f"eval {name}", "eval", {"run": run_dir, "labels": labels, "loader_workers": 0, "device": "cpu"},
-                  _eval, lambda d=run_dir: (d / "eval.json").is_file() and (d / "predictions.csv").is_file())
+        stages.run(f"train {name}", lambda d=run_dir: (d / "summary.json").is_file(), _train, command="train",
+                   options=train)
+        stages.run(f"eval {name}", lambda d=run_dir: (d / "eval.json").is_file() and (d / "predictions.csv").is_file(),
+                   _eval, command="eval", options={"run": run_dir, "labels": labels, "loader_workers": 0,
+                                                   "device": "cpu"})
 
     models, not_fitted = fitting_models(labels)
     for name, why in not_fitted.items():
@@ -332,42 +261,43 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     # the augmented world: the same frame ids (so the same split), half of them degraded, labelled alike
     augmented = out / "augmented"
     augmented_detections, augmented_labels = out / "augmented_detections.json", out / "augmented_labels.parquet"
-    steps.run("augment", "augment", {"dataset": dataset, "out": augmented, "artifacts": config.augment_artifacts,
-                                     "levels": "0:1", "fraction": config.augment_fraction, "seed": config.seed,
-                                     "no_progress": True}, _augment, (augmented / "augment.json").is_file)
-    steps.run("detect augmented", "detect", {"dataset": f"kitti:{augmented}", "detector": config.detector,
-                                             "preset": config.detector_preset, "out": augmented_detections,
-                                             "batch_size": 8, "device": "cpu"},
-              _detect, augmented_detections.is_file)
-    steps.run("label augmented", "label", {"dataset": f"kitti:{augmented}", "detections": augmented_detections,
-                                           "out": augmented_labels, "workers": config.workers, "no_progress": True},
-              _label, augmented_labels.is_file)
+    stages.run("augment", (augmented / "augment.json").is_file, steps.augment, command="augment",
+               options={"dataset": dataset, "out": augmented, "artifacts": config.augment_artifacts,
+                        "levels": "0:1", "fraction": config.augment_fraction, "seed": config.seed,
+                        "no_progress": True})
+    stages.run("detect augmented", augmented_detections.is_file, steps.detect, command="detect",
+               options={"dataset": f"kitti:{augmented}", "detector": config.detector,
+                        "preset": config.detector_preset, "out": augmented_detections, "batch_size": 8,
+                        "device": "cpu"})
+    stages.run("label augmented", augmented_labels.is_file, steps.label, command="label",
+               options={"dataset": f"kitti:{augmented}", "detections": augmented_detections,
+                        "out": augmented_labels, "workers": config.workers, "no_progress": True})
     train_and_eval(*AUGMENTED, augmented_labels)
     # the monitor's question on the demo's own test frames: which prediction flags the failing frames?
     flagging = studies / "flagging"
     files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*models, AUGMENTED)]
-    steps.run("flagging", "operating-points", {"labels": labels, "predictions": files, "bad": FAILING,
-                                               "resamples": 1000, "out": flagging},
-              _flagging, lambda: _flagged(flagging, [name for name, _ in (*models, AUGMENTED)]))
+    stages.run("flagging", lambda: _flagged(flagging, [name for name, _ in (*models, AUGMENTED)]), _flagging,
+               command="operating-points", options={"labels": labels, "predictions": files, "bad": FAILING,
+                                                    "resamples": 1000, "out": flagging})
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
                      ("show", {"n": 4, "detections": detections, "dataset": dataset}))
     for study, extra in label_studies:
         folder = studies / study
-        steps.run(study, study, {"labels": [labels], "out": folder, **extra}, _study(study),
-                  lambda f=folder: (f / "study.json").is_file())
+        stages.run(study, lambda f=folder: (f / "study.json").is_file(), _study(study), command=study,
+                   options={"labels": [labels], "out": folder, **extra})
     folder = studies / "artifacts"
     spanet = runs / AUGMENTED[0]
-    steps.run("artifacts", "artifacts", {"dataset": dataset, "detector": config.detector,
-                                         "artifacts": config.artifacts, "levels": config.levels,
-                                         "frames": spanet / "split.csv", "split": "val",
-                                         "limit": config.artifact_frames, "run": spanet, "seed": config.seed,
-                                         "device": "cpu", "out": folder},
-              _artifacts, lambda: (folder / "summary.csv").is_file() and (folder / "study.json").is_file())
+    stages.run("artifacts", lambda: (folder / "summary.csv").is_file() and (folder / "study.json").is_file(),
+               _artifacts, command="artifacts",
+               options={"dataset": dataset, "detector": config.detector, "artifacts": config.artifacts,
+                        "levels": config.levels, "frames": spanet / "split.csv", "split": "val",
+                        "limit": config.artifact_frames, "run": spanet, "seed": config.seed, "device": "cpu",
+                        "out": folder})
     report = out / "report.html"
-    _write_timings(out, steps.timings, time.perf_counter() - started)
-    steps.run("report", "report", {"folders": [out], "out": report, "title": "dqi demo: the built-in world"},
-              _report, report.is_file, always=True)
-    print(summary_table(out, steps.timings, time.perf_counter() - started))
+    _write_timings(out, stages.timings, time.perf_counter() - started)
+    stages.run("report", report.is_file, _report, command="report",
+               options={"folders": [out], "out": report, "title": "dqi demo: the built-in world"}, always=True)
+    print(summary_table(out, stages.timings, time.perf_counter() - started))
     return report
 
 

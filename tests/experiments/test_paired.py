@@ -1,22 +1,14 @@
-"""benchmarks/paired_fit.py on a tiny self-assessment folder the test writes: two predictors on the same frames."""
+"""dqi.experiments.paired (`dqi assess --paired`) on a tiny folder the test writes: two predictors, the same frames."""
 
 from __future__ import annotations
-
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from dqi.cli import main
+from dqi.experiments import paired
 from dqi.metrics import evaluate
-from tests.helpers import load_benchmark
-
-
-@pytest.fixture(scope="module")
-def paired():
-    module = load_benchmark("paired_fit")
-    yield module
-    sys.modules.pop("paired_fit", None)
 
 
 def _run(root, rng, noises=(("close", 2.0), ("far", 10.0))):
@@ -37,7 +29,7 @@ def _run(root, rng, noises=(("close", 2.0), ("far", 10.0))):
     return root
 
 
-def test_a_pair_is_scored_on_the_same_frames_and_a_missing_one_skipped(paired, tmp_path, capsys):
+def test_a_pair_is_scored_on_the_same_frames_and_a_missing_one_skipped(tmp_path, capsys):
     run = _run(tmp_path / "run", np.random.default_rng(0))
     table = paired.compare(run, [("close", "far", "x"), ("close", "absent", "y")], resamples=200)
     assert "close - absent on clean: skipped" in capsys.readouterr().out
@@ -54,7 +46,7 @@ def test_a_pair_is_scored_on_the_same_frames_and_a_missing_one_skipped(paired, t
     assert "| close - far | clean | 60 |" in (run / "paired_fit.md").read_text()
 
 
-def test_the_seed_sweep_summarises_each_swept_row_and_difference_over_its_seeds(paired, tmp_path, capsys):
+def test_the_seed_sweep_summarises_each_swept_row_and_difference_over_its_seeds(tmp_path, capsys):
     seeds = ["", "_seed1", "_seed2"]
     noises = [(f"spanet_small_sp300{s}", 2.0) for s in seeds] + [(f"vit_small{s}", 10.0) for s in seeds]
     noises.append(("spanet_small", 2.0))  # one seed only: no row of its own, no difference
@@ -75,32 +67,31 @@ def test_the_seed_sweep_summarises_each_swept_row_and_difference_over_its_seeds(
     gaps = table[table["row"] == "spanet_small_sp300 - vit_small"]
     assert (gaps["srcc_min"] > 0).all()  # error 2 beats error 10 at every seed
     assert "| spanet_small_sp300 - vit_small | clean | 3 |" in (run / "seed_sweep.md").read_text()
-    paired.main(["--run", str(run), "--resamples", "50"])
+    assert main(["assess", "--out", str(run), "--paired", "--resamples", "50"]) == 0
     assert "over training seeds" in capsys.readouterr().out
 
 
-def test_bad_arguments_are_refused(paired, tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        paired.main(["--run", str(tmp_path), "--pair", "only_one"])
+def test_bad_arguments_are_refused(tmp_path, capsys):
+    assert main(["assess", "--out", str(tmp_path), "--paired", "--pair", "only_one"]) == 2
     assert "a pair is A:B" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        paired.main(["--run", str(tmp_path)])
+    assert main(["assess", "--out", str(tmp_path), "--paired"]) == 2
     assert "no data/ folder" in capsys.readouterr().err
+    assert main(["assess", "--out", str(tmp_path), "--pair", "a:b"]) == 2
+    assert "--pair is an option of --paired" in capsys.readouterr().err
 
 
-def test_out_writes_the_tables_there_and_leaves_the_run_as_it_was(paired, tmp_path, capsys):
+def test_out_writes_the_tables_there_and_leaves_the_run_as_it_was(tmp_path, capsys):
     seeds = ["", "_seed1"]
     noises = [(f"spanet_small{s}", 2.0) for s in seeds] + [(f"spanet_small_no_pe{s}", 10.0) for s in seeds]
     run = _run(tmp_path / "run", np.random.default_rng(2), noises)
     before = sorted(p.relative_to(run) for p in run.rglob("*"))
     out = tmp_path / "elsewhere" / "pairs"
-    paired.main(["--run", str(run), "--resamples", "50", "--out", str(out)])
+    assert main(["assess", "--out", str(run), "--paired", "--resamples", "50", "--paired-out", str(out)]) == 0
     assert sorted(p.relative_to(run) for p in run.rglob("*")) == before  # nothing written into the run
     assert {p.name for p in out.iterdir()} == {"paired_fit.csv", "paired_fit.md", "seed_sweep.csv", "seed_sweep.md"}
     table = pd.read_csv(out / "paired_fit.csv")
     assert set(table["b"]) == {"spanet_small_no_pe", "spanet_small_no_pe_seed1"} and (table["d_srcc_lo"] > 0).all()
     assert str(out / "seed_sweep.md") in capsys.readouterr().out
     (tmp_path / "a_file").write_text("x")
-    with pytest.raises(SystemExit):
-        paired.main(["--run", str(run), "--out", str(tmp_path / "a_file")])
-    assert "is not a folder" in capsys.readouterr().err
+    assert main(["assess", "--out", str(run), "--paired", "--paired-out", str(tmp_path / "a_file")]) == 2
+    assert "--paired-out" in capsys.readouterr().err

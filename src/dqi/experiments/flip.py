@@ -1,11 +1,11 @@
-"""Does the detector disagree with itself on the frames where it fails? Flip consistency on a self-assessment run.
+"""Does the detector disagree with itself on the frames where it fails? Flip consistency on a `dqi assess` folder.
 
-    nice -n 10 .venv/bin/python benchmarks/flip_consistency.py --run runs/selfassess4   # after self_assessment.py
+    nice -n 10 dqi assess --out runs/selfassess4 --flip          # after the benchmark's run into the same folder
     # the same study with a second detector on the frame itself instead of the mirror:
-    nice -n 10 .venv/bin/python benchmarks/flip_consistency.py --run runs/selfassess4 --second default:OTHER.pt
+    nice -n 10 dqi assess --out runs/selfassess4 --flip --second default:OTHER.pt
 
-`benchmarks/flag_ceiling.py` showed that the detector's output on a frame says little more about failure
-than its mean score. This study adds a second look at the same frame, the test-time augmentation a vehicle
+The ceiling study (`dqi.experiments.ceiling`) showed that the detector's output on a frame says little more
+about failure than its mean score. This study adds a second look at the same frame, the test-time augmentation a vehicle
 can afford once: the frame mirrored left to right, detected again at the same `yolov4` preset, its boxes
 mirrored back and matched one to one with the frame's own (greedy by IoU, class-agnostic, IoU >= 0.5).
 A detector that is sure of a scene finds the same objects both ways; one that guesses does not.
@@ -19,7 +19,7 @@ Per frame (`FLIP_FEATURES`):
 - `tta_mean_score`: the mean score over both looks' boxes (the `confidence` baseline with the mirror's
   boxes pooled in).
 
-The classifiers and feature sets are `flag_ceiling.py`'s (logistic regression fitted to the failing flag,
+The classifiers and feature sets are the ceiling study's (logistic regression fitted to the failing flag,
 F1 < 0.5, on the training frames; scored on the three test sets with `dqi.monitor.flagging.assess`), with
 the paired AUROC gain over the mean detection score (= the `confidence` predictor) on the same frames.
 
@@ -33,22 +33,22 @@ another detector at the same preset, matched to the run's boxes the same way. Th
 `second_*` (`second_pooled_score` for the pooled mean score), journalled to RUN/second/SET.jsonl, results
 in RUN/second/. Two detectors that were trained apart disagree where one of them guesses: the ensemble
 disagreement of the failure-prediction literature, for the cost of running both on the vehicle.
-Not a `bench_*` script: `make bench` does not run it.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import flag_ceiling  # noqa: E402  (a sibling script: the ceiling study's features, classifiers and sets)
+from dqi.errors import DataError
+from dqi.experiments import ceiling
+from dqi.experiments.ceiling import FAILING
+from dqi.experiments.layout import SETS, RunLayout
 
-SETS, WORLDS, FAILING = flag_ceiling.SETS, flag_ceiling.WORLDS, flag_ceiling.FAILING
+__all__ = ["FLIP_FEATURES", "MATCH_IOU", "PRESET", "agreement", "feature_sets", "flip_features", "look_features",
+           "look_name", "mirrored", "study"]
 
 
 def look_features(prefix: str) -> tuple[str, ...]:
@@ -66,7 +66,9 @@ def look_name(mirror: bool) -> str:
 
 
 def journal_path(run: Path, name: str, mirror: bool) -> Path:
-    return run / look_name(mirror) / f"{name}.jsonl"
+    return RunLayout(run).look_journal(look_name(mirror), name)
+
+
 MATCH_IOU = 0.5
 PRESET = "yolov4"
 
@@ -114,7 +116,7 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
                   mirror: bool = True) -> pd.DataFrame:
     """One row per labelled frame of a set (the first `limit` by frame id): frame_id and the look's features.
 
-    The frame's own boxes are the benchmark's (RUN/data/SET.detections.json, cut at the preset); the second
+    The frame's own boxes are the benchmark's (`RunLayout.detections(SET)`, cut at the preset); the second
     look's are detected here by `detector` (on the mirrored frame, or with `mirror` False on the frame itself:
     `--second`), journalled to RUN/flip/SET.jsonl (RUN/second/) as they come (a rerun detects only the rest).
     """
@@ -124,10 +126,11 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
     from dqi.quality.labels import read_labels
     from dqi.types import Boxes
 
-    labels = read_labels(run / "data" / f"{name}.labels.parquet", required=("frame_id", "image_path"))
+    layout = RunLayout(run)
+    labels = read_labels(layout.labels(name), required=("frame_id", "image_path"))
     labels = labels.sort_values("frame_id").head(limit) if limit else labels
-    dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
-    own = read_detections(run / "data" / f"{name}.detections.json", dataset)
+    dataset = open_dataset(layout.spec(name))
+    own = read_detections(layout.detections(name), dataset)
     prefix = look_name(mirror)
     path = journal_path(run, name, mirror)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -176,18 +179,18 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
             journal_path(run, name, mirror).unlink(missing_ok=True)
     tables = {}
     for name in SETS:
-        base = flag_ceiling.features(run, name)
+        base = ceiling.features(run, name)
         flips = flip_features(run, name, detector, limit=limit if name == "train" else None, mirror=mirror)
         tables[name] = base.merge(flips, on="frame_id", how="inner", validate="one_to_one")
-    detections = flag_ceiling.feature_sets(tables["train"].columns)["detections"]
+    detections = ceiling.feature_sets(tables["train"].columns)["detections"]
     train = tables["train"]
     failing = train["f1"].to_numpy() < FAILING
     if failing.all() or not failing.any():
-        raise SystemExit("[flip] the training frames are all one class: no classifier to fit")
+        raise DataError("flip: the training frames are all one class: no classifier to fit")
     scores: dict[tuple[str, str], np.ndarray] = {}
     rows = []
     for set_name, columns in feature_sets(detections, prefix).items():
-        model = flag_ceiling.classifiers(seed)["logistic"]()
+        model = ceiling.classifiers(seed)["logistic"]()
         model.fit(train[columns].to_numpy(np.float64), failing)
         for test in SETS[1:]:
             table = tables[test]
@@ -201,8 +204,8 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
         print(f"[{prefix}] {set_name}: {figures}", flush=True)
     result = pd.DataFrame(rows)
     result[["n", "n_failing"]] = result[["n", "n_failing"]].astype(int)
-    out = run / prefix
-    write_csv(out / "results.csv", result, float_format="%.4f")
+    csv, md = RunLayout(run).study_tables(prefix)
+    write_csv(csv, result, float_format="%.4f")
     lines = ["| features | test set | n | failing | AUROC [95% CI] | gain over mean_score [95% CI] | FPR@95%TPR |",
              "|---" * 7 + "|"]
     for r in result.itertuples():
@@ -210,37 +213,7 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
             f"{r.auroc_gain:+.3f} [{r.auroc_gain_lo:+.3f}, {r.auroc_gain_hi:+.3f}]"
         lines.append(f"| {r.features} | {r.test_set} | {int(r.n)} | {int(r.n_failing)} | "
                      f"{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {gain} | {r.fpr_at_95tpr:.3f} |")
-    write_atomic(out / "results.md", "\n".join(lines) + "\n")
+    write_atomic(md, "\n".join(lines) + "\n")
     print("\n".join(lines))
     return result
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
-    parser.add_argument("--detector", default="default", help="the detector spec the run was labelled with")
-    parser.add_argument("--second", metavar="SPEC",
-                        help="compare with this detector on the frame itself instead of the mirror (RUN/second/)")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--train-limit", type=int, help="fit on the first N training frames by id (all if unset)")
-    parser.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples of the intervals")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--restart", action="store_true",
-                        help="delete the look's journals and detect every frame again")
-    args = parser.parse_args(argv)
-    run = Path(args.run)
-    missing = flag_ceiling.missing_inputs(run)
-    if missing:
-        parser.error(missing)
-    if args.train_limit is not None and args.train_limit < 10:
-        parser.error(f"--train-limit must be >= 10, got {args.train_limit}")
-    from dqi.detectors import create_detector
-
-    detector = create_detector(args.second or args.detector, device=args.device, preset=PRESET)
-    study(run, detector, resamples=args.resamples, seed=args.seed, limit=args.train_limit, mirror=args.second is None,
-          restart=args.restart)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,28 +1,21 @@
-"""benchmarks/failure_kinds.py on a tiny self-assessment folder the test builds, with errors it controls."""
+"""dqi.experiments.failure_kinds on a tiny self-assessment folder the test builds, with errors it controls."""
 
 from __future__ import annotations
 
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from dqi.cli import main
 from dqi.datasets import open_dataset
 from dqi.datasets.detections import write_coco_results
+from dqi.experiments import failure_kinds as kinds
 from dqi.quality.labeling import label_dataset
 from dqi.synth import generate
 from dqi.types import Boxes
-from tests.helpers import load_benchmark
-
-
-@pytest.fixture(scope="module")
-def kinds():
-    module = load_benchmark("failure_kinds")
-    yield module
-    sys.modules.pop("failure_kinds", None)
 
 
 def _folder(root: Path) -> tuple[Path, dict]:
@@ -60,7 +53,7 @@ def _folder(root: Path) -> tuple[Path, dict]:
     return root, expected
 
 
-def test_error_kinds_of_failing_and_passing_frames(kinds, tmp_path):
+def test_error_kinds_of_failing_and_passing_frames(tmp_path):
     run, expected = _folder(tmp_path / "run")
     table = kinds.study(run)
     assert len(table) == 6 and set(table["test_set"]) == {"clean", "degraded", "unseen"}
@@ -81,6 +74,6 @@ def test_error_kinds_of_failing_and_passing_frames(kinds, tmp_path):
     assert (run / "failure_kinds" / "results.md").read_text().count("| clean |") == 2
 
 
-def test_a_folder_without_the_benchmarks_data_is_refused(kinds, tmp_path):
-    with pytest.raises(SystemExit, match="clean.labels.parquet is missing: run benchmarks/self_assessment.py"):
-        kinds.main(["--run", str(tmp_path)])
+def test_a_folder_without_the_benchmarks_data_is_refused(tmp_path, capsys):
+    assert main(["assess", "--out", str(tmp_path), "--failure-kinds"]) == 2
+    assert f"clean.labels.parquet is missing: run `dqi assess --out {tmp_path}` first" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""dqi ablate: Tables 4 and 5 of the paper from real (tiny) training runs, resumable."""
+"""dqi ablate (dqi.experiments.ablate): Tables 4 and 5 of the paper from real (tiny) training runs, resumable."""
 
 from __future__ import annotations
 
@@ -68,7 +68,10 @@ def test_ablation_tables_and_resume(tmp_path, capsys):
     stamps = {run: (out / run / "last.pt").stat().st_mtime_ns for run in configs}
     capsys.readouterr()
     assert main(argv) == 0
-    assert capsys.readouterr().out.count("finished, skipped") == 4  # Table 5's "on" row is looked up again
+    # the train and eval stages of four rows (Table 5's "on" row is looked up again)
+    assert capsys.readouterr().out.count(": done before, skipped") == 8
+    # commands.txt: the line of each stage that ran, one train and one eval per run
+    assert [line.split()[1] for line in (out / "commands.txt").read_text().splitlines()] == ["train", "eval"] * 3
     assert stamps == {run: (out / run / "last.pt").stat().st_mtime_ns for run in configs}
     # --restart trains the runs it is asked for again, and only those.
     only_sp0 = [*argv[:argv.index("--superpixels")], "--superpixels", "0", "--position-encoding", "", "--restart"]

@@ -1,12 +1,12 @@
-"""How far can the detector's own output take a failure flag? A ceiling study on a self-assessment folder.
+"""How far can the detector's own output take a failure flag? A ceiling study on a `dqi assess` folder.
 
-    .venv/bin/python benchmarks/flag_ceiling.py --run runs/selfassess          # after benchmarks/self_assessment.py
+    dqi assess --out runs/selfassess --ceiling          # after the benchmark's run into the same folder
 
-`benchmarks/self_assessment.py` asks whether the project's predictors flag the frames where the detector
-fails (F1 < 0.5); the detector's mean confidence is the one to beat. This script asks how much better
-*any* predictor built on the same online inputs could do: it fits off-the-shelf classifiers (scikit-learn's
-logistic regression and gradient boosting) on the training frames of the benchmark's world, to the failing
-flag itself, from growing sets of per-frame features:
+The benchmark asks whether the project's predictors flag the frames where the detector fails (F1 < 0.5);
+the detector's mean confidence is the one to beat. This study asks how much better *any* predictor built
+on the same online inputs could do: it fits off-the-shelf classifiers (scikit-learn's logistic regression
+and gradient boosting) on the training frames of the benchmark's world, to the failing flag itself, from
+growing sets of per-frame features:
 
 - `mean_score`: the mean detection score (the `confidence` predictor, refitted as a classifier);
 - `detections`: every feature of `dqi.inference.features.DETECTION_SUMMARY` (counts above score thresholds,
@@ -17,25 +17,27 @@ flag itself, from growing sets of per-frame features:
 - `detections+true_count`: `detections` plus the frame's true object count from the ground truth: an
   upper bound for a predictor that counted the objects of a scene perfectly. It needs ground truth;
 - `raw_*`: the same three sets with the detection features computed on the detector's output down to
-  score 0.05 (RUN/data/SET.raw.detections.json, which the benchmark writes): the uncertain boxes the
-  preset's threshold 0.4 drops, which may say where objects were missed. Only when the run has the files.
+  score 0.05 (`RunLayout.detections(SET, raw=True)`): the uncertain boxes the preset's threshold 0.4
+  drops, which may say where objects were missed. Only when the run has the files.
 
 Each row is scored on the benchmark's three test sets with `dqi.monitor.flagging.assess` (AUROC with its
 95 % bootstrap interval, as results.csv). Features are cached in RUN/ceiling/features_SET.parquet; the
-results go to RUN/ceiling/results.csv and results.md. Not a `bench_*` script: `make bench` does not run it.
+results go to RUN/ceiling/results.csv and results.md.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-SETS = ("train", "clean", "degraded", "unseen")
-WORLDS = {"train": "train", "clean": "test_clean", "degraded": "test_degraded", "unseen": "test_unseen"}
+from dqi.errors import DataError
+from dqi.experiments.layout import SETS, RunLayout
+
+__all__ = ["FAILING", "IMAGE_STATS", "classifiers", "feature_sets", "features", "image_stats", "missing_inputs",
+           "study", "summary"]
+
 IMAGE_STATS = ("gray_mean", "gray_std", "log_laplacian_var", "dark_p5", "saturation_mean")
 FAILING = 0.5  # F1 below it: the benchmark's failing frame
 
@@ -68,16 +70,15 @@ def features(run: Path, name: str) -> pd.DataFrame:
     from dqi.quality.labels import read_labels
     from dqi.types import Boxes
 
-    cache = run / "ceiling" / f"features_{name}.parquet"
-    raw_file = run / "data" / f"{name}.raw.detections.json"
+    layout = RunLayout(run)
+    cache, raw_file = layout.ceiling_features(name), layout.detections(name, raw=True)
     if cache.is_file():
         table = pd.read_parquet(cache)
         if "raw_mean_score" in table.columns or not raw_file.is_file():
             return table  # else a cache of before the raw files: built again with them
-    labels = read_labels(run / "data" / f"{name}.labels.parquet",
-                         required=("frame_id", "image_path", "f1", "n_gt", "saliency_term"))
-    dataset = open_dataset(f"kitti:{run / 'world' / WORLDS[name]}")
-    boxes = read_detections(run / "data" / f"{name}.detections.json", dataset)
+    labels = read_labels(layout.labels(name), required=("frame_id", "image_path", "f1", "n_gt", "saliency_term"))
+    dataset = open_dataset(layout.spec(name))
+    boxes = read_detections(layout.detections(name), dataset)
     raw = read_detections(raw_file, dataset) if raw_file.is_file() else None
     empty = Boxes.empty()
     rows = []
@@ -101,7 +102,7 @@ def feature_sets(columns) -> dict[str, list[str]]:
     detections = [*DETECTION_SUMMARY, "mean_score", "sum_score"]
     missing = sorted(set(detections) - set(columns))
     if missing:
-        raise SystemExit(f"[ceiling] features missing from the cache: {missing}; delete RUN/ceiling to rebuild it")
+        raise DataError(f"ceiling: features missing from the cache: {missing}; delete RUN/ceiling to rebuild it")
     sets = {"mean_score": ["mean_score"], "detections": detections,
             "detections+image": [*detections, "saliency_term", *IMAGE_STATS],
             "detections+true_count": [*detections, "n_gt"]}
@@ -133,8 +134,8 @@ def study(run: Path, *, resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
     train = tables["train"]
     failing = train["f1"].to_numpy() < FAILING
     if failing.all() or not failing.any():
-        raise SystemExit(f"[ceiling] the training frames are all {'failing' if failing.all() else 'passing'}: "
-                         "no classifier to fit")
+        raise DataError(f"ceiling: the training frames are all {'failing' if failing.all() else 'passing'}: "
+                        "no classifier to fit")
     rows = []
     for set_name, columns in feature_sets(train.columns).items():
         for model_name, make in classifiers(seed).items():
@@ -150,41 +151,25 @@ def study(run: Path, *, resamples: int = 1000, seed: int = 0) -> pd.DataFrame:
             print(f"[ceiling] {set_name} / {model_name}: " + ", ".join(
                 f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]), flush=True)
     result = pd.DataFrame(rows)
-    out = run / "ceiling"
-    write_csv(out / "results.csv", result, float_format="%.4f")
+    csv, md = RunLayout(run).study_tables("ceiling")
+    write_csv(csv, result, float_format="%.4f")
     lines = ["| features | classifier | test set | n | failing | AUROC [95% CI] | AUPRC | FPR@95%TPR | SRCC F1 |",
              "|---" * 9 + "|"]
     for r in result.itertuples():
         lines.append(f"| {r.features} | {r.classifier} | {r.test_set} | {int(r.n)} | {int(r.n_failing)} | "
                      f"{r.auroc:.3f} [{r.auroc_lo:.3f}, {r.auroc_hi:.3f}] | {r.auprc:.3f} | {r.fpr_at_95tpr:.3f} | "
                      f"{r.srcc_f1:.3f} |")
-    write_atomic(out / "results.md", "\n".join(lines) + "\n")
+    write_atomic(md, "\n".join(lines) + "\n")
     print("\n".join(lines))
     return result
 
 
 def missing_inputs(run: Path) -> str | None:
     """What a self-assessment folder lacks for these studies (labels and preset detections of every set)."""
+    layout = RunLayout(run)
     for name in SETS:
-        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
+        for path in (layout.labels(name), layout.detections(name)):
             if not path.is_file():
-                return f"{path} is missing: run benchmarks/self_assessment.py --out {run} first"
+                return f"{path} is missing: run `dqi assess --out {run}` first"
     return None
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
-    parser.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples of the intervals")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    run = Path(args.run)
-    missing = missing_inputs(run)
-    if missing:
-        raise SystemExit(f"[ceiling] {missing}")
-    study(run, resamples=args.resamples, seed=args.seed)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,8 +1,8 @@
-"""Why do the failing frames fail? The detector's errors on a self-assessment folder, failing against passing.
+"""Why do the failing frames fail? The detector's errors on a `dqi assess` folder, failing against passing.
 
-    .venv/bin/python benchmarks/failure_kinds.py --run runs/selfassess     # after benchmarks/self_assessment.py
+    dqi assess --out runs/selfassess --failure-kinds     # after the benchmark's run into the same folder
 
-For each test set of `benchmarks/self_assessment.py` and each group of frames (failing: F1 < 0.5 in the
+For each test set of the benchmark and each group of frames (failing: F1 < 0.5 in the
 label file; passing: the rest), from the detections the labels were computed from (the `yolov4` preset):
 
 - mean per-frame precision and recall, class-aware (the labels' rule) and class-agnostic;
@@ -11,21 +11,22 @@ label file; passing: the rest), from the detections the labels were computed fro
 - what one label per object would change: the same detections after a class-agnostic NMS at the preset's
   IoU (`dqi.detectors.base.suppress_across_classes`), rescored: frames failing, mean precision, recall, F1.
 
-Writes RUN/failure_kinds/results.csv and results.md. Not a `bench_*` script: `make bench` does not run it.
+Writes RUN/failure_kinds/results.csv and results.md.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from dqi.detectors.metrics import ERROR_KINDS
+from dqi.errors import DataError
+from dqi.experiments.layout import TEST_SETS, RunLayout
 
-TEST_SETS = {"clean": "test_clean", "degraded": "test_degraded", "unseen": "test_unseen"}
+__all__ = ["FP_KINDS", "frame_rows", "markdown", "missing_inputs", "study", "summarise"]
+
 FAILING = 0.5  # F1 below it: the benchmark's failing frame
 FP_KINDS = tuple(kind for kind in ERROR_KINDS if kind != "missed")  # the kinds of false positive
 
@@ -38,9 +39,10 @@ def frame_rows(run: Path, name: str, nms_iou: float) -> pd.DataFrame:
     from dqi.quality.labels import read_labels
     from dqi.types import Boxes
 
-    labels = read_labels(run / "data" / f"{name}.labels.parquet", required=("frame_id", "f1"))
-    dataset = open_dataset(f"kitti:{run / 'world' / TEST_SETS[name]}")
-    detections = read_detections(run / "data" / f"{name}.detections.json", dataset)
+    layout = RunLayout(run)
+    labels = read_labels(layout.labels(name), required=("frame_id", "f1"))
+    dataset = open_dataset(layout.spec(name))
+    detections = read_detections(layout.detections(name), dataset)
     rows = []
     for frame_id, f1 in zip(labels["frame_id"], labels["f1"], strict=True):
         found, truth = detections.get(frame_id, Boxes.empty()), dataset.ground_truth(frame_id)
@@ -95,34 +97,25 @@ def study(run: Path, *, nms_iou: float = 0.5) -> pd.DataFrame:
         frames = frame_rows(run, name, nms_iou)
         mismatch = float(np.abs(frames["f1"] - frames["f1_label"]).max()) if len(frames) else 0.0
         if mismatch > 1e-6:
-            raise SystemExit(f"[failure-kinds] {name}: F1 recomputed from the detections differs from the label file's "
-                             f"by {mismatch:.3g}: the labels were made under other rules; relabel first")
+            raise DataError(f"failure kinds: {name}: F1 recomputed from the detections differs from the label file's "
+                            f"by {mismatch:.3g}: the labels were made under other rules; relabel first")
         rows.extend(summarise(frames, name))
     table = pd.DataFrame(rows)
-    out = run / "failure_kinds"
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "results.csv", table, float_format="%.4f")
+    csv, md = RunLayout(run).study_tables("failure_kinds")
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(csv, table, float_format="%.4f")
     text = markdown(table)
-    write_atomic(out / "results.md", text + "\n")
+    write_atomic(md, text + "\n")
     print(text)
     return table
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="a benchmarks/self_assessment.py --out folder (data/ and world/)")
-    parser.add_argument("--nms-iou", type=float, default=0.5,
-                        help="IoU of the class-agnostic NMS (the yolov4 preset's)")
-    args = parser.parse_args(argv)
-    run = Path(args.run)
+
+def missing_inputs(run: Path) -> str | None:
+    """What a self-assessment folder lacks for this study (labels and preset detections of every test set)."""
+    layout = RunLayout(run)
     for name in TEST_SETS:
-        for path in (run / "data" / f"{name}.labels.parquet", run / "data" / f"{name}.detections.json"):
+        for path in (layout.labels(name), layout.detections(name)):
             if not path.is_file():
-                raise SystemExit(f"[failure-kinds] {path} is missing: run benchmarks/self_assessment.py --out {run} "
-                                 "first")
-    study(run, nms_iou=args.nms_iou)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+                return f"{path} is missing: run `dqi assess --out {run}` first"
+    return None

@@ -1,7 +1,7 @@
-"""Which of two predictors follows DQI better on the same frames? Paired differences of a self-assessment run.
+"""Which of two predictors follows DQI better on the same frames? Paired differences of a `dqi assess` folder.
 
-    .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4                 # the pairs of PAIRS
-    .venv/bin/python benchmarks/paired_fit.py --run runs/selfassess4 --pair hybrid:saliency --out /tmp/pair
+    dqi assess --out runs/selfassess4 --paired                                     # the pairs of PAIRS
+    dqi assess --out runs/selfassess4 --paired --pair hybrid:saliency --paired-out /tmp/pair
 
 The benchmark's `target_fit.csv` bounds each predictor alone; two rows' intervals overlap long before the
 two differ by chance, because most of each interval is the test frames' own difficulty, which both share.
@@ -10,9 +10,9 @@ Here both predictions of a pair are scored on the same resampled frames in every
 difference that excludes 0 says one predictor is better on these frames. The paper's ablations (Tables 4-5)
 and the Table 2 comparisons are such pairs.
 
-Reads RUN/runs/NAME/pred_SET.csv (the benchmark's predictions) and RUN/data/SET.labels.parquet; writes
+Reads the benchmark's predictions and test labels (`RunLayout.predictions`, `RunLayout.labels`); writes
 RUN/paired_fit.csv (one row per pair and test set: the differences a - b of R2, SRCC and PLCC with their
-intervals) and RUN/paired_fit.md (into --out DIR instead when given: a kept run stays as it was kept). A pair
+intervals) and RUN/paired_fit.md (into `out` instead when given: a kept run stays as it was kept). A pair
 with a predictor the run lacks is listed as skipped.
 """
 
@@ -20,19 +20,21 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import self_assessment  # noqa: E402  (a sibling script: where a run keeps its labels and predictions)
+from dqi.errors import DataError
+from dqi.experiments.layout import TEST_SETS, RunLayout
+from dqi.experiments.predictors import SEED_SWEEP, SWEEP_SEEDS, TABLE4_COUNTS
 
-TEST_SETS = self_assessment.TEST_SETS
+__all__ = ["IQA_NETWORKS", "METRICS", "PAIRS", "SWEEP_DIFFERENCES", "compare", "markdown", "parse_pair",
+           "predictions", "seed_sweep", "truth"]
+
 METRICS = ("r2", "srcc", "plcc")
 # seed_sweep.csv: each swept predictor over its training seeds, and these differences (a, b, what a - b
-# measures) seed by seed; paired_fit.csv pairs them at every seed of self_assessment.SWEEP_SEEDS
+# measures) seed by seed; paired_fit.csv pairs them at every seed of SWEEP_SEEDS
 SWEEP_DIFFERENCES = (("spanet_small", "vit_small", "Table 4: 128 superpixels against none"),
                      ("spanet_small_sp300", "vit_small", "Table 4: 300 superpixels against none"),
                      ("spanet_small", "spanet_small_no_pe", "Table 5: the superpixels' position encoding"),
@@ -57,33 +59,29 @@ PAIRS = (
       for (a, label_a), (b, label_b) in itertools.combinations(IQA_NETWORKS, 2)),
     # Table 4's other counts (`small` has 128), each against no superpixel branch at all
     *((f"spanet_small_sp{n}", "vit_small", f"Table 4: {n} superpixels against none")
-      for n in self_assessment.TABLE4_COUNTS),
-    # the seed sweep's differences at the other training seeds (self_assessment.SEED_SWEEP)
+      for n in TABLE4_COUNTS),
+    # the seed sweep's differences at the other training seeds (SEED_SWEEP)
     *((f"{a}_seed{s}", f"{b}_seed{s}", f"{what}, training seed {s}")
-      for a, b, what in SWEEP_DIFFERENCES for s in self_assessment.SWEEP_SEEDS),
+      for a, b, what in SWEEP_DIFFERENCES for s in SWEEP_SEEDS),
 )
-
-
-def prediction_path(run: Path, name: str, test_set: str) -> Path:
-    return self_assessment.prediction_path(run, self_assessment.Predictor(name, "dqi"), test_set)
 
 
 def predictions(run: Path, name: str, test_set: str) -> pd.Series | None:
     """A predictor's predictions on a test set by frame id; None when the run has none."""
-    path = prediction_path(run, name, test_set)
+    path = RunLayout(run).predictions(name, test_set)
     if not path.is_file():
         return None
     table = pd.read_csv(path, dtype={"frame_id": str})
     if not {"frame_id", "pred"} <= set(table.columns):
-        raise SystemExit(f"[paired] {path}: needs the columns frame_id and pred, has {list(table.columns)}")
+        raise DataError(f"needs the columns frame_id and pred, has {list(table.columns)}", path)
     return table.set_index("frame_id")["pred"]
 
 
 def truth(run: Path, test_set: str, target: str) -> pd.Series:
-    """A test set's `target` label by frame id (RUN/data/SET.labels.parquet)."""
+    """A test set's `target` label by frame id (`RunLayout.labels`)."""
     from dqi.quality.labels import read_labels, target_values
 
-    path = self_assessment.label_path(run, test_set)
+    path = RunLayout(run).labels(test_set)
     labels = read_labels(path, required=("frame_id", target))
     return pd.Series(target_values(labels, target, path), index=labels["frame_id"].astype(str))
 
@@ -101,13 +99,13 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
             first, second = predictions(run, a, test_set), predictions(run, b, test_set)
             if first is None or second is None:
                 missing = a if first is None else b
-                print(f"[paired] {a} - {b} on {test_set}: skipped, no {prediction_path(run, missing, test_set)}",
+                print(f"[paired] {a} - {b} on {test_set}: skipped, no {RunLayout(run).predictions(missing, test_set)}",
                       flush=True)
                 continue
             labels = truths[test_set]
             frames = first.index.intersection(second.index).intersection(labels.index).sort_values()
             if len(frames) < 3:
-                raise SystemExit(f"[paired] {a} and {b} share {len(frames)} frames of {test_set}; need >= 3")
+                raise DataError(f"paired: {a} and {b} share {len(frames)} frames of {test_set}; need >= 3")
             gaps = paired_difference(first.loc[frames].to_numpy(np.float64), second.loc[frames].to_numpy(np.float64),
                                      labels.loc[frames].to_numpy(np.float64), names=METRICS, resamples=resamples,
                                      seed=seed)
@@ -126,7 +124,7 @@ def compare(run: Path, pairs, *, target: str = "dqi", resamples: int = 1000, see
 def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd.DataFrame:
     """How much a row moves with the training seed alone: one row per swept predictor (and per difference of
     SWEEP_DIFFERENCES, seed by seed) and test set, with the mean, standard deviation (n - 1), minimum and
-    maximum of R2 and SRCC over the seeds the run has (the run's own seed and self_assessment.SWEEP_SEEDS),
+    maximum of R2 and SRCC over the seeds the run has (the run's own seed and SWEEP_SEEDS),
     and `ensemble_r2` / `ensemble_srcc`: the score of the seeds' mean prediction (for a difference, the
     difference of the two ensembles over the seeds both have). A paired interval of paired_fit.csv is over
     test frames for one training run; this spread is the part it leaves out. Writes OUT/seed_sweep.{csv,md}
@@ -136,7 +134,7 @@ def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd
     metrics = ("r2", "srcc")
 
     def names(base: str) -> list[str]:
-        return [base, *(f"{base}_seed{s}" for s in self_assessment.SWEEP_SEEDS)]
+        return [base, *(f"{base}_seed{s}" for s in SWEEP_SEEDS)]
 
     def summary(row: str, test_set: str, values: list[dict], ensemble: dict) -> dict:
         out = {"row": row, "test_set": test_set, "seeds": len(values)}
@@ -148,10 +146,10 @@ def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd
 
     rows = []
     for test_set in TEST_SETS:
-        if not self_assessment.label_path(run, test_set).is_file():
+        if not RunLayout(run).labels(test_set).is_file():
             continue
         labels = truth(run, test_set, target)
-        preds = {name: pred for base in self_assessment.SEED_SWEEP for name in names(base)
+        preds = {name: pred for base in SEED_SWEEP for name in names(base)
                  if (pred := predictions(run, name, test_set)) is not None}
 
         def score(members: list[str], preds=preds, labels=labels) -> dict:
@@ -163,7 +161,7 @@ def seed_sweep(run: Path, *, target: str = "dqi", out: Path | None = None) -> pd
             return evaluate(mean, labels.loc[frames].to_numpy(np.float64))
 
         alone = {name: score([name]) for name in preds}  # each run scored once, for its row and its differences
-        for base in self_assessment.SEED_SWEEP:
+        for base in SEED_SWEEP:
             present = [name for name in names(base) if name in preds]
             if len(present) >= 2:
                 rows.append(summary(base, test_set, [alone[name] for name in present], score(present)))
@@ -190,9 +188,10 @@ def _write_tables(folder: Path, stem: str, table: pd.DataFrame, text: str) -> No
     """FOLDER/STEM.csv (4 decimals) and FOLDER/STEM.md, each written whole or not at all."""
     from dqi._util.files import write_atomic, write_csv
 
-    folder.mkdir(parents=True, exist_ok=True)
-    write_csv(folder / f"{stem}.csv", table, float_format="%.4f")
-    write_atomic(folder / f"{stem}.md", text + "\n")
+    csv, md = RunLayout(folder).table(stem)
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(csv, table, float_format="%.4f")
+    write_atomic(md, text + "\n")
 
 
 def markdown(table: pd.DataFrame) -> str:
@@ -211,30 +210,3 @@ def parse_pair(text: str) -> tuple[str, str, str]:
         raise argparse.ArgumentTypeError(f"a pair is A:B (two predictor names), got {text!r}")
     return a.strip(), b.strip(), "--pair"
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, type=Path, help="a self-assessment output folder (its --out)")
-    parser.add_argument("--pair", action="append", type=parse_pair, help="A:B, repeated; PAIRS if none")
-    parser.add_argument("--target", default="dqi", help="the label column both follow")
-    parser.add_argument("--resamples", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, help="where paired_fit.* and seed_sweep.* go (default: --run)")
-    args = parser.parse_args(argv)
-    if not (args.run / "data").is_dir():
-        parser.error(f"--run {args.run}: no data/ folder; is it a self-assessment output folder?")
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out}: exists and is not a folder")
-    out = args.run if args.out is None else args.out
-    table = compare(args.run, args.pair or PAIRS, target=args.target, resamples=args.resamples, seed=args.seed,
-                    out=out)
-    if len(table):
-        print(markdown(table))
-    if not args.pair and len(seed_sweep(args.run, target=args.target, out=out)):
-        print(f"[paired] over training seeds: {out / 'seed_sweep.md'}")
-        print((out / "seed_sweep.md").read_text(), end="")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

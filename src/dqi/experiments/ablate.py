@@ -13,7 +13,10 @@ gets its difference from the table's reference row (Table 4: no superpixels, the
 Table 5: encoding off) on the same frames, `d_R2` and `d_SRCC` with a paired interval
 (`dqi.metrics.paired_difference`): the rows' own intervals overlap long before two rows differ by chance,
 because they share the test frames' difficulty, and the paired one cancels it.
-Runs are resumable: a finished run is skipped, a killed one continues from its last checkpoint.
+Runs are resumable: a finished run is skipped, a killed one continues from its last checkpoint. Each run's
+training and scoring are stages of `dqi.experiments.stages.Stages`: DIR/commands.txt gets the `dqi train` and
+`dqi eval` line of each one that runs (the TrainConfig values no flag gives in RUN/replay.yaml), and
+DIR/timings.csv their wall times.
 Outputs: DIR/ablation_superpixels.{md,csv} and DIR/ablation_position_encoding.{md,csv}, in the
 paper's layout ("Superpixel Size | R2 | PLCC | SRCC"), the interval after each value; each run's
 RUN/eval.json and RUN/predictions.csv.
@@ -31,6 +34,7 @@ import pandas as pd
 from dqi._util.arguments import add_restart
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError
+from dqi.experiments.stages import Stages, merged_timings, train_options
 from dqi.training.train import TrainConfig, add_training_arguments, clear_run, config_from_args, train
 
 __all__ = ["ablate", "add_arguments", "run"]
@@ -58,33 +62,32 @@ def _run_name(n_superpixels: int, position_encoding: bool) -> str:
     return f"sp{n_superpixels}_pos{'on' if position_encoding else 'off'}"
 
 
-def _train_row(base: TrainConfig, out: Path, n_superpixels: int, position_encoding: bool,
+def _train_row(base: TrainConfig, stages: Stages, n_superpixels: int, position_encoding: bool,
                cleared: set[str] | None, resamples: int, tables: dict[str, pd.DataFrame]) -> dict:
     """One table row; `cleared`: with --restart, the runs already started over (a run shared by both tables
     is trained once); `tables` gets the run's test predictions by run name (for the paired differences)."""
+    from dqi.experiments import steps
     from dqi.metrics import intervals
-    from dqi.training.evaluate import write_eval
 
-    run_dir = out / _run_name(n_superpixels, position_encoding)
+    run_dir = stages.out / _run_name(n_superpixels, position_encoding)
     summary_path, eval_path, predictions = run_dir / "summary.json", run_dir / "eval.json", run_dir / "predictions.csv"
     if cleared is not None and run_dir.name not in cleared:
         clear_run(run_dir)
         eval_path.unlink(missing_ok=True)
         predictions.unlink(missing_ok=True)
         cleared.add(run_dir.name)
-    if summary_path.is_file():
-        print(f"{run_dir}: finished, skipped")
-    else:
+    if not summary_path.is_file():
         eval_path.unlink(missing_ok=True)  # a retrained run is scored again
-        # n_superpixels = 0 has no superpixel branch, so no encoding to switch off.
-        config = dataclasses.replace(base, out=str(run_dir), resume=True, n_superpixels=n_superpixels,
-                                     position_encoding=position_encoding if n_superpixels else None)
-        train(config)
-    if eval_path.is_file() and predictions.is_file():
-        scored = json.loads(eval_path.read_text(encoding="utf-8"))
-    else:
-        scored, _ = write_eval(run_dir, base.labels, eval_path, batch_size=base.batch_size, workers=base.workers,
-                               device=base.device, predictions=predictions)
+    # n_superpixels = 0 has no superpixel branch, so no encoding to switch off.
+    config = dataclasses.replace(base, out=str(run_dir), resume=True, n_superpixels=n_superpixels,
+                                 position_encoding=position_encoding if n_superpixels else None)
+    stages.run(f"train {run_dir.name}", summary_path.is_file, lambda _: train(config), command="train",
+               options=train_options(config, run_dir / "replay.yaml"))
+    stages.run(f"eval {run_dir.name}", lambda: eval_path.is_file() and predictions.is_file(), steps.evaluate,
+               command="eval", options={"run": run_dir, "labels": base.labels, "out": eval_path,
+                                        "predictions": predictions, "batch_size": base.batch_size,
+                                        "loader_workers": base.workers, "device": base.device})
+    scored = json.loads(eval_path.read_text(encoding="utf-8"))
     table = tables[run_dir.name] = pd.read_csv(predictions, dtype={"frame_id": str}).set_index("frame_id")
     bounds = intervals(table["pred"], table[base.target], names=("r2", "plcc", "srcc"), resamples=resamples,
                        seed=base.seed)
@@ -160,15 +163,17 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
     Returns:
         {"superpixels": csv path, "position_encoding": csv path} of the tables written.
     """
+    import time
+
     from dqi.models import create_model
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    stages, start = Stages(out, "ablate", "dqi ablate"), time.perf_counter()
     written = {}
     cleared = set() if restart else None
     tables: dict[str, pd.DataFrame] = {}
     if superpixels:
-        rows = [{"Superpixel Size": k, **_train_row(base, out, k, True, cleared, resamples, tables)}
+        rows = [{"Superpixel Size": k, **_train_row(base, stages, k, True, cleared, resamples, tables)}
                 for k in superpixels]
         reference = superpixels.index(0) if 0 in superpixels else 0
         rows = _with_differences(rows, "Superpixel Size", reference, out, base.target, resamples, base.seed, tables)
@@ -181,11 +186,13 @@ def ablate(base: TrainConfig, out: str | Path, superpixels: list[int] | None = (
         if k == 0:
             raise ConfigError("the position-encoding ablation needs superpixels; pass --n-superpixels N > 0")
         rows = [{"Position Encoding": "With Pos-Encoding" if on else "No Pos-Encoding",
-                 **_train_row(base, out, k, on, cleared, resamples, tables)}
+                 **_train_row(base, stages, k, on, cleared, resamples, tables)}
                 for on in sorted(position_encoding)]  # off first, as in the paper
         rows = _with_differences(rows, "Position Encoding", 0, out, base.target, resamples, base.seed, tables)
         _write_table(rows, "Position Encoding", out / "ablation_position_encoding")
         written["position_encoding"] = out / "ablation_position_encoding.csv"
+    write_csv(out / "timings.csv", merged_timings(out / "timings.csv", stages.ran, time.perf_counter() - start),
+              float_format="%.1f")
     return written
 
 

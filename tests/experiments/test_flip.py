@@ -1,25 +1,17 @@
-"""benchmarks/flip_consistency.py: the mirror's boxes, their agreement with the frame's, and the study on a tiny
+"""dqi.experiments.flip: the mirror's boxes, their agreement with the frame's, and the study on a tiny
 self-assessment folder (real frames and labels, the shipped default detector on the mirrored frames)."""
 
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
 
 from dqi.errors import ConfigError, DataError
+from dqi.experiments import flip
 from dqi.types import Boxes
-from tests.helpers import load_benchmark
-from tests.test_flag_ceiling import _folder
-
-
-@pytest.fixture(scope="module")
-def flip():
-    module = load_benchmark("flip_consistency")
-    yield module
-    sys.modules.pop("flip_consistency", None)
+from tests.experiments.test_ceiling import _folder
 
 
 def _boxes(*rows):
@@ -27,7 +19,7 @@ def _boxes(*rows):
     return Boxes(xyxy, np.array([r[4] for r in rows], np.float32), tuple("car" for _ in rows))
 
 
-def test_a_mirrored_box_comes_back_where_it_was(flip):
+def test_a_mirrored_box_comes_back_where_it_was():
     boxes = _boxes((10, 5, 30, 25, 0.9), (0, 0, 100, 50, 0.5))
     once = flip.mirrored(boxes, 100)
     np.testing.assert_allclose(once.xyxy, [[70, 5, 90, 25], [0, 0, 100, 50]])
@@ -35,7 +27,7 @@ def test_a_mirrored_box_comes_back_where_it_was(flip):
     assert once.labels == boxes.labels and np.array_equal(once.scores, boxes.scores)
 
 
-def test_agreement_of_two_looks(flip):
+def test_agreement_of_two_looks():
     a = _boxes((10, 10, 50, 50, 0.9), (60, 10, 100, 50, 0.6))
     same = flip.agreement(a, a)
     assert same == {"flip_agreement": 1.0, "flip_iou": 1.0, "flip_score_gap": 0.0, "flip_unmatched": 0.0,
@@ -57,7 +49,7 @@ def test_agreement_of_two_looks(flip):
     assert (lonely["flip_agreement"], lonely["flip_unmatched"], lonely["flip_count_gap"]) == (0.0, 1.0, 2.0)
 
 
-def test_the_study_journals_the_mirror_and_scores_every_test_set(flip, tmp_path):
+def test_the_study_journals_the_mirror_and_scores_every_test_set(tmp_path):
     from dqi.detectors import create_detector
 
     run = _folder(tmp_path / "run")
@@ -86,7 +78,7 @@ def test_the_study_journals_the_mirror_and_scores_every_test_set(flip, tmp_path)
         flip.flip_features(run, "clean", other)
 
 
-def test_a_second_detector_is_the_second_look(flip, tmp_path):
+def test_a_second_detector_is_the_second_look(tmp_path):
     from dqi.detectors import create_detector
     from dqi.detectors.default_model import DEFAULT_WEIGHTS
 

@@ -1,27 +1,20 @@
-"""benchmarks/flag_ceiling.py on a tiny self-assessment folder the test builds: real frames, labels and detections."""
+"""dqi.experiments.ceiling on a tiny self-assessment folder the test builds: real frames, labels and detections."""
 
 from __future__ import annotations
 
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from dqi.cli import main
 from dqi.datasets import open_dataset, read_detections
 from dqi.datasets.detections import write_coco_results
+from dqi.experiments import ceiling
 from dqi.quality.labeling import label_dataset
 from dqi.synth import generate
 from dqi.types import Boxes
-from tests.helpers import load_benchmark
-
-
-@pytest.fixture(scope="module")
-def ceiling():
-    module = load_benchmark("flag_ceiling")
-    yield module
-    sys.modules.pop("flag_ceiling", None)
 
 
 def _folder(root: Path, raw: bool = False) -> Path:
@@ -59,7 +52,7 @@ def _folder(root: Path, raw: bool = False) -> Path:
     return root
 
 
-def test_ceiling_fits_on_train_frames_and_scores_every_test_set(ceiling, tmp_path, capsys):
+def test_ceiling_fits_on_train_frames_and_scores_every_test_set(tmp_path):
     run = _folder(tmp_path / "run")
     result = ceiling.study(run, resamples=50, seed=0)
     assert len(result) == 4 * 2 * 3  # feature sets x classifiers x test sets
@@ -81,12 +74,12 @@ def test_ceiling_fits_on_train_frames_and_scores_every_test_set(ceiling, tmp_pat
     assert again["auroc"].to_numpy() == pytest.approx(result["auroc"].to_numpy())
 
 
-def test_a_folder_without_the_benchmarks_data_is_refused(ceiling, tmp_path):
-    with pytest.raises(SystemExit, match="train.labels.parquet is missing: run benchmarks/self_assessment.py"):
-        ceiling.main(["--run", str(tmp_path)])
+def test_a_folder_without_the_benchmarks_data_is_refused(tmp_path, capsys):
+    assert main(["assess", "--out", str(tmp_path), "--ceiling"]) == 2
+    assert f"train.labels.parquet is missing: run `dqi assess --out {tmp_path}` first" in capsys.readouterr().err
 
 
-def test_the_raw_output_adds_its_feature_sets(ceiling, tmp_path):
+def test_the_raw_output_adds_its_feature_sets(tmp_path):
     run = _folder(tmp_path / "run", raw=True)
     train = ceiling.features(run, "train")
     dataset = open_dataset(f"kitti:{run / 'world' / 'train'}")
