@@ -11,7 +11,7 @@ slow for a unit test. Darkness (Automold's darken) rather than fog: on these sce
 steadily with darkness, while Automold's fog discs add saliency of their own and move it both ways.
 
 Also here: the monitor's bad-input paths end to end (truncated video, unopenable video, a model
-whose metadata does not match) and the README's Python API example, run for real.
+whose metadata does not match). The README's monitor example runs in tests/test_docs.py.
 """
 
 from __future__ import annotations
@@ -268,26 +268,6 @@ def test_realtime_on_the_drive_counts_what_it_drops(world, tmp_path):
     assert frames == sorted(frames) and summary["source_fps"] == 60.0
     assert summary["wall_s"] >= 89 / 60 * 0.95  # played at the source's rate, not faster
     assert result.stderr.count("\rframe ") >= 2 and "frames/s  dropped" in result.stderr  # the live status line
-
-
-def _readme_block(title: str) -> str:
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
-    start = text.index(title)
-    match = re.search(r"```python\n(.*?)```", text[start:], re.S)
-    return match.group(1)
-
-
-def test_readme_api_example_runs(world, tmp_path, monkeypatch):
-    import shutil
-
-    shutil.copy(world["onnx"], tmp_path / "model.onnx")
-    shutil.copy(world["video"], tmp_path / "drive.avi")
-    monkeypatch.chdir(tmp_path)
-    namespace: dict = {}
-    exec(compile(_readme_block("### Online monitor (`dqi.monitor`"), "README.md", "exec"), namespace)  # noqa: S102
-    monitor = namespace["monitor"]
-    assert monitor.config.threshold is not None and len(monitor.events) >= 1
-    assert monitor.latency.summary()["network"]["frames"] == 90
 
 
 def test_folder_of_frames_with_its_own_frame_rate(world, tmp_path):

@@ -242,22 +242,6 @@ def test_bad_flags_and_inputs_exit_2(kitti, tmp_path, capsys):
     assert "000001" not in pd.read_parquet(out)["frame_id"].tolist() and len(pd.read_parquet(out)) == 5
 
 
-def test_readme_api_example_runs(tmp_path):
-    from dqi.synth import generate
-
-    text = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
-    heading = "### DQI of a frame and a labelled dataset"
-    block = text[text.index(heading):]
-    block = block[block.index("```python\n") + len("```python\n"):]
-    block = block[:block.index("```\n")]
-    generate(tmp_path / "data" / "synth", 3, seed=0, size=(320, 96), progress=False)
-    (tmp_path / "example.py").write_text(block, encoding="utf-8")
-    run = subprocess.run([sys.executable, "example.py"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
-    assert "3 frames labelled, 0 failed" in run.stdout and run.stdout.startswith("DQI ")
-    assert len(pd.read_parquet(tmp_path / "data" / "labels.parquet")) == 3
-
-
 def test_a_forged_image_header_fails_its_frame_not_the_dataset(kitti, tmp_path):
     """A PNG claiming 40000 x 40000 pixels (PIL's DecompressionBombError) is one failed frame."""
     root, results, _ = kitti
