@@ -8,10 +8,10 @@ backbone here is built with `BackboneWithFPN` directly: trainable `BatchNorm2d`,
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from dqi._util.config import check_keys
+from dqi._util.config import config_from_dict, config_to_dict
 from dqi.errors import ConfigError, DataError
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "default_detector.pt"
@@ -50,18 +50,10 @@ class DefaultDetectorConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> DefaultDetectorConfig:
-        check_keys(cls, values, "default-detector config")
-        values = dict(values)
-        for key in ("classes", "anchor_sizes"):
-            if key in values:
-                values[key] = tuple(values[key])
-        return cls(**values)
+        return config_from_dict(cls, values, where="default-detector config")
 
     def to_dict(self) -> dict:
-        values = asdict(self)
-        values["classes"] = list(self.classes)
-        values["anchor_sizes"] = list(self.anchor_sizes)
-        return values
+        return config_to_dict(self)
 
 
 def build_model(config: DefaultDetectorConfig):

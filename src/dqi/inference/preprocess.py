@@ -25,14 +25,13 @@ whose longer side exceeds `superpixel_max_side` are shrunk first, aspect kept).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from dqi._util.config import check_keys
+from dqi._util.config import config_from_dict, config_to_dict
 from dqi._util.images import check_image
 from dqi.errors import ConfigError, DataError
 from dqi.inference import superpixels
@@ -141,16 +140,12 @@ class PreprocessConfig:
 
     def to_dict(self) -> dict:
         """Plain dict (lists for tuples) for YAML, JSON and checkpoints."""
-        out = dataclasses.asdict(self)
-        out["mean"], out["std"] = list(self.mean), list(self.std)
-        out["native_frame"] = list(self.native_frame)
-        return out
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> PreprocessConfig:
         """Inverse of `to_dict`; unknown keys raise ConfigError naming the close matches."""
-        check_keys(cls, data, "preprocess config")
-        return cls(**data)
+        return config_from_dict(cls, data, where="preprocess config")
 
 
 @functools.lru_cache(maxsize=16)

@@ -28,10 +28,11 @@ import torchvision
 from einops import rearrange
 from torch import Tensor, nn
 
+from dqi._util.config import config_from_dict, config_to_dict
 from dqi.errors import ConfigError
 from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.layers import Transformer
-from dqi.models.spanet import check_target_scale, config_from_dict, config_to_dict, to_dqi
+from dqi.models.spanet import check_target_scale, to_dqi
 
 __all__ = ["HyperIQAConfig", "HyperIQA", "DBCNNConfig", "DBCNN", "TReSConfig", "TReS", "load_backbone_weights"]
 
@@ -123,11 +124,6 @@ class HyperIQAConfig(_ConfigMixin):
         if self.target_widths[0] % 4:
             raise ConfigError(f"target_widths[0] must be a multiple of 4, got {self.target_widths[0]}")
 
-    def to_dict(self) -> dict:
-        out = config_to_dict(self)
-        out["target_widths"] = list(self.target_widths)
-        return out
-
 
 class HyperIQA(nn.Module):
     """ResNet-50 + hyper network: pixels (B, 3, S, S) -> (B,).
@@ -193,11 +189,6 @@ class DBCNNConfig(_ConfigMixin):
     def __post_init__(self) -> None:
         object.__setattr__(self, "scnn_widths", tuple(int(v) for v in self.scnn_widths))
         self._check_pixels_only()
-
-    def to_dict(self) -> dict:
-        out = config_to_dict(self)
-        out["scnn_widths"] = list(self.scnn_widths)
-        return out
 
 
 def _vgg16_features() -> nn.Sequential:

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from dqi._util.config import check_keys
+from dqi._util.config import config_from_dict, config_to_dict
 from dqi.errors import ConfigError
 from dqi.inference.features import check_names
 from dqi.inference.preprocess import PreprocessConfig
@@ -114,16 +114,13 @@ class HybridConfig:
         return self.network.preprocess
 
     def to_dict(self) -> dict:
-        values = {item.name: getattr(self, item.name) for item in dataclasses.fields(self)}
-        values.update(network=self.network.to_dict(), **{key: list(getattr(self, key)) for key in _TUPLES})
-        return values
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> HybridConfig:
-        check_keys(cls, data, cls.__name__)
-        data = dict(data)
-        data["network"] = SPANetConfig.from_dict(data.get("network", {}))
-        return cls(**data)
+        if isinstance(data, Mapping) and "network" not in data:
+            data = {**data, "network": {}}  # as ever: the network of SPANetConfig.from_dict({})
+        return config_from_dict(cls, data)
 
 
 # the fields `dqi.models.create_model("hybrid", ...)` takes for the hybrid itself; the rest go to the network

@@ -26,7 +26,6 @@ its training targets; 0 and 1, the identity, for configs that lack them).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -35,34 +34,16 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
-from dqi._util.config import check_keys
+from dqi._util.config import config_from_dict, config_to_dict
 from dqi.errors import ConfigError
 from dqi.inference.preprocess import PreprocessConfig
 from dqi.models.layers import FourierEncoding, Transformer
 
-__all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "config_to_dict", "config_from_dict",
-           "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS", "SP_EMBEDDINGS"]
+__all__ = ["SPANetConfig", "SPANet", "PRESETS", "Transformer", "check_target_scale", "to_dqi", "PATCH_EMBEDDINGS",
+           "SP_EMBEDDINGS"]
 
 PATCH_EMBEDDINGS = ("linear", "layernorm", "conv")
 SP_EMBEDDINGS = ("paper", "official")
-
-
-def config_to_dict(config) -> dict:
-    """Plain dict of a model config dataclass; its PreprocessConfig becomes a nested dict."""
-    out = {}
-    for item in dataclasses.fields(config):
-        value = getattr(config, item.name)
-        out[item.name] = value.to_dict() if isinstance(value, PreprocessConfig) else value
-    return out
-
-
-def config_from_dict(cls, data: dict):
-    """Rebuild a model config dataclass from `config_to_dict` output; unknown keys raise ConfigError."""
-    check_keys(cls, data, cls.__name__)
-    data = dict(data)
-    if "preprocess" in data:
-        data["preprocess"] = PreprocessConfig.from_dict(data["preprocess"])
-    return cls(**data)
 
 
 def check_target_scale(config) -> None:

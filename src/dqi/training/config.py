@@ -7,17 +7,14 @@ string "false" is not a boolean, "0" not an integer, "fast" not a number (an int
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
 from dqi._util.arguments import non_negative_int, option, positive_int
-from dqi._util.config import check_keys
+from dqi._util.config import check_field_types, check_keys, config_from_dict, config_to_dict
 from dqi.errors import ConfigError, yaml_problem
 from dqi.registry import get_predictor, trainable_predictors
 from dqi.training.recipe import BEST_BY, OPTIMIZERS, RECIPES, get_recipe
@@ -190,7 +187,7 @@ class TrainConfig:
                          if key in ("epochs", "batch_size", "lr", "lr_min", "val_fraction", "test_fraction"))
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return config_to_dict(self)
 
     def changes_from(self, saved: dict) -> dict[str, tuple]:
         """The settings whose change would change a finished or resumed run's result: key -> (saved, now).
@@ -214,9 +211,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict, source: str = "train config") -> TrainConfig:
-        """From a mapping of field values; `source` (a file name) is named in errors."""
-        check_keys(cls, values, source)
-        return cls(**check_field_types(cls, values, source))
+        """From a mapping of field values, their types checked; `source` (a file name) is named in errors."""
+        return config_from_dict(cls, values, where=source, check_types=True)
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> TrainConfig:
@@ -246,76 +242,3 @@ def read_config_file(path: str | os.PathLike) -> dict:
         raise ConfigError(f"{path}: expected a mapping of train config keys")
     check_keys(TrainConfig, values, str(path))
     return check_field_types(TrainConfig, values, str(path))
-
-
-# -- value types -----------------------------------------------------------------------------------
-_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a mapping"}
-
-
-def _accepted(annotation) -> tuple[set[type], bool]:
-    """(types, None allowed) of a field annotation such as `int`, `str | None`, `dict`."""
-    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
-        members = typing.get_args(annotation)
-    else:
-        members = (annotation,)
-    plain = {typing.get_origin(member) or member for member in members}
-    return plain - {type(None)}, type(None) in plain
-
-
-def _fits(value, wanted: type) -> bool:
-    if wanted is bool:
-        return isinstance(value, bool)
-    if wanted is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if wanted is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    return isinstance(value, wanted)
-
-
-def _described(value, wanted: set[type]) -> str:
-    """What a wrong value is, with the likely fix for a number or boolean that YAML read as text."""
-    if not isinstance(value, str):
-        return f"{value!r} ({type(value).__name__})"
-    text = f"the string {value!r}"
-    if bool in wanted and value.lower() in ("true", "false", "yes", "no", "on", "off"):
-        return text + " (write it without quotes)"
-    if not wanted & {int, float}:
-        return text
-    try:
-        number = float(value)
-        bare = yaml.safe_load(value)
-    except (ValueError, yaml.YAMLError):
-        return text
-    if isinstance(bare, (int, float)) and not isinstance(bare, bool):
-        return text + " (write it without quotes)"
-    if math.isfinite(number):  # PyYAML reads 2e-5 (no dot, no sign) as text, 2.0e-05 as a number
-        return text + f" (YAML reads {value} as text; write {yaml.safe_dump(number).splitlines()[0]})"
-    return text
-
-
-def check_field_types(cls, values: dict, source: str) -> dict:
-    """`values` checked against the field annotations of dataclass `cls`; integers for float fields become floats.
-
-    Args:
-        cls: a dataclass whose annotations are bool, int, float, str, dict or their `| None` forms.
-        values: field name -> value (unknown names are left to `check_keys`).
-        source: named in the error, e.g. the config file.
-
-    Raises:
-        ConfigError: "SOURCE: KEY must be TYPE, got VALUE".
-    """
-    hints = typing.get_type_hints(cls)
-    checked = dict(values)
-    for key, value in values.items():
-        if key not in hints:
-            continue
-        wanted, optional = _accepted(hints[key])
-        if value is None and optional:
-            continue
-        if not any(_fits(value, kind) for kind in wanted):
-            words = " or ".join(_WORDS.get(kind, kind.__name__) for kind in sorted(wanted, key=str))
-            raise ConfigError(f"{source}: {key} must be {words}{' (or null)' if optional else ''}, "
-                              f"got {_described(value, wanted)}")
-        if float in wanted and int not in wanted:
-            checked[key] = float(value)
-    return checked
