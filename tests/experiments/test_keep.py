@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pandas as pd
@@ -91,6 +92,9 @@ def test_keep_into_a_kept_run_of_the_same_world_adds_the_predictors_and_scores_t
     assert pd.read_csv(dest / "timings.csv").values.tolist() == [
         ["detect train", 400.0], ["train good", 9.0], ["train late", 30.0], ["total this session", 409.0]]
     assert not (dest / "roc").exists()  # a kept folder holds no figure
+    provenance = json.loads((dest / "manifest.json").read_text())  # one entry per keep: what, when, by which code
+    assert [entry["predictors"] for entry in provenance["keeps"]] == [["good", "mixed"], ["late"]]
+    assert all(entry["code_commit"] and entry["date"] for entry in provenance["keeps"])
     # another world is refused, and nothing of the kept one changes
     before = (dest / "results.csv").read_bytes()
     (later / "self_assessment.json").write_text('{"seed": 1}\n')

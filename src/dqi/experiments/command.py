@@ -3,9 +3,9 @@
     nice -n 15 dqi assess --out runs/selfassess                    # the benchmark; a rerun resumes it
     nice -n 5 dqi assess --out /tmp/sa-quick --quick               # a tiny world: a smoke test, figures mean nothing
     dqi assess --out runs/selfassess --keep benchmarks/results/NAME          # what a repository keeps of a run
-    dqi assess --rescore benchmarks/results/self_assessment_kept             # a kept folder's tables, made again
+    dqi assess --rescore benchmarks/results/self_assessment             # a kept folder's tables, made again
     dqi assess --out runs/selfassess --ceiling          # or --failure-kinds, --flip [--second SPEC], --paired
-    dqi assess --out benchmarks/results/self_assessment_kept --table2        # the paper's Table 2 rows, printed
+    dqi assess --out benchmarks/results/self_assessment --table2        # the paper's Table 2 rows, printed
 
 Without a mode flag the command runs (or resumes) the benchmark into --out (`dqi.experiments.assess`). A
 mode flag is one action over an existing folder instead, and the modes exclude each other: --out names the

@@ -57,9 +57,52 @@ def keep(run: Path, dest: Path, settings: Settings | None = None) -> list[Path]:
         written.append(target)
     if merging:
         written += _merge(mine, theirs, (settings or Settings()).resamples)
+    added = [folder.name for folder in mine.runs() if any(mine.predictions(folder.name, s).is_file()
+                                                          for s in TEST_SETS)]
+    written.append(record_provenance(theirs, mine, added))
     print(f"[assess] kept {len(written)} files of {run} in {dest}"
           + (" (merged into the kept run there)" if merging else ""), flush=True)
     return written
+
+
+def code_commit() -> str:
+    """The git commit of the code that runs (with "+changes" when the checkout has uncommitted edits), or the
+    package version outside a git checkout."""
+    import subprocess
+
+    from dqi.version import __version__
+
+    source = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=source, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "."], cwd=source,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return f"dqi {__version__}"
+    if head.returncode != 0:
+        return f"dqi {__version__}"
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+
+
+def record_provenance(dest: RunLayout, run: RunLayout, predictors: list[str]) -> Path:
+    """Append this keep to DEST/manifest.json: when, the code commit, the detector's sha256, the predictors
+    copied and the `dqi` lines of the run's commands.txt that made them (what replays them)."""
+    import datetime
+
+    from dqi._util.files import write_atomic
+
+    world = json.loads(run.manifest.read_text(encoding="utf-8"))
+    found = (json.loads(dest.provenance.read_text(encoding="utf-8")) if dest.provenance.is_file()
+             else {"benchmark": "dqi assess", "world": world, "detector_sha256": world.get("detector_sha256", ""),
+                   "keeps": []})
+    lines = run.commands.read_text(encoding="utf-8").splitlines() if run.commands.is_file() else []
+    runs = [f"{run.run(name)}" for name in predictors]
+    found["keeps"].append({
+        "date": datetime.date.today().isoformat(), "code_commit": code_commit(), "run": str(run.root),
+        "predictors": predictors,
+        "commands": [line for line in lines if not line.startswith("dqi train") or any(r in line for r in runs)]})
+    write_atomic(dest.provenance, json.dumps(found, indent=2) + "\n")
+    return dest.provenance
 
 
 def _check_same_world(run: RunLayout, dest: RunLayout) -> None:

@@ -10,6 +10,7 @@ ROOT/data/SET.labels.parquet         `dqi label` of SET
 ROOT/runs/NAME/                      a predictor's `dqi train` run folder; pred_SET.csv, eval_SET.json (the marker),
                                      replay.yaml (its TrainConfig values no `dqi train` flag gives: commands.txt)
 ROOT/results.csv, results.md, target_fit.csv, timings.csv, commands.txt
+ROOT/manifest.json                   a kept folder's provenance: code commit, detector sha256, commands
 ROOT/roc/SET/                        the ROC comparison of a test set (`dqi operating-points`)
 ROOT/ceiling/, failure_kinds/, flip/, second/   the studies: results.csv, results.md (and their caches)
 ROOT/paired_fit.csv, .md, seed_sweep.csv, .md   the paired differences and the seed sweep
@@ -115,6 +116,11 @@ class RunLayout:
     @property
     def commands(self) -> Path:
         return self.root / "commands.txt"
+
+    @property
+    def provenance(self) -> Path:
+        """A kept folder's manifest.json: per `--keep`, the code commit, the predictors and their commands."""
+        return self.root / "manifest.json"
 
     def roc(self, test_set: str) -> Path:
         return self.root / "roc" / test_set
