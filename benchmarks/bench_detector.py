@@ -38,7 +38,12 @@ def main() -> None:
     import torch
 
     from dqi.detectors import create_detector
-    from dqi.detectors.default_model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_model, save_checkpoint
+    from dqi.detectors.default.model import (
+        DEFAULT_WEIGHTS,
+        DefaultDetectorConfig,
+        build_detector_model,
+        save_detector_checkpoint,
+    )
 
     torch.set_num_threads(args.threads)
     if DEFAULT_WEIGHTS.is_file():
@@ -47,7 +52,7 @@ def main() -> None:
         import tempfile
 
         path = os.path.join(tempfile.mkdtemp(), "random.pt")
-        save_checkpoint(path, build_model(DefaultDetectorConfig()), DefaultDetectorConfig())
+        save_detector_checkpoint(path, build_detector_model(DefaultDetectorConfig()), DefaultDetectorConfig())
         detector, source = create_detector(f"default:{path}"), "random weights (none committed yet)"
     width, height = detector.config.width, detector.config.height
     rng = np.random.default_rng(0)

@@ -1,6 +1,6 @@
 """AP@0.5 and speed of detector specs on fresh `dqi synth` scenes (docs/detectors.md's table).
 
-Rule: `dqi.detectors.evaluation` (Pascal VOC all-point AP at IoU 0.5, detections from score 0.05,
+Rule: `dqi.detectors.default.evaluation` (Pascal VOC all-point AP at IoU 0.5, detections from score 0.05,
 DontCare regions ignored); "h>=25px" also ignores ground truth and detections under 25 px tall (KITTI's
 height cut). Class-agnostic AP is the fair number for COCO detectors: COCO has no van or cyclist.
 Usage: python benchmarks/detector_ap.py --detector default --detector yolov4-tiny [--input-size 1248x384]
@@ -33,8 +33,8 @@ def main() -> None:
     import torch
 
     from dqi.detectors import create_detector
-    from dqi.detectors.evaluation import voc_map as mean_average_precision
-    from dqi.detectors.scenes import generate_scenes, load_scenes
+    from dqi.detectors.default.evaluation import voc_map as mean_average_precision
+    from dqi.detectors.default.scenes import generate_scenes, load_scenes
 
     torch.set_num_threads(args.threads)
     width, height = (int(v) for v in args.size.lower().split("x"))

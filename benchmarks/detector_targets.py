@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 TARGETS = {"ap25": 0.85, "ap_all": 0.70, "map": 0.60, "precision": 0.6, "recall": 0.6, "mb": 30.0, "fps": 10.0}
-CONDITIONS = (("fog", 0.6), ("dark", 0.8), ("speed", 1.0))  # dqi.detectors.evaluation.conditions() names
+CONDITIONS = (("fog", 0.6), ("dark", 0.8), ("speed", 1.0))  # dqi.detectors.default.evaluation.conditions() names
 
 
 def _detect(detector, images: list[np.ndarray], batch: int) -> list:
@@ -47,7 +47,7 @@ def score_size(detector, images, truths, *, seed: int, batch: int) -> dict:
     import cv2
 
     from dqi.detectors.coco_eval import coco_ap50
-    from dqi.detectors.evaluation import conditions
+    from dqi.detectors.default.evaluation import conditions
     from dqi.detectors.metrics import detection_stats
     from dqi.detectors.presets import get_preset
 
@@ -144,8 +144,8 @@ def main() -> None:
 
     import torch
 
-    from dqi.detectors.default_model import DEFAULT_WEIGHTS
-    from dqi.detectors.scenes import generate_scenes, load_scenes
+    from dqi.detectors.default.model import DEFAULT_WEIGHTS
+    from dqi.detectors.default.scenes import generate_scenes, load_scenes
     from dqi.detectors.torchvision_backend import DefaultDetector
 
     if args.detector != "default" and not args.detector.startswith("default:"):

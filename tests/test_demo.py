@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from dqi.cli import build_parser, main
-from dqi.detectors.default_model import DEFAULT_WEIGHTS
+from dqi.detectors.default.model import DEFAULT_WEIGHTS
 
 TINY = ["--scenes", "12", "--size", "160x64", "--epochs", "1", "--batch-size", "4", "--image-size", "64",
         "--artifact-frames", "2", "--artifacts", "fog,darken", "--levels", "0,1", "--workers", "1",
@@ -29,11 +29,11 @@ def detector_spec(tmp_path) -> str:
     (written here), so the pipeline runs end to end either way."""
     if DEFAULT_WEIGHTS.is_file():
         return "default"
-    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+    from dqi.detectors.default.model import DefaultDetectorConfig, build_detector_model, save_detector_checkpoint
 
     config = DefaultDetectorConfig()
     path = tmp_path / "untrained_detector.pt"
-    save_checkpoint(path, build_model(config), config)
+    save_detector_checkpoint(path, build_detector_model(config), config)
     return f"default:{path}"
 
 

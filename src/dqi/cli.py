@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "label": ("dqi.quality.labeling", "compute per-frame DQI labels from a dataset and detections"),
     "detect": ("dqi.detectors.command", "run a detector over a dataset and write its detections"),
     "synth": ("dqi.synth.command", "generate a synthetic KITTI-layout driving dataset"),
-    "train-detector": ("dqi.detectors.training", "train the default detector on synthetic scenes"),
+    "train-detector": ("dqi.detectors.default.training", "train the default detector on synthetic scenes"),
     "train": ("dqi.training.train", "train SPA-NET or an IQA baseline on DQI labels"),
     "eval": ("dqi.training.evaluate", "evaluate a trained run on DQI labels"),
     "ablate": ("dqi.experiments.ablate", "run the paper's ablations (superpixels, position encoding)"),

@@ -11,7 +11,12 @@ import pytest
 from dqi.cli import main
 from dqi.detectors import create_detector
 from dqi.detectors.command import journal_path
-from dqi.detectors.default_model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_model, save_checkpoint
+from dqi.detectors.default.model import (
+    DEFAULT_WEIGHTS,
+    DefaultDetectorConfig,
+    build_detector_model,
+    save_detector_checkpoint,
+)
 from dqi.errors import ConfigError
 from tests.helpers import png_claiming
 
@@ -27,10 +32,10 @@ def tiny(tmp_path_factory):
     torch.manual_seed(0)
     config = DefaultDetectorConfig(classes=("car", "pedestrian"), width=192, height=64, head_convs=1)
     weights = root / "tiny.pt"
-    model = build_model(config)
+    model = build_detector_model(config)
     with torch.no_grad():  # an untrained FCOS regresses ReLU(<0) = 0: boxes of no area, which detectors drop
         model.head.regression_head.bbox_reg.bias.fill_(0.5)
-    save_checkpoint(weights, model, config)
+    save_detector_checkpoint(weights, model, config)
     return root, weights
 
 
@@ -207,14 +212,14 @@ def test_file_backend_reads_back_what_detect_wrote(tiny, tmp_path):
 def test_default_checkpoint_round_trip_and_mismatch(tmp_path):
     import torch
 
-    from dqi.detectors.default_model import load_checkpoint
+    from dqi.detectors.default.model import load_detector_checkpoint
     from dqi.errors import DataError
 
     config = DefaultDetectorConfig(classes=("car",), width=96, height=64, head_convs=1)
-    model = build_model(config)
+    model = build_detector_model(config)
     path = tmp_path / "m.pt"
-    save_checkpoint(path, model, config)
-    loaded, loaded_config = load_checkpoint(path)
+    save_detector_checkpoint(path, model, config)
+    loaded, loaded_config = load_detector_checkpoint(path)
     assert loaded_config == config
     for (name, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
         assert torch.allclose(a.float(), b.float(), atol=1e-2 * float(a.float().abs().max()) + 1e-3), name  # fp16 file
@@ -222,7 +227,7 @@ def test_default_checkpoint_round_trip_and_mismatch(tmp_path):
     checkpoint["config"]["head_convs"] = 2
     torch.save(checkpoint, path)
     with pytest.raises(DataError, match="m.pt: weights do not match the default-detector config"):
-        load_checkpoint(path)
+        load_detector_checkpoint(path)
     torch.save({"something": torch.zeros(1)}, path)
     with pytest.raises(DataError, match="not a dqi default-detector checkpoint"):
         create_detector(f"default:{path}")
@@ -261,7 +266,7 @@ def test_train_detector_resume_takes_the_same_steps(tmp_path):
     """Stopped after one step and resumed, a run ends with the weights of a run never stopped."""
     import torch
 
-    from dqi.detectors.training import TrainDetectorConfig, train
+    from dqi.detectors.default.training import TrainDetectorConfig, train
 
     config = TrainDetectorConfig(scenes=3, width=96, height=64, seed=5, batch=2, steps=2, minutes=0.0)
     straight = train(tmp_path / "straight", config, threads=1, progress=False)

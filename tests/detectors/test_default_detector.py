@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dqi.detectors.augmentation import ScaleCrop, scale_and_crop
 from dqi.detectors.coco_eval import coco_ap50
-from dqi.detectors.default_model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_model, input_height
+from dqi.detectors.default.augmentation import ScaleCrop, scale_and_crop
+from dqi.detectors.default.model import DEFAULT_WEIGHTS, DefaultDetectorConfig, build_detector_model, input_height
 from dqi.types import Boxes, GroundTruth
 
 
@@ -45,11 +45,11 @@ def test_the_network_sees_images_at_their_own_size_within_the_trained_range():
 
     assert [input_height(h, 188, 469) for h in (100, 188, 375, 469, 900)] == [188, 188, 375, 469, 469]
     config = DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1, min_height=48, max_height=96)
-    model = build_model(config).eval()
+    model = build_detector_model(config).eval()
     for height, width, expected in ((64, 192, (64, 192)), (32, 96, (48, 144)), (200, 600, (96, 288))):
         images, _ = model.transform([torch.rand(3, height, width)])
         assert tuple(images.image_sizes[0]) == expected
-    legacy = build_model(DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1)).eval()
+    legacy = build_detector_model(DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1)).eval()
     images, _ = legacy.transform([torch.rand(3, 128, 384)])
     assert tuple(images.image_sizes[0]) == (64, 192)  # old checkpoints: fit into width x height
 
@@ -71,13 +71,13 @@ def test_the_default_detector_applies_its_checkpoints_class_agnostic_nms(tmp_pat
     """`class_agnostic_nms` in the checkpoint (or the constructor) removes cross-class overlaps only."""
     import torch
 
-    from dqi.detectors.default_model import save_checkpoint
+    from dqi.detectors.default.model import save_detector_checkpoint
     from dqi.detectors.metrics import box_iou
     from dqi.detectors.torchvision_backend import DefaultDetector
 
     config = DefaultDetectorConfig(classes=("car", "van", "truck"), width=192, height=64, head_convs=1,
                                    score_threshold=0.001, class_agnostic_nms=True)
-    model = build_model(config)
+    model = build_detector_model(config)
     with torch.no_grad():  # every location: the same score for each class, and one anchor-sized box
         head = model.head
         for layer in (head.classification_head.cls_logits, head.regression_head.bbox_reg,
@@ -87,7 +87,7 @@ def test_the_default_detector_applies_its_checkpoints_class_agnostic_nms(tmp_pat
         head.regression_head.bbox_reg.bias.fill_(0.5)
         head.regression_head.bbox_ctrness.bias.fill_(0.0)
     path = tmp_path / "tiny.pt"
-    save_checkpoint(path, model, config)
+    save_detector_checkpoint(path, model, config)
     image = np.random.default_rng(0).integers(0, 255, (64, 192, 3), dtype=np.uint8)
     agnostic = DefaultDetector(path).detect([image])[0]
     plain = DefaultDetector(path, class_agnostic_nms=False).detect([image])[0]
@@ -106,15 +106,16 @@ def test_retune_changes_inference_settings_and_records_them(tmp_path):
     """A copy with other input heights and NMS: same weights, the new config, the change in the record."""
     import torch
 
-    from dqi.detectors.default_model import load_checkpoint, retune_checkpoint, save_checkpoint
+    from dqi.detectors.default.model import load_detector_checkpoint, retune_checkpoint, save_detector_checkpoint
     from dqi.errors import ConfigError
 
     config = DefaultDetectorConfig(classes=("car",), width=192, height=64, head_convs=1, min_height=32,
                                    max_height=80)
-    save_checkpoint(tmp_path / "a.pt", build_model(config), config, extra={"training": {"command": "dqi x"}})
+    save_detector_checkpoint(tmp_path / "a.pt", build_detector_model(config), config,
+                             extra={"training": {"command": "dqi x"}})
     retune_checkpoint(tmp_path / "a.pt", tmp_path / "b.pt", min_height=48, class_agnostic_nms=True)
     retune_checkpoint(tmp_path / "b.pt", tmp_path / "c.pt", min_height=56)
-    model, tuned = load_checkpoint(tmp_path / "c.pt")
+    model, tuned = load_detector_checkpoint(tmp_path / "c.pt")
     assert (tuned.min_height, tuned.max_height, tuned.class_agnostic_nms) == (56, 80, True)
     before, after = (torch.load(tmp_path / name, weights_only=True) for name in ("a.pt", "c.pt"))
     for key, value in before["state_dict"].items():
@@ -158,7 +159,7 @@ def test_snapshot_of_a_running_run_is_retaken_exactly_by_its_replay_command(tmp_
     import torch
 
     from dqi.cli import main
-    from dqi.detectors.training import TrainDetectorConfig, snapshot, train
+    from dqi.detectors.default.training import TrainDetectorConfig, snapshot, train
 
     config = TrainDetectorConfig(scenes=3, width=128, height=48, seed=5, batch=2, steps=2, minutes=0.0,
                                  crop_width=96, crop_height=32)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dqi.detectors.evaluation import voc_ap, voc_map
+from dqi.detectors.default.evaluation import voc_ap, voc_map
 from dqi.detectors.metrics import box_iou
 from dqi.types import Boxes, GroundTruth
 

@@ -80,12 +80,12 @@ def test_a_finished_run_is_skipped_only_with_the_same_settings(tmp_path):
 def test_the_world_names_the_default_detector_by_its_weights(tmp_path):
     """Two checkpoints are two worlds; `default` and `default:FILE` of the same file are one."""
     from dqi._util.journal import check_manifest
-    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
-    from dqi.detectors.training import file_sha256
+    from dqi.detectors.default.model import DefaultDetectorConfig, build_detector_model, save_detector_checkpoint
+    from dqi.detectors.default.training import file_sha256
 
     for name, convs in (("a.pt", 1), ("b.pt", 2)):
         config = DefaultDetectorConfig(classes=("car",), width=96, height=32, head_convs=convs)
-        save_checkpoint(tmp_path / name, build_model(config), config)
+        save_detector_checkpoint(tmp_path / name, build_detector_model(config), config)
     a, b = (Settings(out=str(tmp_path), detector=f"default:{tmp_path / n}").world() for n in ("a.pt", "b.pt"))
     assert a["detector"] == b["detector"] == "default"
     assert a["detector_sha256"] == file_sha256(tmp_path / "a.pt") != b["detector_sha256"]

@@ -71,7 +71,7 @@ def test_the_study_journals_the_mirror_and_scores_every_test_set(tmp_path):
     again = [line for line in (run / "flip" / "clean.jsonl").read_text().splitlines() if '"frame_id"' in line]
     assert sum(1 for line in again if line.endswith("}")) == 16  # every frame on a whole line of its own
     # a journal of other settings is refused, not mixed in
-    from dqi.detectors.default_model import DEFAULT_WEIGHTS
+    from dqi.detectors.default.model import DEFAULT_WEIGHTS
 
     other = create_detector(f"default:{DEFAULT_WEIGHTS}", preset=flip.PRESET)  # the same file, named otherwise
     with pytest.raises(ConfigError, match="other settings"):
@@ -80,7 +80,7 @@ def test_the_study_journals_the_mirror_and_scores_every_test_set(tmp_path):
 
 def test_a_second_detector_is_the_second_look(tmp_path):
     from dqi.detectors import create_detector
-    from dqi.detectors.default_model import DEFAULT_WEIGHTS
+    from dqi.detectors.default.model import DEFAULT_WEIGHTS
 
     a = _boxes((10, 10, 50, 50, 0.9), (60, 10, 100, 50, 0.6))
     named = flip.agreement(a, _boxes((12, 10, 52, 50, 0.7)), "second")

@@ -126,7 +126,7 @@ def drift_ap(detector, folder, size: tuple[int, int], n: int = DRIFT_SCENES) -> 
     The `n` (>= DRIFT_SCENES) scenes are rendered into `folder` (kept there for a rerun); each image is
     detected alone. Returns (AP on the first DRIFT_SCENES, the drift test's number; AP on all `n`).
     """
-    from dqi.detectors.scenes import generate_scenes, load_scenes
+    from dqi.detectors.default.scenes import generate_scenes, load_scenes
 
     if n < DRIFT_SCENES:
         raise ValueError(f"n must be >= {DRIFT_SCENES}, got {n}")

@@ -183,13 +183,13 @@ class DefaultDetector(Detector):
         `class_agnostic_nms`: instead of the checkpoint's (`DefaultDetectorConfig.class_agnostic_nms`)."""
         import torch
 
-        from dqi.detectors.default_model import DEFAULT_WEIGHTS, load_checkpoint
+        from dqi.detectors.default.model import DEFAULT_WEIGHTS, load_detector_checkpoint
 
         overrides = {} if input_heights is None else {"min_height": int(input_heights[0]),
                                                       "max_height": int(input_heights[1])}
         if class_agnostic_nms is not None:
             overrides["class_agnostic_nms"] = bool(class_agnostic_nms)
-        model, config = load_checkpoint(DEFAULT_WEIGHTS if weights is None else weights, **overrides)
+        model, config = load_detector_checkpoint(DEFAULT_WEIGHTS if weights is None else weights, **overrides)
         self.config = config
         self.labels = [None, *config.classes]
         self.score_threshold = config.score_threshold if score_threshold is None else float(score_threshold)

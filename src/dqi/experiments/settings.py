@@ -79,8 +79,8 @@ def detector_digest(spec: str) -> str:
     """sha256 of the default detector's weights for `default` and `default:FILE`; "" for other specs."""
     if spec != "default" and not spec.startswith("default:"):
         return ""
-    from dqi.detectors.default_model import DEFAULT_WEIGHTS
-    from dqi.detectors.training import file_sha256
+    from dqi.detectors.default.model import DEFAULT_WEIGHTS
+    from dqi.detectors.default.training import file_sha256
 
     path = DEFAULT_WEIGHTS if spec == "default" else Path(spec.split(":", 1)[1])
     return file_sha256(path) if path.is_file() else ""

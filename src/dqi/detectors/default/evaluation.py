@@ -120,7 +120,7 @@ def _evaluate_conditions(model_path, folder, *, n: int, seed: int, size: tuple[i
     import cv2
     from tqdm import tqdm
 
-    from dqi.detectors.scenes import generate_scenes, load_scenes
+    from dqi.detectors.default.scenes import generate_scenes, load_scenes
     from dqi.detectors.torchvision_backend import DefaultDetector
 
     images, truths = load_scenes(generate_scenes(folder, n, seed, size))

@@ -14,7 +14,7 @@ from pathlib import Path
 from dqi._util.config import config_from_dict, config_to_dict
 from dqi.errors import ConfigError, DataError
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "default_detector.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "default_detector.pt"
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class DefaultDetectorConfig:
         return config_to_dict(self)
 
 
-def build_model(config: DefaultDetectorConfig):
+def build_detector_model(config: DefaultDetectorConfig):
     """The FCOS model of `config` with random weights (nothing is downloaded)."""
     import torch
     from torchvision.models import resnet18
@@ -92,7 +92,7 @@ def input_height(height: int, min_height: int, max_height: int) -> int:
 def _height_range_transform(transform, min_height: int, max_height: int):
     """torchvision's transform (normalisation, batching, box mapping back) with our resize rule.
 
-    In training the image is left as it is (`dqi.detectors.augmentation` already scaled and cropped it);
+    In training the image is left as it is (`dqi.detectors.default.augmentation` already scaled and cropped it);
     at inference it keeps its size when its height is in [min_height, max_height], else it is scaled
     (bilinear, aspect kept) to the nearer bound. Boxes come back in the input image's pixels through
     torchvision's own postprocess.
@@ -119,8 +119,8 @@ def _height_range_transform(transform, min_height: int, max_height: int):
                                 size_divisible=transform.size_divisible)
 
 
-def save_checkpoint(path: str | Path, model, config: DefaultDetectorConfig, *, half: bool = True,
-                    extra: dict | None = None) -> None:
+def save_detector_checkpoint(path: str | Path, model, config: DefaultDetectorConfig, *, half: bool = True,
+                             extra: dict | None = None) -> None:
     """Write weights (float16 when `half`) and the config that rebuilds them, loadable with weights_only;
     atomically and fsynced (`dqi._util.files.atomic_path`)."""
     import torch
@@ -134,8 +134,8 @@ def save_checkpoint(path: str | Path, model, config: DefaultDetectorConfig, *, h
                     **(extra or {})}, str(temp))
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """The dict of a checkpoint written by `save_checkpoint` (weights, config, training record).
+def read_detector_checkpoint(path: str | Path) -> dict:
+    """The dict of a checkpoint written by `save_detector_checkpoint` (weights, config, training record).
 
     Raises:
         DataError: the file is missing, unreadable, or not a default-detector checkpoint.
@@ -156,15 +156,15 @@ def read_checkpoint(path: str | Path) -> dict:
     return checkpoint
 
 
-def load_checkpoint(path: str | Path, **overrides):
-    """Rebuild the model from a checkpoint written by `save_checkpoint`: (model in eval mode, config).
+def load_detector_checkpoint(path: str | Path, **overrides):
+    """Rebuild the model from a checkpoint written by `save_detector_checkpoint`: (model in eval mode, config).
 
     `overrides`: config fields to change that do not touch the weights (min_height, max_height, thresholds,
     class_agnostic_nms).
     """
-    checkpoint = read_checkpoint(path)
+    checkpoint = read_detector_checkpoint(path)
     config = replace(DefaultDetectorConfig.from_dict(checkpoint["config"]), **overrides)
-    model = build_model(config)
+    model = build_detector_model(config)
     state = {key: value.float() if value.is_floating_point() else value
              for key, value in checkpoint["state_dict"].items()}
     try:
@@ -196,7 +196,7 @@ def retune_checkpoint(source: str | Path, target: str | Path, **changes) -> dict
                           f"(these are: {', '.join(INFERENCE_FIELDS)})")
     import torch
 
-    checkpoint = read_checkpoint(source)
+    checkpoint = read_detector_checkpoint(source)
     before = DefaultDetectorConfig.from_dict(checkpoint["config"])
     after = replace(before, **changes)
     if not 0 < after.min_height <= after.max_height and (after.min_height or after.max_height):

@@ -1,5 +1,5 @@
-"""The synthetic scenes the default detector is trained (`dqi.detectors.training`) and evaluated
-(`dqi.detectors.evaluation`) on: written once with `dqi.synth`, read back through the KITTI reader."""
+"""The synthetic scenes the default detector is trained (`dqi.detectors.default.training`) and evaluated
+(`dqi.detectors.default.evaluation`) on: written once with `dqi.synth`, read back through the KITTI reader."""
 
 from __future__ import annotations
 

@@ -28,8 +28,8 @@ from dqi._util.arguments import add_config_arguments, add_restart, config_values
 from dqi._util.files import write_atomic
 from dqi._util.images import parse_size
 from dqi._util.journal import check_settings
-from dqi.detectors.augmentation import MIN_BOX_PX, ScaleCrop, augment, draw_scale, scale_and_crop
-from dqi.detectors.scenes import generate_scenes, load_scenes
+from dqi.detectors.default.augmentation import MIN_BOX_PX, ScaleCrop, augment, draw_scale, scale_and_crop
+from dqi.detectors.default.scenes import generate_scenes, load_scenes
 from dqi.errors import ConfigError, DataError
 
 
@@ -43,7 +43,7 @@ class TrainDetectorConfig:
 
     Multi-scale: each step scales its batch by one factor drawn in [scale_min, scale_max] of the scene
     size (width x height, the size the scenes are rendered at) and cuts a random crop_width x
-    crop_height window (`dqi.detectors.augmentation`); `init` names a default-detector checkpoint to
+    crop_height window (`dqi.detectors.default.augmentation`); `init` names a default-detector checkpoint to
     start from (its sha256 in `init_sha256`), empty to start from random weights.
 
     A field with a help line is a flag of `dqi train-detector` (`add_config_arguments`); the sizes are
@@ -147,7 +147,7 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     import torch
     from tqdm import tqdm
 
-    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+    from dqi.detectors.default.model import DefaultDetectorConfig, build_detector_model, save_detector_checkpoint
 
     if replay is not None:
         config = replace(config, steps=len(replay), minutes=0.0)
@@ -169,7 +169,7 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
                                          class_agnostic_nms=True)
 
     torch.manual_seed(config.seed)
-    model = build_model(model_config)
+    model = build_detector_model(model_config)
     if config.init and state is None:
         _load_init(model, model_config, Path(config.init), config.init_sha256)
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
@@ -243,10 +243,9 @@ def _train(out: Path, config: TrainDetectorConfig, *, progress: bool, replay: li
     save(step)
     model.eval()
     final = out / "model.pt"
-    save_checkpoint(final, model, model_config,
-                    extra={"training": {**asdict(config), "steps_done": step, "train_seconds": round(elapsed, 1),
-                                        "generator_version": _generator_version(), "command": command},
-                           "lr_schedule": lrs})
+    training = {**asdict(config), "steps_done": step, "train_seconds": round(elapsed, 1),
+                "generator_version": _generator_version(), "command": command}
+    save_detector_checkpoint(final, model, model_config, extra={"training": training, "lr_schedule": lrs})
     return final
 
 
@@ -259,7 +258,7 @@ def snapshot(out: Path, path: Path | None = None) -> Path:
     """
     import torch
 
-    from dqi.detectors.default_model import DefaultDetectorConfig, build_model, save_checkpoint
+    from dqi.detectors.default.model import DefaultDetectorConfig, build_detector_model, save_detector_checkpoint
 
     last = Path(out) / "last.pt"
     if not last.is_file():
@@ -267,15 +266,15 @@ def snapshot(out: Path, path: Path | None = None) -> Path:
     state = torch.load(str(last), map_location="cpu", weights_only=True)
     config = TrainDetectorConfig(**state["train_config"])
     model_config = DefaultDetectorConfig.from_dict(state["model_config"])
-    model = build_model(model_config)
+    model = build_detector_model(model_config)
     model.load_state_dict(state["model"])
     path = Path(out) / "snapshot.pt" if path is None else Path(path)
     replay = replay_command(config, Path(out), path)
-    save_checkpoint(path, model.eval(), model_config,
-                    extra={"training": {**asdict(config), "steps_done": state["step"],
-                                        "train_seconds": round(state["elapsed"], 1),
-                                        "generator_version": _generator_version(), "command": replay},
-                           "lr_schedule": list(state["lr_schedule"])})
+    save_detector_checkpoint(path, model.eval(), model_config,
+                             extra={"training": {**asdict(config), "steps_done": state["step"],
+                                                 "train_seconds": round(state["elapsed"], 1),
+                                                 "generator_version": _generator_version(), "command": replay},
+                                    "lr_schedule": list(state["lr_schedule"])})
     return path
 
 
@@ -307,11 +306,11 @@ def file_sha256(path: Path) -> str:
 
 def _load_init(model, model_config, path: Path, sha256: str) -> None:
     """Start from the weights of a default-detector checkpoint of the same architecture and classes."""
-    from dqi.detectors.default_model import DefaultDetectorConfig, read_checkpoint
+    from dqi.detectors.default.model import DefaultDetectorConfig, read_detector_checkpoint
 
     if sha256 and file_sha256(path) != sha256:
         raise DataError(f"--init file changed since the run began (sha256 {sha256[:12]}... expected)", path)
-    checkpoint = read_checkpoint(path)
+    checkpoint = read_detector_checkpoint(path)
     found = DefaultDetectorConfig.from_dict(checkpoint["config"])
     same = ("classes", "fpn_channels", "head_convs", "anchor_sizes")
     if any(getattr(found, key) != getattr(model_config, key) for key in same):
@@ -400,7 +399,7 @@ def run(args: argparse.Namespace) -> int:
     model_path = train(args.out, config, threads=args.threads, replay=replay, command=command_line(args))
     print(f"weights: {model_path}")
     if args.eval_scenes:
-        from dqi.detectors.evaluation import evaluate_conditions, format_table
+        from dqi.detectors.default.evaluation import evaluate_conditions, format_table
 
         results = evaluate_conditions(model_path, args.out / "eval_scenes", n=args.eval_scenes, seed=args.eval_seed,
                                       size=(width, height), threads=args.threads)
