@@ -20,8 +20,8 @@ BANNED = {"--batch", "--overwrite", "--resume", "--pred", "--compare", "--artifa
 # visible flags per command (-h/--help and positionals not counted): a flag added or removed changes this table
 # on purpose, in the same commit as docs/cli.md
 FLAG_COUNTS = {"label": 19, "detect": 16, "synth": 7, "train-detector": 17, "train": 39, "eval": 11, "ablate": 41,
-               "predict": 12, "export": 4, "augment": 10, "artifacts": 21, "stats": 4, "show": 6, "validate": 4,
-               "report": 2, "demo": 19, "assess": 37, "monitor": 21, "operating-points": 6}
+               "predict": 14, "export": 4, "augment": 10, "artifacts": 21, "stats": 4, "show": 6, "validate": 4,
+               "report": 2, "demo": 19, "assess": 40, "monitor": 23, "operating-points": 6}
 METAVARS = {"--dataset": {"SPEC"}, "--labels": {"FILE"}, "--detections": {"PATH"}, "--predictions": {"FILE"},
             "--run": {"PATH", "DIR"}, "--out": {"FILE", "DIR"}, "--model": {"NAME"}, "--detector": {"SPEC"},
             "--batch-size": {"N"}, "--workers": {"N"}, "--loader-workers": {"N"}, "--limit": {"N"},

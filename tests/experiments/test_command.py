@@ -79,3 +79,17 @@ def test_assess_quick_runs_end_to_end_resumes_and_keeps(tmp_path, capsys):
     assert main(["assess", "--rescore", str(kept), "--resamples", str(QUICK["resamples"])]) == 0
     assert {name: (kept / name).read_bytes() for name in before} == before
     assert (kept / "paired_fit.csv").is_file()  # spanet_small - saliency, a pair of PAIRS
+    # a closed form of the run exported as the flagger that ships: its graph and manifest
+    ship = tmp_path / "ship"
+    assert main(["assess", "--out", str(out), "--export-flagger", str(ship), "--flagger", "confidence"]) == 0
+    manifest = json.loads((ship / "flagger.json").read_text())
+    assert manifest["predictor"] == "confidence" and manifest["target"] == "f1"
+    assert manifest["detector"]["preset"] == "yolov4" and set(manifest["test_auroc"]) == set(TEST_SETS)
+    point = manifest["operating_point"]
+    assert point["false_alarm_rate"] <= 0.05 and point["frames"] == len(pd.read_csv(
+        RunLayout(out).run("confidence") / "split.csv").query("split == 'val'"))
+    from dqi.inference.runtime import Predictor
+
+    assert Predictor(ship / "flagger.onnx").features == ("mean_score",)
+    assert main(["assess", "--out", str(out), "--export-flagger", str(ship), "--flagger", "spanet_small"]) == 2
+    assert "is a network" in capsys.readouterr().err

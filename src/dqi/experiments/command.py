@@ -32,7 +32,7 @@ from dqi.experiments.settings import QUICK, Settings
 
 __all__ = ["add_arguments", "run", "settings_from_args"]
 
-_MODES = ("keep", "rescore", "ceiling", "failure_kinds", "flip", "paired", "table2")
+_MODES = ("keep", "rescore", "ceiling", "failure_kinds", "flip", "paired", "table2", "export_flagger")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,6 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="paired differences of predictors on the same frames (OUT/paired_fit.*, seed_sweep.*)")
     modes.add_argument("--table2", action="store_true",
                        help="print the paper's Table 2 rows of OUT/target_fit.csv (clean test set)")
+    modes.add_argument("--export-flagger", metavar="DIR",
+                       help="write --flagger's predictor of --out as DIR/flagger.onnx with DIR/flagger.json (its "
+                            "threshold at --target-far on the validation frames, detector, test AUROC, commands)")
+    parser.add_argument("--flagger", metavar="NAME", default="detection_summary_f1",
+                        help="with --export-flagger: the predictor row to export (a closed form)")
+    parser.add_argument("--target-far", type=float, metavar="X", default=0.05,
+                        help="with --export-flagger: the false-alarm rate of its threshold on validation frames")
     parser.add_argument("--second", metavar="SPEC",
                         help="with --flip: compare with this detector on the frame itself instead of the mirror")
     parser.add_argument("--train-limit", type=positive_int, metavar="N",
@@ -90,6 +97,9 @@ def _check_flags(args: argparse.Namespace) -> None:
         for name in flags:
             if getattr(args, name) not in (None, False) and not getattr(args, mode):
                 raise ConfigError(f"--{name.replace('_', '-')} is an option of --{mode}")
+    for name, default in (("flagger", "detection_summary_f1"), ("target_far", 0.05)):
+        if getattr(args, name) != default and args.export_flagger is None:
+            raise ConfigError(f"--{name.replace('_', '-')} is an option of --export-flagger")
     if args.train_limit is not None and args.train_limit < 10:
         raise ConfigError(f"--train-limit must be >= 10, got {args.train_limit}")
 
@@ -150,6 +160,15 @@ def run(args: argparse.Namespace) -> int:
         from dqi.experiments.keep import keep
 
         keep(out, check_output(args.keep, "dir", flag="--keep"), settings)
+        return 0
+    if args.export_flagger is not None:
+        from dqi.experiments.flagger import export_flagger
+
+        if not 0.0 < args.target_far < 1.0:
+            raise ConfigError(f"--target-far must be in (0, 1), got {args.target_far}")
+        folder = check_output(args.export_flagger, "dir", flag="--export-flagger")
+        onnx, manifest = export_flagger(out, folder, args.flagger, target_far=args.target_far)
+        print(f"[assess] wrote {onnx} and {manifest}", flush=True)
         return 0
     if args.table2:
         from dqi.experiments.layout import RunLayout
