@@ -82,6 +82,23 @@ def foreign_images(case: Path, world: dict) -> None:
     shutil.copytree(Path(world["kitti"]) / "image_2", case / "mine" / "image_2")
 
 
+def report_links_out(case: Path, world: dict) -> None:
+    """A report folder whose PNG and ablation CSV are links to files outside it (issue 40, row 2)."""
+    (case / "r" / "runs").mkdir(parents=True)
+    (case / "r" / "x.png").symlink_to(world["secret"])
+    (case / "r" / "runs" / "s_ablation.csv").symlink_to(world["predictions"])
+
+
+def report_looping_png(case: Path, world: dict) -> None:
+    (case / "r").mkdir()
+    (case / "r" / "loop.png").symlink_to("loop.png")
+
+
+def report_nested_study(case: Path, world: dict) -> None:
+    (case / "r" / "s").mkdir(parents=True)
+    (case / "r" / "s" / "study.json").write_text("[" * 100_000)
+
+
 def synth_with_extra_frame(case: Path, world: dict) -> None:
     assert main(["synth", "--out", str(case / "s"), "--n", "2", "--size", "64x32", "--workers", "1",
                  "--no-progress"]) == 0
@@ -143,7 +160,8 @@ ROW_CASES = [
     Case("synth-bad-size", "synth --n 1 --size 0x9 --out {case}/s", 2, "size"),
     Case("synth-bad-weather", "synth --n 1 --size 64x32 --weather snowstorm --out {case}/s", 2, "weather must be"),
     # issue 40, row 6: a count past the format's limit is refused before anything is written
-    Case("synth-a-billion-frames", "synth --n 1000000000 --size 64x32 --out {case}/s", 2, "n must be at most 1,000,000"),
+    Case("synth-a-billion-frames", "synth --n 1000000000 --size 64x32 --out {case}/s", 2,
+         "n must be at most 1,000,000"),
     Case("synth-fresh", f"{SYNTH} --out {{case}}/s", 0, "", may=("s/*", "s/*/*"), must=("s/synth.json",)),
     # detect
     Case("detect-no-output", DETECT, 2, "give --out FILE"),
@@ -181,6 +199,8 @@ ROW_CASES = [
     Case("label-truncation-out-of-range", "label --dataset kitti:{truncated} --detections {results} "
          "--out {case}/l.parquet --workers 1 --no-progress", 1, "failed frames are listed in",
          may=("l.parquet", "l.errors.csv"), must=("l.errors.csv",)),
+    Case("label-no-failures-no-errors-file", f"{LABEL} --out {{case}}/l.parquet", 0, "", may=("l.parquet",),
+         must=("l.parquet",)),
     Case("label-dataset-missing", "label --dataset kitti:{case}/none --detections {results} --out {case}/l.parquet",
          2, "none"),
     Case("label-bad-format", "label --dataset pascal:{kitti} --detections {results} --out {case}/l.parquet", 2,
@@ -193,6 +213,18 @@ ROW_CASES = [
     Case("train-cuda", f"{TRAIN} --device cuda --out {{case}}/r", 2, "CUDA is not available"),
     Case("train-cuda-9", f"{TRAIN} --device cuda:9 --out {{case}}/r", 2, "cuda:9"),
     Case("train-loader-workers-negative", f"{TRAIN} --loader-workers -1 --out {{case}}/r", 2, "must be at least 0"),
+    # issue 40, rows 10 and 12: meaningless targets and configs that say two things or set nothing
+    Case("train-constant-target", "train --labels {const_labels} --model saliency --target const --out {case}/r", 2,
+         "const is 1 on all"),
+    Case("train-frame-id-target", "train --labels {labels} --model saliency --target frame_id --out {case}/r", 2,
+         "frame_id names the frames"),
+    Case("train-confidence-of-no-detections", "train --labels {labels} --model confidence --detections "
+         "{coco_results} --dataset kitti:{kitti} --out {case}/r", 2, "0 matched"),
+    Case("train-duplicate-yaml-key", f"{TRAIN} --config {{duplicate_yaml}} --out {{case}}/r", 2, "twice"),
+    Case("train-closed-form-overrides", "train --labels {labels} --model saliency --config {overrides_yaml} "
+         "--out {case}/r", 2, "closed form with no network"),
+    Case("label-class-map-duplicate-key", f"{LABEL} --class-map {{duplicate_yaml}} --out {{case}}/l.parquet", 2,
+         "twice"),
     # eval: every refusal before anything is computed
     Case("eval-batch-0", f"{EVAL} --batch-size 0 --out {{case}}/e.json", 2, "must be at least 1"),
     Case("eval-loader-workers-negative", f"{EVAL} --loader-workers -1 --out {{case}}/e.json", 2,
@@ -231,6 +263,13 @@ ROW_CASES = [
     Case("augment-bad-levels", f"{AUGMENT} --levels low:high --out {{case}}/au", 2, "LOW:HIGH"),
     Case("augment-unknown-artifact", f"augment {K} --artifacts smog --out {{case}}/au", 2, "smog"),
     Case("augment-dataset-missing", "augment --dataset kitti:{case}/none --artifacts fog --out {case}/au", 2, "none"),
+    # issue 40, rows 3, 7 and 12
+    Case("artifacts-unreadable-frames", "artifacts --dataset images:{mixed} --detector file:{mixed_results} "
+         "--artifacts fog --levels 0,1 --workers 1 --out {case}/ar", 1, "2 of 3 frames could not be studied",
+         may=("ar/*",), must=("ar/errors.csv", "ar/study.json")),
+    Case("augment-unlabelled-images", "augment --dataset images:{mixed} --artifacts fog --no-progress "
+         "--out {case}/au", 2, "has no labels"),
+    Case("augment-out-inside-the-dataset", f"{AUGMENT} --out {{kitti}}/au", 2, "lies inside the source dataset"),
     # studies and the report
     Case("stats-zero-rows", "stats --labels {empty_labels} --out {case}/st", 2, "no rows"),
     Case("stats-labels-missing", "stats --labels {case}/none.parquet --out {case}/st", 2, "none.parquet"),
@@ -244,6 +283,13 @@ ROW_CASES = [
          "--out {case}/sh", 2, "nested too deeply"),
     Case("show-labels-missing", "show --labels {case}/none.parquet --out {case}/sh", 2, "none.parquet"),
     Case("report-folder-missing", "report {case}/none --out {case}/r.html", 2, "none"),
+    # issue 40: the report reads only what lies inside the folders given, and a bad study.json is one line
+    Case("report-links-out", "report {case}/r --out {case}/r.html", 2, "outside the folder given",
+         setup=report_links_out),
+    Case("report-looping-png", "report {case}/r --out {case}/r.html", 2, "symlink that loops",
+         setup=report_looping_png),
+    Case("report-nested-study-json", "report {case}/r --out {case}/r.html", 2, "nested too deeply",
+         setup=report_nested_study),
     # monitor and operating points
     Case("monitor-video-out-xyz", f"{MONITOR} --video-out {{case}}/x.xyz --out {{case}}/m.jsonl", 2, ".mp4 or .avi"),
     Case("monitor-video-out-a-folder", f"{MONITOR} --video-out {{case}}/v.mp4", 2, "--video-out",
@@ -255,6 +301,21 @@ ROW_CASES = [
     Case("operating-points-far-2", f"{OPS} --target-far 2 --out {{case}}/op", 2, "--target-far must be in [0, 1]"),
     Case("operating-points-predictions-missing", "operating-points --labels {labels} --predictions "
          "{case}/none.csv --bad f1<0.5 --out {case}/op", 2, "none.csv"),
+    # issue 40, rows 7 and 9: a predictions CSV of a header only, first or second: one line, nothing written
+    Case("operating-points-header-only", "operating-points --labels {labels} --predictions {header_only} "
+         "--bad f1<0.5 --out {case}/op", 2, "no rows"),
+    Case("operating-points-second-file-bad", f"{OPS} --predictions {{header_only}} --out {{case}}/op", 2, "no rows"),
+    # issue 40, row 1: a detections file that names none of the frames is an error naming the count
+    Case("predict-detections-of-no-frame", "predict --run {flag} {kitti}/image_2 --detections {coco_results} "
+         "--out {case}/p.csv", 2, "0 of 4 frames matched"),
+    Case("monitor-detections-of-no-frame", "monitor --run {flag} {kitti}/image_2 --detections {coco_results} "
+         "--out {case}/m.jsonl", 2, "0 of 4 frames matched"),
+    Case("predict-dataset-without-detections", "predict --run {flag} {kitti}/image_2 --detector file:{results} "
+         "--dataset kitti:{kitti} --out {case}/p.csv", 2, "no detections file is read here"),
+    # issue 40, row 12: the skipped frames are listed beside the CSV; a negative camera index is named
+    Case("predict-skipped-frames-listed", "predict --run {run} {mixed} --out {case}/p.csv", 1, "skipped",
+         may=("p.csv", "p.csv.journal.jsonl", "p.csv.errors.csv"), must=("p.csv", "p.csv.errors.csv")),
+    Case("monitor-negative-camera", "monitor --run {run} --out {case}/m.jsonl -- -1", 2, "camera index -1"),
     # train-detector, ablate, demo
     Case("train-detector-same-seeds", "train-detector --eval-seed 0 --out {case}/td", 2, "--eval-seed must differ"),
     Case("train-detector-negative-steps", "train-detector --steps -1 --out {case}/td", 2, "--steps must be >= 0"),
@@ -262,6 +323,12 @@ ROW_CASES = [
     Case("ablate-negative-superpixels", f"{ABLATE} --superpixels -1 --out {{case}}/a", 2,
          "--superpixels must be >= 0"),
     Case("ablate-bad-encoding", f"{ABLATE} --position-encoding maybe --out {{case}}/a", 2, "maybe"),
+    # assess: a study of a folder that is not a run, options without their mode
+    Case("assess-keep-not-a-run", "assess --out {case}/none --keep {case}/k", 2, "not a self-assessment folder"),
+    Case("assess-flagger-without-export", "assess --out {case}/none --flagger confidence", 2,
+         "--flagger is an option of --export-flagger"),
+    Case("assess-export-untrained-flagger", "assess --out {case}/none --export-flagger {case}/f", 2,
+         "no trained detection_summary_f1"),
     Case("demo-zero-scenes", "demo --scenes 0 --out {case}/dm", 2, "must be at least 1"),
     Case("demo-bad-levels", "demo --scenes 10 --levels 0:1:0.000001 --out {case}/dm", 2, "at most 1000"),
 ]
@@ -281,9 +348,29 @@ def world(tmp_path_factory) -> dict:
                  str(root / "labels.parquet"), "--workers", "1", "--no-progress"]) == 0
     paths["labels"] = root / "labels.parquet"
     labels = pd.read_parquet(paths["labels"])
+    labels.assign(const=1.0).to_parquet(root / "const.parquet")
+    paths["const_labels"] = root / "const.parquet"
+    # a model of the detector's output (an export of `confidence`), for predict and monitor --detections
+    assert main(["train", "--labels", str(paths["labels"]), "--model", "confidence", "--detections", str(results),
+                 "--dataset", f"kitti:{kitti}", "--out", str(root / "flag")]) == 0
+    assert main(["export", "--run", str(root / "flag"), "--out", str(root / "flag.onnx")]) == 0
+    paths["flag"] = root / "flag.onnx"
+    # three frames, two of them not images, and the detections of the one that is
+    (root / "mixed").mkdir()
+    (root / "mixed_results").mkdir()
+    for index in range(3):
+        frame = f"{index:06d}"
+        if index == 0:
+            shutil.copy(kitti / "image_2" / f"{frame}.png", root / "mixed" / f"{frame}.png")
+        else:
+            (root / "mixed" / f"{frame}.png").write_text("not an image\n")
+        shutil.copy(results / f"{frame}.txt", root / "mixed_results" / f"{frame}.txt")
+    paths["mixed"], paths["mixed_results"] = root / "mixed", root / "mixed_results"
     pd.DataFrame({"source": labels["image_path"], "frame": 0, "timestamp": 0.0,
                   "dqi": np.linspace(0, 1, len(labels))}).to_csv(root / "predictions.csv", index=False)
     paths["predictions"] = root / "predictions.csv"
+    (root / "header_only.csv").write_text("source,frame,timestamp,dqi\n")
+    paths["header_only"] = root / "header_only.csv"
     labels.iloc[:0].to_parquet(root / "empty.parquet")
     paths["empty_labels"] = root / "empty.parquet"
     paths["toy_labels"] = write_toy_labels(root / "toy", n=12, seed=1)
@@ -316,6 +403,10 @@ def world(tmp_path_factory) -> dict:
     paths["epochs_three"] = root / "epochs_three.yaml"
     (root / "lds_string.yaml").write_text("lds: 'false'\n")
     paths["lds_string"] = root / "lds_string.yaml"
+    (root / "duplicate.yaml").write_text("epochs: 1\nlds: true\nepochs: 50\n")
+    paths["duplicate_yaml"] = root / "duplicate.yaml"
+    (root / "overrides.yaml").write_text("overrides:\n  dim: 64\n")
+    paths["overrides_yaml"] = root / "overrides.yaml"
 
     import argparse
 
@@ -341,6 +432,7 @@ def world(tmp_path_factory) -> dict:
     data["images"].append({"id": 2, "file_name": "../../secret.png", "width": 8, "height": 8})
     coco.write_text(json.dumps(data))
     write_image(root / "secret.png", 8, 8)
+    paths["secret"] = root / "secret.png"
     paths["coco_escape"] = root / "coco"
     (root / "coco_results.json").write_text("[]")
     paths["coco_results"] = root / "coco_results.json"

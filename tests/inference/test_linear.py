@@ -9,10 +9,9 @@ import onnxruntime as ort
 import pytest
 
 import dqi
-from dqi.errors import ConfigError, DataError
+from dqi.errors import DataError
 from dqi.inference.features import compute_features, detection_summary
 from dqi.inference.linear import LINEAR_FILE, LinearPredictor, fit, load_linear, to_onnx
-from dqi.inference.predict import detection_input
 from dqi.inference.runtime import Predictor
 from dqi.quality.index import compute_dqi
 from dqi.types import Boxes
@@ -86,24 +85,3 @@ def test_saliency_model_needs_no_detections():
     predictor_values = model.predict(compute_features(model.features, image)[None])
     assert predictor_values == pytest.approx([2.0 * compute_dqi(image, BOXES, None, mode="all").saliency_term - 1.0])
 
-
-def test_detection_input_is_one_rule_for_predict_and_monitor(tmp_path):
-    def run(model: LinearPredictor) -> Predictor:
-        (tmp_path / model.name).mkdir()
-        (tmp_path / model.name / LINEAR_FILE).write_text(json.dumps(model.to_dict()))
-        return Predictor(tmp_path / model.name)
-
-    online = run(LinearPredictor("online-dqi", ("saliency_term", "object_term_all"), (1.5, 0.5), 4.0))
-    saliency = run(LinearPredictor("saliency", ("saliency_term",), (2.0,), -1.0))
-    results = tmp_path / "detections.json"
-    results.write_text(json.dumps([{"image_id": "000007", "category_id": 3, "bbox": [10, 20, 30, 40], "score": 0.9}]))
-    assert detection_input(saliency, None, None) == (None, None)
-    assert detection_input(saliency, "default", None) == (None, None)  # a model without boxes ignores the detector
-    assert detection_input(online, "default", None) == ("default", None)
-    spec, boxes = detection_input(online, None, str(results))
-    assert spec is None and list(boxes) == ["000007"]
-    assert boxes["000007"].xyxy.tolist() == [[10.0, 20.0, 40.0, 60.0]]
-    with pytest.raises(ConfigError, match="not both"):
-        detection_input(online, "default", str(results))
-    with pytest.raises(ConfigError, match="needs the detector's boxes.*--detector SPEC or --detections PATH"):
-        detection_input(online, None, None)

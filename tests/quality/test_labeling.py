@@ -72,7 +72,7 @@ def test_label_writes_one_row_per_frame_with_the_design_columns(kitti, tmp_path)
     assert authors == [{"image_id": r, "perceptual_score": pytest.approx(d)}
                        for r, d in zip(table["relative_path"], table["dqi"])]
     assert not (tmp_path / "labels.parquet.partial").exists()
-    assert (tmp_path / "labels.errors.csv").read_text().strip() == "frame_id,file,reason"
+    assert not (tmp_path / "labels.errors.csv").exists()  # no failed frame, no errors file (issue 40, row 12)
 
 
 def test_coco_results_and_two_workers_give_the_same_rows(kitti, tmp_path):
@@ -152,7 +152,7 @@ def test_failed_frames_are_listed_and_the_others_go_on(kitti, tmp_path):
     cv2.imwrite(str(root / "image_2" / "000002.png"), np.full((HEIGHT, WIDTH, 3), 128, np.uint8))
     result = label_dataset(f"kitti:{root}", results, out, errors_path=errors, workers=1, progress=False)
     assert (result.n_resumed, result.n_computed, len(result.errors)) == (4, 2, 0)
-    assert len(pd.read_parquet(out)) == 6
+    assert len(pd.read_parquet(out)) == 6 and not errors.exists()  # the earlier failures are labelled now
 
 
 def test_other_settings_refuse_to_mix_unless_restart(kitti, tmp_path, capsys):

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -329,6 +330,28 @@ def test_unreadable_frames_are_reported(world, tmp_path):
         run_artifact_study(dataset, detector, tmp_path / "out", artifacts=["fog"], levels=[0, 1], progress=False)
     errors = pd.read_csv(tmp_path / "out" / "errors.csv", dtype=str)
     assert sorted(errors.frame_id) == ["000000", "000001"] and errors.error.str.contains("not a readable image").all()
+
+
+def test_a_study_with_unreadable_frames_counts_the_frames_studied_and_exits_1(world, tmp_path, capsys):
+    """Issue 40, row 3: 1 of 3 frames studied is `frames: 1` in study.json, one line naming the count, exit 1."""
+    root, _ = world
+    mixed = shutil.copytree(root / "kitti", tmp_path / "mixed", ignore=shutil.ignore_patterns("*.json"))
+    frames = sorted((mixed / "image_2").glob("*.png"))
+    for path in frames[1:]:
+        path.write_bytes(b"not a png")
+    argv = ["artifacts", "--dataset", f"kitti:{mixed}", "--detector", f"file:{root / 'dets'}", "--artifacts", "fog",
+            "--levels", "0,1", "--out", str(tmp_path / "out"), "--workers", "1"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert f"{len(frames) - 1} of {len(frames)} frames could not be studied" in err and "errors.csv" in err
+    study = json.loads((tmp_path / "out" / "study.json").read_text())["settings"]
+    assert study["frames"] == 1 and study["frames_failed"] == len(frames) - 1
+    assert len(pd.read_csv(tmp_path / "out" / "errors.csv")) == len(frames) - 1
+    for path in frames[1:]:  # the frames readable again: a rerun studies them all, and the errors file goes
+        shutil.copy(root / "kitti" / "image_2" / path.name, path)
+    assert main(argv) == 0
+    assert json.loads((tmp_path / "out" / "study.json").read_text())["settings"]["frames"] == len(frames)
+    assert not (tmp_path / "out" / "errors.csv").exists()
 
 
 def test_artifacts_command(world, tmp_path, capsys):

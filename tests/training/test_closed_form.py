@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -23,6 +24,16 @@ def world(tmp_path_factory):
     labels = root.parent / "labels.parquet"
     label_dataset(f"kitti:{root}", results, labels, workers=1, progress=False)
     return {"root": root, "results": results, "labels": labels}
+
+
+def vary_f1(labels: Path) -> Path:
+    """The labels with an F1 that varies: the tiny worlds' detector scores F1 0.8 on every frame, and a
+    constant target is refused (`dqi.quality.labels.check_varies`)."""
+    table = pd.read_parquet(labels)
+    table["f1"] = np.linspace(0.1, 0.9, len(table))
+    out = labels.with_name("varied_" + labels.name)
+    table.to_parquet(out)
+    return out
 
 
 def test_saliency_line_is_least_squares_on_the_train_frames(world, tmp_path, capsys):
@@ -88,7 +99,7 @@ def test_online_dqi_from_the_detections_and_predict_runs_the_detector(world, tmp
 
 def test_any_label_column_is_a_target_and_names_the_outputs(world, tmp_path):
     run = tmp_path / "confidence-f1"
-    assert main(["train", "--model", "confidence", "--target", "f1", "--labels", str(world["labels"]),
+    assert main(["train", "--model", "confidence", "--target", "f1", "--labels", str(vary_f1(world["labels"])),
                  "--detections", str(world["results"]), "--out", str(run)]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["target"] == "f1" and summary["features"] == ["mean_score"]
@@ -163,6 +174,7 @@ def test_detection_summary_is_the_least_squares_plane_of_its_features(tmp_path):
     root, results, _ = write_dataset(tmp_path / "kitti", n=60, size=(96, 64))  # 36 train frames: 23 parameters
     world = {"root": root, "results": results, "labels": tmp_path / "labels.parquet"}
     label_dataset(f"kitti:{root}", results, world["labels"], workers=1, progress=False)
+    world["labels"] = vary_f1(world["labels"])
     run = tmp_path / "summary-f1"
     assert main(["train", "--model", "detection-summary", "--target", "f1", "--labels", str(world["labels"]),
                  "--detections", str(world["results"]), "--out", str(run)]) == 0

@@ -32,7 +32,7 @@ CASES = [  # (YAML line, fragment of the message after "FILE: "); null: the reci
 @pytest.mark.parametrize("line, message", CASES, ids=[line for line, _ in CASES])
 def test_ill_typed_yaml_values_name_key_file_and_type(tmp_path, line, message):
     path = tmp_path / "train.yaml"
-    path.write_text(f"epochs: 1\n{line}\n")
+    path.write_text(f"{line}\n" if line.startswith("epochs:") else f"epochs: 1\n{line}\n")  # a key once
     with pytest.raises(ConfigError) as error:
         read_config_file(path)
     assert message in str(error.value) and str(path) in str(error.value), str(error.value)

@@ -100,7 +100,7 @@ def test_lds_weights_change_the_loss_of_a_batch(toy_labels, tmp_path):
 
 def test_lds_on_equal_targets_is_the_plain_loss(toy_labels, tmp_path):
     table = pd.read_parquet(toy_labels)
-    table["dqi"] = 57.5
+    table["dqi"] = 57.5 + 1e-6 * np.arange(len(table))  # one LDS bin (a constant target is refused)
     table.to_parquet(tmp_path / "flat.parquet")
     with Trainer(tiny_config(tmp_path / "flat.parquet", tmp_path / "lds", lds=True)) as trainer:
         assert torch.equal(trainer.weights, torch.ones(len(trainer.train_set)))

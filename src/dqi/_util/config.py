@@ -1,4 +1,5 @@
-"""Checks of config dicts where they enter a dataclass (model, preprocessing and detector configs)."""
+"""Checks of config dicts where they enter a dataclass (model, preprocessing and detector configs), and the one
+YAML reader of a user's config files (`load_yaml`)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,38 @@ import yaml
 
 from dqi.errors import ConfigError
 
-__all__ = ["check_keys", "check_field_types", "config_from_dict", "config_to_dict"]
+__all__ = ["check_keys", "check_field_types", "config_from_dict", "config_to_dict", "load_yaml"]
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader (no tags that build objects) that refuses a key given twice in one mapping.
+
+    `yaml.safe_load` keeps the last of `epochs: 3` and `epochs: 50` without a word; a config file that says
+    two things is refused instead, naming the key and its line.
+    """
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue  # keys merged in (`<<: *base`) may be given again: that is what a merge means
+                key = self.construct_object(key_node, deep=deep)
+                try:
+                    first = seen.setdefault(key, key_node)
+                except TypeError:  # an unhashable key: the base class says so
+                    break
+                if first is not key_node:
+                    raise yaml.constructor.ConstructorError(
+                        "while reading a mapping", node.start_mark,
+                        f"found the key {key!r} twice (first on line {first.start_mark.line + 1})",
+                        key_node.start_mark)
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(text: str):
+    """`yaml.safe_load(text)`, refusing duplicate keys (`yaml.YAMLError`, as every other YAML problem)."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
 
 
 def check_keys(cls, data: dict, what: str) -> None:

@@ -5,6 +5,7 @@
     write_atomic(out, text)             # the same for str or bytes
     write_csv(out, table)               # a pandas DataFrame as CSV, without its index
     check_output(out, "file")           # before any work: writable, of the right kind, not in use (a lock)
+    data = read_json(path)              # a user's JSON file: every problem one DataError naming it
 
 Every output file of every command is written this way (a live stream such as `dqi monitor`'s records
 aside); a command's "done" marker (`summary.json`, `eval.json`, `study.json`, ...) goes last, so a
@@ -24,6 +25,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import errno
+import json
 import os
 import secrets
 from collections.abc import Iterator
@@ -36,8 +38,40 @@ try:
 except ImportError:  # not POSIX: outputs are checked but not locked
     fcntl = None
 
-__all__ = ["atomic_path", "check_output", "lock_path", "release_outputs", "resolve_checkpoint", "write_atomic",
-           "write_csv"]
+__all__ = ["atomic_path", "check_output", "lock_path", "parse_json", "read_json", "release_outputs",
+           "resolve_checkpoint", "write_atomic", "write_csv"]
+
+
+# ------------------------------------------------------------------ reading a user's JSON
+
+def read_json(path: str | os.PathLike):
+    """Parse a JSON file; DataError names the file (and the line of a syntax error).
+
+    The one reader of JSON files a user hands a command (detections, `study.json`, `eval.json`, an operating
+    point, a model's `linear.json`): a file nested deeper than the interpreter's stack (`[[[[...`) is a
+    DataError, not a RecursionError.
+    """
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as handle:
+            text = handle.read()
+    except FileNotFoundError:
+        raise DataError("file not found", path) from None
+    except OSError as error:
+        raise DataError(f"cannot read: {error.strerror or error}", path) from None
+    except UnicodeDecodeError as error:
+        raise DataError(f"not UTF-8 text: {error}", path) from None
+    return parse_json(text, path)
+
+
+def parse_json(text: str, where: str | os.PathLike | None = None):
+    """`json.loads(text)`; DataError naming `where` (a file, or what the text is) when it is not JSON."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise DataError(f"not valid JSON: {error.msg} (column {error.colno})", where, error.lineno) from None
+    except RecursionError:  # `[[[[...` deeper than Python's stack: no real file nests like that
+        raise DataError("not valid JSON: nested too deeply", where) from None
 
 
 @contextlib.contextmanager

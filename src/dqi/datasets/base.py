@@ -10,6 +10,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from dqi._util.files import read_json  # noqa: F401 - the readers' JSON reader, one for every command
 from dqi._util.images import read_header
 from dqi.errors import ConfigError, DataError
 from dqi.types import Boxes, Frame, GroundTruth
@@ -97,15 +98,20 @@ def image_inside(root: Path, name: str, path: Path | str, where: str) -> Path:
     return target
 
 
-def file_inside(root: Path, path: Path, what: str = "file") -> Path:
-    """`path` resolved; DataError naming `path` when it, or a link on its way, leads out of `root`.
+def file_inside(root: Path, path: Path, what: str = "file", *, root_name: str = "the dataset root") -> Path:
+    """`path` resolved; DataError naming `path` when it, or a link on its way, leads out of `root` or loops.
 
-    The one rule for files found by listing a folder the user named (an image folder, label files): a
-    symlink out of the dataset is refused, never read, so no command copies or embeds what lies elsewhere.
+    The one rule for files found by listing a folder the user named (an image folder, label files, the
+    folders of `dqi report`): a symlink out of it is refused, never read, so no command copies or embeds
+    what lies elsewhere. `root_name` says what `root` is in the message.
     """
-    base, target = Path(root).resolve(), Path(path).resolve()
+    base = Path(root).resolve()
+    try:
+        target = Path(path).resolve()
+    except (RuntimeError, OSError) as error:  # a link that points back at itself (RuntimeError before 3.13)
+        raise DataError(f"{what} is a symlink that loops ({error})", path) from None
     if not target.is_relative_to(base):
-        raise DataError(f"{what} is a link to {target}, outside the dataset root {base}: copy the file in, or "
+        raise DataError(f"{what} is a link to {target}, outside {root_name} {base}: copy the file in, or "
                         "name a root that holds it", path)
     return target
 
@@ -167,23 +173,6 @@ def make_ground_truth(rows: list[tuple]) -> GroundTruth:
                        truncation=np.array([row[3] for row in rows], np.float32),
                        occlusion=np.array([row[4] for row in rows], np.float32),
                        source_labels=tuple(row[5] if len(row) > 5 else "" for row in rows))
-
-
-def read_json(path: Path):
-    """Parse a JSON file; DataError names the file and the line of a syntax error."""
-    try:
-        with open(path, encoding="utf-8") as handle:
-            return json.load(handle)
-    except FileNotFoundError:
-        raise DataError("file not found", path) from None
-    except OSError as error:
-        raise DataError(f"cannot read: {error.strerror or error}", path) from None
-    except UnicodeDecodeError as error:
-        raise DataError(f"not UTF-8 text: {error}", path) from None
-    except json.JSONDecodeError as error:
-        raise DataError(f"not valid JSON: {error.msg} (column {error.colno})", path, error.lineno) from None
-    except RecursionError:  # `[[[[...` deeper than Python's stack: no real file nests like that
-        raise DataError("not valid JSON: nested too deeply", path) from None
 
 
 def field(entry, key: str, path: Path, index: int, kinds: type | tuple[type, ...], what: str = "entry"):

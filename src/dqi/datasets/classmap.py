@@ -127,9 +127,11 @@ class ClassMap:
         """
         import yaml
 
+        from dqi._util.config import load_yaml
+
         path = Path(path)
         try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+            data = load_yaml(path.read_text(encoding="utf-8"))
         except OSError as error:
             raise ConfigError(f"cannot read class map {path}: {error.strerror or error}") from error
         except yaml.YAMLError as error:

@@ -32,12 +32,19 @@ KITTI_TYPE_OF = {"car": "Car", "van": "Van", "truck": "Truck", "pedestrian": "Pe
 
 
 class _Frames:
-    """Resolves the ids a detection file uses to the frames of a dataset (or keeps them without one)."""
+    """Resolves the ids a detection file uses to the frames of a dataset (or keeps them without one).
 
-    def __init__(self, dataset: Dataset | None, path: Path, errors: dict[str, DataError] | None = None) -> None:
+    `matched` (when given) collects the frame ids the file names; `others` (when given) the ids of the file that
+    match no frame, whose entries are then left out instead of failing the file.
+    """
+
+    def __init__(self, dataset: Dataset | None, path: Path, errors: dict[str, DataError] | None = None,
+                 matched: set[str] | None = None, others: set[str] | None = None) -> None:
         self.dataset = dataset
         self.path = path
         self.errors = errors
+        self.matched = matched
+        self.others = others
         self.by_key: dict[str, Frame] = {}
         if dataset is None:
             return
@@ -55,19 +62,26 @@ class _Frames:
             if stem and stem not in self.by_key:
                 self.by_key[stem] = frame  # BDD100K names ("abc.jpg") and file stems
 
-    def resolve(self, key, line: int | None, where: str) -> tuple[str, int, int]:
-        """(frame_id, width, height) for an id of the file."""
+    def resolve(self, key, line: int | None, where: str) -> tuple[str, int, int] | None:
+        """(frame_id, width, height) for an id of the file; None for one of no frame when `others` collects them."""
         text = str(key)
         if self.dataset is None:
+            if self.matched is not None:
+                self.matched.add(text)
             return text, 0, 0
         frame = self.by_key.get(text)
         if frame is None and Path(text).suffix.lower() in (".jpg", ".jpeg", ".png"):
             frame = self.by_key.get(Path(text).stem)
         if frame is None and _is_number(text):
             frame = self.by_key.get(str(int(text)))
+        if frame is None and self.others is not None:
+            self.others.add(text)
+            return None
         if frame is None:
             raise DataError(f"{where}image id {key!r} matches no frame of the {self.dataset.name} dataset "
                             f"at {self.dataset.root}", self.path, line)
+        if self.matched is not None:
+            self.matched.add(frame.frame_id)
         return frame.frame_id, frame.width, frame.height
 
     def fail(self, frame_id: str, error: DataError) -> None:
@@ -83,7 +97,8 @@ class _Frames:
 
 
 def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_map: ClassMap | None = None,
-                    frame_errors: dict[str, DataError] | None = None) -> dict[str, Boxes]:
+                    frame_errors: dict[str, DataError] | None = None, matched: set[str] | None = None,
+                    others: set[str] | None = None) -> dict[str, Boxes]:
     """Detections keyed by frame id, the file format found from its content.
 
     Args:
@@ -96,6 +111,11 @@ def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_m
         frame_errors: when given, a bad entry of a known frame (a box outside the image, a bad score,
             a malformed line) is stored here as frame_id -> DataError and that frame left out of the
             result, instead of failing the whole file.
+        matched: when given, the ids of the frames the file has an entry for (a KITTI result file, a COCO
+            detection, a BDD100K frame) are added to it: a caller can tell a file of other frames, or of none
+            (`[]`), from one whose frames had no detections.
+        others: when given (with a dataset), the ids of the file that match no frame are added to it and their
+            entries left out, instead of failing the file (the file covers more frames than `dataset` holds).
 
     Returns:
         frame_id -> Boxes (xyxy pixels, clipped to the frame); with a dataset, one entry per frame
@@ -103,7 +123,7 @@ def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_m
     """
     path = Path(path)
     class_map = _Counted(class_map or ClassMap.default())
-    frames = _Frames(dataset, path, frame_errors)
+    frames = _Frames(dataset, path, frame_errors, matched, others)
     if path.is_dir():
         if not any(path.glob("*.txt")):
             raise DataError("no KITTI result files (*.txt) in this folder; `dqi detect --kitti-out` writes one "
@@ -166,7 +186,10 @@ def _score(value, path: Path, line: int | None, where: str) -> float:
 def _read_kitti_folder(folder: Path, frames: _Frames, class_map: ClassMap) -> dict[str, list]:
     rows: dict[str, list] = {}
     for file in sorted(folder.glob("*.txt")):
-        frame_id, width, height = frames.resolve(file.stem, None, f"result file {file.name}: ")
+        resolved = frames.resolve(file.stem, None, f"result file {file.name}: ")
+        if resolved is None:
+            continue
+        frame_id, width, height = resolved
         try:
             rows.setdefault(frame_id, []).extend(_read_kitti_file(file, width, height, class_map))
         except DataError as error:
@@ -209,7 +232,10 @@ def _read_coco(data: list, path: Path, frames: _Frames, class_map: ClassMap,
     for index, entry in enumerate(data):
         where = f"entry {index}: "
         image_id = field(entry, "image_id", path, index, (int, str))
-        frame_id, width, height = frames.resolve(image_id, None, where)
+        resolved = frames.resolve(image_id, None, where)
+        if resolved is None:
+            continue
+        frame_id, width, height = resolved
         entries = rows.setdefault(frame_id, [])
         try:
             if categories is not None:
@@ -248,7 +274,10 @@ def _read_bdd_frames(data: list, path: Path, frames: _Frames, class_map: ClassMa
     rows: dict[str, list] = {}
     for index, entry in enumerate(data):
         name = field(entry, "name", path, index, str, "frame")
-        frame_id, width, height = frames.resolve(name, None, f"frame {index}: ")
+        resolved = frames.resolve(name, None, f"frame {index}: ")
+        if resolved is None:
+            continue
+        frame_id, width, height = resolved
         try:
             rows.setdefault(frame_id, []).extend(_bdd_frame_labels(entry, index, name, width, height, path,
                                                                    class_map))
@@ -282,7 +311,10 @@ def _read_bdd_flat(data: list, path: Path, frames: _Frames, class_map: ClassMap)
     for index, entry in enumerate(data):
         where = f"entry {index}: "
         name = field(entry, "name", path, index, str)
-        frame_id, width, height = frames.resolve(name, None, where)
+        resolved = frames.resolve(name, None, where)
+        if resolved is None:
+            continue
+        frame_id, width, height = resolved
         entries = rows.setdefault(frame_id, [])
         try:
             category = field(entry, "category", path, index, str)

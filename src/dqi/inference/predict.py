@@ -5,7 +5,8 @@ or videos), a video file read with `cv2.VideoCapture`, or an image dataset spec 
 (`dqi.datasets.images`: the same files, in natural order). The CSV has one row per frame:
 `source, frame, timestamp, dqi` (frame: 0-based index within its source; timestamp: seconds from
 the start of a video, `frame / fps`, empty for images). A frame that cannot be read is reported on
-stderr and left out; the others go on, and the exit status is 1 when any was left out.
+stderr, listed in `<out>.errors.csv` (source, frame, error) and left out; the others go on, and the exit
+status is 1 when any was left out.
 
 `--run` is a run folder or checkpoint (`best.pt`; predicted with torch on the CPU) or an `.onnx`
 export (predicted with onnxruntime, without importing torch); both through `dqi.inference.runtime.Predictor`.
@@ -48,12 +49,13 @@ from dqi._util.parallel import (
     per_process,
     runs_elsewhere,
 )
+from dqi.datasets.base import file_inside
 from dqi.datasets.images import IMAGE_EXTENSIONS, image_files
 from dqi.errors import ConfigError, DataError
 from dqi.inference.runtime import PredictorRecipe
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe", "open_predictor",
-           "iter_frames", "journal_path", "read_journal", "predict_to_csv", "add_arguments", "run"]
+           "iter_frames", "journal_path", "errors_path", "read_journal", "predict_to_csv", "add_arguments", "run"]
 
 JOURNAL_VERSION = 1
 
@@ -90,6 +92,8 @@ def _expand(input_spec: str) -> list[tuple[str, str]]:
         files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
         if not files:
             raise DataError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder", path)
+        for file in files:  # a link out of the folder is refused, never read (docs/reliability.md, rule 7)
+            file_inside(path, file, "image", root_name="the folder")
         return [("image", str(p)) for p in files]
     if path.is_file():
         return [("video" if path.suffix.lower() in VIDEO_EXTENSIONS else "image", str(path))]
@@ -172,11 +176,11 @@ class _Task:
     image: np.ndarray | None = None
 
 
-def _score_block(model, block: list[list[_Task]], detector=None, boxes: dict | None = None) -> list[dict]:
+def _score_block(model, block: list[list[_Task]], detector=None, boxes=None) -> list[dict]:
     """Journal records of a block: each inner list is one network batch (its unreadable images left out).
 
-    `detector`: a `dqi.detectors.DetectorRecipe` whose boxes feed a model's detection features; or `boxes`,
-    an image's detections by its file name's stem (a `--detections` file; a frame absent from it has none).
+    `detector`: a `dqi.detectors.DetectorRecipe` whose boxes feed a model's detection features; or `boxes`, a
+    `dqi.inference.detection_input.DetectionInput` holding each image's boxes from a `--detections` file.
     """
     predictor = per_process(model) if isinstance(model, PredictorRecipe) else model
     detect = per_process(detector) if detector is not None else None
@@ -196,9 +200,7 @@ def _score_block(model, block: list[list[_Task]], detector=None, boxes: dict | N
         if good:
             found = detect.detect(images) if detect is not None else None
             if boxes is not None:
-                from dqi.types import Boxes
-
-                found = [boxes.get(Path(task.source).stem, Boxes.empty()) for task in good]
+                found = [boxes.boxes_of(task.path) for task in good]
             scores = np.asarray(predictor.predict(images, detections=found) if found is not None
                                 else predictor.predict(images), np.float64).reshape(-1)
             records.extend({"source": task.source, "frame": task.frame,
@@ -212,6 +214,12 @@ def _score_block(model, block: list[list[_Task]], detector=None, boxes: dict | N
 def journal_path(out: str | os.PathLike) -> Path:
     out = Path(out)
     return out.parent / (out.name + ".journal.jsonl")
+
+
+def errors_path(out: str | os.PathLike) -> Path:
+    """`<out>.errors.csv`: the frames the last run could not read (none: no file)."""
+    out = Path(out)
+    return out.parent / (out.name + ".errors.csv")
 
 
 def _fingerprint(path: Path) -> dict:
@@ -304,56 +312,13 @@ def _write_csv(out: Path, sources: list[tuple[str, str]], done: dict[tuple[str, 
     return rows
 
 
-def detection_input(predictor, detector: str | None, detections: str | None) -> tuple[str | None, dict | None]:
-    """Where the boxes of a model's detection features come from: `(detector spec, None)` to run a detector on
-    every frame, `(None, boxes)` read from a `dqi detect` output, `(None, None)` for a model without them.
-
-    The one rule of `dqi predict` and `dqi monitor`: `--detector` or `--detections`, not both; a model that
-    needs boxes (`predictor.needs_detections`) without either is a ConfigError naming both flags.
-    """
-    if detections is not None and detector is not None:
-        raise ConfigError("give --detector SPEC or --detections PATH, not both")
-    if not getattr(predictor, "needs_detections", False):
-        return None, None
-    if detections is not None:
-        from dqi.datasets import read_detections
-
-        return None, read_detections(detections)
-    if detector is None:
-        raise ConfigError(f"{getattr(predictor, 'model_name', 'the model')} needs the detector's boxes of every "
-                          "frame: pass --detector SPEC or --detections PATH")
-    return detector, None
-
-
-def add_detector_thresholds(parser: argparse.ArgumentParser) -> None:
-    """`--detector-preset` and `--detector-score`: the thresholds of the detector `--detector` runs, which should be
-    those of the detections the model was trained on (`dqi predict` and `dqi monitor`)."""
-    parser.add_argument("--detector-preset", metavar="NAME",
-                        help="thresholds of the --detector: yolov4 (score >= 0.4, NMS 0.5) or dino; none: its own")
-    parser.add_argument("--detector-score", type=float, metavar="X",
-                        help="the --detector's score threshold, over the preset's (0.05 keeps the uncertain boxes "
-                             "a model of the raw output, e.g. detection-summary on `dqi detect --score-threshold "
-                             "0.05`, was trained on)")
-
-
-def detector_thresholds(args: argparse.Namespace, detector: str | None) -> dict:
-    """{"preset", "score_threshold"} of `add_detector_thresholds`' flags; ConfigError when they are given and no
-    detector runs (a model without detection features, or --detections)."""
-    given = {"preset": args.detector_preset, "score_threshold": args.detector_score}
-    if detector is None and any(value is not None for value in given.values()):
-        raise ConfigError("--detector-preset and --detector-score set the thresholds of --detector, and no detector "
-                          "runs here")
-    if given["score_threshold"] is not None and not 0.0 <= given["score_threshold"] <= 1.0:
-        raise ConfigError(f"--detector-score must be in [0, 1], got {given['score_threshold']}")
-    return given
-
-
 def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch: int = 16,
                    progress: bool = True, backend: str = "local", workers: int | None = None,
                    block_size: int = 8, ray_address: str | None = None,
                    restart: bool = False, detector: str | None = None,
                    detections: str | None = None, detector_preset: str | None = None,
-                   detector_score: float | None = None) -> tuple[int, list[FrameItem]]:
+                   detector_score: float | None = None, dataset: str | None = None,
+                   names: str | None = None) -> tuple[int, list[FrameItem]]:
     """Score every frame of `input_spec` into the CSV `out`, resuming from `<out>.journal.jsonl`.
 
     Args:
@@ -367,9 +332,11 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         detector: a detector spec run on every frame, for a model whose features need its boxes
             (closed-form `online-dqi`, `confidence`, a hybrid with detections); the CSV's score column is
             named by the model's target. `detector_preset` and `detector_score` set its thresholds (None: the
-            detector's own), which should be those of the detections the model was trained on.
-        detections: instead of `detector`, its output on the input's images (`dqi detect`: a KITTI result
-            folder or a results JSON keyed by frame id), each image's boxes found by its file name's stem.
+            detector's own), which should be those of the detections the model was trained on; `names`, a
+            darknet detector's class names.
+        detections, dataset: instead of `detector`, its output on the input's images (`dqi detect`: a COCO
+            results JSON or a KITTI result folder) and the dataset it was written for (None: `images:INPUT`),
+            read as `dqi train` reads it (`dqi.inference.detection_input`).
 
     Returns:
         (rows in the CSV, the frames this run could not read).
@@ -382,18 +349,20 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         raise ConfigError(f"block_size must be >= 1, got {block_size}")
     if isinstance(predictor, str | os.PathLike):
         predictor = open_predictor(predictor)
+    from dqi.inference.detection_input import resolve_detection_input
+
+    sources = _expand(input_spec)
+    images = None if any(kind == "video" for kind, _ in sources) else [path for _, path in sources]
+    given = resolve_detection_input(predictor, detector=detector, detections=detections, dataset=dataset,
+                                    preset=detector_preset, score=detector_score, names=names,
+                                    input_spec=str(input_spec), images=images, command="dqi predict")
+    detector, boxes = given.detector, given if given.boxes is not None else None
     detector_recipe = None
-    detector, boxes = detection_input(predictor, detector, detections)
     if detector is not None:
         from dqi.detectors import DetectorRecipe, resolve_device
 
-        detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"), preset=detector_preset,
-                                         score_threshold=detector_score)
+        detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"), **given.options)
         per_process(detector_recipe)  # a bad spec fails here, before any work
-    sources = _expand(input_spec)
-    if boxes is not None and any(kind == "video" for kind, _ in sources):
-        raise ConfigError("--detections keys images by their file names; run the detector on a video's frames "
-                          "with --detector SPEC")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     workers = model_workers(backend, workers)
@@ -416,8 +385,12 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
                   f"{type(predictor).__qualname__}", "model_file": None, "input": str(input_spec), "batch": batch}
     if detector_recipe is not None:  # only then: older journals stay valid
         header["detector"] = detector
+        if any(value is not None for value in given.options.values()):
+            header["detector_options"] = dict(given.options)
     if boxes is not None:
         header["detections"] = str(Path(detections).resolve())
+        if dataset is not None:
+            header["dataset"] = dataset
 
     journal_file = journal_path(out)
     if restart:
@@ -469,13 +442,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_batch_size(parser, 16, "frames per network call; a block holds whole batches")
     add_backend_arguments(parser, workers_help="processes; auto: 1 (this process, whose model uses every core), "
                                                "with --backend ray every CPU of the cluster")
-    parser.add_argument("--detector", metavar="SPEC",
-                        help="run this detector on every frame: models whose features need its boxes "
-                             "(online-dqi, confidence, a hybrid with --inputs image+detections)")
-    parser.add_argument("--detections", metavar="PATH",
-                        help="instead of --detector: its output on the input's images (`dqi detect`), an image's "
-                             "boxes found by its file name's stem")
-    add_detector_thresholds(parser)
+    from dqi.inference.detection_input import add_detection_arguments
+
+    add_detection_arguments(parser, detector_help="run this detector on every frame: models whose features need "
+                                                  "its boxes (online-dqi, confidence, a hybrid with --inputs "
+                                                  "image+detections)")
     add_restart(parser)
 
 
@@ -485,19 +456,25 @@ def run(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
     out = check_output(args.out, "file")
     predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
-    runs_detector = args.detections is None and args.detector is not None and getattr(predictor, "needs_detections",
-                                                                                       False)
-    thresholds = detector_thresholds(args, args.detector if runs_detector else None)
     had_journal = journal_path(out).exists()
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
                                      ray_address=args.ray_address, restart=args.restart, detector=args.detector,
-                                     detections=args.detections, detector_preset=thresholds["preset"],
-                                     detector_score=thresholds["score_threshold"])
+                                     detections=args.detections, detector_preset=args.detector_preset,
+                                     detector_score=args.detector_score, dataset=args.dataset, names=args.names)
     if written == 0:  # nothing was computed: no header-only CSV, no journal of failures only, to look done
         out.unlink(missing_ok=True)
         if not had_journal or args.restart:
             journal_path(out).unlink(missing_ok=True)
         raise DataError(f"no frame of {args.input} could be read ({len(failed)} tried)")
-    print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped" if failed else ""))
+    report = errors_path(out)
+    if failed:
+        with atomic_path(report) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["source", "frame", "error"])
+            writer.writerows([item.source, item.frame, item.error] for item in failed)
+    else:
+        report.unlink(missing_ok=True)  # an earlier run's: these frames are all scored now
+    print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped (listed in "
+                                                          f"{report})" if failed else ""))
     return 1 if failed else 0

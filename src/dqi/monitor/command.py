@@ -138,15 +138,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run(parser, help="trained model: an .onnx export (no torch needed), a run folder or a .pt checkpoint")
     parser.add_argument("source", metavar="SOURCE",
                         help="video file, folder of frames in time order, images:DIR|GLOB, or camera index")
-    parser.add_argument("--detector", metavar="SPEC",
-                        help="run this detector on every frame: models whose features need its boxes (online-dqi, "
-                             "confidence, a hybrid with detections); its time is the latency's detector stage")
-    parser.add_argument("--detections", metavar="PATH",
-                        help="instead of --detector, for a folder SOURCE: its output on the frames (`dqi detect`), a "
-                             "frame's boxes found by its file name's stem")
-    from dqi.inference.predict import add_detector_thresholds
+    from dqi.inference.detection_input import add_detection_arguments
 
-    add_detector_thresholds(parser)
+    add_detection_arguments(parser, detector_help="run this detector on every frame: models whose features need its "
+                                                  "boxes (online-dqi, confidence, a hybrid with detections); its time "
+                                                  "is the latency's detector stage")
     smoothing = parser.add_argument_group("smoothing and alarm")
     smoothing.add_argument("--ema", type=float, metavar="X", default=0.2, help="weight of the newest frame in the EMA")
     smoothing.add_argument("--window", type=int, metavar="N", default=15, help="sliding-window length, frames")
@@ -213,10 +209,9 @@ class DetectingPredictor:
 
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
-    from dqi.inference.predict import detection_input, detector_thresholds
+    from dqi.inference.detection_input import resolve_detection_input
     from dqi.inference.runtime import Predictor
     from dqi.monitor.video import AnnotatedWriter, FolderSource, open_source, paced
-    from dqi.types import Boxes
 
     if args.lag < 1:
         raise ConfigError(f"--lag must be >= 1, got {args.lag}")
@@ -239,21 +234,25 @@ def run(args: argparse.Namespace) -> int:
     # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
     threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
     predictor = Predictor(args.run, threads=threads)
-    detector, boxes = detection_input(predictor, args.detector, args.detections)
-    thresholds = detector_thresholds(args, detector)
-    if detector is not None:
-        from dqi.detectors import create_detector, resolve_device
-
-        predictor = DetectingPredictor(predictor, create_detector(detector, device=resolve_device(detector, "auto"),
-                                                                  **thresholds))
-    if operating_point is not None:
-        _check_model_matches(predictor, operating_point, args.operating_point)
-    monitor = Monitor(predictor, config)
     source = open_source(args.source, fps=args.fps)
-    if boxes is not None and not isinstance(source, FolderSource):
+    try:
+        given = resolve_detection_input(predictor, detector=args.detector, detections=args.detections,
+                                        dataset=args.dataset, preset=args.detector_preset, score=args.detector_score,
+                                        names=args.names, input_spec=args.source, command="dqi monitor",
+                                        images=source.files if isinstance(source, FolderSource) else None)
+        if given.detector is not None:
+            from dqi.detectors import create_detector, resolve_device
+
+            predictor = DetectingPredictor(predictor, create_detector(
+                given.detector, device=resolve_device(given.detector, "auto"), **given.options))
+        if operating_point is not None:
+            _check_model_matches(predictor, operating_point, args.operating_point)
+    except BaseException:
         source.close()
-        raise ConfigError("--detections finds a frame's boxes by its file name: SOURCE must be a folder of frames "
-                          "(or images:DIR|GLOB); for a video or camera give --detector SPEC")
+        raise
+    boxes = given if given.boxes is not None else None
+    files = source.files if boxes is not None else None
+    monitor = Monitor(predictor, config)
     sink = _Sink(args.out)
     writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold, target=predictor.target) \
         if args.video_out else None
@@ -267,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
         for frame in paced(source, realtime=args.realtime, lag=args.lag, max_frames=args.limit,
                            dropped=dropped):
             began = time.perf_counter()
-            found = None if boxes is None else boxes.get(frame.name, Boxes.empty())
+            found = None if boxes is None else boxes.boxes_of(files[frame.index])
             record = monitor.update(frame.image, frame.timestamp, frame.index, detections=found)
             stages = {"decode": frame.decode_seconds}
             sink.write(record.to_dict())

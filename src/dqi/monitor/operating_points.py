@@ -245,9 +245,14 @@ def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[s
     Returns:
         one row per predictor: name, n, n_bad, the `FLAG_METRICS` and `<metric>_lo`, `<metric>_hi`.
     """
-    from dqi.monitor.flagging import flag_summary
-    from dqi.report.plots import _figure, _save
+    return _write_comparison(_shared_frames(labels, condition, files), condition, out, resamples=resamples,
+                             seed=seed)
 
+
+def _shared_frames(labels: pd.DataFrame, condition: Condition, files: dict[str, str]
+                   ) -> tuple[dict[str, pd.DataFrame], list[str], np.ndarray]:
+    """Every predictions file joined to the labels (name -> table by frame_id), the frames they all have with a
+    known `condition.column`, and which of those are bad; reads and checks every file, writes nothing."""
     joined = {}
     for name, path in files.items():
         table, _ = join_predictions(labels, _read_predictions(Path(path)), pred_path=path)
@@ -261,6 +266,15 @@ def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[s
         raise NothingToCompare(f"the {len(common)} frames every predictions file has are all "
                                f"{'bad' if bad.all() else 'good'}"
                                f" under {condition}: nothing to compare")
+    return joined, common, bad
+
+
+def _write_comparison(shared, condition: Condition, out: Path, *, resamples: int, seed: int) -> pd.DataFrame:
+    """`comparison.csv` and `roc_compare.png` of `_shared_frames`' result; the table of `compare_predictors`."""
+    from dqi.monitor.flagging import flag_summary
+    from dqi.report.plots import _figure, _save
+
+    joined, common, bad = shared
     figure = _figure(4.6, 4.2)
     axes = figure.subplots(1, 1)
     rows = []
@@ -298,9 +312,12 @@ def _read_predictions(path: Path) -> pd.DataFrame:
     if not path.is_file():
         raise DataError("predictions file not found", path)
     try:
-        return pd.read_csv(path, dtype={"frame_id": str})
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
-        raise DataError(f"not a readable predictions CSV: {error}", path) from error
+        table = pd.read_csv(path, dtype={"frame_id": str})
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as error:
+        raise DataError(f"not a readable predictions CSV: {error}", path) from None
+    if table.empty:
+        raise DataError("the predictions CSV has no rows (a header only)", path)
+    return table
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -331,6 +348,8 @@ def run(args: argparse.Namespace) -> int:
     preds = _read_predictions(Path(primary))
     target = score_target(preds, primary)
     joined, how = join_predictions(labels, preds, pred_path=primary)
+    # every file read and checked before anything is written: a bad second file leaves no first file's ROC
+    shared = _shared_frames(labels, condition, files) if len(files) > 1 else None
     known = joined[condition.column].notna().to_numpy()
     if not known.all():
         print(f"dqi operating-points: {int((~known).sum())} frames have no {condition.column}; left out",
@@ -356,8 +375,8 @@ def run(args: argparse.Namespace) -> int:
                "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": primary,
                "dqi_definition_version": versions[0] if len(versions) == 1 else None}
     text = f"AUROC {area:.3f} of {int(bad.sum())} bad / {len(bad)} frames ({condition})"
-    if len(files) > 1:
-        compared = compare_predictors(labels, condition, files, out, resamples=args.resamples)
+    if shared is not None:
+        compared = _write_comparison(shared, condition, out, resamples=args.resamples, seed=0)
         text = f"{condition}, {int(compared['n_bad'].iloc[0])} bad of {int(compared['n'].iloc[0])} shared frames: " + \
             ", ".join(f"{row.name} AUROC {row.auroc:.3f}" for row in compared.itertuples())
         print(text)

@@ -182,8 +182,18 @@ class FolderSource(FrameSource):
             (p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key)
         if not self._files:
             raise DataError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder", path)
+        if files is None:
+            from dqi.datasets.base import file_inside
+
+            for file in self._files:  # a link out of the folder is refused, never read (docs/reliability.md)
+                file_inside(path, file, "frame", root_name="the folder")
         self.frame_count = len(self._files)
         self.next_index = 0
+
+    @property
+    def files(self) -> list[Path]:
+        """The frames' image files, in the order they are played (frame index i is `files[i]`)."""
+        return list(self._files)
 
     def read(self) -> SourceFrame | None:
         if self.next_index >= len(self._files):
@@ -220,6 +230,8 @@ def open_source(spec: str, *, fps: float | None = None) -> FrameSource:
         raise DataError(f"fps must be a positive number, got {fps}")
     if spec.strip().isdigit():
         return CameraSource(int(spec), fps=fps)
+    if spec.strip().startswith("-") and spec.strip()[1:].isdigit():
+        raise DataError(f"camera index {spec.strip()}: a camera is 0, 1, ... (the index the system gives it)")
     if spec.startswith("images:"):  # an image dataset spec: a folder or a glob, in natural order
         from dqi.datasets.images import image_files
 

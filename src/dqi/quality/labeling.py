@@ -353,6 +353,10 @@ def label_dataset(dataset, detections, out: str | Path, *, mode: str = "tp", iou
 
 
 def _write_errors(path: Path, errors: list[FrameError]) -> None:
+    """The errors file of this run's failed frames; none (an earlier run's removed) when every frame was labelled."""
+    if not errors:
+        path.unlink(missing_ok=True)
+        return
     with atomic_path(path) as temp, open(temp, "w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle)
         writer.writerow(["frame_id", "file", "reason"])

@@ -12,10 +12,13 @@ from pathlib import Path
 
 from dqi.errors import ConfigError, DataError
 
-__all__ = ["LABEL_COLUMNS", "read_labels"]
+__all__ = ["LABEL_COLUMNS", "ID_COLUMNS", "read_labels", "target_values", "check_varies"]
 
 #: The columns every reader needs; a command asks for more with `required`.
 LABEL_COLUMNS = ("frame_id", "dqi")
+#: Columns that name a frame, its file or the labelling run, not a quality of the frame: never a target to learn
+#: (a KITTI `frame_id` such as "000123" parses as a number, and its "fit" is meaningless).
+ID_COLUMNS = ("frame_id", "image_path", "relative_path", "source", "dataset", "settings_hash", "dqi_version")
 
 
 def read_labels(paths: str | os.PathLike | Sequence[str | os.PathLike],
@@ -81,12 +84,16 @@ def target_values(table, column: str, where: str | os.PathLike = ""):
     """(N,) float64 of a numeric label column used as a learning target (`dqi`, `f1`, `object_term`, ...).
 
     Raises:
-        DataError: no such column, or a frame whose value is missing or not finite (named): a predictor
-            cannot learn a target some frames lack (`dqi label --mode all` leaves `f1` empty, say).
+        DataError: no such column, a column that names the frames (`ID_COLUMNS`), or a frame whose value is
+            missing or not finite (named): a predictor cannot learn a target some frames lack (`dqi label
+            --mode all` leaves `f1` empty, say).
     """
     import numpy as np
     import pandas as pd
 
+    if column in ID_COLUMNS:
+        raise DataError(f"{column} names the frames, it is no quantity of them to learn: choose a label column such "
+                        "as dqi, f1, recall, object_term", where)
     if column not in table.columns:
         numeric = [c for c in table.columns if pd.api.types.is_numeric_dtype(table[c]) and c != "frame_id"]
         raise DataError(f"the label file has no column {column!r} to learn; numeric columns: "
@@ -98,3 +105,14 @@ def target_values(table, column: str, where: str | os.PathLike = ""):
         raise DataError(f"{int(bad.sum())} frames have no finite {column}, the first {table['frame_id'].iloc[first]!r}",
                         where)
     return values
+
+
+def check_varies(values, column: str, where: str | os.PathLike = "", what: str = "train frames") -> None:
+    """DataError when `values` (a learning target on the frames a model is fitted to) are all the same: the fit
+    would be that constant, and every score of it (R2 = 1.0 on a constant validation set) meaningless."""
+    import numpy as np
+
+    values = np.asarray(values, np.float64)
+    if len(values) and np.all(values == values[0]):
+        raise DataError(f"{column} is {values[0]:g} on all {len(values)} {what}: a model of a constant learns "
+                        "nothing; choose a target that varies", where)

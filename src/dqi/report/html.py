@@ -8,6 +8,10 @@ It walks the given folders and shows what it recognises:
   settings, their summary tables and their plots;
 - every other PNG under the folders (up to 40; dataset image folders such as `image_2/` are skipped).
 Images are embedded as base64 data, there are no external URLs, so the file opens offline.
+
+Only what lies inside the folders given is read: a symlink under them that leads out (or loops) is one
+DataError naming it, before anything is read (`dqi.datasets.base.file_inside`, docs/reliability.md rule 7),
+never a table or an image of what lies elsewhere.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ from importlib import metadata
 from pathlib import Path
 
 from dqi._util.arguments import add_out
-from dqi._util.files import write_atomic
+from dqi._util.files import read_json, write_atomic
+from dqi.datasets.base import file_inside
 from dqi.errors import DataError
 
 METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
@@ -127,10 +132,7 @@ def image_html(path: Path, caption: str = "") -> str:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise DataError(f"cannot read JSON: {error}", path) from None
+    data = read_json(path)  # a file nested too deeply too is one DataError
     if not isinstance(data, dict):
         raise DataError("expected a JSON object", path)
     return data
@@ -139,8 +141,10 @@ def _read_json(path: Path) -> dict:
 def _read_yaml(path: Path) -> dict:
     import yaml
 
+    from dqi._util.config import load_yaml
+
     try:
-        data = yaml.safe_load(path.read_text())
+        data = load_yaml(path.read_text())
     except (OSError, yaml.YAMLError) as error:
         raise DataError(f"cannot read YAML: {error}", path) from None
     return data if isinstance(data, dict) else {}
@@ -261,11 +265,24 @@ def versions() -> dict[str, str]:
     return found
 
 
+def _contents(folder: Path) -> list[tuple[Path, Path]]:
+    """(path as found, resolved path) of every file and folder under `folder` the report may read; DataError
+    naming a symlink that leads out of `folder` or loops. Dataset image folders (`image_2/`, ...) are not read."""
+    found = []
+    for path in folder.rglob("*"):
+        if _DATASET_FOLDERS & set(path.relative_to(folder).parts[:-1]):
+            continue
+        found.append((path, file_inside(folder, path, "report input", root_name="the folder given")))
+    return found
+
+
 def collect(folders: list[Path], workdir: Path) -> list[Section]:
     """The report's sections for the given run and study folders (plots it draws go to `workdir`)."""
     for folder in folders:
         if not folder.is_dir():
             raise DataError("not a folder", folder)
+    # every file the report reads is one of these, inside the folders given (a link out is refused here)
+    contents = [pair for folder in folders for pair in _contents(folder)]
     sections: list[Section] = []
     for folder in folders:  # a `dqi demo` folder: its steps, their times and the commands to rerun them
         if (folder / "timings.csv").is_file():
@@ -275,12 +292,14 @@ def collect(folders: list[Path], workdir: Path) -> list[Section]:
             if (folder / "commands.txt").is_file():
                 section.html.append(f"<pre>{_escape((folder / 'commands.txt').read_text())}</pre>")
             sections.append(section)
-    every = sorted({p.resolve() for folder in folders for p in [folder, *folder.rglob("*")] if p.is_dir()})
+    every = sorted({folder.resolve() for folder in folders} | {resolved for _, resolved in contents
+                                                                if resolved.is_dir()})
     runs = [d for d in every if (d / "metrics.csv").is_file() and (d / "config.yaml").is_file()]
     training = _training_section(runs, workdir)
     if training:
         sections.append(training)
-    ablations = sorted({p.resolve() for folder in folders for p in folder.rglob("*.csv") if "ablat" in p.name.lower()})
+    ablations = sorted({resolved for path, resolved in contents
+                        if path.suffix == ".csv" and "ablat" in path.name.lower() and resolved.is_file()})
     if ablations:
         section = Section("Ablations (paper Tables 4-5)")
         for path in ablations:
@@ -291,8 +310,8 @@ def collect(folders: list[Path], workdir: Path) -> list[Section]:
     for folder in every:
         if (folder / "study.json").is_file():
             sections.append(_study_section(folder, shown))
-    others = sorted({p.resolve() for folder in folders for p in folder.rglob("*.png")
-                     if not _DATASET_FOLDERS & set(p.relative_to(folder).parts[:-1])} - shown)
+    others = sorted({resolved for path, resolved in contents if path.suffix == ".png" and resolved.is_file()}
+                    - shown)
     if others:
         section = Section("Other plots")
         section.html.extend(image_html(p, str(p.name)) for p in others[:_MAX_OTHER_PLOTS])

@@ -394,6 +394,8 @@ def run_artifact_study(dataset, detector, out: str | Path, *, artifacts: Sequenc
     if errors:
         write_atomic(out / "errors.csv",
                      "frame_id,error\n" + "".join(f"{f},{json.dumps(e)}\n" for f, e in sorted(set(errors))))
+    else:
+        (out / "errors.csv").unlink(missing_ok=True)  # an earlier run's: its frames are studied now
     return write_tables(out, records, artifacts, levels, {f.frame_id for f in frames}, ground_truth)
 
 
@@ -425,6 +427,7 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
                     key=lambda r: (r["artifact"], r["level"], r["frame_id"]))
     if not chosen:
         raise DataError(f"no frame could be studied; the reasons are in {out / 'errors.csv'}")
+    studied = {r["frame_id"] for r in chosen}  # a frame that could not be read (errors.csv) is not counted
     flat = pd.DataFrame([{k: v for k, v in r.items() if k not in ("matches", "gt_counts", "params")} for r in chosen])
     flat = flat.sort_values(["artifact", "level", "frame_id"], kind="stable")
     write_csv(out / "frames.csv", flat, float_format="%.6g")
@@ -464,10 +467,11 @@ def write_tables(out: Path, records: dict, artifacts: Sequence[str], levels: Seq
     write_csv(out / "summary.csv", pd.DataFrame(summary), float_format="%.6g")
     if trends:
         plots.artifact_trends(trends, out / "artifact_trends.png", title=f"DQI under synthetic artifacts "
-                                                                         f"({len(frame_ids)} frames)")
+                                                                         f"({len(studied)} frames)")
     settings = journal.read_manifest(out / "settings.json", _FIX) or {}
     write_study_json(out, "artifacts", {**settings, "artifacts": list(artifacts), "levels": list(levels),
-                                        "frames": len(frame_ids), "ground_truth": ground_truth},
+                                        "frames": len(studied), "frames_failed": len(frame_ids - studied),
+                                        "ground_truth": ground_truth},
                      "; ".join(f"{s['artifact']}: mean DQI {s['dqi_from']:.2f} -> {s['dqi_to']:.2f} "
                                f"({s['change_pct']:+.1f}%, paper: {s['paper']})" for s in summary))
     return out / "levels.csv"
@@ -600,4 +604,9 @@ def run(args: argparse.Namespace) -> int:
 
     print(pd.read_csv(path.parent / "summary.csv").to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print(f"artifacts: {path.parent}")
+    study = json.loads((path.parent / "study.json").read_text(encoding="utf-8"))["settings"]
+    if study["frames_failed"]:
+        print(f"dqi artifacts: {study['frames_failed']} of {study['frames'] + study['frames_failed']} frames could "
+              f"not be studied and are left out; they are listed in {path.parent / 'errors.csv'}", file=sys.stderr)
+        return 1
     return 0

@@ -150,7 +150,9 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
         the summary written to `out/augment.json`: frames written, degraded, per artifact, errors.
 
     Raises:
-        ConfigError: `out` holds another run's journal (pass restart=True) or someone else's files.
+        ConfigError: `out` holds another run's journal (pass restart=True) or someone else's files, or lies
+            inside the source dataset; the dataset has no ground truth to copy (`images:`). All before anything
+            is written.
         DataError: the dataset cannot be opened. A frame whose image cannot be read is listed in the
         summary's `errors` and left out; the others are written.
     """
@@ -165,6 +167,10 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
 
     dataset = open_dataset(spec, class_map=class_map)
     out = Path(out)
+    if not dataset.has_ground_truth:
+        raise ConfigError(f"{spec} has no labels to copy beside the degraded frames (an images: dataset); dqi augment "
+                          "writes a labelled copy: give a dataset with ground truth")
+    _check_outside(out, spec, dataset)
     journal_path = out / "augment.jsonl"
     if restart and out.exists():
         for name in ("image_2", "label_2"):
@@ -216,6 +222,18 @@ def augment_dataset(spec: str, out: str | Path, settings: AugmentSettings, *, cl
                "degraded": len(records) - by_artifact.get("none", 0), "by_artifact": by_artifact, "errors": errors}
     write_atomic(out / DONE, json.dumps(summary, indent=2) + "\n")  # last: the folder is complete
     return summary
+
+
+def _check_outside(out: Path, spec: str, dataset) -> None:
+    """ConfigError when `out` lies inside the source dataset (its image root or a folder its spec names): the copy
+    would be written among the frames it is made of, and read back as frames by the next reader."""
+    _, _, rest = spec.partition(":")
+    roots = {Path(dataset.root).resolve()}
+    roots.update(Path(part).expanduser().resolve() for part in rest.rsplit("@", 1) if Path(part).expanduser().is_dir())
+    target = Path(out).resolve()
+    for root in sorted(roots):
+        if target == root or target.is_relative_to(root):
+            raise ConfigError(f"--out {out} lies inside the source dataset {root}: write the copy elsewhere")
 
 
 def _label_text(dataset, frame) -> str:

@@ -34,7 +34,7 @@ from dqi.errors import ConfigError, DataError
 from dqi.inference.features import needs_detections
 from dqi.inference.linear import CLOSED_FORM, LINEAR_FILE, LinearPredictor, fit
 from dqi.metrics import METRIC_NAMES, evaluate
-from dqi.quality.labels import read_labels, target_values
+from dqi.quality.labels import check_varies, read_labels, target_values
 from dqi.registry import get_predictor, list_predictors
 from dqi.types import Boxes
 
@@ -69,10 +69,14 @@ def frame_features(labels: pd.DataFrame, names: tuple[str, ...], *, detections: 
             if detections is None:
                 raise ConfigError(f"features {', '.join(rest)} need the detector's output on the labelled frames: "
                                   "pass --detections FILE (and --dataset SPEC for a COCO results file)")
-            boxes = _read_detections(detections, dataset)
-            if not set(values["frame_id"]) & set(boxes):
-                raise DataError(f"no frame id of the labels is in the detections (e.g. {values['frame_id'][0]!r}); "
-                                "a COCO results file is keyed by image ids: pass --dataset SPEC", detections)
+            boxes, matched = _read_detections(detections, dataset)
+            if not set(values["frame_id"]) & matched:  # a file of other frames, or of none (`[]`)
+                found = (f"e.g. frame {values['frame_id'][0]!r}, the file's {sorted(matched)[0]!r}" if matched
+                         else "the file names no frame at all: an empty detections file")
+                hint = "; a COCO results file is keyed by image ids: pass --dataset SPEC" if matched and not dataset \
+                    else ""
+                raise DataError(f"none of the {len(values['frame_id'])} labelled frames has an entry in these "
+                                f"detections (0 matched; {found}){hint}", detections)
         rows = []
         for frame_id, image_path in zip(values["frame_id"], labels["image_path"].astype(str)):
             # a frame the detector found nothing in has no entry in a results file: no boxes
@@ -84,11 +88,13 @@ def frame_features(labels: pd.DataFrame, names: tuple[str, ...], *, detections: 
     return pd.DataFrame({"frame_id": values["frame_id"], **{name: values[name] for name in names}})
 
 
-def _read_detections(path: str, dataset: str | None) -> dict:
+def _read_detections(path: str, dataset: str | None) -> tuple[dict, set[str]]:
+    """(frame_id -> Boxes, the frame ids the file has an entry for) of a detections file."""
     from dqi.datasets import open_dataset, read_detections
 
     opened = open_dataset(dataset) if dataset else None
-    return read_detections(path, opened)
+    matched: set[str] = set()
+    return read_detections(path, opened, matched=matched), matched
 
 
 def _score(model: LinearPredictor, features: pd.DataFrame, targets: np.ndarray) -> dict[str, float]:
@@ -123,6 +129,15 @@ def fit_closed_form(config) -> Path:
     if len(rows["train"]) < parameter_count(config.model):
         raise DataError(f"{len(rows['train'])} train frames cannot fit {parameter_count(config.model)} parameters",
                         config.labels)
+    check_varies(targets[rows["train"]], config.target, config.labels)
+    train = features.iloc[rows["train"]][list(names)]
+    if (train.nunique() <= 1).all():  # every feature the same on every train frame: the fit is a constant
+        first = train.iloc[0]
+        raise DataError(f"the features of {config.model} are the same on all {len(train)} train frames ("
+                        + ", ".join(f"{name} = {first[name]:g}" for name in list(names)[:3])
+                        + (", ..." if len(names) > 3 else "") + "): its fit would be a constant; "
+                        + ("do the detections give these frames any boxes?" if needs_detections(names) else
+                           "the frames do not differ in what it reads"), config.detections or config.labels)
     model = fit(config.model, features.iloc[rows["train"]][list(names)].to_numpy(np.float64),
                 targets[rows["train"]], target=config.target)
     table = []

@@ -14,7 +14,7 @@ from pathlib import Path
 import yaml
 
 from dqi._util.arguments import non_negative_int, option, positive_int
-from dqi._util.config import check_field_types, check_keys, config_from_dict, config_to_dict
+from dqi._util.config import check_field_types, check_keys, config_from_dict, config_to_dict, load_yaml
 from dqi.errors import ConfigError, yaml_problem
 from dqi.registry import get_predictor, trainable_predictors
 from dqi.training.recipe import BEST_BY, OPTIMIZERS, RECIPES, get_recipe
@@ -161,6 +161,12 @@ class TrainConfig:
         if not get_predictor(self.model).trainable:  # an unknown name raises, with the close matches
             raise ConfigError(f"{self.model!r} is the frames' own label, no model to train; `dqi train` fits "
                               f"{', '.join(trainable_predictors())}")
+        # no network: overrides of one would be dropped without a word. The shared network options (image_size,
+        # n_superpixels, ...) are left alone: the demo and `dqi assess` pass them to every predictor.
+        if get_predictor(self.model).family == "closed-form" and self.overrides:
+            raise ConfigError(f"{self.model} is a closed form with no network: overrides "
+                              f"{', '.join(f'{key}={value!r}' for key, value in self.overrides.items())} would set "
+                              "nothing (overrides are a network's)")
         if self.inputs != "image" and self.model != "hybrid":
             raise ConfigError(f"inputs {self.inputs!r} are for the hybrid model (--model hybrid), not {self.model!r}")
         checks = [(self.base in ("spanet", "vit"), f"base must be spanet or vit, got {self.base!r}"),
@@ -235,7 +241,7 @@ def read_config_file(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        values = yaml.safe_load(path.read_text(encoding="utf-8"))
+        values = load_yaml(path.read_text(encoding="utf-8"))  # safe, and a key given twice is refused
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML: {yaml_problem(error)}") from None
     if not isinstance(values, dict):

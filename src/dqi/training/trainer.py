@@ -25,7 +25,7 @@ from torch import nn
 from dqi._util.files import write_atomic, write_csv
 from dqi.errors import ConfigError, DataError
 from dqi.metrics import METRIC_NAMES, evaluate
-from dqi.quality.labels import read_labels, target_values
+from dqi.quality.labels import check_varies, read_labels, target_values
 from dqi.training import data as dqi_data
 from dqi.training.config import TrainConfig
 from dqi.training.distributed import Distributed, resolve_device
@@ -146,6 +146,7 @@ class Trainer:
         self.split = self._split()
         by_id = self.labels.set_index("frame_id", drop=False)
         train_targets = target_values(by_id.loc[self.split["train"]], config.target, config.labels)
+        check_varies(train_targets, config.target, config.labels)
         overrides = config.model_overrides()
         if config.standardize_target:
             overrides = {**target_scale(train_targets), **overrides}  # explicit overrides win
