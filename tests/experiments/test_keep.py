@@ -102,11 +102,20 @@ def test_keep_into_a_kept_run_of_the_same_world_adds_the_predictors_and_scores_t
         keep(later, dest, settings)
     (later / "self_assessment.json").write_text('{"seed": 0}\n')
     labels = pd.read_parquet(b.labels("unseen"))
+    labels.loc[0, "dqi"] += 1e-2  # past float rounding of the boxes (DQI_TOLERANCE): another world
+    labels.to_parquet(b.labels("unseen"))
+    with pytest.raises(DQIError, match="labels of .*unseen.labels.parquet differ"):
+        keep(later, dest, settings)
+    labels.loc[0, "dqi"] -= 1e-2
     labels.loc[0, "f1"] = 0.99
     labels.to_parquet(b.labels("unseen"))
     with pytest.raises(DQIError, match="labels of .*unseen.labels.parquet differ"):
         keep(later, dest, settings)
     assert (dest / "results.csv").read_bytes() == before
+    labels.loc[0, "f1"] = pd.read_parquet(dest / "data" / "unseen.labels.parquet").loc[0, "f1"]
+    labels.loc[0, "dqi"] += 3e-5  # another CPU's float rounding of the boxes: the same world
+    labels.to_parquet(b.labels("unseen"))
+    keep(later, dest, settings)
 
 
 def _kept_run(root, rng):

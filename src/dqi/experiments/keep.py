@@ -19,6 +19,9 @@ from dqi.experiments.settings import Settings
 __all__ = ["keep", "rescore"]
 
 
+DQI_TOLERANCE = 1e-3  # DQI points (0-100 scale): float rounding of the boxes, not another world
+
+
 def keep(run: Path, dest: Path, settings: Settings | None = None) -> list[Path]:
     """Copy a run's results, its test sets' labels and every predictor's test predictions into `dest`.
 
@@ -106,7 +109,9 @@ def record_provenance(dest: RunLayout, run: RunLayout, predictors: list[str]) ->
 
 
 def _check_same_world(run: RunLayout, dest: RunLayout) -> None:
-    """A DataError unless `dest` (a kept run) is of the same world as `run`: settings and test labels equal."""
+    """A DataError unless `dest` (a kept run) is of the same world as `run`: settings equal, and the test labels'
+    frames, F1 and recall equal, their DQI within `DQI_TOLERANCE` (another CPU's convolution kernels move the
+    detector's boxes by float rounding: on 2026-12-25's machine DQI moved by at most 3e-5, F1 not at all)."""
     import pandas as pd
 
     mine, theirs = (json.loads(layout.manifest.read_text()) for layout in (run, dest))
@@ -118,9 +123,11 @@ def _check_same_world(run: RunLayout, dest: RunLayout) -> None:
         a, b = run.labels(test_set), dest.labels(test_set)
         if not a.is_file() or not b.is_file():
             raise DataError(f"--keep: {a if not a.is_file() else b} is missing")
-        columns = ("frame_id", "dqi", "f1", "recall")
+        columns = ("frame_id", "f1", "recall", "dqi")
         left, right = (pd.read_parquet(path).reindex(columns=columns) for path in (a, b))
-        if not left.equals(right):
+        exact = list(columns[:3])
+        drift = (left["dqi"] - right["dqi"]).abs().max() if len(left) == len(right) else float("inf")
+        if not left[exact].equals(right[exact]) or not drift <= DQI_TOLERANCE:
             raise DataError(f"--keep: the labels of {b} differ from {a}: the same settings made another world; keep "
                             "into a new folder")
 
