@@ -223,6 +223,10 @@ ROW_CASES = [
     Case("train-duplicate-yaml-key", f"{TRAIN} --config {{duplicate_yaml}} --out {{case}}/r", 2, "twice"),
     Case("train-closed-form-overrides", "train --labels {labels} --model saliency --config {overrides_yaml} "
          "--out {case}/r", 2, "closed form with no network"),
+    # issue 38, item 2: too few frames for a model says how many it needs and what fits meanwhile
+    Case("train-too-few-frames-for-detection-summary", "train --labels {labels} --model detection-summary "
+         "--detections {results} --out {case}/r", 2, "labelled frames (ten times that to fit well); or fit "
+         "--model confidence"),
     Case("label-class-map-duplicate-key", f"{LABEL} --class-map {{duplicate_yaml}} --out {{case}}/l.parquet", 2,
          "twice"),
     # eval: every refusal before anything is computed
@@ -282,6 +286,9 @@ ROW_CASES = [
     Case("show-nested-detections", "show --labels {labels} --detections {nested} --dataset kitti:{kitti} "
          "--out {case}/sh", 2, "nested too deeply"),
     Case("show-labels-missing", "show --labels {case}/none.parquet --out {case}/sh", 2, "none.parquet"),
+    # issue 38, item 7: a COCO results file (keyed by image id) without the dataset would draw no box, silently
+    Case("show-coco-detections-without-dataset", "show --labels {labels} --detections {detect_json} --out {case}/sh",
+         2, "0 of 4 label frames matched"),
     Case("report-folder-missing", "report {case}/none --out {case}/r.html", 2, "none"),
     # issue 40: the report reads only what lies inside the folders given, and a bad study.json is one line
     Case("report-links-out", "report {case}/r --out {case}/r.html", 2, "outside the folder given",
@@ -347,6 +354,10 @@ def world(tmp_path_factory) -> dict:
     assert main(["label", "--dataset", f"kitti:{kitti}", "--detections", str(results), "--out",
                  str(root / "labels.parquet"), "--workers", "1", "--no-progress"]) == 0
     paths["labels"] = root / "labels.parquet"
+    # the COCO results file `dqi detect` writes, keyed by image id (the frames' order), not by frame id
+    assert main(["detect", "--dataset", f"kitti:{kitti}", "--detector", f"file:{results}", "--workers", "1",
+                 "--out", str(root / "detect.json")]) == 0
+    paths["detect_json"] = root / "detect.json"
     labels = pd.read_parquet(paths["labels"])
     labels.assign(const=1.0).to_parquet(root / "const.parquet")
     paths["const_labels"] = root / "const.parquet"

@@ -246,3 +246,29 @@ def test_predict_and_monitor_run_the_detector_at_the_thresholds_given(tmp_path, 
     assert main(["predict", "--run", str(onnx), str(images), "--out", str(tmp_path / "x.csv"), "--detector", "default",
                  "--detector-score", "1.5"]) == 2
     assert "[0, 1]" in capsys.readouterr().err
+
+
+def test_train_ends_with_a_summary_and_warns_of_overfitting(world, tmp_path, capsys):
+    """`dqi train` prints the split sizes, validation metrics and files; a validation SRCC far below the train
+    frames' is a warning naming overfitting (issue 38, items 2 and 7)."""
+    table = pd.read_parquet(world["labels"])
+    train, val, test = split_frames(table["frame_id"], val_fraction=0.2, test_fraction=0.2, seed=0)
+    # a target that rises with the saliency term on the train frames and falls with it elsewhere
+    sign = np.where(table["frame_id"].isin(train), 1.0, -1.0)
+    table["made_up"] = sign * table["saliency_term"]
+    labels = tmp_path / "made_up.parquet"
+    table.to_parquet(labels)
+    run = tmp_path / "run"
+    capsys.readouterr()
+    assert main(["train", "--model", "saliency", "--labels", str(labels), "--target", "made_up",
+                 "--out", str(run)]) == 0
+    out, err = capsys.readouterr()
+    assert f"trained saliency on made_up: {len(train)} train, {len(val)} validation, {len(test)} test frames" in out
+    srcc = pd.read_csv(run / "metrics.csv").set_index("split").loc["val", "srcc"]
+    assert "validation: r2" in out and f"srcc {srcc:.3f}" in out and srcc < -0.5
+    assert "linear.json" in out and "summary.json" in out
+    assert "warning: validation SRCC" in err and "overfits its" in err
+    # the same model on a target it fits everywhere: no warning
+    assert main(["train", "--model", "saliency", "--labels", str(world["labels"]), "--out", str(tmp_path / "s")]) == 0
+    out, err = capsys.readouterr()
+    assert "trained saliency on dqi" in out and "warning" not in err

@@ -7,6 +7,7 @@ with its detections, and its fine-grained saliency map) and `selection.csv` nami
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +57,19 @@ def run_show(paths: list[str | Path], out: str | Path, *, n: int = 6, seed: int 
     if detections is not None:
         from dqi.datasets import open_dataset, read_detections
 
-        found = read_detections(detections, open_dataset(dataset) if dataset else None)
+        matched: set[str] = set()
+        found = read_detections(detections, open_dataset(dataset) if dataset else None, matched=matched)
+        frames = set(labels["frame_id"].astype(str))
+        hits = len(frames & matched)
+        if not hits:  # boxes keyed otherwise (a COCO file's image ids) would be drawn on no frame, silently
+            hint = ("; a COCO results file is keyed by image ids: pass --dataset SPEC, the dataset it was written "
+                    "for" if matched and not dataset else "")
+            raise DataError(f"0 of {len(frames)} label frames matched these detections (the file names "
+                            f"{len(matched)} frames{', e.g. ' + repr(sorted(matched)[0]) if matched else ''}){hint}",
+                            detections)
+        if hits < len(frames):
+            print(f"dqi show: {hits} of {len(frames)} label frames matched {detections}; the others are drawn "
+                  "without boxes", file=sys.stderr)
     order = labels["dqi"].to_numpy(float).argsort(kind="stable")
     chosen = {"highest": order[::-1][:n], "lowest": order[:n],
               "random": np.sort(np.random.default_rng(seed).choice(len(labels), min(n, len(labels)), replace=False))}

@@ -23,6 +23,7 @@ read against `config.dataset`; `object_term_all` also needs the image (the salie
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -38,13 +39,29 @@ from dqi.quality.labels import check_varies, read_labels, target_values
 from dqi.registry import get_predictor, list_predictors
 from dqi.types import Boxes
 
-__all__ = ["CLOSED_FORM", "parameter_count", "fit_closed_form", "frame_features", "evaluate_closed_form"]
+__all__ = ["CLOSED_FORM", "parameter_count", "too_few_frames", "fit_closed_form", "frame_features",
+           "evaluate_closed_form"]
 
 
 def parameter_count(model: str) -> int:
     """The parameters of closed-form `model`'s least squares (a weight per feature and the intercept): the
     fewest train frames that fit it."""
     return len(CLOSED_FORM[model]) + 1
+
+
+def too_few_frames(config, n_labelled: int, n_train: int) -> str:
+    """What to say when `n_train` train frames (of `n_labelled`) cannot fit closed-form `config.model`: how many
+    labelled frames it needs at the split's train share, and a smaller model to fit meanwhile."""
+    needed = parameter_count(config.model)
+    share = 1.0 - config.val_fraction - config.test_fraction
+    labelled = math.ceil(needed / share)
+    text = (f"{n_train} train frames (of {n_labelled} labelled, {share:.0%} train) cannot fit the "
+            f"{needed} parameters of {config.model}: it needs at least {needed} train frames, about {labelled} "
+            f"labelled frames (ten times that to fit well)")
+    if config.model != "confidence":
+        text += (f"; or fit --model confidence ({parameter_count('confidence')} parameters: the detector's mean "
+                 "score), which needs the fewest frames")
+    return text
 
 
 def frame_features(labels: pd.DataFrame, names: tuple[str, ...], *, detections: str | None = None,
@@ -127,8 +144,7 @@ def fit_closed_form(config) -> Path:
     by_id = dict(zip(labels["frame_id"].astype(str), range(len(labels))))
     rows = {part: [by_id[frame_id] for frame_id in ids] for part, ids in zip(("train", "val", "test"), parts)}
     if len(rows["train"]) < parameter_count(config.model):
-        raise DataError(f"{len(rows['train'])} train frames cannot fit {parameter_count(config.model)} parameters",
-                        config.labels)
+        raise DataError(too_few_frames(config, len(labels), len(rows["train"])), config.labels)
     check_varies(targets[rows["train"]], config.target, config.labels)
     train = features.iloc[rows["train"]][list(names)]
     if (train.nunique() <= 1).all():  # every feature the same on every train frame: the fit is a constant

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 from pathlib import Path
 
 from dqi._util.arguments import HelpFormatter, add_config_arguments, add_labels, add_restart, given
@@ -37,7 +38,7 @@ from dqi.training.recipe import cosine_lr, lds_weights, target_scale
 from dqi.training.trainer import Trainer
 
 __all__ = ["TrainConfig", "Trainer", "train", "cosine_lr", "lds_weights", "target_scale", "resolve_device",
-           "add_training_arguments", "config_from_args", "clear_run", "add_arguments", "run"]
+           "add_training_arguments", "config_from_args", "clear_run", "run_summary", "add_arguments", "run"]
 
 
 def train(config: TrainConfig) -> Path:
@@ -121,5 +122,47 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, "dir")
     if args.restart:
         clear_run(args.out)
-    train(config_from_args(args, resume=True))
+    out = train(config_from_args(args, resume=True))
+    for line in run_summary(out):
+        print(line, file=sys.stderr if line.startswith("warning") else sys.stdout)
     return 0
+
+
+#: A validation SRCC this far below the train frames' is reported as overfitting (issue 38: detection-summary
+#: on 60 frames fitted train SRCC 0.7, validation 0.19).
+OVERFIT_GAP = 0.25
+
+
+def run_summary(out: str | os.PathLike) -> list[str]:
+    """What `dqi train` prints at the end, from the run folder `out` (its summary.json and metrics.csv): the
+    split sizes, the validation metrics, the files written, and a warning line where the validation SRCC lies
+    `OVERFIT_GAP` or more below the train frames' (closed forms score their train frames; a network's are not)."""
+    import json
+
+    import pandas as pd
+
+    from dqi.metrics import METRIC_NAMES
+
+    out = Path(out)
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    target = summary.get("target") or summary.get("train_config", {}).get("target") or "dqi"
+    lines = [f"trained {summary['model']} on {target}: {summary['n_train']} train, {summary['n_val']} validation, "
+             f"{summary['n_test']} test frames"
+             + (f" (left for `dqi eval --run {out}`)" if summary["n_test"] else "")]
+    val = summary.get("best_val") or {}
+    if val:
+        where = f" (best epoch {summary['best_epoch']})" if "best_epoch" in summary else ""
+        lines.append(f"validation{where}: " + "  ".join(f"{name} {val[name]:.3f}" for name in METRIC_NAMES
+                                                         if name in val))
+    files = sorted(path.name for path in out.iterdir() if path.is_file() and not path.name.startswith("."))
+    lines.append(f"wrote {out}/: {', '.join(files)}")
+    metrics = out / "metrics.csv"
+    if val and metrics.is_file():
+        table = pd.read_csv(metrics)
+        if "split" in table.columns and (table["split"] == "train").any():
+            train_srcc = float(table.loc[table["split"] == "train", "srcc"].iloc[0])
+            if train_srcc - val["srcc"] >= OVERFIT_GAP:
+                lines.append(f"warning: validation SRCC {val['srcc']:.3f} is far below the train frames' "
+                             f"{train_srcc:.3f}: the model overfits its {summary['n_train']} train frames; label "
+                             "more frames or fit a smaller model (--model confidence)")
+    return lines

@@ -418,7 +418,8 @@ class Trainer:
         # the first epoch of the best score, as during the run (a tie never replaced best.pt)
         best = history.loc[history["val_srcc"].idxmax() if self.config.best_by == "val_srcc"
                            else history["val_loss"].idxmin()]
-        summary = {"model": self.config.model, "preset": getattr(self.model.config, "preset", None),
+        summary = {"model": self.config.model, "target": self.config.target,
+                   "preset": getattr(self.model.config, "preset", None),
                    "parameters": sum(p.numel() for p in self.model.parameters()),
                    "recipe": self.config.recipe, "best_by": self.config.best_by,
                    "epochs": self.config.epochs, "best_epoch": int(best["epoch"]),
@@ -427,6 +428,4 @@ class Trainer:
                    "n_test": len(self.split["test"]), "labels": str(self.config.labels),
                    "device": str(self.device), "world_size": self.dist.world_size, "seconds_this_session": seconds}
         write_atomic(self.out / "summary.json", json.dumps(summary, indent=2))  # the "done" marker: last, whole
-        print(f"best epoch {summary['best_epoch']}: " + "  ".join(
-            f"{name} {value:.3f}" for name, value in summary["best_val"].items()) + f"\nrun folder: {self.out}")
 
