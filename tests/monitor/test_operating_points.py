@@ -246,3 +246,55 @@ def test_scores_of_an_f1_model_are_called_predicted_f1(tmp_path, capsys, monkeyp
     assert "of predicted F1" in capsys.readouterr().out
     assert score_target(pd.DataFrame(columns=["frame_id", "f1", "pred"])) == "f1"  # `dqi eval --predictions`
     assert score_target(pd.read_csv(preds)) == "dqi"
+
+
+def test_a_threshold_that_catches_nothing_or_alarms_more_than_it_must_is_warned_of():
+    """Issue 38, item 7: the warnings `dqi operating-points` prints and writes under "warnings"."""
+    from dqi.monitor.operating_points import threshold_warnings
+
+    bad = np.array([True] + [False] * 10)
+    # the bad frame scores highest: no threshold within 10 % false alarms catches it
+    table = roc_table(np.array([20.0, *range(2, 12)]), bad)
+    (warning,) = threshold_warnings(table, suggest_threshold(table, 0.1))
+    assert "catches none of the 1 bad frames" in warning
+    # the bad frame scores lowest: the largest threshold within 10 % also alarms on a good frame, which a lower one
+    # (between the bad frame's score and the good ones') does not
+    table = roc_table(np.array([1.0, *range(2, 12)]), bad)
+    suggested = suggest_threshold(table, 0.1)
+    assert (suggested["tp"], suggested["fp"]) == (1, 1)
+    (warning,) = threshold_warnings(table, suggested)
+    assert "more than it must" in warning and "the same 1 bad frames with 0" in warning
+    assert threshold_warnings(table, suggest_threshold(table, 0.0)) == []
+
+
+def test_frames_the_model_was_trained_on_are_left_out_unless_kept(tmp_path, capsys):
+    """Issue 38, item 7: the train frames of the model's run (`--run DIR`, or the run the predictions' journal
+    names) are left out of the ROC; --include-training-frames keeps them; predictions of training frames only
+    are refused."""
+    from dqi.training.data import write_split
+
+    labels, preds, f1, pred = _write_inputs(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir()
+    ids = [f"{i:06d}" for i in range(60)]
+    write_split(run / "split.csv", ids[:20], ids[20:40], ids[40:])
+    base = ["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4"]
+    capsys.readouterr()
+    assert main([*base, "--run", str(run), "--out", str(tmp_path / "a")]) == 0
+    summary = json.loads((tmp_path / "a" / "operating_point.json").read_text())
+    assert summary["n_joined"] == 40 and summary["n_training_frames"] == 0
+    assert summary["auroc"] == pytest.approx(roc_auc_score(f1[20:] < 0.4, -pred[20:]), abs=1e-9)
+    assert "20 of 60 frames are of the model's training split" in capsys.readouterr().err
+    # the same run found through the journal `dqi predict` left beside its CSV
+    journal = preds.with_name(preds.name + ".journal.jsonl")
+    journal.write_text(json.dumps({"dqi_predict_journal": 1, "model": str(run / "best.pt")}) + "\n")
+    assert main([*base, "--out", str(tmp_path / "b")]) == 0
+    assert json.loads((tmp_path / "b" / "operating_point.json").read_text())["n_joined"] == 40
+    assert main([*base, "--include-training-frames", "--out", str(tmp_path / "c")]) == 0
+    summary = json.loads((tmp_path / "c" / "operating_point.json").read_text())
+    assert summary["n_joined"] == 60 and summary["n_training_frames"] == 20
+    assert "kept (--include-training-frames): their rates are optimistic" in capsys.readouterr().err
+    write_split(run / "split.csv", ids, [], [])
+    assert main([*base, "--out", str(tmp_path / "d")]) == 2
+    assert "all 60 frames of the predictions trained the model" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

@@ -17,7 +17,13 @@ between the distinct predicted values:
 AUROC is the area under (false_alarm_rate, detection_rate), ties counted half, as
 `sklearn.metrics.roc_auc_score(bad, -dqi)`. The suggested threshold is the largest one whose false
 alarm rate is at most `--target-far`: the most bad frames caught within that budget. These are
-per-frame rates of the raw prediction; the monitor's smoothing delays alarms and removes blips.
+per-frame rates of the raw prediction; the monitor's smoothing delays alarms and removes blips. A
+threshold that catches no bad frame, or one that alarms on more good frames than a lower one catching the
+same bad frames, is warned of (and listed under "warnings").
+
+Frames the model was fitted to (the train part of `--run DIR`'s split.csv, or of the run whose model the
+predictions' journal names) are left out, with a line saying how many: their rates flatter the model.
+`--include-training-frames` keeps them (counted as "n_training_frames").
 
 DIR gets `operating_points.csv` (one row per threshold), `roc.png` and `operating_point.json`
 (which `dqi monitor --operating-point` reads), with several predictors also `comparison.csv` and
@@ -49,7 +55,8 @@ from dqi.registry import score_label
 
 __all__ = ["Condition", "parse_condition", "join_predictions", "roc_table", "auroc", "suggest_threshold",
            "plot_operating_points", "score_column", "score_target", "threshold_label", "named_predictions",
-           "compare_predictors", "NothingToCompare", "add_arguments", "run"]
+           "compare_predictors", "NothingToCompare", "training_frames", "threshold_warnings", "add_arguments",
+           "run"]
 
 _OPERATORS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq, "!=": operator.ne,
               "<": operator.lt, ">": operator.gt}
@@ -249,15 +256,57 @@ def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[s
                              seed=seed)
 
 
-def _shared_frames(labels: pd.DataFrame, condition: Condition, files: dict[str, str]
-                   ) -> tuple[dict[str, pd.DataFrame], list[str], np.ndarray]:
+def training_frames(run: str | os.PathLike | None, predictions: str | os.PathLike
+                    ) -> tuple[frozenset[str], Path] | None:
+    """The frame ids a model was fitted to, and the split file that says so: `run`'s (a `dqi train` run folder),
+    else that of the run whose model `dqi predict` names in the predictions' journal (`FILE.journal.jsonl`: its
+    model file lies in a run folder); None where neither says."""
+    from dqi.training.data import read_split
+
+    if run is not None:
+        split = Path(run) / "split.csv"
+        if not split.is_file():
+            raise DataError("--run must be a `dqi train` run folder: it has no split.csv", run)
+    else:
+        journal = Path(predictions).with_name(Path(predictions).name + ".journal.jsonl")
+        try:
+            with open(journal, encoding="utf-8") as handle:
+                header = json.loads(handle.readline())
+            split = Path(str(header["model"])).parent / "split.csv"
+        except (OSError, ValueError, KeyError, TypeError):  # no journal, or not predict's: nothing says
+            return None
+        if not split.is_file():
+            return None
+    return frozenset(read_split(split)["train"]), split
+
+
+def threshold_warnings(table: pd.DataFrame, suggested: pd.Series) -> list[str]:
+    """What is wrong with the suggested threshold (a row of `roc_table`): it catches no bad frame, or a lower
+    threshold catches the same bad frames with fewer false alarms (the suggestion alarms more than it must)."""
+    warnings = []
+    caught, alarms = int(suggested["tp"]), int(suggested["fp"])
+    if caught == 0:
+        warnings.append(f"threshold {suggested['threshold']:.4g} catches none of the {int(suggested['fn'])} bad "
+                        "frames within the false alarm target: raise --target-far, or see roc.png")
+    else:
+        leanest = table[(table["tp"] == caught) & (table["threshold"] <= suggested["threshold"])].iloc[0]
+        if int(leanest["fp"]) < alarms:
+            warnings.append(f"threshold {suggested['threshold']:.4g} alarms on {alarms} good frames, more than it "
+                            f"must: {leanest['threshold']:.4g} catches the same {caught} bad frames with "
+                            f"{int(leanest['fp'])} (false alarm rate {leanest['false_alarm_rate']:.3f})")
+    return warnings
+
+
+def _shared_frames(labels: pd.DataFrame, condition: Condition, files: dict[str, str],
+                   leave_out: frozenset[str] = frozenset()) -> tuple[dict[str, pd.DataFrame], list[str], np.ndarray]:
     """Every predictions file joined to the labels (name -> table by frame_id), the frames they all have with a
-    known `condition.column`, and which of those are bad; reads and checks every file, writes nothing."""
+    known `condition.column` (less `leave_out`), and which of those are bad; reads and checks every file, writes
+    nothing."""
     joined = {}
     for name, path in files.items():
         table, _ = join_predictions(labels, _read_predictions(Path(path)), pred_path=path)
         joined[name] = table.set_index("frame_id")
-    common = sorted(set.intersection(*(set(t.index) for t in joined.values())))
+    common = sorted(set.intersection(*(set(t.index) for t in joined.values())) - leave_out)
     truth = labels.set_index("frame_id").loc[common, condition.column].to_numpy(np.float64)
     known = np.isfinite(truth)
     common = [frame for frame, ok in zip(common, known) if ok]
@@ -333,6 +382,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="false alarm rate the suggested threshold may reach")
     parser.add_argument("--resamples", type=non_negative_int, metavar="N", default=1000,
                         help="bootstrap resamples of the intervals in comparison.csv (0: none)")
+    parser.add_argument("--run", metavar="DIR",
+                        help="the `dqi train` run folder of the model that made the predictions: the frames of its "
+                             "split.csv's train part are left out (none: the run the predictions' journal names)")
+    parser.add_argument("--include-training-frames", action="store_true",
+                        help="keep the frames the model was trained on (their rates are optimistic)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -348,8 +402,21 @@ def run(args: argparse.Namespace) -> int:
     preds = _read_predictions(Path(primary))
     target = score_target(preds, primary)
     joined, how = join_predictions(labels, preds, pred_path=primary)
+    trained = training_frames(getattr(args, "run", None), primary)
+    in_training = joined["frame_id"].astype(str).isin(trained[0]).to_numpy() if trained else np.zeros(len(joined), bool)
+    include = getattr(args, "include_training_frames", False)
+    leave_out = frozenset() if include or trained is None else trained[0]
+    if in_training.all() and not include:
+        raise DataError(f"all {len(joined)} frames of the predictions trained the model ({trained[1]}): their rates "
+                        "say nothing of new frames; score other frames, or give --include-training-frames", primary)
+    if in_training.any():
+        print(f"dqi operating-points: {int(in_training.sum())} of {len(joined)} frames are of the model's training "
+              f"split ({trained[1]}); " + ("kept (--include-training-frames): their rates are optimistic" if include
+                                           else "left out (--include-training-frames keeps them)"), file=sys.stderr)
+        if not include:
+            joined = joined[~in_training]
     # every file read and checked before anything is written: a bad second file leaves no first file's ROC
-    shared = _shared_frames(labels, condition, files) if len(files) > 1 else None
+    shared = _shared_frames(labels, condition, files, leave_out) if len(files) > 1 else None
     known = joined[condition.column].notna().to_numpy()
     if not known.all():
         print(f"dqi operating-points: {int((~known).sum())} frames have no {condition.column}; left out",
@@ -362,6 +429,7 @@ def run(args: argparse.Namespace) -> int:
     table = roc_table(joined["pred_dqi"].to_numpy(), bad)
     area = auroc(table)
     suggested = suggest_threshold(table, args.target_far)
+    warnings = threshold_warnings(table, suggested)
     out = Path(args.out)
     write_csv(out / "operating_points.csv", table, float_format="%.6g")
     plot_operating_points(table, suggested, out / "roc.png", area=area,
@@ -373,7 +441,9 @@ def run(args: argparse.Namespace) -> int:
                "missed_frame_rate": float(suggested["missed_frame_rate"]), "auroc": area, "bad": str(condition),
                "n_bad": int(bad.sum()), "n_good": int((~bad).sum()), "n_labels": len(labels),
                "n_joined": len(joined), "join": how, "labels": str(args.labels), "pred": primary,
-               "dqi_definition_version": versions[0] if len(versions) == 1 else None}
+               "dqi_definition_version": versions[0] if len(versions) == 1 else None,
+               "training_split": None if trained is None else str(trained[1]),
+               "n_training_frames": int(in_training.sum()) if include else 0, "warnings": warnings}
     text = f"AUROC {area:.3f} of {int(bad.sum())} bad / {len(bad)} frames ({condition})"
     if shared is not None:
         compared = _write_comparison(shared, condition, out, resamples=args.resamples, seed=0)
@@ -390,6 +460,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"suggested threshold {summary['threshold']:.3f} of {score_label(target)}: false alarm rate "
           f"{summary['false_alarm_rate']:.3f} "
           f"(target {args.target_far}), missed frame rate {summary['missed_frame_rate']:.3f}")
+    for warning in warnings:
+        print(f"dqi operating-points: warning: {warning}", file=sys.stderr)
     print(f"wrote {out / 'operating_points.csv'}, {out / 'roc.png'}, {out / 'operating_point.json'}"
           + (f", {out / 'comparison.csv'}, {out / 'roc_compare.png'}" if len(files) > 1 else ""))
     return 0
