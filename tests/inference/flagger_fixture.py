@@ -37,7 +37,7 @@ def make_flagger(folder: Path, *, threshold: float = THRESHOLD) -> Path:
         "operating_point": {"threshold": threshold, "target_far": 0.05, "false_alarm_rate": 0.05,
                             "detection_rate": 0.5, "frames": 8, "failing_frames": 2,
                             "on": "the validation frames of the training world (20 %, split seed 0)"},
-        "validation_srcc": 0.5, "test_auroc": {"clean": 0.8, "augmented": 0.75, "unseen": 0.7},
+        "validation_srcc": 0.5, "test_auroc": {"clean": 0.8, "degraded": 0.75, "unseen": 0.7},
         "test_auroc_gain_over_confidence": {}, "world": {"raw_score": 0.05}, "code_commit": "", "commands": [],
     }
     (folder / "flagger.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")

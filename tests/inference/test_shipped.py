@@ -29,7 +29,7 @@ def test_the_manifest_gives_the_predictor_its_threshold_and_the_detector(folder)
     assert flagger.name == "detection_summary_f1" and flagger.target == "f1" and flagger.threshold == THRESHOLD
     assert (flagger.detector_spec, flagger.detector_options()) == ("default", {"preset": "yolov4",
                                                                                "score_threshold": None})
-    assert flagger.test_auroc == {"clean": 0.8, "augmented": 0.75, "unseen": 0.7}
+    assert flagger.test_auroc == {"clean": 0.8, "degraded": 0.75, "unseen": 0.7}
     predictor = flagger.predictor(threads=1)
     assert predictor.target == "f1" and predictor.needs_detections
     frame = np.zeros((94, 310, 3), np.uint8)
@@ -106,4 +106,4 @@ def test_the_packaged_flagger_loads():
     flagger.check_detector()  # the committed flagger was fitted on the committed detector
     predictor = flagger.predictor(threads=1)
     assert predictor.target == flagger.target and predictor.needs_detections
-    assert set(flagger.test_auroc) == {"clean", "augmented", "unseen"}
+    assert set(flagger.test_auroc) == {"clean", "degraded", "unseen"}

@@ -173,7 +173,12 @@ def test_alarm_covers_the_dark_stretch_and_not_the_clear_ones(world):
     assert raw[:25].mean() > threshold > raw[35:60].mean()
     for stage in ("decode", "resize", "superpixels", "network", "smoothing", "annotate"):
         assert summary["latency_ms"][stage]["frames"] == 90
-    assert "network" in result.stderr and "90 frames processed" in result.stderr  # the latency table
+    assert "network" in result.stderr  # the latency table, then the one line a person reads
+    alarmed = event["end_time"] - event["start_time"] + 0.1
+    assert summary["alarmed_s"] == pytest.approx(alarmed)
+    share = f"{100 * alarmed / 9.0:.0f} % of 9.0 s"
+    assert result.stderr.strip().splitlines()[-1].startswith(
+        f"dqi monitor: 90 frames (0 dropped), 1 alarm, {alarmed:.1f} s alarmed ({share}), ")
     capture = cv2.VideoCapture(str(annotated))
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 90
 

@@ -187,7 +187,7 @@ def test_the_panel_names_the_target_the_model_predicts(tmp_path):
     # a model trained on F1 is not shown as "DQI": its panel says what it predicts, with F1's decimals and scale
     writer = AnnotatedWriter(tmp_path / "f1.avi", 10.0, threshold=0.5, target="f1")
     assert writer.alarm_text == "ALARM: low predicted F1"
-    assert writer.caption(0.41234, 0.43) == "predicted F1 0.412  ema 0.430"
+    assert writer.caption(0.41234, 0.43) == "predicted F1 0.412  ema 0.430  threshold 0.500"
     for i, frame in enumerate(_frames(3, size=(320, 96))):
         writer.write(frame, raw=0.6 - 0.1 * i, ema=0.6, alarm=i == 2)
     writer.close()

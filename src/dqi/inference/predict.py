@@ -10,6 +10,10 @@ status is 1 when any was left out.
 
 `--run` is a run folder or checkpoint (`best.pt`; predicted with torch on the CPU) or an `.onnx`
 export (predicted with onnxruntime, without importing torch); both through `dqi.inference.runtime.Predictor`.
+Without `--run`, the package's flagger (`dqi.inference.shipped`) scores the frames from the boxes of the detector
+its manifest names (the default detector, at the preset and score threshold it was fitted at): the CSV's column is
+its target (`f1`), and the last line says how many frames fall under its threshold. `--run DIR` of a folder with
+a `flagger.json` (`dqi assess --export-flagger DIR`) runs that flagger so.
 
 Scale-out and resume: the frames go through `dqi._util.parallel.map_blocks` (in this process by default,
 `--workers N` local processes, or `--backend ray`). Every finished block is appended to a journal,
@@ -435,7 +439,10 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_run(parser)
+    add_run(parser, required=False,
+            help="trained model: a `dqi train` run folder (its best.pt), a .pt checkpoint, an .onnx export of `dqi "
+                 "export`, or a folder with a flagger.json (`dqi assess --export-flagger`); none: the package's "
+                 "flagger on the default detector")
     parser.add_argument("input", metavar="INPUT",
                         help="image, folder, glob pattern (quote it), video file, or images:DIR|GLOB")
     add_out(parser, "FILE", "CSV output: source, frame, timestamp, dqi; a rerun resumes (journal)")
@@ -452,16 +459,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
+    from dqi.inference.shipped import flagger_detector, flagger_note, flagger_of
 
     check_backend_arguments(args)
     out = check_output(args.out, "file")
-    predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
+    flagger = flagger_of(args.run)
+    detector = {"detector": args.detector, "preset": args.detector_preset, "score": args.detector_score}
+    if flagger is not None:
+        detector = flagger_detector(flagger, detector=args.detector, detections=args.detections,
+                                    preset=args.detector_preset, score=args.detector_score)
+        predictor = flagger.predictor()
+        print(flagger_note(flagger, None, "dqi predict"), file=sys.stderr)
+    else:
+        predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
     had_journal = journal_path(out).exists()
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
-                                     ray_address=args.ray_address, restart=args.restart, detector=args.detector,
-                                     detections=args.detections, detector_preset=args.detector_preset,
-                                     detector_score=args.detector_score, dataset=args.dataset, names=args.names)
+                                     ray_address=args.ray_address, restart=args.restart,
+                                     detector=detector["detector"], detections=args.detections,
+                                     detector_preset=detector["preset"], detector_score=detector["score"],
+                                     dataset=args.dataset, names=args.names)
     if written == 0:  # nothing was computed: no header-only CSV, no journal of failures only, to look done
         out.unlink(missing_ok=True)
         if not had_journal or args.restart:
@@ -477,4 +494,20 @@ def run(args: argparse.Namespace) -> int:
         report.unlink(missing_ok=True)  # an earlier run's: these frames are all scored now
     print(f"wrote {written} predictions to {args.out}" + (f"; {len(failed)} unreadable, skipped (listed in "
                                                           f"{report})" if failed else ""))
+    if flagger is not None:
+        print(_flagged_line(out, flagger))
     return 1 if failed else 0
+
+
+def _flagged_line(out: Path, flagger) -> str:
+    """How many frames of the CSV score under the flagger's threshold (its false-alarm point on validation frames)."""
+    from dqi.registry import score_label, target_info
+
+    with open(out, newline="", encoding="utf-8") as handle:
+        scores = [float(row[flagger.target]) for row in csv.DictReader(handle)]
+    under = sum(score < flagger.threshold for score in scores)
+    point = flagger.manifest.get("operating_point", {})
+    far = point.get("target_far")
+    at = f", its {100 * far:g} % false-alarm point on validation frames" if isinstance(far, (int, float)) else ""
+    return (f"{under} of {len(scores)} frames flagged: {score_label(flagger.target)} under "
+            f"{flagger.threshold:.{target_info(flagger.target).digits}f}{at}")

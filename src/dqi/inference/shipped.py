@@ -21,9 +21,10 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dqi.errors import DataError
+from dqi.errors import ConfigError, DataError
 
-__all__ = ["ASSETS", "MANIFEST", "GRAPH", "ShippedFlagger", "load_flagger", "is_flagger_folder"]
+__all__ = ["ASSETS", "MANIFEST", "GRAPH", "ShippedFlagger", "load_flagger", "is_flagger_folder", "flagger_of",
+           "flagger_detector", "flagger_note"]
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 MANIFEST = "flagger.json"
@@ -165,3 +166,53 @@ def load_flagger(folder: str | Path | None = None) -> ShippedFlagger:
                           score_threshold=score, detector_sha256=str(detector.get("sha256") or ""),
                           test_auroc={str(k): float(v) for k, v in auroc.items() if isinstance(v, (int, float))},
                           manifest=manifest)
+
+
+# -- what `dqi monitor` and `dqi predict` do with `--run` (the same rule in both) --------------------------------
+
+def flagger_of(run: str | Path | None) -> ShippedFlagger | None:
+    """The flagger `--run` names: None names the package's; a folder with a flagger.json, that one; else None (a
+    model of another kind)."""
+    if run is None:
+        return load_flagger()
+    return load_flagger(run) if is_flagger_folder(run) else None
+
+
+def flagger_detector(flagger: ShippedFlagger, *, detector: str | None = None, detections=None,
+                     preset: str | None = None, score: float | None = None) -> dict:
+    """`--detector`, `--detector-preset` and `--detector-score` of a flagger's run: the manifest's spec, preset and
+    score threshold where not given; none of them with `--detections` (its boxes are read instead).
+
+    Raises:
+        ConfigError: `--detector` names another detector than the one it was fitted on.
+        DataError: the default detector is not the one it was fitted on (`check_detector`).
+    """
+    if detections is not None:
+        return {"detector": detector, "preset": preset, "score": score}
+    if detector is not None and detector != flagger.detector_spec:
+        raise ConfigError(f"the flagger {flagger.name} was fitted on the boxes of --detector {flagger.detector_spec}; "
+                          f"another detector's mean nothing to it: give --run MODEL, one trained on {detector}'s")
+    flagger.check_detector()
+    return {"detector": flagger.detector_spec, "preset": preset if preset is not None else flagger.detector_preset,
+            "score": score if score is not None else flagger.score_threshold}
+
+
+def flagger_note(flagger: ShippedFlagger, threshold: float | None, command: str) -> str:
+    """The line that says which flagger runs on which detector's boxes, and at which threshold."""
+    from dqi.registry import score_label, target_info
+
+    where = "the package's flagger" if _is_package(flagger) else f"the flagger of {flagger.folder}"
+    preset = f", preset {flagger.detector_preset}" if flagger.detector_preset else ""
+    line = (f"{command}: {where} ({flagger.name}, {score_label(flagger.target)}) on the {flagger.detector_spec} "
+            f"detector's boxes{preset}")
+    if threshold is None:
+        return line
+    point = flagger.manifest.get("operating_point", {})
+    line += f"; alarm when it stays under {threshold:.{target_info(flagger.target).digits}f}"
+    if threshold == flagger.threshold and isinstance(point.get("target_far"), (int, float)):
+        line += f", its {100 * point['target_far']:g} % false-alarm point on validation frames"
+    return line
+
+
+def _is_package(flagger: ShippedFlagger) -> bool:
+    return Path(flagger.folder).resolve() == ASSETS.resolve()

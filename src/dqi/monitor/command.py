@@ -1,12 +1,19 @@
-"""`dqi monitor --run PATH SOURCE`: score a video stream frame by frame, smooth it and raise alarms.
+"""`dqi monitor [--run PATH] SOURCE`: score a video stream frame by frame, smooth it and raise alarms.
 
-`--run` is an `.onnx` export (onnxruntime; torch is never imported) or a run folder / checkpoint
-(torch). SOURCE is a video file, a folder of frames in time order or a camera index. Output is
-JSON Lines, flushed line by line, on stdout or `--out`:
+Without `--run`, the package's flagger (`dqi.inference.shipped`: src/dqi/assets/flagger.onnx and flagger.json)
+runs on the boxes of the detector its manifest names (the default detector, at the preset and score threshold
+it was fitted at), and alarms at its threshold unless `--threshold` or `--operating-point` give another; `--run
+DIR` of a folder with a flagger.json runs that flagger so. Else `--run` is an `.onnx` export (onnxruntime; torch
+is never imported) or a run folder / checkpoint (torch). SOURCE is a video file, a folder of frames in time order
+or a camera index. Output is JSON Lines, flushed line by line, on stdout or `--out`:
 
     {"type": "frame", "frame": 12, "timestamp": 0.4, "raw": 51.2, "ema": 52.0, "window_mean": 51.8, "alarm": false}
     {"type": "alarm", "start_frame": 40, "start_time": 1.33, "end_frame": 71, "end_time": 2.37, "min_score": 31.5}
-    {"type": "summary", "status": "ok", "frames_processed": 300, "frames_dropped": 0, "fps": 41.3, "latency_ms": ...}
+    {"type": "summary", "status": "ok", "frames_processed": 300, "frames_dropped": 0, "alarmed_s": 3.1, ...}
+
+At the end, stderr gets the latency table and one line a person reads (`summary_line`): frames, alarms, time
+alarmed, mean frames/s and the slowest stage. A progress line with frames/s is drawn on stderr while it runs when
+stderr is a terminal and the records do not go to it (`--out FILE`, or stdout not a terminal), or with `--live`.
 
 An alarm record is written when its event ends (or at the end of the stream); frame records carry
 `alarm: true` from the frame that raised it. Whatever stops the stream (its end, a broken source,
@@ -29,7 +36,8 @@ from dqi.errors import ConfigError, DataError
 from dqi.monitor.core import Monitor, MonitorConfig
 from dqi.registry import score_label, target_info
 
-__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table", "status_text"]
+__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table", "status_text", "summary_line",
+           "alarmed_seconds"]
 
 # what `AnnotatedWriter` writes: OpenCV's mp4v in .mp4, MJPG in .avi
 VIDEO_SUFFIXES = (".mp4", ".avi")
@@ -135,7 +143,10 @@ def format_latency_table(latency: dict[str, dict[str, float]]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_run(parser, help="trained model: an .onnx export (no torch needed), a run folder or a .pt checkpoint")
+    add_run(parser, required=False,
+            help="trained model: an .onnx export (no torch needed), a run folder, a .pt checkpoint, or a folder "
+                 "with a flagger.json (`dqi assess --export-flagger`); none: the package's flagger on the default "
+                 "detector, at its threshold")
     parser.add_argument("source", metavar="SOURCE",
                         help="video file, folder of frames in time order, images:DIR|GLOB, or camera index")
     from dqi.inference.detection_input import add_detection_arguments
@@ -150,7 +161,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            help="which smoothed score drives the alarm")
     smoothing.add_argument("--threshold", type=float, metavar="X", default=None,
                            help="alarm when the smoothed score (the model's target: predicted DQI, F1, ...) stays "
-                                "under this (default: no alarms)")
+                                "under this (default: a flagger's own threshold; other models: no alarms)")
     smoothing.add_argument("--operating-point", default=None, metavar="FILE",
                            help="take the threshold from `dqi operating-points` (its operating_point.json)")
     smoothing.add_argument("--k", type=int, metavar="N", default=10, help="consecutive low frames that raise an alarm")
@@ -162,8 +173,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     output = parser.add_argument_group("output")
     output.add_argument("--out", metavar="FILE", default=None, help="JSON Lines file (default: stdout)")
     output.add_argument("--video-out", metavar="FILE", default=None,
-                        help="annotated video (.mp4 or .avi) with the curve of the predicted score and the alarm")
-    output.add_argument("--live", action="store_true", help="a live status line on stderr")
+                        help="annotated video (.mp4 or .avi): the detections (box, class, score), the curve of "
+                             "the predicted score, the threshold and the alarm state")
+    output.add_argument("--live", action="store_true",
+                        help="a live status line on stderr (default: when stderr is a terminal the records do not "
+                             "go to)")
     stream = parser.add_argument_group("stream")
     stream.add_argument("--realtime", action="store_true",
                         help="keep up with the source's frame rate, dropping (and counting) frames it cannot process")
@@ -184,33 +198,11 @@ def _config(args: argparse.Namespace, threshold: float | None) -> MonitorConfig:
         raise ConfigError(f"bad monitor setting: {error}") from error
 
 
-class DetectingPredictor:
-    """A closed-form predictor of detection features with the detector in front of it.
-
-    `predict_timed(frames)` runs the detector (its time is the "detector" stage of the monitor's latency),
-    then the predictor on the frames and their boxes.
-    """
-
-    def __init__(self, predictor, detector) -> None:
-        self.predictor, self.detector = predictor, detector
-        self.metadata, self.model_name = predictor.metadata, predictor.model_name
-        self.target = predictor.target
-
-    def predict_timed(self, frames: list, detections=None) -> tuple:
-        start = time.perf_counter()
-        boxes = self.detector.detect(frames)
-        seconds = time.perf_counter() - start
-        scores, stages = self.predictor.predict_timed(frames, detections=boxes)
-        return scores, {"detector": seconds, **stages}
-
-    def predict(self, frames: list):
-        return self.predict_timed(frames)[0]
-
-
 def run(args: argparse.Namespace) -> int:
     from dqi._util.files import check_output
     from dqi.inference.detection_input import resolve_detection_input
     from dqi.inference.runtime import Predictor
+    from dqi.inference.shipped import flagger_detector, flagger_note, flagger_of
     from dqi.monitor.video import AnnotatedWriter, FolderSource, open_source, paced
 
     if args.lag < 1:
@@ -222,41 +214,52 @@ def run(args: argparse.Namespace) -> int:
         check_output(args.video_out, "file", flag="--video-out")
     if args.out is not None:
         check_output(args.out, "file")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
+    threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
+    flagger = flagger_of(args.run)
+    detector_args = {"detector": args.detector, "preset": args.detector_preset, "score": args.detector_score}
+    if flagger is not None:
+        detector_args = flagger_detector(flagger, detector=args.detector, detections=args.detections,
+                                    preset=args.detector_preset, score=args.detector_score)
     threshold = args.threshold
     operating_point = None
     if args.operating_point is not None:
         operating_point = load_operating_point(args.operating_point)
         if threshold is None:
             threshold = float(operating_point["threshold"])
+    if threshold is None and flagger is not None:
+        threshold = flagger.threshold
     config = _config(args, threshold)
-    if args.threads is not None and args.threads < 1:
-        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
-    # One core is left to the reader thread: onnxruntime's spinning pool on every core starves the decoder.
-    threads = args.threads if args.threads is not None else max(1, (os.cpu_count() or 2) - 1)
-    predictor = Predictor(args.run, threads=threads)
+    predictor = flagger.predictor(threads=threads) if flagger is not None else Predictor(args.run, threads=threads)
     source = open_source(args.source, fps=args.fps)
+    detector = None
     try:
-        given = resolve_detection_input(predictor, detector=args.detector, detections=args.detections,
-                                        dataset=args.dataset, preset=args.detector_preset, score=args.detector_score,
-                                        names=args.names, input_spec=args.source, command="dqi monitor",
+        given = resolve_detection_input(predictor, detector=detector_args["detector"], detections=args.detections,
+                                        dataset=args.dataset, preset=detector_args["preset"],
+                                        score=detector_args["score"], names=args.names, input_spec=args.source,
+                                        command="dqi monitor",
                                         images=source.files if isinstance(source, FolderSource) else None)
         if given.detector is not None:
             from dqi.detectors import create_detector, resolve_device
 
-            predictor = DetectingPredictor(predictor, create_detector(
-                given.detector, device=resolve_device(given.detector, "auto"), **given.options))
+            detector = create_detector(given.detector, device=resolve_device(given.detector, "auto"), **given.options)
         if operating_point is not None:
             _check_model_matches(predictor, operating_point, args.operating_point)
     except BaseException:
         source.close()
         raise
+    if flagger is not None:
+        print(flagger_note(flagger, threshold, "dqi monitor"), file=sys.stderr)
     boxes = given if given.boxes is not None else None
     files = source.files if boxes is not None else None
-    monitor = Monitor(predictor, config)
+    monitor = Monitor(predictor, config, detector=detector)
+    monitor.flagger = flagger
     sink = _Sink(args.out)
     writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold, target=predictor.target) \
         if args.video_out else None
-    status = _StatusLine(args.live)
+    status = _StatusLine(args.live or _progress_wanted(args.out))
     dropped: list[int] = []
     processed = 0
     failure: BaseException | None = None
@@ -274,13 +277,14 @@ def run(args: argparse.Namespace) -> int:
                 sink.write(record.ended.to_dict())
             if writer is not None:
                 annotate = time.perf_counter()
-                writer.write(frame.image, record.raw, record.ema, record.alarm)
+                writer.write(frame.image, record.raw, record.ema, record.alarm, boxes=monitor.last_detections)
                 stages["annotate"] = time.perf_counter() - annotate
             stages["frame_total"] = time.perf_counter() - began
             monitor.latency.add(stages)
             processed += 1
             elapsed = time.perf_counter() - start
-            status.show(status_text(record, predictor.target, processed / max(elapsed, 1e-9), len(dropped)))
+            status.show(status_text(record, predictor.target, processed / max(elapsed, 1e-9), len(dropped),
+                                    total=_total(source, args.limit)))
     except DataError as error:
         state, failure = "error", error
     except KeyboardInterrupt as error:
@@ -297,19 +301,69 @@ def run(args: argparse.Namespace) -> int:
         print("dqi monitor: interrupted; the records so far are kept", file=sys.stderr)
         return 130
     print(format_latency_table(summary["latency_ms"]), file=sys.stderr)
-    print(f"{processed} frames processed, {len(dropped)} dropped, {summary['fps']:.1f} frames/s, "
-          f"{summary['alarm_events']} alarm events", file=sys.stderr)
+    print(summary_line(summary), file=sys.stderr)
     if failure is not None:
         raise failure
     return 0
 
 
-def status_text(record, target: str, fps: float, dropped: int) -> str:
-    """The live line of a frame record (`--live`): its scores named by the model's target ("predicted F1")."""
+def _progress_wanted(out: str | None) -> bool:
+    """A progress line when a person watches stderr and the records do not scroll past on the same terminal."""
+    try:
+        return sys.stderr.isatty() and (out is not None or not sys.stdout.isatty())
+    except (AttributeError, ValueError):  # a replaced or closed stream
+        return False
+
+
+def _total(source, limit: int | None) -> int | None:
+    count = source.frame_count
+    return count if limit is None else (limit if count is None else min(count, limit))
+
+
+def alarmed_seconds(events, fps: float) -> float:
+    """Seconds under alarm: each event from its first low frame to its last, one frame's time each end counted."""
+    step = 1.0 / fps if fps > 0 else 0.0
+    return float(sum(event.end_time - event.start_time + step for event in events if event.end_time is not None))
+
+
+def summary_line(summary: dict) -> str:
+    """The one line a person reads at the end: frames, alarms, time alarmed, mean frames/s, the slowest stage.
+
+    Example:
+        >>> line = summary_line({"frames_processed": 300, "frames_dropped": 0, "alarm_events": 2, "alarmed_s": 4.5,
+        ...               "wall_s": 30.0, "fps": 10.0, "threshold": 0.6, "source_fps": 10.0,
+        ...               "latency_ms": {"detector": {"mean_ms": 80.0}, "network": {"mean_ms": 0.4},
+        ...                              "frame_total": {"mean_ms": 95.0}}})
+        >>> line.split(", ")  # doctest: +NORMALIZE_WHITESPACE
+        ['dqi monitor: 300 frames (0 dropped)', '2 alarms', '4.5 s alarmed (15 % of 30.0 s)', '10.0 frames/s',
+         'slowest stage detector 80.0 ms a frame']
+    """
+    frames = summary.get("frames_processed", 0)
+    stream = (frames + summary.get("frames_dropped", 0)) / summary["source_fps"] if summary.get("source_fps") else 0.0
+    if summary.get("threshold") is None:
+        alarms = "no threshold, no alarms"
+    else:
+        count = summary.get("alarm_events", 0)
+        share = f" ({100 * summary.get('alarmed_s', 0.0) / stream:.0f} % of {stream:.1f} s)" if stream > 0 else ""
+        alarms = f"{count} alarm{'' if count == 1 else 's'}, {summary.get('alarmed_s', 0.0):.1f} s alarmed{share}"
+    stages = {name: s["mean_ms"] for name, s in summary.get("latency_ms", {}).items() if name != "frame_total"}
+    slowest = max(stages, key=stages.get) if stages else None
+    slow = f", slowest stage {slowest} {stages[slowest]:.1f} ms a frame" if slowest else ""
+    return (f"dqi monitor: {frames} frames ({summary.get('frames_dropped', 0)} dropped), {alarms}, "
+            f"{summary.get('fps', 0.0):.1f} frames/s{slow}")
+
+
+def status_text(record, target: str, fps: float, dropped: int, total: int | None = None) -> str:
+    """The live line of a frame record (`--live`): its scores named by the model's target ("predicted F1").
+
+    `total`: the frames the stream will have (None: unknown, a camera), shown as "frame 12/300".
+    """
     info = target_info(target)
     digits = info.digits
     width = len(f"{255.0 if info.high is None else info.high:.{digits}f}") + 1  # aligned over the target's range
-    return (f"frame {record.frame}  t={record.timestamp:.2f}s  {score_label(target)} {record.raw:{width}.{digits}f}  "
+    of = "" if total is None else f"/{total}"
+    return (f"frame {record.frame}{of}  t={record.timestamp:.2f}s  {score_label(target)} "
+            f"{record.raw:{width}.{digits}f}  "
             f"ema {record.ema:{width}.{digits}f}  window {record.window_mean:{width}.{digits}f}  "
             f"{'ALARM' if record.alarm else 'ok   '}  {fps:5.1f} frames/s  dropped {dropped}")
 
@@ -320,11 +374,14 @@ def _finish(monitor, source, sink, writer, args, state, failure, processed, drop
     try:
         event = monitor.close()
         summary = {"type": "summary", "status": state, "error": None if failure is None or state != "error"
-                   else str(failure), "source": source.name, "model": str(args.run),
+                   else str(failure), "source": source.name,
+                   "model": str(monitor.flagger.graph if monitor.flagger is not None else args.run),
+                   "flagger": None if monitor.flagger is None else monitor.flagger.name,
                    "realtime": bool(args.realtime), "source_fps": source.fps,
                    "frames_read": processed + len(dropped), "frames_processed": processed,
                    "frames_dropped": len(dropped), "wall_s": wall, "fps": processed / wall if wall > 0 else 0.0,
-                   "alarm_events": len(monitor.events), "threshold": monitor.config.threshold,
+                   "alarm_events": len(monitor.events), "alarmed_s": alarmed_seconds(monitor.events, source.fps),
+                   "threshold": monitor.config.threshold,
                    "target": monitor.predictor.target,
                    "latency_ms": monitor.latency.summary()}
         if state != "closed":

@@ -1,7 +1,10 @@
 """Online self-assessment: smooth a stream of predicted DQI and raise alarms with hysteresis.
 
 Pure logic, no torch and no OpenCV: a `Monitor` is fed frames (or already-predicted scores) one by
-one and returns a plain record per frame, so it can be embedded in a vehicle's software. The paper
+one and returns a plain record per frame, so it can be embedded in a vehicle's software. A monitor of a
+model of the detector's output holds the detector too (`detector=`) and runs it on each frame;
+`Monitor.from_flagger()` builds the one `dqi monitor SOURCE` runs: the package's flagger on the default
+detector, at the flagger's threshold. The paper
 asks for video-based assessment as future work; the smoothing here is that step: single frames are
 noisy, a trend over a fraction of a second is what a planner can act on.
 """
@@ -106,12 +109,19 @@ class MonitorConfig:
 
 
 class Monitor:
-    """Feeds frames to a predictor and tracks the smoothed DQI and alarm state.
+    """Feeds frames to a predictor and tracks the smoothed score and alarm state.
 
     Args:
         predictor: anything with `predict(list[bgr]) -> (B,)` (e.g. `dqi.inference.runtime.Predictor`), or
             None when scores are pushed with `push_score`.
         config: a `MonitorConfig`; keyword arguments override its fields.
+        detector: anything with `detect(list[bgr]) -> list[Boxes]` (`dqi.detectors.create_detector`), run on
+            each frame `update` is given without its detections, for a predictor that reads them; its
+            seconds are the "detector" stage.
+
+    Attributes:
+        last_detections: the boxes of the last frame `update` scored (None without a detector or boxes).
+        flagger: with `from_flagger`, the `dqi.inference.shipped.ShippedFlagger` it runs; else None.
 
     Example:
         >>> monitor = Monitor(None, ema=1.0, threshold=10.0, k=2, release_k=2)
@@ -119,10 +129,13 @@ class Monitor:
         [False, False, True, True, True, False, False]
     """
 
-    def __init__(self, predictor=None, config: MonitorConfig | None = None, **overrides) -> None:
+    def __init__(self, predictor=None, config: MonitorConfig | None = None, *, detector=None, **overrides) -> None:
         base = asdict(config) if config is not None else {}
         self.config = MonitorConfig(**{**base, **overrides})
         self.predictor = predictor
+        self.detector = detector
+        self.last_detections = None
+        self.flagger = None
         self._window: deque[float] = deque(maxlen=self.config.window)
         self._ema: float | None = None
         self._frame = -1
@@ -134,28 +147,62 @@ class Monitor:
         self.latency = LatencyStats()
         self.last_stages: dict[str, float] = {}
 
+    @classmethod
+    def from_flagger(cls, folder=None, *, config: MonitorConfig | None = None, device: str = "auto",
+                     threads: int | None = None, **overrides) -> Monitor:
+        """The monitor of a flagger (`dqi.inference.shipped`): its graph, the detector it was fitted on (spec,
+        preset, score threshold) and its threshold, unless `config` or `threshold=` give another.
+
+        Args:
+            folder: a folder holding flagger.json and flagger.onnx (None: the package's, `dqi monitor SOURCE`'s).
+            device: the detector's ("auto": CUDA when torch sees one). threads: onnxruntime's (None: all cores).
+
+        Raises:
+            DataError naming the file: the flagger is missing or broken, or the default detector's weights are
+                not those it was fitted on.
+        """
+        from dqi.detectors import create_detector, resolve_device
+        from dqi.inference.shipped import load_flagger
+
+        flagger = load_flagger(folder)
+        flagger.check_detector()
+        if "threshold" not in overrides and (config is None or config.threshold is None):
+            overrides["threshold"] = flagger.threshold
+        detector = create_detector(flagger.detector_spec, device=resolve_device(flagger.detector_spec, device),
+                                   **flagger.detector_options())
+        monitor = cls(flagger.predictor(threads=threads), config, detector=detector, **overrides)
+        monitor.flagger = flagger
+        return monitor
+
     @property
     def alarm(self) -> bool:
         return self._open is not None
 
     def update(self, frame_bgr: np.ndarray, timestamp: float, frame_index: int | None = None,
                detections=None) -> FrameRecord:
-        """Predict the DQI of one BGR uint8 (H, W, 3) frame and update the state.
+        """Predict the score of one BGR uint8 (H, W, 3) frame and update the state.
 
-        `detections`: the detector's boxes of the frame (`dqi.types.Boxes`), for a model that takes them.
-        The seconds spent per stage (the predictor's `predict_timed` stages, else "network", and
-        "smoothing") are added to `self.latency` and kept in `self.last_stages`.
+        `detections`: the detector's boxes of the frame (`dqi.types.Boxes`), for a model that takes them; None
+        with a `detector`: it finds them. The seconds spent per stage ("detector", the predictor's
+        `predict_timed` stages, else "network", and "smoothing") are added to `self.latency` and kept in
+        `self.last_stages`.
         """
         if self.predictor is None:
             raise ValueError("this Monitor has no predictor; use push_score")
+        found = {}
+        if detections is None and self.detector is not None:
+            start = time.perf_counter()
+            detections = self.detector.detect([frame_bgr])[0]
+            found["detector"] = time.perf_counter() - start
+        self.last_detections = detections
         given = {} if detections is None else {"detections": [detections]}
         if hasattr(self.predictor, "predict_timed"):
             scores, stages = self.predictor.predict_timed([frame_bgr], **given)
-            stages = dict(stages)
+            stages = {**found, **stages}
         else:
             start = time.perf_counter()
             scores = self.predictor.predict([frame_bgr], **given)
-            stages = {"network": time.perf_counter() - start}
+            stages = {**found, "network": time.perf_counter() - start}
         scores = np.asarray(scores)
         if scores.shape != (1,):
             raise DataError(f"the model returned an output of shape {scores.shape} for one frame; a DQI model "

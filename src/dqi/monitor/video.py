@@ -31,7 +31,7 @@ from dqi.inference.predict import IMAGE_EXTENSIONS
 from dqi.registry import score_label, target_info
 
 __all__ = ["SourceFrame", "FrameSource", "VideoSource", "FolderSource", "CameraSource", "open_source",
-           "paced", "AnnotatedWriter", "IMAGE_EXTENSIONS"]
+           "paced", "AnnotatedWriter", "draw_boxes", "box_colour", "IMAGE_EXTENSIONS"]
 
 @dataclass(frozen=True)
 class SourceFrame:
@@ -329,8 +329,36 @@ def paced(source: FrameSource, *, realtime: bool, lag: int = 2, max_frames: int 
         thread.join(timeout=5.0)
 
 
+def box_colour(score: float) -> tuple[int, int, int]:
+    """BGR colour of a box of confidence `score` in [0, 1]: red at 0, yellow at 0.5, green at 1."""
+    score = min(1.0, max(0.0, float(score)))
+    return (0, int(round(255 * min(1.0, 2 * score))), int(round(255 * min(1.0, 2 * (1 - score)))))
+
+
+def draw_boxes(canvas: np.ndarray, boxes, *, scale: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """Draw each box of `boxes` (`dqi.types.Boxes`, pixels) on the BGR `canvas` in place: its rectangle coloured by
+    score (`box_colour`) and "class score" above it; `scale` (x, y) maps the boxes' pixels to the canvas's."""
+    height, width = canvas.shape[:2]
+    font = max(0.3, min(0.6, height / 700))
+    for (x1, y1, x2, y2), score, label in zip(np.asarray(boxes.xyxy, np.float64), boxes.scores, boxes.labels):
+        left, top = int(round(x1 * scale[0])), int(round(y1 * scale[1]))
+        right, bottom = int(round(x2 * scale[0])), int(round(y2 * scale[1]))
+        colour = box_colour(score)
+        cv2.rectangle(canvas, (left, top), (right, bottom), colour, 1 if height < 400 else 2, cv2.LINE_AA)
+        text = f"{label} {float(score):.2f}"
+        (text_w, text_h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, font, 1)
+        y = top - 2 if top - text_h - base - 2 >= 0 else min(height - 1, bottom + text_h + 2)
+        cv2.rectangle(canvas, (left, y - text_h - 1), (min(width - 1, left + text_w + 2), y + base - 1), colour, -1)
+        cv2.putText(canvas, text, (left + 1, y - 1), cv2.FONT_HERSHEY_SIMPLEX, font, (0, 0, 0), 1, cv2.LINE_AA)
+    return canvas
+
+
 class AnnotatedWriter:
-    """Writes frames with the curve of the predicted score and the alarm state drawn over them (cv2.VideoWriter).
+    """Writes frames with the detections, the curve of the predicted score and the alarm state drawn over them.
+
+    Each frame gets the detector's boxes (`boxes=`: a box, its class and score, coloured by score), a panel at
+    the bottom with the last `history` raw (grey) and smoothed (green) scores and the threshold (orange), and the
+    state at the top left: "ok" in green, or "ALARM: low predicted F1" in red with a red border.
 
     The video is written under a temporary name and appears under `path` at `close()`, once its
     container is complete: a killed monitor leaves no unplayable file there.
@@ -377,13 +405,17 @@ class AnnotatedWriter:
             raise error
         self._writer, self._size = writer, (width, height)
 
-    def write(self, image_bgr: np.ndarray, raw: float, ema: float, alarm: bool, label: str = "") -> None:
-        """Draw the panel over a copy of the frame and append it (frames are resized to the first's size)."""
+    def write(self, image_bgr: np.ndarray, raw: float, ema: float, alarm: bool, label: str = "",
+              boxes=None) -> None:
+        """Draw the boxes and the panel over a copy of the frame and append it (frames are resized to the first's
+        size; `boxes`: the frame's `dqi.types.Boxes` in its own pixels, or None)."""
         if self._writer is None:
             self._open(image_bgr.shape[1], image_bgr.shape[0])
         width, height = self._size
         canvas = image_bgr if image_bgr.shape[:2] == (height, width) else cv2.resize(image_bgr, (width, height))
         canvas = canvas.copy()
+        if boxes is not None and len(boxes):
+            draw_boxes(canvas, boxes, scale=(width / image_bgr.shape[1], height / image_bgr.shape[0]))
         self._raw.append(raw)
         self._ema.append(ema)
         self._draw(canvas, alarm, label)
@@ -416,13 +448,22 @@ class AnnotatedWriter:
                     scale, (255, 255, 255), 1, cv2.LINE_AA)
         if alarm:
             cv2.rectangle(canvas, (0, 0), (width - 1, height - 1), (0, 0, 255), max(2, height // 80))
-            cv2.putText(canvas, self.alarm_text, (6, int(24 * scale) + 6), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                        (0, 0, 255), 2, cv2.LINE_AA)
+        state, colour = (self.alarm_text, (0, 0, 255)) if alarm else ("ok", (80, 255, 80))
+        if self.threshold is None:
+            state, colour = "no threshold", (200, 200, 200)
+        origin = (6, int(24 * scale) + 6)
+        (text_w, text_h), base = cv2.getTextSize(state, cv2.FONT_HERSHEY_SIMPLEX, scale, 2)
+        cv2.rectangle(canvas, (origin[0] - 3, origin[1] - text_h - 3), (origin[0] + text_w + 3, origin[1] + base),
+                      (0, 0, 0), -1)
+        cv2.putText(canvas, state, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 2, cv2.LINE_AA)
 
     def caption(self, raw: float, ema: float, label: str = "") -> str:
-        """The panel's line: "predicted F1 0.412  ema 0.430" (the target's name and decimals)."""
+        """The panel's line: "predicted F1 0.412  ema 0.430  threshold 0.620" (the target's name and decimals)."""
         digits = self.target.digits
-        return f"{self.label} {raw:.{digits}f}  ema {ema:.{digits}f}" + (f"  {label}" if label else "")
+        line = f"{self.label} {raw:.{digits}f}  ema {ema:.{digits}f}"
+        if self.threshold is not None:
+            line += f"  threshold {self.threshold:.{digits}f}"
+        return line + (f"  {label}" if label else "")
 
     def close(self) -> None:
         """Finish the video and move it onto `path` (also after an error or Ctrl-C: the frames so far)."""
