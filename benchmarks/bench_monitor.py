@@ -1,8 +1,16 @@
-"""End-to-end speed of `dqi monitor` on a 1242x375 video, per SPA-NET preset and the hybrid, with onnxruntime.
+"""End-to-end speed of `dqi monitor`: out of the box (the default detector + the shipped flagger, 621x188), and per
+SPA-NET preset and the hybrid at 1242x375 (`--presets`).
 
-For each preset an untrained model is exported to ONNX (speed does not depend on the weights), then
-`dqi monitor` runs in this process on the same generated video (synthetic scenes panned across, mp4v,
-30 frames/s) twice:
+Out of the box: `dqi monitor VIDEO` with no `--run` (or `--run DIR` of `--flagger DIR`, a folder that `dqi assess
+--export-flagger` wrote) on a generated 621x188 video (synthetic scenes panned across, mp4v, 10 frames/s): every
+frame, then `--realtime` at the video's rate; a table of frames/s and the mean time of each stage, the detector's
+first. Its target (issue 38 item 4) is 10 frames/s on 2 cores.
+
+    .venv/bin/python benchmarks/bench_monitor.py [--frames 60] [--flagger DIR] [--threads N]
+
+SPA-NET presets (`--presets small,hybrid-small,paper,official`): for each preset an untrained model is exported
+to ONNX (speed does not depend on the weights), then `dqi monitor` runs in this process on the same generated
+1242x375 video (mp4v, 30 frames/s) twice:
 
 - every frame (the default): the throughput, frames/s, and the mean latency of each stage;
 - `--realtime` at the video's 30 frames/s: frames processed and dropped (target: `small` without drops).
@@ -13,7 +21,10 @@ runtime computes the exact saliency term S of every 1242x375 frame in a thread b
 table times, on the same decoded frames, S computed before the network (`Predictor.predict`) against
 S computed beside it (`Predictor.predict_timed`, what the monitor calls).
 
-Run: `.venv/bin/python benchmarks/bench_monitor.py [--frames 150] [--presets small,hybrid-small,paper,official]`.
+Run: `.venv/bin/python benchmarks/bench_monitor.py --presets small,hybrid-small,paper,official [--frames 150]`.
+
+The machine (CPU, cores, load average at the start and the end) is printed with the tables: figures taken while
+other jobs share the cores are marked LOADED, and compare only with figures of the same run.
 """
 
 from __future__ import annotations
@@ -36,14 +47,20 @@ SIZE = (1242, 375)
 FPS = 30.0
 
 
-def make_video(path: Path, frames: int) -> Path:
+SHIPPED_SIZE = (621, 188)
+SHIPPED_FPS = 10.0
+# stages of the out-of-the-box monitor, in a frame's order
+SHIPPED_STAGES = ("decode", "detector", "features", "network", "smoothing", "frame_total")
+
+
+def make_video(path: Path, frames: int, size: tuple[int, int] = SIZE, fps: float = FPS) -> Path:
     from dqi.synth import synthesize
 
-    scenes = [synthesize(i, 5, (SIZE[0] + 120, SIZE[1]))[0] for i in range(max(1, frames // 30 + 1))]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, SIZE)
+    scenes = [synthesize(i, 5, (size[0] + 120, size[1]))[0] for i in range(max(1, frames // 30 + 1))]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
     for i in range(frames):
         shift = 4 * (i % 30)  # a slow pan: consecutive frames differ like a drive's
-        writer.write(np.ascontiguousarray(scenes[i // 30][:, shift:shift + SIZE[0]]))
+        writer.write(np.ascontiguousarray(scenes[i // 30][:, shift:shift + size[0]]))
     writer.release()
     return path
 
@@ -91,14 +108,57 @@ def sequential_vs_concurrent(model: Path, video: Path, frames: int = 60) -> dict
     return {name: 1000.0 * float(np.median(values)) for name, values in times.items()}
 
 
-def monitor(model: Path, video: Path, out: Path, *extra: str) -> dict:
+def monitor(model: Path | None, video: Path, out: Path, *extra: str) -> dict:
+    """`dqi monitor [--run MODEL] VIDEO --out OUT ...` in this process; its summary record (with "line": the last
+    line it printed, the one a person reads)."""
     from dqi.cli import main
 
-    with contextlib.redirect_stderr(io.StringIO()):
-        status = main(["monitor", "--run", str(model), str(video), "--out", str(out), *extra])
+    err = io.StringIO()
+    run = [] if model is None else ["--run", str(model)]
+    with contextlib.redirect_stderr(err):
+        status = main(["monitor", *run, str(video), "--out", str(out), *extra])
     if status != 0:
-        raise SystemExit(f"dqi monitor exited with {status}")
-    return json.loads(out.read_text().splitlines()[-1])
+        raise SystemExit(f"dqi monitor exited with {status}: {err.getvalue()[-2000:]}")
+    return {**json.loads(out.read_text().splitlines()[-1]), "line": err.getvalue().strip().splitlines()[-1]}
+
+
+def shipped(args, folder: Path, load: str) -> None:
+    """The out-of-the-box monitor: the default detector and the flagger, every frame and --realtime."""
+    from dqi.inference.shipped import load_flagger
+
+    flagger = load_flagger(args.flagger)  # a missing flagger fails here, before the video is made
+    video = make_video(folder / "drive_621.mp4", args.frames, SHIPPED_SIZE, SHIPPED_FPS)
+    threads = [] if args.threads is None else ["--threads", str(args.threads)]
+    run = None if args.flagger is None else Path(args.flagger)
+    monitor(run, video, folder / "warm.jsonl", "--limit", "2", *threads)  # model loads, first-call costs
+    start = time.perf_counter()
+    every = monitor(run, video, folder / "every.jsonl", *threads)
+    live = monitor(run, video, folder / "live.jsonl", "--realtime", *threads)
+    seconds = time.perf_counter() - start
+    latency = every["latency_ms"]
+    print(f"\nout of the box: dqi monitor VIDEO ({'the package' if run is None else run}'s flagger "
+          f"{flagger.name} on the {flagger.detector_spec} detector, preset {flagger.detector_preset}), "
+          f"{SHIPPED_SIZE[0]}x{SHIPPED_SIZE[1]}, {args.frames} frames at {SHIPPED_FPS:g} frames/s; {load}\n")
+    header = ("| mode | frames processed / dropped | frames/s | "
+              + " | ".join(f"{stage} ms" for stage in SHIPPED_STAGES) + " |")
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    for name, summary in (("every frame", every), (f"--realtime {SHIPPED_FPS:g} fps", live)):
+        stages = summary["latency_ms"]
+        print(f"| {name} | {summary['frames_processed']} / {summary['frames_dropped']} | {summary['fps']:.1f} | "
+              + " | ".join(f"{stages[s]['mean_ms']:.1f}" if s in stages else "-" for s in SHIPPED_STAGES) + " |")
+    print(f"\nits last line: {every['line']}")
+    met = every["fps"] >= 10.0
+    print(f"target (>= 10 frames/s end to end at 621x188 on 2 cores): {'met' if met else 'NOT met'} "
+          f"({every['fps']:.1f} frames/s; the detector {latency['detector']['mean_ms']:.0f} ms of "
+          f"{latency['frame_total']['mean_ms']:.0f} ms a frame); {seconds:.0f} s")
+
+
+def loaded() -> str:
+    """LOADED (with the load average) when other work shares the cores, else "idle"."""
+    load = os.getloadavg()[0]
+    return f"LOADED: load average {load:.1f} on {os.cpu_count()} cores" if load > 0.5 * (os.cpu_count() or 1) \
+        else f"idle: load average {load:.1f}"
 
 
 def machine() -> str:
@@ -117,12 +177,24 @@ def machine() -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=150, help="frames of the video (default 150, 5 s)")
-    parser.add_argument("--presets", default="small,hybrid-small,paper,official")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames of the video (default 60 out of the box, 150 with --presets)")
+    parser.add_argument("--flagger", metavar="DIR", default=None,
+                        help="out of the box: the flagger folder to run (default: the package's, no --run)")
+    parser.add_argument("--threads", type=int, default=None, help="dqi monitor --threads (default: its own)")
+    parser.add_argument("--presets", default=None,
+                        help="instead: SPA-NET presets at 1242x375, e.g. small,hybrid-small,paper,official")
     parser.add_argument("--slow-frames", type=int, default=12,
                         help="frames for presets slower than real time (default 12)")
     args = parser.parse_args()
     print(f"machine: {machine()}")
+    if args.presets is None:
+        args.frames = args.frames or 60
+        with tempfile.TemporaryDirectory() as scratch:
+            shipped(args, Path(scratch), loaded())
+        print(f"machine at the end: {loaded()}")
+        return 0
+    args.frames = args.frames or 150
     rows = []
     with tempfile.TemporaryDirectory() as scratch:
         folder = Path(scratch)
@@ -175,7 +247,7 @@ def main() -> int:
             print(f"| {label} | {order[name]:.2f} | {1000.0 / order[name]:.1f} |")
         print(f"\ntarget (hybrid-small >= 50 frames/s end to end in dqi monitor): "
               f"{'met' if hybrid['fps'] >= 50.0 else 'NOT met'} ({hybrid['fps']:.1f} frames/s)")
-    print(f"machine at the end: load average {os.getloadavg()[0]:.1f}")
+    print(f"machine at the end: {loaded()}")
     return 0
 
 
