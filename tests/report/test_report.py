@@ -104,3 +104,93 @@ def test_a_run_says_what_its_model_predicts(tmp_path):
             if f">{name}" in row}
     assert "predicted F1" in rows["spanet_f1"] and "predicted recall" in rows["confidence"]
     assert "predicted DQI" in rows["old"] and "<th>predicts</th>" in page
+
+
+def _monitor_records(path, *, summary=True):
+    """A `dqi monitor` records file: 20 frames at 10 frames/s, low from frame 8 to 13, one alarm."""
+    lines = []
+    for i in range(20):
+        raw = 0.2 if 8 <= i <= 13 else 0.8
+        lines.append({"type": "frame", "frame": i, "timestamp": i / 10, "raw": raw, "ema": raw, "window_mean": raw,
+                      "alarm": 10 <= i <= 15})
+    lines.append({"type": "alarm", "start_frame": 8, "start_time": 0.8, "end_frame": 13, "end_time": 1.3,
+                  "min_score": 0.2})
+    if summary:
+        lines.append({"type": "summary", "status": "ok", "frames_processed": 20, "frames_dropped": 0, "fps": 9.5,
+                      "alarm_events": 1, "alarmed_s": 0.6, "threshold": 0.5, "target": "f1",
+                      "flagger": "detection_summary_f1", "latency_ms": {}})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    return path
+
+
+def test_paths_are_relative_to_the_reports_folder(tmp_path):
+    run, _ = make_folders(tmp_path / "work")
+    (run / "config.yaml").write_text(f"model:\n  name: spanet\n  preset: small\n"
+                                     f"labels: {tmp_path}/work/data/l.parquet\ndataset: kitti:{tmp_path}/work/world\n")
+    out = tmp_path / "work" / "reports" / "report.html"
+    page = write_report([tmp_path / "work" / "runs", tmp_path / "work" / "study"], out).read_text()
+    assert str(tmp_path) not in page  # nothing of this machine's absolute paths
+    assert "from ../runs, ../study" in page and "training curves of ../runs/spanet_small" in page
+    assert "config of ../runs/spanet_small" in page
+    assert "labels: ../data/l.parquet" in page and "dataset: kitti:../world" in page  # inside the config too
+
+
+def test_a_closed_form_fit_shows_its_table_not_training_curves(tmp_path):
+    run = tmp_path / "runs" / "confidence"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("model: confidence\ntarget: f1\n")
+    (run / "metrics.csv").write_text("split,n,r2,srcc,plcc,krcc,rmse\ntrain,33,0.84,0.7961,0.91,0.64,0.088\n"
+                                     "val,7,-1.12,0.5714,0.56,0.43,0.145\n")
+    (run / "linear.json").write_text(json.dumps({"name": "confidence", "features": ["mean_score"], "coef": [0.9123],
+                                                 "intercept": 0.05, "target": "f1"}))
+    page = write_report([tmp_path / "runs"], tmp_path / "report.html").read_text()
+    assert "training curves" not in page and "data:image/png" not in page  # no figure: nothing to draw
+    assert "a closed-form fit (least squares, no epochs)" in page and "0.7961" in page and "0.9123" in page
+    row = next(r for r in re.findall(r"<tr>(.*?)</tr>", page) if ">confidence" in r)
+    assert "0.5714" in row and "the fit (validation)" in row  # its validation row, not a "best epoch"
+
+
+def test_each_figure_says_what_good_looks_like(tmp_path):
+    make_folders(tmp_path)
+    page = write_report([tmp_path], tmp_path / "report.html").read_text()
+    captions = re.findall(r"<figcaption>(.*?)</figcaption>", page)
+    assert len(captions) == 3 and all("<br>" in caption for caption in captions), captions
+    assert any("validation loss falls" in c for c in captions)  # the training curves
+    assert any("falls steadily as each artifact strengthens" in c for c in captions)  # the artifacts study's
+    assert any("heavy overlap" in c for c in captions)  # the histogram
+    from dqi.report.page import figure_guide
+
+    assert figure_guide("roc.png").startswith("Good: the curve hugs the top-left")
+    assert figure_guide("frames.png", "show").startswith("Frames with their boxes")
+    assert figure_guide("scatter_ap50.png") and figure_guide("unknown.png") == ""
+
+
+def test_a_monitored_stream_gets_its_section(tmp_path):
+    _monitor_records(tmp_path / "drive" / "records.jsonl")
+    _monitor_records(tmp_path / "drive" / "killed.jsonl", summary=False)
+    (tmp_path / "drive" / "other.jsonl").write_text('{"dqi_predict_journal": 1}\n')  # a journal, not records
+    page = write_report([tmp_path / "drive"], tmp_path / "report.html").read_text()
+    assert "Monitored streams (dqi monitor)" in page
+    assert "<h3>drive/records.jsonl</h3>" in page and "<h3>drive/killed.jsonl</h3>" in page and "other" not in page
+    assert "predicted F1 over time, drive/records.jsonl" in page and "threshold" in page
+    assert "detection_summary_f1" in page and "seconds alarmed" in page and "0.6" in page
+    assert "no summary record: the stream was cut short" in page.lower()
+    alarm_rows = [r for r in re.findall(r"<tr>(.*?)</tr>", page) if r.startswith("<td>1</td><td>8</td>")]
+    assert len(alarm_rows) == 2 and "1.3" in alarm_rows[0]  # start frame 8, end 1.3 s, in both files
+    links = re.findall(r"src='(data:image/png;base64,[^']*)'", page)
+    assert len(links) == 2
+    import base64
+
+    png = cv2.imdecode(np.frombuffer(base64.b64decode(links[0].split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+    reddish = (png[:, :, 2].astype(int) - png[:, :, 1] > 20) & (png[:, :, 2] > 200)
+    assert reddish.mean() > 0.01  # the shaded alarm
+
+
+def test_a_broken_monitor_record_names_the_file_and_line(tmp_path):
+    path = _monitor_records(tmp_path / "drive" / "records.jsonl")
+    lines = path.read_text().splitlines()
+    lines[3] = '{"type": "frame", "frame": 3, "timestamp": "soon"}'
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"records\.jsonl:4.*timestamp"):
+        write_report([tmp_path / "drive"], tmp_path / "report.html")

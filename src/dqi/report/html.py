@@ -2,12 +2,16 @@
 
 It walks the given folders and shows what it recognises:
 - training runs (a folder with `config.yaml` and `metrics.csv`): a metrics table like the paper's
-  Tables 2-3 (from `eval.json`, else the best epoch of `metrics.csv`) and the training curves;
+  Tables 2-3 (from `eval.json`, else the best epoch of `metrics.csv`) and the training curves; a closed-form
+  fit (its `linear.json`) has no epochs: its table of splits and its coefficients instead;
 - ablation tables (CSV files whose name has `ablat` in it), like Tables 4-5;
-- studies (a folder with `study.json`, written by `dqi artifacts|stats|show|validate`): their
+- studies (a folder with `study.json`, written by `dqi artifacts|stats|show|validate|operating-points`): their
   settings, their summary tables and their plots;
+- monitored streams (a `dqi monitor` JSON Lines file, `*.jsonl` whose first record is a frame's): the score over
+  time with the threshold and the alarms, the summary and the alarm events;
 - every other PNG under the folders (up to 40; dataset image folders such as `image_2/` are skipped).
-Images are embedded as base64 data, there are no external URLs, so the file opens offline.
+Each figure the report knows says under it what good looks like (`FIGURE_GUIDE`). Paths are written relative to
+the report's folder. Images are embedded as base64 data, there are no external URLs, so the file opens offline.
 
 Only what lies inside the folders given is read: a symlink under them that leads out (or loops) is one
 DataError naming it, before anything is read (`dqi.datasets.base.file_inside`, docs/reliability.md rule 7),
@@ -17,16 +21,12 @@ never a table or an image of what lies elsewhere.
 from __future__ import annotations
 
 import argparse
-import base64
 import csv
 import datetime
-import html
 import json
 import math
 import platform
 import sys
-from collections.abc import Iterable
-from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
@@ -34,11 +34,20 @@ from dqi._util.arguments import add_out
 from dqi._util.files import read_json, write_atomic
 from dqi.datasets.base import file_inside
 from dqi.errors import DataError
+from dqi.report.page import (
+    Section,
+    _escape,
+    _format,
+    figure_guide,
+    image_html,
+    relative_paths,
+    shown_path,
+    table_html,
+)
 
 METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
 # Summary tables that studies write, in the order they are shown; other CSVs of a study are listed by name.
 STUDY_TABLES = ("levels.csv", "summary.csv", "correlations.csv", "groups.csv", "comparison.csv")
-_MAX_TABLE_ROWS = 60
 _MAX_OTHER_PLOTS = 40
 # Image folders of datasets (KITTI, BDD100K, nuScenes): their PNGs are data, not plots.
 _DATASET_FOLDERS = {"image_2", "image_3", "images", "samples", "sweeps"}
@@ -59,50 +68,12 @@ pre { background: #f4f4f4; padding: 8px; font-size: 12px; overflow-x: auto; }
 """
 
 
-@dataclass
-class Section:
-    title: str
-    html: list[str] = field(default_factory=list)
-
-
-def _escape(value) -> str:
-    return html.escape(str(value), quote=True)
-
-
-def _format(value) -> str:
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "NaN"
-        return f"{value:.4g}" if abs(value) >= 1e-3 or value == 0 else f"{value:.2e}"
-    return str(value)
-
-
 def _as_number(text: str):
     try:
         number = float(text)
     except (TypeError, ValueError):
         return text
     return int(number) if number.is_integer() and "." not in str(text) and "e" not in str(text).lower() else number
-
-
-def table_html(header: list[str], rows: Iterable[list]) -> str:
-    """An HTML table; numbers right-aligned and rounded to 4 significant digits."""
-    rows = list(rows)
-    cells = ["<table><thead><tr>"]
-    cells += [f"<th class='text'>{_escape(h)}</th>" if i == 0 else f"<th>{_escape(h)}</th>"
-              for i, h in enumerate(header)]
-    cells.append("</tr></thead><tbody>")
-    for row in rows[:_MAX_TABLE_ROWS]:
-        cells.append("<tr>")
-        for value in row:
-            numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-            cells.append(f"<td>{_escape(_format(value))}</td>" if numeric
-                         else f"<td class='text'>{_escape(value)}</td>")
-        cells.append("</tr>")
-    cells.append("</tbody></table>")
-    if len(rows) > _MAX_TABLE_ROWS:
-        cells.append(f"<p class='note'>first {_MAX_TABLE_ROWS} of {len(rows)} rows</p>")
-    return "".join(cells)
 
 
 def read_csv(path: Path) -> tuple[list[str], list[list]]:
@@ -121,14 +92,6 @@ def read_csv(path: Path) -> tuple[list[str], list[list]]:
     except (OSError, UnicodeDecodeError, csv.Error) as error:
         raise DataError(f"cannot read CSV: {error}", path) from None
     return header, rows
-
-
-def image_html(path: Path, caption: str = "") -> str:
-    """A PNG embedded as base64 data, with a caption."""
-    data = base64.b64encode(path.read_bytes()).decode("ascii")
-    alt = _escape(caption or path.name)
-    text = f"<figcaption>{_escape(caption)}</figcaption>" if caption else ""
-    return f"<figure><img alt='{alt}' src='data:image/png;base64,{data}'>{text}</figure>"
 
 
 def _read_json(path: Path) -> dict:
@@ -196,9 +159,37 @@ def _best_epoch_metrics(header: list[str], rows: list[list]) -> dict[str, float]
     return metrics
 
 
-def _training_section(runs: list[Path], workdir: Path) -> Section | None:
+def _fit_metrics(header: list[str], rows: list[list]) -> dict[str, float]:
+    """A closed-form fit's metrics: its validation row of metrics.csv (split, n, r2, ...)."""
+    columns = {h.lower(): i for i, h in enumerate(header)}
+    val = next((r for r in rows if "split" in columns and r[columns["split"]] == "val"), None)
+    if val is None:
+        return {}
+    return {m: float(val[columns[m]]) for m in METRIC_COLUMNS if m in columns
+            and isinstance(val[columns[m]], (int, float))}
+
+
+def _fit_details(run: Path, header: list[str], rows: list[list], base: Path | None) -> list[str]:
+    """A closed-form fit has no epochs: its table of splits and its coefficients."""
+    from dqi.inference.linear import LINEAR_FILE
+
+    parts = [f"<h3>{_escape(run.name)}: a closed-form fit (least squares, no epochs)</h3>"
+             "<p class='note'>Its metrics on each split of the frames; a validation SRCC far below the training "
+             "one is a fit that learned its training frames (overfitting).</p>", table_html(header, rows)]
+    model = _read_json(run / LINEAR_FILE)
+    names, coef = model.get("features"), model.get("coef")
+    if isinstance(names, list) and isinstance(coef, list) and len(names) == len(coef):
+        parts.append(f"<details><summary>coefficients of {_escape(shown_path(run / LINEAR_FILE, base))} "
+                     f"(intercept {_escape(_format(model.get('intercept')))})</summary>"
+                     + table_html(["feature", "coefficient"], [[str(n), c] for n, c in zip(names, coef)])
+                     + "</details>")
+    return parts
+
+
+def _training_section(runs: list[Path], workdir: Path, base: Path | None = None) -> Section | None:
     if not runs:
         return None
+    from dqi.inference.linear import LINEAR_FILE
     from dqi.report import plots
     section = Section("Models (paper Tables 2-3)")
     rows = []
@@ -206,25 +197,31 @@ def _training_section(runs: list[Path], workdir: Path) -> Section | None:
     for run in runs:
         config = _read_yaml(run / "config.yaml") if (run / "config.yaml").is_file() else {}
         header, epochs = read_csv(run / "metrics.csv")
+        closed_form = (run / LINEAR_FILE).is_file()
         source = "eval.json"
         metrics = _flat_metrics(_read_json(run / "eval.json")) if (run / "eval.json").is_file() else {}
+        if not metrics and closed_form:
+            metrics, source = _fit_metrics(header, epochs), "the fit (validation)"
         if not metrics:
             metrics, source = _best_epoch_metrics(header, epochs), "best epoch (validation)"
         rows.append([_run_name(run, config), _target_label(run, config),
-                     *[metrics.get(m, float("nan")) for m in METRIC_COLUMNS], len(epochs), source])
+                     *[metrics.get(m, float("nan")) for m in METRIC_COLUMNS], "-" if closed_form else len(epochs),
+                     source])
         numeric = [i for i, h in enumerate(header) if h.lower() != "epoch"
                    and epochs and all(isinstance(r[i], (int, float)) for r in epochs)]
-        if epochs and numeric:
+        if closed_form:
+            details.extend(_fit_details(run, header, epochs, base))
+        elif epochs and numeric:
             x = [r[header.index("epoch")] for r in epochs] if "epoch" in header else list(range(1, len(epochs) + 1))
             series = {header[i]: [r[i] for r in epochs] for i in numeric
                       if header[i].lower() != "lr" and not any(w in header[i].lower() for w in ("second", "time"))}
             png = plots.training_curves(x, series, workdir / f"curves_{len(details)}.png", title=run.name)
-            details.append(image_html(png, f"training curves of {run}"))
+            details.append(image_html(png, f"training curves of {shown_path(run, base)}"))
         if config:
             import yaml
 
-            details.append(f"<details><summary>config of {_escape(run)}</summary><pre>"
-                           f"{_escape(yaml.safe_dump(config, sort_keys=False))}</pre></details>")
+            details.append(f"<details><summary>config of {_escape(shown_path(run, base))}</summary><pre>"
+                           f"{_escape(yaml.safe_dump(relative_paths(config, base), sort_keys=False))}</pre></details>")
     section.html.append("<p class='note'>Each run's metrics are against the target it predicts (its "
                         "<code>--target</code>).</p>")
     section.html.append(table_html(["run", "predicts", "R2", "SRCC", "PLCC", "KRCC", "RMSE", "epochs", "from"], rows))
@@ -232,7 +229,7 @@ def _training_section(runs: list[Path], workdir: Path) -> Section | None:
     return section
 
 
-def _study_section(folder: Path, shown: set[Path]) -> Section:
+def _study_section(folder: Path, shown: set[Path], base: Path | None = None) -> Section:
     settings = _read_json(folder / "study.json")
     kind = settings.get("study", "study")
     section = Section(f"{kind} study: {folder.name}")
@@ -243,9 +240,10 @@ def _study_section(folder: Path, shown: set[Path]) -> Section:
             header, rows = read_csv(folder / name)
             section.html.append(f"<h3>{_escape(name)}</h3>" + table_html(header, rows))
     for png in sorted(folder.glob("*.png")):
-        section.html.append(image_html(png, png.name))
+        section.html.append(image_html(png, png.name, figure_guide(png.name, str(kind))))
         shown.add(png.resolve())
-    section.html.append(f"<details><summary>settings</summary><pre>{_escape(json.dumps(settings, indent=2))}"
+    section.html.append(f"<details><summary>settings</summary><pre>"
+                        f"{_escape(json.dumps(relative_paths(settings, base), indent=2))}"
                         f"</pre></details>")
     return section
 
@@ -276,8 +274,9 @@ def _contents(folder: Path) -> list[tuple[Path, Path]]:
     return found
 
 
-def collect(folders: list[Path], workdir: Path) -> list[Section]:
-    """The report's sections for the given run and study folders (plots it draws go to `workdir`)."""
+def collect(folders: list[Path], workdir: Path, base: Path | None = None) -> list[Section]:
+    """The report's sections for the given run and study folders (plots it draws go to `workdir`; paths are
+    written relative to `base`, the report's folder, where given)."""
     for folder in folders:
         if not folder.is_dir():
             raise DataError("not a folder", folder)
@@ -295,9 +294,15 @@ def collect(folders: list[Path], workdir: Path) -> list[Section]:
     every = sorted({folder.resolve() for folder in folders} | {resolved for _, resolved in contents
                                                                 if resolved.is_dir()})
     runs = [d for d in every if (d / "metrics.csv").is_file() and (d / "config.yaml").is_file()]
-    training = _training_section(runs, workdir)
+    training = _training_section(runs, workdir, base)
     if training:
         sections.append(training)
+    from dqi.report.monitor import is_monitor_records, monitor_section
+
+    streams = sorted({resolved for path, resolved in contents if path.suffix == ".jsonl" and resolved.is_file()
+                      and is_monitor_records(resolved)})
+    if streams:
+        sections.append(monitor_section(streams, workdir, base))
     ablations = sorted({resolved for path, resolved in contents
                         if path.suffix == ".csv" and "ablat" in path.name.lower() and resolved.is_file()})
     if ablations:
@@ -309,23 +314,23 @@ def collect(folders: list[Path], workdir: Path) -> list[Section]:
     shown: set[Path] = set()
     for folder in every:
         if (folder / "study.json").is_file():
-            sections.append(_study_section(folder, shown))
+            sections.append(_study_section(folder, shown, base))
     others = sorted({resolved for path, resolved in contents if path.suffix == ".png" and resolved.is_file()}
                     - shown)
     if others:
         section = Section("Other plots")
-        section.html.extend(image_html(p, str(p.name)) for p in others[:_MAX_OTHER_PLOTS])
+        section.html.extend(image_html(p, shown_path(p, base)) for p in others[:_MAX_OTHER_PLOTS])
         if len(others) > _MAX_OTHER_PLOTS:
             section.html.append(f"<p class='note'>{len(others) - _MAX_OTHER_PLOTS} more PNG files not shown</p>")
         sections.append(section)
     return sections
 
 
-def render(sections: list[Section], *, title: str, folders: list[Path]) -> str:
-    """The whole HTML page."""
+def render(sections: list[Section], *, title: str, folders: list[Path], base: Path | None = None) -> str:
+    """The whole HTML page (the folders named relative to `base`, the report's folder, where given)."""
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     body = [f"<h1>{_escape(title)}</h1>",
-            f"<p class='note'>written {now} from {', '.join(_escape(f) for f in folders)}</p>"]
+            f"<p class='note'>written {now} from {', '.join(_escape(shown_path(f, base)) for f in folders)}</p>"]
     if not sections:
         body.append("<p>No training runs, studies or plots were found in these folders.</p>")
     for section in sections:
@@ -342,8 +347,9 @@ def write_report(folders: list[str | Path], out: str | Path, *, title: str = "dq
 
     folders = [Path(f) for f in folders]
     out = Path(out)
+    base = out.parent
     with tempfile.TemporaryDirectory() as workdir:
-        page = render(collect(folders, Path(workdir)), title=title, folders=folders)
+        page = render(collect(folders, Path(workdir), base), title=title, folders=folders, base=base)
     write_atomic(out, page)
     return out
 

@@ -181,3 +181,30 @@ def training_curves(epochs: Sequence[int], series: Mapping[str, Sequence[float]]
             axis.legend(fontsize=7)
     figure.suptitle(title)
     return _save(figure, path)
+
+
+def monitor_timeline(timestamps: Sequence[float], raw: Sequence[float], smoothed: Sequence[float],
+                     alarm: Sequence[bool], path: str | Path, *, threshold: float | None = None,
+                     ylabel: str = "predicted DQI", title: str = "") -> Path:
+    """A monitored stream: the raw (grey) and smoothed (green) score per frame against time (s), the threshold
+    (orange) and the frames under alarm shaded red."""
+    figure = _figure(8.0, 2.8)
+    axis = figure.subplots()
+    t = np.asarray(timestamps, float)
+    axis.plot(t, np.asarray(raw, float), color="#999999", linewidth=1, label="per frame")
+    axis.plot(t, np.asarray(smoothed, float), color="#27ae60", linewidth=2, label="smoothed")
+    if threshold is not None:
+        axis.axhline(threshold, color="#e67e22", linewidth=1.5, linestyle="--", label=f"threshold {threshold:.3g}")
+    flags = np.asarray(alarm, bool)
+    if flags.any():
+        step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+        axis.fill_between(t, 0, 1, where=flags, transform=axis.get_xaxis_transform(), color="#e74c3c", alpha=0.2,
+                          step="mid", linewidth=0, label="alarm")
+        axis.set_xlim(t[0] - step / 2, t[-1] + step / 2)
+    axis.set_xlabel("time (s)")
+    axis.set_ylabel(ylabel)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7, loc="best")
+    if title:
+        axis.set_title(title)
+    return _save(figure, path)
