@@ -80,19 +80,23 @@ class _StatusLine:
         self._period = 1.0 / rate
         self._last = -math.inf
         self._width = 0
+        self._pending: str | None = None
 
     def show(self, text: str, force: bool = False) -> None:
         if not self.enabled:
             return
         now = time.monotonic()
         if not force and now - self._last < self._period:
+            self._pending = text  # drawn by the next show, or at the end: the last frame's line stays
             return
-        self._last = now
+        self._last, self._pending = now, None
         sys.stderr.write("\r" + text.ljust(self._width))
         sys.stderr.flush()
         self._width = len(text)
 
     def end(self) -> None:
+        if self.enabled and self._pending is not None:
+            self.show(self._pending, force=True)
         if self.enabled and self._width:
             sys.stderr.write("\n")
             sys.stderr.flush()
