@@ -226,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     detector_args = {"detector": args.detector, "preset": args.detector_preset, "score": args.detector_score}
     if flagger is not None:
         detector_args = flagger_detector(flagger, detector=args.detector, detections=args.detections,
-                                    preset=args.detector_preset, score=args.detector_score)
+                                         preset=args.detector_preset, score=args.detector_score)
     threshold = args.threshold
     operating_point = None
     if args.operating_point is not None:
