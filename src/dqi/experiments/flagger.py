@@ -74,6 +74,11 @@ def export_flagger(run: str | Path, out: str | Path, predictor: str = "detection
     onnx = out / "flagger.onnx"
     export_linear(folder, onnx)
     lines = layout.commands.read_text(encoding="utf-8").splitlines() if layout.commands.is_file() else []
+    root = str(layout.root.resolve())
+    mine = f"runs/{predictor}"
+    commands = [line.replace(root, "RUN") for line in lines  # the world's steps and this predictor's, RUN = --out
+                if line.split()[:2] in (["dqi", "synth"], ["dqi", "augment"], ["dqi", "detect"], ["dqi", "label"])
+                or (mine + " " in line + " " or mine + "/" in line)]
     manifest = {
         "predictor": predictor, "model": config.get("model"), "target": config.get("target"),
         "score": f"predicted {str(config.get('target', '')).upper()} of the frame, in [0, 1]; low is bad",
@@ -90,7 +95,11 @@ def export_flagger(run: str | Path, out: str | Path, predictor: str = "detection
         "test_auroc_gain_over_confidence": {s: float(rows.loc[s, "auroc_gain"]) for s in TEST_SETS
                                             if "auroc_gain" in rows.columns},
         "world": world, "code_commit": code_commit(),
-        "commands": [line for line in lines if not line.startswith("dqi train") or f"runs/{predictor}" in line],
+        "commands": commands,
+        "made_by": [f"dqi assess --out RUN --train-frames {world.get('train_frames')} --test-frames "
+                    f"{world.get('test_frames')} --size {world.get('size')} --seed {world.get('seed')} "
+                    f"--predictors oracle_dqi,confidence,{predictor}",
+                    f"dqi assess --out RUN --export-flagger DIR --flagger {predictor} --target-far {target_far:g}"],
     }
     path = out / "flagger.json"
     write_atomic(path, json.dumps(manifest, indent=2) + "\n")
