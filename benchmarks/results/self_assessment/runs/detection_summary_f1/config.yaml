@@ -1,5 +1,5 @@
-labels: runs/selfassess4/data/train.labels.parquet
-out: runs/selfassess4/runs/detection_summary_f1
+labels: /work/runs/sa/data/train.labels.parquet
+out: /work/runs/sa/runs/detection_summary_f1
 model: detection-summary
 preset: null
 recipe: paper
@@ -34,8 +34,8 @@ overrides: {}
 init_output_bias: true
 standardize_target: true
 target: f1
-detections: runs/selfassess4/data/train.detections.json
-dataset: kitti:runs/selfassess4/world/train
+detections: /work/runs/sa/data/train.detections.json
+dataset: kitti:/work/runs/sa/world/train
 base: spanet
 saliency: residual
 inputs: image

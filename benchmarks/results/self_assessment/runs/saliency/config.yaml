@@ -1,5 +1,5 @@
-labels: runs/selfassess4/data/train.labels.parquet
-out: runs/selfassess4/runs/saliency
+labels: /work/runs/sa/data/train.labels.parquet
+out: /work/runs/sa/runs/saliency
 model: saliency
 preset: null
 recipe: paper
