@@ -1,7 +1,9 @@
 """Detector backends behind one interface: `create_detector(spec) -> Detector`, `Detector.detect(images)`.
 
 Specs:
-    default | default:<checkpoint.pt>         the project's detector trained on `dqi synth` scenes
+    default | default:<checkpoint.pt>         the project's detector trained on `dqi synth` scenes (torch)
+    default-fast | default:<export.onnx>     the same network exported to ONNX, run by onnxruntime (no torch);
+                                             default-fast: the committed int8 export of `default`'s weights
     torchvision:<arch>[:<weights.pt>]        Faster R-CNN, RetinaNet, FCOS, SSD, SSDlite (COCO classes)
     ultralytics:<weights.pt|model.yaml>      YOLOv5u/8/11, RT-DETR (optional extra `dqi[yolo]`)
     onnx:<model.onnx>                        YOLO-format ONNX exports through onnxruntime
@@ -26,10 +28,10 @@ from dqi.errors import ConfigError
 
 BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "darknet", "file")
 # detector specs that name a ready model rather than a backend
-NAMED = ("default", "yolov4-tiny")
+NAMED = ("default", "default-fast", "yolov4-tiny")
 
 __all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "for_workers", "get_preset",
-           "resolve_device"]
+           "resolve_device", "runs_on_onnxruntime"]
 
 
 def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
@@ -62,6 +64,12 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
         cfg, weights, coco_names = yolov4_tiny_files()
         return DarknetDetector(cfg, weights, names=names or coco_names, input_size=input_size, device=device,
                                spec="yolov4-tiny", **thresholds)
+    if spec.strip() == "default-fast" or (backend == "default" and rest.lower().endswith(".onnx")):
+        from dqi.detectors.default.runtime import DEFAULT_ONNX, DefaultOnnxDetector
+
+        fast = spec.strip() == "default-fast"
+        return DefaultOnnxDetector(DEFAULT_ONNX if fast else rest, device=device, spec="default-fast" if fast else None,
+                                   **thresholds)
     if backend == "default":
         from dqi.detectors.torchvision_backend import DefaultDetector
 
@@ -70,7 +78,7 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
         close = difflib.get_close_matches(backend, (*BACKENDS, *NAMED), n=3, cutoff=0.5)
         hint = f" (did you mean {', '.join(close)}?)" if close else ""
         raise ConfigError(f"unknown detector backend {backend!r} in {spec!r}{hint}; "
-                          f"specs: default, yolov4-tiny, torchvision:<arch>[:<weights.pt>], "
+                          f"specs: default, default-fast, yolov4-tiny, torchvision:<arch>[:<weights.pt>], "
                           f"ultralytics:<weights.pt|model.yaml>, onnx:<model.onnx>, darknet:<cfg>@<weights>, "
                           f"file:<detections>")
     if not rest:
@@ -99,15 +107,22 @@ def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None
     return FileDetector(rest, dataset, **thresholds)
 
 
+def runs_on_onnxruntime(spec: str) -> bool:
+    """Whether the detector `spec` names runs on onnxruntime, not torch: `onnx:`, `default-fast`, `default:<x.onnx>`."""
+    backend, _, rest = str(spec).strip().partition(":")
+    return backend in ("onnx", "default-fast") or (backend == "default" and rest.lower().endswith(".onnx"))
+
+
 def resolve_device(spec: str, device: str) -> str:
     """The device a command's `--device` names for the detector `spec`: "auto" is "cuda" when the
-    detector's runtime (onnxruntime for `onnx:`, torch otherwise) sees a GPU, else "cpu"; others as given."""
+    detector's runtime (onnxruntime for `onnx:` and the default detector's ONNX, torch otherwise) sees a
+    GPU, else "cpu"; others as given."""
     if device != "auto":
         return device
     backend = str(spec).strip().partition(":")[0]
     if backend == "file":
         return "cpu"
-    if backend == "onnx":
+    if runs_on_onnxruntime(spec):
         import onnxruntime
 
         return "cuda" if "CUDAExecutionProvider" in onnxruntime.get_available_providers() else "cpu"

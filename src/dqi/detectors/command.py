@@ -37,8 +37,8 @@ JOURNAL_VERSION = 1
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataset(parser)
     parser.add_argument("--detector", metavar="SPEC", default="default",
-                        help="detector: default, yolov4-tiny, torchvision:ARCH[:WEIGHTS], ultralytics:MODEL, "
-                             "onnx:MODEL, darknet:CFG@WEIGHTS, file:DETECTIONS (docs/detectors.md)")
+                        help="detector: default, default-fast, yolov4-tiny, torchvision:ARCH[:WEIGHTS], "
+                             "ultralytics:MODEL, onnx:MODEL, darknet:CFG@WEIGHTS, file:DETECTIONS (docs/detectors.md)")
     parser.add_argument("--input-size", metavar="WxH", default=None,
                         help="darknet and yolov4-tiny: network input size, multiples of 32 (none: the cfg's)")
     parser.add_argument("--names", metavar="FILE", default=None,
@@ -225,7 +225,9 @@ def run(args: argparse.Namespace) -> int:
     from dqi._util.parallel import check_backend_arguments
 
     check_backend_arguments(args)
-    if not str(args.detector).startswith(("onnx:", "file:")):  # torch runs these detectors
+    from dqi.detectors import runs_on_onnxruntime
+
+    if not (runs_on_onnxruntime(args.detector) or str(args.detector).startswith("file:")):  # torch runs the rest
         check_device(args.device)
     out, kitti_out = args.out, args.kitti_out
     if out is None and kitti_out is None:
