@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from dqi.errors import DataError
-from dqi.inference import shipped
 from dqi.inference.shipped import ASSETS, load_flagger
 from dqi.types import Boxes
 from tests.inference.flagger_fixture import THRESHOLD, make_flagger
@@ -99,7 +98,6 @@ def test_another_default_detector_is_refused(folder, tmp_path):
     assert "default_detector.pt" in str(error.value)
 
 
-@pytest.mark.skipif(not (ASSETS / shipped.MANIFEST).is_file(), reason="the flagger asset is not committed yet")
 def test_the_packaged_flagger_loads():
     flagger = load_flagger()
     assert flagger.folder == ASSETS and flagger.detector_spec == "default" and 0.0 < flagger.threshold < 1.0
