@@ -227,6 +227,12 @@ ROW_CASES = [
     Case("train-too-few-frames-for-detection-summary", "train --labels {labels} --model detection-summary "
          "--detections {results} --out {case}/r", 2, "labelled frames (ten times that to fit well); or fit "
          "--model confidence"),
+    # issue 40, item 5 (found by tests/test_fuzz_inputs.py): YAML nested past PyYAML's recursion was a RecursionError
+    Case("train-nested-yaml-config", f"{TRAIN} --config {{nested_yaml}} --out {{case}}/r", 2, "nested too deeply"),
+    Case("label-nested-yaml-class-map", f"{LABEL} --class-map {{nested_yaml}} --out {{case}}/l.parquet", 2,
+         "nested too deeply"),
+    Case("operating-points-nan-prediction", "operating-points --labels {labels} --predictions {nan_predictions} "
+         "--bad f1<0.5 --out {case}/op", 2, "predicted dqi is not a finite number: empty"),
     Case("label-class-map-duplicate-key", f"{LABEL} --class-map {{duplicate_yaml}} --out {{case}}/l.parquet", 2,
          "twice"),
     # eval: every refusal before anything is computed
@@ -416,6 +422,11 @@ def world(tmp_path_factory) -> dict:
     paths["lds_string"] = root / "lds_string.yaml"
     (root / "duplicate.yaml").write_text("epochs: 1\nlds: true\nepochs: 50\n")
     paths["duplicate_yaml"] = root / "duplicate.yaml"
+    (root / "nested.yaml").write_text("[" * 3000)
+    paths["nested_yaml"] = root / "nested.yaml"
+    (root / "nan_predictions.csv").write_text("source,frame,timestamp,dqi\n" + "".join(
+        f"{path},0,0.0,{'' if index == 1 else 50}\n" for index, path in enumerate(labels["image_path"])))
+    paths["nan_predictions"] = root / "nan_predictions.csv"
     (root / "overrides.yaml").write_text("overrides:\n  dim: 64\n")
     paths["overrides_yaml"] = root / "overrides.yaml"
 

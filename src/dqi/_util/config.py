@@ -46,8 +46,12 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 
 def load_yaml(text: str):
-    """`yaml.safe_load(text)`, refusing duplicate keys (`yaml.YAMLError`, as every other YAML problem)."""
-    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    """`yaml.safe_load(text)`, refusing duplicate keys and nesting deeper than the stack (`yaml.YAMLError`, as
+    every other YAML problem: PyYAML's scanner and composer recurse once per level)."""
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise yaml.YAMLError("nested too deeply") from None
 
 
 def check_keys(cls, data: dict, what: str) -> None:

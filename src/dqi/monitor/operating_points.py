@@ -140,7 +140,9 @@ def join_predictions(labels: pd.DataFrame, preds: pd.DataFrame, *, pred_path: st
     values = pd.to_numeric(preds[column], errors="coerce").to_numpy(np.float64)
     bad = np.flatnonzero(~np.isfinite(values))
     if len(bad):
-        raise DataError(f"predicted {column} is not a finite number: {preds[column].iloc[bad[0]]!r}", pred_path,
+        cell = preds[column].iloc[bad[0]]
+        cell = repr(cell) if isinstance(cell, str) else "empty" if pd.isna(cell) else f"{float(cell):g}"
+        raise DataError(f"predicted {column} is not a finite number: {cell}", pred_path,
                         int(bad[0]) + 2)  # +1 header, +1 one-based
     if "frame_id" in preds.columns:
         keys = preds["frame_id"].astype(str)
