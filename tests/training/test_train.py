@@ -238,7 +238,14 @@ def test_cli_config_file_and_errors(toy_labels, tmp_path, capsys):
     (tmp_path / "train.yaml").write_text(yaml.safe_dump(config))
     out = tmp_path / "run"
     args = ["train", "--labels", str(toy_labels), "--out", str(out), "--config", str(tmp_path / "train.yaml")]
+    capsys.readouterr()
     assert main([*args, "--lr", "2e-3"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    printed = capsys.readouterr().out  # the summary a network run ends with (issue 38, item 7)
+    assert (f"trained spanet on dqi: {summary['n_train']} train, {summary['n_val']} validation, "
+            f"{summary['n_test']} test frames") in printed
+    assert f"validation (best epoch 1): r2 {summary['best_val']['r2']:.3f}" in printed
+    assert "best.pt" in printed and "metrics.csv" in printed and "summary.json" in printed
     saved = torch.load(out / "last.pt", weights_only=True)["train_config"]
     assert saved["lr"] == 2e-3 and saved["batch_size"] == 8 and saved["n_superpixels"] == 4  # flag > YAML > default
     assert main(args) == 2  # a rerun resumes, and the YAML's rate is not the run's
