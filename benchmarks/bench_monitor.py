@@ -6,7 +6,7 @@ Out of the box: `dqi monitor VIDEO` with no `--run` (or `--run DIR` of `--flagge
 frame, then `--realtime` at the video's rate; a table of frames/s and the mean time of each stage, the detector's
 first. Its target (issue 38 item 4) is 10 frames/s on 2 cores.
 
-    .venv/bin/python benchmarks/bench_monitor.py [--frames 60] [--flagger DIR] [--threads N]
+    .venv/bin/python benchmarks/bench_monitor.py [--frames 60] [--flagger DIR] [--threads N] [--detector default-fast]
 
 SPA-NET presets (`--presets small,hybrid-small,paper,official`): for each preset an untrained model is exported
 to ONNX (speed does not depend on the weights), then `dqi monitor` runs in this process on the same generated
@@ -129,6 +129,7 @@ def shipped(args, folder: Path, load: str) -> None:
     flagger = load_flagger(args.flagger)  # a missing flagger fails here, before the video is made
     video = make_video(folder / "drive_621.mp4", args.frames, SHIPPED_SIZE, SHIPPED_FPS)
     threads = [] if args.threads is None else ["--threads", str(args.threads)]
+    threads += [] if args.detector is None else ["--detector", args.detector]
     run = None if args.flagger is None else Path(args.flagger)
     monitor(run, video, folder / "warm.jsonl", "--limit", "2", *threads)  # model loads, first-call costs
     start = time.perf_counter()
@@ -137,7 +138,8 @@ def shipped(args, folder: Path, load: str) -> None:
     seconds = time.perf_counter() - start
     latency = every["latency_ms"]
     print(f"\nout of the box: dqi monitor VIDEO ({'the package' if run is None else run}'s flagger "
-          f"{flagger.name} on the {flagger.detector_spec} detector, preset {flagger.detector_preset}), "
+          f"{flagger.name} on the {args.detector or flagger.detector_spec} detector, preset "
+          f"{flagger.detector_preset}), "
           f"{SHIPPED_SIZE[0]}x{SHIPPED_SIZE[1]}, {args.frames} frames at {SHIPPED_FPS:g} frames/s; {load}\n")
     header = ("| mode | frames processed / dropped | frames/s | "
               + " | ".join(f"{stage} ms" for stage in SHIPPED_STAGES) + " |")
@@ -182,6 +184,9 @@ def main() -> int:
     parser.add_argument("--flagger", metavar="DIR", default=None,
                         help="out of the box: the flagger folder to run (default: the package's, no --run)")
     parser.add_argument("--threads", type=int, default=None, help="dqi monitor --threads (default: its own)")
+    parser.add_argument("--detector", metavar="SPEC", default=None,
+                        help="out of the box: dqi monitor --detector (default-fast for a flagger of default; none: "
+                             "the flagger's own)")
     parser.add_argument("--presets", default=None,
                         help="instead: SPA-NET presets at 1242x375, e.g. small,hybrid-small,paper,official")
     parser.add_argument("--slow-frames", type=int, default=12,

@@ -38,6 +38,7 @@ def test_the_manifest_gives_the_predictor_its_threshold_and_the_detector(folder)
     # the fixture's graph predicts the mean detection score (0 with no boxes)
     np.testing.assert_allclose(predictor.predict([frame, frame], detections=[boxes, none]), [0.7, 0.0], atol=1e-6)
     flagger.check_detector()  # fitted on this checkout's default detector
+    flagger.check_detector("default-fast")  # whose int8 export was made from the same weights
 
 
 def test_missing_manifest_and_missing_graph_name_the_file(folder, tmp_path):
@@ -96,6 +97,9 @@ def test_another_default_detector_is_refused(folder, tmp_path):
     with pytest.raises(DataError, match="fitted on the default detector with sha256 000000000000") as error:
         load_flagger(copy).check_detector()
     assert "default_detector.pt" in str(error.value)
+    with pytest.raises(DataError, match="this default-fast's is e93") as error:
+        load_flagger(copy).check_detector("default-fast")
+    assert "default_detector.int8.onnx" in str(error.value)
 
 
 def test_the_packaged_flagger_loads():

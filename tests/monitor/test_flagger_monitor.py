@@ -83,6 +83,12 @@ def test_predict_with_a_flagger_folder_and_a_detector_it_was_not_fitted_on(setup
     assert main(["predict", "--run", str(flagger), str(frames), "--out", str(root / "p2.csv"),
                  "--detector", "torchvision:fcos"]) == 2
     assert "fitted on the boxes of --detector default" in capsys.readouterr().err
+    # the int8 ONNX export of the same weights: near the same boxes, so near the same scores, torch-free
+    assert main(["predict", "--run", str(flagger), str(frames), "--out", str(root / "fast.csv"),
+                 "--detector", "default-fast"]) == 0
+    assert "on the default-fast detector's boxes, preset yolov4 (it was fitted on default's)" in capsys.readouterr().err
+    fast = [float(line.split(",")[-1]) for line in (root / "fast.csv").read_text().splitlines()[1:]]
+    assert fast[2:] == [0.0, 0.0] and fast[0] == pytest.approx(scores[0], abs=0.05)
 
 
 def test_monitor_from_flagger_in_python(setup):

@@ -469,7 +469,7 @@ def run(args: argparse.Namespace) -> int:
         detector = flagger_detector(flagger, detector=args.detector, detections=args.detections,
                                     preset=args.detector_preset, score=args.detector_score)
         predictor = flagger.predictor()
-        print(flagger_note(flagger, None, "dqi predict"), file=sys.stderr)
+        print(flagger_note(flagger, None, "dqi predict", detector["detector"]), file=sys.stderr)
     else:
         predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
     had_journal = journal_path(out).exists()

@@ -94,25 +94,46 @@ class ShippedFlagger:
                             self.graph)
         return predictor
 
-    def check_detector(self) -> None:
+    def check_detector(self, spec: str | None = None) -> None:
         """Refuse to run on another default detector than the one it was fitted on (its weights' sha256).
 
-        Raises:
-            DataError naming the detector's weights when their sha256 is not the manifest's.
-        """
-        if not self.detector_sha256 or self.detector_spec != "default":
-            return
-        from dqi.detectors.default.model import DEFAULT_WEIGHTS
+        `spec`: the detector to run (None: the manifest's). A flagger fitted on `default` may run on
+        `default-fast`, the ONNX export of the same weights (its metadata `dqi.source_sha256`).
 
-        if not DEFAULT_WEIGHTS.is_file():
-            raise DataError("the default detector's weights are missing (a broken install?)", DEFAULT_WEIGHTS)
-        with open(DEFAULT_WEIGHTS, "rb") as handle:
-            digest = hashlib.file_digest(handle, "sha256").hexdigest()
+        Raises:
+            DataError naming the detector's weights (or export) when their sha256 is not the manifest's.
+        """
+        spec = self.detector_spec if spec is None else spec
+        if not self.detector_sha256 or self.detector_spec != "default" or spec not in ("default", "default-fast"):
+            return
+        if spec == "default-fast":
+            from dqi.detectors.default.runtime import DEFAULT_ONNX as weights
+
+            digest = _export_source(weights)
+        else:
+            from dqi.detectors.default.model import DEFAULT_WEIGHTS as weights
+
+            if not weights.is_file():
+                raise DataError("the default detector's weights are missing (a broken install?)", weights)
+            with open(weights, "rb") as handle:
+                digest = hashlib.file_digest(handle, "sha256").hexdigest()
         if digest != self.detector_sha256:
             raise DataError(f"the flagger {self.manifest_path} was fitted on the default detector with sha256 "
-                            f"{self.detector_sha256[:12]}..., this one's is {digest[:12]}...: its scores mean nothing "
-                            f"on another detector's boxes; export it again for this detector ({_HOW})",
-                            DEFAULT_WEIGHTS)
+                            f"{self.detector_sha256[:12]}..., this {spec}'s is {digest[:12]}...: its scores mean "
+                            f"nothing on another detector's boxes; export it again for this detector ({_HOW})", weights)
+
+
+def _export_source(path: Path) -> str:
+    """The sha256 of the checkpoint an ONNX export of the default detector was made from (its metadata)."""
+    import onnx
+
+    if not path.is_file():
+        raise DataError("the default detector's ONNX export is missing (a broken install?)", path)
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception as error:  # noqa: BLE001 - onnx raises several kinds for a file that is not a graph
+        raise DataError(f"not a readable ONNX file: {error}", path) from None
+    return {prop.key: prop.value for prop in model.metadata_props}.get("dqi.source_sha256", "")
 
 
 def _number(value, what: str, path: Path) -> float:
@@ -181,7 +202,9 @@ def flagger_of(run: str | Path | None) -> ShippedFlagger | None:
 def flagger_detector(flagger: ShippedFlagger, *, detector: str | None = None, detections=None,
                      preset: str | None = None, score: float | None = None) -> dict:
     """`--detector`, `--detector-preset` and `--detector-score` of a flagger's run: the manifest's spec, preset and
-    score threshold where not given; none of them with `--detections` (its boxes are read instead).
+    score threshold where not given; none of them with `--detections` (its boxes are read instead). A flagger of
+    `default` also runs on `--detector default-fast`, the int8 ONNX export of the same weights (near the same
+    boxes, not bit for bit: its scores may move a little).
 
     Raises:
         ConfigError: `--detector` names another detector than the one it was fitted on.
@@ -189,22 +212,26 @@ def flagger_detector(flagger: ShippedFlagger, *, detector: str | None = None, de
     """
     if detections is not None:
         return {"detector": detector, "preset": preset, "score": score}
-    if detector is not None and detector != flagger.detector_spec:
+    same = {flagger.detector_spec} | ({"default-fast"} if flagger.detector_spec == "default" else set())
+    if detector is not None and detector not in same:
         raise ConfigError(f"the flagger {flagger.name} was fitted on the boxes of --detector {flagger.detector_spec}; "
                           f"another detector's mean nothing to it: give --run MODEL, one trained on {detector}'s")
-    flagger.check_detector()
-    return {"detector": flagger.detector_spec, "preset": preset if preset is not None else flagger.detector_preset,
+    spec = detector or flagger.detector_spec
+    flagger.check_detector(spec)
+    return {"detector": spec, "preset": preset if preset is not None else flagger.detector_preset,
             "score": score if score is not None else flagger.score_threshold}
 
 
-def flagger_note(flagger: ShippedFlagger, threshold: float | None, command: str) -> str:
-    """The line that says which flagger runs on which detector's boxes, and at which threshold."""
+def flagger_note(flagger: ShippedFlagger, threshold: float | None, command: str, detector: str | None = None) -> str:
+    """The line that says which flagger runs on which detector's boxes (None: the manifest's), at which threshold."""
     from dqi.registry import score_label, target_info
 
     where = "the package's flagger" if _is_package(flagger) else f"the flagger of {flagger.folder}"
     preset = f", preset {flagger.detector_preset}" if flagger.detector_preset else ""
-    line = (f"{command}: {where} ({flagger.name}, {score_label(flagger.target)}) on the {flagger.detector_spec} "
-            f"detector's boxes{preset}")
+    detector = detector or flagger.detector_spec
+    fitted = "" if detector == flagger.detector_spec else f" (it was fitted on {flagger.detector_spec}'s)"
+    line = (f"{command}: {where} ({flagger.name}, {score_label(flagger.target)}) on the {detector} "
+            f"detector's boxes{preset}{fitted}")
     if threshold is None:
         return line
     point = flagger.manifest.get("operating_point", {})

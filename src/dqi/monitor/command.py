@@ -255,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
         source.close()
         raise
     if flagger is not None:
-        print(flagger_note(flagger, threshold, "dqi monitor"), file=sys.stderr)
+        print(flagger_note(flagger, threshold, "dqi monitor", detector_args["detector"]), file=sys.stderr)
     boxes = given if given.boxes is not None else None
     files = source.files if boxes is not None else None
     monitor = Monitor(predictor, config, detector=detector)

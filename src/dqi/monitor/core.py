@@ -148,29 +148,31 @@ class Monitor:
         self.last_stages: dict[str, float] = {}
 
     @classmethod
-    def from_flagger(cls, folder=None, *, config: MonitorConfig | None = None, device: str = "auto",
-                     threads: int | None = None, **overrides) -> Monitor:
+    def from_flagger(cls, folder=None, *, config: MonitorConfig | None = None, detector: str | None = None,
+                     device: str = "auto", threads: int | None = None, **overrides) -> Monitor:
         """The monitor of a flagger (`dqi.inference.shipped`): its graph, the detector it was fitted on (spec,
         preset, score threshold) and its threshold, unless `config` or `threshold=` give another.
 
         Args:
             folder: a folder holding flagger.json and flagger.onnx (None: the package's, `dqi monitor SOURCE`'s).
-            device: the detector's ("auto": CUDA when torch sees one). threads: onnxruntime's (None: all cores).
+            detector: None (the manifest's), or `"default-fast"` for a flagger of `default`: the int8 ONNX export
+                of the same weights, torch-free.
+            device: the detector's ("auto": CUDA when its runtime sees one). threads: onnxruntime's (None: all).
 
         Raises:
             DataError naming the file: the flagger is missing or broken, or the default detector's weights are
                 not those it was fitted on.
         """
         from dqi.detectors import create_detector, resolve_device
-        from dqi.inference.shipped import load_flagger
+        from dqi.inference.shipped import flagger_detector, load_flagger
 
         flagger = load_flagger(folder)
-        flagger.check_detector()
+        chosen = flagger_detector(flagger, detector=detector)
         if "threshold" not in overrides and (config is None or config.threshold is None):
             overrides["threshold"] = flagger.threshold
-        detector = create_detector(flagger.detector_spec, device=resolve_device(flagger.detector_spec, device),
-                                   **flagger.detector_options())
-        monitor = cls(flagger.predictor(threads=threads), config, detector=detector, **overrides)
+        boxes = create_detector(chosen["detector"], device=resolve_device(chosen["detector"], device),
+                                preset=chosen["preset"], score_threshold=chosen["score"])
+        monitor = cls(flagger.predictor(threads=threads), config, detector=boxes, **overrides)
         monitor.flagger = flagger
         return monitor
 
