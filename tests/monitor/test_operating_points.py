@@ -269,8 +269,8 @@ def test_a_threshold_that_catches_nothing_or_alarms_more_than_it_must_is_warned_
 
 def test_frames_the_model_was_trained_on_are_left_out_unless_kept(tmp_path, capsys):
     """Issue 38, item 7: the train frames of the model's run (`--run DIR`, or the run the predictions' journal
-    names) are left out of the ROC; --include-training-frames keeps them; predictions of training frames only
-    are refused."""
+    names), the images of its label file, are left out of the ROC; --include-training-frames keeps them;
+    predictions of training frames only are refused."""
     from dqi.training.data import write_split
 
     labels, preds, f1, pred = _write_inputs(tmp_path)
@@ -280,6 +280,12 @@ def test_frames_the_model_was_trained_on_are_left_out_unless_kept(tmp_path, caps
     write_split(run / "split.csv", ids[:20], ids[20:40], ids[40:])
     base = ["operating-points", "--labels", str(labels), "--predictions", str(preds), "--bad", "f1<0.4"]
     capsys.readouterr()
+    # a run of another dataset whose frames have the same ids: none of these frames trained it
+    other, _, _, _ = _write_inputs(tmp_path / "other")
+    (run / "config.yaml").write_text(f"labels: {other}\n")
+    assert main([*base, "--run", str(run), "--out", str(tmp_path / "o")]) == 0
+    assert json.loads((tmp_path / "o" / "operating_point.json").read_text())["n_joined"] == 60
+    (run / "config.yaml").write_text(f"labels: {labels}\n")
     assert main([*base, "--run", str(run), "--out", str(tmp_path / "a")]) == 0
     summary = json.loads((tmp_path / "a" / "operating_point.json").read_text())
     assert summary["n_joined"] == 40 and summary["n_training_frames"] == 0

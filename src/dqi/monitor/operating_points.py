@@ -260,9 +260,16 @@ def compare_predictors(labels: pd.DataFrame, condition: Condition, files: dict[s
 
 def training_frames(run: str | os.PathLike | None, predictions: str | os.PathLike
                     ) -> tuple[frozenset[str], Path] | None:
-    """The frame ids a model was fitted to, and the split file that says so: `run`'s (a `dqi train` run folder),
-    else that of the run whose model `dqi predict` names in the predictions' journal (`FILE.journal.jsonl`: its
-    model file lies in a run folder); None where neither says."""
+    """The images a model was fitted to (normalised absolute paths) and the split file that says so.
+
+    The run is `run` (a `dqi train` run folder), else the run whose model `dqi predict` names in the predictions'
+    journal (`FILE.journal.jsonl`: its model file lies in a run folder). The train part of its split.csv names
+    frame ids, which are unique only within one dataset, so they are turned into image paths through the label
+    file the run was trained on (its config.yaml's `labels`): a frame of another dataset with the same id is not
+    one it was trained on. None where no run is named, or a discovered run's label file is gone.
+    """
+    import yaml
+
     from dqi.training.data import read_split
 
     if run is not None:
@@ -279,7 +286,19 @@ def training_frames(run: str | os.PathLike | None, predictions: str | os.PathLik
             return None
         if not split.is_file():
             return None
-    return frozenset(read_split(split)["train"]), split
+    try:
+        config = yaml.safe_load((split.parent / "config.yaml").read_text(encoding="utf-8")) or {}
+        trained_on = Path(str(config["labels"]))
+    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        config, trained_on = None, None
+    if trained_on is None or not trained_on.is_file():
+        if run is None:
+            return None
+        raise DataError(f"cannot tell the run's training frames: the label file it was trained on ({trained_on}) "
+                        "is not there; give --include-training-frames to score every frame", split.parent)
+    labels = read_labels(trained_on, required=("frame_id", "image_path"))
+    train = labels[labels["frame_id"].astype(str).isin(set(read_split(split)["train"]))]
+    return frozenset(train["image_path"].astype(str).map(_normal_path)), split
 
 
 def threshold_warnings(table: pd.DataFrame, suggested: pd.Series) -> list[str]:
@@ -404,10 +423,16 @@ def run(args: argparse.Namespace) -> int:
     preds = _read_predictions(Path(primary))
     target = score_target(preds, primary)
     joined, how = join_predictions(labels, preds, pred_path=primary)
-    trained = training_frames(getattr(args, "run", None), primary)
-    in_training = joined["frame_id"].astype(str).isin(trained[0]).to_numpy() if trained else np.zeros(len(joined), bool)
     include = getattr(args, "include_training_frames", False)
-    leave_out = frozenset() if include or trained is None else trained[0]
+    try:
+        trained = training_frames(getattr(args, "run", None), primary)
+    except DataError:
+        if not include:
+            raise
+        trained = None  # kept whichever they are
+    in_training = (joined["image_path"].astype(str).map(_normal_path).isin(trained[0]).to_numpy() if trained
+                   else np.zeros(len(joined), bool))
+    leave_out = frozenset() if include else frozenset(joined["frame_id"].astype(str)[in_training])
     if in_training.all() and not include:
         raise DataError(f"all {len(joined)} frames of the predictions trained the model ({trained[1]}): their rates "
                         "say nothing of new frames; score other frames, or give --include-training-frames", primary)
