@@ -62,7 +62,21 @@ def test_the_readme_runs(tmp_path):
     python = blocks(ROOT / "README.md", "python")
     makes = [b for b in shell if b[1].lstrip().startswith("make demo")]
     quick = [b for b in shell if "dqi synth --out world" in b[1]]
-    assert len(makes) == 1 and len(quick) == 1 and len(shell) == 2, "a README shell block this test does not run"
+    shipped = [b for b in shell if "dqi monitor drive/image_2 --out" in b[1]]
+    assert len(makes) == 1 and len(quick) == 1 and len(shipped) == 1 and len(shell) == 3, \
+        "a README shell block this test does not run"
+    # what ships: the packaged detector and flagger, no --run
+    out = tmp_path / "shipped"
+    out.mkdir()
+    script = shipped[0][1].replace("--n 20", "--n 8")
+    run = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=out, capture_output=True, text=True,
+                         timeout=900, env=_env())
+    assert run.returncode == 0, run.stderr[-3000:]
+    frames = [line for line in (out / "records.jsonl").read_text(encoding="utf-8").splitlines()
+              if '"type": "frame"' in line]
+    assert len(frames) == 8 and (out / "annotated.mp4").is_file()
+    assert len((out / "scores.csv").read_text(encoding="utf-8").splitlines()) == 9  # a header and 8 frames
+    # the whole pipeline on a detector's own flagger
     script = quick[0][1]
     for old, new in QUICK_START_SIZES.items():
         assert old in script, f"the quick start no longer has {old!r}: update QUICK_START_SIZES"
