@@ -6,7 +6,7 @@ Out of the box: `dqi monitor VIDEO` with no `--run` (or `--run DIR` of `--flagge
 frame, then `--realtime` at the video's rate; a table of frames/s and the mean time of each stage, the detector's
 first. Its target (issue 38 item 4) is 10 frames/s on 2 cores.
 
-    .venv/bin/python benchmarks/bench_monitor.py [--frames 60] [--flagger DIR] [--threads N] [--detector default-fast]
+    .venv/bin/python benchmarks/bench_monitor.py [--frames 60] [--flagger DIR] [--detector default,default-fast]
 
 SPA-NET presets (`--presets small,hybrid-small,paper,official`): for each preset an untrained model is exported
 to ONNX (speed does not depend on the weights), then `dqi monitor` runs in this process on the same generated
@@ -123,37 +123,44 @@ def monitor(model: Path | None, video: Path, out: Path, *extra: str) -> dict:
 
 
 def shipped(args, folder: Path, load: str) -> None:
-    """The out-of-the-box monitor: the default detector and the flagger, every frame and --realtime."""
+    """The out-of-the-box monitor: the flagger on each detector of --detector, every frame and --realtime, one
+    table (the detectors measured one after the other on the same video)."""
     from dqi.inference.shipped import load_flagger
 
     flagger = load_flagger(args.flagger)  # a missing flagger fails here, before the video is made
     video = make_video(folder / "drive_621.mp4", args.frames, SHIPPED_SIZE, SHIPPED_FPS)
-    threads = [] if args.threads is None else ["--threads", str(args.threads)]
-    threads += [] if args.detector is None else ["--detector", args.detector]
     run = None if args.flagger is None else Path(args.flagger)
-    monitor(run, video, folder / "warm.jsonl", "--limit", "2", *threads)  # model loads, first-call costs
-    start = time.perf_counter()
-    every = monitor(run, video, folder / "every.jsonl", *threads)
-    live = monitor(run, video, folder / "live.jsonl", "--realtime", *threads)
-    seconds = time.perf_counter() - start
-    latency = every["latency_ms"]
-    print(f"\nout of the box: dqi monitor VIDEO ({'the package' if run is None else run}'s flagger "
-          f"{flagger.name} on the {args.detector or flagger.detector_spec} detector, preset "
-          f"{flagger.detector_preset}), "
+    detectors = [None] if args.detector is None else [d.strip() or None for d in args.detector.split(",")]
+    rows, lines = [], []
+    for detector in detectors:
+        extra = ([] if args.threads is None else ["--threads", str(args.threads)]) + \
+                ([] if detector is None else ["--detector", detector])
+        name = detector or flagger.detector_spec
+        monitor(run, video, folder / "warm.jsonl", "--limit", "2", *extra)  # model loads, first-call costs
+        start = time.perf_counter()
+        every = monitor(run, video, folder / "every.jsonl", *extra)
+        live = monitor(run, video, folder / "live.jsonl", "--realtime", *extra)
+        rows += [(name, "every frame", every), (name, f"--realtime {SHIPPED_FPS:g} fps", live)]
+        lines.append(f"{name}: {every['line']}")
+        print(f"  {name}: done in {time.perf_counter() - start:.0f} s", file=sys.stderr)
+    print(f"\nout of the box: dqi monitor VIDEO ({'the package' if run is None else run}'s flagger {flagger.name}, "
+          f"fitted on the {flagger.detector_spec} detector at preset {flagger.detector_preset}), "
           f"{SHIPPED_SIZE[0]}x{SHIPPED_SIZE[1]}, {args.frames} frames at {SHIPPED_FPS:g} frames/s; {load}\n")
-    header = ("| mode | frames processed / dropped | frames/s | "
+    header = ("| detector | mode | frames processed / dropped | frames/s | "
               + " | ".join(f"{stage} ms" for stage in SHIPPED_STAGES) + " |")
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
-    for name, summary in (("every frame", every), (f"--realtime {SHIPPED_FPS:g} fps", live)):
+    for detector, mode, summary in rows:
         stages = summary["latency_ms"]
-        print(f"| {name} | {summary['frames_processed']} / {summary['frames_dropped']} | {summary['fps']:.1f} | "
+        print(f"| {detector} | {mode} | {summary['frames_processed']} / {summary['frames_dropped']} | "
+              f"{summary['fps']:.1f} | "
               + " | ".join(f"{stages[s]['mean_ms']:.1f}" if s in stages else "-" for s in SHIPPED_STAGES) + " |")
-    print(f"\nits last line: {every['line']}")
-    met = every["fps"] >= 10.0
-    print(f"target (>= 10 frames/s end to end at 621x188 on 2 cores): {'met' if met else 'NOT met'} "
-          f"({every['fps']:.1f} frames/s; the detector {latency['detector']['mean_ms']:.0f} ms of "
-          f"{latency['frame_total']['mean_ms']:.0f} ms a frame); {seconds:.0f} s")
+    print("\nthe monitor's last lines:\n  " + "\n  ".join(lines))
+    for detector, _, summary in rows[::2]:
+        latency = summary["latency_ms"]
+        print(f"target (>= 10 frames/s end to end at 621x188 on 2 cores), {detector}: "
+              f"{'met' if summary['fps'] >= 10.0 else 'NOT met'} ({summary['fps']:.1f} frames/s; the detector "
+              f"{latency['detector']['mean_ms']:.0f} ms of {latency['frame_total']['mean_ms']:.0f} ms a frame)")
 
 
 def loaded() -> str:
@@ -185,8 +192,8 @@ def main() -> int:
                         help="out of the box: the flagger folder to run (default: the package's, no --run)")
     parser.add_argument("--threads", type=int, default=None, help="dqi monitor --threads (default: its own)")
     parser.add_argument("--detector", metavar="SPEC", default=None,
-                        help="out of the box: dqi monitor --detector (default-fast for a flagger of default; none: "
-                             "the flagger's own)")
+                        help="out of the box: dqi monitor --detector, comma separated to compare (e.g. "
+                             "default,default-fast; none: the flagger's own)")
     parser.add_argument("--presets", default=None,
                         help="instead: SPA-NET presets at 1242x375, e.g. small,hybrid-small,paper,official")
     parser.add_argument("--slow-frames", type=int, default=12,
