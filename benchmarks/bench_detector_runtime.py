@@ -16,8 +16,8 @@ class-agnostic, objects >= 25 px (`dqi.detectors.coco_eval`, the rule of benchma
 detections from score 0.05) on `--scenes` scenes of an unseen seed at each size, with the difference
 from torch's AP ("AP yes": no more than 0.01 below torch's at either size). Speed runs at each
 detector's own score threshold (0.5). The first line names the CPU and the load average during the run:
-above the CPU count the machine was shared and every figure is loaded. About 3 minutes on a quiet
-2-core machine (6-9 with the load of three other jobs), 20 s of it the fp32 export.
+above the CPU count the machine was shared and every figure is loaded. 5.4 CPU-minutes: 3-5 minutes on a
+quiet 2-core machine (estimated), 8-11 measured at load 5-8; 15-20 s of it the fp32 export.
 
 Usage: python benchmarks/bench_detector_runtime.py [--scenes 40] [--seed 1000] [--speed-frames 6]
        [--repeats 2] [--threads 1,2] [--work DIR] [--json FILE]

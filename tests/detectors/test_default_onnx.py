@@ -94,7 +94,7 @@ def _matched(reference, other, iou: float) -> tuple[int, list[float]]:
 def test_the_committed_int8_export_finds_nearly_the_same_boxes(scenes, torch_boxes):
     """`default-fast` against `default` at its own threshold (0.5): >= 90 % of either's boxes have a box of
     the other with the same label at IoU >= 0.9, scores of those within 0.05 (measured: 26 of 27 / 26 of
-    26 boxes, scores within 0.02)."""
+    26 boxes, scores within 0.023)."""
     fast = create_detector("default-fast")
     assert fast.spec == "default-fast" and fast.score_threshold == 0.5
     total = {"torch": 0, "int8": 0}

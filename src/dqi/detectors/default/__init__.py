@@ -5,5 +5,8 @@
 - `scenes`, `augmentation`, `training`: the synthetic scenes it learns from and `dqi train-detector`.
 - `evaluation`: its tables under bad conditions and the drift test's rule, scored by `dqi.detectors.metrics`.
 
-The backend that runs it is `dqi.detectors.torchvision_backend.DefaultDetector` (`create_detector("default")`).
+- `export`, `runtime`: its network as ONNX (fp32 or int8) and the torch-free detector that runs it
+  (`DefaultOnnxDetector`; `create_detector("default-fast")` is the committed int8 export).
+
+The torch backend that runs it is `dqi.detectors.torchvision_backend.DefaultDetector` (`create_detector("default")`).
 """
