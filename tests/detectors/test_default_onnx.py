@@ -77,6 +77,36 @@ def test_fp32_onnx_boxes_equal_the_torch_detectors(scenes, fp32_export, torch_de
         np.testing.assert_allclose(got.scores, want.scores, rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize("heights", [{}, {"min_height": 48, "max_height": 80}], ids=["fit-to-size", "height-range"])
+def test_fp32_onnx_follows_both_resize_rules(tmp_path, heights):
+    """A tiny random checkpoint of each kind (old: fit into width x height; multi-scale: a height range),
+    images scaled up, down and kept: the same boxes as torch from score 0.01 (measured: 2e-4 px, 3e-7)."""
+    import torch
+
+    from dqi.detectors.default.export import export_default_detector
+    from dqi.detectors.default.model import build_detector_model, save_detector_checkpoint
+    from dqi.detectors.torchvision_backend import DefaultDetector
+
+    torch.manual_seed(0)
+    config = DefaultDetectorConfig(classes=("car", "van"), width=192, height=64, fpn_channels=64, head_convs=1,
+                                   **heights)
+    checkpoint = tmp_path / "model.pt"
+    save_detector_checkpoint(checkpoint, build_detector_model(config), config)
+    export_default_detector(checkpoint, tmp_path / "model.onnx")
+    reference = DefaultDetector(checkpoint, score_threshold=0.01)
+    onnx = DefaultOnnxDetector(tmp_path / "model.onnx", score_threshold=0.01)
+    rng = np.random.default_rng(0)
+    total = 0
+    for shape in ((100, 300, 3), (64, 192, 3), (30, 90, 3), (150, 200, 3)):
+        image = rng.integers(0, 256, shape, dtype=np.uint8)
+        want, got = reference.detect([image])[0], onnx.detect([image])[0]
+        assert got.labels == want.labels, shape
+        np.testing.assert_allclose(got.xyxy, want.xyxy, rtol=0, atol=0.01)
+        np.testing.assert_allclose(got.scores, want.scores, rtol=0, atol=1e-4)
+        total += len(want)
+    assert total >= 40
+
+
 def _matched(reference, other, iou: float) -> tuple[int, list[float]]:
     """How many boxes of `reference` have a box of `other` with the same label at IoU >= `iou`, and the
     score differences of those pairs."""
