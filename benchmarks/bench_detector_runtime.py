@@ -14,10 +14,11 @@ speed over torch's, frames per CPU-second of the process at 1 thread (the work i
 machine the closest figure to a quiet machine's 1-thread frames/s), and pycocotools AP@0.5,
 class-agnostic, objects >= 25 px (`dqi.detectors.coco_eval`, the rule of benchmarks/detector_targets.py;
 detections from score 0.05) on `--scenes` scenes of an unseen seed at each size, with the difference
-from torch's AP ("AP yes": no more than 0.01 below torch's at either size). Speed runs at each
+from torch's AP ("AP yes": no more than 0.01 below torch's at either size; "speed yes": >= 10 frames/s
+at 621x188 and >= 4 at 1242x375 with 1 or 2 threads, the better of the two at each size). Speed runs at each
 detector's own score threshold (0.5). The first line names the CPU and the load average during the run:
-above the CPU count the machine was shared and every figure is loaded. 5.4 CPU-minutes: 3-5 minutes on a
-quiet 2-core machine (estimated), 8-11 measured at load 5-8; 15-20 s of it the fp32 export.
+above the CPU count the machine was shared and every figure is loaded. About 5 CPU-minutes: measured 4.8
+minutes at load 2.4-5.6 and 8-11 at load 5-8 on 2 cores; 6-20 s of it the fp32 export.
 
 Usage: python benchmarks/bench_detector_runtime.py [--scenes 40] [--seed 1000] [--speed-frames 6]
        [--repeats 2] [--threads 1,2] [--work DIR] [--json FILE]
@@ -141,7 +142,8 @@ def format_table(result: dict) -> str:
         cells += [f"{result['accuracy'][name][size]:.3f}" for size in sizes]
         deltas = {size: result["accuracy"][name][size] - reference[size] for size in sizes}
         cells += [f"{deltas[size]:+.3f}" for size in sizes]
-        fast = all(result["speed"][last][name][size] >= GOALS.get(size, 0) for size in sizes)
+        # on 2 cores: the thread count is the user's choice (on a shared machine 1 thread often beats 2)
+        fast = all(max(speed[t][size] for t in threads if t <= 2) >= GOALS.get(size, 0) for size in sizes)
         close = all(d >= -AP_TOLERANCE for d in deltas.values())  # no more than 0.01 below torch at either size
         cells.append(("speed yes" if fast else "speed no") + (", AP yes" if close else ", AP no"))
         lines.append("| " + " | ".join(cells) + " |")
