@@ -8,8 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from dqi.errors import DataError
-from dqi.inference.shipped import ASSETS, load_flagger
+from dqi.errors import ConfigError, DataError
+from dqi.inference.shipped import ASSETS, flagger_detector, load_flagger
 from dqi.types import Boxes
 from tests.inference.flagger_fixture import THRESHOLD, make_flagger
 
@@ -104,8 +104,12 @@ def test_another_default_detector_is_refused(folder, tmp_path):
 
 def test_the_packaged_flagger_loads():
     flagger = load_flagger()
-    assert flagger.folder == ASSETS and flagger.detector_spec == "default" and 0.0 < flagger.threshold < 1.0
-    flagger.check_detector()  # the committed flagger was fitted on the committed detector
+    assert flagger.folder == ASSETS and flagger.detector_spec == "default-fast" and 0.0 < flagger.threshold < 1.0
+    flagger.check_detector()  # the committed flagger was fitted on the committed int8 export's own boxes
+    # its torch twin (the weights the export was made of) may run it; another detector may not
+    assert flagger_detector(flagger, detector="default")["detector"] == "default"
+    with pytest.raises(ConfigError, match="fitted on the boxes of --detector default-fast"):
+        flagger_detector(flagger, detector="torchvision:fcos")
     predictor = flagger.predictor(threads=1)
     assert predictor.target == flagger.target and predictor.needs_detections
     assert set(flagger.test_auroc) == {"clean", "degraded", "unseen"}

@@ -66,8 +66,9 @@ class Settings:
         """The settings every label depends on. The default detector is named by its weights' sha256
         (`default` and `default:FILE` of the same file are the same world; a new asset is another)."""
         digest = detector_digest(self.detector)
+        name = self.detector if self.detector == "default-fast" or not digest else "default"
         return {key: getattr(self, key) for key in ("train_frames", "test_frames", "size", "seed", "levels")} | {
-            "detector": "default" if digest else self.detector, "detector_sha256": digest, "failing": FAILING,
+            "detector": name, "detector_sha256": digest, "failing": FAILING,
             "preset": DETECTOR_PRESET, "raw_score": RAW_SCORE}
 
 
@@ -76,11 +77,13 @@ QUICK = {"train_frames": 40, "test_frames": 32, "epochs": 1, "image_size": 64, "
 
 
 def detector_digest(spec: str) -> str:
-    """sha256 of the default detector's weights for `default` and `default:FILE`; "" for other specs."""
-    if spec != "default" and not spec.startswith("default:"):
+    """sha256 of the default detector's weights for `default` and `default:FILE`, of the int8 export's file for
+    `default-fast` (another detector: its boxes are near the torch one's, not equal); "" for other specs."""
+    if spec != "default" and spec != "default-fast" and not spec.startswith("default:"):
         return ""
     from dqi.detectors.default.model import DEFAULT_WEIGHTS
+    from dqi.detectors.default.runtime import DEFAULT_ONNX
     from dqi.detectors.default.training import file_sha256
 
-    path = DEFAULT_WEIGHTS if spec == "default" else Path(spec.split(":", 1)[1])
+    path = {"default": DEFAULT_WEIGHTS, "default-fast": DEFAULT_ONNX}.get(spec) or Path(spec.split(":", 1)[1])
     return file_sha256(path) if path.is_file() else ""

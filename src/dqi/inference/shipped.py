@@ -98,15 +98,30 @@ class ShippedFlagger:
         """Refuse to run on another default detector than the one it was fitted on (its weights' sha256).
 
         `spec`: the detector to run (None: the manifest's). A flagger fitted on `default` may run on
-        `default-fast`, the ONNX export of the same weights (its metadata `dqi.source_sha256`).
+        `default-fast`, the ONNX export of the same weights (its metadata `dqi.source_sha256`); one fitted on
+        `default-fast` (the shipped one) checks the sha256 of the export file itself.
 
         Raises:
             DataError naming the detector's weights (or export) when their sha256 is not the manifest's.
         """
         spec = self.detector_spec if spec is None else spec
-        if not self.detector_sha256 or self.detector_spec != "default" or spec not in ("default", "default-fast"):
+        if not self.detector_sha256 or spec not in ("default", "default-fast"):
             return
-        if spec == "default-fast":
+        if self.detector_spec == "default-fast":  # fitted on the int8 export's own boxes: that very file
+            from dqi.detectors.default.model import DEFAULT_WEIGHTS
+            from dqi.detectors.default.runtime import DEFAULT_ONNX as weights
+
+            digest = _file_sha256(weights, "the default detector's ONNX export")
+            if digest == self.detector_sha256 and spec == "default":  # the torch twin: the weights it was made of
+                source = _export_source(weights)
+                weights, digest = DEFAULT_WEIGHTS, _file_sha256(DEFAULT_WEIGHTS, "the default detector's weights")
+                if digest != source:
+                    raise DataError(f"the flagger {self.manifest_path} was fitted on the int8 export of other weights "
+                                    f"than these: run it with --detector default-fast ({_HOW})", weights)
+                return
+        elif self.detector_spec != "default":
+            return
+        elif spec == "default-fast":
             from dqi.detectors.default.runtime import DEFAULT_ONNX as weights
 
             digest = _export_source(weights)
@@ -121,6 +136,13 @@ class ShippedFlagger:
             raise DataError(f"the flagger {self.manifest_path} was fitted on the default detector with sha256 "
                             f"{self.detector_sha256[:12]}..., this {spec}'s is {digest[:12]}...: its scores mean "
                             f"nothing on another detector's boxes; export it again for this detector ({_HOW})", weights)
+
+
+def _file_sha256(path: Path, what: str) -> str:
+    if not path.is_file():
+        raise DataError(f"{what} is missing (a broken install?)", path)
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 def _export_source(path: Path) -> str:
@@ -203,8 +225,9 @@ def flagger_detector(flagger: ShippedFlagger, *, detector: str | None = None, de
                      preset: str | None = None, score: float | None = None) -> dict:
     """`--detector`, `--detector-preset` and `--detector-score` of a flagger's run: the manifest's spec, preset and
     score threshold where not given; none of them with `--detections` (its boxes are read instead). A flagger of
-    `default` also runs on `--detector default-fast`, the int8 ONNX export of the same weights (near the same
-    boxes, not bit for bit: its scores may move a little).
+    `default` also runs on `--detector default-fast`, the int8 ONNX export of the same weights, and one of
+    `default-fast` (the shipped one) on `--detector default` (near the same boxes, not bit for bit: its scores
+    may move a little).
 
     Raises:
         ConfigError: `--detector` names another detector than the one it was fitted on.
@@ -212,7 +235,8 @@ def flagger_detector(flagger: ShippedFlagger, *, detector: str | None = None, de
     """
     if detections is not None:
         return {"detector": detector, "preset": preset, "score": score}
-    same = {flagger.detector_spec} | ({"default-fast"} if flagger.detector_spec == "default" else set())
+    twins = {"default": "default-fast", "default-fast": "default"}  # one set of weights, torch and int8 ONNX
+    same = {flagger.detector_spec} | ({twins[flagger.detector_spec]} if flagger.detector_spec in twins else set())
     if detector is not None and detector not in same:
         raise ConfigError(f"the flagger {flagger.name} was fitted on the boxes of --detector {flagger.detector_spec}; "
                           f"another detector's mean nothing to it: give --run MODEL, one trained on {detector}'s")
