@@ -37,8 +37,9 @@ JOURNAL_VERSION = 1
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataset(parser)
     parser.add_argument("--detector", metavar="SPEC", default="default",
-                        help="detector: default, default-fast, yolov4-tiny, torchvision:ARCH[:WEIGHTS], "
-                             "ultralytics:MODEL, onnx:MODEL, darknet:CFG@WEIGHTS, file:DETECTIONS (docs/detectors.md)")
+                        help="detector: the shipped one (torch) or default-fast (its int8 ONNX export), yolov4-tiny, "
+                             "torchvision:ARCH[:WEIGHTS], ultralytics:MODEL, onnx:MODEL, darknet:CFG@WEIGHTS, "
+                             "file:DETECTIONS (docs/detectors.md)")
     parser.add_argument("--input-size", metavar="WxH", default=None,
                         help="darknet and yolov4-tiny: network input size, multiples of 32 (none: the cfg's)")
     parser.add_argument("--names", metavar="FILE", default=None,
