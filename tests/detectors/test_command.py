@@ -10,7 +10,7 @@ import pytest
 
 from dqi.cli import main
 from dqi.detectors import create_detector
-from dqi.detectors.command import journal_path
+from dqi.detectors.command import detections_journal
 from dqi.detectors.default.model import (
     DEFAULT_WEIGHTS,
     DefaultDetectorConfig,
@@ -56,7 +56,7 @@ def test_detect_writes_coco_and_resumes(tiny, tmp_path):
 
     # Simulate a kill: keep the header and two frames, then half a line. Tamper with one kept record,
     # so the output shows whether the rerun reused it (it must) or recomputed it.
-    journal = journal_path(out)
+    journal = detections_journal(out)
     lines = journal.read_text().splitlines()
     assert len(lines) == 6
     kept = json.loads(lines[1])
@@ -119,11 +119,11 @@ def test_detect_workers_and_ray_write_what_one_process_writes(tiny, tmp_path, ra
     assert two.read_bytes() == one.read_bytes()
 
     ray_out = tmp_path / "ray.json"
-    lines = journal_path(one).read_text().splitlines(keepends=True)
-    journal_path(ray_out).write_text("".join(lines[:3]))  # the header and two frames, as if killed there
+    lines = detections_journal(one).read_text().splitlines(keepends=True)
+    detections_journal(ray_out).write_text("".join(lines[:3]))  # the header and two frames, as if killed there
     assert main([*args, "--out", str(ray_out), "--backend", "ray", "--workers", "2"]) == 0
     assert ray_out.read_bytes() == one.read_bytes()
-    after = journal_path(ray_out).read_text().splitlines()
+    after = detections_journal(ray_out).read_text().splitlines()
     assert len(after) == 6 and sorted(json.loads(line)["frame_id"] for line in after[1:]) == \
         [f"{i:06d}" for i in range(5)], "each frame once: the two done were not run again"
 

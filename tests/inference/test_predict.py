@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from dqi.cli import main
-from dqi.inference.predict import journal_path, predict_to_csv
+from dqi.inference.predict import predict_to_csv, predictions_journal
 from dqi.inference.preprocess import preprocess, stack
 from dqi.inference.runtime import Predictor
 from dqi.models.checkpoint import load_model
@@ -166,7 +166,7 @@ def write_video(setup, path, n=6):
 
 
 def journal_lines(out):
-    return journal_path(out).read_text().splitlines()
+    return predictions_journal(out).read_text().splitlines()
 
 
 def test_workers_give_the_same_bytes_and_report_unreadable_images(setup, onnx_model, tmp_path, capsys):
@@ -204,7 +204,7 @@ def test_interrupted_run_resumes_only_the_missing_frames(setup, tmp_path):
     kept = [json.loads(line) for line in lines[1:6]]
     kept[1]["dqi"] = 123.456789
     tampered = (kept[1]["source"], kept[1]["frame"])
-    journal_path(out).write_text("\n".join([lines[0], *map(json.dumps, kept), lines[6][:20]]))
+    predictions_journal(out).write_text("\n".join([lines[0], *map(json.dumps, kept), lines[6][:20]]))
     out.unlink()
     assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "2",
                  "--workers", "2"]) == 0
@@ -234,7 +234,7 @@ def test_network_batches_do_not_depend_on_block_size_or_resume(setup, onnx_model
     predict_to_csv(predictor, str(folder), out, batch=3, block_size=1, progress=False)
     assert predictor.batches == [3, 3, 1]  # frames 0-2, 3-5, 6
     lines = journal_lines(out)
-    journal_path(out).write_text("\n".join(lines[:1 + 4]) + "\n")  # frames 0-3 kept
+    predictions_journal(out).write_text("\n".join(lines[:1 + 4]) + "\n")  # frames 0-3 kept
     predictor.batches.clear()
     predict_to_csv(predictor, str(folder), out, batch=3, block_size=8, progress=False)
     assert predictor.batches == [3, 1]  # the half-done batch 3-5 is scored whole, then 6
@@ -250,7 +250,8 @@ def test_changed_settings_are_refused_until_restart(setup, tmp_path, capsys):
     capsys.readouterr()
     assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--batch-size", "3"]) == 2
     err = capsys.readouterr().err
-    assert f"{journal_path(out)} was written with other settings (batch: [2] now [3])" in err and "--restart" in err
+    assert f"{predictions_journal(out)} was written with other settings (batch: [2] now [3])" in err
+    assert "--restart" in err
     assert main(["predict", "--run", str(run / "last.pt"), str(folder), "--out", str(out), "--batch-size", "2"]) == 2
     assert "other settings (model" in capsys.readouterr().err
     assert out.read_bytes() == before  # a refused run leaves the CSV alone
@@ -266,11 +267,11 @@ def test_malformed_journal_line_names_the_line(setup, tmp_path, capsys):
     out = tmp_path / "out.csv"
     assert main(["predict", "--run", str(run), str(folder), "--out", str(out)]) == 0
     lines = journal_lines(out)
-    journal_path(out).write_text("\n".join([lines[0], lines[1], '{"source": 3}', lines[2]]) + "\n")
+    predictions_journal(out).write_text("\n".join([lines[0], lines[1], '{"source": 3}', lines[2]]) + "\n")
     capsys.readouterr()
     assert main(["predict", "--run", str(run), str(folder), "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert f"{journal_path(out)}:3: malformed journal line" in err and "--restart" in err
+    assert f"{predictions_journal(out)}:3: malformed journal line" in err and "--restart" in err
     assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--ray-address", "auto"]) == 2
     assert "--ray-address needs --backend ray" in capsys.readouterr().err
     assert main(["predict", "--run", str(run), str(folder), "--out", str(out), "--block-size", "0"]) == 2
@@ -294,7 +295,7 @@ def test_ray_gives_the_same_bytes_for_images_and_a_resumed_video(setup, onnx_mod
                  "--backend", "ray"]) == 0
     assert remote.read_bytes() == local.read_bytes()
     lines = journal_lines(remote)
-    journal_path(remote).write_text("\n".join(lines[:4]) + "\n")  # frames 0-2 kept: 3-5 to do
+    predictions_journal(remote).write_text("\n".join(lines[:4]) + "\n")  # frames 0-2 kept: 3-5 to do
     remote.unlink()
     assert main(["predict", "--run", str(run), str(video), "--out", str(remote), "--batch-size", "2",
                  "--backend", "ray", "--block-size", "2"]) == 0

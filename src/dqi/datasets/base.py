@@ -156,7 +156,7 @@ def check_box(box: Sequence[float], width: int, height: int, path: Path | str, l
     return x1, y1, x2, y2
 
 
-def make_boxes(rows: list[tuple[tuple[float, float, float, float], float, str]]) -> Boxes:
+def boxes_from_rows(rows: list[tuple[tuple[float, float, float, float], float, str]]) -> Boxes:
     """Boxes from (xyxy, score, label) rows."""
     if not rows:
         return Boxes.empty()

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from dqi._util.files import write_atomic
-from dqi.datasets.base import Dataset, check_box, field, make_boxes, number, read_json
+from dqi.datasets.base import Dataset, boxes_from_rows, check_box, field, number, read_json
 from dqi.datasets.classmap import COCO_CATEGORIES, ClassMap, vocabulary_name
 from dqi.datasets.kitti import parse_line
 from dqi.errors import DataError
@@ -93,7 +93,7 @@ class _Frames:
     def result(self, rows: dict[str, list]) -> dict[str, Boxes]:
         ids = [frame.frame_id for frame in self.dataset.frames] if self.dataset is not None else sorted(rows)
         failed = self.errors or {}
-        return {frame_id: make_boxes(rows.get(frame_id, [])) for frame_id in ids if frame_id not in failed}
+        return {frame_id: boxes_from_rows(rows.get(frame_id, [])) for frame_id in ids if frame_id not in failed}
 
 
 def read_detections(path: str | Path, dataset: Dataset | None = None, *, class_map: ClassMap | None = None,

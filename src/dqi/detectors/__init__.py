@@ -31,7 +31,7 @@ BACKENDS = ("default", "torchvision", "ultralytics", "onnx", "darknet", "file")
 NAMED = ("default", "default-fast", "yolov4-tiny")
 
 __all__ = ["BACKENDS", "PRESETS", "Detector", "DetectorRecipe", "create_detector", "for_workers", "get_preset",
-           "resolve_device", "runs_on_onnxruntime"]
+           "detector_device", "runs_on_onnxruntime"]
 
 
 def create_detector(spec: str, *, device: str = "cpu", preset: str | None = None,
@@ -113,7 +113,7 @@ def runs_on_onnxruntime(spec: str) -> bool:
     return backend in ("onnx", "default-fast") or (backend == "default" and rest.lower().endswith(".onnx"))
 
 
-def resolve_device(spec: str, device: str) -> str:
+def detector_device(spec: str, device: str) -> str:
     """The device a command's `--device` names for the detector `spec`: "auto" is "cuda" when the
     detector's runtime (onnxruntime for `onnx:` and the default detector's ONNX, torch otherwise) sees a
     GPU, else "cpu"; others as given."""

@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                        "task asks Ray for one GPU")
 
 
-def journal_path(out: Path) -> Path:
+def detections_journal(out: Path) -> Path:
     return out.parent / (out.name + ".journal.jsonl")
 
 
@@ -80,7 +80,7 @@ def _boxes_from_record(record: dict) -> Boxes:
                  tuple(record["labels"]))
 
 
-def read_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, str]]:
+def read_detections_journal(path: Path, header: dict) -> tuple[dict[str, Boxes], dict[str, str]]:
     """Detections and errors recorded so far; the last record of a frame wins (`dqi._util.journal.read`)."""
     done: dict[str, Boxes] = {}
     failed: dict[str, str] = {}
@@ -142,7 +142,7 @@ def detect_dataset(dataset: str, out: str | Path | None = None, *, kitti_out: st
         out: COCO results JSON; kitti_out: folder of KITTI result files (at least one of the two). The
             journal and the errors CSV sit beside `out` (else beside `kitti_out`).
         batch_size: images per detector call and per worker task.
-        device: "auto" (`dqi.detectors.resolve_device`), "cpu", "cuda" or "cuda:N".
+        device: "auto" (`dqi.detectors.detector_device`), "cpu", "cuda" or "cuda:N".
         limit: only the first N frames of the dataset.
         restart: ignore the journal of an earlier run.
         backend, workers, ray_address: as in `dqi._util.parallel.map_blocks`; workers None: 1 locally.
@@ -152,7 +152,7 @@ def detect_dataset(dataset: str, out: str | Path | None = None, *, kitti_out: st
 
     from dqi._util.parallel import limit_threads, map_blocks, model_workers
     from dqi.datasets import open_dataset, write_coco_results, write_kitti_results
-    from dqi.detectors import DetectorRecipe, for_workers, resolve_device
+    from dqi.detectors import DetectorRecipe, detector_device, for_workers
 
     if out is None and kitti_out is None:
         raise ConfigError("give --out FILE (COCO results JSON) or --kitti-out DIR (KITTI result files)")
@@ -160,20 +160,20 @@ def detect_dataset(dataset: str, out: str | Path | None = None, *, kitti_out: st
         raise ConfigError(f"--batch-size must be at least 1, got {batch_size}")
     opened = open_dataset(dataset)
     frames = opened.frames[:limit] if limit is not None else opened.frames
-    recipe = DetectorRecipe(detector, device=resolve_device(detector, device), preset=preset,
+    recipe = DetectorRecipe(detector, device=detector_device(detector, device), preset=preset,
                             score_threshold=score_threshold, nms_iou=nms_iou, dataset=dataset,
                             input_size=input_size, names=names)
     built, worker_recipe, ray_options = for_workers(recipe, backend, workers)
     primary = Path(out if out is not None else kitti_out)
     primary.parent.mkdir(parents=True, exist_ok=True)
-    journal_file = journal_path(primary)
+    journal_file = detections_journal(primary)
     header = {"dqi_detect_journal": JOURNAL_VERSION, "dataset": dataset, "detector": built.spec,
               "score_threshold": built.score_threshold, "nms_iou": built.nms_iou}
     if input_size is not None or names is not None:  # only then: older journals stay valid
         header.update({"input_size": list(built.input_size), "names": names})
     if restart:
         journal_file.unlink(missing_ok=True)
-    done, failed = read_journal(journal_file, header) if journal_file.exists() else ({}, {})
+    done, failed = read_detections_journal(journal_file, header) if journal_file.exists() else ({}, {})
     if done:
         print(f"dqi detect: resuming, {len(done)} of {len(frames)} frames already done", file=sys.stderr)
     pending = [frame for frame in frames if frame.frame_id not in done]

@@ -130,10 +130,10 @@ def _study(args: argparse.Namespace, settings: Settings, out: Path) -> None:
     elif args.failure_kinds:
         failure_kinds.study(out, nms_iou=args.nms_iou)
     else:
-        from dqi.detectors import create_detector, resolve_device
+        from dqi.detectors import create_detector, detector_device
 
         spec = args.second or settings.detector
-        detector = create_detector(spec, device=resolve_device(spec, settings.device), preset=flip.PRESET)
+        detector = create_detector(spec, device=detector_device(spec, settings.device), preset=flip.PRESET)
         flip.study(out, detector, resamples=settings.resamples, seed=settings.seed, limit=args.train_limit,
                    mirror=args.second is None, restart=args.restart)
 

@@ -65,7 +65,7 @@ def look_name(mirror: bool) -> str:
     return "flip" if mirror else "second"
 
 
-def journal_path(run: Path, name: str, mirror: bool) -> Path:
+def flip_journal(run: Path, name: str, mirror: bool) -> Path:
     return RunLayout(run).look_journal(look_name(mirror), name)
 
 
@@ -132,7 +132,7 @@ def flip_features(run: Path, name: str, detector, *, batch: int = 8, limit: int 
     dataset = open_dataset(layout.spec(name))
     own = read_detections(layout.detections(name), dataset)
     prefix = look_name(mirror)
-    path = journal_path(run, name, mirror)
+    path = flip_journal(run, name, mirror)
     path.parent.mkdir(parents=True, exist_ok=True)
     # the project's JSON Lines journal: a header of the settings, a cut last line dropped and cut off
     kind = "dqi_flip_journal" if mirror else "dqi_second_look_journal"
@@ -176,7 +176,7 @@ def study(run: Path, detector, *, resamples: int = 1000, seed: int = 0, limit: i
     prefix = look_name(mirror)
     if restart:
         for name in SETS:
-            journal_path(run, name, mirror).unlink(missing_ok=True)
+            flip_journal(run, name, mirror).unlink(missing_ok=True)
     tables = {}
     for name in SETS:
         base = ceiling.features(run, name)

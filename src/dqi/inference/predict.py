@@ -59,7 +59,8 @@ from dqi.errors import ConfigError, DataError
 from dqi.inference.runtime import PredictorRecipe
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "FrameItem", "PredictorRecipe", "open_predictor",
-           "iter_frames", "journal_path", "errors_path", "read_journal", "predict_to_csv", "add_arguments", "run"]
+           "iter_frames", "predictions_journal", "errors_path", "read_predictions_journal", "predict_to_csv",
+           "add_arguments", "run"]
 
 JOURNAL_VERSION = 1
 
@@ -215,7 +216,7 @@ def _score_block(model, block: list[list[_Task]], detector=None, boxes=None) -> 
 
 # ------------------------------------------------------------------ the journal (driver only)
 
-def journal_path(out: str | os.PathLike) -> Path:
+def predictions_journal(out: str | os.PathLike) -> Path:
     out = Path(out)
     return out.parent / (out.name + ".journal.jsonl")
 
@@ -234,7 +235,7 @@ def _fingerprint(path: Path) -> dict:
     return {"size": path.stat().st_size, "sha256": digest.hexdigest()}
 
 
-def read_journal(path: Path, header: dict) -> dict[tuple[str, int], dict]:
+def read_predictions_journal(path: Path, header: dict) -> dict[tuple[str, int], dict]:
     """Scored frames recorded so far, by (source, frame) (`dqi._util.journal.read`).
 
     The last record of a frame wins (a failure removes an earlier score); a record without a string
@@ -363,9 +364,9 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
     detector, boxes = given.detector, given if given.boxes is not None else None
     detector_recipe = None
     if detector is not None:
-        from dqi.detectors import DetectorRecipe, resolve_device
+        from dqi.detectors import DetectorRecipe, detector_device
 
-        detector_recipe = DetectorRecipe(detector, device=resolve_device(detector, "auto"), **given.options)
+        detector_recipe = DetectorRecipe(detector, device=detector_device(detector, "auto"), **given.options)
         per_process(detector_recipe)  # a bad spec fails here, before any work
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -396,10 +397,10 @@ def predict_to_csv(predictor, input_spec: str, out: str | os.PathLike, *, batch:
         if dataset is not None:
             header["dataset"] = dataset
 
-    journal_file = journal_path(out)
+    journal_file = predictions_journal(out)
     if restart:
         journal_file.unlink(missing_ok=True)
-    done = read_journal(journal_file, header) if journal_file.exists() else {}
+    done = read_predictions_journal(journal_file, header) if journal_file.exists() else {}
     if done:
         print(f"dqi predict: resuming, {len(done)} frames already in {journal_file}", file=sys.stderr)
     failed: list[FrameItem] = []
@@ -472,7 +473,7 @@ def run(args: argparse.Namespace) -> int:
         print(flagger_note(flagger, None, "dqi predict", detector["detector"]), file=sys.stderr)
     else:
         predictor = open_predictor(args.run)  # here too for workers and Ray: a bad model fails before any work
-    had_journal = journal_path(out).exists()
+    had_journal = predictions_journal(out).exists()
     written, failed = predict_to_csv(predictor, args.input, args.out, batch=args.batch_size, backend=args.backend,
                                      workers=args.workers, block_size=args.block_size,
                                      ray_address=args.ray_address, restart=args.restart,
@@ -482,7 +483,7 @@ def run(args: argparse.Namespace) -> int:
     if written == 0:  # nothing was computed: no header-only CSV, no journal of failures only, to look done
         out.unlink(missing_ok=True)
         if not had_journal or args.restart:
-            journal_path(out).unlink(missing_ok=True)
+            predictions_journal(out).unlink(missing_ok=True)
         raise DataError(f"no frame of {args.input} could be read ({len(failed)} tried)")
     report = errors_path(out)
     if failed:

@@ -246,9 +246,9 @@ def run(args: argparse.Namespace) -> int:
                                         command="dqi monitor",
                                         images=source.files if isinstance(source, FolderSource) else None)
         if given.detector is not None:
-            from dqi.detectors import create_detector, resolve_device
+            from dqi.detectors import create_detector, detector_device
 
-            detector = create_detector(given.detector, device=resolve_device(given.detector, "auto"), **given.options)
+            detector = create_detector(given.detector, device=detector_device(given.detector, "auto"), **given.options)
         if operating_point is not None:
             _check_model_matches(predictor, operating_point, args.operating_point)
     except BaseException:

@@ -163,14 +163,14 @@ class Monitor:
             DataError naming the file: the flagger is missing or broken, or the default detector's weights are
                 not those it was fitted on.
         """
-        from dqi.detectors import create_detector, resolve_device
+        from dqi.detectors import create_detector, detector_device
         from dqi.inference.shipped import flagger_detector, load_flagger
 
         flagger = load_flagger(folder)
         chosen = flagger_detector(flagger, detector=detector)
         if "threshold" not in overrides and (config is None or config.threshold is None):
             overrides["threshold"] = flagger.threshold
-        boxes = create_detector(chosen["detector"], device=resolve_device(chosen["detector"], device),
+        boxes = create_detector(chosen["detector"], device=detector_device(chosen["detector"], device),
                                 preset=chosen["preset"], score_threshold=chosen["score"])
         monitor = cls(flagger.predictor(threads=threads), config, detector=boxes, **overrides)
         monitor.flagger = flagger

@@ -517,7 +517,7 @@ def artifact_study(dataset: str, out: str | Path, *, detector: str = "default", 
             pseudo ground truth at the default score).
     """
     from dqi.datasets import open_dataset
-    from dqi.detectors import DetectorRecipe, for_workers, resolve_device
+    from dqi.detectors import DetectorRecipe, detector_device, for_workers
     from dqi.inference.runtime import PredictorRecipe
 
     if limit is not None and limit < 1:
@@ -529,7 +529,7 @@ def artifact_study(dataset: str, out: str | Path, *, detector: str = "default", 
         artifact_registry.get_artifact(name)
     parsed_levels = parse_levels(levels)
     opened = open_dataset(dataset)
-    recipe = DetectorRecipe(detector, device=resolve_device(detector, device), preset=preset, dataset=dataset,
+    recipe = DetectorRecipe(detector, device=detector_device(detector, device), preset=preset, dataset=dataset,
                             input_size=input_size, names=names)
     _, recipe, ray_options = for_workers(recipe, backend, workers)
     # one thread per worker (as dqi predict): the workers, not onnxruntime, share out the cores
