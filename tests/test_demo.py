@@ -67,7 +67,8 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
         assert text in page
     commands = (out / "commands.txt").read_text().splitlines()
     assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 7,
-                                                "augment", "detect", "label", "train", "eval", "operating-points",
+                                                "augment", "detect", "label", "train", "eval",
+                                                *["predict"] * (detector_spec == "default"), "operating-points",
                                                 "stats", "validate", "show", "artifacts", "report"]
     # every line replays its step by hand: it parses under today's grammar, with no old spelling
     for line in commands:
@@ -81,13 +82,15 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     assert (train.model, train.preset, train.epochs, train.image_size) == ("spanet", "small", 1, 64)
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
-    assert printed.count("skipped") == 0 and capsys.readouterr().out.count("done before, skipped") == 27
+    skipped = capsys.readouterr().out.count("done before, skipped")
+    assert printed.count("skipped") == 0 and skipped == 28 + (detector_spec == "default")
     # the flagging step: a ROC of every model's test predictions, or (12 frames) why there is none
     flagging = out / "studies" / "flagging"
     if (flagging / "comparison.csv").is_file():
         table = pd.read_csv(flagging / "comparison.csv")
         assert set(table.name) == {"spanet_small", "vit_small", "hybrid_small", "saliency", "online_dqi",
-                                   "confidence_f1", "detections_f1", "spanet_small_aug"}
+                                   "confidence_f1", "detections_f1", "spanet_small_aug", "dqi_label",
+                                   *["shipped_flagger"] * (detector_spec == "default")}
     else:
         assert "nothing to compare" in (flagging / "not_scored.txt").read_text()
     # Other settings in the same folder would mix stale steps with new ones: refused.

@@ -14,6 +14,9 @@ equivalent command line of each step to `OUT/commands.txt` so every step can be 
 5. `dqi augment` + `dqi detect` + `dqi label`: a copy of the world in which half the frames carry fog,
    darkening or brightening, labelled with the same detector; `dqi train` + `dqi eval`: the `small`
    SPA-NET trained on it (same split, scored on the clean test frames);
+   `dqi operating-points`: how each model's test predictions flag the failing frames (F1 < 0.5), beside the
+   flagger that ships (`dqi predict` with no `--run`, on the demo's own boxes; default detector only) and the
+   DQI label itself (an oracle), one ROC;
 6. `dqi stats`, `dqi validate`, `dqi show`: the label studies;
 7. `dqi artifacts`: the artifact study on held-out (validation) frames, with the prediction of the
    SPA-NET trained on augmented frames (one that never saw fog rises under it);
@@ -109,6 +112,8 @@ MODELS = (("spanet_small", {"model": "spanet", "preset": "small"}),
                              "detections": True}))
 # A failing frame, as the self-assessment benchmark defines it (fixed before any result): per-frame F1 < 0.5.
 FAILING = "f1<0.5"
+# beside the models in the flagging ROC: the package's flagger and the DQI label (an oracle)
+SHIPPED, ORACLE = "shipped_flagger", "dqi_label"
 # trained on the augmented world's labels, scored on the clean test frames: the model of the artifact study
 AUGMENTED = ("spanet_small_aug", {"model": "spanet", "preset": "small"})
 
@@ -152,6 +157,27 @@ def _flagging(options: dict) -> None:
     except NothingToCompare as error:  # e.g. a tiny world whose test frames all fail
         write_atomic(out / "not_scored.txt", f"{error}\n")
         print(f"[demo] flagging: not scored, {error}", flush=True)
+
+
+def _score_shipped(options: dict) -> None:
+    """`dqi predict INPUT --detections FILE --dataset SPEC --out FILE` with no `--run`: the package's flagger on
+    the demo's own boxes (its detector's, the torch twin of the `default-fast` it was fitted on)."""
+    from dqi.inference.predict import predict_to_csv
+    from dqi.inference.shipped import load_flagger
+
+    flagger = load_flagger()
+    predict_to_csv(flagger.predictor(), options["input"], options["out"], progress=False,
+                   detections=options["detections"], dataset=options["dataset"])
+
+
+def _dqi_label(options: dict) -> None:
+    """The DQI label itself as a flag (an oracle: it needs the ground truth), in a predictions CSV."""
+    from dqi.quality.labels import read_labels
+
+    table = read_labels(options["labels"], required=("frame_id", "dqi"))
+    out = Path(options["out"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out, table[["frame_id", "dqi"]].assign(pred=table["dqi"]).to_csv(index=False))
 
 
 def _flagged(folder: Path, names: list[str]) -> bool:
@@ -273,10 +299,18 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                options={"dataset": f"kitti:{augmented}", "detections": augmented_detections,
                         "out": augmented_labels, "workers": config.workers, "no_progress": True})
     train_and_eval(*AUGMENTED, augmented_labels)
-    # the monitor's question on the demo's own test frames: which prediction flags the failing frames?
+    # the monitor's question on the demo's own test frames: which prediction flags the failing frames? With the
+    # models, the flagger that ships (fitted on 2000 frames of another world) and the DQI label itself
+    shipped, oracle = runs / SHIPPED / "predictions.csv", runs / ORACLE / "predictions.csv"
+    if config.detector in ("default", "default-fast"):
+        stages.run("score the shipped flagger", shipped.is_file, _score_shipped, command="predict",
+                   options={"input": str(world / "image_2"), "detections": detections, "dataset": dataset,
+                            "out": shipped})
+    stages.run("the DQI label as a flag", oracle.is_file, lambda: _dqi_label({"labels": labels, "out": oracle}))
     flagging = studies / "flagging"
-    files = [f"{name}={runs / name / 'predictions.csv'}" for name, _ in (*models, AUGMENTED)]
-    stages.run("flagging", lambda: _flagged(flagging, [name for name, _ in (*models, AUGMENTED)]), _flagging,
+    names = [name for name, _ in (*models, AUGMENTED)] + [SHIPPED] * shipped.is_file() + [ORACLE]
+    files = [f"{name}={runs / name / 'predictions.csv'}" for name in names]
+    stages.run("flagging", lambda: _flagged(flagging, names), _flagging,
                command="operating-points", options={"labels": labels, "predictions": files, "bad": FAILING,
                                                     "resamples": 1000, "out": flagging})
     label_studies = (("stats", {"by": "timeofday,weather,exposure"}), ("validate", {}),
