@@ -144,7 +144,7 @@ def test_the_committed_int8_export_finds_nearly_the_same_boxes(scenes, torch_box
 
 def test_exports_carry_their_config_and_checkpoint_sha256(fp32_export):
     """Metadata read back: the checkpoint's config and its sha256, for the fp32 export and the committed int8."""
-    from dqi.detectors.default.export import sha256
+    from dqi._util.files import file_sha256 as sha256
 
     checkpoint = read_detector_checkpoint(DEFAULT_WEIGHTS)
     config = DefaultDetectorConfig.from_dict(checkpoint["config"])
@@ -162,7 +162,8 @@ def test_int8_export_of_ones_own_checkpoint(tmp_path):
     in the metadata, and `default:<file.onnx>` runs it at the checkpoint's settings."""
     import onnx
 
-    from dqi.detectors.default.export import export_default_detector, sha256
+    from dqi._util.files import file_sha256 as sha256
+    from dqi.detectors.default.export import export_default_detector
     from dqi.detectors.default.model import build_detector_model, save_detector_checkpoint
 
     config = DefaultDetectorConfig(classes=("car", "van"), width=192, height=64, fpn_channels=32, head_convs=1,

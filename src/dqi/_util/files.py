@@ -236,3 +236,14 @@ def release_outputs() -> None:
             lock.unlink(missing_ok=True)
         os.close(descriptor)  # after the unlink: a waiting writer then locks a file no longer there, sees, retries
         del _HELD[lock]
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a file's bytes, read in 1 MiB blocks (weights, exports, checkpoints)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -81,9 +81,9 @@ def detector_digest(spec: str) -> str:
     `default-fast` (another detector: its boxes are near the torch one's, not equal); "" for other specs."""
     if spec != "default" and spec != "default-fast" and not spec.startswith("default:"):
         return ""
+    from dqi._util.files import file_sha256
     from dqi.detectors.default.model import DEFAULT_WEIGHTS
     from dqi.detectors.default.runtime import DEFAULT_ONNX
-    from dqi.detectors.default.training import file_sha256
 
     path = {"default": DEFAULT_WEIGHTS, "default-fast": DEFAULT_ONNX}.get(spec) or Path(spec.split(":", 1)[1])
     return file_sha256(path) if path.is_file() else ""

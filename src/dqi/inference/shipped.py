@@ -15,7 +15,6 @@ that one.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -128,10 +127,7 @@ class ShippedFlagger:
         else:
             from dqi.detectors.default.model import DEFAULT_WEIGHTS as weights
 
-            if not weights.is_file():
-                raise DataError("the default detector's weights are missing (a broken install?)", weights)
-            with open(weights, "rb") as handle:
-                digest = hashlib.file_digest(handle, "sha256").hexdigest()
+            digest = _file_sha256(weights, "the default detector's weights")
         if digest != self.detector_sha256:
             raise DataError(f"the flagger {self.manifest_path} was fitted on the default detector with sha256 "
                             f"{self.detector_sha256[:12]}..., this {spec}'s is {digest[:12]}...: its scores mean "
@@ -139,10 +135,12 @@ class ShippedFlagger:
 
 
 def _file_sha256(path: Path, what: str) -> str:
+    """`dqi._util.files.file_sha256`, a missing file one DataError naming `what`."""
+    from dqi._util.files import file_sha256
+
     if not path.is_file():
         raise DataError(f"{what} is missing (a broken install?)", path)
-    with open(path, "rb") as handle:
-        return hashlib.file_digest(handle, "sha256").hexdigest()
+    return file_sha256(path)
 
 
 def _export_source(path: Path) -> str:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
 import json
 import logging
 import tempfile
@@ -33,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqi._util.files import file_sha256
 from dqi.detectors.default.runtime import LEVELS, ONNX_FORMAT, network_size, preprocess
 from dqi.errors import ConfigError, DQIError
 
@@ -66,14 +66,6 @@ def _network(model):
             return tuple(outputs)
 
     return Network().eval()
-
-
-def sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def network_batches(images: Iterable[np.ndarray], config) -> Iterable[np.ndarray]:
@@ -132,7 +124,7 @@ def export_default_detector(checkpoint: str | Path, out: str | Path, *, quantize
             final = Path(folder) / "int8.onnx"
             _quantize_static(fp32, final, list(network_batches(calibration, config)))
         graph = onnx.load(str(final))
-        source = sha256(checkpoint)
+        source = file_sha256(checkpoint)
         metadata = {"dqi.format": ONNX_FORMAT, "dqi.config": json.dumps(config.to_dict()),
                     "dqi.source_sha256": source, "dqi.source": Path(checkpoint).name,
                     "dqi.quantized": "" if quantize == "none" else "int8-static-qdq"}

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi._util.arguments import add_config_arguments, add_restart, config_values, option, positive_int
-from dqi._util.files import write_atomic
+from dqi._util.files import file_sha256, write_atomic
 from dqi._util.images import parse_size
 from dqi._util.journal import check_settings
 from dqi.detectors.default.augmentation import MIN_BOX_PX, ScaleCrop, augment, draw_scale, scale_and_crop
@@ -292,16 +292,6 @@ def _generator_version() -> str:
     from dqi.synth.writer import GENERATOR_VERSION
 
     return GENERATOR_VERSION
-
-
-def file_sha256(path: Path) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _load_init(model, model_config, path: Path, sha256: str) -> None:
