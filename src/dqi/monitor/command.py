@@ -11,9 +11,10 @@ or a camera index. Output is JSON Lines, flushed line by line, on stdout or `--o
     {"type": "alarm", "start_frame": 40, "start_time": 1.33, "end_frame": 71, "end_time": 2.37, "min_score": 31.5}
     {"type": "summary", "status": "ok", "frames_processed": 300, "frames_dropped": 0, "alarmed_s": 3.1, ...}
 
-At the end, stderr gets the latency table and one line a person reads (`summary_line`): frames, alarms, time
-alarmed, mean frames/s and the slowest stage. A progress line with frames/s is drawn on stderr while it runs when
-stderr is a terminal and the records do not go to it (`--out FILE`, or stdout not a terminal), or with `--live`.
+At the end, stderr gets the latency table and one line a person reads (`dqi.monitor.stream.summary_line`):
+frames, alarms, time alarmed, mean frames/s and the slowest stage. A progress line with frames/s is drawn on
+stderr while it runs when stderr is a terminal and the records do not go to it (`--out FILE`, or stdout not a
+terminal), or with `--live`. The loop itself is `dqi.monitor.stream.monitor_source`, for use from Python.
 
 An alarm record is written when its event ends (or at the end of the stream); frame records carry
 `alarm: true` from the frame that raised it. Whatever stops the stream (its end, a broken source,
@@ -34,42 +35,16 @@ from pathlib import Path
 from dqi._util.arguments import add_limit, add_run
 from dqi.errors import ConfigError, DataError
 from dqi.monitor.core import Monitor, MonitorConfig
+from dqi.monitor.stream import monitor_source
 from dqi.registry import score_label, target_info
 
-__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table", "status_text", "summary_line",
-           "alarmed_seconds"]
+__all__ = ["add_arguments", "run", "load_operating_point", "format_latency_table", "status_text"]
 
 # what `AnnotatedWriter` writes: OpenCV's mp4v in .mp4, MJPG in .avi
 VIDEO_SUFFIXES = (".mp4", ".avi")
 # Rows of the latency table, in the order a frame goes through them.
 _STAGE_ORDER = ("decode", "detector", "resize", "superpixels", "features", "saliency", "network", "smoothing",
                 "annotate", "frame_total")
-
-
-class _Sink:
-    """JSON Lines to a file or stdout, flushed per line so a reader (or a crash) sees whole records."""
-
-    def __init__(self, path: str | None) -> None:
-        self.path = path
-        if path is None:
-            self._file = sys.stdout
-        else:
-            target = Path(path)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                self._file = open(target, "w", encoding="utf-8")
-            except OSError as error:
-                raise DataError(f"cannot write records: {error.strerror}", target) from error
-        self.lines = 0
-
-    def write(self, record: dict) -> None:
-        self._file.write(json.dumps(record, allow_nan=False) + "\n")
-        self._file.flush()
-        self.lines += 1
-
-    def close(self) -> None:
-        if self._file is not sys.stdout:
-            self._file.close()
 
 
 class _StatusLine:
@@ -207,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     from dqi.inference.detection_input import resolve_detection_input
     from dqi.inference.runtime import Predictor
     from dqi.inference.shipped import flagger_detector, flagger_note, flagger_of
-    from dqi.monitor.video import AnnotatedWriter, FolderSource, open_source, paced
+    from dqi.monitor.video import FolderSource, open_source
 
     if args.lag < 1:
         raise ConfigError(f"--lag must be >= 1, got {args.lag}")
@@ -257,57 +232,28 @@ def run(args: argparse.Namespace) -> int:
     if flagger is not None:
         print(flagger_note(flagger, threshold, "dqi monitor", detector_args["detector"]), file=sys.stderr)
     boxes = given if given.boxes is not None else None
-    files = source.files if boxes is not None else None
     monitor = Monitor(predictor, config, detector=detector)
     monitor.flagger = flagger
-    sink = _Sink(args.out)
-    writer = AnnotatedWriter(args.video_out, source.fps, threshold=threshold, target=predictor.target) \
-        if args.video_out else None
     status = _StatusLine(args.live or _progress_wanted(args.out))
-    dropped: list[int] = []
-    processed = 0
-    failure: BaseException | None = None
-    state = "ok"
-    start = time.perf_counter()
+
+    def progress(record, fps: float, dropped: int, total: int | None) -> None:
+        status.show(status_text(record, predictor.target, fps, dropped, total=total))
+
     try:
-        for frame in paced(source, realtime=args.realtime, lag=args.lag, max_frames=args.limit,
-                           dropped=dropped):
-            began = time.perf_counter()
-            found = None if boxes is None else boxes.boxes_of(files[frame.index])
-            record = monitor.update(frame.image, frame.timestamp, frame.index, detections=found)
-            stages = {"decode": frame.decode_seconds}
-            sink.write(record.to_dict())
-            if record.ended is not None:
-                sink.write(record.ended.to_dict())
-            if writer is not None:
-                annotate = time.perf_counter()
-                writer.write(frame.image, record.raw, record.ema, record.alarm, boxes=monitor.last_detections)
-                stages["annotate"] = time.perf_counter() - annotate
-            stages["frame_total"] = time.perf_counter() - began
-            monitor.latency.add(stages)
-            processed += 1
-            elapsed = time.perf_counter() - start
-            status.show(status_text(record, predictor.target, processed / max(elapsed, 1e-9), len(dropped),
-                                    total=_total(source, args.limit)))
-    except DataError as error:
-        state, failure = "error", error
-    except KeyboardInterrupt as error:
-        state, failure = "interrupted", error
-    except BrokenPipeError as error:  # the reader of stdout went away (e.g. `| head`)
-        state, failure = "closed", error
+        result = monitor_source(monitor, source, records=args.out, video=args.video_out, realtime=args.realtime,
+                                lag=args.lag, limit=args.limit, detections=boxes,
+                                model=None if flagger is not None else str(args.run), progress=progress)
     finally:
-        wall = time.perf_counter() - start
         status.end()
-        summary = _finish(monitor, source, sink, writer, args, state, failure, processed, dropped, wall)
-    if state == "closed":
+    if result.state == "closed":
         return 0
-    if isinstance(failure, KeyboardInterrupt):
+    if isinstance(result.failure, KeyboardInterrupt):
         print("dqi monitor: interrupted; the records so far are kept", file=sys.stderr)
         return 130
-    print(format_latency_table(summary["latency_ms"]), file=sys.stderr)
-    print(summary_line(summary), file=sys.stderr)
-    if failure is not None:
-        raise failure
+    print(format_latency_table(result.summary["latency_ms"]), file=sys.stderr)
+    print(result.line, file=sys.stderr)
+    if result.failure is not None:
+        raise result.failure
     return 0
 
 
@@ -317,44 +263,6 @@ def _progress_wanted(out: str | None) -> bool:
         return sys.stderr.isatty() and (out is not None or not sys.stdout.isatty())
     except (AttributeError, ValueError):  # a replaced or closed stream
         return False
-
-
-def _total(source, limit: int | None) -> int | None:
-    count = source.frame_count
-    return count if limit is None else (limit if count is None else min(count, limit))
-
-
-def alarmed_seconds(events, fps: float) -> float:
-    """Seconds under alarm: each event from its first low frame to its last, one frame's time each end counted."""
-    step = 1.0 / fps if fps > 0 else 0.0
-    return float(sum(event.end_time - event.start_time + step for event in events if event.end_time is not None))
-
-
-def summary_line(summary: dict) -> str:
-    """The one line a person reads at the end: frames, alarms, time alarmed, mean frames/s, the slowest stage.
-
-    Example:
-        >>> line = summary_line({"frames_processed": 300, "frames_dropped": 0, "alarm_events": 2, "alarmed_s": 4.5,
-        ...               "wall_s": 30.0, "fps": 10.0, "threshold": 0.6, "source_fps": 10.0,
-        ...               "latency_ms": {"detector": {"mean_ms": 80.0}, "network": {"mean_ms": 0.4},
-        ...                              "frame_total": {"mean_ms": 95.0}}})
-        >>> line.split(", ")  # doctest: +NORMALIZE_WHITESPACE
-        ['dqi monitor: 300 frames (0 dropped)', '2 alarms', '4.5 s alarmed (15 % of 30.0 s)', '10.0 frames/s',
-         'slowest stage detector 80.0 ms a frame']
-    """
-    frames = summary.get("frames_processed", 0)
-    stream = (frames + summary.get("frames_dropped", 0)) / summary["source_fps"] if summary.get("source_fps") else 0.0
-    if summary.get("threshold") is None:
-        alarms = "no threshold, no alarms"
-    else:
-        count = summary.get("alarm_events", 0)
-        share = f" ({100 * summary.get('alarmed_s', 0.0) / stream:.0f} % of {stream:.1f} s)" if stream > 0 else ""
-        alarms = f"{count} alarm{'' if count == 1 else 's'}, {summary.get('alarmed_s', 0.0):.1f} s alarmed{share}"
-    stages = {name: s["mean_ms"] for name, s in summary.get("latency_ms", {}).items() if name != "frame_total"}
-    slowest = max(stages, key=stages.get) if stages else None
-    slow = f", slowest stage {slowest} {stages[slowest]:.1f} ms a frame" if slowest else ""
-    return (f"dqi monitor: {frames} frames ({summary.get('frames_dropped', 0)} dropped), {alarms}, "
-            f"{summary.get('fps', 0.0):.1f} frames/s{slow}")
 
 
 def status_text(record, target: str, fps: float, dropped: int, total: int | None = None) -> str:
@@ -370,33 +278,3 @@ def status_text(record, target: str, fps: float, dropped: int, total: int | None
             f"{record.raw:{width}.{digits}f}  "
             f"ema {record.ema:{width}.{digits}f}  window {record.window_mean:{width}.{digits}f}  "
             f"{'ALARM' if record.alarm else 'ok   '}  {fps:5.1f} frames/s  dropped {dropped}")
-
-
-def _finish(monitor, source, sink, writer, args, state, failure, processed, dropped, wall) -> dict:
-    """Close the open alarm, write the summary record and release the source and outputs."""
-    summary = {}
-    try:
-        event = monitor.close()
-        summary = {"type": "summary", "status": state, "error": None if failure is None or state != "error"
-                   else str(failure), "source": source.name,
-                   "model": str(monitor.flagger.graph if monitor.flagger is not None else args.run),
-                   "flagger": None if monitor.flagger is None else monitor.flagger.name,
-                   "realtime": bool(args.realtime), "source_fps": source.fps,
-                   "frames_read": processed + len(dropped), "frames_processed": processed,
-                   "frames_dropped": len(dropped), "wall_s": wall, "fps": processed / wall if wall > 0 else 0.0,
-                   "alarm_events": len(monitor.events), "alarmed_s": alarmed_seconds(monitor.events, source.fps),
-                   "threshold": monitor.config.threshold,
-                   "target": monitor.predictor.target,
-                   "latency_ms": monitor.latency.summary()}
-        if state != "closed":
-            if event is not None:
-                sink.write(event.to_dict())
-            sink.write(summary)
-    except BrokenPipeError:
-        pass
-    finally:
-        source.close()
-        if writer is not None:
-            writer.close()
-        sink.close()
-    return summary
