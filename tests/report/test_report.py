@@ -187,6 +187,26 @@ def test_a_monitored_stream_gets_its_section(tmp_path):
     assert reddish.mean() > 0.01  # the shaded alarm
 
 
+def test_a_stream_with_its_annotated_video_links_it_and_shows_its_frames(tmp_path):
+    from dqi.monitor.video import AnnotatedWriter
+
+    records = _monitor_records(tmp_path / "drive" / "drive.jsonl")
+    writer = AnnotatedWriter(tmp_path / "drive" / "drive.avi", 10.0, threshold=0.5, target="f1")
+    for i in range(20):  # frame i carries i as its brightness, so a shown tile says which frame it is
+        writer.write(np.full((60, 160, 3), 10 * i, np.uint8), 0.8, 0.8, 10 <= i <= 15)
+    writer.close()
+    _monitor_records(tmp_path / "drive" / "no_video.jsonl")
+    page = write_report([tmp_path / "drive"], tmp_path / "report.html").read_text()
+    assert page.count("The annotated video: <a href='drive/drive.avi'>") == 1  # relative, only beside its records
+    assert "frames of drive/drive.avi" in page
+    assert len(re.findall(r"src='data:image/png", page)) == 3  # two timelines and one strip
+    from dqi.report.monitor import filmstrip_frames, read_records
+
+    frames, _, _ = read_records(records)
+    assert filmstrip_frames(frames, 10.0) == [0, 10, 16]  # a second before the alarm, its first frame, cleared
+    assert filmstrip_frames([{"alarm": False}] * 3, 10.0) == [0, 1, 2]
+
+
 def test_a_broken_monitor_record_names_the_file_and_line(tmp_path):
     path = _monitor_records(tmp_path / "drive" / "records.jsonl")
     lines = path.read_text().splitlines()

@@ -50,7 +50,7 @@ METRIC_COLUMNS = ("r2", "srcc", "plcc", "krcc", "rmse")
 STUDY_TABLES = ("levels.csv", "summary.csv", "correlations.csv", "groups.csv", "comparison.csv")
 _MAX_OTHER_PLOTS = 40
 # Image folders of datasets (KITTI, BDD100K, nuScenes): their PNGs are data, not plots.
-_DATASET_FOLDERS = {"image_2", "image_3", "images", "samples", "sweeps"}
+_DATASET_FOLDERS = {"image_2", "image_3", "image_02", "image_03", "images", "samples", "sweeps"}
 
 _CSS = """
 body { font-family: -apple-system, 'Segoe UI', Helvetica, Arial, sans-serif; margin: 24px auto; max-width: 1200px;
@@ -297,12 +297,13 @@ def collect(folders: list[Path], workdir: Path, base: Path | None = None) -> lis
     training = _training_section(runs, workdir, base)
     if training:
         sections.append(training)
-    from dqi.report.monitor import is_monitor_records, monitor_section
+    from dqi.report.monitor import VIDEO_SUFFIXES, is_monitor_records, monitor_section
 
     streams = sorted({resolved for path, resolved in contents if path.suffix == ".jsonl" and resolved.is_file()
                       and is_monitor_records(resolved)})
+    videos = {resolved for path, resolved in contents if path.suffix.lower() in VIDEO_SUFFIXES and resolved.is_file()}
     if streams:
-        sections.append(monitor_section(streams, workdir, base))
+        sections.append(monitor_section(streams, workdir, base, videos))
     ablations = sorted({resolved for path, resolved in contents
                         if path.suffix == ".csv" and "ablat" in path.name.lower() and resolved.is_file()})
     if ablations:

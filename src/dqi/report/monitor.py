@@ -3,8 +3,11 @@
 A file is one when its first line is a JSON object of `"type": "frame"` (or `"summary"`: a stream that ended
 before its first frame). Its section has the score over time with the threshold and the alarms shaded
 (`plots.monitor_timeline`), the summary record (frames, frames/s, alarms, time alarmed, threshold) and the alarm
-events. A line that is not a JSON object, or a frame record without its numbers, is one DataError naming the
-file and line; a file cut short (no summary: the monitor was killed) is shown with a note.
+events. When the annotated video of the stream (`dqi monitor --video-out`) sits beside it under the same name
+(`drive.jsonl`, `drive.mp4` or `drive.avi`), the section links it and shows a strip of its frames: the frame
+before each of the first alarms, the frame that raised it and the first after it cleared (a stream without
+alarms: evenly spaced frames). A line that is not a JSON object, or a frame record without its numbers, is one
+DataError naming the file and line; a file cut short (no summary: the monitor was killed) is shown with a note.
 """
 
 from __future__ import annotations
@@ -15,7 +18,10 @@ from pathlib import Path
 
 from dqi.errors import DataError
 
-__all__ = ["is_monitor_records", "read_records", "monitor_section"]
+__all__ = ["is_monitor_records", "read_records", "monitor_section", "filmstrip_frames", "filmstrip"]
+
+VIDEO_SUFFIXES = (".mp4", ".avi")  # what `dqi monitor --video-out` writes
+_TILES = 6  # frames in a strip
 
 _FRAME_KEYS = ("frame", "timestamp", "raw", "ema", "alarm")
 _SUMMARY_ROWS = (("status", "status"), ("source", "source"), ("flagger", "flagger"), ("target", "predicts"),
@@ -69,8 +75,59 @@ def read_records(path: Path) -> tuple[list[dict], list[dict], dict | None]:
     return frames, alarms, summary
 
 
-def monitor_section(paths: list[Path], workdir: Path, base: Path | None = None):
-    """The "Monitored streams" section of these record files (its figures drawn into `workdir`)."""
+def filmstrip_frames(frames: list[dict], fps: float | None) -> list[int]:
+    """Positions (0-based, in the records' order) of the frames a strip shows: for each of the first alarms the
+    frame a second before it was raised, the frame that raised it and the first after it cleared; without alarms,
+    six evenly spaced frames.
+
+    Example:
+        >>> records = [{"alarm": 20 <= i < 40} for i in range(60)]
+        >>> filmstrip_frames(records, fps=10.0)
+        [10, 20, 40]
+    """
+    if not frames:
+        return []
+    step = max(1, int(round(fps))) if fps else 10
+    alarm = [bool(r["alarm"]) for r in frames]
+    raised = [i for i, on in enumerate(alarm) if on and (i == 0 or not alarm[i - 1])]
+    picks: list[int] = []
+    for start in raised:
+        cleared = next((i for i in range(start, len(alarm)) if not alarm[i]), None)
+        for index in (start - step, start, cleared):
+            if index is not None and 0 <= index < len(frames) and index not in picks and len(picks) < _TILES:
+                picks.append(index)
+    if not picks:
+        count = min(_TILES, len(frames))
+        picks = sorted({int(round(i * (len(frames) - 1) / max(1, count - 1))) for i in range(count)})
+    return sorted(picks)
+
+
+def filmstrip(video: Path, frames: list[dict], picks: list[int], path: Path) -> Path | None:
+    """The picked frames of the annotated `video` in one figure, each titled with its time and alarm state;
+    None when the video cannot be read (it is then only linked)."""
+    import cv2
+
+    from dqi.report import plots
+
+    capture = cv2.VideoCapture(str(video))
+    tiles = []
+    try:
+        for index in picks:
+            capture.set(cv2.CAP_PROP_POS_FRAMES, index)
+            ok, image = capture.read()
+            if ok:
+                tiles.append((index, image[:, :, ::-1]))
+    finally:
+        capture.release()
+    if not tiles:
+        return None
+    titles = [f"t = {frames[i]['timestamp']:.1f} s, {'ALARM' if frames[i]['alarm'] else 'ok'}" for i, _ in tiles]
+    return plots.frame_strip([image for _, image in tiles], titles, path, columns=3)
+
+
+def monitor_section(paths: list[Path], workdir: Path, base: Path | None = None, videos: set[Path] | None = None):
+    """The "Monitored streams" section of these record files (its figures drawn into `workdir`); `videos`: the
+    annotated videos the report may read (those inside its folders)."""
     from dqi.registry import score_label
     from dqi.report import plots
     from dqi.report.page import Section, _escape, image_html, relative_paths, shown_path, table_html
@@ -91,6 +148,16 @@ def monitor_section(paths: list[Path], workdir: Path, base: Path | None = None):
                                          workdir / f"monitor_{index}.png", threshold=threshold,
                                          ylabel=score_label(target), title=Path(path).name)
             section.html.append(image_html(png, f"{score_label(target)} over time, {name}"))
+            video = next((v for v in (Path(path).with_suffix(s) for s in VIDEO_SUFFIXES) if v in (videos or ())),
+                         None)
+            if video is not None:
+                shown = _escape(shown_path(video, base))
+                section.html.append(f"<p>The annotated video: <a href='{shown}'>{shown}</a> (boxes, score, "
+                                    "threshold, alarm state).</p>")
+                strip = filmstrip(video, frames, filmstrip_frames(frames, (summary or {}).get("source_fps")),
+                                  workdir / f"monitor_{index}_frames.png")
+                if strip is not None:
+                    section.html.append(image_html(strip, f"frames of {shown_path(video, base)}"))
         if summary is None:
             section.html.append("<p class='note'>No summary record: the stream was cut short (the monitor was "
                                 "stopped before it could write one).</p>")

@@ -164,6 +164,25 @@ def image_grid(panels: Sequence[Mapping], path: str | Path, *, title: str = "") 
     return _save(figure, path)
 
 
+def frame_strip(images: Sequence[np.ndarray], titles: Sequence[str], path: str | Path, *, columns: int = 3) -> Path:
+    """Frames (RGB uint8 (H, W, 3)) in a grid of `columns`, each under its title: a monitored video's moments."""
+    count = max(1, len(images))
+    columns = min(columns, count)
+    rows = -(-count // columns)
+    aspect = 0.35
+    if images:
+        h, w = np.asarray(images[0]).shape[:2]
+        aspect = h / max(1, w)
+    figure = _figure(9.0, 0.2 + rows * (9.0 / columns * aspect + 0.3))
+    axes = figure.subplots(rows, columns, squeeze=False).ravel()
+    for axis, image, title in zip(axes, images, titles):
+        axis.imshow(image)
+        axis.set_title(title, fontsize=8)
+    for axis in axes:
+        axis.set_axis_off()
+    return _save(figure, path)
+
+
 def training_curves(epochs: Sequence[int], series: Mapping[str, Sequence[float]], path: str | Path, *,
                     title: str = "training") -> Path:
     """Per-epoch curves of a training run (loss on the left, correlation metrics on the right)."""
