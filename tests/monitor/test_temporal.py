@@ -185,3 +185,24 @@ def test_a_missing_extra_names_it(monkeypatch):
     assert str(caught.value) == INSTALL_HINT
     with pytest.raises(ImportError, match=r"dqi\[track\]"):
         TemporalFeatures()
+
+
+def test_the_monitor_with_temporal_features_scores_and_alarms_as_without():
+    from dqi.monitor import Monitor
+    from dqi.synth import synthesize
+
+    frames = [synthesize(0, 4, (310, 94))[0], synthesize(0, 4, (310, 94))[0], np.zeros((94, 310, 3), np.uint8),
+              synthesize(1, 4, (310, 94))[0]]
+    plain = Monitor.from_flagger(threads=1, k=1, release_k=1, ema=1.0)
+    timed = Monitor.from_flagger(threads=1, k=1, release_k=1, ema=1.0, temporal=TemporalFeatures())
+    reference, held = TemporalFeatures(), []
+    for i, image in enumerate(frames):
+        a, b = plain.update(image, i / FPS), timed.update(image, i / FPS)
+        assert a.to_dict() == b.to_dict()
+        assert plain.last_temporal is None and "temporal" not in plain.last_stages
+        assert "temporal" in timed.last_stages and list(timed.last_temporal) == NAMES
+        expected = reference.update(timed.last_detections, 310, 94, i / FPS)
+        assert list(timed.last_temporal.values()) == expected.tolist()
+        held.append(int((timed.temporal.last_tracks.ids >= 0).sum()))
+        if i == 2:  # the black frame: every track of the repeated scene ends in view
+            assert held[1] > 0 and timed.last_temporal["deaths"] == timed.last_temporal["lost_new"] == held[1]

@@ -118,9 +118,13 @@ class Monitor:
         detector: anything with `detect(list[bgr]) -> list[Boxes]` (`dqi.detectors.create_detector`), run on
             each frame `update` is given without its detections, for a predictor that reads them; its
             seconds are the "detector" stage.
+        temporal: a `dqi.monitor.temporal.TemporalFeatures` (optional extra dqi[track]) fed each frame's
+            detections in `update`; its features of the last frame are `last_temporal`, its seconds the
+            "temporal" stage. Off (None): nothing changes. The score and alarms do not read them.
 
     Attributes:
         last_detections: the boxes of the last frame `update` scored (None without a detector or boxes).
+        last_temporal: with `temporal`, the last frame's temporal features by name; else None.
         flagger: with `from_flagger`, the `dqi.inference.shipped.ShippedFlagger` it runs; else None.
 
     Example:
@@ -129,12 +133,14 @@ class Monitor:
         [False, False, True, True, True, False, False]
     """
 
-    def __init__(self, predictor=None, config: MonitorConfig | None = None, *, detector=None, **overrides) -> None:
+    def __init__(self, predictor=None, config: MonitorConfig | None = None, *, detector=None, temporal=None,
+                 **overrides) -> None:
         base = asdict(config) if config is not None else {}
         self.config = MonitorConfig(**{**base, **overrides})
         self.predictor = predictor
         self.detector = detector
         self.last_detections = None
+        self.temporal, self.last_temporal = temporal, None
         self.flagger = None
         self._window: deque[float] = deque(maxlen=self.config.window)
         self._ema: float | None = None
@@ -205,6 +211,10 @@ class Monitor:
             start = time.perf_counter()
             scores = self.predictor.predict([frame_bgr], **given)
             stages = {**found, "network": time.perf_counter() - start}
+        if self.temporal is not None and detections is not None:
+            start = time.perf_counter()
+            self.temporal.update(detections, frame_bgr.shape[1], frame_bgr.shape[0], timestamp)
+            self.last_temporal, stages["temporal"] = dict(self.temporal.last), time.perf_counter() - start
         scores = np.asarray(scores)
         if scores.shape != (1,):
             raise DataError(f"the model returned an output of shape {scores.shape} for one frame; a DQI model "
