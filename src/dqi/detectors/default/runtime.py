@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from dqi.detectors.base import Detector, batched_nms, check_images, make_boxes, suppress_across_classes
+from dqi.detectors.candidates import LEVEL_SCORES, Candidates, candidate_statistics
 from dqi.errors import DataError
 from dqi.types import Boxes, Frame
 
@@ -105,13 +106,34 @@ def decode_image(outputs: Sequence[np.ndarray], index: int, padded: tuple[int, i
         xyxy (N, 4) in network pixels, scores (N,), class indices (N,) (0 is FCOS's background), at most
         DETECTIONS_PER_IMAGE, by decreasing score.
     """
-    all_boxes, all_scores, all_labels = [], [], []
+    boxes, scores, labels, _, _ = decode_candidates(outputs, index, padded, size, anchor_sizes, score_threshold)
+    keep = batched_nms(boxes, scores, labels, nms_iou)[:DETECTIONS_PER_IMAGE]
+    return boxes[keep], scores[keep], labels[keep]
+
+
+def decode_candidates(outputs: Sequence[np.ndarray], index: int, padded: tuple[int, int], size: tuple[int, int],
+                      anchor_sizes: Sequence[int], score_threshold: float, *, level_statistics: bool = False) \
+        -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """One image's candidates before NMS (`decode_image`'s arguments): what FCOS keeps of each level.
+
+    Returns:
+        xyxy (N, 4) in network pixels, scores (N,), class indices (N,), FPN levels (N,) (0 = P3), and with
+        `level_statistics` (else None) each level's best score over every location and class (LEVELS,) and
+        how many of them score >= each of `dqi.detectors.candidates.LEVEL_SCORES` (LEVELS, len(LEVEL_SCORES)).
+    """
+    all_boxes, all_scores, all_labels, all_levels = [], [], [], []
+    level_max = np.zeros(LEVELS, np.float64)
+    level_counts = np.zeros((LEVELS, len(LEVEL_SCORES)), np.float64)
     for level in range(len(outputs) // 3):
         logits, distances, ctrness = (outputs[3 * level + k][index] for k in range(3))
         classes, grid_h, grid_w = logits.shape
         # (C, h, w) -> (h * w, C): torchvision's permute of the head outputs, location-major
         logits = logits.reshape(classes, -1).T
         scores = np.sqrt(_sigmoid(logits) * _sigmoid(ctrness.reshape(1, -1).T)).reshape(-1)
+        if level_statistics and level < LEVELS:
+            # the padding's locations are left in: FCOS scores them too, and they can hold a candidate
+            level_max[level] = float(scores.max()) if scores.size else 0.0
+            level_counts[level] = [np.count_nonzero(scores >= t) for t in LEVEL_SCORES]
         candidates = np.flatnonzero(scores > score_threshold)
         if len(candidates) > TOPK_CANDIDATES:
             candidates = candidates[np.argsort(-scores[candidates], kind="stable")[:TOPK_CANDIDATES]]
@@ -129,9 +151,9 @@ def decode_image(outputs: Sequence[np.ndarray], index: int, padded: tuple[int, i
         all_boxes.append(boxes)
         all_scores.append(scores[candidates])
         all_labels.append(labels)
-    boxes, scores, labels = np.concatenate(all_boxes), np.concatenate(all_scores), np.concatenate(all_labels)
-    keep = batched_nms(boxes, scores, labels, nms_iou)[:DETECTIONS_PER_IMAGE]
-    return boxes[keep], scores[keep], labels[keep]
+        all_levels.append(np.full(len(candidates), level, np.int64))
+    return (np.concatenate(all_boxes), np.concatenate(all_scores), np.concatenate(all_labels),
+            np.concatenate(all_levels), (level_max, level_counts) if level_statistics else None)
 
 
 def read_metadata(session, path: Path) -> dict:
@@ -193,6 +215,15 @@ class DefaultOnnxDetector(Detector):
         self.name = self.spec if spec else f"default (onnx{', int8' if self.metadata.get('dqi.quantized') else ''})"
 
     def detect(self, images: Sequence[np.ndarray], frames: Sequence[Frame] | None = None) -> list[Boxes]:
+        return [boxes for boxes, _ in self._run(images, candidates=False)]
+
+    def detect_candidates(self, images: Sequence[np.ndarray]) -> list[tuple[Boxes, dict[str, float]]]:
+        """`detect` and, from the same pass, each image's pre-NMS candidate statistics
+        (`dqi.detectors.candidates.CANDIDATE_STATISTICS`, over the candidates above the score threshold):
+        (boxes, name -> value) per image, the boxes equal to `detect`'s."""
+        return self._run(images, candidates=True)
+
+    def _run(self, images: Sequence[np.ndarray], *, candidates: bool) -> list[tuple[Boxes, dict[str, float] | None]]:
         images = check_images(images)
         if not images:
             return []
@@ -203,13 +234,29 @@ class DefaultOnnxDetector(Detector):
         outputs = self.session.run(None, {self.input_name: batch})
         results = []
         for index, (image, size) in enumerate(zip(images, sizes)):
-            xyxy, scores, classes = decode_image(outputs, index, batch.shape[2:], size, config.anchor_sizes,
-                                                 self.score_threshold, self.nms_iou)
+            xyxy, scores, classes, levels, level_stats = decode_candidates(
+                outputs, index, batch.shape[2:], size, config.anchor_sizes, self.score_threshold,
+                level_statistics=candidates)
+            keep = batched_nms(xyxy, scores, classes, self.nms_iou)[:DETECTIONS_PER_IMAGE]
             # transform.postprocess (resize_boxes): network pixels -> the image's, float32 ratios
             ratio_y = np.float32(image.shape[0]) / np.float32(size[0])
             ratio_x = np.float32(image.shape[1]) / np.float32(size[1])
-            xyxy = xyxy * np.float32([ratio_x, ratio_y, ratio_x, ratio_y])
-            names = [self.labels[c] if 0 <= c < len(self.labels) else None for c in classes]
-            boxes = make_boxes(xyxy, scores, names, score_threshold=self.score_threshold, image_shape=image.shape)
-            results.append(suppress_across_classes(boxes, self.nms_iou) if config.class_agnostic_nms else boxes)
+            xyxy = xyxy * np.float32([ratio_x, ratio_y, ratio_x, ratio_y])  # every candidate: the same products
+            names = [self.labels[c] if 0 <= c < len(self.labels) else None for c in classes[keep]]
+            # labelled by their place in `keep` to know which survive make_boxes and the class-agnostic NMS
+            places = [None if name is None else str(place) for place, name in enumerate(names)]
+            boxes = make_boxes(xyxy[keep], scores[keep], places, score_threshold=self.score_threshold,
+                               image_shape=image.shape)
+            if config.class_agnostic_nms:
+                boxes = suppress_across_classes(boxes, self.nms_iou)
+            final = [int(place) for place in boxes.labels]
+            boxes = Boxes(boxes.xyxy, boxes.scores, tuple(names[place] for place in final))
+            values = None
+            if candidates:
+                height, width = image.shape[:2]
+                clipped = np.clip(xyxy, 0, [width, height, width, height]).astype(np.float32)
+                found = Candidates(clipped, scores, classes, levels, *level_stats)
+                values = candidate_statistics(found, keep[final], nms_iou=self.nms_iou,
+                                              class_agnostic=config.class_agnostic_nms)
+            results.append((boxes, values))
         return results
