@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from dqi.cli import build_parser, main
-from dqi.detectors.default.model import DEFAULT_WEIGHTS
+from dqi.detectors.default.runtime import DEFAULT_ONNX
 
 TINY = ["--scenes", "12", "--size", "160x64", "--epochs", "1", "--batch-size", "4", "--image-size", "64",
         "--artifact-frames", "2", "--artifacts", "fog,darken", "--levels", "0,1", "--workers", "1",
@@ -25,10 +25,11 @@ def test_demo_stops_at_once_when_the_detector_weights_are_missing(tmp_path, caps
 
 @pytest.fixture
 def detector_spec(tmp_path) -> str:
-    """The trained default detector when the checkout has it, else the same FCOS model untrained
-    (written here), so the pipeline runs end to end either way."""
-    if DEFAULT_WEIGHTS.is_file():
-        return "default"
+    """The demo's detector, `default-fast` (the int8 ONNX export of the trained default detector) when the
+    checkout has it, else the same FCOS model untrained (written here), so the pipeline runs end to end either
+    way."""
+    if DEFAULT_ONNX.is_file():
+        return "default-fast"
     from dqi.detectors.default.model import DefaultDetectorConfig, build_detector_model, save_detector_checkpoint
 
     config = DefaultDetectorConfig()
@@ -68,7 +69,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     commands = (out / "commands.txt").read_text().splitlines()
     assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 7,
                                                 "augment", "detect", "label", "train", "eval",
-                                                *["predict"] * (detector_spec == "default"), "operating-points",
+                                                *["predict"] * (detector_spec == "default-fast"), "operating-points",
                                                 "stats", "validate", "show", "artifacts", "report"]
     # every line replays its step by hand: it parses under today's grammar, with no old spelling
     for line in commands:
@@ -83,14 +84,14 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
     skipped = capsys.readouterr().out.count("done before, skipped")
-    assert printed.count("skipped") == 0 and skipped == 28 + (detector_spec == "default")
+    assert printed.count("skipped") == 0 and skipped == 28 + (detector_spec == "default-fast")
     # the flagging step: a ROC of every model's test predictions, or (12 frames) why there is none
     flagging = out / "studies" / "flagging"
     if (flagging / "comparison.csv").is_file():
         table = pd.read_csv(flagging / "comparison.csv")
         assert set(table.name) == {"spanet_small", "vit_small", "hybrid_small", "saliency", "online_dqi",
                                    "confidence_f1", "detections_f1", "spanet_small_aug", "dqi_label",
-                                   *["shipped_flagger"] * (detector_spec == "default")}
+                                   *["shipped_flagger"] * (detector_spec == "default-fast")}
     else:
         assert "nothing to compare" in (flagging / "not_scored.txt").read_text()
     # Other settings in the same folder would mix stale steps with new ones: refused.

@@ -4,8 +4,9 @@ It calls, in this process, the Python functions behind the project's commands, a
 equivalent command line of each step to `OUT/commands.txt` so every step can be rerun by hand:
 
 1. `dqi synth`: the world (KITTI layout, scene attributes);
-2. `dqi detect`: the default detector over it, at the `yolov4` preset's thresholds (`--detector-preset`),
-   those that define the self-assessment benchmark's failing frames;
+2. `dqi detect`: the default detector over it (`default-fast`, its int8 ONNX export: torch-free, the detector
+   the shipped flagger was fitted on), at the `yolov4` preset's thresholds (`--detector-preset`), those that
+   define the self-assessment benchmark's failing frames;
 3. `dqi label`: per-frame DQI labels;
 4. `dqi train` + `dqi eval`: the `small` SPA-NET, the ViT baseline, the `small` hybrid (the exact
    saliency line plus SPA-NET) and the closed-form `saliency` and `online-dqi`, on the same split;
@@ -82,7 +83,7 @@ class DemoConfig:
     augment_fraction: float = 0.5
     workers: int | None = None
     loader_workers: int = 2
-    detector: str = "default"
+    detector: str = "default-fast"
     image_size: int | None = None
     detector_preset: str | None = "yolov4"
 
@@ -161,7 +162,7 @@ def _flagging(options: dict) -> None:
 
 def _score_shipped(options: dict) -> None:
     """`dqi predict INPUT --detections FILE --dataset SPEC --out FILE` with no `--run`: the package's flagger on
-    the demo's own boxes (its detector's, the torch twin of the `default-fast` it was fitted on)."""
+    the demo's own boxes (those of `default-fast`, the detector it was fitted on, or of its torch twin)."""
     from dqi.inference.predict import predict_to_csv
     from dqi.inference.shipped import load_flagger
 
