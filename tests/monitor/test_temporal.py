@@ -206,3 +206,10 @@ def test_the_monitor_with_temporal_features_scores_and_alarms_as_without():
         held.append(int((timed.temporal.last_tracks.ids >= 0).sum()))
         if i == 2:  # the black frame: every track of the repeated scene ends in view
             assert held[1] > 0 and timed.last_temporal["deaths"] == timed.last_temporal["lost_new"] == held[1]
+
+
+def test_the_monitor_docs_name_every_feature():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "monitor.md").read_text(encoding="utf-8")
+    assert [name for name in NAMES if f"`{name}`" not in text] == []
