@@ -81,3 +81,26 @@ def test_tuning_chooses_the_setting_that_alarms_in_time_without_false_alarms():
     assert figures["false_alarms"] == 0 and figures["alarmed_within"] == 1.0
     slow = event_figures(frames, episodes, alarms(frames, "score", MonitorSetting(0.5, 0.1, 3)))
     assert slow["delay_median_s"] > 0.2 and not math.isnan(slow["delay_p95_s"])
+
+
+def test_drive_frames_come_from_the_tracking_layout_and_the_bootstrap_resamples_drives(tmp_path):
+    from dqi.experiments.drives import drive_bootstrap, drive_frames, markdown, per_frame_rows
+
+    rows = [(f"{d:04d}_{f:06d}", f"/w/training/image_02/{d:04d}/{f:06d}.png", 0.0 if (d + f) % 7 == 0 else 1.0)
+            for d in range(4) for f in range(30)]
+    labels = pd.DataFrame(rows, columns=["frame_id", "image_path", "f1"])
+    good = labels.assign(pred=labels["f1"] + 0.01 * np.arange(len(labels)) % 0.05)[["frame_id", "pred"]]
+    noise = labels.assign(pred=np.random.default_rng(0).random(len(labels)))[["frame_id", "pred"]]
+    frames = drive_frames(labels, {"good": good, "confidence": noise})
+    assert list(frames.columns) == ["frame_id", "drive", "frame", "f1", "timestamp", "good", "confidence"]
+    assert frames["drive"].nunique() == 4 and frames["timestamp"].max() == pytest.approx(2.9)
+    result = drive_bootstrap(frames, "good", "confidence", resamples=200)
+    assert result["auroc"] == 1.0 and result["auroc_lo"] == 1.0
+    noise_auroc = drive_bootstrap(frames, "confidence", resamples=0)["auroc"]
+    assert result["auroc_gain"] == pytest.approx(1.0 - noise_auroc) and result["auroc_gain_lo"] > 0
+    table = markdown(per_frame_rows(frames, ["confidence", "good"], resamples=50), [])
+    assert "| good | 4 | 120 |" in table
+    with pytest.raises(DataError, match="good: no prediction for 1 drive frames"):
+        drive_frames(labels, {"good": good.iloc[1:]})
+    with pytest.raises(DataError, match="not a drive frame"):
+        drive_frames(labels.assign(image_path="/w/frame.png"), {})

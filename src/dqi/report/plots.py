@@ -164,6 +164,47 @@ def image_grid(panels: Sequence[Mapping], path: str | Path, *, title: str = "") 
     return _save(figure, path)
 
 
+def drive_timeline(timestamps: Sequence[float], series: Mapping[str, Sequence[float]], path: str | Path, *,
+                   thresholds: Mapping[str, float] | None = None,
+                   alarms: Mapping[str, Sequence[tuple[float, float]]] | None = None,
+                   episodes: Sequence[tuple[float, float, str, bool]] = (), failing: Sequence[bool] | None = None,
+                   ylabel: str = "score", title: str = "") -> Path:
+    """One drive over time: each predictor's smoothed score (one colour each) with its threshold (dashed) and its
+    alarms (a bar of its colour under the axis), the episodes of the schedule shaded (red: the detector failed
+    during it; grey: it survived) and the failing frames (F1 < 0.5) as ticks along the bottom.
+
+    Args:
+        series: name -> score per frame; thresholds, alarms: name -> threshold, (start s, end s) alarm spans.
+        episodes: (start s, end s, kind, failed) per scheduled episode.
+    """
+    colours = ("#2471a3", "#27ae60", "#8e44ad", "#d35400", "#16a085")
+    figure = _figure(9.0, 3.2)
+    axis = figure.subplots()
+    t = np.asarray(timestamps, float)
+    for start, end, kind, failed in episodes:
+        axis.axvspan(start, end, color="#e74c3c" if failed else "#95a5a6", alpha=0.15, linewidth=0)
+        axis.text(start, 1.0, f" {kind}", transform=axis.get_xaxis_transform(), fontsize=7, va="top")
+    if failing is not None:
+        bad = np.asarray(failing, bool)
+        axis.plot(t[bad], np.zeros(int(bad.sum())), "|", color="#c0392b", markersize=6,
+                  transform=axis.get_xaxis_transform(), label="failing frame")
+    for number, (name, values) in enumerate(series.items()):
+        colour = colours[number % len(colours)]
+        axis.plot(t, np.asarray(values, float), color=colour, linewidth=1.2, label=name)
+        if thresholds and name in thresholds:
+            axis.axhline(thresholds[name], color=colour, linewidth=1, linestyle="--")
+        for start, end in (alarms or {}).get(name, ()):
+            axis.plot([start, end], [-0.04 - 0.04 * number] * 2, color=colour, linewidth=4, solid_capstyle="butt",
+                      transform=axis.get_xaxis_transform(), clip_on=False)
+    axis.set_xlabel("time (s)   (bars under the axis: alarms)")
+    axis.set_ylabel(ylabel)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7, loc="lower left")
+    if title:
+        axis.set_title(title)
+    return _save(figure, path)
+
+
 def frame_strip(images: Sequence[np.ndarray], titles: Sequence[str], path: str | Path, *, columns: int = 3) -> Path:
     """Frames (RGB uint8 (H, W, 3)) in a grid of `columns`, each under its title: a monitored video's moments."""
     count = max(1, len(images))
