@@ -102,6 +102,21 @@ def test_another_default_detector_is_refused(folder, tmp_path):
     assert "default_detector.int8.onnx" in str(error.value)
 
 
+def test_the_torch_twin_of_the_shipped_flaggers_detector_must_be_the_weights_its_export_was_made_of(
+        tmp_path, monkeypatch):
+    from dqi.detectors.default import model
+
+    flagger = load_flagger()  # fitted on default-fast's boxes
+    flagger.check_detector("default")  # the committed weights are those the export was made of
+    other = tmp_path / "other_detector.pt"
+    other.write_bytes(b"other weights")
+    monkeypatch.setattr(model, "DEFAULT_WEIGHTS", other)
+    with pytest.raises(DataError, match="fitted on the int8 export of other weights than these") as error:
+        flagger.check_detector("default")
+    assert "other_detector.pt" in str(error.value)
+    flagger.check_detector("default-fast")  # the export itself is still the one
+
+
 def test_the_packaged_flagger_loads():
     flagger = load_flagger()
     assert flagger.folder == ASSETS and flagger.detector_spec == "default-fast" and 0.0 < flagger.threshold < 1.0

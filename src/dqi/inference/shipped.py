@@ -104,34 +104,33 @@ class ShippedFlagger:
             DataError naming the detector's weights (or export) when their sha256 is not the manifest's.
         """
         spec = self.detector_spec if spec is None else spec
-        if not self.detector_sha256 or spec not in ("default", "default-fast"):
+        if not self.detector_sha256 or (self.detector_spec, spec) not in _DETECTOR_CHECKS:
             return
-        if self.detector_spec == "default-fast":  # fitted on the int8 export's own boxes: that very file
-            from dqi.detectors.default.model import DEFAULT_WEIGHTS
-            from dqi.detectors.default.runtime import DEFAULT_ONNX as weights
+        from dqi.detectors.default.model import DEFAULT_WEIGHTS
+        from dqi.detectors.default.runtime import DEFAULT_ONNX
 
-            digest = _file_sha256(weights, "the default detector's ONNX export")
-            if digest == self.detector_sha256 and spec == "default":  # the torch twin: the weights it was made of
-                source = _export_source(weights)
-                weights, digest = DEFAULT_WEIGHTS, _file_sha256(DEFAULT_WEIGHTS, "the default detector's weights")
-                if digest != source:
-                    raise DataError(f"the flagger {self.manifest_path} was fitted on the int8 export of other weights "
-                                    f"than these: run it with --detector default-fast ({_HOW})", weights)
-                return
-        elif self.detector_spec != "default":
-            return
-        elif spec == "default-fast":
-            from dqi.detectors.default.runtime import DEFAULT_ONNX as weights
+        files = {"weights": DEFAULT_WEIGHTS, "export": DEFAULT_ONNX, "export's source": DEFAULT_ONNX}
+        for what, wanted in _DETECTOR_CHECKS[(self.detector_spec, spec)]:
+            digest = _export_source(DEFAULT_ONNX) if what == "export's source" else \
+                _file_sha256(files[what], f"the default detector's {what}")
+            if wanted == "manifest" and digest != self.detector_sha256:
+                raise DataError(f"the flagger {self.manifest_path} was fitted on the default detector with sha256 "
+                                f"{self.detector_sha256[:12]}..., this {spec}'s is {digest[:12]}...: its scores mean "
+                                f"nothing on another detector's boxes; export it again for this detector ({_HOW})",
+                                files[what])
+            if wanted == "export's source" and digest != _export_source(DEFAULT_ONNX):
+                raise DataError(f"the flagger {self.manifest_path} was fitted on the int8 export of other weights "
+                                f"than these: run it with --detector default-fast ({_HOW})", files[what])
 
-            digest = _export_source(weights)
-        else:
-            from dqi.detectors.default.model import DEFAULT_WEIGHTS as weights
 
-            digest = _file_sha256(weights, "the default detector's weights")
-        if digest != self.detector_sha256:
-            raise DataError(f"the flagger {self.manifest_path} was fitted on the default detector with sha256 "
-                            f"{self.detector_sha256[:12]}..., this {spec}'s is {digest[:12]}...: its scores mean "
-                            f"nothing on another detector's boxes; export it again for this detector ({_HOW})", weights)
+# (fitted on, run on) -> what must match, in order: (the file whose sha256 is taken, what it must equal: the
+# manifest's detector sha256 or the sha256 of the checkpoint the ONNX export was made from, its metadata)
+_DETECTOR_CHECKS = {
+    ("default-fast", "default-fast"): (("export", "manifest"),),
+    ("default-fast", "default"): (("export", "manifest"), ("weights", "export's source")),  # the torch twin
+    ("default", "default-fast"): (("export's source", "manifest"),),  # the export of the weights fitted on
+    ("default", "default"): (("weights", "manifest"),),
+}
 
 
 def _file_sha256(path: Path, what: str) -> str:
