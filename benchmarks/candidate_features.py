@@ -168,7 +168,7 @@ def main() -> None:
     text = markdown(results)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    write_csv(args.out / "results.csv", results, float_format="%.4f")
+    write_csv(args.out / "results.csv", results, float_format="%.6f")
     write_atomic(args.out / "results.md", text + "\n")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(["git", "status", "--porcelain", "--", "src", "benchmarks/candidate_features.py"],
