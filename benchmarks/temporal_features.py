@@ -11,9 +11,10 @@ failing frames with its 95 % bootstrap interval and the paired differences again
 detection summary of the same head (`dqi.monitor.flagging.flag_summary` / `auroc_gain`, what `dqi assess`'s
 scoring uses), on all test frames, on the clean drives' and on those of the drives with failure episodes.
 
-The frames of a drive are not independent: a bootstrap over frames is narrower than one over drives would be.
-per_drive.csv therefore also gives each test drive's own AUROC of detection summary + temporal and of the
-summary alone, and results.md how many drives the difference favours.
+The frames of a drive are not independent: a bootstrap over frames is narrower than it should be. Every interval
+is therefore also given over resamplings of whole test drives (`dqi.experiments.drives.drive_bootstrap`, what
+`dqi assess --drives` reports), and per_drive.csv gives each test drive's own AUROC of detection summary +
+temporal and of the summary alone (results.md: how many drives the difference favours).
 
     .venv/bin/python benchmarks/temporal_features.py --val kitti-tracking:/work/runs/drives/val \
         --val-detections V.json --val-labels V.parquet --test kitti-tracking:/work/runs/drives/test \
@@ -41,6 +42,7 @@ import numpy as np
 import pandas as pd
 
 from dqi.errors import DataError
+from dqi.experiments.drives import drive_bootstrap
 from dqi.experiments.settings import FAILING
 from dqi.inference.features import DETECTION_SUMMARY, detection_summary
 from dqi.monitor.flagging import auroc_gain, flag_metrics, flag_summary
@@ -72,36 +74,28 @@ class Drive:
 
 
 def load_drives(spec: str, detections: Path, labels: Path) -> list[Drive]:
-    """The drives of a `kitti-tracking:DIR` world with their detections and per-frame F1."""
+    """The drives of a `kitti-tracking:DIR` world (`iter_drives`: frames in time order) with their detections and
+    per-frame F1; a drive is clean when the schedule gives it no failure episode."""
     from dqi.datasets import open_dataset, read_detections
-    from dqi.datasets.base import image_size
+    from dqi.datasets.kitti_tracking import iter_drives
     from dqi.quality.labels import read_labels, target_values
 
     dataset = open_dataset(spec)
     boxes = read_detections(detections, dataset)
     table = read_labels(labels, required=("frame_id", "f1"))
     f1 = pd.Series(target_values(table, "f1", labels), index=table["frame_id"].astype(str))
-    root = Path(spec.partition(":")[2])
-    info = pd.read_csv(root / "training" / "drives.csv", dtype={"drive": str})
-    clean = dict(zip(info["drive"], info["clean"].astype(bool)))
-    fps = dict(zip(info["drive"], info["fps"].astype(float)))
-    by_drive: dict[str, list[tuple[int, str, tuple[int, int]]]] = {}
-    for frame in dataset:
-        path = Path(frame.image_path)
-        size = (frame.width, frame.height) if frame.width and frame.height else image_size(path)
-        by_drive.setdefault(path.parent.name, []).append((int(path.stem), frame.frame_id, size))
     drives = []
-    for name in sorted(by_drive):
-        frames = sorted(by_drive[name])
-        if [index for index, _, _ in frames] != list(range(len(frames))):
-            raise DataError(f"drive {name} of {spec} does not have frames 0..{len(frames) - 1}")
-        ids = [frame_id for _, frame_id, _ in frames]
+    for drive in iter_drives(dataset):
+        ids = [frame.frame_id for frame in drive.frames]
+        if [int(frame.attributes["frame"]) for frame in drive.frames] != list(range(len(ids))):
+            raise DataError(f"drive {drive.sequence} of {spec} does not have frames 0..{len(ids) - 1}")
         missing = [i for i in ids if i not in f1.index]
         if missing:
-            raise DataError(f"{len(missing)} frames of drive {name} have no label (first {missing[0]})", labels)
-        width, height = frames[0][2]
-        drives.append(Drive(name, ids, [boxes[i] for i in ids], width, height, f1.loc[ids].to_numpy(np.float64),
-                            clean[name], fps[name]))
+            raise DataError(f"{len(missing)} frames of drive {drive.sequence} have no label (first {missing[0]})",
+                            labels)
+        first = drive.frames[0]
+        drives.append(Drive(drive.sequence, ids, [boxes[i] for i in ids], first.width, first.height,
+                            f1.loc[ids].to_numpy(np.float64), not drive.episodes, drive.fps))
     return drives
 
 
@@ -199,15 +193,24 @@ def score(test: pd.DataFrame, models: dict, failing: np.ndarray, resamples: int,
             if not bad.any() or bad.all():
                 print(f"[temporal] {head}, {name}: {int(bad.sum())} failing of {int(keep.sum())}: no ROC", flush=True)
                 continue
+            frames = pd.DataFrame({"drive": test["drive"].to_numpy()[keep], "f1": test["f1"].to_numpy()[keep],
+                                   **{row: scores[row][keep] for row in ROWS}})
             for row in ROWS:
                 summary = flag_summary(scores[row][keep], bad, resamples=resamples, seed=seed)
-                out = {"head": head, "row": row, "subset": name, "n": int(keep.sum()), "n_failing": int(bad.sum()),
-                       "auroc": summary["auroc"], "auroc_lo": summary["auroc_lo"], "auroc_hi": summary["auroc_hi"]}
+                drives = drive_bootstrap(frames, row, resamples=resamples, seed=seed)
+                out = {"head": head, "row": row, "subset": name, "drives": int(frames["drive"].nunique()),
+                       "n": int(keep.sum()), "n_failing": int(bad.sum()), "auroc": summary["auroc"],
+                       "auroc_lo": summary["auroc_lo"], "auroc_hi": summary["auroc_hi"],
+                       "auroc_drives_lo": drives["auroc_lo"], "auroc_drives_hi": drives["auroc_hi"]}
                 for against, key in (("confidence", "confidence"), ("detection summary", "summary")):
-                    gain = auroc_gain(scores[row][keep], scores[against][keep], bad, resamples=resamples, seed=seed) \
-                        if row != against else {"auroc_gain": np.nan, "auroc_gain_lo": np.nan, "auroc_gain_hi": np.nan}
+                    if row == against:
+                        out |= {f"gain_{key}{end}": np.nan for end in ("", "_lo", "_hi", "_drives_lo", "_drives_hi")}
+                        continue
+                    gain = auroc_gain(scores[row][keep], scores[against][keep], bad, resamples=resamples, seed=seed)
+                    by_drive = drive_bootstrap(frames, row, against, resamples=resamples, seed=seed)
                     out |= {f"gain_{key}": gain["auroc_gain"], f"gain_{key}_lo": gain["auroc_gain_lo"],
-                            f"gain_{key}_hi": gain["auroc_gain_hi"]}
+                            f"gain_{key}_hi": gain["auroc_gain_hi"], f"gain_{key}_drives_lo": by_drive["auroc_gain_lo"],
+                            f"gain_{key}_drives_hi": by_drive["auroc_gain_hi"]}
                 rows.append(out)
                 print(f"[temporal] {head:13s} {name:20s} {row:28s} AUROC {out['auroc']:.3f}", flush=True)
     return pd.DataFrame(rows)
@@ -254,20 +257,24 @@ def feature_table(val: pd.DataFrame, test: pd.DataFrame, models: dict, failing: 
 
 
 def markdown(results: pd.DataFrame, drives: pd.DataFrame, sizes: dict) -> str:
-    def interval(r, key: str) -> str:
+    def cell(r, key: str, signed: bool = True) -> str:
         value = r[key]
-        return "" if value != value else f"{value:+.3f} [{r[key + '_lo']:+.3f}, {r[key + '_hi']:+.3f}]"
+        if value != value:
+            return ""
+        form = "+.3f" if signed else ".3f"
+        return (f"{value:{form}} [{r[key + '_lo']:{form}}, {r[key + '_hi']:{form}}] "
+                f"[{r[key + '_drives_lo']:{form}}, {r[key + '_drives_hi']:{form}}]")
 
     lines = [f"Validation: {sizes['val_drives']} drives, {sizes['val_frames']} frames ({sizes['val_failing']} "
              f"failing); test: {sizes['test_drives']} drives, {sizes['test_frames']} frames ({sizes['test_failing']} "
-             f"failing, {FAILING}). Intervals: 95 % percentile bootstrap over test frames (paired for the "
-             "differences); frames of a drive are correlated, so they are narrower than over drives.", "",
-             "| head | frames | row | n | failing | AUROC [95% CI] | - confidence [paired 95% CI] | "
-             "- detection summary [paired 95% CI] |", "|---|---|---|---|---|---|---|---|"]
+             f"failing, {FAILING}). Each cell: the value, its 95 % percentile bootstrap interval over test frames "
+             "(paired for the differences), then over whole test drives (frames of a drive are correlated; "
+             "dqi.experiments.drives.drive_bootstrap).", "",
+             "| head | frames | row | drives | n | failing | AUROC [frames] [drives] | - confidence | "
+             "- detection summary |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results.to_dict("records"):
-        lines.append(f"| {r['head']} | {r['subset']} | {r['row']} | {r['n']} | {r['n_failing']} | {r['auroc']:.3f} "
-                     f"[{r['auroc_lo']:.3f}, {r['auroc_hi']:.3f}] | {interval(r, 'gain_confidence')} | "
-                     f"{interval(r, 'gain_summary')} |")
+        lines.append(f"| {r['head']} | {r['subset']} | {r['row']} | {r['drives']} | {r['n']} | {r['n_failing']} | "
+                     f"{cell(r, 'auroc', signed=False)} | {cell(r, 'gain_confidence')} | {cell(r, 'gain_summary')} |")
     for head in HEADS:
         a, b = drive_column(head, "detection summary + temporal"), drive_column(head, "detection summary")
         if a in drives:
