@@ -19,7 +19,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
 BANNED = {"--batch", "--overwrite", "--resume", "--pred", "--compare", "--artifact", "--max-frames", "--format"}
 # visible flags per command (-h/--help and positionals not counted): a flag added or removed changes this table
 # on purpose, in the same commit as docs/cli.md
-FLAG_COUNTS = {"label": 19, "detect": 17, "synth": 7, "train-detector": 17, "train": 39, "eval": 11, "ablate": 41,
+FLAG_COUNTS = {"label": 19, "detect": 17, "synth": 10, "train-detector": 17, "train": 39, "eval": 11, "ablate": 41,
                "predict": 14, "export": 4, "augment": 10, "artifacts": 21, "stats": 4, "show": 6, "validate": 4,
                "report": 2, "demo": 19, "assess": 40, "monitor": 23, "operating-points": 8}
 METAVARS = {"--dataset": {"SPEC"}, "--labels": {"FILE"}, "--detections": {"PATH"}, "--predictions": {"FILE"},

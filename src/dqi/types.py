@@ -97,6 +97,8 @@ class GroundTruth:
         occlusion: (N,) float32 (KITTI 0-3, BDD100K 0/1, nuScenes visibility), NaN where none.
         source_labels: (N,) the class names as the annotation writes them (KITTI "Person_sitting"), which
             evaluation rules may need (`dqi.detectors.metrics.MatchRules`); "" where the reader keeps none.
+        track_ids: (N,) int64 identities of the objects over a sequence (KITTI tracking), -1 where the
+            format has none (every still-image format) and for ignore regions.
     """
 
     xyxy: np.ndarray
@@ -105,6 +107,7 @@ class GroundTruth:
     truncation: np.ndarray | None = None
     occlusion: np.ndarray | None = None
     source_labels: tuple[str, ...] | None = None
+    track_ids: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         xyxy = _frozen_array(self.xyxy, np.float32, (4,), "xyxy")
@@ -114,7 +117,8 @@ class GroundTruth:
             raise ValueError(f"xyxy and labels differ in length: {n}, {len(labels)}")
         defaults = {"ignore": (np.zeros(n, bool), bool),
                     "truncation": (np.full(n, np.nan, np.float32), np.float32),
-                    "occlusion": (np.full(n, np.nan, np.float32), np.float32)}
+                    "occlusion": (np.full(n, np.nan, np.float32), np.float32),
+                    "track_ids": (np.full(n, -1, np.int64), np.int64)}
         for name, (default, dtype) in defaults.items():
             value = getattr(self, name)
             array = _frozen_array(default if value is None else value, dtype, (), name)

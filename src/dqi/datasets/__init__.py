@@ -1,9 +1,9 @@
 """Dataset readers: one per public format, all returning the same `Dataset` of `Frame`s.
 
-Spec strings (docs/datasets.md): `kitti:ROOT`, `bdd100k:LABELS.json@IMAGES` or `bdd100k:ROOT`,
-`nuscenes:image_annotations.json@DATAROOT` or `nuscenes:DATAROOT`, `nuimages:TABLES@DATAROOT` or
-`nuimages:DATAROOT`, `coco:ANNOTATIONS.json@IMAGES` or `coco:ROOT`; `images:DIR` or `images:GLOB` for
-plain images without ground truth.
+Spec strings (docs/datasets.md): `kitti:ROOT`, `kitti-tracking:ROOT[:SEQ,SEQ]`, `bdd100k:LABELS.json@IMAGES`
+or `bdd100k:ROOT`, `nuscenes:image_annotations.json@DATAROOT` or `nuscenes:DATAROOT`, `nuimages:TABLES@DATAROOT`
+or `nuimages:DATAROOT`, `coco:ANNOTATIONS.json@IMAGES` or `coco:ROOT`; `images:DIR` or `images:GLOB` for plain
+images without ground truth.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ __all__ = ["FORMATS", "Dataset", "open_dataset", "read_detections", "split_frame
 # format -> (module, opener, spec syntax shown in errors)
 FORMATS: dict[str, tuple[str, str, str]] = {
     "kitti": ("dqi.datasets.kitti", "open_kitti", "kitti:ROOT (ROOT/image_2/*.png, ROOT/label_2/*.txt)"),
+    "kitti-tracking": ("dqi.datasets.kitti_tracking", "open_kitti_tracking",
+                       "kitti-tracking:ROOT[:SEQ,SEQ] (ROOT/image_02/SSSS/*.png, ROOT/label_02/SSSS.txt)"),
     "bdd100k": ("dqi.datasets.bdd100k", "open_bdd100k", "bdd100k:LABELS.json@IMAGE_DIR or bdd100k:ROOT"),
     "nuscenes": ("dqi.datasets.nuscenes", "open_nuscenes",
                  "nuscenes:image_annotations.json@DATAROOT or nuscenes:DATAROOT"),
@@ -50,7 +52,8 @@ def open_dataset(spec: str, *, class_map: ClassMap | None = None) -> Dataset:
         hint = f" (did you mean {', '.join(close)}?)" if close else ""
         raise ConfigError(f"unknown dataset format {name!r} in {spec!r}{hint}; formats: {', '.join(FORMATS)}")
     module_name, opener, syntax = FORMATS[name]
-    if name != "images" and not Path(rest).expanduser().exists():  # a glob pattern is checked by its opener
+    # a glob pattern, and a tracking root with its sequences (ROOT:SEQ,SEQ), are checked by their openers
+    if name not in ("images", "kitti-tracking") and not Path(rest).expanduser().exists():
         for part in rest.rsplit("@", 1):
             if not Path(part).expanduser().exists():
                 raise ConfigError(f"{spec}: {part} does not exist (expected {syntax})")

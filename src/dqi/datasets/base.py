@@ -165,14 +165,15 @@ def boxes_from_rows(rows: list[tuple[tuple[float, float, float, float], float, s
 
 
 def make_ground_truth(rows: list[tuple]) -> GroundTruth:
-    """GroundTruth from (xyxy, label, ignore, truncation, occlusion[, source label]) rows."""
+    """GroundTruth from (xyxy, label, ignore, truncation, occlusion[, source label[, track id]]) rows."""
     if not rows:
         return GroundTruth.empty()
     return GroundTruth(np.array([row[0] for row in rows], np.float32), tuple(row[1] for row in rows),
                        ignore=np.array([row[2] for row in rows], bool),
                        truncation=np.array([row[3] for row in rows], np.float32),
                        occlusion=np.array([row[4] for row in rows], np.float32),
-                       source_labels=tuple(row[5] if len(row) > 5 else "" for row in rows))
+                       source_labels=tuple(row[5] if len(row) > 5 else "" for row in rows),
+                       track_ids=np.array([row[6] if len(row) > 6 else -1 for row in rows], np.int64))
 
 
 def field(entry, key: str, path: Path, index: int, kinds: type | tuple[type, ...], what: str = "entry"):

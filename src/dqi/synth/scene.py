@@ -112,6 +112,7 @@ class Tree:
     height: float
     crown: float  # crown radius, metres
     colour: tuple[float, float, float]
+    seed: int = -1  # draws the crown's blobs (a drive's trees keep their shape); -1: the frame's generator
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,10 @@ class SceneParams:
     cross_street: float = 0.0  # z of a crossing street's centre line, metres (0: none)
     clouds: float = 0.0  # cloud cover of the sky, [0, 1]
     fog_visibility: float = 0.0  # metres at which fog leaves 2 % contrast (0: no fog)
+    # A frame of a drive (`dqi.synth.drive`): the dashes and slab joints at the ego's position, and a drive's
+    # own cloud field offset and verge colour. -1 for a still frame: the frame's generator draws them.
+    marking_phase: float = -1.0  # z of the first lane dash, metres in [0, 12)
+    world_seed: int = -1
 
     @property
     def camera(self) -> Camera:

@@ -40,6 +40,8 @@ def sky(canvas: Canvas, rng: np.random.Generator) -> int:
     t = np.linspace(0, 1, rows, dtype=np.float32)[:, None] ** 0.7
     column = top * (1 - t) + bottom * t
     offset = int(rng.integers(0, p.width))
+    if p.world_seed >= 0:  # a drive's sky: the same clouds in every frame (they are at infinity)
+        offset = int(np.random.default_rng([p.world_seed, 1]).integers(0, p.width))
     if p.clouds > 0:  # clouds: the part of the field above a threshold set by the cover
         # blended at a quarter of the resolution (clouds are soft), then scaled up
         small_rows, small_width = max(2, rows // 4), max(2, p.width // 4)
@@ -81,6 +83,8 @@ def road(canvas: Canvas, rng: np.random.Generator) -> None:
     left, right = p.road_edges()
     far, near = 400.0, 0.8
     verge = (60, 100, 95) if rng.random() < 0.5 else (70, 120, 80)
+    if p.world_seed >= 0:
+        verge = (60, 100, 95) if np.random.default_rng([p.world_seed, 2]).random() < 0.5 else (70, 120, 80)
     horizon = int(round(cam.cy))
     canvas.image[horizon:] = bgr(verge)
     canvas.on("ground")
@@ -99,7 +103,10 @@ def road(canvas: Canvas, rng: np.random.Generator) -> None:
         # solid edge lines
         canvas.polys(_quads(cam, [left + 0.15, right - 0.3], [left + 0.3, right - 0.15], z0, z1), white)
     # dashed lane dividers: 3 m dashes every 12 m, none inside the crossing
-    z0 = np.arange(float(rng.uniform(0, 12)), 160, 12.0)
+    first = float(rng.uniform(0, 12))
+    if p.marking_phase >= 0:  # a drive: the dashes stay where they are on the road as the ego moves
+        first = p.marking_phase % 12.0
+    z0 = np.arange(first, 160, 12.0)
     z0 = z0[z0 > 1.5]
     if gap is not None:
         z0 = z0[(z0 + 3.0 < gap[0]) | (z0 > gap[1])]
@@ -111,7 +118,7 @@ def road(canvas: Canvas, rng: np.random.Generator) -> None:
         stripes = left + 0.3 + np.arange(0, right - left - 0.6, 1.0)
         canvas.polys(_quads(cam, stripes, stripes + 0.5, gap[0] - 3.5, gap[0] - 0.5), white)
     # sidewalk slabs: joints every 2 m on both sides
-    zj = np.arange(2.0, 60.0, 2.0)
+    zj = np.arange(2.0, 60.0, 2.0) if p.marking_phase < 0 else np.arange(2.0 + p.marking_phase % 2.0, 60.0, 2.0)
     if gap is not None:
         zj = zj[(zj < gap[0]) | (zj > gap[1])]
     canvas.polys(_quads(cam, np.r_[np.full(len(zj), left - p.sidewalk), np.full(len(zj), right)],
@@ -161,6 +168,8 @@ def buildings(canvas: Canvas) -> None:
 
 def tree(canvas: Canvas, tree, rng: np.random.Generator) -> None:
     cam = canvas.camera
+    if tree.seed >= 0:  # a drive's tree: the same crown in every frame
+        rng = np.random.default_rng(tree.seed)
     trunk_top = tree.height - 1.2 * tree.crown
     trunk = project(cam, ground(np.array([tree.x - 0.15, tree.x - 0.15, tree.x + 0.15, tree.x + 0.15]),
                                   np.full(4, tree.z), np.array([0, trunk_top, trunk_top, 0])))
