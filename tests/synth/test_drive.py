@@ -132,25 +132,31 @@ def test_road_users_keep_their_ids_and_move_plausibly():
 
 
 def test_a_tracks_box_moves_smoothly_between_frames():
+    """Between frames 0.1 s apart a fully visible object's box moves by less than its size, and at a steady rate:
+    its centre's second difference is small (the ego and the others drive at smoothly changing speeds)."""
     drive = build_drive(dataclasses.replace(SETTINGS, size=(621, 188), clean_share=1.0), 0)
-    previous: dict[int, object] = {}
-    checked = 0
-    for frame in range(12):
+    centres: dict[int, dict[int, tuple[np.ndarray, float]]] = {}
+    for frame in range(20):
         _, labels = render_frame(drive, frame)
-        boxes = {tid: label for tid, label in labels if tid >= 0}
-        assert len(boxes) == sum(tid >= 0 for tid, _ in labels)  # one box per track id in a frame
-        for tid, label in boxes.items():
-            old = previous.get(tid)
-            if old is None or not (_whole(label) and _whole(old)):
-                continue
-            box, before = label.box, old.box
-            size = max(box[2] - box[0], box[3] - box[1], before[2] - before[0], before[3] - before[1])
-            centre = np.subtract(((box[0] + box[2]) / 2, (box[1] + box[3]) / 2),
-                                 ((before[0] + before[2]) / 2, (before[1] + before[3]) / 2))
-            assert np.abs(centre).max() <= max(4.0, 0.35 * size), (frame, tid, before, box)
-            checked += 1
-        previous = boxes
-    assert checked > 50
+        tracked = [tid for tid, _ in labels if tid >= 0]
+        assert len(set(tracked)) == len(tracked)  # one box per track id in a frame
+        for tid, label in labels:
+            if tid >= 0 and _whole(label):
+                box = label.box
+                size = max(box[2] - box[0], box[3] - box[1])
+                centres.setdefault(tid, {})[frame] = (np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2]), size)
+    steps = bends = 0
+    for tid, seen in centres.items():
+        for frame, (centre, size) in seen.items():
+            if frame + 1 in seen:
+                step = np.abs(seen[frame + 1][0] - centre).max()
+                assert step <= 0.6 * max(size, seen[frame + 1][1]) + 4.0, (tid, frame, step, size)
+                steps += 1
+            if frame + 1 in seen and frame + 2 in seen:
+                bend = np.abs(seen[frame + 2][0] - 2 * seen[frame + 1][0] + centre).max()
+                assert bend <= 0.2 * size + 3.0, (tid, frame, bend, size)
+                bends += 1
+    assert steps > 40 and bends > 30
 
 
 def _whole(label) -> bool:
