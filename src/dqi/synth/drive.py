@@ -94,7 +94,7 @@ from dqi.synth.scene import _CLOUDS, KITTI_SIZE, Camera
 from dqi.synth.writer import _PNG
 
 FPS = 10
-DRIVE_VERSION = "1"  # bump when the same (seed, drive, frame, settings) would draw another frame
+DRIVE_VERSION = "2"  # bump when the same (seed, drive, frame, settings) would draw another frame
 KINDS = ("fog", "dusk", "rain", "tunnel_exit", "lens_dirt", "lens_drops", "noise_burst", "motion_blur")
 SCHEDULE_COLUMNS = ("drive", "episode", "kind", "start_frame", "end_frame", "start_s", "end_s", "severity",
                     "ramp_in_frames", "ramp_out_frames")
@@ -105,6 +105,7 @@ MAX_DRIVES = 10_000  # four-digit sequence names
 MAX_SECONDS = 3600.0
 LABEL_RANGE = 70.0  # metres: objects farther away are DontCare (KITTI: "too far away from the laser scanner")
 SEVERITY = (0.3, 1.0)  # an episode's peak severity is drawn uniformly from this range
+EPISODE_EVERY = 22.0  # seconds of drive per episode, on average (1-4 a drive)
 
 # seconds: (ramp in, hold, ramp out), each drawn uniformly from its range; a dusk holds to the drive's end
 _DURATIONS = {
@@ -193,18 +194,26 @@ def _schedule(rng: np.random.Generator, sequence: str, frames: int, fps: int, lo
     allowed = [kind for kind in KINDS
                if not (kind in ("dusk", "tunnel_exit") and look["timeofday"] == "night")
                and not (kind == "rain" and look["weather"] == "rain")]
-    count = int(np.clip(round(seconds / 35.0 * rng.uniform(0.8, 1.4)), 1, 4))
+    count = int(np.clip(round(seconds / EPISODE_EVERY * rng.uniform(0.8, 1.4)), 1, 4))
     kinds = [str(k) for k in rng.choice(allowed, size=min(count, len(allowed)), replace=False)]
     kinds.sort(key=lambda kind: kind == "dusk")  # a dusk, if drawn, comes last
     spans = [[rng.uniform(*_DURATIONS[kind][part]) * fps for part in range(3)] for kind in kinds]
     severities = [round(float(rng.uniform(*SEVERITY)), 3) for _ in kinds]
     split = rng.dirichlet(np.ones(len(kinds) + 1))
+
+    def needed() -> float:
+        dusk = kinds[-1] == "dusk"
+        return (_LEAD + _GAP * (len(kinds) - 1) + (0.0 if dusk else _TAIL)) * fps + sum(sum(s) for s in spans)
+
+    while needed() > frames and len(kinds) > 1:  # what does not fit is left out, the first-drawn kept
+        drop = len(kinds) - (2 if kinds[-1] == "dusk" else 1)
+        del kinds[drop], spans[drop], severities[drop]
+        split = np.delete(split, drop + 1)
+    split = split / split.sum()
     dusk = kinds[-1] == "dusk"
-    fixed = (_LEAD + _GAP * (len(kinds) - 1) + (0.0 if dusk else _TAIL)) * fps
-    needed = fixed + sum(sum(span) for span in spans)
     scale = 1.0
-    if needed > frames:  # a short drive: everything shrinks in proportion (each episode keeps >= 1 frame)
-        scale = frames / needed
+    if needed() > frames:  # a short drive: its one episode and the clean time around it shrink in proportion
+        scale = frames / needed()
     lead, gap, tail = (max(0, int(v * scale)) for v in (_LEAD * fps, _GAP * fps, _TAIL * fps))
     spans = [[max(0, int(round(v * scale))) for v in span] for span in spans]
     free = frames - lead - gap * (len(kinds) - 1) - (0 if dusk else tail) - sum(max(1, sum(s)) for s in spans)
@@ -232,7 +241,11 @@ def build_drive(settings: DriveSettings, index: int) -> Drive:
     rng = np.random.default_rng([settings.seed, index, 0xD21E])
     seconds = float(rng.uniform(*settings.seconds))
     frames = max(1, int(round(seconds * settings.fps)))
-    clean = bool(rng.random() < settings.clean_share)
+    rng.random()  # (the draw that once decided `clean`, kept so the drives' other draws stay)
+    # clean or not: a golden-ratio sequence from the seed's own offset, so that of any first n drives the share
+    # that is clean is within 1/n of clean_share (a coin per drive can leave 8 drives with 1 clean)
+    offset = float(np.random.default_rng([settings.seed, 0xC1EA]).random())
+    clean = bool((offset + index * 0.6180339887498949) % 1.0 < settings.clean_share)
     look = _look(rng)
     ego_speed = float(rng.uniform(8.0, 15.0))
     world = build_world(np.random.default_rng([settings.seed, index, 0x3071D]), frames, settings.fps, ego_speed)
