@@ -156,6 +156,28 @@ def decode_candidates(outputs: Sequence[np.ndarray], index: int, padded: tuple[i
             np.concatenate(all_levels), (level_max, level_counts) if level_statistics else None)
 
 
+def pooled_insides(outputs: Sequence[np.ndarray], layers: dict[str, np.ndarray], reads: dict, index: int,
+                   padded: tuple[int, int], size: tuple[int, int], xyxy: np.ndarray, grid: tuple[int, int]) \
+        -> dict[str, np.ndarray]:
+    """One image's `dqi.detectors.insides.FAMILIES` from the graph's head outputs and extra layer outputs
+    (`layers`: name -> the batch's raw output, read by `reads` of `insides_graph`); `xyxy` (N, 4) the boxes
+    to pool under, in network pixels."""
+    from dqi.detectors import insides
+
+    maps, strides = {}, {}
+    for name, raw in layers.items():
+        rows, cols, stride_y, stride_x = insides.valid_cells(raw.shape[2:], padded, size)
+        maps[name] = insides.read_layer(raw[index, :, :rows, :cols], *reads[name][1:])
+        strides[name] = (stride_y, stride_x)
+    logits, ctrness = [], []
+    for level in range(LEVELS):
+        rows, cols, _, _ = insides.valid_cells(outputs[3 * level].shape[2:], padded, size)
+        logits.append(outputs[3 * level][index, :, :rows, :cols])
+        ctrness.append(outputs[3 * level + 2][index, :, :rows, :cols])
+
+    return insides.pool_families(maps, strides, logits, ctrness, xyxy, grid)
+
+
 def read_metadata(session, path: Path) -> dict:
     """The `dqi.*` metadata of an exported default detector: its config dict and how it was made."""
     meta = dict(session.get_modelmeta().custom_metadata_map)
@@ -196,6 +218,8 @@ class DefaultOnnxDetector(Detector):
         providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if device.startswith("cuda") \
             else ["CPUExecutionProvider"]
         providers = [p for p in providers if p in ort.get_available_providers()]
+        self._session_args = (options, providers)
+        self._insides: tuple | None = None  # (session, layer reads, output names): the graph with LAYERS out
         try:
             self.session = ort.InferenceSession(str(path), options, providers=providers)
         except Exception as error:  # onnxruntime raises its own exception types for a corrupt model
@@ -223,7 +247,31 @@ class DefaultOnnxDetector(Detector):
         (boxes, name -> value) per image, the boxes equal to `detect`'s."""
         return self._run(images, candidates=True)
 
-    def _run(self, images: Sequence[np.ndarray], *, candidates: bool) -> list[tuple[Boxes, dict[str, float] | None]]:
+    def detect_insides(self, images: Sequence[np.ndarray], *, box_score: float | None = None,
+                       grid: tuple[int, int] = (3, 3)) -> list[tuple[Boxes, dict[str, np.ndarray]]]:
+        """`detect` and, from the same pass, each image's pooled activations (`dqi.detectors.insides`):
+        (boxes, family -> 1-D float64 vector, the families of `insides.FAMILIES`) per image, the boxes equal
+        to `detect`'s. `box_score`: the boxes pooled under are those scoring at least this (default: all
+        the returned boxes); `grid`: (rows, columns) of the image regions."""
+        return self._run(images, candidates=False, insides=(box_score, grid))
+
+    def _insides_session(self):
+        if self._insides is None:
+            import onnx
+            import onnxruntime as ort
+
+            from dqi.detectors.insides import insides_graph
+
+            model, reads = insides_graph(onnx.load(str(self.path)))
+            options, providers = self._session_args
+            session = ort.InferenceSession(model.SerializeToString(), options, providers=providers)
+            # the head's outputs as the plain graph gives them, then each layer's, by name
+            names = [output.name for output in self.session.get_outputs()] + [read[0] for read in reads.values()]
+            self._insides = (session, reads, names)
+        return self._insides
+
+    def _run(self, images: Sequence[np.ndarray], *, candidates: bool, insides: tuple | None = None) \
+            -> list[tuple[Boxes, dict | None]]:
         images = check_images(images)
         if not images:
             return []
@@ -231,7 +279,14 @@ class DefaultOnnxDetector(Detector):
         sizes = [network_size(image.shape[0], image.shape[1], config.min_height, config.max_height,
                               (config.width, config.height)) for image in images]
         batch = preprocess(images, sizes)
-        outputs = self.session.run(None, {self.input_name: batch})
+        if insides is None:
+            outputs = self.session.run(None, {self.input_name: batch})
+        else:
+            session, reads, names = self._insides_session()
+            outputs = session.run(names, {self.input_name: batch})
+            heads = len(names) - len(reads)
+            layers = dict(zip(reads, outputs[heads:]))
+            outputs = outputs[:heads]
         results = []
         for index, (image, size) in enumerate(zip(images, sizes)):
             xyxy, scores, classes, levels, level_stats = decode_candidates(
@@ -258,5 +313,12 @@ class DefaultOnnxDetector(Detector):
                 found = Candidates(clipped, scores, classes, levels, *level_stats)
                 values = candidate_statistics(found, keep[final], nms_iou=self.nms_iou,
                                               class_agnostic=config.class_agnostic_nms)
+            if insides is not None:
+                box_score, grid = insides
+                # the pooled boxes in network pixels, as the maps see them
+                network_xyxy = boxes.xyxy / np.float32([ratio_x, ratio_y, ratio_x, ratio_y])
+                if box_score is not None:
+                    network_xyxy = network_xyxy[boxes.scores >= box_score]
+                values = pooled_insides(outputs, layers, reads, index, batch.shape[2:], size, network_xyxy, grid)
             results.append((boxes, values))
         return results
