@@ -12,7 +12,7 @@ from dqi.detectors.default.runtime import DEFAULT_ONNX
 
 TINY = ["--scenes", "12", "--size", "160x64", "--epochs", "1", "--batch-size", "4", "--image-size", "64",
         "--artifact-frames", "2", "--artifacts", "fog,darken", "--levels", "0,1", "--workers", "1",
-        "--loader-workers", "1"]
+        "--loader-workers", "1", "--drive-seconds", "2"]
 
 
 def test_demo_stops_at_once_when_the_detector_weights_are_missing(tmp_path, capsys):
@@ -64,13 +64,18 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     page = (out / "report.html").read_text()
     assert not re.search(r"(?:src|href)\s*=\s*['\"](?:https?:)?//", page)
     for text in ("spanet_small", "vit_small", "artifacts study", "stats study", "validate study", "show study",
-                 "Pipeline: demo", "dqi train --labels"):
+                 "Pipeline: demo", "dqi train --labels", "Monitored streams", "<h3>monitor/drive.jsonl</h3>",
+                 "The annotated video: <a href='monitor/drive.mp4'>", "frames of monitor/drive.mp4"):
         assert text in page
+    # the monitored drive: 2 s at 10 frames/s, the package's flagger on default-fast's boxes
+    records = [json.loads(line) for line in (out / "monitor" / "drive.jsonl").read_text().splitlines()]
+    assert records[-1]["type"] == "summary" and records[-1]["frames_processed"] == 20
+    assert records[-1]["flagger"] == "detection_summary_f1" and "monitored drive" in printed
     commands = (out / "commands.txt").read_text().splitlines()
     assert [c.split()[1] for c in commands] == ["synth", "detect", "label", *["train", "eval"] * 7,
                                                 "augment", "detect", "label", "train", "eval",
                                                 *["predict"] * (detector_spec == "default-fast"), "operating-points",
-                                                "stats", "validate", "show", "artifacts", "report"]
+                                                "stats", "validate", "show", "artifacts", "synth", "monitor", "report"]
     # every line replays its step by hand: it parses under today's grammar, with no old spelling
     for line in commands:
         words = shlex.split(line)
@@ -84,7 +89,7 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys, detector_spec):
     # A second run finds every step done and only rewrites the report.
     assert main(["demo", "--out", str(out), "--detector", detector_spec, *TINY]) == 0
     skipped = capsys.readouterr().out.count("done before, skipped")
-    assert printed.count("skipped") == 0 and skipped == 28 + (detector_spec == "default-fast")
+    assert printed.count("skipped") == 0 and skipped == 30 + (detector_spec == "default-fast")
     # the flagging step: a ROC of every model's test predictions, or (12 frames) why there is none
     flagging = out / "studies" / "flagging"
     if (flagging / "comparison.csv").is_file():

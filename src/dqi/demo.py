@@ -21,7 +21,11 @@ equivalent command line of each step to `OUT/commands.txt` so every step can be 
 6. `dqi stats`, `dqi validate`, `dqi show`: the label studies;
 7. `dqi artifacts`: the artifact study on held-out (validation) frames, with the prediction of the
    SPA-NET trained on augmented frames (one that never saw fog rises under it);
-8. `dqi report`: one HTML file with all of it.
+8. `dqi synth --drive` + `dqi monitor`: what ships, on a drive in time: a 30 s drive into a fog bank (the
+   drive's schedule: OUT/drive/training/schedule.csv), monitored by the package's flagger on `default-fast`'s
+   boxes, whatever `--detector` the rest of the demo uses; its records (OUT/monitor/drive.jsonl) and annotated
+   video (OUT/monitor/drive.mp4: boxes, score, threshold, alarm state) go into the report;
+9. `dqi report`: one HTML file with all of it.
 
 A step whose output is complete is skipped; the steps that can resume (detect, label, train,
 artifacts) pick up a killed run; `--restart` removes what an earlier demo wrote and starts over.
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import sys
 import time
@@ -66,6 +71,7 @@ class DemoConfig:
         loader_workers: DataLoader workers of training.
         detector: detector spec; detector_preset: its thresholds (`dqi.detectors.presets`), `yolov4` as
             the self-assessment benchmark's failing frames are defined; None: the detector's own.
+        drive_seconds, drive_seed: the monitored drive (`dqi synth --drive --seed S --n 1`); 0 seconds: none.
     """
 
     out: str = "runs/demo"
@@ -86,6 +92,8 @@ class DemoConfig:
     detector: str = "default-fast"
     image_size: int | None = None
     detector_preset: str | None = "yolov4"
+    drive_seconds: float = 30.0
+    drive_seed: int = 15  # its drive 0 drives into a fog bank at 10 s (frames 100-233) that default-fast fails in
 
 
 # what the demo writes into its folder; removed by --restart
@@ -93,7 +101,8 @@ OUTPUTS = ("world", "detections.json", "detections.json.journal.jsonl", "detecti
            "labels.parquet", "labels.parquet.partial", "labels.errors.csv", "runs", "studies", "report.html",
            "commands.txt", "timings.csv", "demo.json", "augmented", "augmented_detections.json",
            "augmented_detections.json.journal.jsonl", "augmented_detections.json.errors.csv",
-           "augmented_labels.parquet", "augmented_labels.parquet.partial", "augmented_labels.errors.csv")
+           "augmented_labels.parquet", "augmented_labels.parquet.partial", "augmented_labels.errors.csv", "drive",
+           "monitor")
 # the settings that do not change a result, so may differ between a demo and its resume
 _RUNTIME = ("out", "workers", "loader_workers")
 
@@ -221,6 +230,30 @@ def _artifacts(options: dict) -> None:
     artifact_study(**options)
 
 
+def _monitor_drive(options: dict) -> None:
+    """`dqi monitor SOURCE --out RECORDS --video-out VIDEO` with no `--run`: the package's flagger on its
+    detector's boxes (`Monitor.from_flagger`), through `dqi.monitor.stream.monitor_source`."""
+    from dqi.monitor import Monitor, monitor_source
+
+    result = monitor_source(Monitor.from_flagger(), options["source"], records=options["out"],
+                            video=options["video_out"])
+    if result.failure is not None:
+        raise DQIError(f"the monitored drive stopped: {result.failure}")
+    print(f"[demo] {result.line}", flush=True)
+
+
+def _monitored(records: Path, video: Path) -> bool:
+    """The monitor step finished: its video is written and its records end with an "ok" summary."""
+    if not (records.is_file() and video.is_file()):
+        return False
+    lines = records.read_text(encoding="utf-8").splitlines()
+    try:
+        last = json.loads(lines[-1]) if lines else {}
+    except ValueError:
+        return False
+    return last.get("type") == "summary" and last.get("status") == "ok"
+
+
 def _report(options: dict) -> None:
     from dqi.report.html import write_report
 
@@ -235,6 +268,8 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
     if config.scenes < 10:
         raise ConfigError(f"--scenes must be at least 10 for a train/val split, got {config.scenes}")
     parse_size(config.size)  # a bad size is refused before any step runs
+    if not (config.drive_seconds >= 0 and math.isfinite(config.drive_seconds)):
+        raise ConfigError(f"--drive-seconds must be 0 (no drive) or more, got {config.drive_seconds}")
     from dqi.studies.artifact_study import parse_levels
 
     parse_levels(config.levels)  # ... and levels, which only the last step reads
@@ -328,6 +363,16 @@ def run_demo(config: DemoConfig, *, restart: bool = False) -> Path:
                         "levels": config.levels, "frames": spanet / "split.csv", "split": "val",
                         "limit": config.artifact_frames, "run": spanet, "seed": config.seed, "device": "cpu",
                         "out": folder})
+    if config.drive_seconds > 0:  # what ships, on a drive in time
+        from dqi.synth.drive import is_generated as drive_generated
+
+        drive, records, video = out / "drive", out / "monitor" / "drive.jsonl", out / "monitor" / "drive.mp4"
+        stages.run("synth drive", lambda: drive_generated(drive, 1), steps.synth, command="synth",
+                   options={"out": drive, "drive": True, "n": 1, "seed": config.drive_seed, "size": config.size,
+                            "seconds": f"{config.drive_seconds:g}", "clean_share": 0.0, "workers": config.workers,
+                            "no_progress": True})
+        stages.run("monitor drive", lambda: _monitored(records, video), _monitor_drive, command="monitor",
+                   options={"source": drive / "training" / "image_02" / "0000", "out": records, "video_out": video})
     report = out / "report.html"
     _write_timings(out, stages.timings, time.perf_counter() - started)
     stages.run("report", report.is_file, _report, command="report",
@@ -420,6 +465,15 @@ def summary_table(out: Path, timings: list[tuple[str, float, str]], total: float
     elif (out / "studies" / "flagging" / "not_scored.txt").is_file():
         lines.append("flagging failing frames: not scored, "
                      + (out / "studies" / "flagging" / "not_scored.txt").read_text().strip())
+    records = out / "monitor" / "drive.jsonl"
+    if records.is_file():
+        from dqi.report.monitor import read_records
+
+        _, alarms, summary = read_records(records)
+        if summary is not None:
+            starts = ", ".join(f"{a['start_time']:.1f}-{a['end_time']:.1f} s" for a in alarms) or "none"
+            lines.append(f"monitored drive ({out / 'drive'}, the shipped flagger on default-fast): "
+                         f"{summary['frames_processed']} frames, alarms {starts}; {out / 'monitor' / 'drive.mp4'}")
     lines.append("time: " + ", ".join(f"{name} {seconds:.0f}s" for name, seconds, status in timings
                                       if status == "ran") + f"; total {total / 60:.1f} min")
     lines.append(f"report: {out / 'report.html'}")
@@ -457,6 +511,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         type=lambda name: None if name == "none" else name,
                         help="the detector's thresholds: yolov4 (those the failing frames are defined at), "
                              "dino, or none (the detector's own)")
+    parser.add_argument("--drive-seconds", type=float, metavar="X", default=defaults.drive_seconds,
+                        help="length of the monitored drive (0: no drive)")
+    parser.add_argument("--drive-seed", type=int, metavar="N", default=defaults.drive_seed,
+                        help="the monitored drive's seed (`dqi synth --drive`)")
     parser.add_argument("--image-size", type=positive_int, metavar="N", default=None,
                         help="model input side (default: the preset's)")
     add_restart(parser, "remove the outputs of an earlier demo in --out")

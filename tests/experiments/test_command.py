@@ -93,3 +93,15 @@ def test_assess_quick_runs_end_to_end_resumes_and_keeps(tmp_path, capsys):
     assert Predictor(ship / "flagger.onnx").features == ("mean_score",)
     assert main(["assess", "--out", str(out), "--export-flagger", str(ship), "--flagger", "spanet_small"]) == 2
     assert "is a network" in capsys.readouterr().err
+    # the trained predictors on drives in time: two tiny validation and two test drives, scored and tuned
+    assert main(["assess", "--out", str(out), "--drives", "--drive-count", "2", "--drive-seconds", "2:3"]) == 0
+    drives = pd.read_csv(out / "drives" / "results.csv")
+    per_frame = drives[drives["table"] == "per_frame"]
+    assert set(per_frame["predictor"]) == set(results["predictor"])
+    assert (per_frame["drives"] == 2).all() and per_frame["frames"].between(40, 60).all()
+    assert set(drives.loc[drives["table"] == "monitor", "predictor"]) == set(per_frame["predictor"])
+    assert sorted(p.name for p in (out / "drives" / "figures").iterdir()) == ["drive_0000.png", "drive_0001.png"]
+    commands = [shlex.split(line) for line in (out / "drives" / "commands.txt").read_text().splitlines()]
+    assert [words[1] for words in commands[:2]] == ["synth", "detect"]
+    assert main(["assess", "--out", str(out), "--drives", "--drive-count", "2", "--drive-seconds", "2:3"]) == 0
+    assert "done before, skipped" in capsys.readouterr().out

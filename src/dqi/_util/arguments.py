@@ -23,7 +23,7 @@ from dqi.errors import ConfigError
 __all__ = ["GivenAction", "HelpFormatter", "Parser", "add_batch_size", "add_config_arguments", "add_dataset",
            "add_device", "add_labels", "add_limit", "add_loader_workers", "add_out", "add_restart", "add_run",
            "add_workers", "check_device", "config_values", "given", "non_negative_int", "option", "positive_int",
-           "workers_count"]
+           "parse_range", "workers_count"]
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -282,6 +282,29 @@ def non_negative_int(text: str) -> int:
 def workers_count(text: str) -> int | None:
     """'auto' -> None (the command's rule, docs/cli.md); otherwise a count of at least 1."""
     return None if str(text).strip().lower() == "auto" else positive_int(text)
+
+
+def parse_range(text: str, flag: str, example: str) -> tuple[float, float]:
+    """'A:B' -> (A, B) and one number 'A' -> (A, A), both finite; else one ConfigError naming `flag`.
+
+    Example:
+        >>> parse_range("30:120", "--seconds", "seconds, e.g. 30:120"), parse_range("0.5", "--levels", "0:1")
+        ((30.0, 120.0), (0.5, 0.5))
+    """
+    import math
+
+    from dqi.errors import ConfigError
+
+    parts = str(text).split(":")
+    try:
+        values = [float(part) for part in parts]
+    except ValueError:
+        values = []
+    if len(values) == 1:
+        values *= 2
+    if len(values) != 2 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{flag} must be A:B ({example}) or one number, got {text!r}")
+    return values[0], values[1]
 
 
 def _int(text: str) -> int:

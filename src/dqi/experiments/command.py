@@ -32,7 +32,7 @@ from dqi.experiments.settings import QUICK, Settings
 
 __all__ = ["add_arguments", "run", "settings_from_args"]
 
-_MODES = ("keep", "rescore", "ceiling", "failure_kinds", "flip", "paired", "table2", "export_flagger")
+_MODES = ("keep", "rescore", "ceiling", "failure_kinds", "flip", "paired", "table2", "export_flagger", "drives")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,6 +65,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     modes.add_argument("--export-flagger", metavar="DIR",
                        help="write --flagger's predictor of --out as DIR/flagger.onnx with DIR/flagger.json (its "
                             "threshold at --target-far on the validation frames, detector, test AUROC, commands)")
+    modes.add_argument("--drives", action="store_true",
+                       help="the trained predictors on drives in time (OUT/drives/): validation and test drives with "
+                            "failure episodes, per-frame AUROC and the monitor tuned on the validation drives: "
+                            "episodes alarmed, time to alarm, false alarms per hour")
+    parser.add_argument("--drive-count", type=positive_int, metavar="N", default=8,
+                        help="with --drives: drives in each of the validation and test sets")
+    parser.add_argument("--drive-seconds", metavar="A:B", default="30:60",
+                        help="with --drives: each drive's length, seconds")
+    parser.add_argument("--drive-clean-share", type=float, metavar="X", default=0.4,
+                        help="with --drives: the share of drives without failure episodes")
     parser.add_argument("--flagger", metavar="NAME", default="detection_summary_f1",
                         help="with --export-flagger: the predictor row to export (a closed form)")
     parser.add_argument("--target-far", type=float, metavar="X", default=0.05,
@@ -97,6 +107,9 @@ def _check_flags(args: argparse.Namespace) -> None:
         for name in flags:
             if getattr(args, name) not in (None, False) and not getattr(args, mode):
                 raise ConfigError(f"--{name.replace('_', '-')} is an option of --{mode}")
+    for name, default in (("drive_count", 8), ("drive_seconds", "30:60"), ("drive_clean_share", 0.4)):
+        if getattr(args, name) != default and not args.drives:
+            raise ConfigError(f"--{name.replace('_', '-')} is an option of --drives")
     for name, default in (("flagger", "detection_summary_f1"), ("target_far", 0.05)):
         if getattr(args, name) != default and args.export_flagger is None:
             raise ConfigError(f"--{name.replace('_', '-')} is an option of --export-flagger")
@@ -121,6 +134,14 @@ def _study(args: argparse.Namespace, settings: Settings, out: Path) -> None:
         if not args.pair and len(paired.seed_sweep(out, target=args.target, out=into)):
             md = into / "seed_sweep.md"
             print(f"[paired] over training seeds: {md}\n{md.read_text()}", end="")
+        return
+    if args.drives:
+        from dqi.experiments import drives
+
+        if not 0.0 <= args.drive_clean_share <= 1.0:
+            raise ConfigError(f"--drive-clean-share must be in [0, 1], got {args.drive_clean_share}")
+        drives.study(settings, drives=args.drive_count, seconds=args.drive_seconds,
+                     clean_share=args.drive_clean_share)
         return
     missing = (failure_kinds if args.failure_kinds else ceiling).missing_inputs(out)
     if missing:

@@ -29,9 +29,201 @@ import pandas as pd
 from dqi.errors import DataError
 from dqi.experiments import events
 
-__all__ = ["BASELINE", "drive_frames", "drive_bootstrap", "per_frame_rows", "event_rows", "markdown"]
+__all__ = ["BASELINE", "DRIVE_SETS", "DriveLayout", "study", "drive_frames", "drive_bootstrap", "per_frame_rows",
+           "event_rows", "markdown"]
 
 BASELINE = "confidence"
+DRIVE_SETS = {"val": 2000, "test": 3000}  # drive set -> its seed, added to the run's: worlds no model trained on
+
+
+class DriveLayout:
+    """The paths of OUT/drives/: the drive worlds, their detections and labels, predictions, results."""
+
+    def __init__(self, run: str | Path) -> None:
+        self.root = Path(run) / "drives"
+
+    def world(self, name: str) -> Path:
+        return self.root / name
+
+    def spec(self, name: str) -> str:
+        return f"kitti-tracking:{self.world(name)}"
+
+    def detections(self, name: str, *, raw: bool = False) -> Path:
+        return self.root / "data" / (f"{name}.raw.detections.json" if raw else f"{name}.detections.json")
+
+    def labels(self, name: str) -> Path:
+        return self.root / "data" / f"{name}.labels.parquet"
+
+    def predictions(self, predictor: str, name: str) -> Path:
+        return self.root / "predictions" / predictor / f"{name}.csv"
+
+    def eval(self, predictor: str, name: str) -> Path:
+        return self.root / "predictions" / predictor / f"eval_{name}.json"
+
+    @property
+    def results(self) -> Path:
+        return self.root / "results.csv"
+
+    @property
+    def results_md(self) -> Path:
+        return self.root / "results.md"
+
+    @property
+    def figures(self) -> Path:
+        return self.root / "figures"
+
+
+def _threshold(spec: str, raw: Path, detections: Path) -> None:
+    """The preset's boxes of the raw detections (`dqi.experiments.assess.at_preset`)."""
+    from dqi.datasets import open_dataset, read_detections, write_coco_results
+    from dqi.detectors import get_preset
+    from dqi.experiments.assess import at_preset
+    from dqi.experiments.settings import DETECTOR_PRESET
+
+    dataset = open_dataset(spec)
+    kept = at_preset(read_detections(raw, dataset), get_preset(DETECTOR_PRESET).score_threshold)
+    write_coco_results(detections, kept, dataset)
+
+
+def _oracle(labels: Path, target: str, out: Path, marker: Path) -> None:
+    import json
+
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.quality.labels import read_labels, target_values
+
+    table = read_labels(labels)
+    values = target_values(table, target, labels)
+    write_csv(out, pd.DataFrame({"frame_id": table["frame_id"], target: values, "pred": values}))
+    write_atomic(marker, json.dumps({"oracle": target, "n": len(table)}) + "\n")
+
+
+def study(settings, *, drives: int = 8, seconds: str = "30:60", clean_share: float = 0.4) -> pd.DataFrame:
+    """Run (or resume) the drive study of the `dqi assess` folder `settings.out` (module docstring); returns the
+    per-frame and monitor rows (also OUT/drives/results.csv)."""
+    import json
+
+    from dqi._util.files import write_atomic, write_csv
+    from dqi.experiments import steps
+    from dqi.experiments.layout import TEST_SETS, RunLayout
+    from dqi.experiments.predictors import chosen
+    from dqi.experiments.settings import DETECTOR_PRESET, RAW_SCORE
+    from dqi.experiments.stages import Stages
+    from dqi.quality.labels import read_labels
+    from dqi.synth.drive import is_generated
+
+    runs, layout = RunLayout(settings.out), DriveLayout(settings.out)
+    settings = _world_settings(settings, runs.manifest)
+    predictors = [p for p in chosen(settings) if runs.eval(p.name, TEST_SETS[0]).is_file()]
+    if not any(p.name == BASELINE for p in predictors):
+        raise DataError(f"--drives needs the {BASELINE} predictor trained in {settings.out} (its baseline); run "
+                        f"`dqi assess --out {settings.out} --predictors {BASELINE},...` first")
+    stages = Stages(layout.root, "drives", f"dqi assess --out {settings.out} --drives")
+    backend = {"backend": settings.backend, "ray_address": settings.ray_address}
+    for name, offset in DRIVE_SETS.items():
+        world, raw, detections = layout.world(name), layout.detections(name, raw=True), layout.detections(name)
+        stages.run(f"synth {name} drives ({drives}, seed {settings.seed + offset})",
+                   lambda w=world: is_generated(w, drives), steps.synth, command="synth",
+                   options={"out": world, "drive": True, "n": drives, "seed": settings.seed + offset,
+                            "size": settings.size, "seconds": seconds, "clean_share": clean_share,
+                            "workers": settings.workers, "no_progress": True})
+        stages.run(f"detect {name} drives (score > {RAW_SCORE})", raw.is_file, steps.detect, command="detect",
+                   options={"dataset": layout.spec(name), "out": raw, "detector": settings.detector, "batch_size": 8,
+                            "preset": DETECTOR_PRESET, "score_threshold": RAW_SCORE, "device": settings.device,
+                            **backend})
+        stages.run(f"threshold {name} drives at the {DETECTOR_PRESET} preset", detections.is_file,
+                   lambda n=name, r=raw, d=detections: _threshold(layout.spec(n), r, d))
+        stages.run(f"label {name} drives", layout.labels(name).is_file, steps.label, command="label",
+                   options={"dataset": layout.spec(name), "detections": detections, "out": layout.labels(name),
+                            "workers": settings.workers, **backend, "no_progress": True})
+        for predictor in predictors:
+            out, marker = layout.predictions(predictor.name, name), layout.eval(predictor.name, name)
+            label = f"predict {predictor.name} on the {name} drives"
+            if predictor.oracle:
+                stages.run(label, marker.is_file,
+                           lambda p=predictor, n=name, o=out, m=marker: _oracle(layout.labels(n), p.target, o, m))
+                continue
+            stages.run(label, marker.is_file, steps.evaluate, command="eval",
+                       options={"run": runs.run(predictor.name), "labels": layout.labels(name), "out": marker,
+                                "split": "all", "predictions": out, "batch_size": 16, "loader_workers": 0,
+                                "device": settings.device,
+                                "detections": layout.detections(name, raw=predictor.raw),
+                                "dataset": layout.spec(name)})
+    names = [p.name for p in predictors]
+    tables, schedules = {}, {}
+    for name in DRIVE_SETS:
+        labels = read_labels(layout.labels(name), required=("frame_id", "image_path", "f1"))
+        tables[name] = drive_frames(labels, {n: pd.read_csv(layout.predictions(n, name), dtype={"frame_id": str})
+                                             for n in names})
+        schedules[name] = _schedule_table(layout.world(name))
+    frame_rows = per_frame_rows(tables["test"], names, resamples=settings.resamples, seed=settings.seed)
+    monitor_rows, chosen_settings, failed, survived = event_rows(tables["val"], tables["test"], schedules["val"],
+                                                                 schedules["test"], names)
+    rows = pd.DataFrame([{"table": "per_frame", **r} for r in frame_rows] +
+                        [{"table": "monitor", **r} for r in monitor_rows])
+    write_csv(layout.results, rows, float_format="%.4f")
+    write_atomic(layout.results_md, markdown(frame_rows, monitor_rows) + "\n")
+    write_atomic(layout.root / "episodes.json", json.dumps(
+        {"failed": [e.__dict__ for e in failed], "survived": [e.__dict__ for e in survived]}, indent=1) + "\n")
+    _figures(layout, tables["test"], schedules["test"], failed, chosen_settings)
+    print(markdown(frame_rows, monitor_rows))
+    return rows
+
+
+def _world_settings(settings, manifest: Path):
+    """`settings` with the detector, frame size and seed of the run's world (its manifest): the drives are
+    detected as its frames were, whatever flags this command was given; ConfigError for a `default` world
+    whose weights are not the ones `--detector` names today."""
+    import dataclasses
+
+    from dqi._util.journal import read_manifest
+    from dqi.errors import ConfigError
+    from dqi.experiments.settings import detector_digest
+
+    world = read_manifest(manifest)
+    if world is None:
+        raise DataError(f"--drives: {manifest} is missing; run `dqi assess --out {manifest.parent}` first")
+    detector = settings.detector if world["detector"] == "default" else world["detector"]
+    if detector_digest(detector) != world["detector_sha256"]:
+        raise ConfigError(f"--drives: the run's frames were detected by {world['detector']} of sha256 "
+                          f"{world['detector_sha256'][:12]}; give --detector default:FILE of those weights")
+    return dataclasses.replace(settings, detector=detector, size=world["size"], seed=world["seed"])
+
+
+def _schedule_table(world: Path) -> pd.DataFrame:
+    """The schedule of a drive folder as events.failure_episodes takes it."""
+    from dqi.datasets.kitti_tracking import read_schedule
+
+    rows = [(e.sequence, e.kind, e.start_frame, e.end_frame) for episodes in read_schedule(world).values()
+            for e in episodes]
+    return pd.DataFrame(rows, columns=["drive", "kind", "start_frame", "end_frame"])
+
+
+def _figures(layout: DriveLayout, frames: pd.DataFrame, schedule: pd.DataFrame, failed: list[events.Episode],
+             chosen: dict[str, events.MonitorSetting], shown: int = 3) -> None:
+    """A figure per test drive: the smoothed scores of `BASELINE` and the first `shown` - 1 other predictors, each
+    with its tuned threshold and alarms."""
+    from dqi.monitor.core import Monitor
+    from dqi.report import plots
+
+    layout.figures.mkdir(parents=True, exist_ok=True)
+    names = [BASELINE] + [n for n in chosen if n != BASELINE][:shown - 1]
+    failed_spans = {(e.drive, e.start_frame) for e in failed}
+    for drive, group in frames.groupby("drive"):
+        t = group["timestamp"].to_numpy(float)
+        series, alarms = {}, {}
+        for name in names:
+            setting = chosen[name]
+            monitor = Monitor(None, ema=setting.ema, threshold=setting.threshold, k=setting.k,
+                              release_k=setting.release_k)
+            series[name] = [monitor.push_score(v, ti).ema for v, ti in zip(group[name].to_numpy(float), t)]
+            monitor.close()
+            alarms[name] = [(a.raised_s, a.end_s) for a in events.alarms(group, name, setting)]
+        episodes = [(row.start_frame / 10.0, row.end_frame / 10.0, row.kind, (drive, row.start_frame) in failed_spans)
+                    for row in schedule[schedule["drive"] == drive].itertuples()]
+        plots.drive_timeline(t, series, layout.figures / f"drive_{drive}.png",
+                             thresholds={n: chosen[n].threshold for n in names}, alarms=alarms, episodes=episodes,
+                             failing=group["f1"].to_numpy(float) < events.FAILING_F1, ylabel="smoothed score",
+                             title=f"test drive {drive}")
 
 
 def drive_frames(labels: pd.DataFrame, predictions: dict[str, pd.DataFrame], fps: float = 10.0) -> pd.DataFrame:

@@ -14,13 +14,24 @@ __all__ = ["augment", "detect", "evaluate", "label", "synth"]
 
 
 def synth(options: dict) -> None:
-    """`dqi synth`: out, n, seed, size, workers (None: every core)."""
+    """`dqi synth`: out, n, seed, size, workers (None: every core); with drive (`--drive`), n drives of seconds
+    ("A:B") with clean_share of them clean."""
     from dqi._util.images import parse_size
     from dqi._util.parallel import default_workers
+
+    size, workers = parse_size(options["size"]), options["workers"] or default_workers()
+    if options.get("drive"):
+        from dqi._util.arguments import parse_range
+        from dqi.synth.drive import DriveSettings, generate_drives
+
+        seconds = parse_range(options["seconds"], "--seconds", "seconds, e.g. 30:120")
+        settings = DriveSettings(seed=options["seed"], size=size, seconds=seconds,
+                                 clean_share=options["clean_share"])
+        generate_drives(options["out"], options["n"], settings, workers=workers, progress=False)
+        return
     from dqi.synth import generate
 
-    generate(options["out"], options["n"], options["seed"], size=parse_size(options["size"]),
-             workers=options["workers"] or default_workers(), progress=False)
+    generate(options["out"], options["n"], options["seed"], size=size, workers=workers, progress=False)
 
 
 def detect(options: dict) -> None:

@@ -8,9 +8,8 @@ resumes exactly (frames already written are kept) and needs no `--restart`.
 from __future__ import annotations
 
 import argparse
-import re
 
-from dqi._util.arguments import add_out, add_workers
+from dqi._util.arguments import add_out, add_workers, parse_range
 from dqi._util.images import parse_size
 from dqi.errors import ConfigError
 
@@ -63,22 +62,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _seconds(text: str) -> tuple[float, float]:
-    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*(?::\s*(\d+(?:\.\d*)?)\s*)?", text)
-    if not match:
-        raise ConfigError(f"--seconds must be A:B (seconds, e.g. 30:120) or one number, got {text!r}")
-    low = float(match.group(1))
-    return low, float(match.group(2)) if match.group(2) is not None else low
-
-
 def _drives(args: argparse.Namespace, size: tuple[int, int], workers: int) -> int:
     from dqi.synth.drive import DEFAULT_CLEAN_SHARE, DEFAULT_SECONDS, DriveSettings, generate_drives
 
     if args.weather is not None:
         raise ConfigError("--weather is for still scenes; a drive's weather changes with its failure episodes "
                           "(drop --weather or --drive)")
-    settings = DriveSettings(seed=args.seed, size=size,
-                             seconds=_seconds(args.seconds) if args.seconds is not None else DEFAULT_SECONDS,
+    seconds = DEFAULT_SECONDS if args.seconds is None else parse_range(args.seconds, "--seconds", "e.g. 30:120")
+    settings = DriveSettings(seed=args.seed, size=size, seconds=seconds,
                              clean_share=DEFAULT_CLEAN_SHARE if args.clean_share is None else args.clean_share)
     drives = generate_drives(args.out, args.n, settings, workers=workers, progress=not args.no_progress)
     frames = sum(drive.frames for drive in drives)
