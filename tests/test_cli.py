@@ -21,7 +21,7 @@ BANNED = {"--batch", "--overwrite", "--resume", "--pred", "--compare", "--artifa
 # on purpose, in the same commit as docs/cli.md
 FLAG_COUNTS = {"label": 19, "detect": 17, "synth": 10, "train-detector": 17, "train": 39, "eval": 11, "ablate": 41,
                "predict": 14, "export": 4, "augment": 10, "artifacts": 21, "stats": 4, "show": 6, "validate": 4,
-               "report": 2, "demo": 21, "assess": 44, "monitor": 23, "operating-points": 8}
+               "report": 2, "demo": 21, "assess": 44, "monitor": 24, "operating-points": 8}
 METAVARS = {"--dataset": {"SPEC"}, "--labels": {"FILE"}, "--detections": {"PATH"}, "--predictions": {"FILE"},
             "--run": {"PATH", "DIR"}, "--out": {"FILE", "DIR"}, "--model": {"NAME"}, "--detector": {"SPEC"},
             "--batch-size": {"N"}, "--workers": {"N"}, "--loader-workers": {"N"}, "--limit": {"N"},

@@ -346,6 +346,8 @@ def test_bad_operating_point_file(world, tmp_path, capsys, content, message):
 def test_bad_settings_are_one_line(world, capsys):
     assert main(["monitor", "--run", str(world["onnx"]), str(world["video"]), "--ema", "1.5"]) == 2
     assert "bad monitor setting: ema must be in (0, 1]" in capsys.readouterr().err
+    assert main(["monitor", "--run", str(world["onnx"]), str(world["video"]), "--temporal"]) == 2
+    assert "--temporal reads the detector's boxes: this model takes none" in capsys.readouterr().err
 
 
 def test_the_live_line_and_the_operating_point_name_the_target(tmp_path):

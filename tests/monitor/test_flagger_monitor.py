@@ -68,6 +68,24 @@ def test_monitor_without_run_uses_the_package_flagger_its_detector_and_threshold
     assert decoded[2][0, 50:250, 2].mean() > 180  # the red border of the alarm
 
 
+def test_monitor_temporal_adds_the_temporal_features_of_the_boxes_to_each_frame_record(setup, monkeypatch):
+    from dqi.detectors import create_detector
+    from dqi.monitor.temporal import TEMPORAL_FEATURES, TemporalFeatures
+
+    root, flagger, frames = setup
+    monkeypatch.setattr(shipped, "ASSETS", flagger)
+    out = root / "temporal.jsonl"
+    assert main(["monitor", str(frames), "--out", str(out), "--temporal"]) == 0
+    records = [r for r in map(json.loads, out.read_text().splitlines()) if r["type"] == "frame"]
+    detector, reference = create_detector("default", preset="yolov4"), TemporalFeatures()
+    for index, (record, path) in enumerate(zip(records, sorted(frames.glob("*.png")), strict=True)):
+        image = cv2.imread(str(path))
+        reference.update(detector.detect([image])[0], image.shape[1], image.shape[0], index / 10)  # a folder: 10/s
+        assert list(record["temporal"]) == list(TEMPORAL_FEATURES)
+        assert record["temporal"] == pytest.approx(reference.last)
+    assert records[2]["temporal"]["count_change"] < 0  # the scene's boxes are gone on the first black frame
+
+
 def test_predict_with_a_flagger_folder_and_a_detector_it_was_not_fitted_on(setup, capsys):
     root, flagger, frames = setup
     out = root / "preds.csv"

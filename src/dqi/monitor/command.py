@@ -154,6 +154,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     output.add_argument("--video-out", metavar="FILE", default=None,
                         help="annotated video (.mp4 or .avi): the detections (box, class, score), the curve of "
                              "the predicted score, the threshold and the alarm state")
+    output.add_argument("--temporal", action="store_true",
+                        help="add each frame's temporal features to its record (\"temporal\": tracks lost while "
+                             "predicted in view, births, deaths, flicker, changes in count and score; ByteTrack over "
+                             "the detector's boxes, past frames only; the extra dqi[track]); the score and alarms "
+                             "do not read them")
     output.add_argument("--live", action="store_true",
                         help="a live status line on stderr (default: when stderr is a terminal the records do not "
                              "go to)")
@@ -232,7 +237,20 @@ def run(args: argparse.Namespace) -> int:
     if flagger is not None:
         print(flagger_note(flagger, threshold, "dqi monitor", detector_args["detector"]), file=sys.stderr)
     boxes = given if given.boxes is not None else None
-    monitor = Monitor(predictor, config, detector=detector)
+    temporal = None
+    if args.temporal:
+        if detector is None and boxes is None:
+            source.close()
+            raise ConfigError("--temporal reads the detector's boxes: this model takes none; monitor with a flagger "
+                              "over detections (the shipped one, or --run of a detection-summary model)")
+        from dqi.monitor.temporal import TemporalFeatures
+
+        try:
+            temporal = TemporalFeatures()
+        except ImportError as error:
+            source.close()
+            raise ConfigError(f"--temporal: {error}") from None
+    monitor = Monitor(predictor, config, detector=detector, temporal=temporal)
     monitor.flagger = flagger
     status = _StatusLine(args.live or _progress_wanted(args.out))
 

@@ -163,7 +163,8 @@ def monitor_source(monitor, source, *, records: str | os.PathLike | RecordSink |
             found = None if detections is None else detections.boxes_of(files[frame.index])
             record = monitor.update(frame.image, frame.timestamp, frame.index, detections=found)
             stages = {"decode": frame.decode_seconds}
-            sink.write(record.to_dict())
+            sink.write(record.to_dict() if monitor.last_temporal is None
+                       else {**record.to_dict(), "temporal": monitor.last_temporal})
             if record.ended is not None:
                 sink.write(record.ended.to_dict())
             if writer is not None:
