@@ -50,7 +50,7 @@ FPS = 30.0
 SHIPPED_SIZE = (621, 188)
 SHIPPED_FPS = 10.0
 # stages of the out-of-the-box monitor, in a frame's order
-SHIPPED_STAGES = ("decode", "detector", "features", "network", "smoothing", "frame_total")
+SHIPPED_STAGES = ("decode", "detector", "features", "network", "smoothing", "temporal", "frame_total")
 
 
 def make_video(path: Path, frames: int, size: tuple[int, int] = SIZE, fps: float = FPS) -> Path:
@@ -141,6 +141,9 @@ def shipped(args, folder: Path, load: str) -> None:
         every = monitor(run, video, folder / "every.jsonl", *extra)
         live = monitor(run, video, folder / "live.jsonl", "--realtime", *extra)
         rows += [(name, "every frame", every), (name, f"--realtime {SHIPPED_FPS:g} fps", live)]
+        if args.temporal:  # the temporal features of issue 39 beside the score, every frame
+            rows.append((name, "every frame, --temporal", monitor(run, video, folder / "temporal.jsonl",
+                                                                  "--temporal", *extra)))
         lines.append(f"{name}: {every['line']}")
         print(f"  {name}: done in {time.perf_counter() - start:.0f} s", file=sys.stderr)
     print(f"\nout of the box: dqi monitor VIDEO ({'the package' if run is None else run}'s flagger {flagger.name}, "
@@ -156,9 +159,11 @@ def shipped(args, folder: Path, load: str) -> None:
               f"{summary['fps']:.1f} | "
               + " | ".join(f"{stages[s]['mean_ms']:.1f}" if s in stages else "-" for s in SHIPPED_STAGES) + " |")
     print("\nthe monitor's last lines:\n  " + "\n  ".join(lines))
-    for detector, _, summary in rows[::2]:
+    for detector, mode, summary in rows:
+        if mode == f"--realtime {SHIPPED_FPS:g} fps":
+            continue
         latency = summary["latency_ms"]
-        print(f"target (>= 10 frames/s end to end at 621x188 on 2 cores), {detector}: "
+        print(f"target (>= 10 frames/s end to end at 621x188 on 2 cores), {detector}, {mode}: "
               f"{'met' if summary['fps'] >= 10.0 else 'NOT met'} ({summary['fps']:.1f} frames/s; the detector "
               f"{latency['detector']['mean_ms']:.0f} ms of {latency['frame_total']['mean_ms']:.0f} ms a frame)")
 
@@ -194,6 +199,8 @@ def main() -> int:
     parser.add_argument("--detector", metavar="SPEC", default=None,
                         help="out of the box: dqi monitor --detector, comma separated to compare (e.g. "
                              "default,default-fast; none: the flagger's own)")
+    parser.add_argument("--temporal", action="store_true",
+                        help="out of the box: also every frame with dqi monitor --temporal (the tracker's features)")
     parser.add_argument("--presets", default=None,
                         help="instead: SPA-NET presets at 1242x375, e.g. small,hybrid-small,paper,official")
     parser.add_argument("--slow-frames", type=int, default=12,
