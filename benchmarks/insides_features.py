@@ -212,16 +212,16 @@ def evaluate(args: argparse.Namespace) -> None:
             raise SystemExit(f"{name}: {len(ids)} of {len(table)} frames extracted; finish --extract first")
         tables[name] = table.loc[ids]
     summary = list(CLOSED_FORM["detection-summary"])
-    reductions = {}
+    reductions, parts = {}, {name: [tables[name]] for name in SETS}
     for family in FAMILY_NAMES:
         train_x, test_x, reductions[family] = reduced(families["train"], {k: families[k] for k in TESTS}, family,
                                                       args.components, args.seed)
         columns = [f"{family}_{k}" for k in range(train_x.shape[1])]
-        tables["train"][columns] = train_x
-        for test in TESTS:
-            tables[test][columns] = test_x[test]
+        for name, values in (("train", train_x), *test_x.items()):
+            parts[name].append(pd.DataFrame(values, index=tables[name].index, columns=columns))
         reductions[family]["used"] = columns
         print(f"[insides] {family}: {reductions[family]['columns']} columns -> {len(columns)}", flush=True)
+    tables = {name: pd.concat(parts[name], axis=1) for name in SETS}
 
     def feature_columns(feature_set: str) -> list[str]:
         parts = {"confidence": ["mean_score"], "summary": summary} | {f: reductions[f]["used"] for f in FAMILY_NAMES}

@@ -1,0 +1,66 @@
+"""The extra cost of default-fast's pooled insides, side by side with its plain pass.
+
+`DefaultOnnxDetector.detect` against `detect_insides` (the graph with C3-C5 and P3-P7 as extra outputs,
+boxes byte-identical, plus the pooling of `dqi.detectors.insides` per image; boxes >= 0.4 pooled under, as
+benchmarks/insides_features.py) on the same frames: `--frames` frames of `dqi synth` seed 1000 at 621x188,
+score threshold 0.05 (the benchmark world's raw detections), one image per call (the monitor's way) and in
+batches of 8 (`dqi detect`'s `--batch-size 8`). The two are interleaved repeat by repeat so load hits them
+alike; printed per setting: median ms per frame of each, the difference and its share. The first line names
+the CPU, the threads and the load average: above the CPU count the figures are loaded.
+
+Usage: python benchmarks/bench_insides.py [--frames 24] [--repeats 3] [--threads 1] [--work DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    from dqi.detectors.default.runtime import DEFAULT_ONNX, DefaultOnnxDetector
+    from dqi.detectors.default.scenes import generate_scenes, load_scenes
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--work", type=Path, default=None)
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_insides_"))
+    images = load_scenes(generate_scenes(work / "scenes", args.frames, 1000, (621, 188)))[0]
+    start_load = os.getloadavg()[0]
+    print(f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; onnxruntime threads "
+          f"{args.threads}; {len(images)} frames 621x188, {args.repeats} repeats; load {start_load:.1f}")
+    detector = DefaultOnnxDetector(DEFAULT_ONNX, score_threshold=0.05, threads=args.threads)
+    detector.detect(images[:1])  # each session's first run allocates; the insides' session is built here
+    detector.detect_insides(images[:1], box_score=0.4)
+    lines = ["| batch | detect ms/frame | detect_insides ms/frame | extra ms | extra % |", "|---|---|---|---|---|"]
+    for batch in (1, 8):
+        times: dict[str, list[float]] = {"plain": [], "insides": []}
+        for _ in range(args.repeats):
+            for name, call in (("plain", detector.detect),
+                               ("insides", lambda chunk: detector.detect_insides(chunk, box_score=0.4))):
+                for first in range(0, len(images), batch):
+                    chunk = images[first:first + batch]
+                    began = time.perf_counter()
+                    call(chunk)
+                    times[name].append((time.perf_counter() - began) * 1000 / len(chunk))
+        plain, extra = np.median(times["plain"]), np.median(times["insides"])
+        lines.append(f"| {batch} | {plain:.1f} | {extra:.1f} | {extra - plain:+.1f} | "
+                     f"{100 * (extra - plain) / plain:+.1f} |")
+        print(lines[-1], flush=True)
+    end_load = os.getloadavg()[0]
+    state = "LOADED" if max(start_load, end_load) > (os.cpu_count() or 1) else "alone"
+    print("\n".join(lines))
+    print(f"load average {start_load:.1f} -> {end_load:.1f} ({state})")
+
+
+if __name__ == "__main__":
+    main()
