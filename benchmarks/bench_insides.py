@@ -5,8 +5,10 @@ boxes byte-identical, plus the pooling of `dqi.detectors.insides` per image; box
 benchmarks/insides_features.py) on the same frames: `--frames` frames of `dqi synth` seed 1000 at 621x188,
 score threshold 0.05 (the benchmark world's raw detections), one image per call (the monitor's way) and in
 batches of 8 (`dqi detect`'s `--batch-size 8`). The two are interleaved repeat by repeat so load hits them
-alike; printed per setting: median ms per frame of each, the difference and its share. The first line names
-the CPU, the threads and the load average: above the CPU count the figures are loaded.
+alike; printed per setting: median ms per frame of each, the difference and its share. Then the pooling
+alone (`runtime.pooled_insides`, timed per image inside the batch-8 calls): a figure less noisy than a
+difference of two loaded passes. The first line names the CPU, the threads and the load average: above
+the CPU count the figures are loaded.
 
 Usage: python benchmarks/bench_insides.py [--frames 24] [--repeats 3] [--threads 1] [--work DIR]
 """
@@ -24,6 +26,7 @@ import numpy as np
 
 
 def main() -> None:
+    from dqi.detectors.default import runtime
     from dqi.detectors.default.runtime import DEFAULT_ONNX, DefaultOnnxDetector
     from dqi.detectors.default.scenes import generate_scenes, load_scenes
 
@@ -56,6 +59,23 @@ def main() -> None:
         lines.append(f"| {batch} | {plain:.1f} | {extra:.1f} | {extra - plain:+.1f} | "
                      f"{100 * (extra - plain) / plain:+.1f} |")
         print(lines[-1], flush=True)
+    pooling: list[float] = []
+    pooled_insides = runtime.pooled_insides
+
+    def timed(*args, **kwargs):
+        began = time.perf_counter()
+        values = pooled_insides(*args, **kwargs)
+        pooling.append((time.perf_counter() - began) * 1000)
+        return values
+
+    runtime.pooled_insides = timed  # the module attribute `_run` calls; put back below
+    try:
+        for _ in range(args.repeats):
+            for first in range(0, len(images), 8):
+                detector.detect_insides(images[first:first + 8], box_score=0.4)
+    finally:
+        runtime.pooled_insides = pooled_insides
+    print(f"pooling alone: median {np.median(pooling):.1f} ms a frame (min {min(pooling):.1f}, {len(pooling)} frames)")
     end_load = os.getloadavg()[0]
     state = "LOADED" if max(start_load, end_load) > (os.cpu_count() or 1) else "alone"
     print("\n".join(lines))
