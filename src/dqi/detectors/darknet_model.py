@@ -10,6 +10,9 @@ Layer semantics follow Darknet (AlexeyAB's fork, which trained YOLOv4):
 - upsample: nearest neighbour by `stride`.
 - yolo: decodes its input (`YoloHead`).
 
+`forward_taps` also returns chosen layers' outputs from the same pass (the pooled insides of
+`DarknetDetector.detect_insides`); `levels` says where each [yolo] layer's rows lie among the decoded rows.
+
 `.weights`: int32 major, minor, revision; the images seen as int64 when major * 10 + minor >= 2 (else
 int32); then float32 parameters for every convolutional layer in order: biases, and with batch norm its
 scales, rolling means and rolling variances (filters each), then the kernel (filters, channels / groups,
@@ -18,7 +21,9 @@ size, size). The file must hold exactly what the cfg's layers take.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -34,7 +39,7 @@ from dqi.detectors.darknet_cfg import (
     UpsampleSpec,
     YoloSpec,
 )
-from dqi.errors import DataError
+from dqi.errors import ConfigError, DataError
 
 BATCH_NORM_EPS = 1e-5
 # Checked on the cfg before any allocation (docs/reliability.md): YOLOv4 holds 64 M parameters and its largest
@@ -93,6 +98,17 @@ class YoloHead(nn.Module):
         return rows.reshape(batch, anchors * height * width, 5 + self.classes)
 
 
+class Level(NamedTuple):
+    """One [yolo] layer's place in `DarknetModel`'s output: rows[:, start:stop] viewed (A, height, width, 5 + C)."""
+
+    index: int  # the [yolo] layer's cfg index
+    anchors: int
+    height: int
+    width: int
+    start: int
+    stop: int
+
+
 class DarknetModel(nn.Module):
     """The network of a cfg at one input size; `forward` gives the decoded rows of every [yolo] layer.
 
@@ -126,6 +142,42 @@ class DarknetModel(nn.Module):
             referenced.update(spec.layers if isinstance(spec, RouteSpec) else
                               (spec.source,) if isinstance(spec, ShortcutSpec) else ())
         self._keep = frozenset(referenced)
+        levels, start = [], 0
+        for index, spec in enumerate(network.layers):
+            if isinstance(spec, YoloSpec):
+                _, height, width = shapes[index]
+                stop = start + len(spec.mask) * height * width
+                levels.append(Level(index, len(spec.mask), height, width, start, stop))
+                start = stop
+        self.levels = tuple(levels)
+
+    def head_inputs(self) -> tuple[int, ...]:
+        """Per [yolo] layer, the cfg index whose output the convolution feeding it reads: the feature map the
+        head sees (in every published YOLO a 1x1 conv; without a conv before the [yolo], that layer itself)."""
+        taps = []
+        for level in self.levels:
+            feeding = level.index - 1
+            tap = feeding - 1 if isinstance(self.network.layers[feeding], ConvSpec) and feeding >= 1 else feeding
+            while isinstance(self.network.layers[tap], YoloSpec):  # a [yolo]'s output stays its input
+                tap -= 1
+            taps.append(tap)
+        return tuple(taps)
+
+    def check_taps(self, taps: Sequence[int]) -> tuple[int, ...]:
+        """The cfg indices of `taps` as ints; ConfigError naming the index and the valid range otherwise."""
+        count = len(self.network.layers)
+        heads = [level.index for level in self.levels]
+        checked = []
+        for tap in taps:
+            if isinstance(tap, bool) or not isinstance(tap, int | np.integer):
+                raise ConfigError(f"layer {tap!r} is not a cfg layer index: give integers 0..{count - 1}")
+            if not 0 <= tap < count:
+                raise ConfigError(f"layer {tap} is out of range: {self.network.path.name} has layers 0..{count - 1}")
+            if tap in heads:
+                raise ConfigError(f"layer {tap} is a [yolo] layer, not a feature map: choose from 0..{count - 1} "
+                                  f"other than the [yolo] layers {heads}")
+            checked.append(int(tap))
+        return tuple(checked)
 
     def _plan(self, network: Network) -> None:
         """DataError naming the cfg line where the parameters or one frame's activations pass their limit."""
@@ -203,7 +255,14 @@ class DarknetModel(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) RGB in [0, 1] -> (B, N, 5 + C) rows of all [yolo] layers (`YoloHead`), in cfg order."""
+        return self.forward_taps(x, ())[0]
+
+    def forward_taps(self, x: torch.Tensor, taps: Sequence[int]) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+        """`forward`'s rows and, from the same pass, the outputs (B, C, h, w) of the cfg layers `taps`
+        (`shapes` gives each layer's (C, h, w)); ConfigError for an index out of range or a [yolo] layer."""
+        wanted = frozenset(self.check_taps(taps))
         outputs: dict[int, torch.Tensor] = {}
+        tapped: dict[int, torch.Tensor] = {}
         heads = []
         for index, (spec, module) in enumerate(zip(self.network.layers, self.layers)):
             if isinstance(spec, RouteSpec):
@@ -216,7 +275,9 @@ class DarknetModel(nn.Module):
                 x = module(x)
             if index in self._keep:
                 outputs[index] = x
-        return torch.cat(heads, dim=1)
+            if index in wanted:
+                tapped[index] = x
+        return torch.cat(heads, dim=1), tapped
 
 
 def _group(x: torch.Tensor, groups: int, group_id: int) -> torch.Tensor:

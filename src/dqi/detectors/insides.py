@@ -16,6 +16,10 @@ frame. Here, from the same ONNX pass as the boxes (`DefaultOnnxDetector.detect_i
 Maps are (C, h, w) float32 cropped to the locations the image covers (the batch's padding left out);
 boxes are xyxy in the network's pixels; cell (i, j) of a map of stride s sits at (j * s, i * s), where
 FCOS places its anchor (`runtime.decode_candidates`). Torch-free, numpy and onnx only.
+
+The Darknet backend's insides (`DarknetDetector.detect_insides`, `DARKNET_FAMILIES`) use the same pooling on
+the layers it taps, YOLO's cells centred at ((j + 0.5) * s, (i + 0.5) * s) (`crop_to_image`,
+`darknet_pool_families`).
 """
 
 from __future__ import annotations
@@ -26,9 +30,10 @@ import numpy as np
 
 from dqi.errors import DataError
 
-__all__ = ["BACKBONE", "FAMILIES", "FPN", "LAYERS", "aggregate_boxes", "family_lengths", "head_statistics",
-           "insides_graph", "pool_boxes", "pool_families", "pool_global", "pool_regions", "read_layer", "region_edges",
-           "valid_cells"]
+__all__ = ["BACKBONE", "DARKNET_FAMILIES", "FAMILIES", "FPN", "LAYERS", "aggregate_boxes", "crop_to_image",
+           "darknet_family_lengths", "darknet_pool_families", "family_lengths", "head_statistics", "insides_graph",
+           "pool_boxes", "pool_families", "pool_global", "pool_regions", "read_layer", "region_edges",
+           "score_map_statistics", "valid_cells"]
 
 # name -> the float tensor of torchvision's FCOS ResNet + FPN that `dqi.detectors.default.export` writes
 LAYERS = {
@@ -59,6 +64,15 @@ FAMILIES = {
 HEAD_SCORES = (0.05, 0.3)
 HEAD_LEVEL_STATISTICS = 7  # mean, max, std, a share per HEAD_SCORES, centre-ness mean and max
 HEAD_REGION_LEVELS = 2  # P3, P4
+# what `DarknetDetector.detect_insides` returns per image, family -> how it is made
+DARKNET_FAMILIES = {
+    "head": "the [yolo] layers' score maps (objectness x best class probability, the best of a cell's anchors): "
+            "per level mean, max, std, share >= 0.05 and >= 0.3, mean and max objectness (the best of a cell's "
+            "anchors); per region of the first two levels the best and the mean score",
+    "neck_global": "the tapped layers pooled over the map: mean, max, std per channel",
+    "neck_regions": "the tapped layers pooled per region: mean per channel per cell",
+    "neck_boxes": "the tapped layers pooled under each box: mean and std over the boxes of each channel's mean",
+}
 
 
 def family_lengths(channels: dict[str, int], grid: tuple[int, int] = (3, 3), levels: int = 5) -> dict[str, int]:
@@ -160,25 +174,26 @@ def pool_regions(fmap: np.ndarray, grid: tuple[int, int] = (3, 3)) -> np.ndarray
     return np.concatenate(out)
 
 
-def pool_boxes(fmap: np.ndarray, xyxy: np.ndarray, stride: tuple[int, int]) -> np.ndarray:
+def pool_boxes(fmap: np.ndarray, xyxy: np.ndarray, stride: tuple[int, int], offset: float = 0.0) -> np.ndarray:
     """(C, h, w) and boxes (N, 4) xyxy in network pixels -> (N, C): each channel's mean under each box.
 
     `stride`: (stride_y, stride_x) in pixels. A box holds cell (i, j) when the cell's location
-    (j * stride_x, i * stride_y) is inside it (edges included); along an axis where it holds none (a box
-    thinner than a cell) it reads the one cell nearest its centre.
+    ((j + offset) * stride_x, (i + offset) * stride_y) is inside it (edges included): offset 0 is FCOS's
+    anchor, 0.5 a YOLO cell's centre. Along an axis where it holds none (a box thinner than a cell) it reads
+    the one cell nearest its centre.
     """
     channels, height, width = fmap.shape
     boxes = np.asarray(xyxy, np.float64).reshape(-1, 4)
     out = np.zeros((len(boxes), channels), np.float64)
-    at_x = np.arange(width, dtype=np.float64) * stride[1]
-    at_y = np.arange(height, dtype=np.float64) * stride[0]
+    at_x = (np.arange(width, dtype=np.float64) + offset) * stride[1]
+    at_y = (np.arange(height, dtype=np.float64) + offset) * stride[0]
     for index, (x1, y1, x2, y2) in enumerate(boxes):
         cols = np.flatnonzero((at_x >= x1) & (at_x <= x2))
         rows = np.flatnonzero((at_y >= y1) & (at_y <= y2))
         if len(cols) == 0:
-            cols = np.array([min(max(int(np.floor((x1 + x2) / 2 / stride[1] + 0.5)), 0), width - 1)])
+            cols = np.array([min(max(int(np.floor((x1 + x2) / 2 / stride[1] - offset + 0.5)), 0), width - 1)])
         if len(rows) == 0:
-            rows = np.array([min(max(int(np.floor((y1 + y2) / 2 / stride[0] + 0.5)), 0), height - 1)])
+            rows = np.array([min(max(int(np.floor((y1 + y2) / 2 / stride[0] - offset + 0.5)), 0), height - 1)])
         out[index] = fmap[:, rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].astype(np.float64).mean(axis=(1, 2))
     return out
 
@@ -194,9 +209,33 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x.astype(np.float64)))
 
 
+def score_map_statistics(scores: Sequence[np.ndarray], second: Sequence[np.ndarray],
+                         grid: tuple[int, int] = (3, 3)) -> np.ndarray:
+    """Per-frame statistics of a head's per-level score maps, shared by FCOS's and YOLO's heads.
+
+    Args:
+        scores: per level, the best class's score per location (h, w) in [0, 1]; second: per level, the
+            map whose mean and max follow (h, w): FCOS's centre-ness, YOLO's objectness. Both cropped to the
+            image's cells; the first HEAD_REGION_LEVELS levels also get the per-region figures.
+    Returns:
+        (7 * levels + 2 * min(levels, 2) * rows * cols,): per level the mean, max and std of the score, the
+        shares of locations scoring >= each of HEAD_SCORES, the mean and max of `second`; then for the first
+        two levels each region's best score and mean score (region-major, row then column).
+    """
+    values = []
+    for score, other in zip(scores, second):
+        values += [score.mean(), score.max(), score.std(), *((score >= t).mean() for t in HEAD_SCORES),
+                   other.mean(), other.max()]
+    for score in scores[:HEAD_REGION_LEVELS]:
+        rows, cols = region_edges(score.shape[0], grid[0]), region_edges(score.shape[1], grid[1])
+        cells = [score[rows[r]:rows[r + 1], cols[c]:cols[c + 1]] for r in range(grid[0]) for c in range(grid[1])]
+        values += [cell.max() for cell in cells] + [cell.mean() for cell in cells]
+    return np.asarray(values, np.float64)
+
+
 def head_statistics(logits: Sequence[np.ndarray], ctrness: Sequence[np.ndarray],
                     grid: tuple[int, int] = (3, 3)) -> np.ndarray:
-    """Per-frame statistics of the head's score maps.
+    """Per-frame statistics of FCOS's score maps (`score_map_statistics`).
 
     Args:
         logits: per level, class logits (C, h, w); ctrness: per level, centre-ness logits (1, h, w); both
@@ -206,18 +245,12 @@ def head_statistics(logits: Sequence[np.ndarray], ctrness: Sequence[np.ndarray],
         the shares of locations scoring >= each of HEAD_SCORES, the mean and max centre-ness; then for P3
         and P4 each region's best score and mean score.
     """
-    values, maps = [], []
+    scores, centres = [], []
     for level_logits, level_ctr in zip(logits, ctrness):
         centre = _sigmoid(level_ctr[0])
-        score = np.sqrt(_sigmoid(level_logits).max(0) * centre)  # the best class: sqrt is monotone
-        maps.append(score)
-        values += [score.mean(), score.max(), score.std(), *((score >= t).mean() for t in HEAD_SCORES),
-                   centre.mean(), centre.max()]
-    for score in maps[:HEAD_REGION_LEVELS]:
-        rows, cols = region_edges(score.shape[0], grid[0]), region_edges(score.shape[1], grid[1])
-        cells = [score[rows[r]:rows[r + 1], cols[c]:cols[c + 1]] for r in range(grid[0]) for c in range(grid[1])]
-        values += [cell.max() for cell in cells] + [cell.mean() for cell in cells]
-    return np.asarray(values, np.float64)
+        scores.append(np.sqrt(_sigmoid(level_logits).max(0) * centre))  # the best class: sqrt is monotone
+        centres.append(centre)
+    return score_map_statistics(scores, centres, grid)
 
 
 def pool_families(maps: dict[str, np.ndarray], strides: dict[str, tuple[int, int]], logits: Sequence[np.ndarray],
@@ -244,4 +277,76 @@ def pool_families(maps: dict[str, np.ndarray], strides: dict[str, tuple[int, int
         "fpn_global": family(FPN, pool_global),
         "fpn_regions": family([n for n in FPN if n in REGION_LAYERS], lambda m: pool_regions(m, grid)),
         "fpn_boxes": np.concatenate([boxes(n) for n in FPN if n in BOX_LAYERS]),
+    }
+
+
+def darknet_family_lengths(channels: Sequence[int], levels: int, grid: tuple[int, int] = (3, 3)) -> dict[str, int]:
+    """`DARKNET_FAMILIES` -> the length of its vector, for tapped layers of `channels` and `levels` [yolo] layers.
+
+    COCO YOLOv4-tiny with its default taps (layers 28 and 35, 512 and 256 channels; 2 levels) at the 3 x 3
+    grid: head 50, neck_global 2304, neck_regions 6912, neck_boxes 1536.
+    """
+    cells, total = grid[0] * grid[1], sum(channels)
+    return {"head": HEAD_LEVEL_STATISTICS * levels + 2 * min(levels, HEAD_REGION_LEVELS) * cells,
+            "neck_global": 3 * total, "neck_regions": cells * total, "neck_boxes": 2 * total}
+
+
+def crop_to_image(fmap: np.ndarray, region: tuple[float, float, float, float], network: tuple[int, int],
+                  least: tuple[int, int] = (1, 1)) -> tuple[np.ndarray, tuple[int, int], tuple[float, float]]:
+    """The cells of a YOLO map (..., h, w) whose centres lie in the image, and where the crop starts.
+
+    Args:
+        region: (x1, y1, x2, y2) network pixels the image covers (a letterbox's picture; all of it after a plain
+            resize); network: the network's (H, W); least: (rows, cols) the crop keeps at the least, widened
+            around the covered cells (as evenly as the map allows) where the image covers fewer.
+    Returns:
+        (the crop (..., rows, cols), (first row, first column), (stride_y, stride_x) = network / map pixels).
+        Cell (i, j) of the map is centred at ((j + 0.5) * stride_x, (i + 0.5) * stride_y).
+    """
+    height, width = fmap.shape[-2:]
+    stride = (network[0] / height, network[1] / width)
+    spans = []
+    for cells, step, low, high, keep in ((height, stride[0], region[1], region[3], least[0]),
+                                         (width, stride[1], region[0], region[2], least[1])):
+        # centre (k + 0.5) * step in [low, high): k from ceil(low / step - 0.5) to before ceil(high / step - 0.5)
+        first = min(max(int(np.ceil(low / step - 0.5)), 0), cells)
+        last = min(max(int(np.ceil(high / step - 0.5)), first), cells)
+        if last - first < keep:
+            if keep > cells:
+                raise ValueError(f"a map of {cells} cells cannot keep {keep}")
+            first = min(max(first - (keep - (last - first)) // 2, 0), cells - keep)
+            last = first + keep
+        spans.append((first, last))
+    (top, bottom), (left, right) = spans
+    return fmap[..., top:bottom, left:right], (top, left), stride
+
+
+def darknet_pool_families(maps: Sequence[np.ndarray], scores: Sequence[np.ndarray], objectness: Sequence[np.ndarray],
+                          xyxy: np.ndarray, region: tuple[float, float, float, float], network: tuple[int, int],
+                          grid: tuple[int, int] = (3, 3)) -> dict[str, np.ndarray]:
+    """One image's `DARKNET_FAMILIES`, each a 1-D float64 vector (`darknet_family_lengths`).
+
+    Args:
+        maps: per tapped layer (C, h, w), the whole map; scores, objectness: per [yolo] layer (h, w), per cell
+            the best over its anchors of objectness x best class probability, and of objectness;
+        xyxy: (N, 4) boxes to pool under, network pixels (N may be 0: neck_boxes is zeros);
+        region, network: as `crop_to_image`, which crops every map to the image's cells.
+    """
+    crops = [crop_to_image(fmap, region, network, grid) for fmap in maps]
+    shift = np.zeros(4)
+    boxes = []
+    for fmap, (top, left), stride in crops:
+        shift[:] = [left * stride[1], top * stride[0], left * stride[1], top * stride[0]]
+        boxes.append(aggregate_boxes(pool_boxes(fmap, np.asarray(xyxy, np.float64).reshape(-1, 4) - shift, stride,
+                                                offset=0.5)))
+    head_scores, head_objectness = [], []
+    for level, (score, obj) in enumerate(zip(scores, objectness)):
+        least = grid if level < HEAD_REGION_LEVELS else (1, 1)
+        head_scores.append(crop_to_image(np.asarray(score, np.float64), region, network, least)[0])
+        head_objectness.append(crop_to_image(np.asarray(obj, np.float64), region, network, least)[0])
+    return {
+        "head": score_map_statistics(head_scores, head_objectness, grid),
+        "neck_global": np.concatenate([pool_global(fmap) for fmap, _, _ in crops]),
+        "neck_regions": np.concatenate([pool_regions(fmap, grid) for fmap, _, _ in crops]),
+        "neck_boxes": np.concatenate(boxes),
     }
