@@ -105,3 +105,7 @@ def test_assess_quick_runs_end_to_end_resumes_and_keeps(tmp_path, capsys):
     assert [words[1] for words in commands[:2]] == ["synth", "detect"]
     assert main(["assess", "--out", str(out), "--drives", "--drive-count", "2", "--drive-seconds", "2:3"]) == 0
     assert "done before, skipped" in capsys.readouterr().out
+    # more drives into the same folder would reuse the two drives' detections: refused, naming both
+    assert main(["assess", "--out", str(out), "--drives", "--drive-count", "3", "--drive-seconds", "2:3"]) == 2
+    error = capsys.readouterr().err
+    assert "--drive-count 2" in error and "--drive-count 3" in error and str(out / "drives") in error

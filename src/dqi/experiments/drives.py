@@ -117,6 +117,8 @@ def study(settings, *, drives: int = 8, seconds: str = "30:60", clean_share: flo
     if not any(p.name == BASELINE for p in predictors):
         raise DataError(f"--drives needs the {BASELINE} predictor trained in {settings.out} (its baseline); run "
                         f"`dqi assess --out {settings.out} --predictors {BASELINE},...` first")
+    _same_drives(layout, {"drive_count": int(drives), "drive_seconds": str(seconds),
+                          "drive_clean_share": float(clean_share)})
     stages = Stages(layout.root, "drives", f"dqi assess --out {settings.out} --drives")
     backend = {"backend": settings.backend, "ray_address": settings.ray_address}
     for name, offset in DRIVE_SETS.items():
@@ -167,6 +169,32 @@ def study(settings, *, drives: int = 8, seconds: str = "30:60", clean_share: flo
     _figures(layout, tables["test"], schedules["test"], failed, chosen_settings)
     print(markdown(frame_rows, monitor_rows))
     return rows
+
+
+def _same_drives(layout: DriveLayout, wanted: dict) -> None:
+    """Record the drives' settings in OUT/drives/drives.json on the first run; ConfigError when a rerun asks for
+    others (its detections and labels would silently cover the old drives only)."""
+    import json
+
+    from dqi._util.files import write_atomic
+    from dqi.errors import ConfigError
+
+    path = layout.root / "drives.json"
+    if path.is_file():
+        try:
+            made = json.loads(path.read_text(encoding="utf-8"))
+        except ValueError as error:
+            raise DataError(f"not readable JSON ({error}); delete it with the folder to start the drives again",
+                            path) from None
+        if made != wanted:
+            def flags(values: dict) -> str:
+                return " ".join(f"--{key.replace('_', '-')} {value}" for key, value in values.items())
+
+            raise ConfigError(f"{layout.root} holds the drives of {flags(made)}, not {flags(wanted)}: give the "
+                              f"same flags to resume it, or delete {layout.root} (or use another --out) for others")
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(wanted, indent=1) + "\n")
 
 
 def _world_settings(settings, manifest: Path):
