@@ -248,6 +248,7 @@ def _figures(layout: DriveLayout, frames: pd.DataFrame, schedule: pd.DataFrame, 
             alarms[name] = [(a.raised_s, a.end_s) for a in events.alarms(group, name, setting)]
         episodes = [(row.start_frame / 10.0, row.end_frame / 10.0, row.kind, (drive, row.start_frame) in failed_spans)
                     for row in schedule[schedule["drive"] == drive].itertuples()]
+        episodes += [(e.start_s, e.end_s, "", True) for e in failed if e.drive == drive and e.kind == "unscheduled"]
         plots.drive_timeline(t, series, layout.figures / f"drive_{drive}.png",
                              thresholds={n: chosen[n].threshold for n in names}, alarms=alarms, episodes=episodes,
                              failing=group["f1"].to_numpy(float) < events.FAILING_F1, ylabel="smoothed score",

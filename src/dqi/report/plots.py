@@ -169,39 +169,43 @@ def drive_timeline(timestamps: Sequence[float], series: Mapping[str, Sequence[fl
                    alarms: Mapping[str, Sequence[tuple[float, float]]] | None = None,
                    episodes: Sequence[tuple[float, float, str, bool]] = (), failing: Sequence[bool] | None = None,
                    ylabel: str = "score", title: str = "") -> Path:
-    """One drive over time: each predictor's smoothed score (one colour each) with its threshold (dashed) and its
-    alarms (a bar of its colour under the axis), the episodes of the schedule shaded (red: the detector failed
-    during it; grey: it survived) and the failing frames (F1 < 0.5) as ticks along the bottom.
+    """One drive over time, a panel per predictor (each on its own scale): its smoothed score, its threshold
+    (dashed) and its alarms (a bar along the panel's foot); in every panel the episodes shaded (red: the
+    detector failed during it; grey: a scheduled episode it survived) and the failing frames (F1 < 0.5) as ticks
+    along the top. Good: alarm bars that begin soon after each red stretch begins, and none elsewhere.
 
     Args:
         series: name -> score per frame; thresholds, alarms: name -> threshold, (start s, end s) alarm spans.
-        episodes: (start s, end s, kind, failed) per scheduled episode.
+        episodes: (start s, end s, kind, failed) per episode.
     """
     colours = ("#2471a3", "#27ae60", "#8e44ad", "#d35400", "#16a085")
-    figure = _figure(9.0, 3.2)
-    axis = figure.subplots()
+    names = list(series)
+    figure = _figure(9.0, 0.9 + 1.5 * max(1, len(names)))
+    axes = figure.subplots(max(1, len(names)), 1, sharex=True, squeeze=False)[:, 0]
     t = np.asarray(timestamps, float)
-    for start, end, kind, failed in episodes:
-        axis.axvspan(start, end, color="#e74c3c" if failed else "#95a5a6", alpha=0.15, linewidth=0)
-        axis.text(start, 1.0, f" {kind}", transform=axis.get_xaxis_transform(), fontsize=7, va="top")
-    if failing is not None:
-        bad = np.asarray(failing, bool)
-        axis.plot(t[bad], np.zeros(int(bad.sum())), "|", color="#c0392b", markersize=6,
-                  transform=axis.get_xaxis_transform(), label="failing frame")
-    for number, (name, values) in enumerate(series.items()):
+    bad = np.asarray(failing, bool) if failing is not None else None
+    for number, (axis, name) in enumerate(zip(axes, names)):
         colour = colours[number % len(colours)]
-        axis.plot(t, np.asarray(values, float), color=colour, linewidth=1.2, label=name)
+        for start, end, kind, failed in episodes:
+            axis.axvspan(start, end, color="#e74c3c" if failed else "#95a5a6", alpha=0.15, linewidth=0)
+            if number == 0:
+                axis.text(start, 1.0, f" {kind}", transform=axis.get_xaxis_transform(), fontsize=7, va="bottom")
+        if bad is not None and bad.any():
+            axis.plot(t[bad], np.full(int(bad.sum()), 0.97), "|", color="#c0392b", markersize=5,
+                      transform=axis.get_xaxis_transform(), label="failing frame" if number == 0 else None)
+        axis.plot(t, np.asarray(series[name], float), color=colour, linewidth=1.2, label=name)
         if thresholds and name in thresholds:
-            axis.axhline(thresholds[name], color=colour, linewidth=1, linestyle="--")
-        for start, end in (alarms or {}).get(name, ()):
-            axis.plot([start, end], [-0.04 - 0.04 * number] * 2, color=colour, linewidth=4, solid_capstyle="butt",
-                      transform=axis.get_xaxis_transform(), clip_on=False)
-    axis.set_xlabel("time (s)   (bars under the axis: alarms)")
-    axis.set_ylabel(ylabel)
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=7, loc="lower left")
+            axis.axhline(thresholds[name], color=colour, linewidth=1, linestyle="--", label="threshold")
+        for index, (start, end) in enumerate((alarms or {}).get(name, ())):
+            axis.axvspan(start, end, ymin=0.0, ymax=0.07, color=colour, linewidth=0,
+                         label="alarm" if index == 0 else None)
+        axis.set_ylabel(name, fontsize=8)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7, loc="lower left", ncol=4)
+    axes[-1].set_xlabel(f"time (s); {ylabel} per panel; red: failure episodes, grey: survived; good: alarms "
+                        "soon after each red start, none elsewhere", fontsize=8)
     if title:
-        axis.set_title(title)
+        figure.suptitle(title)
     return _save(figure, path)
 
 
