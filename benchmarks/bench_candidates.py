@@ -15,12 +15,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
+from _extra_cost import cpu_name, extra_row, interleaved_ms, load_state
 
 
 def main() -> None:
@@ -36,30 +34,21 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_candidates_"))
     images = load_scenes(generate_scenes(work / "scenes", args.frames, 1000, (621, 188)))[0]
     start_load = os.getloadavg()[0]
-    print(f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; onnxruntime threads "
-          f"{args.threads}; {len(images)} frames 621x188, {args.repeats} repeats")
+    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; onnxruntime threads {args.threads}; {len(images)} frames "
+          f"621x188, {args.repeats} repeats; load {start_load:.1f}")
     lines = ["| score threshold | batch | detect ms/frame | detect_candidates ms/frame | extra ms | extra % |",
              "|---|---|---|---|---|---|"]
     for threshold in (0.05, 0.5):
         detector = DefaultOnnxDetector(DEFAULT_ONNX, score_threshold=threshold, threads=args.threads)
         detector.detect(images[:1])  # the session's first run allocates
         for batch in (1, 8):
-            times: dict[str, list[float]] = {"plain": [], "candidates": []}
-            for _ in range(args.repeats):
-                for name, call in (("plain", detector.detect), ("candidates", detector.detect_candidates)):
-                    for first in range(0, len(images), batch):
-                        chunk = images[first:first + batch]
-                        began = time.perf_counter()
-                        call(chunk)
-                        times[name].append((time.perf_counter() - began) * 1000 / len(chunk))
-            plain, extra = np.median(times["plain"]), np.median(times["candidates"])
-            lines.append(f"| {threshold:g} | {batch} | {plain:.1f} | {extra:.1f} | {extra - plain:+.1f} | "
-                         f"{100 * (extra - plain) / plain:+.1f} |")
+            ms = interleaved_ms({"plain": detector.detect, "candidates": detector.detect_candidates}, images,
+                                batch, args.repeats)
+            lines.append(extra_row((f"{threshold:g}", batch), ms["plain"], ms["candidates"]))
             print(lines[-1], flush=True)
     end_load = os.getloadavg()[0]
-    state = "LOADED" if max(start_load, end_load) > (os.cpu_count() or 1) else "alone"
     print("\n".join(lines))
-    print(f"load average {start_load:.1f} -> {end_load:.1f} ({state})")
+    print(f"load average {start_load:.1f} -> {end_load:.1f} ({load_state(max(start_load, end_load))})")
 
 
 if __name__ == "__main__":

@@ -18,27 +18,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-
-def cpu_name() -> str:
-    """The CPU's model name from /proc/cpuinfo (Linux), else what `platform` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load_state(load: float) -> str:
-    return "LOADED" if load > (os.cpu_count() or 1) else "alone"
+from _extra_cost import cpu_name, extra_row, interleaved_ms, load_state, timed_attribute
 
 
 def main() -> None:
@@ -65,34 +50,15 @@ def main() -> None:
     detector.detect_insides(images[:1])
     lines = ["| batch | detect ms/frame | detect_insides ms/frame | extra ms | extra % |", "|---|---|---|---|---|"]
     for batch in (1, 4):
-        times: dict[str, list[float]] = {"plain": [], "insides": []}
-        for _ in range(args.repeats):
-            for name, call in (("plain", detector.detect), ("insides", detector.detect_insides)):
-                for first in range(0, len(images), batch):
-                    chunk = images[first:first + batch]
-                    began = time.perf_counter()
-                    call(chunk)
-                    times[name].append((time.perf_counter() - began) * 1000 / len(chunk))
-        plain, extra = np.median(times["plain"]), np.median(times["insides"])
-        lines.append(f"| {batch} | {plain:.1f} | {extra:.1f} | {extra - plain:+.1f} | "
-                     f"{100 * (extra - plain) / plain:+.1f} |")
+        ms = interleaved_ms({"plain": detector.detect, "insides": detector.detect_insides}, images, batch,
+                            args.repeats)
+        lines.append(extra_row((batch,), ms["plain"], ms["insides"]))
         print(lines[-1], flush=True)
     pooling: list[float] = []
-    pool = insides.darknet_pool_families
-
-    def timed(*args, **kwargs):
-        began = time.perf_counter()
-        values = pool(*args, **kwargs)
-        pooling.append((time.perf_counter() - began) * 1000)
-        return values
-
-    insides.darknet_pool_families = timed  # the module attribute `detect_insides` imports; put back below
-    try:
+    with timed_attribute(insides, "darknet_pool_families", pooling):  # the attribute `detect_insides` calls
         for _ in range(args.repeats):
             for first in range(0, len(images), 4):
                 detector.detect_insides(images[first:first + 4])
-    finally:
-        insides.darknet_pool_families = pool
     print(f"crop and pooling alone: median {np.median(pooling):.1f} ms a frame (min {min(pooling):.1f}, "
           f"{len(pooling)} frames)")
     end_load = os.getloadavg()[0]

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+
+from _extra_cost import cpu_name, extra_row, interleaved_ms, load_state, timed_attribute
 
 
 def main() -> None:
@@ -39,47 +39,27 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_insides_"))
     images = load_scenes(generate_scenes(work / "scenes", args.frames, 1000, (621, 188)))[0]
     start_load = os.getloadavg()[0]
-    print(f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; onnxruntime threads "
-          f"{args.threads}; {len(images)} frames 621x188, {args.repeats} repeats; load {start_load:.1f}")
+    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; onnxruntime threads {args.threads}; {len(images)} frames "
+          f"621x188, {args.repeats} repeats; load {start_load:.1f}")
     detector = DefaultOnnxDetector(DEFAULT_ONNX, score_threshold=0.05, threads=args.threads)
     detector.detect(images[:1])  # each session's first run allocates; the insides' session is built here
     detector.detect_insides(images[:1], box_score=0.4)
     lines = ["| batch | detect ms/frame | detect_insides ms/frame | extra ms | extra % |", "|---|---|---|---|---|"]
     for batch in (1, 8):
-        times: dict[str, list[float]] = {"plain": [], "insides": []}
-        for _ in range(args.repeats):
-            for name, call in (("plain", detector.detect),
-                               ("insides", lambda chunk: detector.detect_insides(chunk, box_score=0.4))):
-                for first in range(0, len(images), batch):
-                    chunk = images[first:first + batch]
-                    began = time.perf_counter()
-                    call(chunk)
-                    times[name].append((time.perf_counter() - began) * 1000 / len(chunk))
-        plain, extra = np.median(times["plain"]), np.median(times["insides"])
-        lines.append(f"| {batch} | {plain:.1f} | {extra:.1f} | {extra - plain:+.1f} | "
-                     f"{100 * (extra - plain) / plain:+.1f} |")
+        ms = interleaved_ms({"plain": detector.detect,
+                             "insides": lambda chunk: detector.detect_insides(chunk, box_score=0.4)},
+                            images, batch, args.repeats)
+        lines.append(extra_row((batch,), ms["plain"], ms["insides"]))
         print(lines[-1], flush=True)
     pooling: list[float] = []
-    pooled_insides = runtime.pooled_insides
-
-    def timed(*args, **kwargs):
-        began = time.perf_counter()
-        values = pooled_insides(*args, **kwargs)
-        pooling.append((time.perf_counter() - began) * 1000)
-        return values
-
-    runtime.pooled_insides = timed  # the module attribute `_run` calls; put back below
-    try:
+    with timed_attribute(runtime, "pooled_insides", pooling):  # the module attribute `_run` calls
         for _ in range(args.repeats):
             for first in range(0, len(images), 8):
                 detector.detect_insides(images[first:first + 8], box_score=0.4)
-    finally:
-        runtime.pooled_insides = pooled_insides
     print(f"pooling alone: median {np.median(pooling):.1f} ms a frame (min {min(pooling):.1f}, {len(pooling)} frames)")
     end_load = os.getloadavg()[0]
-    state = "LOADED" if max(start_load, end_load) > (os.cpu_count() or 1) else "alone"
     print("\n".join(lines))
-    print(f"load average {start_load:.1f} -> {end_load:.1f} ({state})")
+    print(f"load average {start_load:.1f} -> {end_load:.1f} ({load_state(max(start_load, end_load))})")
 
 
 if __name__ == "__main__":
