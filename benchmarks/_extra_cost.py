@@ -3,8 +3,9 @@ detector call timed against its variant that returns more from the same pass, on
 
 `interleaved_ms` runs the calls in turn, repeat by repeat, so load hits them alike, and gives each one's median
 ms per frame; `extra_row` is the table's row; `timed_attribute` times a module function the detector calls
-(the pooling alone, a figure less noisy than a difference of two loaded passes); `cpu_name` and `load_state`
-say on what and how loaded. Imported by the scripts from their own folder (`python benchmarks/X.py`).
+(the pooling alone, a figure less noisy than a difference of two loaded passes); `cpu_name` (also
+bench_detector_runtime.py's) and `load_state` say on what and how loaded. Imported by the scripts from
+their own folder (`python benchmarks/X.py`).
 """
 
 from __future__ import annotations

@@ -29,12 +29,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from _extra_cost import cpu_name
 
 SIZES = ((621, 188), (1242, 375))
 GOALS = {"621x188": 10.0, "1242x375": 4.0}  # frames/s on 2 cores (issue 38 item 3)
@@ -150,16 +151,6 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=40, metavar="N", help="scenes per size for AP")
@@ -198,7 +189,7 @@ def main() -> None:
     result["load"] = load
     int8 = _int8_file(work)
     loaded = max(load) > (os.cpu_count() or 1)
-    print(f"machine: {_cpu_name()}, {os.cpu_count()} CPUs, load average {min(load):.1f}-{max(load):.1f}"
+    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, load average {min(load):.1f}-{max(load):.1f}"
           + (" (LOADED: shared with other jobs, every figure below is slower than on a quiet machine)" if loaded
              else "") + f"; frames/s at batch 1, median of {args.speed_frames} frames x "
           f"{args.repeats} interleaved passes; AP on {args.scenes} scenes of seed {args.seed} per size; int8 file "
