@@ -91,7 +91,7 @@ from dqi.synth import artifacts
 from dqi.synth.drive_world import World, build_world
 from dqi.synth.render import ObjectLabel, render_scene
 from dqi.synth.scene import _CLOUDS, KITTI_SIZE, Camera
-from dqi.synth.writer import _PNG
+from dqi.synth.writer import _PNG, check_count
 
 FPS = 10
 DRIVE_VERSION = "2"  # bump when the same (seed, drive, frame, settings) would draw another frame
@@ -132,8 +132,7 @@ class DriveSettings:
     fps: int = FPS
 
     def check(self) -> DriveSettings:
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        check_count("seed", self.seed)
         width, height = check_size(*(int(v) for v in self.size))
         low, high = (float(v) for v in self.seconds)
         if not (0.1 <= low <= high <= MAX_SECONDS):
@@ -468,12 +467,10 @@ def generate_drives(out: str | os.PathLike, n: int, settings: DriveSettings, wor
     Returns:
         The drives, in order.
     """
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-        raise ConfigError(f"n must be a non-negative integer, got {n!r}")
+    check_count("n", n)
     if n > MAX_DRIVES:
         raise ConfigError(f"n must be at most {MAX_DRIVES:,} drives (four-digit sequence names), got {n:,}")
-    if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
-        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    check_count("workers", workers, 1)
     settings = settings.check()
     out = Path(out)
     if out.exists() and not out.is_dir():

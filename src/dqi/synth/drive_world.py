@@ -28,11 +28,9 @@ import numpy as np
 
 from dqi.synth.scene import (
     _CLOTHES,
-    _FACADES,
     _LEAVES,
     _SKIN,
     _VEHICLE_COLOURS,
-    _WINDOWS,
     CAMERA_HEIGHT,
     Building,
     Pole,
@@ -42,6 +40,7 @@ from dqi.synth.scene import (
     _colour,
     _dims,
     _vehicle,
+    sample_building,
 )
 
 WARM_UP = 20.0  # seconds simulated before frame 0, so the queues have settled
@@ -207,13 +206,7 @@ def _buildings(rng, road: Road, length: float, junctions) -> list[Building]:
                 else:
                     z = nearest + JUNCTION_HALF
                     continue
-            floors = int(rng.integers(1, 9))
-            storey = float(rng.uniform(2.8, 3.5))
-            columns = max(1, int(span / rng.uniform(2.5, 4.5)))
-            lit = tuple(bool(v) for v in rng.random(floors * columns) < rng.uniform(0.1, 0.6))
-            out.append(Building(side, round(setback + side * float(rng.uniform(0, 3)), 2), round(z, 2),
-                                round(z + span, 2), round(floors * storey + float(rng.uniform(0.5, 2)), 2),
-                                _colour(rng, _FACADES, 20), _colour(rng, _WINDOWS, 10), floors, columns, lit))
+            out.append(sample_building(rng, side, setback, z, span))
             z += span + (float(rng.uniform(0, 6)) if rng.random() < 0.5 else 0.0)
     return out
 

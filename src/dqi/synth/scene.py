@@ -329,6 +329,19 @@ _WINDOWS = np.array([(90, 70, 50), (120, 110, 100), (60, 60, 60)])
 _LEAVES = np.array([(40, 110, 50), (30, 90, 60), (50, 130, 90), (30, 70, 40)])
 
 
+def sample_building(rng: np.random.Generator, side: int, setback: float, z: float, length: float) -> Building:
+    """One building of `length` m from depth `z` behind the sidewalk at `setback` (x, m) on `side`: its floors,
+    windows (some lit), height, set-back jitter and colours drawn from `rng` (the still scenes' and the drives'
+    streets draw theirs alike)."""
+    floors = int(rng.integers(1, 9))
+    storey = float(rng.uniform(2.8, 3.5))
+    columns = max(1, int(length / rng.uniform(2.5, 4.5)))
+    lit = tuple(bool(v) for v in rng.random(floors * columns) < rng.uniform(0.1, 0.6))
+    return Building(side, round(setback + side * float(rng.uniform(0, 3)), 2), round(z, 2), round(z + length, 2),
+                    round(floors * storey + float(rng.uniform(0.5, 2)), 2), _colour(rng, _FACADES, 20),
+                    _colour(rng, _WINDOWS, 10), floors, columns, lit)
+
+
 def _buildings(rng, layout: _Layout) -> list[Building]:
     """Rows of buildings behind both sidewalks, with a gap at the junction; sometimes an open field."""
     buildings: list[Building] = []
@@ -345,13 +358,7 @@ def _buildings(rng, layout: _Layout) -> list[Building]:
                 else:
                     z = layout.gap[1]
                     continue
-            floors = int(rng.integers(1, 9))
-            storey = float(rng.uniform(2.8, 3.5))
-            columns = max(1, int(length / rng.uniform(2.5, 4.5)))
-            lit = tuple(bool(v) for v in rng.random(floors * columns) < rng.uniform(0.1, 0.6))
-            buildings.append(Building(side, round(x + side * float(rng.uniform(0, 3)), 2), round(z, 2),
-                                      round(z + length, 2), round(floors * storey + float(rng.uniform(0.5, 2)), 2),
-                                      _colour(rng, _FACADES, 20), _colour(rng, _WINDOWS, 10), floors, columns, lit))
+            buildings.append(sample_building(rng, side, x, z, length))
             z += length + float(rng.uniform(0, 6) if rng.random() < 0.5 else 0)
     return buildings
 

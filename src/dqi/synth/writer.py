@@ -101,6 +101,14 @@ def is_generated(out: str | os.PathLike, n: int) -> bool:
     return (out / "attributes.csv").is_file() and len(list((out / "image_2").glob("*.png"))) >= n
 
 
+def check_count(name: str, value, least: int = 0) -> None:
+    """ConfigError unless `value` is an integer (a bool is not) of at least `least` (0 or 1): the library's check
+    of a count argument (`n`, `seed`, `workers`) of `generate` and `generate_drives`."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+        kind = "a positive" if least == 1 else "a non-negative"
+        raise ConfigError(f"{name} must be {kind} integer, got {value!r}")
+
+
 def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = KITTI_SIZE, workers: int = 1,
              progress: bool = True, weathers: tuple[str, ...] | None = None) -> list[dict[str, object]]:
     """Write `n` scenes to `out` in KITTI layout, skipping frames already complete.
@@ -114,15 +122,12 @@ def generate(out: str | os.PathLike, n: int, seed: int, size: tuple[int, int] = 
     Returns:
         The attribute rows, in frame order.
     """
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-        raise ConfigError(f"n must be a non-negative integer, got {n!r}")
+    check_count("n", n)
     if n > MAX_FRAMES:
         raise ConfigError(f"n must be at most {MAX_FRAMES:,} (KITTI's six-digit frame ids), got {n:,}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    check_count("seed", seed)
     width, height = check_size(*(int(v) for v in size))
-    if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
-        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    check_count("workers", workers, 1)
     if weathers is not None:
         weathers = tuple(weathers)
         unknown = [name for name in weathers if name not in REQUESTABLE_WEATHERS]
