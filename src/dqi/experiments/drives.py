@@ -230,7 +230,6 @@ def _figures(layout: DriveLayout, frames: pd.DataFrame, schedule: pd.DataFrame, 
              chosen: dict[str, events.MonitorSetting], shown: int = 3) -> None:
     """A figure per test drive: the smoothed scores of `BASELINE` and the first `shown` - 1 other predictors, each
     with its tuned threshold and alarms."""
-    from dqi.monitor.core import Monitor
     from dqi.report import plots
 
     layout.figures.mkdir(parents=True, exist_ok=True)
@@ -240,12 +239,8 @@ def _figures(layout: DriveLayout, frames: pd.DataFrame, schedule: pd.DataFrame, 
         t = group["timestamp"].to_numpy(float)
         series, alarms = {}, {}
         for name in names:
-            setting = chosen[name]
-            monitor = Monitor(None, ema=setting.ema, threshold=setting.threshold, k=setting.k,
-                              release_k=setting.release_k)
-            series[name] = [monitor.push_score(v, ti).ema for v, ti in zip(group[name].to_numpy(float), t)]
-            monitor.close()
-            alarms[name] = [(a.raised_s, a.end_s) for a in events.alarms(group, name, setting)]
+            series[name], found = events.replay(group, str(drive), name, chosen[name])
+            alarms[name] = [(a.raised_s, a.end_s) for a in found]
         episodes = [(row.start_frame / 10.0, row.end_frame / 10.0, row.kind, (drive, row.start_frame) in failed_spans)
                     for row in schedule[schedule["drive"] == drive].itertuples()]
         episodes += [(e.start_s, e.end_s, "", True) for e in failed if e.drive == drive and e.kind == "unscheduled"]

@@ -36,7 +36,7 @@ import pandas as pd
 from dqi.errors import DataError
 
 __all__ = ["Episode", "Alarm", "MonitorSetting", "FAILING_F1", "MIN_RUN_S", "WITHIN_S", "MAX_FALSE_PER_HOUR",
-           "failure_episodes", "alarms", "event_figures", "tune", "setting_grid"]
+           "failure_episodes", "alarms", "replay", "event_figures", "tune", "setting_grid"]
 
 FAILING_F1 = 0.5  # a failing frame: F1 below this (the self-assessment benchmark's definition)
 MIN_RUN_S = 1.0  # a run of failing frames outside the schedule counts as an episode from this length
@@ -145,23 +145,29 @@ def failure_episodes(frames: pd.DataFrame, schedule: pd.DataFrame, *, failing_f1
 
 def alarms(frames: pd.DataFrame, score: str, setting: MonitorSetting) -> list[Alarm]:
     """The alarms a monitor at `setting` raises on each drive's `score` column, frame by frame in time order."""
+    _check(frames, ("drive", "frame", "timestamp", score), "the drives' frames")
+    return [alarm for drive, group in _by_drive(frames) for alarm in replay(group, drive, score, setting)[1]]
+
+
+def replay(group: pd.DataFrame, drive: str, score: str, setting: MonitorSetting) -> tuple[list[float], list[Alarm]]:
+    """One drive's frames (in time order) through a monitor at `setting`: its smoothed score per frame and
+    the alarms it raised."""
     from dqi.monitor import Monitor
 
-    _check(frames, ("drive", "frame", "timestamp", score), "the drives' frames")
-    found = []
-    for drive, group in _by_drive(frames):
-        monitor = Monitor(None, threshold=setting.threshold, ema=setting.ema, k=setting.k,
-                          release_k=setting.release_k)
-        raised: list[float] = []
-        times = group["timestamp"].to_numpy(float)
-        for value, t, index in zip(group[score].to_numpy(float), times, group["frame"].to_numpy(int)):
-            if monitor.push_score(value, t, int(index)).started is not None:
-                raised.append(float(t))
-        monitor.close()
-        for event, at in zip(monitor.events, raised, strict=True):
-            found.append(Alarm(drive, at, float(event.start_time),
-                               float(event.end_time if event.end_time is not None else times[-1])))
-    return found
+    monitor = Monitor(None, threshold=setting.threshold, ema=setting.ema, k=setting.k, release_k=setting.release_k)
+    smoothed: list[float] = []
+    raised: list[float] = []
+    times = group["timestamp"].to_numpy(float)
+    for value, t, index in zip(group[score].to_numpy(float), times, group["frame"].to_numpy(int)):
+        state = monitor.push_score(value, t, int(index))
+        smoothed.append(state.ema)
+        if state.started is not None:
+            raised.append(float(t))
+    monitor.close()
+    found = [Alarm(drive, at, float(event.start_time), float(event.end_time if event.end_time is not None
+                                                              else times[-1]))
+             for event, at in zip(monitor.events, raised, strict=True)]
+    return smoothed, found
 
 
 def _overlaps(alarm: Alarm, episode: Episode) -> bool:
