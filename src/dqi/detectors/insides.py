@@ -333,17 +333,17 @@ def darknet_pool_families(maps: Sequence[np.ndarray], scores: Sequence[np.ndarra
         region, network: as `crop_to_image`, which crops every map to the image's cells.
     """
     crops = [crop_to_image(fmap, region, network, grid) for fmap in maps]
-    shift = np.zeros(4)
+    xyxy = np.asarray(xyxy, np.float64).reshape(-1, 4)
     boxes = []
     for fmap, (top, left), stride in crops:
-        shift[:] = [left * stride[1], top * stride[0], left * stride[1], top * stride[0]]
-        boxes.append(aggregate_boxes(pool_boxes(fmap, np.asarray(xyxy, np.float64).reshape(-1, 4) - shift, stride,
-                                                offset=0.5)))
+        shift = np.array([left * stride[1], top * stride[0]] * 2)  # network pixels -> the crop's
+        boxes.append(aggregate_boxes(pool_boxes(fmap, xyxy - shift, stride, offset=0.5)))
     head_scores, head_objectness = [], []
     for level, (score, obj) in enumerate(zip(scores, objectness)):
         least = grid if level < HEAD_REGION_LEVELS else (1, 1)
-        head_scores.append(crop_to_image(np.asarray(score, np.float64), region, network, least)[0])
-        head_objectness.append(crop_to_image(np.asarray(obj, np.float64), region, network, least)[0])
+        both = crop_to_image(np.stack([score, obj]).astype(np.float64), region, network, least)[0]  # one crop
+        head_scores.append(both[0])
+        head_objectness.append(both[1])
     return {
         "head": score_map_statistics(head_scores, head_objectness, grid),
         "neck_global": np.concatenate([pool_global(fmap) for fmap, _, _ in crops]),
