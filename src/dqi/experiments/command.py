@@ -33,6 +33,9 @@ from dqi.experiments.settings import QUICK, Settings
 __all__ = ["add_arguments", "run", "settings_from_args"]
 
 _MODES = ("keep", "rescore", "ceiling", "failure_kinds", "flip", "paired", "table2", "export_flagger", "drives")
+# the options of one mode that have a default: mode -> option -> default (an other value needs the mode)
+_MODE_DEFAULTS = {"drives": {"drive_count": 8, "drive_seconds": "30:60", "drive_clean_share": 0.4},
+                  "export_flagger": {"flagger": "detection_summary_f1", "target_far": 0.05}}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,15 +72,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="the trained predictors on drives in time (OUT/drives/): validation and test drives with "
                             "failure episodes, per-frame AUROC and the monitor tuned on the validation drives: "
                             "episodes alarmed, time to alarm, false alarms per hour")
-    parser.add_argument("--drive-count", type=positive_int, metavar="N", default=8,
+    drive, export = _MODE_DEFAULTS["drives"], _MODE_DEFAULTS["export_flagger"]
+    parser.add_argument("--drive-count", type=positive_int, metavar="N", default=drive["drive_count"],
                         help="with --drives: drives in each of the validation and test sets")
-    parser.add_argument("--drive-seconds", metavar="A:B", default="30:60",
+    parser.add_argument("--drive-seconds", metavar="A:B", default=drive["drive_seconds"],
                         help="with --drives: each drive's length, seconds")
-    parser.add_argument("--drive-clean-share", type=float, metavar="X", default=0.4,
+    parser.add_argument("--drive-clean-share", type=float, metavar="X", default=drive["drive_clean_share"],
                         help="with --drives: the share of drives without failure episodes")
-    parser.add_argument("--flagger", metavar="NAME", default="detection_summary_f1",
+    parser.add_argument("--flagger", metavar="NAME", default=export["flagger"],
                         help="with --export-flagger: the predictor row to export (a closed form)")
-    parser.add_argument("--target-far", type=float, metavar="X", default=0.05,
+    parser.add_argument("--target-far", type=float, metavar="X", default=export["target_far"],
                         help="with --export-flagger: the false-alarm rate of its threshold on validation frames")
     parser.add_argument("--second", metavar="SPEC",
                         help="with --flip: compare with this detector on the frame itself instead of the mirror")
@@ -107,12 +111,10 @@ def _check_flags(args: argparse.Namespace) -> None:
         for name in flags:
             if getattr(args, name) not in (None, False) and not getattr(args, mode):
                 raise ConfigError(f"--{name.replace('_', '-')} is an option of --{mode}")
-    for name, default in (("drive_count", 8), ("drive_seconds", "30:60"), ("drive_clean_share", 0.4)):
-        if getattr(args, name) != default and not args.drives:
-            raise ConfigError(f"--{name.replace('_', '-')} is an option of --drives")
-    for name, default in (("flagger", "detection_summary_f1"), ("target_far", 0.05)):
-        if getattr(args, name) != default and args.export_flagger is None:
-            raise ConfigError(f"--{name.replace('_', '-')} is an option of --export-flagger")
+    for mode, defaults in _MODE_DEFAULTS.items():
+        for name, default in defaults.items():
+            if getattr(args, name) != default and getattr(args, mode) in (None, False):
+                raise ConfigError(f"--{name.replace('_', '-')} is an option of --{mode.replace('_', '-')}")
     if args.train_limit is not None and args.train_limit < 10:
         raise ConfigError(f"--train-limit must be >= 10, got {args.train_limit}")
 
