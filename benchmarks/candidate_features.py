@@ -123,10 +123,35 @@ def references(feature_set: str, head: str) -> list[tuple[str, str]]:
     return [pair for pair in dict.fromkeys(pairs) if pair != (feature_set, head)]
 
 
+def score_rows(scores: dict, tests: dict, n_features, resamples: int, seed: int, tag: str) -> list[dict]:
+    """The results rows: per (feature set, head) of `scores` and test set, the AUROC [interval] of its scores
+    and the paired differences from its `references`; `n_features(fs)` its column count; progress as [tag]."""
+    from dqi.monitor.flagging import assess, auroc_gain
+
+    rows = []
+    for (fs, head), by_set in scores.items():
+        for test in TESTS:
+            table = tests[test]
+            f1, bad = table["f1"].to_numpy(), table["failing"].to_numpy()
+            scored = assess(by_set[test], f1, f1, {"f1": bad}, resamples=resamples, seed=seed)
+            row = {"features": fs, "head": head, "test_set": test, "n": len(table), "n_failing": int(bad.sum()),
+                   "n_features": n_features(fs), "auroc": scored["auroc"], "auroc_lo": scored["auroc_lo"],
+                   "auroc_hi": scored["auroc_hi"], "srcc_f1": scored["srcc_f1"]}
+            for ref_fs, ref_head in references(fs, head):
+                gain = auroc_gain(by_set[test], scores[(ref_fs, ref_head)][test], bad, resamples=resamples,
+                                  seed=seed)
+                key = f"minus_{ref_fs}_{ref_head}" if (ref_fs, ref_head) in (("confidence", "ls"), ("summary", "ls")) \
+                    else "minus_base_same_head"
+                row |= {key: gain["auroc_gain"], f"{key}_lo": gain["auroc_gain_lo"], f"{key}_hi": gain["auroc_gain_hi"]}
+            rows.append(row)
+        print(f"[{tag}] {fs} / {head}: " + ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]),
+              flush=True)
+    return rows
+
+
 def main() -> None:
     from dqi._util.files import file_sha256, write_atomic, write_csv
     from dqi.detectors.default.runtime import DEFAULT_ONNX
-    from dqi.monitor.flagging import assess, auroc_gain
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--world", type=Path, default=Path("/work/runs/sa_fast"))
@@ -145,24 +170,7 @@ def main() -> None:
               for fs in FEATURE_SETS for head in HEADS}
     load.append(os.getloadavg()[0])
 
-    rows = []
-    for (fs, head), by_set in scores.items():
-        for test in TESTS:
-            table = tests[test]
-            f1, bad = table["f1"].to_numpy(), table["failing"].to_numpy()
-            scored = assess(by_set[test], f1, f1, {"f1": bad}, resamples=args.resamples, seed=args.seed)
-            row = {"features": fs, "head": head, "test_set": test, "n": len(table), "n_failing": int(bad.sum()),
-                   "n_features": len(columns(fs)), "auroc": scored["auroc"], "auroc_lo": scored["auroc_lo"],
-                   "auroc_hi": scored["auroc_hi"], "srcc_f1": scored["srcc_f1"]}
-            for ref_fs, ref_head in references(fs, head):
-                gain = auroc_gain(by_set[test], scores[(ref_fs, ref_head)][test], bad, resamples=args.resamples,
-                                  seed=args.seed)
-                key = f"minus_{ref_fs}_{ref_head}" if (ref_fs, ref_head) in (("confidence", "ls"), ("summary", "ls")) \
-                    else "minus_base_same_head"
-                row |= {key: gain["auroc_gain"], f"{key}_lo": gain["auroc_gain_lo"], f"{key}_hi": gain["auroc_gain_hi"]}
-            rows.append(row)
-        print(f"[candidates] {fs} / {head}: " + ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]),
-              flush=True)
+    rows = score_rows(scores, tests, lambda fs: len(columns(fs)), args.resamples, args.seed, "candidates")
     results = pd.DataFrame(rows)
     load.append(os.getloadavg()[0])
     text = markdown(results)

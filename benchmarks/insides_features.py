@@ -197,7 +197,6 @@ def evaluate(args: argparse.Namespace) -> None:
     from dqi._util.files import file_sha256, write_atomic, write_csv
     from dqi.detectors.default.runtime import DEFAULT_ONNX
     from dqi.inference.linear import CLOSED_FORM
-    from dqi.monitor.flagging import assess, auroc_gain
 
     load = [os.getloadavg()[0]]
     tables, families, extraction = {}, {}, {}
@@ -231,24 +230,8 @@ def evaluate(args: argparse.Namespace) -> None:
     scores = {(fs, head): candidate_features.fit_predict(head, tables["train"], tests, feature_columns(fs), args.seed)
               for fs in FEATURE_SETS for head in HEADS}
     load.append(os.getloadavg()[0])
-    rows = []
-    for (fs, head), by_set in scores.items():
-        for test in TESTS:
-            table = tests[test]
-            f1, bad = table["f1"].to_numpy(), table["failing"].to_numpy()
-            scored = assess(by_set[test], f1, f1, {"f1": bad}, resamples=args.resamples, seed=args.seed)
-            row = {"features": fs, "head": head, "test_set": test, "n": len(table), "n_failing": int(bad.sum()),
-                   "n_features": len(feature_columns(fs)), "auroc": scored["auroc"], "auroc_lo": scored["auroc_lo"],
-                   "auroc_hi": scored["auroc_hi"], "srcc_f1": scored["srcc_f1"]}
-            for ref_fs, ref_head in candidate_features.references(fs, head):
-                gain = auroc_gain(by_set[test], scores[(ref_fs, ref_head)][test], bad, resamples=args.resamples,
-                                  seed=args.seed)
-                key = f"minus_{ref_fs}_{ref_head}" if (ref_fs, ref_head) in (("confidence", "ls"), ("summary", "ls")) \
-                    else "minus_base_same_head"
-                row |= {key: gain["auroc_gain"], f"{key}_lo": gain["auroc_gain_lo"], f"{key}_hi": gain["auroc_gain_hi"]}
-            rows.append(row)
-        print(f"[insides] {fs} / {head}: " + ", ".join(f"{r['test_set']} {r['auroc']:.3f}" for r in rows[-3:]),
-              flush=True)
+    rows = candidate_features.score_rows(scores, tests, lambda fs: len(feature_columns(fs)), args.resamples,
+                                         args.seed, "insides")
     results = pd.DataFrame(rows)
     load.append(os.getloadavg()[0])
     text = candidate_features.markdown(results)
